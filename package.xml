@@ -1,0 +1,32 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>stage_control</name>
+  <version>0.1.0</version>
+  <description>
+    Setpoint control of high-precision motion stages with friction: simulated plants with
+    set-valued friction (Moreau time-stepping), quantised encoders, PID / reset PID /
+    PD-to-PID switching / damped reset controllers, an action-like setpoint service,
+    rosbag2 recording and settling analysis.
+  </description>
+  <maintainer email="stage-control@example.org">stage_control maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-matplotlib</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,30 @@
+"""ament_python package ``stage_control`` (also installable with pip)."""
+from glob import glob
+
+from setuptools import setup
+
+PACKAGE = "stage_control"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_sim"],
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
+        ("share/" + PACKAGE + "/msg_docs", glob("msg_docs/*.md")),
+    ],
+    install_requires=["setuptools"],
+    extras_require={"plot": ["matplotlib>=3.8"], "test": ["pytest"]},
+    zip_safe=True,
+    maintainer="stage_control maintainers",
+    maintainer_email="stage-control@example.org",
+    description="Setpoint control of precision stages with friction (ROS 2 Jazzy)",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "stage-simulate = stage_control.cli.simulate:main",
+        ],
+    },
+)

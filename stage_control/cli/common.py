@@ -1,0 +1,51 @@
+"""Helpers shared by the command-line tools: argument types with clear range errors."""
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def finite_float(low: float | None = None, high: float | None = None, *, strict_low: bool = False,
+                 unit: str = ""):
+    """An argparse type: a finite float within ``[low, high]`` (``(low, ...`` if ``strict_low``)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        too_low = low is not None and (value <= low if strict_low else value < low)
+        too_high = high is not None and value > high
+        if not math.isfinite(value) or too_low or too_high:
+            left = "(" if strict_low else "["
+            lo = "-inf" if low is None else f"{low:g}"
+            hi = "inf" if high is None else f"{high:g}"
+            closing = ")" if high is None else "]"
+            raise argparse.ArgumentTypeError(
+                f"{text} is outside the allowed range {left}{lo}, {hi}{closing} {unit}".rstrip())
+        return value
+    return parse
+
+
+def format_metrics_row(label: str, metrics: dict) -> str:
+    """One aligned table row: label, settled, settling time, final error, overshoot, resets, cycle."""
+    settle = metrics.get("settling_time_s")
+    settle_text = f"{settle:9.3f}" if settle is not None else "        -"
+    cycle = "yes" if metrics.get("limit_cycle") else "no"
+    return (f"{label:<28} {'yes' if metrics['settled'] else 'no':>7} {settle_text} "
+            f"{metrics['final_error_m'] * 1e9:12.1f} {metrics['overshoot_m'] * 1e9:12.1f} "
+            f"{metrics['resets']:6d} {cycle:>5}")
+
+
+TABLE_HEADER = (f"{'run':<28} {'settled':>7} {'t_s [s]':>9} {'e_final[nm]':>12} "
+                f"{'overshoot[nm]':>12} {'resets':>6} {'cycle':>5}")
+
+
+def json_safe(value):
+    """``value`` with non-finite floats replaced by ``None`` (strict JSON has no inf/NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value

@@ -1,0 +1,37 @@
+"""Setpoint controllers for stages with friction: PD, PID, reset PID, PD-to-PID, damped reset.
+
+No ROS here: every controller is a plain object fed one quantised measurement
+per sample (:meth:`PidController.update`).
+"""
+from __future__ import annotations
+
+from stage_control.controllers.config import (
+    ANTIWINDUP, STRATEGIES, ControllerConfig, gains_from_overall)
+from stage_control.controllers.damped_reset import DampedResetController
+from stage_control.controllers.pid import (
+    ControlOutput, ControllerEvent, Measurement, PidController, ReferenceSample)
+from stage_control.controllers.reset_pid import ResetPidController
+from stage_control.controllers.switched import SwitchedController
+
+_CLASSES = {
+    "pd": PidController,
+    "pid": PidController,
+    "reset_pid": ResetPidController,
+    "switched": SwitchedController,
+    "damped_reset": DampedResetController,
+}
+
+
+def make_controller(config: ControllerConfig, sample_time: float) -> PidController:
+    """The controller of ``config.strategy`` (raises ``ValueError`` naming bad fields)."""
+    problems = config.problems()
+    if problems:
+        raise ValueError("; ".join(problems))
+    return _CLASSES[config.strategy](config, sample_time)
+
+
+__all__ = [
+    "ANTIWINDUP", "STRATEGIES", "ControlOutput", "ControllerConfig", "ControllerEvent",
+    "DampedResetController", "Measurement", "PidController", "ReferenceSample",
+    "ResetPidController", "SwitchedController", "gains_from_overall", "make_controller",
+]

@@ -1,0 +1,165 @@
+"""Controller configuration: every gain and switch, with its unit and allowed range.
+
+Gains are kept in the 1-DOF form of (3.7): ``u = -kp e - kd e' + i`` with the
+integral term ``i`` (N) integrating ``-ki e``.  The 2-DOF chapter writes the
+same controller with an overall gain (4.3); :func:`gains_from_overall` converts
+``Kc, Td, Ti`` to ``kp = Kc``, ``kd = Kc Td``, ``ki = Kc / Ti`` (with
+``Ti = 1/15 s`` the integral gain is ``15 Kc``, which is what reproduces the
+stability ranges of App. F).
+
+:meth:`ControllerConfig.problems` names every field outside its range, so a
+node can refuse a request and a CLI can exit with a clear message before any
+controller is built.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+STRATEGIES = ("pd", "pid", "reset_pid", "switched", "damped_reset")
+ANTIWINDUP = ("none", "clamping", "back_calculation", "conditional_integration")
+INTERNAL_FORCE_SOURCES = ("acceleration", "model")
+
+
+def gains_from_overall(kc: float, td: float, ti: float) -> tuple[float, float, float]:
+    """``(kp, ki, kd)`` from the overall gain form (4.3): ``Kc``, ``Td`` (s), ``Ti`` (s)."""
+    return kc, kc / ti, kc * td
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """All controller settings; SI units (N, m, s).
+
+    Strategy gains:
+      kp (N/m), ki (N/(m s)), kd (N s/m) act on the load error ``e = x_load - r``;
+      kd_motor (N s/m) is the extra motor-velocity damping of damped reset (4.21),
+      ``Td1 Kc`` in the thesis.
+    Reset (3.10e, 3.13b): alpha in [0, 1], eta1 (N/s) bounds ``|zeta| = |ki e|``,
+      eta2 (N) bounds ``|phi|``.
+    Switched (4.20): the PD phase uses pd_kp, pd_kd; the switch needs
+      friction_level (N, the ``F_s`` of 4.20c) and the internal force from the
+      motor acceleration (``u - m1 x1''``, needs motor_mass) or from the
+      coupling model (``k (x2 - x1) + d (x2' - x1')``).
+    Output: output_limit (N) with an anti-windup strategy; integral_limit (N)
+      clamps the integral term separately; tracking_time (s) for back-calculation.
+    Signals: velocity_window (samples) of the encoder difference; the D term
+      may be low-pass filtered with derivative_filter_time (s).
+    plant_mass (kg, 0 = unknown) enables the check of Assumption 1.
+    """
+
+    strategy: str = "pid"
+    kp: float = 18.0
+    ki: float = 40.0
+    kd: float = 2.5
+    kd_motor: float = 0.0
+    alpha: float = 1.0
+    eta1: float = 1.0e-8
+    eta2: float = 0.1
+    pd_kp: float = 0.0
+    pd_kd: float = 0.0
+    friction_level: float = 0.0
+    internal_force_source: str = "acceleration"
+    motor_mass: float = 0.0
+    coupling_stiffness: float = 0.0
+    coupling_damping: float = 0.0
+    output_limit: float = math.inf
+    antiwindup: str = "none"
+    integral_limit: float = math.inf
+    tracking_time: float = 0.1
+    velocity_window: int = 1
+    derivative_filter_time: float = 0.0
+    plant_mass: float = 0.0
+
+    def with_changes(self, **changes) -> "ControllerConfig":
+        """A copy with some fields changed (unknown names raise ``TypeError``)."""
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict:
+        """Plain dictionary of all fields."""
+        return asdict(self)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """Names of all configuration fields."""
+        return tuple(f.name for f in fields(cls))
+
+    @property
+    def has_integrator(self) -> bool:
+        """False only for plain PD."""
+        return self.strategy != "pd"
+
+    @property
+    def needs_motor_encoder(self) -> bool:
+        """Strategies that read the motor-side encoder."""
+        return self.strategy == "damped_reset" or self.strategy == "switched"
+
+    def problems(self) -> list[str]:
+        """Every field outside its allowed range, each naming field and range."""
+        out: list[str] = []
+
+        def check(name: str, ok: bool, allowed: str) -> None:
+            if not ok:
+                out.append(f"{name}={getattr(self, name)!r} is outside the allowed range: {allowed}")
+
+        def finite_at_least(name: str, low: float, unit: str, strict: bool = False) -> None:
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float)) and math.isfinite(value) and (
+                value > low if strict else value >= low)
+            check(name, ok, f"finite, {'>' if strict else '>='} {low:g} {unit}")
+
+        check("strategy", self.strategy in STRATEGIES, "one of " + ", ".join(STRATEGIES))
+        check("antiwindup", self.antiwindup in ANTIWINDUP, "one of " + ", ".join(ANTIWINDUP))
+        check("internal_force_source", self.internal_force_source in INTERNAL_FORCE_SOURCES,
+              "one of " + ", ".join(INTERNAL_FORCE_SOURCES))
+        finite_at_least("kp", 0.0, "N/m", strict=True)
+        finite_at_least("ki", 0.0, "N/(m s)")
+        finite_at_least("kd", 0.0, "N s/m")
+        finite_at_least("kd_motor", 0.0, "N s/m")
+        check("alpha", isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha <= 1.0, "[0, 1]")
+        finite_at_least("eta1", 0.0, "N/s")
+        finite_at_least("eta2", 0.0, "N")
+        finite_at_least("pd_kd", 0.0, "N s/m")
+        finite_at_least("friction_level", 0.0, "N")
+        finite_at_least("motor_mass", 0.0, "kg")
+        finite_at_least("coupling_stiffness", 0.0, "N/m")
+        finite_at_least("coupling_damping", 0.0, "N s/m")
+        finite_at_least("plant_mass", 0.0, "kg")
+        check("output_limit", isinstance(self.output_limit, (int, float)) and self.output_limit > 0.0
+              and not math.isnan(self.output_limit), "> 0 N (inf for no limit)")
+        check("integral_limit", isinstance(self.integral_limit, (int, float))
+              and self.integral_limit > 0.0 and not math.isnan(self.integral_limit),
+              "> 0 N (inf for no limit)")
+        finite_at_least("tracking_time", 0.0, "s", strict=True)
+        finite_at_least("derivative_filter_time", 0.0, "s")
+        check("velocity_window", isinstance(self.velocity_window, int)
+              and 1 <= self.velocity_window <= 1000, "integer in [1, 1000] samples")
+        if self.strategy in ("pid", "reset_pid", "switched", "damped_reset"):
+            check("ki", self.ki > 0.0, f"> 0 N/(m s) for strategy {self.strategy}")
+        if self.strategy == "switched":
+            finite_at_least("pd_kp", 0.0, "N/m", strict=True)
+            check("friction_level", self.friction_level > 0.0,
+                  "> 0 N for strategy switched (the F_s of switching condition 4.20c)")
+            if self.internal_force_source == "acceleration":
+                check("motor_mass", self.motor_mass > 0.0,
+                      "> 0 kg when internal_force_source is acceleration")
+            else:
+                check("coupling_stiffness", self.coupling_stiffness > 0.0,
+                      "> 0 N/m when internal_force_source is model")
+        if not out and self.plant_mass > 0.0 and self.has_integrator:
+            bound = self.kp * self.kd / self.plant_mass
+            if not bound > self.ki:
+                out.append(
+                    f"ki={self.ki!r} violates Assumption 1 (kp kd / m > ki): with kp={self.kp!r}, "
+                    f"kd={self.kd!r}, plant_mass={self.plant_mass!r} ki must be < {bound:.6g} N/(m s)")
+        return out
+
+    def warnings(self) -> list[str]:
+        """Settings that are allowed but probably not what the user wants."""
+        out = []
+        resets = self.strategy in ("reset_pid", "damped_reset")
+        if resets and self.friction_level > 0.0 and self.eta2 >= self.friction_level:
+            out.append(
+                f"eta2={self.eta2!r} N is not below friction_level={self.friction_level!r} N: "
+                "in stick |phi| <= F_s, so the jump set condition |phi| >= eta2 can never hold "
+                "and no reset will fire")
+        return out

@@ -1,0 +1,104 @@
+"""PD-to-PID switching (4.20): high-gain PD to approach, then low-gain PID, switched once.
+
+A flexible stage with friction on the carriage tolerates a higher gain under PD
+than under PID before it hunts (Figs 4.5/4.6), but PD leaves an error.  So the
+move starts with PD (``pd_kp``, ``pd_kd``) and switches to PID (``kp, ki, kd``)
+once the carriage is stuck for good, which is when all of (4.20) hold:
+
+    (4.20a)  x2' = 0                (carriage encoder still over the velocity window)
+    (4.20b)  d/dt F_int = 0         (a local maximum of |F_int|: it rose, then fell)
+    (4.20c)  |F_int| <= F_s         (``friction_level``)
+
+with the internal force on the carriage (4.19), from one of two sources:
+
+    acceleration:  F_int = u - m1 x1''                  (motor encoder, ``motor_mass``)
+    model:         F_int = k (x2 - x1) + d (x2' - x1')  (``coupling_stiffness``/``_damping``)
+
+While stuck under PD the force is constant and the motor rings down, so the
+first peak of ``|F_int|`` below ``F_s`` means the carriage will stay stuck.
+The switch is armed only once the carriage has moved: the stick before the
+move starts is not the stick the strategy waits for.
+The switch is bumpless: the integral term starts at the value that keeps the
+output continuous, so the still-stuck carriage sees no force step.
+"""
+from __future__ import annotations
+
+import math
+
+from stage_control.controllers.config import ControllerConfig
+from stage_control.controllers.pid import PidController
+from stage_control.controllers.signals import SecondDifference
+
+
+class SwitchedController(PidController):
+    """PD (``pd_kp``, ``pd_kd``) until the switching conditions (4.20), then PID."""
+
+    def __init__(self, config: ControllerConfig, sample_time: float) -> None:
+        super().__init__(config, sample_time)
+        self._motor_acceleration = SecondDifference(sample_time)
+        self._switched = False
+        self._armed = False
+        self._forces: list[float] = []
+        self._internal_forces: list[float] = []
+
+    @property
+    def mode(self) -> str:
+        return "pid" if self._switched else "pd"
+
+    def reset(self) -> None:
+        super().reset()
+        self._motor_acceleration.reset()
+        self._switched = False
+        self._armed = False
+        self._forces = []
+        self._internal_forces = []
+
+    def _gains(self) -> ControllerConfig:
+        if self._switched:
+            return self.config
+        return self.config.with_changes(kp=self.config.pd_kp, kd=self.config.pd_kd)
+
+    def internal_force(self, measurement, load_velocity: float, motor_velocity: float) -> float | None:
+        """F_int of (4.19) in N at this sample (``None`` until it can be computed)."""
+        config = self.config
+        if config.internal_force_source == "model":
+            return (config.coupling_stiffness * (measurement.load_position - measurement.motor_position)
+                    + config.coupling_damping * (load_velocity - motor_velocity))
+        acceleration = self._motor_acceleration.update(measurement.motor_position)
+        if acceleration is None or len(self._forces) < 2:
+            return None
+        # the second difference is centred on the previous sample, where the
+        # force was the mean of the two commands around it
+        applied = 0.5 * (self._forces[-1] + self._forces[-2])
+        return applied - config.motor_mass * acceleration
+
+    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative):
+        if self._switched:
+            return None
+        self._armed = self._armed or load_velocity != 0.0
+        motor_velocity = motor_relative + (load_velocity - relative_velocity)
+        force = self.internal_force(measurement, load_velocity, motor_velocity)
+        if force is None:
+            return None
+        history = self._internal_forces
+        history.append(abs(force))
+        del history[:-3]
+        peaked = len(history) == 3 and history[1] > history[0] and history[2] <= history[1]
+        if not (self._armed and load_velocity == 0.0 and peaked and history[1] <= self.config.friction_level):
+            return None
+        self._switch_bumplessly(error, relative_velocity)
+        return self._record("switch", measurement.time, error, internal_force=math.copysign(
+            history[1], force), friction_level=self.config.friction_level)
+
+    def _switch_bumplessly(self, error: float, relative_velocity: float) -> None:
+        pd = self._gains()
+        held_force = -pd.kp * error - pd.kd * relative_velocity
+        self._switched = True
+        self.integral = self._clamp_integral(
+            held_force - (-self.config.kp * error - self.config.kd * relative_velocity))
+
+    def update(self, measurement, reference):
+        output = super().update(measurement, reference)
+        self._forces.append(output.force)
+        del self._forces[:-2]
+        return output

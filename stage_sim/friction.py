@@ -1,0 +1,139 @@
+"""Set-valued friction laws of one contact (thesis eqs. 2.2-2.3, 3.2-3.3, 4.2).
+
+A contact between a mass and the world transmits a friction force ``F`` that
+resists motion in the positive direction (the force on the mass is ``-F``):
+
+    F in  F_s+ . Sign(v)  + gamma . v  - f(v)          (3.2)
+    f(v) = (F_s - F_c) . delta . v / (1 + delta |v|)    (3.3, Stribeck)
+
+``Sign`` is the set-valued sign (2.3): at ``v = 0`` the force may take any value
+between ``-F_s-`` and ``+F_s+``, which is what holds a stage in stick.  The law
+here extends the thesis form in three ways that the experiments of Ch. 2-3 ask
+for, each off by default:
+
+* asymmetry: separate static and Coulomb levels for the two sliding directions;
+* position dependence: the levels ripple with the spindle turn (App. D),
+  ``level(x) = level . (1 + a sin(2 pi x / p + phase))``;
+* micro-slip (presliding, Fig. 2.11, Sec. 3.5.3): the contact is elastic with
+  asperity stiffness ``k_a`` (and damping ``c_a``) until the spring force
+  reaches the static level, then it slides.  A controller reset then moves the
+  stuck mass by about ``delta_u / k_a``: the elastic jump of Fig. 3.10.
+
+The viscous term ``gamma . v`` is linear; the integrator folds it into the
+plant's damping matrix.  The set-valued part and the Stribeck drop are handled
+by :func:`friction_bounds`, which gives the force interval the contact can
+supply during one time step.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class FrictionLaw:
+    """Friction of one contact; forces in N, velocities in m/s, lengths in m.
+
+    ``coulomb_pos``/``coulomb_neg`` default to the static levels (no Stribeck
+    effect, ``F_c = F_s``); ``stribeck_shape`` is ``delta`` of (3.3) in s/m.
+    ``static_neg`` defaults to ``static_pos`` (symmetric friction).
+    ``asperity_stiffness`` of ``None`` means a rigid Coulomb contact; a value
+    in N/m switches on the micro-slip law with damping ``asperity_damping``
+    (N s/m).
+    """
+
+    static_pos: float
+    static_neg: float | None = None
+    coulomb_pos: float | None = None
+    coulomb_neg: float | None = None
+    viscous: float = 0.0
+    stribeck_shape: float = 0.0
+    ripple_amplitude: float = 0.0
+    ripple_period: float = 5.0e-4
+    ripple_phase: float = 0.0
+    asperity_stiffness: float | None = None
+    asperity_damping: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.static_neg is None:
+            object.__setattr__(self, "static_neg", self.static_pos)
+        if self.coulomb_pos is None:
+            object.__setattr__(self, "coulomb_pos", self.static_pos)
+        if self.coulomb_neg is None:
+            object.__setattr__(self, "coulomb_neg", self.static_neg)
+        problems = self.problems()
+        if problems:
+            raise ValueError("; ".join(problems))
+
+    def problems(self) -> list[str]:
+        """Every field outside its allowed range, as readable sentences."""
+        out = []
+        for name in ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg",
+                     "viscous", "stribeck_shape", "asperity_damping"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                out.append(f"{name}={value!r}: must be finite and >= 0")
+        if self.coulomb_pos > self.static_pos or self.coulomb_neg > self.static_neg:
+            out.append("coulomb_pos/coulomb_neg must not exceed static_pos/static_neg "
+                       "(the Stribeck drop F_s - F_c is >= 0)")
+        if not (0.0 <= self.ripple_amplitude < 1.0):
+            out.append(f"ripple_amplitude={self.ripple_amplitude!r}: must be in [0, 1)")
+        if not (math.isfinite(self.ripple_period) and self.ripple_period > 0.0):
+            out.append(f"ripple_period={self.ripple_period!r}: must be > 0 m")
+        if self.asperity_stiffness is not None and not (
+                math.isfinite(self.asperity_stiffness) and self.asperity_stiffness > 0.0):
+            out.append(f"asperity_stiffness={self.asperity_stiffness!r}: must be > 0 N/m or None")
+        return out
+
+    @property
+    def is_rigid(self) -> bool:
+        """True for a rigid Coulomb contact (no presliding compliance)."""
+        return self.asperity_stiffness is None
+
+    def ripple(self, position: float) -> float:
+        """Position-dependent scale of the friction levels (App. D), >= 0."""
+        if self.ripple_amplitude == 0.0:
+            return 1.0
+        angle = 2.0 * math.pi * position / self.ripple_period + self.ripple_phase
+        return 1.0 + self.ripple_amplitude * math.sin(angle)
+
+
+def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> float:
+    """Friction level at sliding speed ``speed >= 0`` without the viscous part (3.2-3.3).
+
+    Equals ``F_s`` at zero speed and tends to ``F_c`` at high speed.
+    """
+    return static - (static - coulomb) * shape * speed / (1.0 + shape * speed)
+
+
+def friction_bounds(law: FrictionLaw, position: float, velocity: float) -> tuple[float, float]:
+    """Interval ``[-lower, upper]`` of the friction force during one step, in N.
+
+    The levels are evaluated at the state at the start of the step (position
+    for the ripple, sliding speed for the Stribeck drop); the set-valued part
+    is then solved implicitly by the integrator.  This keeps stick exact:
+    at zero velocity the interval is the full static band ``[-F_s-, F_s+]``.
+    """
+    scale = law.ripple(position)
+    speed = abs(velocity)
+    upper = sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, speed)
+    lower = sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, speed)
+    return scale * lower, scale * upper
+
+
+def friction_force_set(law: FrictionLaw, position: float, velocity: float) -> tuple[float, float]:
+    """The set of (3.2) at a state, as an interval ``(min, max)`` in N (viscous included).
+
+    A single value (``min == max``) while sliding, the static band in stick.
+    Useful to check a simulated friction force against the law.
+    """
+    scale = law.ripple(position)
+    if velocity > 0.0:
+        level = scale * sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, velocity)
+        force = level + law.viscous * velocity
+        return force, force
+    if velocity < 0.0:
+        level = scale * sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, -velocity)
+        force = -level + law.viscous * velocity
+        return force, force
+    return -scale * law.static_neg, scale * law.static_pos

@@ -1,0 +1,170 @@
+"""Presets: whole simulated setups as data, each number with its unit and its source.
+
+A preset holds the plant, the two encoders, the sample time and the defaults of
+a run (reference, target, duration, band and the gains of every strategy).  The
+gains are plain dictionaries of controller fields, so this module does not
+depend on the control package.  ``Kc``-style gains (4.3) are given as ``kc``,
+``td``, ``ti`` and converted by the consumer (``kp = Kc``, ``kd = Kc Td``,
+``ki = Kc / Ti``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from stage_sim.encoder import EncoderSpec
+from stage_sim.friction import FrictionLaw
+from stage_sim.plant import PlantModel
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A simulated setup; SI units throughout (see ``sources`` for each number's origin)."""
+
+    name: str
+    description: str
+    plant: PlantModel
+    motor_encoder: EncoderSpec
+    load_encoder: EncoderSpec
+    sample_time: float
+    substeps: int
+    reference: str
+    target: float
+    duration: float
+    band: float
+    dwell: float
+    strategy_gains: dict
+    default_strategy: str = "pid"
+    start: float = 0.0
+    motion_limits: dict = field(default_factory=dict)
+    travel: tuple[float, float] = (-1.0, 1.0)
+    sources: dict = field(default_factory=dict)
+
+    def gains(self, strategy: str) -> dict:
+        """Default controller fields for ``strategy`` (shared ones merged in)."""
+        if strategy not in self.strategy_gains:
+            raise ValueError(f"strategy={strategy!r}: preset {self.name!r} has defaults for "
+                             + ", ".join(sorted(k for k in self.strategy_gains if k != "common")))
+        merged = dict(self.strategy_gains.get("common", {}))
+        merged.update(self.strategy_gains[strategy])
+        return merged
+
+
+_IDEAL_ENCODER = EncoderSpec(resolution=1.0e-9)
+
+_SINGLE_MASS_GAINS = {
+    # Sec. 3.4.1: kp = 18 N/m, ki = 40 N/(m s), kd = 2.5 N s/m, alpha = 1, eta1 = 1e-8.
+    # eta2 = 1 N of the thesis equals F_s = 1 N, so |phi| >= eta2 never holds in
+    # stick (|phi| <= F_s); 0.1 N is used instead.
+    "common": {"kp": 18.0, "ki": 40.0, "kd": 2.5, "alpha": 1.0, "eta1": 1.0e-8, "eta2": 0.1,
+               "friction_level": 1.0, "plant_mass": 1.0},
+    "pd": {"kd": 0.1},          # Fig. 3.3: kp = 18, kd = 0.1
+    "pid": {},
+    "reset_pid": {},
+}
+
+_FLEXIBLE = {
+    # Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc per figure.
+    "common": {"td": 0.02, "ti": 1.0 / 15.0, "eta1": 1.0e-4, "eta2": 0.02,
+               "friction_level": 0.5, "internal_force_source": "model", "motor_mass": 1.0, "coupling_stiffness": 1000.0,
+               "coupling_damping": 10.0, "plant_mass": 1.1},
+    "pd": {"kc": 4000.0},                     # Fig. 4.4, third plot: sticks with an error
+    "pid": {"kc": 2500.0},                    # below the PID fold at Kc = 2730 (Sec. 4.4)
+    "reset_pid": {"kc": 2500.0, "alpha": 0.0},   # Fig. 4.13
+    "damped_reset": {"kc": 2500.0, "alpha": 0.8, "td_motor": 0.02},   # Fig. 4.15
+    "switched": {"kc": 2500.0, "kc_pd": 5000.0},  # Sec. 4.6.1, Fig. 4.12
+}
+
+PRESETS: dict[str, Preset] = {
+    "single_mass": Preset(
+        name="single_mass",
+        description="1-DOF mass with Coulomb and viscous friction (Sec. 3.4.1)",
+        plant=PlantModel(masses=(1.0,), friction=(FrictionLaw(static_pos=1.0, viscous=0.5),),
+                         name="single_mass"),
+        motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
+        sample_time=1.0e-3, substeps=10, reference="step", target=0.2, duration=60.0,
+        band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
+        sources={"masses": "m = 1 kg, Sec. 3.4.1", "friction": "F_s = 1 N, F_v = 0.5 N s/m, Sec. 3.4.1",
+                 "target": "r = 0.2 m, Figs 3.3-3.5", "gains": "Sec. 3.4.1",
+                 "band": "0.1 mm: not given in the thesis; chosen for this scale",
+                 "sample_time": "1 kHz with 10 integration steps: a choice, the thesis simulates in continuous time"},
+    ),
+    "single_mass_stribeck": Preset(
+        name="single_mass_stribeck",
+        description="1-DOF mass with a velocity-weakening Stribeck effect (Sec. 3.3, Fig. 3.4)",
+        plant=PlantModel(
+            masses=(1.0,),
+            friction=(FrictionLaw(static_pos=1.0, coulomb_pos=0.5, viscous=0.5, stribeck_shape=20.0),),
+            name="single_mass_stribeck"),
+        motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
+        sample_time=1.0e-3, substeps=10, reference="step", target=0.2, duration=60.0,
+        band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
+        sources={"friction": "F_s = 1 N with F_c = 0.5 N and delta = 20 s/m: the thesis gives no "
+                             "numbers; chosen so that PID (kp = 18, kd = 2.5, ki = 40) hunts as in Fig. 3.4",
+                 "gains": "Figs 3.3-3.4"},
+    ),
+    "flexible_benchmark": Preset(
+        name="flexible_benchmark",
+        description="2-mass stage with Coulomb friction on the load only (Sec. 4.3, Tables 4.1/4.2)",
+        plant=PlantModel(masses=(1.0, 0.1), stiffness=1000.0, damping=10.0,
+                         friction=(None, FrictionLaw(static_pos=0.5)), name="flexible_benchmark"),
+        motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
+        sample_time=1.0e-4, substeps=2, reference="step", target=5.0e-4, duration=20.0,
+        band=1.0e-6, dwell=0.5, strategy_gains=_FLEXIBLE, default_strategy="pid",
+        sources={"plant": "Table 4.1: m1 = 1 kg, m2 = 0.1 kg, k = 1000 N/m, d = 10 N s/m, F_s = 0.5 N",
+                 "gains": "Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc from Figs 4.4, 4.12-4.15",
+                 "target": "5e-4 m, Fig. 4.4",
+                 "td_motor": "Td1 = 0.02 s: Fig. 4.15 gives no value; chosen",
+                 "eta1, eta2": "not given for Ch. 4; eta1 = ki * 1e-6/... chosen small, eta2 = 0.02 N < F_s",
+                 "encoders": "ideal 1 nm on both masses: the thesis simulates exact states",
+                 "sample_time": "10 kHz: the thesis simulates in continuous time; at 1 kHz the sampling "
+                                "delay already destabilises the friction-free PD loop at Kc = 8000, "
+                                "which the thesis finds stable up to Kc = 10084",
+                 "internal_force_source": "model (k, d known): the motor-acceleration estimate from a "
+                                          "1 nm encoder at 10 kHz is too coarse (0.1 N per count) "
+                                          "to find the peak of F_int"},
+    ),
+    "nano_stage": Preset(
+        name="nano_stage",
+        description="Nano-positioning stage of Ch. 2 (Table 2.3), 1 um move into a 10 nm band",
+        plant=PlantModel(
+            masses=(171.0, 1.6), stiffness=1.7e6, damping=550.0, ground_damping=(20000.0, 10.0),
+            friction=(None, FrictionLaw(static_pos=8.0)),
+            name="nano_stage"),
+        motor_encoder=EncoderSpec(resolution=1.0e-7, seed=1),
+        load_encoder=EncoderSpec(resolution=1.0e-9, seed=2),
+        sample_time=1.0e-3, substeps=10, reference="fourth_order", target=1.0e-6, duration=120.0,
+        band=1.0e-8, dwell=0.5,
+        strategy_gains={
+            # Sec. 3.5.1: kp = 1e7 N/m, kd = 2e3 N s/m, ki = 1e8 N/(m s), eta1 = ki * 1e-8 = 1 N/s, eta2 = 1 N
+            "common": {"kp": 1.0e7, "ki": 1.0e8, "kd": 2.0e3, "eta1": 1.0, "eta2": 1.0,
+                       "alpha": 1.0, "friction_level": 10.0, "plant_mass": 172.6,
+                       "motor_mass": 171.0, "coupling_stiffness": 1.7e6, "coupling_damping": 550.0},
+            "pd": {},
+            "pid": {},
+            "reset_pid": {},
+            "damped_reset": {"kd_motor": 2.0e3},
+            "switched": {"pd_kp": 1.0e7, "pd_kd": 2.0e3},
+        },
+        default_strategy="reset_pid",
+        motion_limits={"velocity": 1.0e-3, "acceleration": 1.0e-2, "jerk": 1.0, "snap": 100.0},
+        travel=(0.0, 0.04),
+        sources={"plant": "Table 2.3: m1 = 171 kg, m2 = 1.6 kg, k = 1.7e6 N/m, d = 550 N s/m, "
+                          "d_f1 = 20000 N s/m (back-EMF and viscous friction), d_f2 = 10 N s/m",
+                 "friction": "estimate (no numbers in the text): Coulomb friction of 8 N on the "
+                             "carriage side, where the dominant spindle-nut contact acts (Sec. 2.1); chosen so that PID misses "
+                             "the 10 nm band within 120 s and reset PID (alpha = 1) settles in about 10 s, "
+                             "as Sec. 3.5.2 reports",
+                 "encoders": "motor 100 nm, carriage 1 nm (Sec. 2.1)",
+                 "gains": "Sec. 3.5.1",
+                 "reference": "4th-order profile at 1 mm/s (Sec. 3.5); a, j, s bounds chosen",
+                 "travel": "4 cm workspace (App. D.2)"},
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called ``name`` (``ValueError`` listing the names otherwise)."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"preset={name!r}: allowed values are {', '.join(PRESETS)}") from None
