@@ -8,7 +8,7 @@ PACKAGE = "stage_control"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_sim"],
+    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_control.design", "stage_sim"],
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
@@ -25,6 +25,16 @@ setup(
     entry_points={
         "console_scripts": [
             "stage-simulate = stage_control.cli.simulate:main",
+            "stage-sweep = stage_control.cli.sweep:main",
+            "stage-stability = stage_control.cli.stability:main",
+            "stage-move = stage_control.cli.move:main",
+            "stage-bringup = stage_control.bringup:main",
+            "plant_node = stage_sim.plant_node:main",
+            "motor_encoder_node = stage_sim.encoder_node:motor_main",
+            "carriage_encoder_node = stage_sim.encoder_node:carriage_main",
+            "controller_node = stage_control.controller_node:main",
+            "recorder_node = stage_control.recorder_node:main",
+            "stage-analyze = stage_control.cli.analyze:main",
         ],
     },
 )

@@ -34,8 +34,11 @@ from dataclasses import dataclass
 class FrictionLaw:
     """Friction of one contact; forces in N, velocities in m/s, lengths in m.
 
-    ``coulomb_pos``/``coulomb_neg`` default to the static levels (no Stribeck
-    effect, ``F_c = F_s``); ``stribeck_shape`` is ``delta`` of (3.3) in s/m.
+    ``coulomb_pos`` defaults to ``static_pos`` (no Stribeck effect, ``F_c = F_s``);
+    ``coulomb_neg`` defaults to ``static_neg`` times the ratio ``coulomb_pos /
+    static_pos`` (the same relative Stribeck drop in both directions, so a law
+    given by ``static_pos`` and ``coulomb_pos`` alone is symmetric);
+    ``stribeck_shape`` is ``delta`` of (3.3) in s/m.
     ``static_neg`` defaults to ``static_pos`` (symmetric friction).
     ``asperity_stiffness`` of ``None`` means a rigid Coulomb contact; a value
     in N/m switches on the micro-slip law with damping ``asperity_damping``
@@ -60,7 +63,8 @@ class FrictionLaw:
         if self.coulomb_pos is None:
             object.__setattr__(self, "coulomb_pos", self.static_pos)
         if self.coulomb_neg is None:
-            object.__setattr__(self, "coulomb_neg", self.static_neg)
+            ratio = self.coulomb_pos / self.static_pos if self.static_pos > 0.0 else 1.0
+            object.__setattr__(self, "coulomb_neg", self.static_neg * ratio)
         problems = self.problems()
         if problems:
             raise ValueError("; ".join(problems))

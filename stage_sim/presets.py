@@ -74,6 +74,9 @@ _FLEXIBLE = {
     "switched": {"kc": 2500.0, "kc_pd": 5000.0},  # Sec. 4.6.1, Fig. 4.12
 }
 
+# nano_stage friction estimates (see its ``sources``): N, N, s/m, N/m
+_NANO_FS, _NANO_FC, _NANO_DELTA, _NANO_KA = 10.0, 9.7, 1.0e6, 1.0e9
+
 PRESETS: dict[str, Preset] = {
     "single_mass": Preset(
         name="single_mass",
@@ -128,16 +131,19 @@ PRESETS: dict[str, Preset] = {
         description="Nano-positioning stage of Ch. 2 (Table 2.3), 1 um move into a 10 nm band",
         plant=PlantModel(
             masses=(171.0, 1.6), stiffness=1.7e6, damping=550.0, ground_damping=(20000.0, 10.0),
-            friction=(None, FrictionLaw(static_pos=8.0)),
+            friction=(FrictionLaw(static_pos=_NANO_FS, coulomb_pos=_NANO_FC,
+                                  stribeck_shape=_NANO_DELTA, asperity_stiffness=_NANO_KA),
+                      None),
             name="nano_stage"),
         motor_encoder=EncoderSpec(resolution=1.0e-7, seed=1),
         load_encoder=EncoderSpec(resolution=1.0e-9, seed=2),
-        sample_time=1.0e-3, substeps=10, reference="fourth_order", target=1.0e-6, duration=120.0,
+        sample_time=1.0e-3, substeps=10, reference="step", target=1.0e-6, duration=120.0,
         band=1.0e-8, dwell=0.5,
         strategy_gains={
-            # Sec. 3.5.1: kp = 1e7 N/m, kd = 2e3 N s/m, ki = 1e8 N/(m s), eta1 = ki * 1e-8 = 1 N/s, eta2 = 1 N
+            # Sec. 3.5.1: kp = 1e7 N/m, kd = 2e3 N s/m, ki = 1e8 N/(m s), eta1 = ki * 1e-8 = 1 N/s,
+            # eta2 = 1 N (below the friction level F_s = 10 N, so resets can fire)
             "common": {"kp": 1.0e7, "ki": 1.0e8, "kd": 2.0e3, "eta1": 1.0, "eta2": 1.0,
-                       "alpha": 1.0, "friction_level": 10.0, "plant_mass": 172.6,
+                       "alpha": 1.0, "friction_level": _NANO_FS, "plant_mass": 172.6,
                        "motor_mass": 171.0, "coupling_stiffness": 1.7e6, "coupling_damping": 550.0},
             "pd": {},
             "pid": {},
@@ -150,13 +156,36 @@ PRESETS: dict[str, Preset] = {
         travel=(0.0, 0.04),
         sources={"plant": "Table 2.3: m1 = 171 kg, m2 = 1.6 kg, k = 1.7e6 N/m, d = 550 N s/m, "
                           "d_f1 = 20000 N s/m (back-EMF and viscous friction), d_f2 = 10 N s/m",
-                 "friction": "estimate (no numbers in the text): Coulomb friction of 8 N on the "
-                             "carriage side, where the dominant spindle-nut contact acts (Sec. 2.1); chosen so that PID misses "
-                             "the 10 nm band within 120 s and reset PID (alpha = 1) settles in about 10 s, "
-                             "as Sec. 3.5.2 reports",
+                 "friction": "estimate; the thesis gives no friction numbers in the text, only the "
+                             "combined characteristic Psi_1 + Psi_2 of Fig. 2.12 (static part, viscous "
+                             "part, slight Stribeck effect) and the asperity stiffness of Sec. 3.5.3. "
+                             "One contact on the motor/spindle side (duplex bearing and spindle-nut, "
+                             "Sec. 2.1; the viscous part is already d_f1, d_f2 of Table 2.3): "
+                             "F_s = 10 N static; F_c = 9.7 N, a slight Stribeck drop of 0.3 N "
+                             "(= kp x 30 nm, so a breakaway near the target jumps tens of nm past it "
+                             "and PID hunts, Secs 3.3 and 3.5.4) with delta = 1e6 s/m (Stribeck "
+                             "velocity 1 um/s: the micro-slips of the final settling see the drop); "
+                             "micro-slip with asperity stiffness k_a = 1e9 N/m (Sec. 3.5.3 measures "
+                             "8e8-7e9 N/m), so a reset of the force by (1 + alpha) |phi| moves the "
+                             "stuck stage elastically by (1 + alpha) |phi| / k_a (~10-20 nm) towards "
+                             "the target (Fig. 3.10) while under PID the same elastic creep takes "
+                             "(k_a + kp) / ki = 10 s per e-fold. With these values PID misses the "
+                             "10 nm band within 120 s (limit cycle of ~30 nm) and reset PID settles "
+                             "faster as alpha rises: measured over 120 s, alpha = 1 settles in 1.3 s "
+                             "(2 resets), alpha = 0.8 in 11.2 s, while alpha = 0 and 0.3 hunt like PID "
+                             "(the elastic jump on reset is too small to land in the band). Carriage-side Stribeck friction was tried and "
+                             "rejected: the light carriage on the 1.7e6 N/m spindle jumps by "
+                             "2 (F_s - F_c) / k, hundreds of nm for any drop the controller would feel. "
+                             "Rigid Coulomb friction alone (the previous 8 N estimate) lets PID creep "
+                             "in from below without overshoot (ki/kp = 10/s against a 240 rad/s loop) "
+                             "and settle in 0.3 s with no reset.",
                  "encoders": "motor 100 nm, carriage 1 nm (Sec. 2.1)",
                  "gains": "Sec. 3.5.1",
-                 "reference": "4th-order profile at 1 mm/s (Sec. 3.5); a, j, s bounds chosen",
+                 "reference": "step: the thesis moves at 1 mm/s (Sec. 3.5), which covers the 1 um of "
+                              "Fig. 3.9 in 1 ms, one sample at 1 kHz, so the move is a step at this "
+                              "sample time; motion_limits stay for longer moves with "
+                              "reference='fourth_order'",
+                 "sample_time": "1 kHz (the ROS lockstep target) with 10 integration steps",
                  "travel": "4 cm workspace (App. D.2)"},
     ),
 }

@@ -1,0 +1,32 @@
+# The simulated nano-positioning stage of Ch. 2 (Table 2.3) in lockstep, controlled by reset PID.
+# One file for the whole setup; node keys match any namespace (/**). Units: SI (m, s, N, kg).
+/**/plant:
+  ros__parameters:
+    preset: nano_stage
+    mode: lockstep
+/**/motor_encoder:
+  ros__parameters:
+    preset: nano_stage
+    use_sim_time: true
+/**/carriage_encoder:
+  ros__parameters:
+    preset: nano_stage
+    use_sim_time: true
+/**/controller:
+  ros__parameters:
+    preset: nano_stage
+    mode: lockstep
+    use_sim_time: true
+    strategy: reset_pid
+    kp: 1.0e+7          # N/m, Sec. 3.5.1
+    ki: 1.0e+8          # N/(m s)
+    kd: 2.0e+3          # N s/m
+    alpha: 1.0
+    eta1: 1.0           # N/s  (= ki * 10 nm)
+    eta2: 1.0           # N
+    band: 1.0e-8        # m, 10 nm in-position band
+    dwell: 0.5          # s
+    goal_timeout: 120.0 # s of stage time
+/**/recorder:
+  ros__parameters:
+    use_sim_time: true

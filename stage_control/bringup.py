@@ -1,0 +1,165 @@
+"""``stage-bringup [CONFIG]``: start the stage's nodes as separate processes and supervise them.
+
+Starts plant, both encoders, the controller and (unless ``--no-record``) the
+recorder, each in its own process in the namespace (default ``/stage``) with
+the parameter file ``CONFIG`` (a path, or the name of a shipped setup such as
+``nano_stage``; default: the simulated nano stage in lockstep).  It waits until
+every node is discovered, then supervises: SIGINT/SIGTERM are forwarded to all
+nodes, and if one node exits the others are stopped and the command exits
+non-zero naming it.  This stands in for ``ros2 launch`` where that is missing.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+
+from stage_control import interface
+
+#: (node name, "module:function") of every process, in start order
+NODES = (
+    (interface.PLANT_NODE, "stage_sim.plant_node:main"),
+    (interface.MOTOR_ENCODER_NODE, "stage_sim.encoder_node:motor_main"),
+    (interface.CARRIAGE_ENCODER_NODE, "stage_sim.encoder_node:carriage_main"),
+    (interface.CONTROLLER_NODE, "stage_control.controller_node:main"),
+)
+RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
+STOP_GRACE_S = 5.0
+
+
+def config_directory() -> Path:
+    """Shipped parameter files: the installed share directory, else the source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        shared = Path(get_package_share_directory("stage_control")) / "config"
+        if shared.is_dir():
+            return shared
+    except Exception:  # noqa: BLE001 - not installed through colcon
+        pass
+    return Path(__file__).resolve().parents[1] / "config"
+
+
+def resolve_config(config: str | None) -> Path:
+    """Path of a parameter file given as a path or a shipped name."""
+    if config is None:
+        config = "nano_stage"
+    path = Path(config)
+    if path.is_file():
+        return path
+    shipped = config_directory() / f"{config}.yaml"
+    if shipped.is_file():
+        return shipped
+    names = ", ".join(sorted(p.stem for p in config_directory().glob("*.yaml")))
+    raise FileNotFoundError(f"CONFIG={config!r}: no such file; shipped setups are {names}")
+
+
+def node_command(target: str, namespace: str, params_file: Path, extra: list[str]) -> list[str]:
+    """Command line running ``module:function`` as a ROS node process."""
+    module, function = target.split(":")
+    code = f"import sys; from {module} import {function} as main; main(sys.argv)"
+    return [sys.executable, "-c", code, "--ros-args", "-r", f"__ns:={namespace}",
+            "--params-file", str(params_file), *extra]
+
+
+class Supervisor:
+    """Starts the node processes and stops them all together."""
+
+    def __init__(self, namespace: str, params_file: Path, nodes, extra: list[str]) -> None:
+        self.namespace = namespace
+        self.processes: dict[str, subprocess.Popen] = {}
+        for name, target in nodes:
+            self.processes[name] = subprocess.Popen(
+                node_command(target, namespace, params_file, extra), start_new_session=True)
+
+    def dead(self) -> list[tuple[str, int]]:
+        """Nodes whose process has exited, with the exit code."""
+        return [(name, p.returncode) for name, p in self.processes.items() if p.poll() is not None]
+
+    def stop(self) -> None:
+        """SIGINT to every node, SIGKILL to those still running after the grace time."""
+        for process in self.processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for process in self.processes.values():
+            try:
+                process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def wait_discovered(namespace: str, names, timeout: float, supervisor: Supervisor) -> list[str]:
+    """Names not yet discovered after ``timeout`` s (empty when all are up)."""
+    node = rclpy.create_node("stage_bringup_probe", namespace=namespace)
+    try:
+        deadline = time.monotonic() + timeout
+        missing = list(names)
+        while time.monotonic() < deadline and missing and not supervisor.dead():
+            seen = {(n, ns) for n, ns in node.get_node_names_and_namespaces()}
+            missing = [name for name in names if (name, namespace) not in seen]
+            time.sleep(0.05)
+        return missing
+    finally:
+        node.destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="stage-bringup", description=__doc__.splitlines()[0])
+    parser.add_argument("config", nargs="?", help="parameter file or shipped setup name")
+    parser.add_argument("--namespace", default="/stage")
+    parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    parser.add_argument("--timeout", type=float, default=30.0, help="discovery time-out (s)")
+    parser.add_argument("--ros-arg", action="append", default=[], metavar="ARG",
+                        help="extra --ros-args entry for every node (repeatable), e.g. -p:=...")
+    args = parser.parse_args(argv)
+    try:
+        params_file = resolve_config(args.config)
+    except FileNotFoundError as error:
+        parser.error(str(error))
+    nodes = list(NODES) + ([] if args.no_record else [RECORDER])
+    stop_requested = []
+
+    def on_signal(signum, _frame):
+        stop_requested.append(signum)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    rclpy.init(args=["--ros-args"])
+    supervisor = Supervisor(args.namespace, params_file, nodes, args.ros_arg)
+    try:
+        missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor)
+        dead = supervisor.dead()
+        if dead:
+            name, code = dead[0]
+            print(f"stage-bringup: node {name} exited with status {code} during start-up",
+                  file=sys.stderr)
+            return 1
+        if missing:
+            print(f"stage-bringup: not discovered within {args.timeout:g} s: {', '.join(missing)}",
+                  file=sys.stderr)
+            return 1
+        print(f"stage-bringup: {', '.join(n for n, _ in nodes)} up in {args.namespace} "
+              f"({params_file.name}); Ctrl-C stops", flush=True)
+        while not stop_requested:
+            dead = supervisor.dead()
+            if dead:
+                name, code = dead[0]
+                print(f"stage-bringup: node {name} exited with status {code}; stopping the others",
+                      file=sys.stderr)
+                return 1
+            time.sleep(0.1)
+        return 0
+    finally:
+        supervisor.stop()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

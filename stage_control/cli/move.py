@@ -1,0 +1,84 @@
+"""``stage-move TARGET``: command a move through the setpoint service and report it.
+
+Prints the immediate answer (accepted with its goal id, or refused with the
+reason).  With ``--wait`` it then prints feedback and the result; the exit
+status is 0 only when the move SUCCEEDED.  Without ``--wait`` it is 0 when the
+move was accepted.  A refused move exits with 1, a bad argument with 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import rclpy
+
+from stage_control import interface
+from stage_control.cli.common import finite_float
+from stage_control.client import StageClient
+from stage_control.controllers import STRATEGIES
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="stage-move", description=__doc__.splitlines()[0])
+    parser.add_argument("target", type=finite_float(unit="m"), help="setpoint of the carriage (m)")
+    parser.add_argument("--strategy", choices=STRATEGIES)
+    parser.add_argument("--alpha", type=finite_float(0.0, 1.0))
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="any other controller parameter for this move (repeatable)")
+    parser.add_argument("--wait", action="store_true", help="wait for the result")
+    parser.add_argument("--timeout", type=finite_float(0.0, strict_low=True, unit="s"), default=300.0,
+                        help="wall seconds to wait for the result")
+    parser.add_argument("--namespace", default="/stage")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    args = parser.parse_args(argv)
+    settings = {}
+    if args.strategy:
+        settings["strategy"] = args.strategy
+    if args.alpha is not None:
+        settings["alpha"] = args.alpha
+    for item in args.set:
+        name, _, text = item.partition("=")
+        if not name or not text:
+            parser.error(f"--set {item!r}: expected NAME=VALUE")
+        try:
+            settings[name] = int(text) if text.lstrip("-").isdigit() and name == "velocity_window" \
+                else float(text)
+        except ValueError:
+            settings[name] = text
+    rclpy.init(args=["--ros-args"])
+    node = rclpy.create_node("stage_move")
+    try:
+        client = StageClient(node, args.namespace)
+        answer = client.request_move(args.target, **settings)
+        print(answer.reason, flush=True)
+        if not answer.accepted:
+            return 1
+        if not args.wait:
+            return 0
+
+        def show(feedback):
+            if feedback["goal_id"] == answer.goal_id:
+                print(f"  t={feedback['time_s']:9.3f} s  error={feedback['error_m'] * 1e9:10.1f} nm  "
+                      f"{feedback['phase']:<9} resets={feedback['resets']}", flush=True)
+
+        result = client.wait_result(answer.goal_id, args.timeout, None if args.json else show)
+        if result is None:
+            print(f"no result within {args.timeout:g} s", file=sys.stderr)
+            return 1
+        if args.json:
+            print(json.dumps(result))
+        else:
+            settle = result.get("settling_time_s")
+            print(f"goal {result['goal_id']}: {result['code']} - {result['message']}; "
+                  f"settling time {settle if settle is None else round(settle, 4)} s, "
+                  f"final error {result.get('final_error_m', float('nan')) * 1e9:.1f} nm, "
+                  f"resets {result.get('resets')}")
+        return 0 if result["code"] == interface.SUCCEEDED else 1
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""``stage-sweep``: bifurcation sweep over the overall gain Kc (Sec. 4.4) and alpha (Sec. 4.6.2).
+
+For every gain (and alpha), every initial condition is simulated with the batch
+simulator and classified as equilibrium, limit cycle, undetermined or diverged
+(:mod:`stage_control.design.sweep`).  Prints a table, or one JSON object with
+``--json``; ``--plot`` draws the bifurcation diagram (Figs 4.5/4.6) and
+``--phase-plane KC`` the x1-x2 trajectories at one gain (Figs 4.7/4.8).
+Bad values exit with status 2 and a message naming the argument and its range.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from stage_control.cli.common import finite_float, json_safe
+from stage_control.design.batch import BATCH_STRATEGIES, RESET_STRATEGIES
+from stage_control.design.stability import preset_gain_range
+from stage_control.design.sweep import SweepSpec, parse_initial_conditions, phase_plane, run_sweep
+from stage_sim.presets import PRESETS, get_preset
+
+MAX_KC_STEPS = 10000
+
+
+def positive_int(low: int, high: int):
+    """An argparse type: an integer in ``[low, high]``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text} is outside the allowed range [{low}, {high}]")
+        return value
+    return parse
+
+
+def alpha_list(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated reset factors, each in [0, 1]."""
+    parse_one = finite_float(0.0, 1.0)
+    values = tuple(parse_one(part) for part in text.split(",") if part.strip())
+    if not values:
+        raise argparse.ArgumentTypeError("needs at least one alpha in [0, 1]")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stage-sweep", description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="flexible_benchmark")
+    parser.add_argument("--strategy", choices=BATCH_STRATEGIES, default="pid")
+    gains = parser.add_argument_group("gains, overall form (4.3): kp = Kc, kd = Kc Td, ki = Kc/Ti")
+    gains.add_argument("--kc-min", type=finite_float(0.0, strict_low=True, unit="N/m"), required=True)
+    gains.add_argument("--kc-max", type=finite_float(0.0, strict_low=True, unit="N/m"), required=True)
+    gains.add_argument("--kc-steps", type=positive_int(1, MAX_KC_STEPS), default=20,
+                       help="number of gains, evenly spaced from --kc-min to --kc-max (default 20)")
+    gains.add_argument("--td", type=finite_float(0.0, unit="s"), help="derivative time Td (default: preset's)")
+    gains.add_argument("--ti", type=finite_float(0.0, strict_low=True, unit="s"),
+                       help="integral time Ti (default: preset's)")
+    gains.add_argument("--td-motor", type=finite_float(0.0, unit="s"),
+                       help="Td1 of damped reset (4.21) (default: preset's)")
+    reset = parser.add_argument_group("reset (3.10e, 3.13b)")
+    reset.add_argument("--alpha-sweep", type=alpha_list, metavar="A,B,..",
+                       help="reset factors to sweep (reset strategies; default: the preset's alpha)")
+    reset.add_argument("--eta1", type=finite_float(0.0, unit="N/s"))
+    reset.add_argument("--eta2", type=finite_float(0.0, unit="N"))
+    run = parser.add_argument_group("runs")
+    run.add_argument("--initial-conditions", metavar="SPEC",
+                     help="';'-separated starts 'e1,e2,v1,v2,i' (2-DOF) or 'e,v,i' (1-DOF): position "
+                          "errors from the target (m), velocities (m/s), integral term (N); missing "
+                          "fields are 0. Write --initial-conditions=SPEC when SPEC starts with '-'. "
+                          "Default: from rest at 1, 3, 0.5 and 0.2 times the step")
+    run.add_argument("--target", type=finite_float(unit="m"), help="step target (default: preset's)")
+    run.add_argument("--duration", type=finite_float(0.0, 3600.0, strict_low=True, unit="s"),
+                     help="length of each run (default: preset's)")
+    run.add_argument("--window", type=finite_float(0.0, strict_low=True, unit="s"),
+                     help="final window for the classification (default: last quarter of the run)")
+    run.add_argument("--cycle-threshold", type=finite_float(0.0, strict_low=True, unit="m"),
+                     help="max - min of the load position that counts as a limit cycle "
+                          "(default: 1%% of the step, at least 10 encoder counts)")
+    run.add_argument("--tolerance", type=finite_float(0.0, strict_low=True, unit="m"),
+                     help="distance to the equilibrium set that counts as inside "
+                          "(default: 1%% of the step, at least 2 encoder counts)")
+    run.add_argument("--workers", type=positive_int(1, max(1, os.cpu_count() or 1)),
+                     default=min(2, os.cpu_count() or 1), help="processes (default: 2)")
+    output = parser.add_argument_group("output")
+    output.add_argument("--json", action="store_true", help="print one JSON object")
+    output.add_argument("--plot", metavar="FILE",
+                        help="write the bifurcation diagram (or, with several alphas, the alpha map) as PNG")
+    output.add_argument("--phase-plane", type=finite_float(0.0, strict_low=True, unit="N/m"), metavar="KC",
+                        help="also draw the x1-x2 phase plane at this gain (2-DOF presets)")
+    output.add_argument("--phase-plane-file", metavar="FILE", default="phase_plane.png",
+                        help="where --phase-plane writes its PNG (default: phase_plane.png)")
+    return parser
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+
+    def __init__(self, stream=sys.stderr, width: int = 40) -> None:
+        self.stream = stream
+        self.width = width
+        self.enabled = stream.isatty()
+        self.started = time.monotonic()
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled or total <= 0:
+            return
+        fraction = min(1.0, done / total)
+        filled = int(round(self.width * fraction))
+        elapsed = time.monotonic() - self.started
+        self.stream.write(f"\r[{'#' * filled}{'.' * (self.width - filled)}] {100 * fraction:5.1f}% "
+                          f"{elapsed:6.1f} s")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.kc_min > args.kc_max:
+        parser.error(f"argument --kc-min: {args.kc_min:g} is outside the allowed range "
+                     f"(0, --kc-max={args.kc_max:g}] N/m")
+    if args.alpha_sweep and args.strategy not in RESET_STRATEGIES:
+        parser.error(f"argument --alpha-sweep: only for the strategies {', '.join(RESET_STRATEGIES)}")
+    preset = get_preset(args.preset)
+    if args.phase_plane is not None and preset.plant.dof != 2:
+        parser.error(f"argument --phase-plane: preset {args.preset} has one mass; the x1-x2 plane needs two")
+    initial_conditions = None
+    if args.initial_conditions is not None:
+        try:
+            initial_conditions = parse_initial_conditions(args.initial_conditions, preset.plant.dof)
+        except ValueError as error:
+            parser.error(f"argument --initial-conditions: {error}")
+    overrides = {name: value for name, value in (("td", args.td), ("ti", args.ti),
+                                                 ("td_motor", args.td_motor), ("eta1", args.eta1),
+                                                 ("eta2", args.eta2)) if value is not None}
+    kc_values = tuple(float(k) for k in np.linspace(args.kc_min, args.kc_max, args.kc_steps))
+    spec = SweepSpec(args.preset, args.strategy, kc_values, initial_conditions, args.alpha_sweep,
+                     args.target, args.duration, args.window, args.cycle_threshold, args.tolerance,
+                     overrides)
+    bar = ProgressBar()
+    try:
+        result = run_sweep(spec, workers=args.workers, progress=bar)
+    except ValueError as error:
+        bar.close()
+        parser.error(str(error))
+    bar.close()
+    linear = preset_gain_range(preset, args.strategy, args.td, args.ti, args.td_motor)
+    outside = [kc for kc in kc_values if not linear.contains(kc)]
+    if outside:
+        print(f"warning: {len(outside)} swept gain(s) lie outside the linear stability range "
+              f"{[i.as_dict() for i in linear.intervals]} N/m", file=sys.stderr)
+    output = result.as_dict()
+    output["linear_stability"] = linear.as_dict()
+    problem = _plots(args, result, spec, output)
+    if problem:
+        print(problem, file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(json_safe(output), allow_nan=False))
+    else:
+        _print_table(result, output)
+    return 0
+
+
+def _plots(args, result, spec, output: dict) -> str:
+    if not (args.plot or args.phase_plane is not None):
+        return ""
+    from stage_control.plotting import plot_phase_plane, require_matplotlib
+    problem = require_matplotlib()
+    if problem:
+        return problem
+    if args.plot:
+        if len(result.alphas) > 1:
+            plot_alpha_map(result, args.plot)
+        else:
+            plot_bifurcation(result, args.plot)
+        output["plot"] = args.plot
+    if args.phase_plane is not None:
+        trajectories, x2_interval = phase_plane(spec, args.phase_plane)
+        low, high = x2_interval
+        if high - low < 2 * result.tolerance:  # the PID set is the line x2 = 0: show the tolerance
+            low, high = low - result.tolerance, high + result.tolerance
+        plot_phase_plane(trajectories, args.phase_plane_file,
+                         title=f"{result.preset} / {result.strategy}, Kc = {args.phase_plane:g} N/m",
+                         equilibrium_x2=(low, high))
+        output["phase_plane"] = args.phase_plane_file
+    return ""
+
+
+def _print_table(result, output: dict) -> None:
+    labels = [ic.label for ic in result.initial_conditions]
+    print(f"{result.preset} / {result.strategy}: {len(result.points)} runs of {result.duration:g} s, "
+          f"classified over the last {result.window:g} s")
+    print(f"{'Kc [N/m]':>10} {'alpha':>6}  " + "  ".join(f"{label:>13}" for label in labels)
+          + f"  {'max x2 range [m]':>16}")
+    for kc in result.kc_values:
+        for alpha in result.alphas:
+            row = [p for p in result.points if p.kc == kc and p.alpha == alpha]
+            ranges = [p.window_range["x2" if "x2" in p.window_range else "x1"] for p in row]
+            finite = [r for r in ranges if r is not None]
+            alpha_text = "-" if alpha is None else f"{alpha:g}"
+            print(f"{kc:10.1f} {alpha_text:>6}  " + "  ".join(f"{p.classification:>13}" for p in row)
+                  + f"  {max(finite) if finite else float('nan'):16.3e}")
+    onset = result.limit_cycle_onset_kc
+    print("limit-cycle onset: " + ("none in the swept range" if onset is None else f"Kc = {onset:g} N/m"))
+    for name in ("plot", "phase_plane"):
+        if name in output:
+            print(f"{name.replace('_', ' ')} written to {output[name]}")
+
+
+def plot_bifurcation(result, path: str) -> None:
+    """Bifurcation diagram (Figs 4.5/4.6): one panel per state against Kc.
+
+    Limit cycles are drawn as their max - min over the final window (open
+    markers, dashed), the other runs as their final value (dots); the grey band
+    is the analytic equilibrium set of App. E at each gain.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = result.names
+    kcs = np.array(result.kc_values)
+    bands = [result.equilibrium_intervals(kc) for kc in result.kc_values]
+    figure, axes = plt.subplots(len(names), 1, figsize=(8, 2.0 * len(names)), sharex=True)
+    units = {"x": "m", "v": "m/s", "xi": "m s"}
+    for ax, name in zip(axes, names):
+        low = np.array([b[name][0] for b in bands])
+        high = np.array([b[name][1] for b in bands])
+        ax.fill_between(kcs, low, high, color="0.8", label="equilibrium set (App. E)")
+        ax.plot(kcs, low, color="black", lw=0.8)
+        ax.plot(kcs, high, color="black", lw=0.8)
+        for index, ic in enumerate(result.initial_conditions):
+            points = [p for p in result.points if p.initial_condition == index and p.alpha == result.alphas[0]]
+            cycle = [(p.kc, p.window_range[name]) for p in points if p.classification == "limit_cycle"]
+            rest = [(p.kc, p.final[name]) for p in points
+                    if p.classification != "limit_cycle" and p.final[name] is not None]
+            color = f"C{index}"
+            if cycle:
+                ax.plot(*zip(*cycle), "o--", mfc="none", ms=3, lw=0.6, color=color,
+                        label=f"{ic.label}: max - min of limit cycle")
+            if rest:
+                ax.plot(*zip(*rest), ".", ms=3, color=color, label=f"{ic.label}: final value")
+        unit = units["xi" if name == "xi" else name[0]]
+        ax.set_ylabel(f"{name} [{unit}]")
+    axes[0].set_title(f"{result.preset} / {result.strategy}: bifurcation diagram")
+    axes[0].legend(fontsize=6, ncol=2, loc="upper left")
+    axes[-1].set_xlabel("Kc [N/m]")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def plot_alpha_map(result, path: str) -> None:
+    """Kc against alpha (Sec. 4.6.2): red where some start ends in a limit cycle."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figure, ax = plt.subplots(figsize=(7, 4))
+    for kc in result.kc_values:
+        for alpha in result.alphas:
+            hunts = any(p.kc == kc and p.alpha == alpha and p.classification == "limit_cycle"
+                        for p in result.points)
+            ax.plot(kc, alpha, "s", color="tab:red" if hunts else "tab:green", ms=6)
+    ax.plot([], [], "s", color="tab:red", label="limit cycle from some start")
+    ax.plot([], [], "s", color="tab:green", label="no limit cycle")
+    ax.set_xlabel("Kc [N/m]")
+    ax.set_ylabel("alpha")
+    ax.set_title(f"{result.preset} / {result.strategy}: reset factor without hunting")
+    ax.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,390 @@
+"""Controller node: runs one strategy of :mod:`stage_control.controllers` on the encoder readings.
+
+Wiring only: the control laws live in ``stage_control/controllers``, the move
+lifecycle in :mod:`stage_control.goal`, the reference in
+:mod:`stage_control.reference`.
+
+The setpoint service is action-like and uses the node's standard parameter
+services: an (atomic) request that sets ``setpoint`` starts a move, optionally
+with ``strategy``, ``alpha`` or any gain in the same request.  The answer comes
+at once: accepted, or refused with a reason naming the field and its allowed
+range, and a refused request changes nothing.  rclpy drops the reason of a
+successful request, so the goal id is announced on the latched ``move/goal``
+topic, carrying the ``goal_tag`` string a client may set in the same request.  Feedback follows on ``move/feedback``, one result per goal on the
+latched ``move/result``; ``move/cancel`` (std_srvs/Trigger) cancels.  A new goal
+preempts the running one.  Gains may change between moves; a request that
+changes gains while a move runs without starting a new one is refused.
+
+In lockstep the node answers the plant only while a move runs, so simulated
+time stands still between moves.  In realtime it controls on every sample and
+holds the last setpoint between moves; if the carriage encoder goes silent for
+``stale_timeout`` it commands 0 N and faults (cleared by ``move/cancel``).
+"""
+from __future__ import annotations
+
+import math
+import time as wall
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_srvs.srv import Trigger
+
+from stage_control import interface
+from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample, make_controller
+from stage_control.goal import MoveGoal
+from stage_control.reference import MotionLimits, make_reference
+from stage_control.ros_common import (
+    declare, json_message, publish_run_config, sample_index, spin_node, stamp)
+from stage_control.simulation import resolve_gains
+from stage_sim.presets import PRESETS, get_preset
+
+#: parameter ranges of the controller fields (unit for the description)
+FIELD_UNITS = {
+    "kp": ("N/m", 0.0, None), "ki": ("N/(m s)", 0.0, None), "kd": ("N s/m", 0.0, None),
+    "kd_motor": ("N s/m", 0.0, None), "alpha": ("1", 0.0, 1.0), "eta1": ("N/s", 0.0, None),
+    "eta2": ("N", 0.0, None), "pd_kp": ("N/m", 0.0, None), "pd_kd": ("N s/m", 0.0, None),
+    "friction_level": ("N", 0.0, None), "motor_mass": ("kg", 0.0, None),
+    "coupling_stiffness": ("N/m", 0.0, None), "coupling_damping": ("N s/m", 0.0, None),
+    "output_limit": ("N", 0.0, None), "integral_limit": ("N", 0.0, None),
+    "tracking_time": ("s", 0.0, None), "derivative_filter_time": ("s", 0.0, None),
+    "plant_mass": ("kg", 0.0, None), "velocity_window": ("samples", 1, 1000),
+    "strategy": ("", None, None), "antiwindup": ("", None, None),
+    "internal_force_source": ("", None, None),
+}
+MOVE_FIELDS = {"band": ("m", 1e-12, None), "dwell": ("s", 0.0, None),
+               "goal_timeout": ("s", 0.0, None), "velocity_limit": ("m/s", 0.0, None),
+               "acceleration_limit": ("m/s^2", 0.0, None), "jerk_limit": ("m/s^3", 0.0, None),
+               "snap_limit": ("m/s^4", 0.0, None), "reference": ("", None, None)}
+
+
+class ControllerNode(Node):
+    """Closes the loop on the encoder topics and serves moves (see the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__(interface.CONTROLLER_NODE)
+        preset = get_preset(declare(self, "preset", "nano_stage",
+                                    "preset for the defaults: " + ", ".join(PRESETS), read_only=True))
+        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True)
+        self.sample_time = declare(self, "sample_time", preset.sample_time, "sample time Ts (s)",
+                                   low=1e-6, high=0.1, read_only=True)
+        low, high = preset.travel
+        self.travel = (declare(self, "travel_min", float(low), "lowest allowed setpoint (m)",
+                               read_only=True),
+                       declare(self, "travel_max", float(high), "highest allowed setpoint (m)",
+                               read_only=True))
+        self.feedback_period = declare(self, "feedback_period", 0.05,
+                                       "feedback every this much stage time (s)", low=1e-3, high=0.1)
+        self.stale_timeout = declare(self, "stale_timeout", 0.05,
+                                     "realtime: fault when the carriage encoder is older (s)", low=1e-3)
+        self.values = self._declare_fields(preset)
+        self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
+                                          "target of the carriage (m); setting it starts a move")
+        self.values["goal_tag"] = declare(self, "goal_tag", "",
+                                          "free text echoed on move/goal to match a request")
+        self.config = self._config_from(self.values)
+        self.controller = None
+        self.goal: MoveGoal | None = None
+        self.goal_count = 0
+        self.hold_position = float(preset.start)
+        self.faulted = ""
+        self.last_sample = -1
+        self.latest: dict[str, tuple[int, float]] = {}
+        self.last_carriage_wall = None
+        self.samples_processed = 0
+        self._next_feedback = 0.0
+        self._events_at_goal_start = 0
+        qos = interface.stream_qos()
+        self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
+        self.state_publisher = self.create_publisher(Float64MultiArray, interface.CONTROLLER_STATE, qos)
+        self.event_publisher = self.create_publisher(String, interface.CONTROLLER_EVENTS, qos)
+        self.feedback_publisher = self.create_publisher(String, interface.FEEDBACK, qos)
+        self.result_publisher = self.create_publisher(String, interface.RESULT, interface.latched_qos())
+        self.goal_publisher = self.create_publisher(String, interface.GOAL, interface.latched_qos())
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
+        self.create_subscription(JointState, interface.CARRIAGE_ENCODER,
+                                 lambda m: self._on_reading("carriage", m), qos)
+        self.create_subscription(JointState, interface.MOTOR_ENCODER,
+                                 lambda m: self._on_reading("motor", m), qos)
+        self.create_service(Trigger, interface.CANCEL, self._on_cancel)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._config_publisher = publish_run_config(self)
+        wall_clock = _wall_clock()
+        self.create_timer(1.0, self._publish_diagnostics, clock=wall_clock)
+        if self.mode == "realtime":
+            self.create_timer(self.stale_timeout / 2.0, self._check_stale, clock=wall_clock)
+        for warning in self.config.warnings():
+            self.get_logger().warn(warning)
+
+    # -- parameters ------------------------------------------------------------------------
+    def _declare_fields(self, preset) -> dict:
+        defaults = resolve_gains(preset.gains(preset.default_strategy))
+        for strategy in ("switched", "damped_reset"):
+            if strategy in preset.strategy_gains:
+                extra = resolve_gains(preset.gains(strategy))
+                for name in ("pd_kp", "pd_kd", "kd_motor"):
+                    defaults.setdefault(name, extra.get(name, 0.0))
+        base = ControllerConfig(strategy=preset.default_strategy)
+        values = {}
+        for name in ControllerConfig.field_names():
+            unit, low, high = FIELD_UNITS[name]
+            value = defaults.get(name, getattr(base, name))
+            if isinstance(getattr(base, name), float):
+                value = float(value)
+            values[name] = declare(self, name, value, f"controller field {name} ({unit}), "
+                                   "see stage_control/controllers/config.py", low=low, high=high)
+        limits = MotionLimits(**preset.motion_limits) if preset.motion_limits else MotionLimits()
+        move_defaults = {"band": preset.band, "dwell": preset.dwell, "goal_timeout": preset.duration,
+                         "velocity_limit": limits.velocity, "acceleration_limit": limits.acceleration,
+                         "jerk_limit": limits.jerk, "snap_limit": limits.snap,
+                         "reference": preset.reference}
+        for name, (unit, low, high) in MOVE_FIELDS.items():
+            values[name] = declare(self, name, move_defaults[name], f"move setting {name} ({unit})",
+                                   low=low, high=high)
+        return values
+
+    @staticmethod
+    def _config_from(values: dict) -> ControllerConfig:
+        return ControllerConfig(**{name: values[name] for name in ControllerConfig.field_names()})
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        """Validate a request as a whole; a request with ``setpoint`` starts a move."""
+        candidate = dict(self.values)
+        for parameter in parameters:
+            if parameter.name in candidate:
+                candidate[parameter.name] = parameter.value
+        starts_move = any(p.name == "setpoint" for p in parameters)
+        reason = self._refusal(candidate, starts_move)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+        self.values = candidate
+        self.config = self._config_from(candidate)
+        if not starts_move:
+            return SetParametersResult(successful=True, reason="applied; takes effect with the next move")
+        goal_id = self._start_goal()
+        for warning in self.config.warnings():
+            self.get_logger().warn(warning)
+        return SetParametersResult(successful=True, reason=f"accepted goal {goal_id}")
+
+    def _refusal(self, candidate: dict, starts_move: bool) -> str:
+        """Why a request is refused, or an empty string."""
+        try:
+            config = self._config_from(candidate)
+        except TypeError as error:
+            return f"refused: {error}"
+        problems = config.problems()
+        if problems:
+            return "refused: " + problems[0]
+        if candidate["reference"] not in ("step", "fourth_order"):
+            return f"refused: reference={candidate['reference']!r}: allowed values are step, fourth_order"
+        limits = self._limits(candidate)
+        if limits.problems():
+            return "refused: " + limits.problems()[0]
+        setpoint = candidate["setpoint"]
+        low, high = self.travel
+        if not (isinstance(setpoint, float) and math.isfinite(setpoint) and low <= setpoint <= high):
+            return (f"refused: setpoint={setpoint!r} is outside the allowed range [{low:g}, {high:g}] m "
+                    "(travel limits)")
+        if starts_move and self.faulted:
+            return f"refused: controller is faulted ({self.faulted}); call move/cancel to clear"
+        if not starts_move and self.goal is not None:
+            changed = [n for n in candidate if candidate[n] != self.values[n] and n != "goal_tag"]
+            if changed:
+                return (f"refused: {', '.join(changed)} cannot change during move {self.goal.goal_id}; "
+                        "set them together with a new setpoint, or after the result")
+        return ""
+
+    @staticmethod
+    def _limits(values: dict) -> MotionLimits:
+        return MotionLimits(values["velocity_limit"], values["acceleration_limit"],
+                            values["jerk_limit"], values["snap_limit"])
+
+    # -- moves -----------------------------------------------------------------------------
+    def _start_goal(self) -> int:
+        """Create the goal (preempting a running one); it starts with the next sample."""
+        start = self.hold_position
+        if self.goal is not None:
+            reference_now = self.goal.reference.sample(self.last_sample * self.sample_time).position
+            self._finish(interface.PREEMPTED, "preempted by a new goal")
+            start = reference_now
+        if self.controller is None or self.controller.config != self.config:
+            previous = self.controller
+            self.controller = make_controller(self.config, self.sample_time)
+            if previous is not None and self.config.has_integrator:
+                self.controller.integral = previous.integral  # bumpless across moves
+        self.goal_count += 1
+        self._pending_goal = (self.goal_count, start, dict(self.values))
+        if self.mode == "lockstep" and self.last_sample >= 0:
+            # time stands still between moves: the waiting sample starts the move now
+            self._control(self.last_sample)
+        return self.goal_count
+
+    def _activate_pending(self, time: float) -> None:
+        goal_id, start, values = self._pending_goal
+        self._pending_goal = None
+        reference = make_reference(values["reference"], start, values["setpoint"],
+                                   self._limits(values), start_time=time)
+        self.goal = MoveGoal(goal_id=goal_id, setpoint=values["setpoint"], start=start,
+                             strategy=values["strategy"], reference=reference, start_time=time,
+                             band=values["band"], dwell=values["dwell"],
+                             timeout=values["goal_timeout"], sample_time=self.sample_time,
+                             controller=self.config.as_dict())
+        self.hold_position = values["setpoint"]
+        self._events_at_goal_start = len(self.controller.events)
+        self._next_feedback = time
+        self.goal_publisher.publish(json_message({**self.goal.description(), "tag": values["goal_tag"]}))
+        self._config_publisher.publish(json_message(
+            {"node": self.get_fully_qualified_name(), "parameters": values, "goal_id": goal_id}))
+
+    def _finish(self, code: str, message: str) -> None:
+        goal, self.goal = self.goal, None
+        self.result_publisher.publish(json_message(goal.result(code, message)))
+        self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
+
+    def _on_cancel(self, request, response):
+        if self.goal is not None:
+            self.hold_position = self.goal.reference.sample(self.last_sample * self.sample_time).position
+            goal_id = self.goal.goal_id
+            self._finish(interface.CANCELED, "canceled on request")
+            response.success, response.message = True, f"goal {goal_id} canceled; holding position"
+        elif self.faulted:
+            response.success, response.message = True, f"fault cleared ({self.faulted})"
+            self.faulted = ""
+        else:
+            response.success, response.message = False, "no move to cancel"
+        return response
+
+    # -- the loop --------------------------------------------------------------------------
+    _pending_goal = None
+
+    def _on_reading(self, joint: str, message: JointState) -> None:
+        k = sample_index(message.header.stamp, self.sample_time)
+        self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
+        if joint == "carriage":
+            self.last_carriage_wall = wall.monotonic()
+        if not self._ready(k):
+            return
+        if self.mode == "lockstep" and k <= self.last_sample:
+            return  # a re-sent sample that was already answered
+        self.last_sample = k
+        if self.mode == "lockstep" and self.goal is None and self._pending_goal is None:
+            return  # no move: let time stand still
+        self._control(k)
+
+    def _ready(self, k: int) -> bool:
+        """All readings the strategy needs for sample ``k`` are in."""
+        joints = ("carriage", "motor") if self.config.needs_motor_encoder else ("carriage",)
+        return all(self.latest.get(j, (None,))[0] == k for j in joints)
+
+    def _control(self, k: int) -> None:
+        time = k * self.sample_time
+        if self._pending_goal is not None:
+            self._activate_pending(time)
+        carriage = self.latest["carriage"][1]
+        motor_k, motor = self.latest.get("motor", (None, math.nan))
+        motor = motor if motor_k == k else math.nan
+        if self.controller is None:
+            self.controller = make_controller(self.config, self.sample_time)
+        if self.faulted:
+            self._publish_command(time, 0.0)
+            return
+        reference = (self.goal.reference.sample(time) if self.goal is not None
+                     else ReferenceSample(self.hold_position, 0.0))
+        output = self.controller.update(Measurement(time, carriage, motor), reference)
+        self._publish_command(time, output.force)
+        self.samples_processed += 1
+        resets = self.controller.reset_count - self._count_before("reset")
+        switches = sum(1 for e in self.controller.events if e.kind == "switch") - self._count_before("switch")
+        self._publish_state(time, reference, carriage, motor, output, resets)
+        goal_id = self.goal.goal_id if self.goal is not None else 0
+        if output.event is not None:
+            self.event_publisher.publish(json_message(
+                {"goal_id": goal_id, "kind": output.event.kind, "time_s": output.event.time,
+                 "error_m": output.event.error, **output.event.values}))
+        if output.fault:
+            self.faulted = output.fault
+            if self.goal is not None:
+                self._finish(interface.FAULT, output.fault)
+            return
+        if self.goal is None:
+            return
+        code = self.goal.update(time, carriage, output.force, resets, switches)
+        if time >= self._next_feedback or code is not None:
+            self._next_feedback = time + self.feedback_period
+            self.feedback_publisher.publish(json_message(
+                {"goal_id": goal_id, "time_s": time, "error_m": self.goal.error(),
+                 "phase": self.goal.phase, "resets": resets}))
+        if code == interface.SUCCEEDED:
+            self._finish(code, f"in position: within {self.goal.band:g} m for {self.goal.dwell:g} s")
+        elif code == interface.TIMEOUT:
+            self._finish(code, f"not in position after {self.goal.timeout:g} s")
+
+    def _count_before(self, kind: str) -> int:
+        return sum(1 for e in self.controller.events[:self._events_at_goal_start] if e.kind == kind)
+
+    def _publish_command(self, time: float, force: float) -> None:
+        message = WrenchStamped()
+        message.header.stamp = stamp(time) if self.mode == "lockstep" else self.get_clock().now().to_msg()
+        message.header.frame_id = "motor"
+        message.wrench.force.x = float(force)
+        self.command_publisher.publish(message)
+
+    def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
+        phase = self.goal.phase if self.goal is not None else ("faulted" if self.faulted else "idle")
+        values = {"time": time, "goal_id": self.goal.goal_id if self.goal else 0,
+                  "reference": reference.position, "reference_velocity": reference.velocity,
+                  "measured_carriage": carriage, "measured_motor": motor,
+                  "error": carriage - self.hold_position, "force": output.force,
+                  "proportional": output.proportional, "integral": output.integral,
+                  "derivative": output.derivative, "phase": interface.PHASES.index(phase),
+                  "mode": interface.MODES.index(output.mode), "resets": resets}
+        message = Float64MultiArray()
+        message.layout.dim = [MultiArrayDimension(label=",".join(interface.STATE_FIELDS),
+                                                  size=len(interface.STATE_FIELDS),
+                                                  stride=len(interface.STATE_FIELDS))]
+        message.data = [float(values[name]) for name in interface.STATE_FIELDS]
+        self.state_publisher.publish(message)
+
+    def _check_stale(self) -> None:
+        if self.last_carriage_wall is None or self.faulted:
+            return
+        age = wall.monotonic() - self.last_carriage_wall
+        if age > self.stale_timeout:
+            self.faulted = f"carriage encoder silent for {age:.3f} s (> stale_timeout {self.stale_timeout:g} s)"
+            self._publish_command(self.last_sample * self.sample_time, 0.0)
+            self.get_logger().error(self.faulted + ": commanding 0 N")
+            if self.goal is not None:
+                self._finish(interface.FAULT, self.faulted)
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name=f"{self.get_fully_qualified_name()}",
+                                  hardware_id="stage_control")
+        if self.faulted:
+            status.level, status.message = DiagnosticStatus.ERROR, self.faulted
+        elif self.goal is not None:
+            status.level, status.message = DiagnosticStatus.OK, f"goal {self.goal.goal_id}: {self.goal.phase}"
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "idle"
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
+            ("strategy", self.config.strategy), ("goals", self.goal_count),
+            ("samples", self.samples_processed), ("last_sample", self.last_sample))]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_publisher.publish(array)
+
+
+def _wall_clock():
+    from rclpy.clock import Clock, ClockType
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def main(args=None) -> None:
+    """Console script ``controller_node``."""
+    spin_node(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    main()

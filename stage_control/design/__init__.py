@@ -1,0 +1,13 @@
+"""Design tools for P(I)D gains on stages with friction (thesis Ch. 4, App. E and F).
+
+* :mod:`stage_control.design.stability`: the gains ``Kc`` for which the
+  friction-free closed loop is asymptotically stable (4.12-4.13), the
+  Routh-Hurwitz test (App. F), Assumption 1 (Sec. 3.3.2) and the analytic
+  equilibrium sets with friction (4.10-4.11, App. E).
+* :mod:`stage_control.design.batch`: many closed-loop runs at once, vectorised
+  over lanes with numpy, with the discretisation of :func:`stage_control.simulation.simulate`.
+* :mod:`stage_control.design.sweep`: the simulation-based bifurcation analysis
+  of Sec. 4.4 (equilibrium or limit cycle per gain and initial condition).
+
+Pure numerics: no ROS imports here.
+"""

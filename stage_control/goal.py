@@ -1,0 +1,90 @@
+"""Lifecycle of one move: phases, in-position test, timeout and the result (no ROS).
+
+A goal is *in position* when the carriage error has stayed inside the band for
+the dwell time after the reference has ended (an in-position window, as
+industrial stage controllers report it; a single sample inside the band is not
+enough).  It then ends with ``SUCCEEDED``; a goal still running after its
+timeout ends with ``TIMEOUT``.  The other terminal codes (``PREEMPTED``,
+``CANCELED``, ``FAULT``) are decided by the node.  The result carries the
+settling metrics of :mod:`stage_control.metrics` computed over the goal's own
+samples, so the bag analysis of the same samples gives the same numbers.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from stage_control import interface
+from stage_control.metrics import compute_metrics
+
+
+@dataclass
+class MoveGoal:
+    """One accepted move; times in stage seconds, lengths in m."""
+
+    goal_id: int
+    setpoint: float
+    start: float
+    strategy: str
+    reference: object
+    start_time: float
+    band: float
+    dwell: float
+    timeout: float
+    sample_time: float
+    controller: dict = field(default_factory=dict)
+    times: list = field(default_factory=list)
+    measured: list = field(default_factory=list)
+    forces: list = field(default_factory=list)
+    resets: int = 0
+    switches: int = 0
+    phase: str = "moving"
+    _in_band_since: float | None = None
+
+    def description(self) -> dict:
+        """JSON-ready goal message (interface.GOAL)."""
+        return {"goal_id": self.goal_id, "setpoint_m": self.setpoint, "start_m": self.start,
+                "strategy": self.strategy, "start_time_s": self.start_time,
+                "reference_end_s": self.reference.end_time, "band_m": self.band,
+                "dwell_s": self.dwell, "timeout_s": self.timeout,
+                "sample_time_s": self.sample_time, "controller": self.controller}
+
+    def update(self, time: float, measured_carriage: float, force: float, resets: int,
+               switches: int) -> str | None:
+        """Add one sample; returns ``SUCCEEDED`` or ``TIMEOUT`` when the goal ends here."""
+        self.times.append(time)
+        self.measured.append(measured_carriage)
+        self.forces.append(force)
+        self.resets, self.switches = resets, switches
+        reference_end = self.reference.end_time
+        if time < reference_end:
+            self.phase = "moving"
+        else:
+            inside = abs(measured_carriage - self.setpoint) <= self.band
+            if not inside:
+                self._in_band_since = None
+            elif self._in_band_since is None:
+                self._in_band_since = max(time, reference_end)
+            settled = inside and time - self._in_band_since >= self.dwell
+            self.phase = "settled" if settled else "settling"
+            if settled:
+                return interface.SUCCEEDED
+        if time - self.start_time >= self.timeout:
+            return interface.TIMEOUT
+        return None
+
+    def error(self) -> float:
+        """Latest carriage error (m), NaN before the first sample."""
+        return self.measured[-1] - self.setpoint if self.measured else math.nan
+
+    def result(self, code: str, message: str) -> dict:
+        """JSON-ready result (interface.RESULT) with the metrics of the goal's samples."""
+        payload = {"goal_id": self.goal_id, "code": code, "message": message,
+                   "strategy": self.strategy, "setpoint_m": self.setpoint,
+                   "end_time_s": self.times[-1] if self.times else self.start_time}
+        if self.times:
+            metrics = compute_metrics(self.times, self.measured, self.setpoint, self.start,
+                                      self.reference.end_time, band=self.band, dwell=self.dwell,
+                                      resets=self.resets, switches=self.switches, force=self.forces)
+            payload.update(metrics.as_dict())
+        return payload

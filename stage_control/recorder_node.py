@@ -1,0 +1,139 @@
+"""Recorder node: writes the stage's topics into rosbag2 bags (wiring only).
+
+Subscribes to every topic of :data:`stage_control.recording.RECORDED_TOPICS`
+with ``raw=True`` and hands the CDR bytes to a
+:class:`stage_control.recording.Recorder`, which splits and writes the bags.
+Parameters, QoS, bag layout and crash safety: ``msg_docs/recorder.md``.
+"""
+from __future__ import annotations
+
+import importlib
+import time
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from stage_control import interface
+from stage_control.recording import (
+    BEST_EFFORT, LATCHED, MODES, RECORDED_TOPICS, STORAGES, Recorder, RecorderConfig,
+    qos_to_rosbags)
+
+#: subscription history: deep enough that a burst at the per-sample rate is never overwritten
+SUBSCRIPTION_DEPTH = 1000
+#: housekeeping period (wall s): segment rotation and expiry of superseded goals
+TICK_S = 0.1
+
+
+def _message_class(msgtype: str):
+    package, sub, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{package}.{sub}"), name)
+
+
+def _subscription_qos(kind: str) -> QoSProfile:
+    if kind == LATCHED:
+        return QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    reliability = ReliabilityPolicy.BEST_EFFORT if kind == BEST_EFFORT else ReliabilityPolicy.RELIABLE
+    return QoSProfile(depth=SUBSCRIPTION_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                      reliability=reliability)
+
+
+def _contract_qos(kind: str) -> QoSProfile:
+    """What the contract's publishers offer; recorded when none has been discovered yet."""
+    if kind == LATCHED:
+        return interface.latched_qos()
+    return interface.stream_qos() if kind != BEST_EFFORT else QoSProfile(depth=10)
+
+
+class RecorderNode(Node):
+    """Records the stage into bags; see ``msg_docs/recorder.md``."""
+
+    def __init__(self) -> None:
+        super().__init__(interface.RECORDER_NODE)
+        defaults = RecorderConfig()
+        self.declare_parameter("mode", defaults.mode, ParameterDescriptor(
+            description=f"one bag per goal or one continuous bag: {', '.join(MODES)}",
+            read_only=True))
+        self.declare_parameter("storage", defaults.storage, ParameterDescriptor(
+            description=f"rosbag2 storage plugin: {', '.join(STORAGES)}", read_only=True))
+        self.declare_parameter("output_dir", defaults.output_dir, ParameterDescriptor(
+            description="folder for the bags, relative to the working directory", read_only=True))
+        self.declare_parameter("segment_s", defaults.segment_s, ParameterDescriptor(
+            description="wall time (s) after which the open segment is closed and made durable",
+            floating_point_range=[FloatingPointRange(from_value=0.05, to_value=3600.0, step=0.0)],
+            read_only=True))
+        config = RecorderConfig(**{name: self.get_parameter(name).value
+                                   for name in ("mode", "storage", "output_dir", "segment_s")})
+        problems = config.problems()
+        if problems:
+            raise ValueError("; ".join(problems))
+        self._subscriptions_by_topic = {}
+        self._fallback_qos = {}
+        names = {}
+        for name, msgtype, kind, _ in RECORDED_TOPICS:
+            subscription = self.create_subscription(
+                _message_class(msgtype), name, lambda raw, n=name: self._on_raw(n, raw),
+                _subscription_qos(kind), raw=True)
+            names[subscription.topic_name] = name
+            self._subscriptions_by_topic[name] = subscription.topic_name
+            self._fallback_qos[subscription.topic_name] = [qos_to_rosbags(_contract_qos(kind))]
+        self.recorder = Recorder(config, names, self._now_ns, self._offered_qos,
+                                 log=self.get_logger().info)
+        self.get_logger().info(
+            f"recording {len(names)} topics into {config.output_dir}/ "
+            f"({config.mode}, {config.storage}, segments of {config.segment_s:g} s)")
+
+    def spin(self, executor) -> None:
+        """Spin until shutdown, with the recorder's housekeeping every :data:`TICK_S` of wall time.
+
+        (``EventsExecutor.spin()`` does not return on SIGINT/SIGTERM in Jazzy's rclpy 7.1,
+        and wall-clock timers must not depend on ``use_sim_time``; so the loop is ours.)
+        """
+        next_tick = time.monotonic() + TICK_S
+        while rclpy.ok(context=self.context):
+            executor.spin_once(timeout_sec=TICK_S)
+            now = time.monotonic()
+            if now >= next_tick:
+                self.recorder.tick(now)
+                next_tick = now + TICK_S
+
+    def _on_raw(self, name: str, raw: bytes) -> None:
+        self.recorder.on_message(self._subscriptions_by_topic[name], raw)
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _offered_qos(self, topic: str) -> list:
+        infos = self.get_publishers_info_by_topic(topic)
+        return [qos_to_rosbags(info.qos_profile) for info in infos] or self._fallback_qos[topic]
+
+    def destroy_node(self) -> None:
+        """Finish every open bag, then destroy the node."""
+        self.recorder.close()
+        super().destroy_node()
+
+
+def main(args=None) -> None:
+    """Console script ``recorder_node``."""
+    from rclpy.experimental import EventsExecutor
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = RecorderNode()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        node.spin(executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

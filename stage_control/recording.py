@@ -1,0 +1,475 @@
+"""What the recorder node does, without ROS: which topics, how bags are split and written.
+
+The node (:mod:`stage_control.recorder_node`) only subscribes and hands every
+message to a :class:`Recorder` as the CDR bytes it arrived in, together with
+the topic's fully qualified name.  Everything else lives here:
+
+* :data:`RECORDED_TOPICS`: the contract's topics with their types and QoS kind.
+* :class:`SegmentedBag`: one rosbag2 bag (metadata version 9, MCAP or SQLite3)
+  written as a series of closed storage files.  Each segment is written with
+  the ``rosbags`` writer into a hidden folder; when it is closed its file moves
+  into the bag as ``<bag>_<n>.mcap`` and the bag's ``metadata.yaml`` is rewritten
+  (atomically) to list every closed file, exactly like a split bag of
+  ``ros2 bag record --max-bag-duration``.  After a SIGKILL the bag therefore
+  holds every message of every closed segment; only the open segment (at most
+  ``segment_s`` of wall time) is lost.
+* :class:`Recorder`: one bag per goal (from the goal message to its result) or
+  one continuous bag with goal markers, and the time stamp of every message.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import struct
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from io import StringIO
+from pathlib import Path
+from typing import Callable
+
+from stage_control import interface
+from stage_control.cdr import float64_array, header_stamp_ns, string_data
+
+MODES = ("per_goal", "continuous")
+STORAGES = ("mcap", "sqlite3")
+
+#: QoS kinds of the recorded topics (how the recorder subscribes, see msg_docs/recorder.md)
+STREAM, LATCHED, BEST_EFFORT = "stream", "latched", "best_effort"
+
+#: (name as in the contract, ROS type, QoS kind, has a std_msgs/Header first)
+RECORDED_TOPICS = (
+    (interface.TRUE_STATE, "sensor_msgs/msg/JointState", STREAM, True),
+    (interface.MOTOR_ENCODER, "sensor_msgs/msg/JointState", STREAM, True),
+    (interface.CARRIAGE_ENCODER, "sensor_msgs/msg/JointState", STREAM, True),
+    (interface.COMMAND, "geometry_msgs/msg/WrenchStamped", STREAM, True),
+    (interface.CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray", STREAM, False),
+    (interface.CONTROLLER_EVENTS, "std_msgs/msg/String", STREAM, False),
+    (interface.FEEDBACK, "std_msgs/msg/String", STREAM, False),
+    (interface.RESULT, "std_msgs/msg/String", LATCHED, False),
+    (interface.GOAL, "std_msgs/msg/String", LATCHED, False),
+    (interface.RUN_CONFIG, "std_msgs/msg/String", LATCHED, False),
+    (interface.CLOCK, "rosgraph_msgs/msg/Clock", BEST_EFFORT, False),
+    (interface.DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", BEST_EFFORT, True),
+)
+
+#: custom_data key of the bag metadata with the configuration of the run (JSON)
+RUN_CONFIG_KEY = "stage_control/run_config"
+#: custom_data key with the goals recorded in the bag (JSON list of goal messages)
+GOALS_KEY = "stage_control/goals"
+
+#: a superseded goal's bag is closed after this long (wall s) without messages or result
+RESULT_GRACE_S = 2.0
+#: a finished goal's bag is closed after this long (wall s) without messages still in flight
+RESULT_TAIL_S = 0.5
+#: recent messages kept for the bag of a goal whose goal message arrives after them
+PREROLL = 50000
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Settings of the recorder node (see msg_docs/recorder.md)."""
+
+    mode: str = "per_goal"
+    storage: str = "mcap"
+    output_dir: str = "bags"
+    segment_s: float = 1.0
+
+    def problems(self) -> list[str]:
+        """Every setting outside its allowed range, naming the parameter."""
+        out = []
+        if self.mode not in MODES:
+            out.append(f"mode={self.mode!r} is not one of {', '.join(MODES)}")
+        if self.storage not in STORAGES:
+            out.append(f"storage={self.storage!r} is not one of {', '.join(STORAGES)}")
+        if not self.output_dir:
+            out.append("output_dir must not be empty")
+        if not (math.isfinite(self.segment_s) and 0.05 <= self.segment_s <= 3600.0):
+            out.append(f"segment_s={self.segment_s!r} is outside the allowed range [0.05, 3600] s")
+        return out
+
+
+def qos_to_rosbags(profile):
+    """An rclpy ``QoSProfile`` (as discovery reports it) as a ``rosbags.interfaces.Qos``.
+
+    The enum numbers are rmw's in both; infinite durations become
+    ``9223372036 s 854775807 ns`` as ``ros2 bag`` writes them.
+    """
+    from rosbags.interfaces import (
+        Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime)
+
+    def duration(value) -> QosTime:
+        ns = value.nanoseconds
+        if ns < 0 or ns >= 0x7FFFFFFFFFFFFFFF:
+            return QosTime(9223372036, 854775807)
+        return QosTime(ns // 1_000_000_000, ns % 1_000_000_000)
+
+    return Qos(QosHistory(int(profile.history)), int(profile.depth),
+               QosReliability(int(profile.reliability)), QosDurability(int(profile.durability)),
+               duration(profile.deadline), duration(profile.lifespan),
+               QosLiveliness(int(profile.liveliness)), duration(profile.liveliness_lease_duration),
+               bool(profile.avoid_ros_namespace_conventions))
+
+
+def bag_name(wall_time: float, goal_id: int | None = None, strategy: str | None = None) -> str:
+    """``YYYYmmdd-HHMMSS_goal0003_reset_pid`` (local time), or ``..._continuous``."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(wall_time))
+    if goal_id is None:
+        return f"{stamp}_continuous"
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in str(strategy or "unknown"))
+    return f"{stamp}_goal{int(goal_id):04d}_{safe}"
+
+
+def _yaml():
+    from ruamel.yaml import YAML
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    return yaml
+
+
+class SegmentedBag:
+    """A rosbag2 bag written as closed segments (see the module docstring)."""
+
+    def __init__(self, path: Path, storage: str, typestore,
+                 offered_qos: Callable[[str], list]) -> None:
+        from rosbags.rosbag2 import StoragePlugin
+        path = Path(path)
+        if path.exists():
+            raise FileExistsError(f"{path} exists already")
+        path.mkdir(parents=True)
+        self.path = path
+        self.storage = storage
+        self._plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self._typestore = typestore
+        self._offered_qos = offered_qos
+        self._qos: dict[str, list] = {}          # topic -> offered QoS, frozen per bag
+        self._topics: dict[str, dict] = {}       # topic -> topics_with_message_count entry
+        self._files: list[dict] = []
+        self._start = 2**63 - 1
+        self._end = 0
+        self.custom_data: dict[str, str] = {}
+        self._writer = None
+        self._connections: dict[str, object] = {}
+        self._segment = 0
+        self._opened_at = 0.0
+        self.message_count = 0
+
+    # -- writing -------------------------------------------------------------------------------
+    def write(self, topic: str, msgtype: str, stamp_ns: int, data) -> None:
+        """Append one message (CDR bytes) with the bag time stamp ``stamp_ns``."""
+        if self._writer is None:
+            self._open_segment()
+        connection = self._connections.get(topic)
+        if connection is None:
+            if topic not in self._qos:
+                self._qos[topic] = self._offered_qos(topic)
+            connection = self._writer.add_connection(
+                topic, msgtype, typestore=self._typestore, serialization_format="cdr",
+                offered_qos_profiles=self._qos[topic])
+            self._connections[topic] = connection
+        self._writer.write(connection, stamp_ns, data)
+
+    def segment_age(self, now: float) -> float:
+        """Wall seconds since the open segment was started (0 when none is open)."""
+        return now - self._opened_at if self._writer is not None else 0.0
+
+    def rotate(self) -> None:
+        """Close the open segment (if it holds messages) so that it becomes durable."""
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        self._connections = {}
+        if not any(writer.counts.values()):
+            writer.abort()
+            shutil.rmtree(writer.path, ignore_errors=True)
+            return
+        writer.close()
+        info = _yaml().load((writer.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        suffix = ".mcap" if self.storage == "mcap" else ".db3"
+        target = f"{self.path.name}_{self._segment}{suffix}"
+        (writer.path / info["relative_file_paths"][0]).replace(self.path / target)
+        shutil.rmtree(writer.path)
+        self._segment += 1
+        self._merge(info, target)
+        self._write_metadata()
+
+    def close(self) -> None:
+        """Close the last segment; a bag without any message is removed."""
+        self.rotate()
+        if not self._files:
+            shutil.rmtree(self.path, ignore_errors=True)
+
+    # -- internals -----------------------------------------------------------------------------
+    def _open_segment(self) -> None:
+        from rosbags.rosbag2 import Writer
+        writer = Writer(self.path / f".seg_{self._segment:05d}", version=9,
+                        storage_plugin=self._plugin)
+        writer.open()
+        self._writer = writer
+        self._opened_at = time.monotonic()
+
+    def _merge(self, info: dict, target: str) -> None:
+        start = info["starting_time"]["nanoseconds_since_epoch"]
+        duration = info["duration"]["nanoseconds"]
+        count = info["message_count"]
+        self._files.append({"path": target, "starting_time": {"nanoseconds_since_epoch": start},
+                            "duration": {"nanoseconds": duration}, "message_count": count})
+        self._start = min(self._start, start)
+        self._end = max(self._end, start + duration)
+        self.message_count += count
+        for entry in info["topics_with_message_count"]:
+            name = entry["topic_metadata"]["name"]
+            if name in self._topics:
+                self._topics[name]["message_count"] += entry["message_count"]
+            else:
+                self._topics[name] = entry
+
+    def _write_metadata(self) -> None:
+        info = {
+            "version": 9,
+            "storage_identifier": self.storage,
+            "relative_file_paths": [f["path"] for f in self._files],
+            "duration": {"nanoseconds": max(0, self._end - self._start)},
+            "starting_time": {"nanoseconds_since_epoch": self._start},
+            "message_count": self.message_count,
+            "topics_with_message_count": list(self._topics.values()),
+            "compression_format": "",
+            "compression_mode": "",
+            "files": self._files,
+            "custom_data": dict(self.custom_data) or None,
+            "ros_distro": "jazzy",
+        }
+        stream = StringIO()
+        _yaml().dump({"rosbag2_bagfile_information": info}, stream)
+        tmp = self.path / "metadata.yaml.tmp"
+        tmp.write_text(stream.getvalue(), "utf8")
+        tmp.replace(self.path / "metadata.yaml")
+
+
+@dataclass
+class _GoalBag:
+    bag: SegmentedBag
+    goal_id: int
+    start_ns: int                        # stage time of the goal's start
+    end_ns: int | None = None            # stage time of its end, from the result
+    done: bool = False                   # result written
+    superseded: bool = False             # a newer goal exists
+    last_write: float = 0.0              # wall time (time.monotonic) of the last message
+
+
+@dataclass
+class Recorder:
+    """Routes messages into bags.
+
+    ``topics`` maps the fully qualified name of every recorded topic to its
+    contract name (an entry of :data:`RECORDED_TOPICS`); ``now_ns`` is the node
+    clock (sim time when ``use_sim_time``); ``offered_qos(topic)`` returns the
+    offered QoS profiles (``rosbags`` ``Qos``) of the topic's publishers.
+
+    Per goal, a message goes to the bag of the goal it belongs to by content,
+    not by arrival order (subscriptions are served in no fixed order when the
+    recorder lags): ``controller/state``, events and feedback carry a goal id;
+    stamped messages and ``/clock`` belong to the latest goal whose stage-time
+    interval ``[start_time_s, end_time_s]`` holds their stamp.  Messages that
+    arrive before their goal's message are kept in a pre-roll of the last
+    :data:`PREROLL` messages.  A goal's bag is closed once its result is written
+    and nothing was routed to it for :data:`RESULT_TAIL_S`; a superseded goal
+    without a result, after :data:`RESULT_GRACE_S` of quiet.
+    """
+
+    config: RecorderConfig
+    topics: dict[str, str]
+    now_ns: Callable[[], int]
+    offered_qos: Callable[[str], list]
+    log: Callable[[str], None] = print
+    bags_written: list[Path] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        from rosbags.typesys import Stores, get_typestore
+        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        contract = {name: (msgtype, header) for name, msgtype, _, header in RECORDED_TOPICS}
+        self._types = {full: contract[role] for full, role in self.topics.items()}
+        self._by_role = {role: full for full, role in self.topics.items()}
+        self._root = Path(self.config.output_dir)
+        self._run_configs: dict[str, tuple[bytes, dict]] = {}
+        self._goals: list[_GoalBag] = []
+        self._finished: set[int] = set()
+        self._continuous: SegmentedBag | None = None
+        self._goal_markers: list[dict] = []
+        self._preroll: deque = deque(maxlen=PREROLL)
+
+    # -- input ---------------------------------------------------------------------------------
+    def on_message(self, topic: str, raw) -> None:
+        """One received message (CDR bytes) on the fully qualified ``topic``."""
+        msgtype, has_header = self._types[topic]
+        stamp = header_stamp_ns(raw) if has_header else self.now_ns()
+        role = self.topics[topic]
+        if role == interface.GOAL:
+            self._on_goal(topic, raw, stamp)
+        elif role == interface.RESULT:
+            self._on_result(topic, raw, stamp)
+        elif self.config.mode == "continuous":
+            if role == interface.RUN_CONFIG:
+                self._remember_run_config(raw)
+            self._continuous_bag().write(topic, msgtype, stamp, raw)
+        elif role == interface.RUN_CONFIG:
+            self._remember_run_config(raw)
+            for entry in self._goals:
+                self._write(entry, topic, stamp, raw)
+        else:
+            self._preroll.append((topic, role, stamp, raw))
+            entry = self._route(role, raw)
+            if entry is not None:
+                self._write(entry, topic, stamp, raw)
+
+    def tick(self, now: float) -> None:
+        """Periodic housekeeping (wall time ``now`` from ``time.monotonic``): rotate, expire."""
+        for entry in list(self._goals):
+            quiet = now - entry.last_write
+            if (entry.done and quiet >= RESULT_TAIL_S) or (
+                    entry.superseded and quiet >= RESULT_GRACE_S):
+                self._close_goal(entry)
+        for bag in self._all_bags():
+            if bag.segment_age(now) >= self.config.segment_s:
+                bag.rotate()
+
+    def close(self) -> None:
+        """Finish every open bag (on shutdown)."""
+        for entry in list(self._goals):
+            self._close_goal(entry)
+        if self._continuous is not None:
+            self._finish(self._continuous)
+            self._continuous = None
+
+    # -- routing -------------------------------------------------------------------------------
+    def _route(self, role: str, raw) -> _GoalBag | None:
+        """The open goal a per-sample message belongs to (see the class docstring)."""
+        goal_id = _goal_id(role, raw)
+        if goal_id is not None:
+            return next((e for e in self._goals if e.goal_id == goal_id), None)
+        stamp = header_stamp_ns(raw)                    # Clock has the same layout
+        owner = None
+        for entry in self._goals:
+            if entry.start_ns <= stamp and (entry.end_ns is None or stamp <= entry.end_ns):
+                if owner is None or entry.start_ns >= owner.start_ns:
+                    owner = entry
+        return owner
+
+    def _write(self, entry: _GoalBag, topic: str, stamp: int, raw) -> None:
+        entry.bag.write(topic, self._types[topic][0], stamp, raw)
+        entry.last_write = time.monotonic()
+
+    def _continuous_bag(self) -> SegmentedBag:
+        if self._continuous is None:
+            self._continuous = self._new_bag(bag_name(time.time()))
+            self._update_run_config()
+        return self._continuous
+
+    def _all_bags(self):
+        bags = [entry.bag for entry in self._goals]
+        return bags + ([self._continuous] if self._continuous is not None else [])
+
+    def _remember_run_config(self, raw) -> None:
+        payload = _json(raw)
+        self._run_configs[str(payload.get("node", "?"))] = (bytes(raw), payload)
+        self._update_run_config()
+
+    def _on_goal(self, topic: str, raw, stamp: int) -> None:
+        goal = _json(raw)
+        goal_id = int(goal.get("goal_id", 0))
+        if self.config.mode == "continuous":
+            if all(marker.get("goal_id") != goal_id for marker in self._goal_markers):
+                self._goal_markers.append(goal)
+                self._continuous_markers()
+            self._continuous_bag().write(topic, self._types[topic][0], stamp, raw)
+            return
+        if goal_id in self._finished or any(e.goal_id == goal_id for e in self._goals):
+            return                      # a latched goal delivered again, or already finished
+        start = goal.get("start_time_s")
+        start_ns = round(start * 1e9) if isinstance(start, (int, float)) else stamp
+        for entry in self._goals:
+            entry.superseded = True
+            if entry.end_ns is None or entry.end_ns > start_ns:
+                entry.end_ns = start_ns
+        bag = self._new_bag(bag_name(time.time(), goal_id, goal.get("strategy")))
+        bag.custom_data[GOALS_KEY] = json.dumps([goal])
+        entry = _GoalBag(bag, goal_id, start_ns, last_write=time.monotonic())
+        self._goals.append(entry)
+        self._update_run_config()
+        config_topic = self._by_role[interface.RUN_CONFIG]
+        for config_raw, _ in self._run_configs.values():
+            self._write(entry, config_topic, stamp, config_raw)
+        self._write(entry, topic, stamp, raw)
+        for old_topic, role, old_stamp, old_raw in self._preroll:
+            if self._route(role, old_raw) is entry:
+                self._write(entry, old_topic, old_stamp, old_raw)
+        bag.rotate()                    # the configuration is on disk before the move goes on
+
+    def _on_result(self, topic: str, raw, stamp: int) -> None:
+        result = _json(raw)
+        goal_id = int(result.get("goal_id", 0))
+        if self.config.mode == "continuous":
+            self._continuous_bag().write(topic, self._types[topic][0], stamp, raw)
+            for marker in self._goal_markers:
+                if marker.get("goal_id") == goal_id:
+                    marker["result_code"] = result.get("code")
+            self._continuous_markers()
+            return
+        entry = next((e for e in self._goals if e.goal_id == goal_id), None)
+        if entry is not None:
+            self._write(entry, topic, stamp, raw)
+            end = result.get("end_time_s")
+            if isinstance(end, (int, float)):
+                entry.end_ns = min(round(end * 1e9), entry.end_ns or 2**63 - 1)
+            entry.done = True
+        self._finished.add(goal_id)
+
+    def _close_goal(self, entry: _GoalBag) -> None:
+        self._goals.remove(entry)
+        self._finished.add(entry.goal_id)
+        self._finish(entry.bag)
+
+    def _finish(self, bag: SegmentedBag) -> None:
+        bag.close()
+        if bag.path.exists():
+            self.bags_written.append(bag.path)
+            self.log(f"bag written: {bag.path} ({bag.message_count} messages)")
+
+    def _new_bag(self, name: str) -> SegmentedBag:
+        path = self._root / name
+        suffix = 1
+        while path.exists():
+            suffix += 1
+            path = self._root / f"{name}-{suffix}"
+        return SegmentedBag(path, self.config.storage, self._typestore, self.offered_qos)
+
+    def _update_run_config(self) -> None:
+        text = json.dumps({node: payload for node, (_, payload) in self._run_configs.items()},
+                          sort_keys=True)
+        for bag in self._all_bags():
+            bag.custom_data[RUN_CONFIG_KEY] = text
+
+    def _continuous_markers(self) -> None:
+        self._continuous.custom_data[GOALS_KEY] = json.dumps(self._goal_markers)
+
+
+def _goal_id(role: str, raw) -> int | None:
+    """The goal id a message carries (controller state, events, feedback), else ``None``."""
+    if role == interface.CONTROLLER_STATE:
+        values = float64_array(raw)
+        index = interface.state_index("goal_id")
+        return int(values[index]) if len(values) > index else -1
+    if role in (interface.CONTROLLER_EVENTS, interface.FEEDBACK):
+        value = _json(raw).get("goal_id")
+        return int(value) if isinstance(value, (int, float)) else -1
+    return None
+
+
+def _json(raw) -> dict:
+    """The JSON object in a std_msgs/String message (``{}`` when it is not one)."""
+    try:
+        payload = json.loads(string_data(raw))
+    except (ValueError, struct.error):
+        return {}
+    return payload if isinstance(payload, dict) else {}

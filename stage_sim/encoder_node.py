@@ -1,0 +1,79 @@
+"""Encoder node: reads the true state, publishes one quantised position per sample.
+
+Wiring only; quantisation and noise are :class:`stage_sim.encoder.Encoder`.
+One process per encoder: ``motor_encoder_node`` and ``carriage_encoder_node``.  The
+reading carries the time stamp of the state it measured.  A re-sent state of a
+sample already measured gets the same reading again (the noise is drawn once
+per sample), so runs stay reproducible.  A hardware bridge publishes the same
+topic with the same message.
+"""
+from __future__ import annotations
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from stage_control import interface
+from stage_control.ros_common import declare, publish_run_config, spin_node
+from stage_sim.encoder import Encoder, EncoderSpec
+from stage_sim.presets import PRESETS, get_preset
+
+TOPICS = {"motor": interface.MOTOR_ENCODER, "carriage": interface.CARRIAGE_ENCODER}
+
+
+class EncoderNode(Node):
+    """Quantising position sensor on one joint of TRUE_STATE."""
+
+    def __init__(self, joint: str) -> None:
+        super().__init__(f"{joint}_encoder")
+        preset = get_preset(declare(self, "preset", "nano_stage",
+                                    "preset for the defaults: " + ", ".join(PRESETS), read_only=True))
+        default = preset.motor_encoder if joint == "motor" else preset.load_encoder
+        spec = EncoderSpec(
+            resolution=declare(self, "resolution", default.resolution, "resolution (m)",
+                               low=1e-15, read_only=True),
+            noise_std=declare(self, "noise_std", default.noise_std,
+                              "white noise before quantisation, std (m)", low=0.0, read_only=True),
+            offset=declare(self, "offset", default.offset, "offset (m)", read_only=True),
+            seed=declare(self, "seed", default.seed, "seed of the noise generator", read_only=True))
+        self.rate = declare(self, "rate", 0.0,
+                            "publish rate in Hz of stage time; 0 = every plant sample", low=0.0)
+        self.encoder = Encoder(spec)
+        self.joint = joint
+        self.index = interface.JOINTS.index(joint)
+        self._last_stamp = None
+        self._last_reading = None
+        self._last_published_time = None
+        qos = interface.stream_qos()
+        self.publisher = self.create_publisher(JointState, TOPICS[joint], qos)
+        self.create_subscription(JointState, interface.TRUE_STATE, self._on_state, qos)
+        publish_run_config(self, {"encoder": {"joint": joint, "resolution": spec.resolution,
+                                              "noise_std": spec.noise_std, "offset": spec.offset,
+                                              "seed": spec.seed}})
+
+    def _on_state(self, state: JointState) -> None:
+        key = (state.header.stamp.sec, state.header.stamp.nanosec)
+        if key == self._last_stamp:
+            reading = self._last_reading
+        else:
+            time = state.header.stamp.sec + state.header.stamp.nanosec * 1e-9
+            if self.rate > 0.0 and self._last_published_time is not None and \
+                    time - self._last_published_time < 1.0 / self.rate - 1e-12:
+                return
+            self._last_published_time = time
+            reading = self.encoder.measure(state.position[self.index])
+            self._last_stamp, self._last_reading = key, reading
+        message = JointState()
+        message.header.stamp = state.header.stamp
+        message.name = [self.joint]
+        message.position = [reading]
+        self.publisher.publish(message)
+
+
+def motor_main(args=None) -> None:
+    """Console script ``motor_encoder_node``."""
+    spin_node(lambda: EncoderNode("motor"), args)
+
+
+def carriage_main(args=None) -> None:
+    """Console script ``carriage_encoder_node``."""
+    spin_node(lambda: EncoderNode("carriage"), args)

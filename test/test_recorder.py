@@ -1,0 +1,227 @@
+"""The recorder node as a real process on an isolated domain, fed by test/fake_stage.py."""
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fake_stage
+from stage_control import interface
+
+ROOT = Path(__file__).resolve().parents[1]
+FAKE = Path(__file__).with_name("fake_stage.py")
+SAMPLES = 200
+
+
+def ros_env(domain: int) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+def start(args, domain, cwd):
+    return subprocess.Popen([sys.executable, *map(str, args)], env=ros_env(domain), cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
+def start_recorder(domain, cwd, *params):
+    args = ["-m", "stage_control.recorder_node", "--ros-args", "-r", "__ns:=/stage",
+            "-p", "use_sim_time:=true", "-p", "segment_s:=0.3"]
+    for param in params:
+        args += ["-p", param]
+    return start(args, domain, cwd)
+
+
+def stop(process, sig=signal.SIGTERM, timeout=10.0) -> str:
+    """Signal the process, wait (bounded), SIGKILL if needed; its output."""
+    if process.poll() is None:
+        os.killpg(process.pid, sig)
+    try:
+        out, _ = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        out, _ = process.communicate()
+    return out
+
+
+def wait_until(predicate, timeout: float, poll: float = 0.05) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(poll)
+    return predicate()
+
+
+def topic_count(bag: Path, suffix: str) -> int:
+    """Messages of a topic listed in the bag's metadata.yaml (0 if none yet)."""
+    from ruamel.yaml import YAML
+    try:
+        info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    except (OSError, KeyError, TypeError):
+        return 0
+    return sum(t["message_count"] for t in info["topics_with_message_count"]
+               if t["topic_metadata"]["name"].endswith(suffix))
+
+
+def read_rosbags(bag: Path):
+    """{topic: [(bag stamp, rclpy message)]} through rosbags AnyReader + rclpy decoding."""
+    from rosbags.highlevel import AnyReader
+
+    from stage_control.analysis import decode
+    out = {}
+    with AnyReader([bag]) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        for connection, stamp, raw in reader.messages():
+            out.setdefault(connection.topic, []).append((stamp, decode(raw, connection.msgtype)))
+    return out, qos
+
+
+def read_mcap(bag: Path):
+    """{topic: [decoded message]} through the independent mcap reader and its ROS 2 decoder."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    out = {}
+    for path in sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1])):
+        with open(path, "rb") as stream:
+            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+            for _, channel, _, decoded in reader.iter_decoded_messages(log_time_order=True):
+                out.setdefault(channel.topic, []).append(decoded)
+    return out
+
+
+def expected(goal_id: int, samples: int = SAMPLES):
+    messages = list(fake_stage.goal_messages(goal_id, samples))
+    by_topic = {}
+    for topic, message in messages:
+        name = topic if topic.startswith("/") else f"/stage/{topic}"
+        by_topic.setdefault(name, []).append(message)
+    by_topic["/stage/run_config"] = ["plant", "controller"]
+    return by_topic
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Two goals recorded per goal; the recorder stopped with SIGINT."""
+    cwd = tmp_path_factory.mktemp("rec")
+    recorder = start_recorder(121, cwd)
+    fake = start([FAKE, "--goals", 2, "--samples", SAMPLES], 121, cwd)
+    try:
+        assert wait_until(lambda: len(list(cwd.glob("bags/*goal0002*"))) == 1 and topic_count(
+            next(cwd.glob("bags/*goal0002*")), "/move/result") == 1, 40), "no result recorded"
+        time.sleep(0.1)
+        log = stop(recorder, signal.SIGINT)
+        code = recorder.returncode
+    finally:
+        stop(recorder, signal.SIGKILL)
+        stop(fake)
+    return cwd / "bags", log, code
+
+
+def test_sigint_finishes_cleanly_one_bag_per_goal(recorded):
+    bags, log, code = recorded
+    assert code == 0, log
+    names = sorted(p.name for p in bags.iterdir())
+    assert len(names) == 2, names
+    assert re.fullmatch(r"\d{8}-\d{6}_goal0001_pid", names[0])
+    assert re.fullmatch(r"\d{8}-\d{6}_goal0002_reset_pid", names[1])
+    assert log.count("bag written") == 2
+    for bag in bags.iterdir():
+        assert not list(bag.glob(".seg_*")), "an unfinished segment was left behind"
+
+
+def test_bag_reads_back_with_rosbags_and_mcap_identically(recorded):
+    bags, _, _ = recorded
+    for goal_id, bag in enumerate(sorted(bags.iterdir()), start=1):
+        messages, _ = read_rosbags(bag)
+        mcap = read_mcap(bag)
+        want = expected(goal_id)
+        assert Counter({t: len(m) for t, m in messages.items()}) == Counter(
+            {t: len(m) for t, m in want.items()})
+        assert {t: len(m) for t, m in mcap.items()} == {t: len(m) for t, m in messages.items()}
+        for topic in ("/stage/true_state", "/stage/motor_encoder/position",
+                      "/stage/carriage_encoder/position"):
+            got = [(list(m.position), list(m.velocity), list(m.effort)) for _, m in messages[topic]]
+            assert got == [(list(m.position), list(m.velocity), list(m.effort)) for m in want[topic]]
+            assert [(list(m.position), list(m.velocity), list(m.effort)) for m in mcap[topic]] == got
+        assert messages["/stage/motor_encoder/position"][0][1].effort.tolist() == []
+        state = [list(m.data) for _, m in messages["/stage/controller/state"]]
+        assert state == [list(m.data) for m in want["/stage/controller/state"]]
+        assert [list(m.data) for m in mcap["/stage/controller/state"]] == state
+        assert [m.wrench.force.x for _, m in messages["/stage/command"]] == [
+            m.wrench.force.x for m in want["/stage/command"]]
+        assert [m.data for _, m in messages["/stage/move/result"]] == [
+            m.data for m in want["/stage/move/result"]]
+        assert [m.data for m in mcap["/stage/move/goal"]] == [m.data for m in want["/stage/move/goal"]]
+        # bag time = header stamp where there is one
+        stamps = [s for s, _ in messages["/stage/true_state"]]
+        assert stamps == [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                          for m in want["/stage/true_state"]]
+
+
+def test_metadata_version_storage_qos_and_run_config(recorded):
+    import json
+
+    from ruamel.yaml import YAML
+
+    from stage_control.recording import GOALS_KEY, RUN_CONFIG_KEY
+    bags, _, _ = recorded
+    for bag in bags.iterdir():
+        info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        assert info["version"] == 9 and info["storage_identifier"] == "mcap"
+        assert len(info["relative_file_paths"]) >= 2          # closed segments
+        _, qos = read_rosbags(bag)
+        for topic in ("/stage/move/goal", "/stage/move/result", "/stage/run_config"):
+            assert qos[topic] and all(q.durability.name == "TRANSIENT_LOCAL" for q in qos[topic])
+        assert all(q.durability.name == "VOLATILE" for q in qos["/stage/controller/state"])
+        config = json.loads(info["custom_data"][RUN_CONFIG_KEY])
+        assert config["plant"]["plant"] == fake_stage.PLANT
+        assert json.loads(info["custom_data"][GOALS_KEY])[0]["goal_id"] in (1, 2)
+
+
+def test_sigkill_leaves_a_readable_bag_up_to_the_last_closed_segment(tmp_path):
+    from stage_control import analysis
+    samples = 4000
+    recorder = start_recorder(122, tmp_path, "storage:=mcap")
+    fake = start([FAKE, "--goals", 1, "--samples", samples, "--rate", 1000], 122, tmp_path)
+    try:
+        assert wait_until(lambda: any(topic_count(b, "/controller/state") >= 300
+                                      for b in tmp_path.glob("bags/*")), 40)
+        stop(recorder, signal.SIGKILL)
+    finally:
+        stop(recorder, signal.SIGKILL)
+        stop(fake)
+    bag = next(tmp_path.glob("bags/*goal0001_pid"))
+    listed = topic_count(bag, "/controller/state")
+    messages, _ = read_rosbags(bag)
+    state = [list(m.data) for _, m in messages["/stage/controller/state"]]
+    assert 300 <= len(state) == listed < samples
+    want = [list(m.data) for m in expected(1, samples)["/stage/controller/state"]]
+    assert state == want[:len(state)]
+    assert len(read_mcap(bag)["/stage/controller/state"]) == listed
+    run = analysis.load_runs([bag])[0]                        # the config survived too
+    assert run.goal_id == 1 and run.result is None and "plant" in run.run_config
+
+
+def test_sqlite3_storage(tmp_path):
+    recorder = start_recorder(123, tmp_path, "storage:=sqlite3")
+    fake = start([FAKE, "--goals", 1, "--samples", 50], 123, tmp_path)
+    try:
+        assert wait_until(lambda: any(topic_count(b, "/move/result") for b in tmp_path.glob("bags/*")), 40)
+        stop(recorder, signal.SIGTERM)
+        assert recorder.returncode == 0
+    finally:
+        stop(recorder, signal.SIGKILL)
+        stop(fake)
+    bag = next(tmp_path.glob("bags/*"))
+    assert list(bag.glob("*.db3"))
+    messages, _ = read_rosbags(bag)
+    assert len(messages["/stage/controller/state"]) == 50

@@ -1,0 +1,165 @@
+"""The thesis' qualitative results (Ch. 3 and 4), reproduced in simulation through the public API.
+
+Durations are as short as still convincing; each check compares the run with
+an independent quantity (the stick band Fs/kp of (3.6), the friction-free
+linear loop, another controller's run) rather than with a stored number.
+"""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from stage_control.simulation import build_scenario, simulate
+from stage_sim.plant import PlantModel
+
+
+def run(preset, strategy, **overrides):
+    trace = simulate(build_scenario(preset, strategy, **overrides))
+    return trace, trace.metrics()
+
+
+def without_friction(scenario):
+    plant = scenario.preset.plant
+    free = PlantModel(masses=plant.masses, stiffness=plant.stiffness, damping=plant.damping,
+                      ground_damping=plant.ground_damping, name=plant.name + "_frictionless")
+    return replace(scenario, preset=replace(scenario.preset, plant=free))
+
+
+def hunts(metrics, band):
+    """A persistent stick-slip cycle well outside the band."""
+    return (not metrics.settled and metrics.limit_cycle
+            and metrics.limit_cycle_amplitude_m > 2.0 * band)
+
+
+# -- Ch. 3: the 1-DOF mass ----------------------------------------------------------------
+
+def test_pd_on_the_1dof_mass_sticks_inside_the_stick_band_3_6():
+    trace, m = run("single_mass", "pd", duration=10.0)
+    fs, kp = 1.0, trace.scenario.controller.kp
+    error = trace.positions[-1, 0] - trace.scenario.target
+    assert error != 0.0 and abs(error) <= fs / kp
+    assert trace.velocities[-1, 0] == 0.0
+    # stuck for good: the last second does not move
+    last = trace.time >= trace.time[-1] - 1.0
+    assert np.all(trace.positions[last, 0] == trace.positions[-1, 0])
+    assert not m.settled
+
+
+def test_pid_with_stribeck_hunts_fig_3_4():
+    _, m = run("single_mass_stribeck", "pid", duration=60.0)
+    assert hunts(m, 1e-4)
+
+
+def test_pid_without_stribeck_converges_slowly_fig_3_5():
+    trace, m = run("single_mass", "pid", duration=60.0)
+    error = trace.error
+    # it keeps crossing the target, each stick phase longer than the one before
+    sides = np.sign(error[np.abs(error) > 1e-4])
+    crossings = trace.time[np.abs(error) > 1e-4][1:][np.diff(sides) != 0]
+    assert len(crossings) >= 4
+    gaps = np.diff(crossings)
+    assert np.all(gaps[1:] > gaps[:-1])
+    # and the peaks between crossings shrink: it converges, it does not hunt
+    assert not m.limit_cycle
+    assert abs(error[-1]) < 0.05 * trace.scenario.target
+
+
+def test_reset_pid_settles_several_times_faster_and_faster_with_alpha_fig_3_6_3_8():
+    _, pid = run("single_mass", "pid", duration=60.0)
+    times = {}
+    for alpha in (0.5, 0.8, 1.0):
+        _, m = run("single_mass", "reset_pid", duration=60.0, alpha=alpha)
+        assert m.resets >= 1, alpha
+        times[alpha] = m.settling_time_s if m.settled else np.inf
+    assert times[0.5] > times[0.8] > times[1.0]
+    # PID has not settled in the whole window, which is several times the reset's time
+    assert not pid.settled and 60.0 > 4.0 * times[1.0]
+
+
+# -- Ch. 4: the flexible benchmark --------------------------------------------------------
+
+FLEX = "flexible_benchmark"
+FLEX_BAND = 1e-6
+
+
+def test_pd_8000_converges_without_friction_and_hunts_with_it_fig_4_4():
+    scenario = build_scenario(FLEX, "pd", kc=8000.0, duration=10.0)
+    free = simulate(without_friction(scenario))
+    # the friction-free linear loop converges to the target (PD, no load force)
+    assert abs(free.positions[-1, 1] - scenario.target) < 1e-3 * scenario.target
+    assert np.max(np.abs(free.velocities[-1000:])) < 1e-6
+    m = simulate(scenario).metrics()
+    assert hunts(m, FLEX_BAND)
+
+
+def test_pd_4000_sticks_with_an_error_and_no_cycle():
+    trace, m = run(FLEX, "pd", kc=4000.0, duration=5.0)
+    assert not m.settled and not m.limit_cycle
+    assert abs(m.final_error_m) > FLEX_BAND
+    assert trace.velocities[-1, 1] == 0.0
+
+
+def test_pid_4000_hunts_and_a_low_gain_converges():
+    _, high = run(FLEX, "pid", kc=4000.0, duration=20.0)
+    assert hunts(high, FLEX_BAND)
+    _, low = run(FLEX, "pid", kc=2000.0, duration=10.0)
+    assert low.settled and not low.limit_cycle
+
+
+def test_reset_pid_alpha_0_converges_and_alpha_0_3_hunts_figs_4_13_4_14():
+    _, calm = run(FLEX, "reset_pid", alpha=0.0, target=5e-5, duration=10.0)
+    assert calm.settled and calm.resets >= 1
+    _, wild = run(FLEX, "reset_pid", alpha=0.3, target=5e-5, duration=20.0)
+    assert not wild.settled and wild.resets > 3 * calm.resets
+
+
+def test_damped_reset_allows_alpha_0_8_and_settles_faster_fig_4_15():
+    _, reset = run(FLEX, "reset_pid", alpha=0.0, target=5e-5, duration=10.0)
+    _, damped = run(FLEX, "damped_reset", alpha=0.8, target=5e-5, duration=10.0)
+    assert damped.settled and not damped.limit_cycle
+    assert damped.settling_time_s < reset.settling_time_s
+
+
+@pytest.fixture(scope="module")
+def switched_runs():
+    switched = simulate(build_scenario(FLEX, "switched", target=0.01, duration=10.0))
+    pid = simulate(build_scenario(FLEX, "pid", target=0.01, duration=10.0))
+    return switched, pid
+
+
+def test_switched_pd_to_pid_overshoots_less_than_pid_and_converges_fig_4_12(switched_runs):
+    switched, pid = switched_runs
+    ms, mp = switched.metrics(), pid.metrics()
+    assert ms.settled and mp.settled
+    assert ms.overshoot_m < 0.5 * mp.overshoot_m
+
+
+def test_switched_switches_once_after_motion_and_bumplessly(switched_runs):
+    switched, _ = switched_runs
+    switches = [e for e in switched.events if e.kind == "switch"]
+    assert len(switches) == 1
+    k = int(round(switches[0].time / switched.scenario.sample_time))
+    moving = np.flatnonzero(switched.velocities[:, 1] != 0.0)
+    assert moving.size and moving[0] < k
+    assert switched.modes[k - 1] == "pd" and switched.modes[k] == "pid"
+    assert all(mode == "pid" for mode in switched.modes[k:])
+    # the carriage is stuck at the switch and the command is what PD would give there
+    assert switched.velocities[k, 1] == 0.0
+    config = switched.scenario.controller
+    error = switched.measured_load[k] - switched.scenario.target
+    velocity = (switched.measured_load[k] - switched.measured_load[k - 1]) / switched.scenario.sample_time
+    pd_force = -config.pd_kp * error - config.pd_kd * velocity
+    assert switched.force[k] == pytest.approx(pd_force, abs=1e-9)
+    # and PID takes over from there: the next command differs by one integral step only
+    assert abs(switched.force[k + 1] - switched.force[k]) < 1e-2 * abs(pd_force)
+
+
+# -- Sec. 3.5: the nano stage -------------------------------------------------------------
+
+def test_nano_stage_pid_misses_10_nm_in_120_s_while_reset_alpha_1_settles_in_about_10_s():
+    _, pid = run("nano_stage", "pid", duration=120.0)
+    assert not pid.settled
+    _, fast = run("nano_stage", "reset_pid", alpha=1.0, duration=15.0)
+    assert fast.settled and fast.settling_time_s <= 10.0 and fast.resets >= 1
+    _, milder = run("nano_stage", "reset_pid", alpha=0.8, duration=15.0)
+    assert milder.settled and milder.settling_time_s > fast.settling_time_s
