@@ -45,8 +45,13 @@ class MoveAnswer:
 class StageClient:
     """Talks to the controller node in ``namespace`` through ``node``."""
 
-    def __init__(self, node, namespace: str = "/stage") -> None:
+    def __init__(self, node, namespace: str = "/stage", executor=None) -> None:
+        from rclpy.executors import SingleThreadedExecutor
         self.node = node
+        if executor is None:
+            executor = SingleThreadedExecutor(context=node.context)
+            executor.add_node(node)
+        self._executor = executor
         prefix = namespace.rstrip("/")
         controller = f"{prefix}/{interface.CONTROLLER_NODE}"
         self._parameters = node.create_client(SetParametersAtomically,
@@ -120,11 +125,10 @@ class StageClient:
             self._feedback_callback(payload)
 
     def _spin_until(self, predicate, timeout: float) -> bool:
-        import rclpy
         deadline = time.monotonic() + timeout
         while not predicate():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            rclpy.spin_once(self.node, timeout_sec=min(0.05, remaining))
+            self._executor.spin_once(timeout_sec=min(0.05, remaining))
         return True

@@ -126,7 +126,8 @@ class ControllerNode(Node):
             if strategy in preset.strategy_gains:
                 extra = resolve_gains(preset.gains(strategy))
                 for name in ("pd_kp", "pd_kd", "kd_motor"):
-                    defaults.setdefault(name, extra.get(name, 0.0))
+                    if name in extra:
+                        defaults.setdefault(name, extra[name])
         base = ControllerConfig(strategy=preset.default_strategy)
         values = {}
         for name in ControllerConfig.field_names():
@@ -259,6 +260,7 @@ class ControllerNode(Node):
 
     # -- the loop --------------------------------------------------------------------------
     _pending_goal = None
+    _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
     def _on_reading(self, joint: str, message: JointState) -> None:
         k = sample_index(message.header.stamp, self.sample_time)
@@ -268,7 +270,10 @@ class ControllerNode(Node):
         if not self._ready(k):
             return
         if self.mode == "lockstep" and k <= self.last_sample:
-            return  # a re-sent sample that was already answered
+            if self._answered is not None and self._answered[0] == k:
+                sample, force = self._answered
+                self._publish_command(sample * self.sample_time, force)  # our answer was lost
+            return
         self.last_sample = k
         if self.mode == "lockstep" and self.goal is None and self._pending_goal is None:
             return  # no move: let time stand still
@@ -326,6 +331,7 @@ class ControllerNode(Node):
         return sum(1 for e in self.controller.events[:self._events_at_goal_start] if e.kind == kind)
 
     def _publish_command(self, time: float, force: float) -> None:
+        self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None
         message = WrenchStamped()
         message.header.stamp = stamp(time) if self.mode == "lockstep" else self.get_clock().now().to_msg()
         message.header.frame_id = "motor"

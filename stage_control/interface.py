@@ -38,7 +38,7 @@ CARRIAGE_ENCODER_NODE = "carriage_encoder"
 CONTROLLER_NODE = "controller"
 RECORDER_NODE = "recorder"
 
-#: joint names of TRUE_STATE; effort = [applied force on the motor, friction force on the carriage]
+#: joint names of TRUE_STATE; effort = [applied force on the motor, total friction force of all contacts]
 JOINTS = ("motor", "carriage")
 
 #: entries of CONTROLLER_STATE, in order (units in msg_docs/topics.md)
@@ -89,9 +89,9 @@ def seconds_to_stamp_fields(seconds: float) -> tuple[int, int]:
 
 
 def stream_qos():
-    """QoS of the per-sample topics: reliable, keep last 10, volatile."""
+    """QoS of the per-sample topics: reliable, keep last 100, volatile."""
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+    return QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def latched_qos():

@@ -31,7 +31,7 @@ from stage_sim.presets import PRESETS, get_preset
 
 RESEND_PERIOD_S = 0.2
 
-#: carriage-friction fields that can be overridden by parameters ``friction.<field>``
+#: friction fields that can be overridden by parameters ``friction_<motor|carriage>.<field>``
 FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
                    "stribeck_shape", "ripple_amplitude", "ripple_period", "ripple_phase",
                    "asperity_damping")
@@ -89,23 +89,26 @@ class PlantNode(Node):
                                   low=1e-9))
         stiffness = declare(self, "stiffness", plant.stiffness, "coupling stiffness k (N/m)", low=0.0)
         damping = declare(self, "damping", plant.damping, "coupling damping d (N s/m)", low=0.0)
-        ground = [declare(self, f"ground_damping_{name}", plant.ground_damping[j],
-                          f"damper to the world on {name} (N s/m)", low=0.0)
-                  for j, name in enumerate(interface.JOINTS[-plant.dof:] if plant.dof == 1
-                                           else interface.JOINTS)]
-        friction = list(plant.friction)
-        load = plant.load_index
-        law = friction[load]
-        if law is not None:
-            values = {name: declare(self, f"friction.{name}", float(getattr(law, name)),
-                                    f"carriage friction {name} (SI, see stage_sim/friction.py)", low=0.0)
-                      for name in FRICTION_FIELDS}
-            stiffness_a = declare(self, "friction.asperity_stiffness",
-                                  float(law.asperity_stiffness or 0.0),
-                                  "micro-slip asperity stiffness (N/m), 0 = rigid contact", low=0.0)
-            friction[load] = FrictionLaw(asperity_stiffness=stiffness_a or None, **values)
+        names = interface.JOINTS[-plant.dof:]
+        ground = [declare(self, f"ground_damping_{name}", value,
+                          f"damper to the world on the {name} (N s/m)", low=0.0)
+                  for name, value in zip(names, plant.ground_damping)]
+        friction = [self._friction_from_parameters(name, law)
+                    for name, law in zip(names, plant.friction)]
         return dataclasses.replace(plant, masses=tuple(masses), stiffness=stiffness, damping=damping,
                                    ground_damping=tuple(ground), friction=tuple(friction))
+
+    def _friction_from_parameters(self, name: str, law: FrictionLaw | None) -> FrictionLaw | None:
+        """The friction law of the contact on ``name`` with parameter overrides ``friction_<name>.*``."""
+        if law is None:
+            return None
+        prefix = f"friction_{name}."
+        values = {field: declare(self, prefix + field, float(getattr(law, field)),
+                                 f"{name} friction {field} (SI, see stage_sim/friction.py)", low=0.0)
+                  for field in FRICTION_FIELDS}
+        asperity = declare(self, prefix + "asperity_stiffness", float(law.asperity_stiffness or 0.0),
+                           f"{name} micro-slip asperity stiffness (N/m), 0 = rigid contact", low=0.0)
+        return FrictionLaw(asperity_stiffness=asperity or None, **values)
 
     # -- publishing ------------------------------------------------------------------------
     def _publish_state(self) -> None:
@@ -120,19 +123,16 @@ class PlantNode(Node):
             positions, velocities = positions * 2, velocities * 2
         message.position = [float(x) for x in positions]
         message.velocity = [float(v) for v in velocities]
-        message.effort = [float(self.force), float(self._carriage_friction())]
+        message.effort = [float(self.force), float(self._total_friction())]
         self.state_publisher.publish(message)
         if self.mode == "lockstep":
             self.clock_publisher.publish(Clock(clock=header_stamp))
 
-    def _carriage_friction(self) -> float:
-        """Friction force on the carriage (N, resisting + motion), viscous part included."""
-        contacts = self.stepper.contact_indices
-        load = self.plant.load_index
-        if load not in contacts:
-            return 0.0
-        law = self.plant.friction[load]
-        return self.stepper.friction_forces[contacts.index(load)] + law.viscous * self.stepper.state.velocities[load]
+    def _total_friction(self) -> float:
+        """Sum of the friction forces of all contacts (N, resisting + motion), viscous included."""
+        state = self.stepper.state
+        return sum(force + self.plant.friction[j].viscous * state.velocities[j]
+                   for j, force in zip(self.stepper.contact_indices, self.stepper.friction_forces))
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_command(self, message: WrenchStamped) -> None:

@@ -210,6 +210,9 @@ def _print_table(result, output: dict) -> None:
             alpha_text = "-" if alpha is None else f"{alpha:g}"
             print(f"{kc:10.1f} {alpha_text:>6}  " + "  ".join(f"{p.classification:>13}" for p in row)
                   + f"  {max(finite) if finite else float('nan'):16.3e}")
+    if len(result.alphas) > 1:
+        for kc, alphas in result.alphas_without_cycle().items():
+            print(f"Kc = {kc:g} N/m: no limit cycle at alpha = {', '.join(f'{a:g}' for a in alphas) or 'none'}")
     onset = result.limit_cycle_onset_kc
     print("limit-cycle onset: " + ("none in the swept range" if onset is None else f"Kc = {onset:g} N/m"))
     for name in ("plot", "phase_plane"):
@@ -227,7 +230,7 @@ def plot_bifurcation(result, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    names = result.names
+    names = tuple(n for n in result.names if n != "xi" or result.strategy != "pd")  # PD has no xi
     kcs = np.array(result.kc_values)
     bands = [result.equilibrium_intervals(kc) for kc in result.kc_values]
     figure, axes = plt.subplots(len(names), 1, figsize=(8, 2.0 * len(names)), sharex=True)
@@ -252,9 +255,10 @@ def plot_bifurcation(result, path: str) -> None:
         unit = units["xi" if name == "xi" else name[0]]
         ax.set_ylabel(f"{name} [{unit}]")
     axes[0].set_title(f"{result.preset} / {result.strategy}: bifurcation diagram")
-    axes[0].legend(fontsize=6, ncol=2, loc="upper left")
+    handles, labels = axes[0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=3, fontsize=7)
     axes[-1].set_xlabel("Kc [N/m]")
-    figure.tight_layout()
+    figure.tight_layout(rect=(0.0, 0.08, 1.0, 1.0))
     figure.savefig(path, dpi=110)
     plt.close(figure)
 

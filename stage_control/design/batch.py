@@ -55,6 +55,8 @@ BATCH_STRATEGIES = ("pd", "pid", "reset_pid", "damped_reset")
 RESET_STRATEGIES = ("reset_pid", "damped_reset")
 #: controller fields of the lanes (per-lane arrays)
 GAIN_FIELDS = ("kp", "ki", "kd", "kd_motor", "alpha", "eta1", "eta2")
+#: fewer lanes than this per process are not worth a process of their own
+MIN_LANES_PER_WORKER = 32
 #: controller fields the batch implements only at these values
 FIXED_FIELDS = {"output_limit": math.inf, "integral_limit": math.inf,
                 "derivative_filter_time": 0.0, "velocity_window": 1}
@@ -449,11 +451,15 @@ def simulate_parallel(setup: BatchSetup, lanes: Lanes, duration: float, window: 
                       poll_interval: float = 0.2) -> BatchResult:
     """:func:`simulate_batch` over ``workers`` processes, one contiguous chunk of lanes each.
 
+    A step costs about the same for one lane as for hundreds (numpy's per-call
+    overhead dominates), so at most one process is used per
+    :data:`MIN_LANES_PER_WORKER` lanes.
+
     ``progress(done, total)`` receives lane-samples done and in total, from the
     calling process, about every ``poll_interval`` seconds.
     """
     total = lanes.count * (sample_count(duration, setup.sample_time) - 1)
-    workers = max(1, min(int(workers), lanes.count))
+    workers = max(1, min(int(workers), -(-lanes.count // MIN_LANES_PER_WORKER)))
     if workers == 1:
         done = 0
 

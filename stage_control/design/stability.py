@@ -341,19 +341,17 @@ class EquilibriumSet:
         ends = self.point([-self.lower, self.upper])
         return {name: (float(min(row)), float(max(row))) for name, row in zip(self.names, ends)}
 
-    def deviation(self, states: np.ndarray, force_tolerance: float = 0.0) -> np.ndarray:
-        """Distance of each state (columns of ``states``) to the nearest point of the set, per state.
+    def deviation(self, states: np.ndarray) -> np.ndarray:
+        """Distance of each state (columns of ``states``) to the set's point of the same friction force.
 
         The friction force of a rest state is read from the integral term (PID,
-        ``F = -ki xi``) or from the load error (PD, ``F = -kp x2``), clipped to
-        the friction band widened by ``force_tolerance`` (N); the result is
-        ``|state - point(F)|`` with the shape of ``states``.
+        ``F = -ki xi``) or from the load error (PD, ``F = -kp x2``) and clipped to
+        the friction band; the result is ``|state - point(F)|`` with the shape of ``states``.
         """
         states = np.asarray(states, dtype=float)
         load_row = self.names.index("x2" if self.dof == 2 else "x1")
         force = -self.ki * states[-1] if self.integral else -self.kp * states[load_row]
-        force = np.clip(force, -self.lower - force_tolerance, self.upper + force_tolerance)
-        return np.abs(states - self.point(force))
+        return np.abs(states - self.point(np.clip(force, -self.lower, self.upper)))
 
 
 def equilibrium_set(plant: PlantModel, strategy: str, kp: float, ki: float = 0.0,

@@ -322,13 +322,16 @@ def _xi(batch: BatchResult, plan: _Plan) -> np.ndarray:
 
 
 def _at_rest_in_set(eq_set, state: np.ndarray, tolerance: float, velocity_tolerance: float) -> bool:
-    """Within ``tolerance`` of the equilibrium set, velocities below ``velocity_tolerance``."""
-    force_tolerance = eq_set.kp * tolerance
-    deviation = eq_set.deviation(state, force_tolerance)
+    """Within ``tolerance`` of the equilibrium set, velocities below ``velocity_tolerance``.
+
+    The integral term may exceed the friction band by the force ``kp . tolerance``
+    that a position error of one tolerance produces.
+    """
+    deviation = eq_set.deviation(state)
     dof = eq_set.dof
     positions_ok = np.all(deviation[:dof] <= tolerance)
     velocities_ok = np.all(np.abs(state[dof:2 * dof]) <= velocity_tolerance)
-    integral_ok = (not eq_set.integral) or deviation[-1] * eq_set.ki <= force_tolerance
+    integral_ok = (not eq_set.integral) or deviation[-1] * eq_set.ki <= eq_set.kp * tolerance
     return bool(positions_ok and velocities_ok and integral_ok)
 
 

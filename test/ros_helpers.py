@@ -1,0 +1,96 @@
+"""Fixtures' plumbing for tests that start real node processes.
+
+Every test session draws its own ``ROS_DOMAIN_ID`` and uses localhost-only
+discovery, so parallel runs on one machine never see each other.  Waits are
+bounded and poll a condition; nothing sleeps to synchronise.
+"""
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+_DOMAINS = list(range(150, 230))
+random.Random(os.getpid() ^ int(time.time())).shuffle(_DOMAINS)
+
+
+def fresh_domain() -> int:
+    """A domain id not used by any other fixture of this session."""
+    return _DOMAINS.pop()
+
+
+def ros_env(domain: int, **extra) -> dict:
+    """Environment of a node process on an isolated, localhost-only domain."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1", **extra)
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+def start(command: list[str], domain: int, cwd=None, **extra) -> subprocess.Popen:
+    """Start a process (its own session, output captured) on ``domain``."""
+    return subprocess.Popen(command, env=ros_env(domain, **extra), cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) -> tuple[int, str, str]:
+    """Signal, wait (kill after ``timeout``), return ``(code, stdout, stderr)``."""
+    if process.poll() is None:
+        process.send_signal(sig)
+    try:
+        out, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        out, err = process.communicate()
+    return process.returncode, out, err
+
+
+def wait_until(predicate, timeout: float, poll: float = 0.05) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout`` s pass."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll)
+    return bool(predicate())
+
+
+class RosProbe:
+    """An rclpy node in the test process on ``domain`` (its own context)."""
+
+    def __init__(self, domain: int, name: str = "test_probe") -> None:
+        os.environ.update(ros_env(domain))
+        import rclpy
+        from rclpy.context import Context
+        self.rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, args=["--ros-args"])
+        self.node = rclpy.create_node(name, context=self.context)
+        from rclpy.executors import SingleThreadedExecutor
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, predicate, timeout: float) -> bool:
+        """Process callbacks until ``predicate()`` or ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self.executor.spin_once(timeout_sec=min(0.05, remaining))
+        return True
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def bin_path(name: str) -> str:
+    """A console script of this environment."""
+    return str(BIN / name)
