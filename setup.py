@@ -28,6 +28,7 @@ setup(
             "stage-sweep = stage_control.cli.sweep:main",
             "stage-stability = stage_control.cli.stability:main",
             "stage-move = stage_control.cli.move:main",
+            "stage-demo = stage_control.cli.demo:main",
             "stage-bringup = stage_control.bringup:main",
             "plant_node = stage_sim.plant_node:main",
             "motor_encoder_node = stage_sim.encoder_node:motor_main",

@@ -178,10 +178,17 @@ class Run:
         """Result code, ``None`` when the bag has no result for the goal."""
         return None if self.result is None else self.result.get("code")
 
+    def node_config(self, name: str) -> dict:
+        """run_config of the node called ``name`` (in any namespace); empty if not recorded."""
+        for node, payload in self.run_config.items():
+            if node.rsplit("/", 1)[-1] == name:
+                return payload
+        return {}
+
     @property
     def plant(self) -> dict:
         """The plant's model parameters from its run_config (empty if not recorded)."""
-        return self.run_config.get(interface.PLANT_NODE, {}).get("plant") or {}
+        return self.node_config(interface.PLANT_NODE).get("plant") or {}
 
     @property
     def two_mass(self) -> bool:
@@ -215,7 +222,7 @@ class Run:
         """The JSON object of ``stage-analyze --json`` for this run."""
         controller = dict(self.goal.get("controller") or {})
         time = self.state["time"]
-        plant_parameters = self.run_config.get(interface.PLANT_NODE, {}).get("parameters") or {}
+        plant_parameters = self.node_config(interface.PLANT_NODE).get("parameters") or {}
         return {
             "bag": self.bag, "goal_id": self.goal_id, "strategy": self.strategy,
             "code": self.code, "message": None if self.result is None else self.result.get("message"),

@@ -70,12 +70,13 @@ def node_command(target: str, namespace: str, params_file: Path, extra: list[str
 class Supervisor:
     """Starts the node processes and stops them all together."""
 
-    def __init__(self, namespace: str, params_file: Path, nodes, extra: list[str]) -> None:
+    def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]]) -> None:
         self.namespace = namespace
         self.processes: dict[str, subprocess.Popen] = {}
         for name, target in nodes:
             self.processes[name] = subprocess.Popen(
-                node_command(target, namespace, params_file, extra), start_new_session=True)
+                node_command(target, namespace, params_file, extra.get(name, [])),
+                start_new_session=True)
 
     def dead(self) -> list[tuple[str, int]]:
         """Nodes whose process has exited, with the exit code."""
@@ -115,9 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("config", nargs="?", help="parameter file or shipped setup name")
     parser.add_argument("--namespace", default="/stage")
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    parser.add_argument("--record-dir", metavar="DIR", help="folder for the bags (recorder output_dir)")
     parser.add_argument("--timeout", type=float, default=30.0, help="discovery time-out (s)")
-    parser.add_argument("--ros-arg", action="append", default=[], metavar="ARG",
-                        help="extra --ros-args entry for every node (repeatable), e.g. -p:=...")
     args = parser.parse_args(argv)
     try:
         params_file = resolve_config(args.config)
@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     rclpy.init(args=["--ros-args"])
-    supervisor = Supervisor(args.namespace, params_file, nodes, args.ros_arg)
+    extra = {interface.RECORDER_NODE: ["-p", f"output_dir:={args.record_dir}"]} if args.record_dir else {}
+    supervisor = Supervisor(args.namespace, params_file, nodes, extra)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor)
         dead = supervisor.dead()

@@ -1,0 +1,108 @@
+"""A real ``colcon build`` of the package lays it out the way ``ros2 run`` expects.
+
+colcon-common-extensions is installed in this environment (requirements.txt,
+tests only), so the build runs with the venv's own python and the installed
+executables get its shebang (rclpy importable).  No ROS install is needed:
+colcon-ros parses package.xml and builds the ament_python package with setup.py.
+"""
+from __future__ import annotations
+
+import ast
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ros_helpers import BIN, ROOT
+
+PACKAGE = "stage_control"
+SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "stage_control", "stage_sim",
+           "config", "msg_docs")
+COLCON = BIN / "colcon"
+
+
+def console_scripts() -> list[str]:
+    """Names of the console scripts declared in setup.py (read, not executed)."""
+    tree = ast.parse((ROOT / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Dict) and any(
+                isinstance(k, ast.Constant) and k.value == "console_scripts" for k in node.keys):
+            entries = ast.literal_eval(node)["console_scripts"]
+            return [entry.split("=")[0].strip() for entry in entries]
+    raise AssertionError("setup.py declares no console_scripts")
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    if not COLCON.exists():
+        pytest.skip("colcon is not installed in this environment (run scripts/bootstrap.sh)")
+    base = tmp_path_factory.mktemp("colcon_ws")
+    source = base / "src" / PACKAGE
+    source.mkdir(parents=True)
+    for name in SOURCES:
+        origin = ROOT / name
+        if origin.is_dir():
+            shutil.copytree(origin, source / name,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info"))
+        else:
+            shutil.copy2(origin, source / name)
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)  # only adds "byte-compiling is disabled" noise
+    build = subprocess.run(
+        [str(COLCON), "--log-base", str(base / "log"), "build", "--base-paths", str(base / "src"),
+         "--build-base", str(base / "build"), "--install-base", str(base / "install"),
+         "--event-handlers", "console_direct+"],
+        cwd=base, env=env, capture_output=True, text=True, timeout=180)
+    output = build.stdout + build.stderr
+    assert build.returncode == 0, output[-4000:]
+    return {"install": base / "install" / PACKAGE, "output": output, "log": base / "log"}
+
+
+def test_every_console_script_is_installed_in_lib_package(workspace):
+    scripts = console_scripts()
+    assert "plant_node" in scripts and "stage-bringup" in scripts
+    lib = workspace["install"] / "lib" / PACKAGE
+    missing = [name for name in scripts if not (lib / name).is_file()]
+    assert not missing, f"not in {lib}: {missing}"
+    assert all(os.access(lib / name, os.X_OK) for name in scripts)
+
+
+def test_ament_index_marker_package_xml_and_config_are_installed(workspace):
+    share = workspace["install"] / "share"
+    assert (share / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
+    assert (share / PACKAGE / "package.xml").is_file()
+    assert (share / PACKAGE / "config" / "nano_stage.yaml").is_file()
+    assert (share / PACKAGE / "config" / "flexible_benchmark.yaml").is_file()
+
+
+def test_nothing_is_installed_implicitly(workspace):
+    # colcon-ros creates a missing marker / package.xml itself and only warns: the files
+    # existing is not enough, setup.py must install them explicitly
+    logs = "".join(p.read_text(errors="replace") for p in workspace["log"].rglob("*.log"))
+    for text in (workspace["output"], logs):
+        assert "doesn't explicitly install" not in text
+
+
+def test_an_installed_executable_runs_from_the_install(workspace):
+    install = workspace["install"]
+    site = next((install / "lib").glob("python3*/site-packages"))
+    env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
+    exe = install / "lib" / PACKAGE / "stage-simulate"
+    run = subprocess.run([str(exe), "--help"], env=env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    assert "usage" in run.stdout.lower()
+    # the package imported is the installed copy, not the source tree
+    where = subprocess.run([sys.executable, "-c", "import stage_control, stage_sim; "
+                            "print(stage_control.__file__); print(stage_sim.__file__)"],
+                           env=env, capture_output=True, text=True, timeout=60, cwd=install)
+    assert where.returncode == 0, where.stderr
+    assert all(line.startswith(str(site)) for line in where.stdout.split()), where.stdout
+    # and the bring-up finds its shipped configs through the ament index
+    config = subprocess.run([sys.executable, "-c", "from stage_control.bringup import config_directory;"
+                             " print(config_directory())"],
+                            env=env, capture_output=True, text=True, timeout=60, cwd=install)
+    assert config.returncode == 0, config.stderr
+    assert config.stdout.strip() == str(install / "share" / PACKAGE / "config")

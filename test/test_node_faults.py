@@ -1,0 +1,349 @@
+"""Faults and supervision with real node processes: a stale or non-finite carriage reading,
+a dying node under the bring-up, and the plant's pause/reset services.
+
+Every set-up runs on its own domain with localhost discovery.  Waits poll a
+condition with a bound; nothing sleeps to synchronise except where "nothing may
+happen for a while" is the assertion itself.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from stage_control import interface
+
+NS = "/stage"
+STALE_TIMEOUT = 0.25  # s; generous, so a busy shared machine does not fault by itself
+COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
+
+
+def _node(executable: str, domain: int, *params: str):
+    return start([bin_path(executable), "--ros-args", "-r", f"__ns:={NS}", *COMMON, *params], domain)
+
+
+def _stamp_seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+# -- realtime: stale and non-finite carriage readings ---------------------------------------
+@pytest.fixture(scope="module")
+def realtime():
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+    from stage_control.client import StageClient
+    domain = fresh_domain()
+    processes = {
+        "plant": _node("plant_node", domain, "-p", "mode:=realtime"),
+        "motor_encoder": _node("motor_encoder_node", domain),
+        "carriage_encoder": _node("carriage_encoder_node", domain),
+        "controller": _node("controller_node", domain, "-p", "mode:=realtime",
+                            "-p", f"stale_timeout:={STALE_TIMEOUT}"),
+    }
+    probe = RosProbe(domain, "fault_probe")
+    commands: list[tuple[float, float]] = []    # (wall time received, force)
+    carriage: list[float] = []                  # wall times of carriage readings
+    diagnostics: list[tuple[float, object]] = []  # (wall time, controller status)
+    qos = interface.stream_qos()
+    probe.node.create_subscription(
+        WrenchStamped, f"{NS}/{interface.COMMAND}",
+        lambda m: commands.append((time.monotonic(), m.wrench.force.x)), qos)
+    probe.node.create_subscription(
+        JointState, f"{NS}/{interface.CARRIAGE_ENCODER}",
+        lambda m: carriage.append(time.monotonic()), qos)
+
+    def on_diagnostics(message):
+        for status in message.status:
+            if status.name == f"{NS}/{interface.CONTROLLER_NODE}":
+                diagnostics.append((time.monotonic(), status))
+
+    probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, on_diagnostics, 10)
+    fake_carriage = probe.node.create_publisher(JointState, f"{NS}/{interface.CARRIAGE_ENCODER}", qos)
+    client = StageClient(probe.node, executor=probe.executor)
+    stage = {"domain": domain, "processes": processes, "probe": probe, "client": client,
+             "commands": commands, "carriage": carriage, "diagnostics": diagnostics,
+             "fake_carriage": fake_carriage}
+    try:
+        assert client.wait_for_server(30.0), "controller not up"
+        assert probe.spin_until(lambda: len(carriage) > 10 and len(commands) > 10, 30.0), \
+            "the realtime loop does not run"
+        yield stage
+    finally:
+        probe.close()
+        for name, process in processes.items():
+            if process.poll() is None:
+                os.kill(process.pid, signal.SIGCONT)  # in case a test left it stopped
+            stop(process)
+
+
+def _restart_carriage_encoder(stage) -> None:
+    process = stage["processes"]["carriage_encoder"]
+    if process.poll() is None:
+        return
+    stage["processes"]["carriage_encoder"] = _node("carriage_encoder_node", stage["domain"])
+    count = len(stage["carriage"])
+    assert stage["probe"].spin_until(lambda: len(stage["carriage"]) > count + 10, 30.0)
+
+
+def _running_move(stage, **settings) -> int:
+    """Start a move that cannot finish by itself soon, and see its feedback."""
+    client = stage["client"]
+    answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
+                                 goal_timeout=200.0, **settings)
+    assert answer.accepted and answer.goal_id is not None, answer.reason
+    assert client._spin_until(
+        lambda: sum(f["goal_id"] == answer.goal_id for f in client.feedback) >= 3, 20.0), \
+        "no feedback: the loop does not run"
+    assert answer.goal_id not in client.results, client.results.get(answer.goal_id)
+    return answer.goal_id
+
+
+def _controller_alive(stage) -> bool:
+    return stage["processes"]["controller"].poll() is None
+
+
+def test_stale_carriage_encoder_faults_to_zero_force_and_cancel_clears(realtime):
+    stage, client, probe = realtime, realtime["client"], realtime["probe"]
+    goal_id = _running_move(stage)
+    assert any(abs(f) > 0.0 for _, f in stage["commands"])  # the loop is really controlling
+
+    encoder = stage["processes"]["carriage_encoder"]
+    encoder.send_signal(signal.SIGKILL)
+    encoder.wait(10)
+    killed_at = time.monotonic()
+
+    # FAULT result for the running goal, naming the silent encoder
+    result = client.wait_result(goal_id, 10.0)
+    assert result is not None, "no result after the carriage encoder died"
+    assert result["code"] == interface.FAULT, result
+    assert "carriage encoder" in result["message"], result
+    # the safe state: 0 N is the last command on the topic (the plant holds it)
+    assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0), stage["commands"][-5:]
+    assert stage["commands"][-1][0] > killed_at
+    after = [force for t, force in stage["commands"] if t > killed_at + STALE_TIMEOUT + 0.5]
+    assert all(force == 0.0 for force in after), after
+    # /diagnostics reports the controller at ERROR with the reason
+    from diagnostic_msgs.msg import DiagnosticStatus
+    assert probe.spin_until(lambda: any(
+        t > killed_at and s.level == DiagnosticStatus.ERROR for t, s in stage["diagnostics"]), 5.0)
+    status = [s for t, s in stage["diagnostics"] if s.level == DiagnosticStatus.ERROR][-1]
+    assert "carriage encoder" in status.message
+    # it keeps running and refuses a new move, naming the fault
+    assert _controller_alive(stage)
+    refused = client.request_move(2.0e-6, strategy="reset_pid", alpha=1.0)
+    assert not refused.accepted
+    assert "fault" in refused.reason and "move/cancel" in refused.reason, refused.reason
+    # a sensor that comes back does not clear the fault by itself: still 0 N
+    _restart_carriage_encoder(stage)
+    count = len(stage["commands"])
+    assert probe.spin_until(lambda: len(stage["commands"]) > count + 20, 10.0)
+    assert all(force == 0.0 for _, force in stage["commands"][count:])
+    # move/cancel clears it; then moves are accepted and controlled again
+    ok, message = client.cancel()
+    assert ok and "fault cleared" in message, message
+    goal_id = _running_move(stage)
+    assert probe.spin_until(lambda: any(
+        f["goal_id"] == goal_id and f["phase"] in ("moving", "settling") for f in client.feedback), 5.0)
+    assert client.cancel()[0]
+    assert _controller_alive(stage)
+
+
+def test_nan_carriage_reading_faults_and_never_commands_nan(realtime):
+    stage, client, probe = realtime, realtime["client"], realtime["probe"]
+    _restart_carriage_encoder(stage)
+    client.cancel()  # clears a fault left by an earlier test, if any
+    goal_id = _running_move(stage)
+    publisher = stage["fake_carriage"]
+    assert probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+
+    from sensor_msgs.msg import JointState
+    encoder = stage["processes"]["carriage_encoder"]
+    encoder.send_signal(signal.SIGSTOP)  # the real encoder stops publishing...
+    try:
+        reading = JointState(name=["carriage"], position=[math.nan])
+        reading.header.stamp = probe.node.get_clock().now().to_msg()
+        publisher.publish(reading)  # ... and a NaN reading arrives well before it is stale
+        result = client.wait_result(goal_id, 10.0)
+    finally:
+        encoder.send_signal(signal.SIGKILL)
+        os.kill(encoder.pid, signal.SIGCONT)
+        encoder.wait(10)
+    assert result is not None and result["code"] == interface.FAULT, result
+    assert "non-finite" in result["message"], result  # the NaN, not the silence, faulted it
+    assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0)
+    forces = [force for _, force in stage["commands"]]
+    assert forces and all(math.isfinite(force) for force in forces)
+    assert _controller_alive(stage)
+    refused = client.request_move(2.0e-6)
+    assert not refused.accepted and "non-finite" in refused.reason, refused.reason
+    ok, message = client.cancel()
+    assert ok and "fault cleared" in message, message
+
+
+# -- bring-up supervision ---------------------------------------------------------------------
+def _children(pid: int) -> dict[int, str]:
+    """Child processes of ``pid`` with their command lines (scan of /proc/*/stat)."""
+    children = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+            ppid = int(text[text.rindex(")") + 2:].split()[1])
+            if ppid == pid:
+                cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+                children[int(stat.parent.name)] = cmdline
+        except (OSError, ValueError):
+            continue  # exited meanwhile
+    return children
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return text[text.rindex(")") + 2] != "Z"
+
+
+def _bringup(domain: int):
+    """A lockstep bring-up without recorder, with its four node processes."""
+    bringup = start([bin_path("stage-bringup"), "--no-record"], domain)
+    probe = RosProbe(domain, "bringup_probe")
+    from stage_control.client import StageClient
+    client = StageClient(probe.node, executor=probe.executor)
+    ok = client.wait_for_server(40.0)
+    nodes = {}
+    wait_until(lambda: nodes.update(_children(bringup.pid)) or len(nodes) >= 4, 20.0)
+    return bringup, probe, client, ok, nodes
+
+
+def _kill_leftovers(nodes) -> list[int]:
+    leftovers = [pid for pid in nodes if _alive(pid)]
+    for pid in leftovers:
+        os.kill(pid, signal.SIGKILL)
+    return leftovers
+
+
+def test_bringup_exits_non_zero_naming_a_dead_node_and_leaves_nothing_behind():
+    bringup, probe, client, ok, nodes = _bringup(fresh_domain())
+    try:
+        assert ok, "the bring-up did not come up"
+        assert len(nodes) == 4, nodes
+        plant = [pid for pid, cmdline in nodes.items() if "stage_sim.plant_node" in cmdline]
+        assert len(plant) == 1, nodes
+        os.kill(plant[0], signal.SIGKILL)
+        assert wait_until(lambda: bringup.poll() is not None, 20.0), "bring-up did not notice"
+        code, out, err = stop(bringup)
+        assert code != 0
+        assert "plant" in err, err
+        assert wait_until(lambda: not any(_alive(pid) for pid in nodes), 5.0)
+    finally:
+        probe.close()
+        stop(bringup, signal.SIGKILL)
+        assert not _kill_leftovers(nodes), "node processes were left behind"
+
+
+# -- the plant's services, in lockstep; then a clean SIGTERM of the bring-up ------------------
+@pytest.fixture(scope="module")
+def lockstep():
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import SetBool, Trigger
+    bringup, probe, client, ok, nodes = _bringup(fresh_domain())
+    states: list[JointState] = []
+    readings: list[JointState] = []
+    clock: list[float] = []
+    qos = interface.stream_qos()
+
+    def keep(store, message):
+        store.append(message)
+        del store[:-500]
+
+    probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}",
+                                   lambda m: keep(states, m), qos)
+    probe.node.create_subscription(JointState, f"{NS}/{interface.CARRIAGE_ENCODER}",
+                                   lambda m: keep(readings, m), qos)
+    probe.node.create_subscription(Clock, interface.CLOCK,
+                                   lambda m: clock.append(_stamp_seconds(m.clock)), qos)
+    pause = probe.node.create_client(SetBool, f"{NS}/{interface.PLANT_PAUSE}")
+    reset = probe.node.create_client(Trigger, f"{NS}/{interface.PLANT_RESET}")
+
+    def call(service, request):
+        assert probe.spin_until(service.service_is_ready, 10.0)
+        future = service.call_async(request)
+        assert probe.spin_until(future.done, 10.0)
+        return future.result()
+
+    stage = {"bringup": bringup, "probe": probe, "client": client, "nodes": nodes,
+             "states": states, "readings": readings, "clock": clock, "call": call,
+             "pause": lambda on: call(pause, SetBool.Request(data=on)),
+             "reset": lambda: call(reset, Trigger.Request())}
+    try:
+        assert ok, "the bring-up did not come up"
+        assert probe.spin_until(lambda: states, 20.0)
+        yield stage
+    finally:
+        probe.close()
+        stop(bringup, signal.SIGKILL)
+        _kill_leftovers(nodes)
+
+
+def test_plant_pause_stops_stage_time_and_resume_continues(lockstep):
+    stage, client, probe = lockstep, lockstep["client"], lockstep["probe"]
+    clock = stage["clock"]
+    answer = client.request_move(2.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
+    assert answer.accepted, answer.reason
+    assert probe.spin_until(lambda: clock and clock[-1] > 0.2, 20.0)
+    response = stage["pause"](True)
+    assert response.success and "paused" in response.message
+    probe.spin_until(lambda: False, 0.3)  # let in-flight samples land
+    paused_at = clock[-1]
+    probe.spin_until(lambda: False, 1.0)  # the plant re-sends its state meanwhile
+    assert clock[-1] == paused_at, "stage time advanced while paused"
+    assert answer.goal_id not in client.results
+    response = stage["pause"](False)
+    assert response.success and "running" in response.message
+    assert probe.spin_until(lambda: clock[-1] > paused_at + 0.1, 10.0), "no progress after resume"
+    result = client.wait_result(answer.goal_id, 30.0)
+    assert result is not None and result["code"] == interface.SUCCEEDED, result
+    assert abs(result["final_error_m"]) <= 1e-8
+
+
+def test_plant_reset_puts_the_stage_back_at_rest(lockstep):
+    stage, probe = lockstep, lockstep["probe"]
+    states = stage["states"]
+    assert probe.spin_until(lambda: states and abs(states[-1].position[1]) > 1e-7, 30.0) or \
+        pytest.skip("the stage is already at its initial position")
+    count = len(states)
+    response = stage["reset"]()
+    assert response.success, response.message
+    assert probe.spin_until(lambda: len(states) > count, 5.0)
+    state = states[-1]
+    assert list(state.position) == [0.0, 0.0]  # nano_stage starts at 0 m
+    assert list(state.velocity) == [0.0, 0.0]
+    assert state.effort[0] == 0.0
+    # the encoders measure the reset state, not the cached reading of that sample
+    key = (state.header.stamp.sec, state.header.stamp.nanosec)
+    readings = stage["readings"]
+    assert probe.spin_until(lambda: any(
+        (r.header.stamp.sec, r.header.stamp.nanosec) == key and abs(r.position[0]) < 1e-8
+        for r in readings[-5:]), 5.0), [list(r.position) for r in readings[-3:]]
+    # a move from the reset state still works
+    answer = stage["client"].request_move(1.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
+    assert answer.accepted, answer.reason
+    result = stage["client"].wait_result(answer.goal_id, 30.0)
+    assert result is not None and result["code"] == interface.SUCCEEDED, result
+
+
+def test_sigterm_stops_the_bringup_cleanly(lockstep):
+    bringup, nodes = lockstep["bringup"], lockstep["nodes"]
+    assert bringup.poll() is None and len(nodes) == 4
+    code, out, err = stop(bringup, signal.SIGTERM, timeout=20.0)
+    assert code == 0, err
+    assert not any(_alive(pid) for pid in nodes), {p: c for p, c in nodes.items() if _alive(p)}
