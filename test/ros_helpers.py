@@ -94,3 +94,16 @@ class RosProbe:
 def bin_path(name: str) -> str:
     """A console script of this environment."""
     return str(BIN / name)
+
+
+def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namespace="/stage",
+                cwd=None) -> dict:
+    """Start the stage's nodes one process each (as the bring-up does); name -> Popen."""
+    from stage_control import bringup
+    params = bringup.resolve_config(config)
+    nodes = list(bringup.NODES) + ([bringup.RECORDER] if record_dir is not None else [])
+    processes = {}
+    for name, target in nodes:
+        extra = ["-p", f"output_dir:={record_dir}"] if name == bringup.RECORDER[0] else []
+        processes[name] = start(bringup.node_command(target, namespace, params, extra), domain, cwd=cwd)
+    return processes
