@@ -132,7 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     rclpy.init(args=["--ros-args"])
-    extra = {interface.RECORDER_NODE: ["-p", f"output_dir:={args.record_dir}"]} if args.record_dir else {}
+    extra = {}
+    if not args.no_record:
+        # lockstep plants wait for a lagging recorder instead of losing samples from the bag
+        extra[interface.PLANT_NODE] = ["-p", "wait_for_recorder:=true"]
+        if args.record_dir:
+            extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
     supervisor = Supervisor(args.namespace, params_file, nodes, extra)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor)

@@ -19,6 +19,7 @@ import uuid
 from dataclasses import dataclass
 
 from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -46,7 +47,6 @@ class StageClient:
     """Talks to the controller node in ``namespace`` through ``node``."""
 
     def __init__(self, node, namespace: str = "/stage", executor=None) -> None:
-        from rclpy.executors import SingleThreadedExecutor
         self.node = node
         if executor is None:
             executor = SingleThreadedExecutor(context=node.context)

@@ -96,7 +96,7 @@ class ControllerNode(Node):
         self.last_carriage_wall = None
         self.samples_processed = 0
         self._next_feedback = 0.0
-        self._events_at_goal_start = 0
+        self._resets_before = self._switches_before = 0
         qos = interface.stream_qos()
         self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
         self.state_publisher = self.create_publisher(Float64MultiArray, interface.CONTROLLER_STATE, qos)
@@ -234,7 +234,8 @@ class ControllerNode(Node):
                              timeout=values["goal_timeout"], sample_time=self.sample_time,
                              controller=self.config.as_dict())
         self.hold_position = values["setpoint"]
-        self._events_at_goal_start = len(self.controller.events)
+        self._resets_before = self.controller.reset_count
+        self._switches_before = self.controller.switch_count
         self._next_feedback = time
         self.goal_publisher.publish(json_message({**self.goal.description(), "tag": values["goal_tag"]}))
         self._config_publisher.publish(json_message(
@@ -301,8 +302,8 @@ class ControllerNode(Node):
         output = self.controller.update(Measurement(time, carriage, motor), reference)
         self._publish_command(time, output.force)
         self.samples_processed += 1
-        resets = self.controller.reset_count - self._count_before("reset")
-        switches = sum(1 for e in self.controller.events if e.kind == "switch") - self._count_before("switch")
+        resets = self.controller.reset_count - self._resets_before
+        switches = self.controller.switch_count - self._switches_before
         self._publish_state(time, reference, carriage, motor, output, resets)
         goal_id = self.goal.goal_id if self.goal is not None else 0
         if output.event is not None:
@@ -326,9 +327,6 @@ class ControllerNode(Node):
             self._finish(code, f"in position: within {self.goal.band:g} m for {self.goal.dwell:g} s")
         elif code == interface.TIMEOUT:
             self._finish(code, f"not in position after {self.goal.timeout:g} s")
-
-    def _count_before(self, kind: str) -> int:
-        return sum(1 for e in self.controller.events[:self._events_at_goal_start] if e.kind == kind)
 
     def _publish_command(self, time: float, force: float) -> None:
         self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None

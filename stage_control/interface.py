@@ -25,6 +25,7 @@ GOAL = "move/goal"                        # std_msgs/String, JSON, latched: ever
 CLOCK = "/clock"                          # rosgraph_msgs/Clock, plant in simulation
 DIAGNOSTICS = "/diagnostics"              # diagnostic_msgs/DiagnosticArray
 RUN_CONFIG = "run_config"                 # std_msgs/String, JSON, latched: parameters of every node
+RECORDER_PROGRESS = "recorder/progress"   # rosgraph_msgs/Clock: stamp of the last true_state recorded
 
 # -- services -----------------------------------------------------------------------------
 CANCEL = "move/cancel"                    # std_srvs/Trigger on the controller

@@ -10,13 +10,19 @@ from __future__ import annotations
 import importlib
 import time
 
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from builtin_interfaces.msg import Time
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from stage_control import interface
+from stage_control.cdr import header_stamp_ns
+from stage_control.ros_common import spin_node
+
+TICK_S = 0.1
+#: the recorder reports how far it has written every this many plant samples (recorder/progress)
+PROGRESS_EVERY = 10
 from stage_control.recording import (
     BEST_EFFORT, LATCHED, MODES, RECORDED_TOPICS, STORAGES, Recorder, RecorderConfig,
     qos_to_rosbags)
@@ -24,7 +30,6 @@ from stage_control.recording import (
 #: subscription history: deep enough that a burst at the per-sample rate is never overwritten
 SUBSCRIPTION_DEPTH = 1000
 #: housekeeping period (wall s): segment rotation and expiry of superseded goals
-TICK_S = 0.1
 
 
 def _message_class(msgtype: str):
@@ -81,28 +86,34 @@ class RecorderNode(Node):
             names[subscription.topic_name] = name
             self._subscriptions_by_topic[name] = subscription.topic_name
             self._fallback_qos[subscription.topic_name] = [qos_to_rosbags(_contract_qos(kind))]
+        self._next_tick = time.monotonic() + TICK_S
+        self._states_recorded = 0
+        self._received = 0
+        self._progress = self.create_publisher(Clock, interface.RECORDER_PROGRESS, 10)
         self.recorder = Recorder(config, names, self._now_ns, self._offered_qos,
                                  log=self.get_logger().info)
         self.get_logger().info(
             f"recording {len(names)} topics into {config.output_dir}/ "
             f"({config.mode}, {config.storage}, segments of {config.segment_s:g} s)")
 
-    def spin(self, executor) -> None:
-        """Spin until shutdown, with the recorder's housekeeping every :data:`TICK_S` of wall time.
+    def housekeeping(self) -> None:
+        """Close and rotate segments, every :data:`TICK_S` of wall time (called between events)."""
+        now = time.monotonic()
+        if now >= self._next_tick:
+            self.recorder.tick(now)
+            self._next_tick = now + TICK_S
 
-        (``EventsExecutor.spin()`` does not return on SIGINT/SIGTERM in Jazzy's rclpy 7.1,
-        and wall-clock timers must not depend on ``use_sim_time``; so the loop is ours.)
-        """
-        next_tick = time.monotonic() + TICK_S
-        while rclpy.ok(context=self.context):
-            executor.spin_once(timeout_sec=TICK_S)
-            now = time.monotonic()
-            if now >= next_tick:
-                self.recorder.tick(now)
-                next_tick = now + TICK_S
+    def activity(self) -> int:
+        """Messages received so far (the spin loop drains until it stands still)."""
+        return self._received
 
     def _on_raw(self, name: str, raw: bytes) -> None:
+        self._received += 1
         self.recorder.on_message(self._subscriptions_by_topic[name], raw)
+        if name == interface.TRUE_STATE:
+            self._states_recorded += 1
+            if self._states_recorded % PROGRESS_EVERY == 0:
+                self._progress.publish(Clock(clock=_time_from_ns(header_stamp_ns(raw))))
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
@@ -117,22 +128,13 @@ class RecorderNode(Node):
         super().destroy_node()
 
 
+def _time_from_ns(nanoseconds: int) -> Time:
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
 def main(args=None) -> None:
     """Console script ``recorder_node``."""
-    from rclpy.experimental import EventsExecutor
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RecorderNode()
-        executor = EventsExecutor()
-        executor.add_node(node)
-        node.spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(RecorderNode, args)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import time
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -18,13 +19,20 @@ from std_msgs.msg import String
 from stage_control import __version__, interface
 
 SPIN_SLICE_S = 0.1
+DRAIN_QUIET_S = 0.3
+DRAIN_MAX_S = 10.0
 
 
 def spin_node(node_factory, args=None) -> None:
     """Jazzy main pattern: init, spin, clean shutdown on Ctrl-C (SIGINT) or SIGTERM.
 
     The events executor does not notice rclpy's own signal handling, so the
-    node installs Python handlers that end the spin loop between events.
+    node installs Python handlers that end the spin loop between events.  A
+    node with a ``housekeeping()`` method gets it called after every slice
+    (at least every ``SPIN_SLICE_S`` of wall time), independent of sim time.
+    A node with an ``activity()`` counter is drained on a stop request: it spins
+    on until the counter has stood still for ``DRAIN_QUIET_S`` (at most
+    ``DRAIN_MAX_S``), so messages already received are not lost.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop_requested = []
@@ -35,14 +43,30 @@ def spin_node(node_factory, args=None) -> None:
         node = node_factory()
         executor = _executor()
         executor.add_node(node)
+        housekeeping = getattr(node, "housekeeping", None)
         while not stop_requested and rclpy.ok():
             executor.spin_once(timeout_sec=SPIN_SLICE_S)
+            if housekeeping is not None:
+                housekeeping()
+        activity = getattr(node, "activity", None)
+        if activity is not None and rclpy.ok():
+            _drain(executor, activity)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _drain(executor, activity) -> None:
+    """Spin until ``activity()`` stops changing (bounded)."""
+    deadline = time.monotonic() + DRAIN_MAX_S
+    last, quiet_since = activity(), time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - quiet_since < DRAIN_QUIET_S:
+        executor.spin_once(timeout_sec=DRAIN_QUIET_S / 4)
+        if activity() != last:
+            last, quiet_since = activity(), time.monotonic()
 
 
 def _executor():

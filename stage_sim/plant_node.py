@@ -7,6 +7,10 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   ``k``; only that command advances the plant by one sample.  While no command
   comes (no move active) simulated time stands still.  The state is re-sent
   every 0.2 s of wall time while waiting, so late joiners catch up.
+* With ``wait_for_recorder`` (set by the bring-up when it records) a lockstep
+  plant also waits while the recorder is more than ``recorder_window`` samples
+  behind (``recorder/progress``), so a loaded machine slows the run down instead
+  of dropping samples from the bag; after 2 s of recorder silence it goes on.
 * ``realtime``: a wall-clock timer advances one sample per tick with the latest
   command held (zero-order hold); ticks without a new command are counted.
 
@@ -15,6 +19,7 @@ See msg_docs/nodes.md for every topic, service and parameter.
 from __future__ import annotations
 
 import dataclasses
+import time as wall_time
 
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
@@ -30,6 +35,7 @@ from stage_sim.plant import PlantModel
 from stage_sim.presets import PRESETS, get_preset
 
 RESEND_PERIOD_S = 0.2
+RECORDER_SILENCE_S = 2.0
 
 #: friction fields that can be overridden by parameters ``friction_<motor|carriage>.<field>``
 FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
@@ -54,6 +60,12 @@ class PlantNode(Node):
                            low=1, high=1000, read_only=True)
         initial = declare(self, "initial_position", preset.start,
                           "initial position of every mass (m)", read_only=True)
+        self.wait_for_recorder = declare(
+            self, "wait_for_recorder", False,
+            "lockstep: wait while the recorder lags more than recorder_window samples", read_only=True)
+        self.recorder_window = declare(self, "recorder_window", 50,
+                                       "samples the recorder may lag behind", low=1, high=10000,
+                                       read_only=True)
         self.plant = self._plant_from_parameters(preset.plant)
         self.stepper = MoreauStepper(self.plant, self.sample_time / substeps)
         self.substeps = substeps
@@ -66,15 +78,20 @@ class PlantNode(Node):
         self.stale_commands = 0
         self._command_fresh = False
         self._pending_force: float | None = None
+        self._recorded_sample = -1
+        self._recorder_heard = wall_time.monotonic()
+        self._waiting_force: float | None = None
         qos = interface.stream_qos()
         self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
         self.create_subscription(WrenchStamped, interface.COMMAND, self._on_command, qos)
         self.create_service(Trigger, interface.PLANT_RESET, self._on_reset)
         self.create_service(SetBool, interface.PLANT_PAUSE, self._on_pause)
+        if self.wait_for_recorder and self.mode == "lockstep":
+            self.create_subscription(Clock, interface.RECORDER_PROGRESS, self._on_recorder_progress, 10)
         self._config_publisher = publish_run_config(self, {"plant": _plant_description(self.plant)})
         if self.mode == "lockstep":
-            self.create_timer(RESEND_PERIOD_S, self._publish_state, clock=_wall_clock())
+            self.create_timer(RESEND_PERIOD_S, self._on_resend_timer, clock=_wall_clock())
         else:
             self.create_timer(self.sample_time, self._realtime_tick)
         self._publish_state()
@@ -150,7 +167,33 @@ class PlantNode(Node):
         if self.paused:
             self._pending_force = force
             return
+        if self._recorder_lags():
+            self._waiting_force = force
+            return
         self._advance(force)
+
+    def _recorder_lags(self) -> bool:
+        """Lockstep with a recorder: it is too far behind and was heard from recently."""
+        if not self.wait_for_recorder:
+            return False
+        silent = wall_time.monotonic() - self._recorder_heard > RECORDER_SILENCE_S
+        return not silent and self.sample - self._recorded_sample > self.recorder_window
+
+    def _on_recorder_progress(self, message: Clock) -> None:
+        self._recorded_sample = sample_index(message.clock, self.sample_time)
+        self._recorder_heard = wall_time.monotonic()
+        self._release_waiting()
+
+    def _release_waiting(self) -> None:
+        if self._waiting_force is not None and not self._recorder_lags():
+            force, self._waiting_force = self._waiting_force, None
+            self._advance(force)
+
+    def _on_resend_timer(self) -> None:
+        if self._waiting_force is not None:
+            self._release_waiting()  # the recorder may have gone silent
+        else:
+            self._publish_state()
 
     def _advance(self, force: float) -> None:
         self.force = force

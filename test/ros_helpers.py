@@ -104,6 +104,10 @@ def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namesp
     nodes = list(bringup.NODES) + ([bringup.RECORDER] if record_dir is not None else [])
     processes = {}
     for name, target in nodes:
-        extra = ["-p", f"output_dir:={record_dir}"] if name == bringup.RECORDER[0] else []
+        extra = []
+        if record_dir is not None and name == bringup.RECORDER[0]:
+            extra = ["-p", f"output_dir:={record_dir}"]
+        elif record_dir is not None and name == "plant":
+            extra = ["-p", "wait_for_recorder:=true"]
         processes[name] = start(bringup.node_command(target, namespace, params, extra), domain, cwd=cwd)
     return processes

@@ -86,6 +86,7 @@ class PidController:
         self.config = config
         self.sample_time = sample_time
         self.events: list[ControllerEvent] = []
+        self._event_counts: dict[str, int] = {}
         self.integral = 0.0
         self._load_velocity = DifferenceVelocity(sample_time, config.velocity_window)
         self._motor_velocity = DifferenceVelocity(sample_time, config.velocity_window)
@@ -101,12 +102,18 @@ class PidController:
     @property
     def reset_count(self) -> int:
         """Number of integrator resets so far."""
-        return sum(1 for e in self.events if e.kind == "reset")
+        return self._event_counts.get("reset", 0)
+
+    @property
+    def switch_count(self) -> int:
+        """Number of strategy switches so far."""
+        return self._event_counts.get("switch", 0)
 
     def reset(self) -> None:
         """Back to the initial state (integrator empty, no history, no events)."""
         self.integral = 0.0
         self.events = []
+        self._event_counts = {}
         self._load_velocity.reset()
         self._motor_velocity.reset()
         self._derivative_filter.reset()
@@ -169,6 +176,7 @@ class PidController:
     def _record(self, kind: str, time: float, error: float, **values) -> ControllerEvent:
         event = ControllerEvent(kind, time, error, values)
         self.events.append(event)
+        self._event_counts[kind] = self._event_counts.get(kind, 0) + 1
         return event
 
     # -- internals ----------------------------------------------------------------------
