@@ -34,7 +34,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
 from stage_control import interface
-from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample, make_controller
+from stage_control.controllers import (
+    ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
 from stage_control.goal import MoveGoal
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.ros_common import (
@@ -77,14 +78,19 @@ class ControllerNode(Node):
                        declare(self, "travel_max", float(high), "highest allowed setpoint (m)",
                                read_only=True))
         self.feedback_period = declare(self, "feedback_period", 0.05,
-                                       "feedback every this much stage time (s)", low=1e-3, high=0.1)
+                                       "feedback every this much stage time (s)", low=1e-3, high=0.1,
+                                       read_only=True)
         self.stale_timeout = declare(self, "stale_timeout", 0.05,
-                                     "realtime: fault when the carriage encoder is older (s)", low=1e-3)
+                                     "realtime: fault when the carriage encoder is older (s)", low=1e-3,
+                                     read_only=True)
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
                                           "target of the carriage (m); setting it starts a move")
         self.values["goal_tag"] = declare(self, "goal_tag", "",
                                           "free text echoed on move/goal to match a request")
+        problems = self._refusal(self.values, starts_move=False)
+        if problems:
+            raise ValueError(f"start parameters: {problems.removeprefix('refused: ')}")
         self.config = self._config_from(self.values)
         self.controller = None
         self.goal: MoveGoal | None = None
@@ -181,9 +187,10 @@ class ControllerNode(Node):
             return "refused: " + problems[0]
         if candidate["reference"] not in ("step", "fourth_order"):
             return f"refused: reference={candidate['reference']!r}: allowed values are step, fourth_order"
-        limits = self._limits(candidate)
-        if limits.problems():
-            return "refused: " + limits.problems()[0]
+        for name in ("velocity_limit", "acceleration_limit", "jerk_limit", "snap_limit"):
+            value = candidate[name]
+            if not (math.isfinite(value) and value > 0.0):
+                return f"refused: {name}={value!r} is outside the allowed range: finite, > 0"
         setpoint = candidate["setpoint"]
         low, high = self.travel
         if not (isinstance(setpoint, float) and math.isfinite(setpoint) and low <= setpoint <= high):
@@ -207,18 +214,27 @@ class ControllerNode(Node):
     def _start_goal(self) -> int:
         """Create the goal (preempting a running one); it starts with the next sample."""
         start = self.hold_position
+        waiting_sample = self.goal is None and self._pending_goal is None and (
+            self._answered is None or self._answered[0] != self.last_sample)
         if self.goal is not None:
             reference_now = self.goal.reference.sample(self.last_sample * self.sample_time).position
             self._finish(interface.PREEMPTED, "preempted by a new goal")
             start = reference_now
+        elif self._pending_goal is not None:
+            self.result_publisher.publish(json_message(
+                {"goal_id": self._pending_goal[0], "code": interface.PREEMPTED,
+                 "message": "preempted by a new goal before it started",
+                 "end_time_s": self.last_sample * self.sample_time}))
         if self.controller is None or self.controller.config != self.config:
             previous = self.controller
             self.controller = make_controller(self.config, self.sample_time)
             if previous is not None and self.config.has_integrator:
                 self.controller.integral = previous.integral  # bumpless across moves
+        else:
+            self.controller.start_move()
         self.goal_count += 1
         self._pending_goal = (self.goal_count, start, dict(self.values))
-        if self.mode == "lockstep" and self.last_sample >= 0:
+        if self.mode == "lockstep" and self.last_sample >= 0 and waiting_sample:
             # time stands still between moves: the waiting sample starts the move now
             self._control(self.last_sample)
         return self.goal_count
@@ -238,8 +254,6 @@ class ControllerNode(Node):
         self._switches_before = self.controller.switch_count
         self._next_feedback = time
         self.goal_publisher.publish(json_message({**self.goal.description(), "tag": values["goal_tag"]}))
-        self._config_publisher.publish(json_message(
-            {"node": self.get_fully_qualified_name(), "parameters": values, "goal_id": goal_id}))
 
     def _finish(self, code: str, message: str) -> None:
         goal, self.goal = self.goal, None
@@ -252,6 +266,13 @@ class ControllerNode(Node):
             goal_id = self.goal.goal_id
             self._finish(interface.CANCELED, "canceled on request")
             response.success, response.message = True, f"goal {goal_id} canceled; holding position"
+        elif self._pending_goal is not None:
+            goal_id = self._pending_goal[0]
+            self._pending_goal = None
+            self.result_publisher.publish(json_message(
+                {"goal_id": goal_id, "code": interface.CANCELED, "message": "canceled before it started",
+                 "end_time_s": self.last_sample * self.sample_time}))
+            response.success, response.message = True, f"goal {goal_id} canceled before it started"
         elif self.faulted:
             response.success, response.message = True, f"fault cleared ({self.faulted})"
             self.faulted = ""
@@ -260,6 +281,8 @@ class ControllerNode(Node):
         return response
 
     # -- the loop --------------------------------------------------------------------------
+    goal: MoveGoal | None = None
+    faulted = ""
     _pending_goal = None
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
@@ -296,6 +319,9 @@ class ControllerNode(Node):
             self.controller = make_controller(self.config, self.sample_time)
         if self.faulted:
             self._publish_command(time, 0.0)
+            self._publish_state(time, ReferenceSample(self.hold_position, 0.0), carriage, motor,
+                                ControlOutput(0.0, math.nan, 0.0, self.controller.integral, 0.0,
+                                              self.controller.mode, fault=self.faulted), 0)
             return
         reference = (self.goal.reference.sample(time) if self.goal is not None
                      else ReferenceSample(self.hold_position, 0.0))

@@ -49,8 +49,8 @@ STATE_FIELDS = (
     "reference",            # m
     "reference_velocity",   # m/s
     "measured_carriage",    # m, the carriage encoder reading used
-    "measured_motor",       # m, the motor encoder reading (NaN if not used)
-    "error",                # m, measured carriage - final setpoint
+    "measured_motor",       # m, the motor encoder reading of this sample (NaN if none arrived)
+    "error",                # m, measured carriage - position held (the goal's setpoint)
     "force",                # N, command
     "proportional",         # N
     "integral",             # N

@@ -36,7 +36,8 @@ class EncoderNode(Node):
             offset=declare(self, "offset", default.offset, "offset (m)", read_only=True),
             seed=declare(self, "seed", default.seed, "seed of the noise generator", read_only=True))
         self.rate = declare(self, "rate", 0.0,
-                            "publish rate in Hz of stage time; 0 = every plant sample", low=0.0)
+                            "publish rate in Hz of stage time; 0 = every plant sample (required in "
+                            "lockstep: the controller waits for every sample)", low=0.0, read_only=True)
         self.encoder = Encoder(spec)
         self.joint = joint
         self.index = interface.JOINTS.index(joint)
@@ -51,7 +52,9 @@ class EncoderNode(Node):
                                               "seed": spec.seed}})
 
     def _on_state(self, state: JointState) -> None:
-        key = (state.header.stamp.sec, state.header.stamp.nanosec)
+        # a re-sent state (same stamp, same position) gets the same reading; a reset plant
+        # re-sends its sample with new positions, which must be measured again
+        key = (state.header.stamp.sec, state.header.stamp.nanosec, state.position[self.index])
         if key == self._last_stamp:
             reading = self._last_reading
         else:

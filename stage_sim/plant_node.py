@@ -14,7 +14,7 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
 * ``realtime``: a wall-clock timer advances one sample per tick with the latest
   command held (zero-order hold); ticks without a new command are counted.
 
-See msg_docs/nodes.md for every topic, service and parameter.
+See msg_docs/ for every topic, service and parameter.
 """
 from __future__ import annotations
 
@@ -100,15 +100,19 @@ class PlantNode(Node):
 
     def _plant_from_parameters(self, plant: PlantModel) -> PlantModel:
         """The preset plant with the overrides given as parameters."""
-        masses = [declare(self, "mass_motor", plant.masses[0], "motor-side mass m1 (kg)", low=1e-9)]
+        masses = [declare(self, "mass_motor", plant.masses[0],
+                          "motor-side mass m1 (kg; the single mass of a 1-DOF preset)", low=1e-9,
+                          read_only=True)]
         if plant.dof == 2:
             masses.append(declare(self, "mass_carriage", plant.masses[1], "carriage mass m2 (kg)",
-                                  low=1e-9))
-        stiffness = declare(self, "stiffness", plant.stiffness, "coupling stiffness k (N/m)", low=0.0)
-        damping = declare(self, "damping", plant.damping, "coupling damping d (N s/m)", low=0.0)
+                                  low=1e-9, read_only=True))
+        stiffness = declare(self, "stiffness", plant.stiffness, "coupling stiffness k (N/m)", low=0.0,
+                            read_only=True)
+        damping = declare(self, "damping", plant.damping, "coupling damping d (N s/m)", low=0.0,
+                          read_only=True)
         names = interface.JOINTS[-plant.dof:]
         ground = [declare(self, f"ground_damping_{name}", value,
-                          f"damper to the world on the {name} (N s/m)", low=0.0)
+                          f"damper to the world on the {name} (N s/m)", low=0.0, read_only=True)
                   for name, value in zip(names, plant.ground_damping)]
         friction = [self._friction_from_parameters(name, law)
                     for name, law in zip(names, plant.friction)]
@@ -121,10 +125,12 @@ class PlantNode(Node):
             return None
         prefix = f"friction_{name}."
         values = {field: declare(self, prefix + field, float(getattr(law, field)),
-                                 f"{name} friction {field} (SI, see stage_sim/friction.py)", low=0.0)
+                                 f"{name} friction {field} (SI, see stage_sim/friction.py)",
+                                 low=None if field == "ripple_phase" else 0.0, read_only=True)
                   for field in FRICTION_FIELDS}
         asperity = declare(self, prefix + "asperity_stiffness", float(law.asperity_stiffness or 0.0),
-                           f"{name} micro-slip asperity stiffness (N/m), 0 = rigid contact", low=0.0)
+                           f"{name} micro-slip asperity stiffness (N/m), 0 = rigid contact", low=0.0,
+                           read_only=True)
         return FrictionLaw(asperity_stiffness=asperity or None, **values)
 
     # -- publishing ------------------------------------------------------------------------

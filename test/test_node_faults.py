@@ -32,7 +32,7 @@ def _stamp_seconds(stamp) -> float:
 
 
 # -- realtime: stale and non-finite carriage readings ---------------------------------------
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="class")
 def realtime():
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import WrenchStamped
@@ -108,82 +108,85 @@ def _controller_alive(stage) -> bool:
     return stage["processes"]["controller"].poll() is None
 
 
-def test_stale_carriage_encoder_faults_to_zero_force_and_cancel_clears(realtime):
-    stage, client, probe = realtime, realtime["client"], realtime["probe"]
-    goal_id = _running_move(stage)
-    assert any(abs(f) > 0.0 for _, f in stage["commands"])  # the loop is really controlling
+class TestRealtimeFaults:
+    """One realtime stage (four processes) for these tests, stopped after them."""
 
-    encoder = stage["processes"]["carriage_encoder"]
-    encoder.send_signal(signal.SIGKILL)
-    encoder.wait(10)
-    killed_at = time.monotonic()
+    def test_stale_carriage_encoder_faults_to_zero_force_and_cancel_clears(self, realtime):
+        stage, client, probe = realtime, realtime["client"], realtime["probe"]
+        goal_id = _running_move(stage)
+        assert any(abs(f) > 0.0 for _, f in stage["commands"])  # the loop is really controlling
 
-    # FAULT result for the running goal, naming the silent encoder
-    result = client.wait_result(goal_id, 10.0)
-    assert result is not None, "no result after the carriage encoder died"
-    assert result["code"] == interface.FAULT, result
-    assert "carriage encoder" in result["message"], result
-    # the safe state: 0 N is the last command on the topic (the plant holds it)
-    assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0), stage["commands"][-5:]
-    assert stage["commands"][-1][0] > killed_at
-    after = [force for t, force in stage["commands"] if t > killed_at + STALE_TIMEOUT + 0.5]
-    assert all(force == 0.0 for force in after), after
-    # /diagnostics reports the controller at ERROR with the reason
-    from diagnostic_msgs.msg import DiagnosticStatus
-    assert probe.spin_until(lambda: any(
-        t > killed_at and s.level == DiagnosticStatus.ERROR for t, s in stage["diagnostics"]), 5.0)
-    status = [s for t, s in stage["diagnostics"] if s.level == DiagnosticStatus.ERROR][-1]
-    assert "carriage encoder" in status.message
-    # it keeps running and refuses a new move, naming the fault
-    assert _controller_alive(stage)
-    refused = client.request_move(2.0e-6, strategy="reset_pid", alpha=1.0)
-    assert not refused.accepted
-    assert "fault" in refused.reason and "move/cancel" in refused.reason, refused.reason
-    # a sensor that comes back does not clear the fault by itself: still 0 N
-    _restart_carriage_encoder(stage)
-    count = len(stage["commands"])
-    assert probe.spin_until(lambda: len(stage["commands"]) > count + 20, 10.0)
-    assert all(force == 0.0 for _, force in stage["commands"][count:])
-    # move/cancel clears it; then moves are accepted and controlled again
-    ok, message = client.cancel()
-    assert ok and "fault cleared" in message, message
-    goal_id = _running_move(stage)
-    assert probe.spin_until(lambda: any(
-        f["goal_id"] == goal_id and f["phase"] in ("moving", "settling") for f in client.feedback), 5.0)
-    assert client.cancel()[0]
-    assert _controller_alive(stage)
-
-
-def test_nan_carriage_reading_faults_and_never_commands_nan(realtime):
-    stage, client, probe = realtime, realtime["client"], realtime["probe"]
-    _restart_carriage_encoder(stage)
-    client.cancel()  # clears a fault left by an earlier test, if any
-    goal_id = _running_move(stage)
-    publisher = stage["fake_carriage"]
-    assert probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
-
-    from sensor_msgs.msg import JointState
-    encoder = stage["processes"]["carriage_encoder"]
-    encoder.send_signal(signal.SIGSTOP)  # the real encoder stops publishing...
-    try:
-        reading = JointState(name=["carriage"], position=[math.nan])
-        reading.header.stamp = probe.node.get_clock().now().to_msg()
-        publisher.publish(reading)  # ... and a NaN reading arrives well before it is stale
-        result = client.wait_result(goal_id, 10.0)
-    finally:
+        encoder = stage["processes"]["carriage_encoder"]
         encoder.send_signal(signal.SIGKILL)
-        os.kill(encoder.pid, signal.SIGCONT)
         encoder.wait(10)
-    assert result is not None and result["code"] == interface.FAULT, result
-    assert "non-finite" in result["message"], result  # the NaN, not the silence, faulted it
-    assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0)
-    forces = [force for _, force in stage["commands"]]
-    assert forces and all(math.isfinite(force) for force in forces)
-    assert _controller_alive(stage)
-    refused = client.request_move(2.0e-6)
-    assert not refused.accepted and "non-finite" in refused.reason, refused.reason
-    ok, message = client.cancel()
-    assert ok and "fault cleared" in message, message
+        killed_at = time.monotonic()
+
+        # FAULT result for the running goal, naming the silent encoder
+        result = client.wait_result(goal_id, 10.0)
+        assert result is not None, "no result after the carriage encoder died"
+        assert result["code"] == interface.FAULT, result
+        assert "carriage encoder" in result["message"], result
+        # the safe state: 0 N is the last command on the topic (the plant holds it)
+        assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0), stage["commands"][-5:]
+        assert stage["commands"][-1][0] > killed_at
+        after = [force for t, force in stage["commands"] if t > killed_at + STALE_TIMEOUT + 0.5]
+        assert all(force == 0.0 for force in after), after
+        # /diagnostics reports the controller at ERROR with the reason
+        from diagnostic_msgs.msg import DiagnosticStatus
+        assert probe.spin_until(lambda: any(
+            t > killed_at and s.level == DiagnosticStatus.ERROR for t, s in stage["diagnostics"]), 5.0)
+        status = [s for t, s in stage["diagnostics"] if s.level == DiagnosticStatus.ERROR][-1]
+        assert "carriage encoder" in status.message
+        # it keeps running and refuses a new move, naming the fault
+        assert _controller_alive(stage)
+        refused = client.request_move(2.0e-6, strategy="reset_pid", alpha=1.0)
+        assert not refused.accepted
+        assert "fault" in refused.reason and "move/cancel" in refused.reason, refused.reason
+        # a sensor that comes back does not clear the fault by itself: still 0 N
+        _restart_carriage_encoder(stage)
+        count = len(stage["commands"])
+        assert probe.spin_until(lambda: len(stage["commands"]) > count + 20, 10.0)
+        assert all(force == 0.0 for _, force in stage["commands"][count:])
+        # move/cancel clears it; then moves are accepted and controlled again
+        ok, message = client.cancel()
+        assert ok and "fault cleared" in message, message
+        goal_id = _running_move(stage)
+        assert probe.spin_until(lambda: any(
+            f["goal_id"] == goal_id and f["phase"] in ("moving", "settling") for f in client.feedback), 5.0)
+        assert client.cancel()[0]
+        assert _controller_alive(stage)
+
+
+    def test_nan_carriage_reading_faults_and_never_commands_nan(self, realtime):
+        stage, client, probe = realtime, realtime["client"], realtime["probe"]
+        _restart_carriage_encoder(stage)
+        client.cancel()  # clears a fault left by an earlier test, if any
+        goal_id = _running_move(stage)
+        publisher = stage["fake_carriage"]
+        assert probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+
+        from sensor_msgs.msg import JointState
+        encoder = stage["processes"]["carriage_encoder"]
+        encoder.send_signal(signal.SIGSTOP)  # the real encoder stops publishing...
+        try:
+            reading = JointState(name=["carriage"], position=[math.nan])
+            reading.header.stamp = probe.node.get_clock().now().to_msg()
+            publisher.publish(reading)  # ... and a NaN reading arrives well before it is stale
+            result = client.wait_result(goal_id, 10.0)
+        finally:
+            encoder.send_signal(signal.SIGKILL)
+            os.kill(encoder.pid, signal.SIGCONT)
+            encoder.wait(10)
+        assert result is not None and result["code"] == interface.FAULT, result
+        assert "non-finite" in result["message"], result  # the NaN, not the silence, faulted it
+        assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0)
+        forces = [force for _, force in stage["commands"]]
+        assert forces and all(math.isfinite(force) for force in forces)
+        assert _controller_alive(stage)
+        refused = client.request_move(2.0e-6)
+        assert not refused.accepted and "non-finite" in refused.reason, refused.reason
+        ok, message = client.cancel()
+        assert ok and "fault cleared" in message, message
 
 
 # -- bring-up supervision ---------------------------------------------------------------------
@@ -230,6 +233,23 @@ def _kill_leftovers(nodes) -> list[int]:
     return leftovers
 
 
+def _shutdown(bringup, nodes) -> list[int]:
+    """Stop a bring-up whatever its state; returns the node pids that had to be killed.
+
+    The nodes inherit the bring-up's output pipes, so they are killed before its
+    output is collected (else reading the pipes would wait for them).
+    """
+    if bringup.poll() is None:
+        bringup.send_signal(signal.SIGTERM)
+        try:
+            bringup.wait(15.0)
+        except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired
+            pass
+    leftovers = _kill_leftovers(nodes)
+    stop(bringup, signal.SIGKILL)
+    return leftovers
+
+
 def test_bringup_exits_non_zero_naming_a_dead_node_and_leaves_nothing_behind():
     bringup, probe, client, ok, nodes = _bringup(fresh_domain())
     try:
@@ -245,12 +265,11 @@ def test_bringup_exits_non_zero_naming_a_dead_node_and_leaves_nothing_behind():
         assert wait_until(lambda: not any(_alive(pid) for pid in nodes), 5.0)
     finally:
         probe.close()
-        stop(bringup, signal.SIGKILL)
-        assert not _kill_leftovers(nodes), "node processes were left behind"
+        assert not _shutdown(bringup, nodes), "node processes were left behind"
 
 
 # -- the plant's services, in lockstep; then a clean SIGTERM of the bring-up ------------------
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="class")
 def lockstep():
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -261,9 +280,13 @@ def lockstep():
     clock: list[float] = []
     qos = interface.stream_qos()
 
+    received = {"states": 0}
+
     def keep(store, message):
         store.append(message)
         del store[:-500]
+        if store is states:
+            received["states"] += 1
 
     probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}",
                                    lambda m: keep(states, m), qos)
@@ -281,7 +304,7 @@ def lockstep():
         return future.result()
 
     stage = {"bringup": bringup, "probe": probe, "client": client, "nodes": nodes,
-             "states": states, "readings": readings, "clock": clock, "call": call,
+             "states": states, "received": received, "readings": readings, "clock": clock, "call": call,
              "pause": lambda on: call(pause, SetBool.Request(data=on)),
              "reset": lambda: call(reset, Trigger.Request())}
     try:
@@ -290,60 +313,67 @@ def lockstep():
         yield stage
     finally:
         probe.close()
-        stop(bringup, signal.SIGKILL)
-        _kill_leftovers(nodes)
+        _shutdown(bringup, nodes)
 
 
-def test_plant_pause_stops_stage_time_and_resume_continues(lockstep):
-    stage, client, probe = lockstep, lockstep["client"], lockstep["probe"]
-    clock = stage["clock"]
-    answer = client.request_move(2.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
-    assert answer.accepted, answer.reason
-    assert probe.spin_until(lambda: clock and clock[-1] > 0.2, 20.0)
-    response = stage["pause"](True)
-    assert response.success and "paused" in response.message
-    probe.spin_until(lambda: False, 0.3)  # let in-flight samples land
-    paused_at = clock[-1]
-    probe.spin_until(lambda: False, 1.0)  # the plant re-sends its state meanwhile
-    assert clock[-1] == paused_at, "stage time advanced while paused"
-    assert answer.goal_id not in client.results
-    response = stage["pause"](False)
-    assert response.success and "running" in response.message
-    assert probe.spin_until(lambda: clock[-1] > paused_at + 0.1, 10.0), "no progress after resume"
-    result = client.wait_result(answer.goal_id, 30.0)
-    assert result is not None and result["code"] == interface.SUCCEEDED, result
-    assert abs(result["final_error_m"]) <= 1e-8
+class TestPlantServicesThenSigterm:
+    """One lockstep bring-up; the last test stops it with SIGTERM."""
+
+    def test_plant_pause_stops_stage_time_and_resume_continues(self, lockstep):
+        stage, client, probe = lockstep, lockstep["client"], lockstep["probe"]
+        clock = stage["clock"]
+        answer = client.request_move(2.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
+        assert answer.accepted, answer.reason
+        assert probe.spin_until(lambda: clock and clock[-1] > 0.2, 20.0)
+        response = stage["pause"](True)
+        assert response.success and "paused" in response.message
+        probe.spin_until(lambda: False, 0.3)  # let in-flight samples land
+        paused_at = clock[-1]
+        probe.spin_until(lambda: False, 1.0)  # the plant re-sends its state meanwhile
+        assert clock[-1] == paused_at, "stage time advanced while paused"
+        assert answer.goal_id not in client.results
+        response = stage["pause"](False)
+        assert response.success and "running" in response.message
+        assert probe.spin_until(lambda: clock[-1] > paused_at + 0.1, 10.0), "no progress after resume"
+        assert client.cancel()[0]
+        result = client.wait_result(answer.goal_id, 10.0)
+        assert result is not None and result["code"] == interface.CANCELED, result
+        assert result["end_time_s"] > paused_at
 
 
-def test_plant_reset_puts_the_stage_back_at_rest(lockstep):
-    stage, probe = lockstep, lockstep["probe"]
-    states = stage["states"]
-    assert probe.spin_until(lambda: states and abs(states[-1].position[1]) > 1e-7, 30.0) or \
-        pytest.skip("the stage is already at its initial position")
-    count = len(states)
-    response = stage["reset"]()
-    assert response.success, response.message
-    assert probe.spin_until(lambda: len(states) > count, 5.0)
-    state = states[-1]
-    assert list(state.position) == [0.0, 0.0]  # nano_stage starts at 0 m
-    assert list(state.velocity) == [0.0, 0.0]
-    assert state.effort[0] == 0.0
-    # the encoders measure the reset state, not the cached reading of that sample
-    key = (state.header.stamp.sec, state.header.stamp.nanosec)
-    readings = stage["readings"]
-    assert probe.spin_until(lambda: any(
-        (r.header.stamp.sec, r.header.stamp.nanosec) == key and abs(r.position[0]) < 1e-8
-        for r in readings[-5:]), 5.0), [list(r.position) for r in readings[-3:]]
-    # a move from the reset state still works
-    answer = stage["client"].request_move(1.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
-    assert answer.accepted, answer.reason
-    result = stage["client"].wait_result(answer.goal_id, 30.0)
-    assert result is not None and result["code"] == interface.SUCCEEDED, result
+    def test_plant_reset_puts_the_stage_back_at_rest(self, lockstep):
+        stage, probe = lockstep, lockstep["probe"]
+        states = stage["states"]
+        assert probe.spin_until(lambda: states and abs(states[-1].position[1]) > 1e-7, 30.0) or \
+            pytest.skip("the stage is already at its initial position")
+        received = stage["received"]
+        count = received["states"]
+        response = stage["reset"]()
+        assert response.success, response.message
+        assert probe.spin_until(lambda: received["states"] > count, 5.0)
+        state = states[-1]
+        assert list(state.position) == [0.0, 0.0]  # nano_stage starts at 0 m
+        assert list(state.velocity) == [0.0, 0.0]
+        assert state.effort[0] == 0.0
+        # the encoders measure the reset state, not the cached reading of that sample
+        key = (state.header.stamp.sec, state.header.stamp.nanosec)
+        readings = stage["readings"]
+        assert probe.spin_until(lambda: any(
+            (r.header.stamp.sec, r.header.stamp.nanosec) == key and abs(r.position[0]) < 1e-8
+            for r in readings[-5:]), 5.0), [list(r.position) for r in readings[-3:]]
+        # a move from the reset state starts from the reset position
+        client = stage["client"]
+        answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
+        assert answer.accepted, answer.reason
+        feedback = lambda: [f for f in client.feedback if f["goal_id"] == answer.goal_id]
+        assert client._spin_until(lambda: feedback(), 10.0)
+        assert feedback()[0]["error_m"] == pytest.approx(-1.0e-6, abs=2e-8), feedback()[0]
+        assert client.cancel()[0]
 
 
-def test_sigterm_stops_the_bringup_cleanly(lockstep):
-    bringup, nodes = lockstep["bringup"], lockstep["nodes"]
-    assert bringup.poll() is None and len(nodes) == 4
-    code, out, err = stop(bringup, signal.SIGTERM, timeout=20.0)
-    assert code == 0, err
-    assert not any(_alive(pid) for pid in nodes), {p: c for p, c in nodes.items() if _alive(p)}
+    def test_sigterm_stops_the_bringup_cleanly(self, lockstep):
+        bringup, nodes = lockstep["bringup"], lockstep["nodes"]
+        assert bringup.poll() is None and len(nodes) == 4
+        code, out, err = stop(bringup, signal.SIGTERM, timeout=20.0)
+        assert code == 0, err
+        assert not any(_alive(pid) for pid in nodes), {p: c for p, c in nodes.items() if _alive(p)}

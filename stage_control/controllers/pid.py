@@ -119,6 +119,9 @@ class PidController:
         self._derivative_filter.reset()
         self._last_force = 0.0
 
+    def start_move(self) -> None:
+        """A new move begins with the same settings (the state carries over, bumplessly)."""
+
     def retune(self, config: ControllerConfig) -> None:
         """Adopt new gains bumplessly (the integral term is kept); refuses bad values."""
         problems = config.problems()

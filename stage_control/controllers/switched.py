@@ -53,6 +53,12 @@ class SwitchedController(PidController):
         self._forces = []
         self._internal_forces = []
 
+    def start_move(self) -> None:
+        """Every move starts in PD and switches once (4.20)."""
+        self._switched = False
+        self._armed = False
+        self._internal_forces = []
+
     def _gains(self) -> ControllerConfig:
         if self._switched:
             return self.config

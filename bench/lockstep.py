@@ -1,0 +1,258 @@
+"""Lockstep throughput over ROS against a raw rclpy ping-pong with the same hops.
+
+Both run in this one invocation, one after the other, each on its own private
+``ROS_DOMAIN_ID`` with localhost discovery, every node in its own process:
+
+* **lockstep**: the stage's plant, motor and carriage encoders and controller
+  (``nano_stage`` parameters, lockstep, no recorder), started as the bring-up
+  starts them.  One long move (PID, ``goal_timeout`` of stage time, a dwell
+  too long to ever settle, so it ends with TIMEOUT) runs; samples per wall
+  second = samples of the goal (from ``move/goal`` start and the result's
+  ``end_time_s``) over the wall time between the goal announcement and the result.
+* **ping-pong**: four bare rclpy processes with the same message types, QoS
+  (``interface.stream_qos()``) and executor (``EventsExecutor``) and the same
+  hops per sample: a source publishes a JointState stamped ``k`` -> two relays
+  each publish a one-joint JointState -> a joiner waits for both readings of ``k``
+  and answers with a WrenchStamped -> the source publishes ``k + 1``.  No
+  physics, no control law: the transport floor.
+
+Last line: ``lockstep_samples_per_s=<float> pingpong_samples_per_s=<float> ratio=<float>``
+(ratio = lockstep / ping-pong).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stage_control import interface  # noqa: E402
+
+RELAY_TOPICS = ("pp/relay_a", "pp/relay_b")
+
+
+# -- the ping-pong roles (run as child processes: ``lockstep.py --role NAME``) --------------
+def _spin(node, until=lambda: False) -> None:
+    from rclpy.experimental import EventsExecutor
+    executor = EventsExecutor()
+    executor.add_node(node)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    signal.signal(signal.SIGINT, lambda *_: stop.append(True))
+    while not stop and not until():
+        executor.spin_once(timeout_sec=0.1)
+
+
+def _role_relay(index: int) -> None:
+    import rclpy
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node(f"pp_relay_{index}")
+    qos = interface.stream_qos()
+    publisher = node.create_publisher(JointState, RELAY_TOPICS[index], qos)
+    name = [interface.JOINTS[index]]
+
+    def on_state(state):
+        message = JointState()
+        message.header.stamp = state.header.stamp
+        message.name = name
+        message.position = [state.position[index]]
+        publisher.publish(message)
+
+    node.create_subscription(JointState, "pp/state", on_state, qos)
+    _spin(node)
+
+
+def _role_joiner() -> None:
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node("pp_joiner")
+    qos = interface.stream_qos()
+    publisher = node.create_publisher(WrenchStamped, "pp/command", qos)
+    latest = [None, None]
+
+    def on_reading(index, message):
+        key = (message.header.stamp.sec, message.header.stamp.nanosec)
+        latest[index] = key
+        if latest[0] == latest[1]:
+            command = WrenchStamped()
+            command.header.stamp = message.header.stamp
+            command.wrench.force.x = message.position[0]
+            publisher.publish(command)
+
+    for index, topic in enumerate(RELAY_TOPICS):
+        node.create_subscription(JointState, topic, lambda m, i=index: on_reading(i, m), qos)
+    _spin(node)
+
+
+def _role_source(samples: int) -> None:
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+    from stage_control.ros_common import stamp
+    rclpy.init()
+    node = rclpy.create_node("pp_source")
+    qos = interface.stream_qos()
+    publisher = node.create_publisher(JointState, "pp/state", qos)
+    state = {"k": 0, "start": None, "end": None}
+
+    def publish():
+        message = JointState()
+        message.header.stamp = stamp(state["k"] * 1e-3)
+        message.name = list(interface.JOINTS)
+        message.position = [state["k"] * 1e-9, state["k"] * 1e-9]
+        message.velocity = [0.0, 0.0]
+        message.effort = [0.0, 0.0]
+        publisher.publish(message)
+
+    def on_command(message):
+        k = round((message.header.stamp.sec + message.header.stamp.nanosec * 1e-9) / 1e-3)
+        if k != state["k"] or state["end"] is not None:
+            return
+        state["k"] += 1
+        if state["k"] == samples:
+            state["end"] = time.perf_counter()
+            return
+        publish()
+
+    node.create_subscription(WrenchStamped, "pp/command", on_command, qos)
+    deadline = time.monotonic() + 60.0
+    from rclpy.experimental import EventsExecutor
+    executor = EventsExecutor()
+    executor.add_node(node)
+    # every hop matched before the first sample
+    while time.monotonic() < deadline and not (
+            publisher.get_subscription_count() >= 2 and node.count_publishers("pp/command") >= 1
+            and all(node.count_publishers(t) >= 1 for t in RELAY_TOPICS)
+            and node.count_subscribers("pp/command") >= 1):
+        executor.spin_once(timeout_sec=0.05)
+    time.sleep(0.5)  # let the joiner's and relays' own matching settle
+    state["start"] = time.perf_counter()
+    publish()
+    last_k, last_progress = 0, time.monotonic()
+    while state["end"] is None and time.monotonic() < deadline + 120.0:
+        executor.spin_once(timeout_sec=0.05)
+        if state["k"] != last_k:
+            last_k, last_progress = state["k"], time.monotonic()
+        elif time.monotonic() - last_progress > 0.2:
+            publish()  # a lost sample (never seen so far): re-send, as the plant does
+            last_progress = time.monotonic()
+    done = state["k"] if state["end"] is not None else state["k"]
+    end = state["end"] or time.perf_counter()
+    print(json.dumps({"samples": done, "seconds": end - state["start"]}), flush=True)
+
+
+# -- the parent -----------------------------------------------------------------------------
+def _env(domain: int) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+def _stop(processes) -> None:
+    for process in processes:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 10.0
+    for process in processes:
+        try:
+            process.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def run_pingpong(domain: int, samples: int) -> float:
+    env = _env(domain)
+    me = [sys.executable, str(Path(__file__).resolve()), "--role"]
+    others = [subprocess.Popen(me + [role], env=env, start_new_session=True)
+              for role in ("relay0", "relay1", "joiner")]
+    source = subprocess.Popen(me + ["source", "--samples", str(samples)], env=env,
+                              stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, _ = source.communicate(timeout=300)
+    finally:
+        _stop(others + [source])
+    report = json.loads(out.strip().splitlines()[-1])
+    print(f"pingpong: {report['samples']} samples in {report['seconds']:.2f} s", file=sys.stderr)
+    return report["samples"] / report["seconds"]
+
+
+def run_lockstep(domain: int, duration: float, strategy: str) -> float:
+    import rclpy
+    from rclpy.context import Context
+    from stage_control import bringup
+    from stage_control.client import StageClient
+    env = _env(domain)
+    params = bringup.resolve_config("nano_stage")
+    processes = [subprocess.Popen(bringup.node_command(target, "/stage", params, []), env=env,
+                                  start_new_session=True)
+                 for _, target in bringup.NODES]
+    os.environ.update(env)
+    context = Context()
+    rclpy.init(context=context, args=["--ros-args"])
+    node = rclpy.create_node("lockstep_bench", context=context)
+    try:
+        from rclpy.executors import SingleThreadedExecutor
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        client = StageClient(node, executor=executor)
+        if not client.wait_for_server(60.0):
+            raise RuntimeError("controller not reachable")
+        # a short move first: every node matched and warmed up
+        answer = client.request_move(1.0e-7, strategy=strategy, goal_timeout=0.2, dwell=1000.0)
+        if not answer.accepted or client.wait_result(answer.goal_id, 60.0) is None:
+            raise RuntimeError(f"warm-up move failed: {answer.reason}")
+        started = time.perf_counter()
+        answer = client.request_move(1.0e-6, strategy=strategy, goal_timeout=duration, dwell=1000.0)
+        if not answer.accepted:
+            raise RuntimeError(answer.reason)
+        goal = next(g for g in client.goals.values() if g["goal_id"] == answer.goal_id)
+        result = client.wait_result(answer.goal_id, 600.0)
+        elapsed = time.perf_counter() - started
+        if result is None:
+            raise RuntimeError("no result")
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        _stop(processes)
+    samples = round((result["end_time_s"] - goal["start_time_s"]) / goal["sample_time_s"]) + 1
+    print(f"lockstep: {samples} samples in {elapsed:.2f} s ({result['code']})", file=sys.stderr)
+    return samples / elapsed
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=20.0,
+                        help="stage time of the lockstep move (s); the ping-pong runs as many samples")
+    parser.add_argument("--strategy", default="pid")
+    parser.add_argument("--role", choices=("source", "relay0", "relay1", "joiner"),
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--samples", type=int, default=20000, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.role == "source":
+        return _role_source(args.samples)
+    if args.role in ("relay0", "relay1"):
+        return _role_relay(int(args.role[-1]))
+    if args.role == "joiner":
+        return _role_joiner()
+    domains = random.Random(os.getpid() ^ time.time_ns()).sample(range(100, 150), 2)  # tests draw 150-229
+    lockstep = run_lockstep(domains[0], args.duration, args.strategy)
+    pingpong = run_pingpong(domains[1], round(args.duration / 1e-3))
+    print(f"lockstep_samples_per_s={lockstep:.1f} pingpong_samples_per_s={pingpong:.1f} "
+          f"ratio={lockstep / pingpong:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,20 @@
+# The simulated nano stage on wall-clock time (realtime): the plant ticks at 1 kHz with the
+# last command held; the controller faults to 0 N if the carriage encoder goes silent.
+/**/plant:
+  ros__parameters:
+    preset: nano_stage
+    mode: realtime
+/**/motor_encoder:
+  ros__parameters:
+    preset: nano_stage
+/**/carriage_encoder:
+  ros__parameters:
+    preset: nano_stage
+/**/controller:
+  ros__parameters:
+    preset: nano_stage
+    mode: realtime
+    strategy: reset_pid
+    alpha: 1.0
+    stale_timeout: 0.05   # s of wall time
+    goal_timeout: 120.0   # s
