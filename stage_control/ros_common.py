@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import sys
 import time
 
 import rclpy
@@ -40,7 +41,11 @@ def spin_node(node_factory, args=None) -> None:
         signal.signal(signum, lambda *_: stop_requested.append(True))
     node = None
     try:
-        node = node_factory()
+        try:
+            node = node_factory()
+        except ValueError as error:  # a bad parameter: say which, exit 2, no traceback
+            print(f"error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None
         executor = _executor()
         executor.add_node(node)
         housekeeping = getattr(node, "housekeeping", None)
