@@ -147,9 +147,8 @@ def _role_source(samples: int) -> None:
         elif time.monotonic() - last_progress > 0.2:
             publish()  # a lost sample (never seen so far): re-send, as the plant does
             last_progress = time.monotonic()
-    done = state["k"] if state["end"] is not None else state["k"]
-    end = state["end"] or time.perf_counter()
-    print(json.dumps({"samples": done, "seconds": end - state["start"]}), flush=True)
+    end = state["end"] or time.perf_counter()  # a stalled run reports the samples it did
+    print(json.dumps({"samples": state["k"], "seconds": end - state["start"]}), flush=True)
 
 
 # -- the parent -----------------------------------------------------------------------------
@@ -189,16 +188,30 @@ def run_pingpong(domain: int, samples: int) -> float:
     return report["samples"] / report["seconds"]
 
 
-def run_lockstep(domain: int, duration: float, strategy: str) -> float:
+def _profiled(command: list[str], name: str, directory: Path) -> list[str]:
+    """The node command of the bring-up, run under cProfile (stats to ``directory/name.prof``)."""
+    module, function = command[2].split("from ")[1].split(" import ")[0], command[2].split(
+        " import ")[1].split(" as ")[0]
+    code = (f"import cProfile, sys; from {module} import {function} as main; "
+            f"profile = cProfile.Profile(); profile.enable()\n"
+            f"try:\n    main(sys.argv)\nfinally:\n    profile.disable(); "
+            f"profile.dump_stats({str(directory / (name + '.prof'))!r})")
+    return [command[0], "-c", code, *command[3:]]
+
+
+def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | None = None) -> float:
     import rclpy
     from rclpy.context import Context
     from stage_control import bringup
     from stage_control.client import StageClient
     env = _env(domain)
     params = bringup.resolve_config("nano_stage")
-    processes = [subprocess.Popen(bringup.node_command(target, "/stage", params, []), env=env,
-                                  start_new_session=True)
-                 for _, target in bringup.NODES]
+    commands = {name: bringup.node_command(target, "/stage", params, []) for name, target in bringup.NODES}
+    if profile is not None:
+        profile.mkdir(parents=True, exist_ok=True)
+        commands = {name: _profiled(command, name, profile) for name, command in commands.items()}
+    processes = [subprocess.Popen(command, env=env, start_new_session=True)
+                 for command in commands.values()]
     os.environ.update(env)
     context = Context()
     rclpy.init(context=context, args=["--ros-args"])
@@ -237,6 +250,9 @@ def main(argv=None) -> None:
     parser.add_argument("--duration", type=float, default=20.0,
                         help="stage time of the lockstep move (s); the ping-pong runs as many samples")
     parser.add_argument("--strategy", default="pid")
+    parser.add_argument("--profile", type=Path, metavar="DIR",
+                        help="run the stage's nodes under cProfile, stats to DIR/<node>.prof")
+    parser.add_argument("--no-pingpong", action="store_true", help="lockstep only (with --profile)")
     parser.add_argument("--role", choices=("source", "relay0", "relay1", "joiner"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--samples", type=int, default=20000, help=argparse.SUPPRESS)
@@ -248,7 +264,10 @@ def main(argv=None) -> None:
     if args.role == "joiner":
         return _role_joiner()
     domains = random.Random(os.getpid() ^ time.time_ns()).sample(range(100, 150), 2)  # tests draw 150-229
-    lockstep = run_lockstep(domains[0], args.duration, args.strategy)
+    lockstep = run_lockstep(domains[0], args.duration, args.strategy, args.profile)
+    if args.no_pingpong:
+        print(f"lockstep_samples_per_s={lockstep:.1f}")
+        return None
     pingpong = run_pingpong(domains[1], round(args.duration / 1e-3))
     print(f"lockstep_samples_per_s={lockstep:.1f} pingpong_samples_per_s={pingpong:.1f} "
           f"ratio={lockstep / pingpong:.3f}")

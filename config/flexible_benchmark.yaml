@@ -7,16 +7,13 @@
 /**/motor_encoder:
   ros__parameters:
     preset: flexible_benchmark
-    use_sim_time: true
 /**/carriage_encoder:
   ros__parameters:
     preset: flexible_benchmark
-    use_sim_time: true
 /**/controller:
   ros__parameters:
     preset: flexible_benchmark
     mode: lockstep
-    use_sim_time: true
     strategy: pid
     kp: 2500.0          # N/m   (Kc)
     ki: 37500.0         # N/(m s) (Kc / Ti)

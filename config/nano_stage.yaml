@@ -1,5 +1,7 @@
 # The simulated nano-positioning stage of Ch. 2 (Table 2.3) in lockstep, controlled by reset PID.
 # One file for the whole setup; node keys match any namespace (/**). Units: SI (m, s, N, kg).
+# Encoders and controller take their time stamps from the messages (k * Ts); only the
+# recorder follows /clock, to stamp the messages that have no header.
 /**/plant:
   ros__parameters:
     preset: nano_stage
@@ -7,16 +9,13 @@
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage
-    use_sim_time: true
 /**/carriage_encoder:
   ros__parameters:
     preset: nano_stage
-    use_sim_time: true
 /**/controller:
   ros__parameters:
     preset: nano_stage
     mode: lockstep
-    use_sim_time: true
     strategy: reset_pid
     kp: 1.0e+7          # N/m, Sec. 3.5.1
     ki: 1.0e+8          # N/(m s)

@@ -43,6 +43,11 @@ from stage_control.ros_common import (
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
 
+# _publish_state writes the entries in this order without looking the names up
+assert interface.STATE_FIELDS == (
+    "time", "goal_id", "reference", "reference_velocity", "measured_carriage", "measured_motor",
+    "error", "force", "proportional", "integral", "derivative", "phase", "mode", "resets")
+
 #: parameter ranges of the controller fields (unit for the description)
 FIELD_UNITS = {
     "kp": ("N/m", 0.0, None), "ki": ("N/(m s)", 0.0, None), "kd": ("N s/m", 0.0, None),
@@ -104,6 +109,12 @@ class ControllerNode(Node):
         self._next_feedback = 0.0
         self._resets_before = self._switches_before = 0
         qos = interface.stream_qos()
+        self._command_message = WrenchStamped()
+        self._command_message.header.frame_id = "motor"
+        self._state_message = Float64MultiArray()
+        self._state_message.layout.dim = [MultiArrayDimension(
+            label=",".join(interface.STATE_FIELDS), size=len(interface.STATE_FIELDS),
+            stride=len(interface.STATE_FIELDS))]
         self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
         self.state_publisher = self.create_publisher(Float64MultiArray, interface.CONTROLLER_STATE, qos)
         self.event_publisher = self.create_publisher(String, interface.CONTROLLER_EVENTS, qos)
@@ -288,13 +299,16 @@ class ControllerNode(Node):
 
     def _on_reading(self, joint: str, message: JointState) -> None:
         k = sample_index(message.header.stamp, self.sample_time)
+        repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
         self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
         if joint == "carriage":
             self.last_carriage_wall = wall.monotonic()
         if not self._ready(k):
             return
         if self.mode == "lockstep" and k <= self.last_sample:
-            if self._answered is not None and self._answered[0] == k:
+            # only a re-sent reading means the plant is still waiting; the other encoder's
+            # first reading of an answered sample does not
+            if repeated and self._answered is not None and self._answered[0] == k:
                 sample, force = self._answered
                 self._publish_command(sample * self.sample_time, force)  # our answer was lost
             return
@@ -356,26 +370,20 @@ class ControllerNode(Node):
 
     def _publish_command(self, time: float, force: float) -> None:
         self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None
-        message = WrenchStamped()
+        message = self._command_message  # reused: publish() serialises it at once
         message.header.stamp = stamp(time) if self.mode == "lockstep" else self.get_clock().now().to_msg()
-        message.header.frame_id = "motor"
         message.wrench.force.x = float(force)
         self.command_publisher.publish(message)
 
     def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
         phase = self.goal.phase if self.goal is not None else ("faulted" if self.faulted else "idle")
-        values = {"time": time, "goal_id": self.goal.goal_id if self.goal else 0,
-                  "reference": reference.position, "reference_velocity": reference.velocity,
-                  "measured_carriage": carriage, "measured_motor": motor,
-                  "error": carriage - self.hold_position, "force": output.force,
-                  "proportional": output.proportional, "integral": output.integral,
-                  "derivative": output.derivative, "phase": interface.PHASES.index(phase),
-                  "mode": interface.MODES.index(output.mode), "resets": resets}
-        message = Float64MultiArray()
-        message.layout.dim = [MultiArrayDimension(label=",".join(interface.STATE_FIELDS),
-                                                  size=len(interface.STATE_FIELDS),
-                                                  stride=len(interface.STATE_FIELDS))]
-        message.data = [float(values[name]) for name in interface.STATE_FIELDS]
+        message = self._state_message  # reused, layout set once; entries in STATE_FIELDS order
+        message.data = [float(time), float(self.goal.goal_id if self.goal else 0),
+                        float(reference.position), float(reference.velocity), float(carriage),
+                        float(motor), float(carriage - self.hold_position), float(output.force),
+                        float(output.proportional), float(output.integral),
+                        float(output.derivative), float(interface.PHASES.index(phase)),
+                        float(interface.MODES.index(output.mode)), float(resets)]
         self.state_publisher.publish(message)
 
     def _check_stale(self) -> None:

@@ -93,7 +93,8 @@ def build_scenario(preset_name: str, strategy: str | None = None, *, target: flo
     if any(k in overrides for k in ("kc", "td", "ti")):
         # an overall-gain override: express the preset's gains in that form first
         if "kc" not in gains:
-            gains.update(kc=gains["kp"], td=gains["kd"] / gains["kp"], ti=gains["kp"] / gains["ki"])
+            ti = gains["kp"] / gains["ki"] if gains.get("ki") else math.inf  # PD: no integral
+            gains.update(kc=gains["kp"], td=gains["kd"] / gains["kp"], ti=ti)
         for name in ("kp", "ki", "kd"):
             gains.pop(name, None)
     gains.update(overrides)

@@ -45,6 +45,7 @@ class EncoderNode(Node):
         self._last_reading = None
         self._last_published_time = None
         qos = interface.stream_qos()
+        self._message = JointState(name=[joint])
         self.publisher = self.create_publisher(JointState, TOPICS[joint], qos)
         self.create_subscription(JointState, interface.TRUE_STATE, self._on_state, qos)
         publish_run_config(self, {"encoder": {"joint": joint, "resolution": spec.resolution,
@@ -65,9 +66,8 @@ class EncoderNode(Node):
             self._last_published_time = time
             reading = self.encoder.measure(state.position[self.index])
             self._last_stamp, self._last_reading = key, reading
-        message = JointState()
+        message = self._message  # reused: publish() serialises it at once
         message.header.stamp = state.header.stamp
-        message.name = [self.joint]
         message.position = [reading]
         self.publisher.publish(message)
 

@@ -82,6 +82,8 @@ class PlantNode(Node):
         self._recorder_heard = wall_time.monotonic()
         self._waiting_force: float | None = None
         qos = interface.stream_qos()
+        self._state_message = JointState(name=list(interface.JOINTS))
+        self._clock_message = Clock()
         self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
         self.create_subscription(WrenchStamped, interface.COMMAND, self._on_command, qos)
@@ -138,9 +140,8 @@ class PlantNode(Node):
         time = self.sample * self.sample_time
         state = self.stepper.state
         header_stamp = stamp(time) if self.mode == "lockstep" else self.get_clock().now().to_msg()
-        message = JointState()
+        message = self._state_message  # reused: publish() serialises it at once
         message.header.stamp = header_stamp
-        message.name = list(interface.JOINTS)
         positions, velocities = state.positions, state.velocities
         if self.plant.dof == 1:
             positions, velocities = positions * 2, velocities * 2
@@ -149,7 +150,8 @@ class PlantNode(Node):
         message.effort = [float(self.force), float(self._total_friction())]
         self.state_publisher.publish(message)
         if self.mode == "lockstep":
-            self.clock_publisher.publish(Clock(clock=header_stamp))
+            self._clock_message.clock = header_stamp
+            self.clock_publisher.publish(self._clock_message)
 
     def _total_friction(self) -> float:
         """Sum of the friction forces of all contacts (N, resisting + motion), viscous included."""
