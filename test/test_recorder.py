@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import fake_stage
+from ros_helpers import fresh_domain
 from stage_control import interface
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,8 +124,9 @@ def expected(goal_id: int, samples: int = SAMPLES):
 def recorded(tmp_path_factory):
     """Two goals recorded per goal; the recorder stopped with SIGINT."""
     cwd = tmp_path_factory.mktemp("rec")
-    recorder = start_recorder(121, cwd)
-    fake = start([FAKE, "--goals", 2, "--samples", SAMPLES], 121, cwd)
+    domain = fresh_domain()
+    recorder = start_recorder(domain, cwd)
+    fake = start([FAKE, "--goals", 2, "--samples", SAMPLES], domain, cwd)
     try:
         assert wait_until(lambda: len(list(cwd.glob("bags/*goal0002*"))) == 1 and topic_count(
             next(cwd.glob("bags/*goal0002*")), "/move/result") == 1, 40), "no result recorded"
@@ -201,8 +203,9 @@ def test_metadata_version_storage_qos_and_run_config(recorded):
 def test_sigkill_leaves_a_readable_bag_up_to_the_last_closed_segment(tmp_path):
     from stage_control import analysis
     samples, rate = 3000, 300
-    recorder = start_recorder(122, tmp_path, "storage:=mcap")
-    fake = start([FAKE, "--goals", 1, "--samples", samples, "--rate", rate], 122, tmp_path)
+    domain = fresh_domain()
+    recorder = start_recorder(domain, tmp_path, "storage:=mcap")
+    fake = start([FAKE, "--goals", 1, "--samples", samples, "--rate", rate], domain, tmp_path)
     try:
         assert wait_until(lambda: any(topic_count(b, "/controller/state") >= 100
                                       for b in tmp_path.glob("bags/*")), 40)
@@ -224,8 +227,9 @@ def test_sigkill_leaves_a_readable_bag_up_to_the_last_closed_segment(tmp_path):
 
 
 def test_sqlite3_storage(tmp_path):
-    recorder = start_recorder(123, tmp_path, "storage:=sqlite3")
-    fake = start([FAKE, "--goals", 1, "--samples", 50], 123, tmp_path)
+    domain = fresh_domain()
+    recorder = start_recorder(domain, tmp_path, "storage:=sqlite3")
+    fake = start([FAKE, "--goals", 1, "--samples", 50], domain, tmp_path)
     try:
         assert wait_until(lambda: any(topic_count(b, "/move/result") for b in tmp_path.glob("bags/*")), 40)
         stop(recorder, signal.SIGTERM)
