@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import rclpy
+from rclpy.signals import SignalHandlerOptions
 
 from stage_control import interface
 
@@ -96,13 +97,14 @@ class Supervisor:
                 process.wait()
 
 
-def wait_discovered(namespace: str, names, timeout: float, supervisor: Supervisor) -> list[str]:
-    """Names not yet discovered after ``timeout`` s (empty when all are up)."""
+def wait_discovered(namespace: str, names, timeout: float, supervisor: Supervisor,
+                    stop_requested: list) -> list[str]:
+    """Names not yet discovered after ``timeout`` s (empty when all are up, or on a stop request)."""
     node = rclpy.create_node("stage_bringup_probe", namespace=namespace)
     try:
         deadline = time.monotonic() + timeout
         missing = list(names)
-        while time.monotonic() < deadline and missing and not supervisor.dead():
+        while time.monotonic() < deadline and missing and not supervisor.dead() and not stop_requested:
             seen = {(n, ns) for n, ns in node.get_node_names_and_namespaces()}
             missing = [name for name in names if (name, namespace) not in seen]
             time.sleep(0.05)
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    rclpy.init(args=["--ros-args"])
+    rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
     extra = {}
     if not args.no_record:
         # lockstep plants wait for a lagging recorder instead of losing samples from the bag
@@ -140,7 +142,10 @@ def main(argv: list[str] | None = None) -> int:
             extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
     supervisor = Supervisor(args.namespace, params_file, nodes, extra)
     try:
-        missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor)
+        missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor,
+                                  stop_requested)
+        if stop_requested:
+            return 0
         dead = supervisor.dead()
         if dead:
             name, code = dead[0]
