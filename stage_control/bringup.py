@@ -11,7 +11,6 @@ non-zero naming it.  This stands in for ``ros2 launch`` where that is missing.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import subprocess
 import sys
@@ -113,6 +112,13 @@ def wait_discovered(namespace: str, names, timeout: float, supervisor: Superviso
         node.destroy_node()
 
 
+def _report_death(supervisor: Supervisor, context: str) -> int:
+    """Name the first node that exited; the exit status of the bring-up (1)."""
+    name, code = supervisor.dead()[0]
+    print(f"stage-bringup: node {name} exited with status {code}{context}", file=sys.stderr)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="stage-bringup", description=__doc__.splitlines()[0])
     parser.add_argument("config", nargs="?", help="parameter file or shipped setup name")
@@ -146,12 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                                   stop_requested)
         if stop_requested:
             return 0
-        dead = supervisor.dead()
-        if dead:
-            name, code = dead[0]
-            print(f"stage-bringup: node {name} exited with status {code} during start-up",
-                  file=sys.stderr)
-            return 1
+        if supervisor.dead():
+            return _report_death(supervisor, " during start-up")
         if missing:
             print(f"stage-bringup: not discovered within {args.timeout:g} s: {', '.join(missing)}",
                   file=sys.stderr)
@@ -159,12 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stage-bringup: {', '.join(n for n, _ in nodes)} up in {args.namespace} "
               f"({params_file.name}); Ctrl-C stops", flush=True)
         while not stop_requested:
-            dead = supervisor.dead()
-            if dead:
-                name, code = dead[0]
-                print(f"stage-bringup: node {name} exited with status {code}; stopping the others",
-                      file=sys.stderr)
-                return 1
+            if supervisor.dead():
+                return _report_death(supervisor, "; stopping the others")
             time.sleep(0.1)
         return 0
     finally:

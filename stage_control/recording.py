@@ -295,6 +295,7 @@ class Recorder:
         self._run_configs: dict[str, tuple[bytes, dict]] = {}
         self._goals: list[_GoalBag] = []
         self._finished: set[int] = set()
+        self._early_results: dict[int, tuple] = {}
         self._continuous: SegmentedBag | None = None
         self._goal_markers: list[dict] = []
         self._preroll: deque = deque(maxlen=PREROLL)
@@ -405,6 +406,8 @@ class Recorder:
             if self._route(role, old_raw) is entry:
                 self._write(entry, old_topic, old_stamp, old_raw)
         bag.rotate()                    # the configuration is on disk before the move goes on
+        if goal_id in self._early_results:
+            self._on_result(*self._early_results.pop(goal_id))
 
     def _on_result(self, topic: str, raw, stamp: int) -> None:
         result = _json(raw)
@@ -417,6 +420,10 @@ class Recorder:
             self._continuous_markers()
             return
         entry = next((e for e in self._goals if e.goal_id == goal_id), None)
+        if entry is None and goal_id not in self._finished:
+            # topics are delivered independently: the result may overtake its goal message
+            self._early_results[goal_id] = (topic, raw, stamp)
+            return
         if entry is not None:
             self._write(entry, topic, stamp, raw)
             end = result.get("end_time_s")

@@ -9,28 +9,20 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import fake_stage
-from ros_helpers import fresh_domain
-from stage_control import interface
+from ros_helpers import fresh_domain, ros_env, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 FAKE = Path(__file__).with_name("fake_stage.py")
 SAMPLES = 200
 
 
-def ros_env(domain: int) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
-
-
 def start(args, domain, cwd):
     """A child in its own process group; its output lines collect in ``process.lines``."""
-    process = subprocess.Popen([sys.executable, *map(str, args)], env=ros_env(domain), cwd=cwd,
+    process = subprocess.Popen([sys.executable, *map(str, args)],
+                               env=ros_env(domain, PYTHONPATH=str(ROOT)), cwd=cwd,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                start_new_session=True)
     process.lines = []
@@ -63,14 +55,6 @@ def stop(process, sig=signal.SIGTERM, timeout=10.0) -> str:
     process.reader.join(timeout=5.0)
     return "".join(process.lines)
 
-
-def wait_until(predicate, timeout: float, poll: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(poll)
-    return predicate()
 
 
 def topic_count(bag: Path, suffix: str) -> int:
@@ -129,7 +113,9 @@ def recorded(tmp_path_factory):
     fake = start([FAKE, "--goals", 2, "--samples", SAMPLES], domain, cwd)
     try:
         assert wait_until(lambda: len(list(cwd.glob("bags/*goal0002*"))) == 1 and topic_count(
-            next(cwd.glob("bags/*goal0002*")), "/move/result") == 1, 40), "no result recorded"
+            next(cwd.glob("bags/*goal0002*")), "/move/result") == 1, 40), (
+            "no result recorded", sorted(str(p.relative_to(cwd)) for p in cwd.rglob("*")),
+            recorder.lines[-20:], fake.poll(), getattr(fake, "lines", [])[-10:])
         time.sleep(0.1)
         log = stop(recorder, signal.SIGINT)
         code = recorder.returncode
