@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time as wall_time
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -92,6 +93,8 @@ class PlantNode(Node):
         if self.wait_for_recorder and self.mode == "lockstep":
             self.create_subscription(Clock, interface.RECORDER_PROGRESS, self._on_recorder_progress, 10)
         self._config_publisher = publish_run_config(self, {"plant": _plant_description(self.plant)})
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
+        self.create_timer(1.0, self._publish_diagnostics, clock=_wall_clock())
         if self.mode == "lockstep":
             self.create_timer(RESEND_PERIOD_S, self._on_resend_timer, clock=_wall_clock())
         else:
@@ -216,6 +219,20 @@ class PlantNode(Node):
             self.missed_commands += 1
         self._command_fresh = False
         self._advance(self.force)
+
+    def _publish_diagnostics(self) -> None:
+        """Sample count and the commands that were missing (realtime) or stale (lockstep)."""
+        status = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id="stage_sim",
+                                  level=DiagnosticStatus.OK,
+                                  message="paused" if self.paused else self.mode)
+        if self.missed_commands:
+            status.level = DiagnosticStatus.WARN
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
+            ("sample", self.sample), ("missed_commands", self.missed_commands),
+            ("stale_commands", self.stale_commands))]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_publisher.publish(array)
 
     def _on_reset(self, request, response):
         self.stepper.reset([self.initial_position] * self.plant.dof)
