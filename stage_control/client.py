@@ -70,7 +70,7 @@ class StageClient:
 
     def wait_for_server(self, timeout: float = 20.0) -> bool:
         """True once the controller's parameter service answers."""
-        return self._spin_until(self._parameters.service_is_ready, timeout)
+        return self.spin_until(self._parameters.service_is_ready, timeout)
 
     def request_move(self, target: float, timeout: float = 10.0, **settings) -> MoveAnswer:
         """Ask for a move to ``target`` (m) with optional settings (strategy, alpha, gains...)."""
@@ -81,12 +81,12 @@ class StageClient:
         if not self.wait_for_server(timeout):
             return MoveAnswer(False, None, "controller not reachable (is the stage brought up?)")
         future = self._parameters.call_async(SetParametersAtomically.Request(parameters=parameters))
-        if not self._spin_until(future.done, timeout):
+        if not self.spin_until(future.done, timeout):
             return MoveAnswer(False, None, f"no answer within {timeout:g} s")
         result = future.result().result
         if not result.successful:
             return MoveAnswer(False, None, result.reason)
-        if not self._spin_until(lambda: tag in self.goals, timeout):
+        if not self.spin_until(lambda: tag in self.goals, timeout):
             return MoveAnswer(True, None, "accepted, but no move/goal announcement arrived")
         goal_id = self.goals[tag]["goal_id"]
         return MoveAnswer(True, goal_id, f"accepted goal {goal_id}")
@@ -95,17 +95,17 @@ class StageClient:
         """The result of ``goal_id`` (``None`` on timeout, wall seconds)."""
         self._feedback_callback = on_feedback
         try:
-            self._spin_until(lambda: goal_id in self.results, timeout)
+            self.spin_until(lambda: goal_id in self.results, timeout)
         finally:
             self._feedback_callback = None
         return self.results.get(goal_id)
 
     def cancel(self, timeout: float = 10.0) -> tuple[bool, str]:
         """Cancel the running move (or clear a fault)."""
-        if not self._spin_until(self._cancel.service_is_ready, timeout):
+        if not self.spin_until(self._cancel.service_is_ready, timeout):
             return False, "cancel service not reachable"
         future = self._cancel.call_async(Trigger.Request())
-        if not self._spin_until(future.done, timeout):
+        if not self.spin_until(future.done, timeout):
             return False, f"no answer within {timeout:g} s"
         return future.result().success, future.result().message
 
@@ -124,7 +124,8 @@ class StageClient:
         if self._feedback_callback is not None:
             self._feedback_callback(payload)
 
-    def _spin_until(self, predicate, timeout: float) -> bool:
+    def spin_until(self, predicate, timeout: float) -> bool:
+        """Process callbacks until ``predicate()`` holds or ``timeout`` wall seconds pass."""
         deadline = time.monotonic() + timeout
         while not predicate():
             remaining = deadline - time.monotonic()

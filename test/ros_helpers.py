@@ -26,9 +26,13 @@ def fresh_domain() -> int:
 
 
 def ros_env(domain: int, **extra) -> dict:
-    """Environment of a node process on an isolated, localhost-only domain."""
+    """Environment of a node process on an isolated, localhost-only domain.
+
+    Fast DDS is limited to UDP on loopback: the tests SIGKILL nodes on purpose, and a killed
+    process leaves its shared-memory segments and port locks behind in /dev/shm.
+    """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1", **extra)
+               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1", **extra)
     env.pop("ROS_LOCALHOST_ONLY", None)
     return env
 

@@ -61,7 +61,7 @@ def test_killing_the_recorder_and_the_plant_mid_run_leaves_a_readable_bag(tmp_pa
         answer = client.request_move(1.0e-6, strategy="pid", goal_timeout=60.0)
         assert answer.accepted, answer.reason
         # let a few seconds of stage time (several closed segments) pass
-        assert client._spin_until(
+        assert client.spin_until(
             lambda: any(f["goal_id"] == answer.goal_id and f["time_s"] > 3.0 for f in client.feedback),
             120.0)
         for name in (interface.RECORDER_NODE, interface.PLANT_NODE):

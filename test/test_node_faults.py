@@ -97,7 +97,7 @@ def _running_move(stage, **settings) -> int:
     answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
                                  goal_timeout=200.0, **settings)
     assert answer.accepted and answer.goal_id is not None, answer.reason
-    assert client._spin_until(
+    assert client.spin_until(
         lambda: sum(f["goal_id"] == answer.goal_id for f in client.feedback) >= 3, 20.0), \
         "no feedback: the loop does not run"
     assert answer.goal_id not in client.results, client.results.get(answer.goal_id)
@@ -366,7 +366,7 @@ class TestPlantServicesThenSigterm:
         answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
         assert answer.accepted, answer.reason
         feedback = lambda: [f for f in client.feedback if f["goal_id"] == answer.goal_id]
-        assert client._spin_until(lambda: feedback(), 10.0)
+        assert client.spin_until(lambda: feedback(), 10.0)
         assert feedback()[0]["error_m"] == pytest.approx(-1.0e-6, abs=2e-8), feedback()[0]
         assert client.cancel()[0]
 

@@ -122,14 +122,14 @@ def test_a_new_goal_preempts_and_cancel_cancels(stage):
     client = stage["client"]
     first = client.request_move(5.0e-6, strategy="pid", goal_timeout=60.0)
     assert first.accepted
-    assert client._spin_until(lambda: any(f["goal_id"] == first.goal_id for f in client.feedback), 20)
+    assert client.spin_until(lambda: any(f["goal_id"] == first.goal_id for f in client.feedback), 20)
     # gains alone may not change during a move
     from rcl_interfaces.srv import SetParametersAtomically
     from rclpy.parameter import Parameter
     service = client._parameters
     future = service.call_async(SetParametersAtomically.Request(
         parameters=[Parameter("alpha", value=0.5).to_parameter_msg()]))
-    assert client._spin_until(future.done, 10)
+    assert client.spin_until(future.done, 10)
     assert not future.result().result.successful
     assert "during move" in future.result().result.reason
     second = client.request_move(6.0e-6, strategy="pid", goal_timeout=60.0)

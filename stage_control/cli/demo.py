@@ -62,7 +62,7 @@ def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, env:
     try:
         client = StageClient(node)
         state_topic = f"/stage/{interface.CONTROLLER_STATE}"
-        ready = client.wait_for_server(60.0) and client._spin_until(
+        ready = client.wait_for_server(60.0) and client.spin_until(
             lambda: node.count_subscribers(state_topic) >= 1, 30.0)
         if not ready or bringup.poll() is not None:
             print(f"  bring-up failed: {bringup.stderr.read() if bringup.poll() is not None else 'timeout'}")
