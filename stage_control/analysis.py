@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stage_control import cdr, interface
+from stage_control import cdr, interface, mcap_scan
 from stage_control.metrics import SettlingMetrics, compute_metrics
 
 STRING = "std_msgs/msg/String"
@@ -294,12 +294,18 @@ def _role(topic: str) -> str | None:
 
 
 def _read_bag(path: Path, true_state: bool) -> dict:
+    """Raw payloads per contract topic: MCAP bags by the fast scan, others through rosbags."""
     from rosbags.highlevel import AnyReader
     wanted = {interface.CONTROLLER_STATE, interface.CONTROLLER_EVENTS, interface.GOAL,
               interface.RESULT, interface.RUN_CONFIG}
     if true_state:
         wanted.add(interface.TRUE_STATE)
     raws: dict[str, list] = {name: [] for name in wanted}
+    files = sorted(path.glob("*.mcap"))
+    if files and not any(path.glob("*.db3")):
+        for topic, payloads in mcap_scan.scan(files, lambda t: _role(t) in wanted).items():
+            raws[_role(topic)].extend(payloads)
+        return raws
     with AnyReader([path]) as reader:
         lists = {c.id: raws[_role(c.topic)] for c in reader.connections if _role(c.topic) in wanted}
         connections = [c for c in reader.connections if c.id in lists]
