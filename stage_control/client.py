@@ -14,7 +14,6 @@ it on ``move/goal`` with the goal id.
 """
 from __future__ import annotations
 
-import time
 import uuid
 from dataclasses import dataclass
 
@@ -26,7 +25,7 @@ from std_srvs.srv import Trigger
 
 from stage_control import interface
 from stage_control.controllers import ControllerConfig
-from stage_control.ros_common import parse_json
+from stage_control.ros_common import parse_json, spin_until
 
 _FLOAT_FIELDS = {name for name in ControllerConfig.field_names()
                  if isinstance(getattr(ControllerConfig(), name), float)} | {
@@ -126,10 +125,4 @@ class StageClient:
 
     def spin_until(self, predicate, timeout: float) -> bool:
         """Process callbacks until ``predicate()`` holds or ``timeout`` wall seconds pass."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self._executor.spin_once(timeout_sec=min(0.05, remaining))
-        return True
+        return spin_until(self._executor, predicate, timeout)

@@ -228,14 +228,10 @@ class ControllerNode(Node):
         waiting_sample = self.goal is None and self._pending_goal is None and (
             self._answered is None or self._answered[0] != self.last_sample)
         if self.goal is not None:
-            reference_now = self.goal.reference.sample(self.last_sample * self.sample_time).position
+            start = self._reference_now()
             self._finish(interface.PREEMPTED, "preempted by a new goal")
-            start = reference_now
         elif self._pending_goal is not None:
-            self.result_publisher.publish(json_message(
-                {"goal_id": self._pending_goal[0], "code": interface.PREEMPTED,
-                 "message": "preempted by a new goal before it started",
-                 "end_time_s": self.last_sample * self.sample_time}))
+            self._drop_pending(interface.PREEMPTED, "preempted by a new goal before it started")
         if self.controller is None or self.controller.config != self.config:
             previous = self.controller
             self.controller = make_controller(self.config, self.sample_time)
@@ -271,18 +267,27 @@ class ControllerNode(Node):
         self.result_publisher.publish(json_message(goal.result(code, message)))
         self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
 
+    def _reference_now(self) -> float:
+        """Position of the running goal's reference at the last sample (m)."""
+        return self.goal.reference.sample(self.last_sample * self.sample_time).position
+
+    def _drop_pending(self, code: str, message: str) -> int:
+        """End an accepted goal that has not had a sample yet; returns its id."""
+        goal_id = self._pending_goal[0]
+        self._pending_goal = None
+        self.result_publisher.publish(json_message(
+            {"goal_id": goal_id, "code": code, "message": message,
+             "end_time_s": self.last_sample * self.sample_time}))
+        return goal_id
+
     def _on_cancel(self, request, response):
         if self.goal is not None:
-            self.hold_position = self.goal.reference.sample(self.last_sample * self.sample_time).position
+            self.hold_position = self._reference_now()
             goal_id = self.goal.goal_id
             self._finish(interface.CANCELED, "canceled on request")
             response.success, response.message = True, f"goal {goal_id} canceled; holding position"
         elif self._pending_goal is not None:
-            goal_id = self._pending_goal[0]
-            self._pending_goal = None
-            self.result_publisher.publish(json_message(
-                {"goal_id": goal_id, "code": interface.CANCELED, "message": "canceled before it started",
-                 "end_time_s": self.last_sample * self.sample_time}))
+            goal_id = self._drop_pending(interface.CANCELED, "canceled before it started")
             response.success, response.message = True, f"goal {goal_id} canceled before it started"
         elif self.faulted:
             response.success, response.message = True, f"fault cleared ({self.faulted})"

@@ -64,6 +64,17 @@ def spin_node(node_factory, args=None) -> None:
         rclpy.try_shutdown()
 
 
+def spin_until(executor, predicate, timeout: float) -> bool:
+    """Process callbacks until ``predicate()`` holds or ``timeout`` wall seconds pass."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return False
+        executor.spin_once(timeout_sec=min(0.05, remaining))
+    return True
+
+
 def _drain(executor, activity) -> None:
     """Spin until ``activity()`` stops changing (bounded)."""
     deadline = time.monotonic() + DRAIN_MAX_S

@@ -13,7 +13,7 @@ run over ROS reproduces :func:`simulate`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -214,8 +214,3 @@ def simulate(scenario: Scenario) -> Trace:
     return Trace(time=time, positions=positions, velocities=velocities, friction=friction,
                  modes=modes, events=list(controller.events), reference_end=reference.end_time,
                  scenario=scenario, **signals)
-
-
-def with_controller(scenario: Scenario, **changes) -> Scenario:
-    """The same scenario with some controller fields changed."""
-    return replace(scenario, controller=scenario.controller.with_changes(**changes))

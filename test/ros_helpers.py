@@ -82,13 +82,8 @@ class RosProbe:
 
     def spin_until(self, predicate, timeout: float) -> bool:
         """Process callbacks until ``predicate()`` or ``timeout`` s."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self.executor.spin_once(timeout_sec=min(0.05, remaining))
-        return True
+        from stage_control.ros_common import spin_until
+        return spin_until(self.executor, predicate, timeout)
 
     def close(self) -> None:
         self.node.destroy_node()
