@@ -38,6 +38,7 @@ class SwitchedController(PidController):
         self._motor_acceleration = SecondDifference(sample_time)
         self._switched = False
         self._armed = False
+        self._pd_gains: tuple[ControllerConfig, ControllerConfig] | None = None
         self._forces: list[float] = []
         self._internal_forces: list[float] = []
 
@@ -62,7 +63,11 @@ class SwitchedController(PidController):
     def _gains(self) -> ControllerConfig:
         if self._switched:
             return self.config
-        return self.config.with_changes(kp=self.config.pd_kp, kd=self.config.pd_kd)
+        if self._pd_gains is None or self._pd_gains[0] is not self.config:
+            # built once per configuration, not on every sample
+            self._pd_gains = (self.config, self.config.with_changes(kp=self.config.pd_kp,
+                                                                    kd=self.config.pd_kd))
+        return self._pd_gains[1]
 
     def internal_force(self, measurement, load_velocity: float, motor_velocity: float) -> float | None:
         """F_int of (4.19) in N at this sample (``None`` until it can be computed)."""
