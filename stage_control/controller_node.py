@@ -28,7 +28,6 @@ import time as wall
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
@@ -39,7 +38,7 @@ from stage_control.controllers import (
 from stage_control.goal import MoveGoal
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.ros_common import (
-    declare, json_message, publish_run_config, sample_index, spin_node, stamp)
+    StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
 
@@ -67,7 +66,7 @@ MOVE_FIELDS = {"band": ("m", 1e-12, None), "dwell": ("s", 0.0, None),
                "snap_limit": ("m/s^4", 0.0, None), "reference": ("", None, None)}
 
 
-class ControllerNode(Node):
+class ControllerNode(StageNode):
     """Closes the loop on the encoder topics and serves moves (see the module docstring)."""
 
     def __init__(self) -> None:

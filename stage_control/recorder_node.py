@@ -12,13 +12,12 @@ import time
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from builtin_interfaces.msg import Time
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from stage_control import interface
 from stage_control.cdr import header_stamp_ns
-from stage_control.ros_common import spin_node
+from stage_control.ros_common import StageNode, spin_node
 
 TICK_S = 0.1
 #: the recorder reports how far it has written every this many plant samples (recorder/progress)
@@ -54,7 +53,7 @@ def _contract_qos(kind: str) -> QoSProfile:
     return interface.stream_qos() if kind != BEST_EFFORT else QoSProfile(depth=10)
 
 
-class RecorderNode(Node):
+class RecorderNode(StageNode):
     """Records the stage into bags; see ``msg_docs/recorder.md``."""
 
     def __init__(self) -> None:

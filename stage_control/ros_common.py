@@ -12,14 +12,22 @@ import time
 
 import rclpy
 from builtin_interfaces.msg import Time
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
 from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_service import ParameterService
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 
 from stage_control import __version__, interface
 
 SPIN_SLICE_S = 0.1
+#: a dropped message or refused request is logged at most once per this many wall seconds per kind
+DROP_LOG_PERIOD_S = 5.0
+#: longest parameter name the parameter services accept
+MAX_PARAMETER_NAME = 255
 DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 10.0
 
@@ -62,6 +70,121 @@ def spin_node(node_factory, args=None) -> None:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+class StageNode(Node):
+    """Base of every node of the stage: callbacks that cannot be killed by what arrives.
+
+    * The parameter services are :class:`GuardedParameterService`: a request that
+      rclpy itself cannot read (an unknown ``ParameterValue.type``, an empty name)
+      is refused with a reason instead of raising inside the service callback,
+      which would end the node.
+    * :meth:`guard` wraps a subscription, service or timer callback: an exception
+      is caught, logged (throttled) and counted under a kind in :attr:`drops`, and
+      the node keeps running.  The counts go on ``/diagnostics`` via
+      :meth:`drop_values`.
+    """
+
+    def __init__(self, name: str, **kwargs) -> None:
+        super().__init__(name, start_parameter_services=False, **kwargs)
+        self.drops: dict[str, int] = {}
+        self._last_drop_log: dict[str, float] = {}
+        self._parameter_service = GuardedParameterService(self)
+
+    def count_drop(self, kind: str, reason: str) -> None:
+        """Count one dropped message or refused request of ``kind`` and log why (throttled)."""
+        self.drops[kind] = self.drops.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._last_drop_log.get(kind, -math.inf) >= DROP_LOG_PERIOD_S:
+            self._last_drop_log[kind] = now
+            self.get_logger().warn(f"dropped {kind} ({self.drops[kind]} so far): {reason}")
+
+    def guard(self, callback, kind: str, answer=None):
+        """``callback`` made safe: an exception is counted as a drop of ``kind``, never raised.
+
+        For a service, ``answer(request, response, reason)`` fills the response of a
+        request whose callback failed (default: the response as it stands).
+        """
+        def guarded(*args):
+            try:
+                return callback(*args)
+            except Exception as error:  # noqa: BLE001 - the whole point: nothing escapes
+                self.count_drop(kind, f"{type(error).__name__}: {error}")
+                if len(args) == 2:  # a service: (request, response)
+                    request, response = args
+                    return answer(request, response, str(error)) if answer else response
+                return None
+        return guarded
+
+    def drop_values(self) -> list[tuple[str, int]]:
+        """``(key, count)`` of every kind dropped so far, for a diagnostic status."""
+        return [(f"dropped_{kind}", count) for kind, count in sorted(self.drops.items())]
+
+
+def parameter_message_problem(message) -> str:
+    """Why a ``rcl_interfaces/Parameter`` cannot be applied as it is, or an empty string.
+
+    (A NUL inside a name or string never arrives: the middleware ends strings there.)
+    """
+    name = message.name
+    if not name or len(name) > MAX_PARAMETER_NAME:
+        return f"parameter name {name!r}: must be 1-{MAX_PARAMETER_NAME} characters"
+    kind = message.value.type
+    if not ParameterType.PARAMETER_BOOL <= kind <= ParameterType.PARAMETER_STRING_ARRAY:
+        return (f"parameter {name!r}: value type {kind} is not allowed "
+                f"(1-9: bool, integer, double, string or an array type)")
+    return ""
+
+
+class GuardedParameterService(ParameterService):
+    """rclpy's parameter services, with every request checked before rclpy reads it."""
+
+    def _set_parameters_callback(self, request, response):
+        node = self._get_node()
+        for message in request.parameters:
+            response.results.append(self._apply(node, [message], "set_parameters"))
+        return response
+
+    def _set_parameters_atomically_callback(self, request, response):
+        response.result = self._apply(self._get_node(), list(request.parameters),
+                                      "set_parameters_atomically")
+        return response
+
+    def _describe_parameters_callback(self, request, response):
+        return self._read_safely(super()._describe_parameters_callback, request, response,
+                                 "describe_parameters")
+
+    def _get_parameters_callback(self, request, response):
+        return self._read_safely(super()._get_parameters_callback, request, response,
+                                 "get_parameters")
+
+    def _get_parameter_types_callback(self, request, response):
+        return self._read_safely(super()._get_parameter_types_callback, request, response,
+                                 "get_parameter_types")
+
+    def _list_parameters_callback(self, request, response):
+        return self._read_safely(super()._list_parameters_callback, request, response,
+                                 "list_parameters")
+
+    def _read_safely(self, callback, request, response, kind: str):
+        try:
+            return callback(request, response)
+        except Exception as error:  # noqa: BLE001 - answer empty rather than end the node
+            self._get_node().count_drop(kind, f"{type(error).__name__}: {error}")
+            return type(response)()
+
+    @staticmethod
+    def _apply(node, messages, kind: str) -> SetParametersResult:
+        for message in messages:
+            problem = parameter_message_problem(message)
+            if problem:
+                node.count_drop(kind, problem)
+                return SetParametersResult(successful=False, reason=f"refused: {problem}")
+        try:
+            return node.set_parameters_atomically([Parameter.from_parameter_msg(m) for m in messages])
+        except Exception as error:  # noqa: BLE001 - undeclared names and anything else: refuse
+            node.count_drop(kind, f"{type(error).__name__}: {error}")
+            return SetParametersResult(successful=False, reason=f"refused: {error}")
 
 
 def spin_until(executor, predicate, timeout: float) -> bool:

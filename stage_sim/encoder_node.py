@@ -9,18 +9,17 @@ topic with the same message.
 """
 from __future__ import annotations
 
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from stage_control import interface
-from stage_control.ros_common import declare, publish_run_config, spin_node
+from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
 from stage_sim.encoder import Encoder, EncoderSpec
 from stage_sim.presets import PRESETS, get_preset
 
 TOPICS = {"motor": interface.MOTOR_ENCODER, "carriage": interface.CARRIAGE_ENCODER}
 
 
-class EncoderNode(Node):
+class EncoderNode(StageNode):
     """Quantising position sensor on one joint of TRUE_STATE."""
 
     def __init__(self, joint: str) -> None:

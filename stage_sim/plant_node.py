@@ -23,13 +23,13 @@ import time as wall_time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from stage_control import interface
-from stage_control.ros_common import declare, publish_run_config, sample_index, spin_node, stamp
+from stage_control.ros_common import (
+    StageNode, declare, publish_run_config, sample_index, spin_node, stamp)
 from stage_sim.friction import FrictionLaw
 from stage_sim.integrator import MoreauStepper
 from stage_sim.plant import PlantModel
@@ -44,7 +44,7 @@ FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "vi
                    "asperity_damping")
 
 
-class PlantNode(Node):
+class PlantNode(StageNode):
     """Publishes the true state; applies force commands (see module docstring)."""
 
     def __init__(self) -> None:
