@@ -19,7 +19,7 @@ from ros_helpers import BIN, ROOT
 
 PACKAGE = "stage_control"
 SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "stage_control", "stage_sim",
-           "config", "msg_docs")
+           "config", "launch", "msg_docs")
 COLCON = BIN / "colcon"
 
 
@@ -105,3 +105,50 @@ def test_an_installed_executable_runs_from_the_install(workspace):
                             env=env, capture_output=True, text=True, timeout=60, cwd=install)
     assert config.returncode == 0, config.stderr
     assert config.stdout.strip() == str(install / "share" / PACKAGE / "config")
+
+
+def test_launch_file_is_installed(workspace):
+    assert (workspace["install"] / "share" / PACKAGE / "launch" / "stage.launch.py").is_file()
+
+
+LAUNCH_RUNNER = """
+import sys
+from launch import LaunchService
+from launch.actions import IncludeLaunchDescription
+from launch.launch_description_sources import PythonLaunchDescriptionSource
+service = LaunchService()
+service.include_launch_description(IncludeLaunchDescription(
+    PythonLaunchDescriptionSource(sys.argv[1]),
+    launch_arguments=[arg.split(":=", 1) for arg in sys.argv[2:]]))
+sys.exit(service.run())
+"""
+
+
+def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_path):
+    """Where launch_ros is installed (a full ROS 2 install): the launch file as ros2 launch runs it."""
+    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
+    from ros_helpers import RosProbe, fresh_domain, ros_env, stop
+    install = workspace["install"]
+    site = next((install / "lib").glob("python3*/site-packages"))
+    domain = fresh_domain()
+    env = ros_env(domain, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
+    launch_file = install / "share" / PACKAGE / "launch" / "stage.launch.py"
+    bags = tmp_path / "bags"
+    process = subprocess.Popen(
+        [sys.executable, "-c", LAUNCH_RUNNER, str(launch_file), "namespace:=/lt",
+         f"record_dir:={bags}"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, start_new_session=True)
+    probe = RosProbe(domain, "launch_probe")
+    try:
+        from stage_control.client import StageClient
+        client = StageClient(probe.node, namespace="/lt", executor=probe.executor)
+        assert client.wait_for_server(60.0), "controller of the launched stage not reachable"
+        answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0)
+        assert answer.accepted and answer.goal_id is not None, answer.reason
+        result = client.wait_result(answer.goal_id, timeout=120.0)
+        assert result is not None and result["code"] == "SUCCEEDED", result
+    finally:
+        probe.close()
+        code, out, err = stop(process, timeout=20.0)
+    assert code == 0, err[-3000:]
+    assert len(list(bags.glob("*_goal0001_*"))) == 1, list(bags.iterdir())
