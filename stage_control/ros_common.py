@@ -181,10 +181,55 @@ class GuardedParameterService(ParameterService):
                 node.count_drop(kind, problem)
                 return SetParametersResult(successful=False, reason=f"refused: {problem}")
         try:
-            return node.set_parameters_atomically([Parameter.from_parameter_msg(m) for m in messages])
+            parameters = [_as_declared_type(node, Parameter.from_parameter_msg(m)) for m in messages]
+            changing = [p for p in parameters if not _unchanged_read_only(node, p)]
+            if not changing:
+                return SetParametersResult(successful=True, reason="unchanged (read-only)")
+            return node.set_parameters_atomically(changing)
         except Exception as error:  # noqa: BLE001 - undeclared names and anything else: refuse
             node.count_drop(kind, f"{type(error).__name__}: {error}")
             return SetParametersResult(successful=False, reason=f"refused: {error}")
+
+
+def _as_declared_type(node, parameter: Parameter) -> Parameter:
+    """A number for a declared double parameter as a double.
+
+    An integer (``ros2 param set ... kp 1``) and a string that reads as a number are what the
+    command line and ``ros2 param load`` send for doubles written as ``1``, ``2.0e7``, ``1e-08``
+    or ``inf`` (rclpy's YAML path turns the last three into strings); anything else is left for
+    the node's own checks to refuse.
+    """
+    if not node.has_parameter(parameter.name):
+        return parameter
+    descriptor = node.describe_parameter(parameter.name)
+    if descriptor.dynamic_typing or descriptor.type != ParameterType.PARAMETER_DOUBLE:
+        return parameter
+    if parameter.type_ == Parameter.Type.INTEGER:
+        return Parameter(parameter.name, Parameter.Type.DOUBLE, float(parameter.value))
+    if parameter.type_ == Parameter.Type.STRING:
+        number = _number_from_text(parameter.value)
+        if number is not None:
+            return Parameter(parameter.name, Parameter.Type.DOUBLE, number)
+    return parameter
+
+
+def _number_from_text(text: str) -> float | None:
+    """``text`` as a float (Python or YAML spelling: ``1e-08``, ``inf``, ``.inf``), else None."""
+    cleaned = text.strip().lower()
+    if cleaned in (".inf", "+.inf", "-.inf", ".nan"):
+        cleaned = cleaned.replace(".", "")
+    try:
+        return float(cleaned)
+    except ValueError:
+        return None
+
+
+def _unchanged_read_only(node, parameter: Parameter) -> bool:
+    """A read-only parameter set to the value it has (a dumped file loaded back)."""
+    if not node.has_parameter(parameter.name) or not node.describe_parameter(parameter.name).read_only:
+        return False
+    current = node.get_parameter(parameter.name)
+    return current.type_ == parameter.type_ and current.value == parameter.value
 
 
 def spin_until(executor, predicate, timeout: float) -> bool:

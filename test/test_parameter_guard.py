@@ -74,3 +74,61 @@ def test_unreadable_parameter_requests_are_refused_and_the_node_lives(stage, nod
                   GetParameters.Request(names=["use_sim_time"])).values
     assert [v.bool_value for v in after] == [v.bool_value for v in before]
     assert processes[node].poll() is None, f"{node} exited with {processes[node].returncode}"
+
+
+def _controller_parameters(probe):
+    from rcl_interfaces.srv import GetParameters, ListParameters
+    from rclpy.parameter import parameter_value_to_python
+    prefix = f"{NS}/controller"
+    names = list(_call(probe, ListParameters, f"{prefix}/list_parameters",
+                       ListParameters.Request()).result.names)
+    values = _call(probe, GetParameters, f"{prefix}/get_parameters",
+                   GetParameters.Request(names=names)).values
+    return {name: parameter_value_to_python(value) for name, value in zip(names, values)}
+
+
+def test_numbers_as_the_command_line_writes_them_set_double_parameters(stage):
+    """``1`` (integer), ``2.0e7`` and ``1e-08`` (strings after YAML) set a double parameter."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    _, probe = stage
+    requests = [("kd", ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=2000), 2000.0),
+                ("kp", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="1.0e7"), 1.0e7),
+                ("band", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="1e-08"), 1.0e-8),
+                ("integral_limit", ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                                  string_value=".inf"), float("inf"))]
+    for name, value, expected in requests:
+        answer = _call(probe, SetParameters, f"{NS}/controller/set_parameters",
+                       SetParameters.Request(parameters=[Parameter(name=name, value=value)]))
+        assert answer.results[0].successful, (name, answer.results[0].reason)
+        current = _controller_parameters(probe)[name]
+        assert isinstance(current, float) and current == expected, (name, current)
+    words = _call(probe, SetParameters, f"{NS}/controller/set_parameters", SetParameters.Request(
+        parameters=[Parameter(name="kp", value=ParameterValue(
+            type=ParameterType.PARAMETER_STRING, string_value="fast"))])).results[0]
+    assert not words.successful and "type" in words.reason.lower(), words.reason
+
+
+def test_a_dumped_parameter_file_loads_back(stage, tmp_path):
+    """``ros2 param dump`` then ``ros2 param load`` (rclpy's own loading path): every entry applies."""
+    import yaml
+    from rclpy.parameter_client import AsyncParameterClient
+    _, probe = stage
+    before = _controller_parameters(probe)
+    settings = {name: value for name, value in before.items() if name not in ("setpoint", "goal_tag")}
+    nested: dict = {}
+    for name, value in settings.items():  # as ros2 param dump nests dotted names
+        *parents, leaf = name.split(".")
+        level = nested
+        for parent in parents:
+            level = level.setdefault(parent, {})
+        level[leaf] = value
+    dump = tmp_path / "controller.yaml"
+    dump.write_text(yaml.dump({f"{NS}/controller": {"ros__parameters": nested}}, default_flow_style=False))
+    client = AsyncParameterClient(probe.node, f"{NS}/controller")
+    assert probe.spin_until(lambda: client.services_are_ready(), 20.0)
+    future = client.load_parameter_file(str(dump))
+    assert probe.spin_until(future.done, 20.0)
+    failed = [(name, r.reason) for name, r in zip(settings, future.result().results) if not r.successful]
+    assert not failed, failed
+    assert _controller_parameters(probe) == before
