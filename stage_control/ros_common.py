@@ -14,6 +14,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -51,8 +52,9 @@ def spin_node(node_factory, args=None) -> None:
     try:
         try:
             node = node_factory()
-        except ValueError as error:  # a bad parameter: say which, exit 2, no traceback
-            print(f"error: {error}", file=sys.stderr)
+        except (ValueError, ParameterException) as error:  # a bad parameter: say which, exit 2
+            print(f"error: start parameters: {str(error).removeprefix('start parameters: ')}",
+                  file=sys.stderr)
             raise SystemExit(2) from None
         executor = _executor()
         executor.add_node(node)
@@ -191,6 +193,17 @@ class GuardedParameterService(ParameterService):
             return SetParametersResult(successful=False, reason=f"refused: {error}")
 
 
+def _as_double(parameter: Parameter) -> Parameter:
+    """``parameter`` as a double if it is an integer or a string that reads as a number."""
+    if parameter.type_ == Parameter.Type.INTEGER:
+        return Parameter(parameter.name, Parameter.Type.DOUBLE, float(parameter.value))
+    if parameter.type_ == Parameter.Type.STRING:
+        number = _number_from_text(parameter.value)
+        if number is not None:
+            return Parameter(parameter.name, Parameter.Type.DOUBLE, number)
+    return parameter
+
+
 def _as_declared_type(node, parameter: Parameter) -> Parameter:
     """A number for a declared double parameter as a double.
 
@@ -204,13 +217,7 @@ def _as_declared_type(node, parameter: Parameter) -> Parameter:
     descriptor = node.describe_parameter(parameter.name)
     if descriptor.dynamic_typing or descriptor.type != ParameterType.PARAMETER_DOUBLE:
         return parameter
-    if parameter.type_ == Parameter.Type.INTEGER:
-        return Parameter(parameter.name, Parameter.Type.DOUBLE, float(parameter.value))
-    if parameter.type_ == Parameter.Type.STRING:
-        number = _number_from_text(parameter.value)
-        if number is not None:
-            return Parameter(parameter.name, Parameter.Type.DOUBLE, number)
-    return parameter
+    return _as_double(parameter)
 
 
 def _number_from_text(text: str) -> float | None:
@@ -265,8 +272,15 @@ def _executor():
 
 def declare(node, name: str, default, description: str, *, low: float | None = None,
             high: float | None = None, read_only: bool = False):
-    """Declare a parameter with a descriptor (range for numbers) and return its value."""
+    """Declare a parameter with a descriptor (range for numbers) and return its value.
+
+    A start-up override of a double written as an integer or a numeric string
+    (``-p kp:=20000000``) is taken as the double, as the parameter services do.
+    """
     descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    override = node._parameter_overrides.get(name)  # rclpy keeps the --ros-args -p values here
+    if isinstance(default, float) and override is not None:
+        node._parameter_overrides[name] = _as_double(override)
     if isinstance(default, bool):
         pass
     elif isinstance(default, int) and (low is not None or high is not None):

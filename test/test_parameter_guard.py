@@ -132,3 +132,33 @@ def test_a_dumped_parameter_file_loads_back(stage, tmp_path):
     failed = [(name, r.reason) for name, r in zip(settings, future.result().results) if not r.successful]
     assert not failed, failed
     assert _controller_parameters(probe) == before
+
+
+@pytest.mark.parametrize("executable,override", [
+    ("controller_node", "kp:=abc"), ("controller_node", "alpha:=3.0"),
+    ("plant_node", "substeps:=0"), ("carriage_encoder_node", "resolution:=fine"),
+    ("recorder_node", "segment_s:=0.0")])
+def test_a_bad_start_parameter_is_one_clean_line_and_exit_2(executable, override):
+    import subprocess
+    from ros_helpers import ros_env
+    run = subprocess.run([bin_path(executable), "--ros-args", "-p", override],
+                         env=ros_env(fresh_domain()), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, (run.returncode, run.stderr[-2000:])
+    lines = run.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: start parameters: ") and "Traceback" not in run.stderr, run.stderr
+    assert override.split(":=")[0] in lines[-1]
+
+
+def test_an_integer_start_value_of_a_double_parameter_is_taken(tmp_path):
+    from rcl_interfaces.srv import GetParameters
+    domain = fresh_domain()
+    process = start([bin_path("controller_node"), "--ros-args", "-r", f"__ns:={NS}",
+                     "-p", "kp:=20000000", "-p", "band:=2e-8"], domain)
+    probe = RosProbe(domain, "typing_probe")
+    try:
+        values = _call(probe, GetParameters, f"{NS}/controller/get_parameters",
+                       GetParameters.Request(names=["kp", "band"])).values
+        assert [v.double_value for v in values] == [2.0e7, 2.0e-8]
+    finally:
+        probe.close()
+        stop(process)
