@@ -9,6 +9,7 @@ depend on the control package.  ``Kc``-style gains (4.3) are given as ``kc``,
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from stage_sim.encoder import EncoderSpec
@@ -51,12 +52,26 @@ class Preset:
 
 _IDEAL_ENCODER = EncoderSpec(resolution=1.0e-9)
 
+#: force limits (N) with the anti-windup strategy that goes with them; see each preset's sources.
+#: Conditional integration holds the integral term while the command is saturated, so a long
+#: saturated move neither winds it up nor (as clamping would against a large P term) down.
+_ANTIWINDUP = "conditional_integration"
+_SINGLE_MASS_FORCE = {"output_limit": 10.0, "antiwindup": _ANTIWINDUP}
+_FLEXIBLE_FORCE = {"output_limit": 10.0, "antiwindup": _ANTIWINDUP}
+
+# nano_stage actuator estimate (Sec. 2.2.1 gives the relations, not the numbers): a small DC
+# motor drives the spindle; the force on the motor side is u = I K_T / i with i = lead / (2 pi).
+_NANO_TORQUE_CONSTANT = 0.03     # N m/A, K_T of a small DC motor (assumed)
+_NANO_PEAK_CURRENT = 2.0         # A, peak current of its amplifier (assumed)
+_NANO_SPINDLE_LEAD = 2.0e-3      # m per revolution (assumed)
+_NANO_FORCE_LIMIT = _NANO_PEAK_CURRENT * _NANO_TORQUE_CONSTANT * 2.0 * math.pi / _NANO_SPINDLE_LEAD
+
 _SINGLE_MASS_GAINS = {
     # Sec. 3.4.1: kp = 18 N/m, ki = 40 N/(m s), kd = 2.5 N s/m, alpha = 1, eta1 = 1e-8.
     # eta2 = 1 N of the thesis equals F_s = 1 N, so |phi| >= eta2 never holds in
     # stick (|phi| <= F_s); 0.1 N is used instead.
     "common": {"kp": 18.0, "ki": 40.0, "kd": 2.5, "alpha": 1.0, "eta1": 1.0e-8, "eta2": 0.1,
-               "friction_level": 1.0, "plant_mass": 1.0},
+               "friction_level": 1.0, "plant_mass": 1.0, **_SINGLE_MASS_FORCE},
     "pd": {"kd": 0.1},          # Fig. 3.3: kp = 18, kd = 0.1
     "pid": {},
     "reset_pid": {},
@@ -66,7 +81,7 @@ _FLEXIBLE = {
     # Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc per figure.
     "common": {"td": 0.02, "ti": 1.0 / 15.0, "eta1": 1.0e-4, "eta2": 0.02,
                "friction_level": 0.5, "internal_force_source": "model", "motor_mass": 1.0, "coupling_stiffness": 1000.0,
-               "coupling_damping": 10.0, "plant_mass": 1.1},
+               "coupling_damping": 10.0, "plant_mass": 1.1, **_FLEXIBLE_FORCE},
     "pd": {"kc": 4000.0},                     # Fig. 4.4, third plot: sticks with an error
     "pid": {"kc": 2500.0},                    # below the PID fold at Kc = 2730 (Sec. 4.4)
     "reset_pid": {"kc": 2500.0, "alpha": 0.0},   # Fig. 4.13
@@ -89,6 +104,8 @@ PRESETS: dict[str, Preset] = {
         sources={"masses": "m = 1 kg, Sec. 3.4.1", "friction": "F_s = 1 N, F_v = 0.5 N s/m, Sec. 3.4.1",
                  "target": "r = 0.2 m, Figs 3.3-3.5", "gains": "Sec. 3.4.1",
                  "band": "0.1 mm: not given in the thesis; chosen for this scale",
+                 "output_limit": "10 N with conditional integration: not in the thesis (which has no "
+                                 "saturation); chosen well above the 3.6 N the 0.2 m step needs",
                  "sample_time": "1 kHz with 10 integration steps: a choice, the thesis simulates in continuous time"},
     ),
     "single_mass_stribeck": Preset(
@@ -116,6 +133,9 @@ PRESETS: dict[str, Preset] = {
         sources={"plant": "Table 4.1: m1 = 1 kg, m2 = 0.1 kg, k = 1000 N/m, d = 10 N s/m, F_s = 0.5 N",
                  "gains": "Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc from Figs 4.4, 4.12-4.15",
                  "target": "5e-4 m, Fig. 4.4",
+                 "output_limit": "10 N with conditional integration: Ch. 4 has no saturation; chosen "
+                                 "above the 2.8 N peak of every strategy's default move, so the "
+                                 "Ch. 4 results do not change",
                  "td_motor": "Td1 = 0.02 s: Fig. 4.15 gives no value; chosen",
                  "eta1, eta2": "not given for Ch. 4; eta1 = ki * 1e-6/... chosen small, eta2 = 0.02 N < F_s",
                  "encoders": "ideal 1 nm on both masses: the thesis simulates exact states",
@@ -144,7 +164,8 @@ PRESETS: dict[str, Preset] = {
             # eta2 = 1 N (below the friction level F_s = 10 N, so resets can fire)
             "common": {"kp": 1.0e7, "ki": 1.0e8, "kd": 2.0e3, "eta1": 1.0, "eta2": 1.0,
                        "alpha": 1.0, "friction_level": _NANO_FS, "plant_mass": 172.6,
-                       "motor_mass": 171.0, "coupling_stiffness": 1.7e6, "coupling_damping": 550.0},
+                       "motor_mass": 171.0, "coupling_stiffness": 1.7e6, "coupling_damping": 550.0,
+                       "output_limit": _NANO_FORCE_LIMIT, "antiwindup": _ANTIWINDUP},
             "pd": {},
             "pid": {},
             "reset_pid": {},
@@ -180,6 +201,16 @@ PRESETS: dict[str, Preset] = {
                              "in from below without overshoot (ki/kp = 10/s against a 240 rad/s loop) "
                              "and settle in 0.3 s with no reset.",
                  "encoders": "motor 100 nm, carriage 1 nm (Sec. 2.1)",
+                 "output_limit": "estimate, 188.5 N with conditional integration. Sec. 2.2.1 relates "
+                                 "the amplifier command to the force, V_com = (u + d_s) i / (g_m K_T), "
+                                 "u = I K_T / i, without numbers. Assumed: a small DC motor with "
+                                 "K_T = 0.03 N m/A, an amplifier peak current of 2 A and a spindle "
+                                 "lead of 2 mm (i = lead / 2 pi = 3.18e-4 m/rad), so u_max = "
+                                 "2 A x 0.03 N m/A / 3.18e-4 m = 188.5 N. Check: the motor-side mass "
+                                 "m1 = 171 kg of Table 2.3 is then a rotor-plus-spindle inertia of "
+                                 "m1 i^2 = 1.7e-5 kg m^2, that of a small DC motor. The 1 um move "
+                                 "peaks at about 10 N; with d_f1 = 20000 N s/m the saturated stage "
+                                 "moves at most 188.5 / 20000 = 9.4 mm/s",
                  "gains": "Sec. 3.5.1",
                  "reference": "step: the thesis moves at 1 mm/s (Sec. 3.5), which covers the 1 um of "
                               "Fig. 3.9 in 1 ms, one sample at 1 kHz, so the move is a step at this "

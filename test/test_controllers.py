@@ -223,12 +223,14 @@ def test_reset_controller_does_not_reset_while_moving_with_the_force():
 
 @pytest.mark.parametrize("field, value, range_text", [
     ("alpha", 1.5, "[0, 1]"),
-    ("kp", 0.0, "> 0"),
-    ("eta1", -1.0, ">= 0"),
+    ("kp", 0.0, "(0, 1e+12] N/m"),
+    ("kp", 1.0e308, "(0, 1e+12] N/m"),
+    ("eta1", -1.0, "[0, 1e+15] N/s"),
     ("strategy", "bang_bang", "one of pd"),
     ("antiwindup", "magic", "back_calculation"),
     ("velocity_window", 0, "[1, 1000]"),
-    ("output_limit", -2.0, "> 0 N"),
+    ("output_limit", -2.0, "(0, 1e+09] N"),
+    ("output_limit", math.nan, "(0, 1e+09] N"),
 ])
 def test_config_problems_name_field_and_range(field, value, range_text):
     problems = ControllerConfig(**{field: value}).problems()

@@ -27,6 +27,64 @@ def gains_from_overall(kc: float, td: float, ti: float) -> tuple[float, float, f
 
 
 @dataclass(frozen=True)
+class FieldRange:
+    """Allowed values of a numeric field: ``low`` (exclusive if ``open_low``) to ``high`` (unit).
+
+    Every bound is finite.  ``unlimited`` fields also accept ``inf`` for "no limit".
+    The upper bounds keep every product a controller forms finite: with errors
+    below the travel (metres) and velocities below 1e7 m/s, the terms stay far
+    below the largest float.
+    """
+
+    low: float
+    high: float
+    unit: str
+    open_low: bool = False
+    unlimited: bool = False
+    integer: bool = False
+
+    def contains(self, value) -> bool:
+        """True if ``value`` is allowed."""
+        if isinstance(value, bool) or not isinstance(value, int if self.integer else (int, float)):
+            return False
+        if self.unlimited and value == math.inf:
+            return True
+        above = value > self.low if self.open_low else value >= self.low
+        return math.isfinite(value) and above and value <= self.high
+
+    def text(self) -> str:
+        """The range as a refusal states it, e.g. ``(0, 1e+12] N/m``."""
+        kind = "integer in " if self.integer else ""
+        extra = " (or inf for no limit)" if self.unlimited else ""
+        return (f"{kind}{'(' if self.open_low else '['}{self.low:g}, {self.high:g}] "
+                f"{self.unit}{extra}").replace(" ]", "]").strip()
+
+
+#: the numeric fields of :class:`ControllerConfig` and their allowed ranges
+RANGES = {
+    "kp": FieldRange(0.0, 1.0e12, "N/m", open_low=True),
+    "ki": FieldRange(0.0, 1.0e15, "N/(m s)"),
+    "kd": FieldRange(0.0, 1.0e9, "N s/m"),
+    "kd_motor": FieldRange(0.0, 1.0e9, "N s/m"),
+    "alpha": FieldRange(0.0, 1.0, ""),
+    "eta1": FieldRange(0.0, 1.0e15, "N/s"),
+    "eta2": FieldRange(0.0, 1.0e9, "N"),
+    "pd_kp": FieldRange(0.0, 1.0e12, "N/m"),
+    "pd_kd": FieldRange(0.0, 1.0e9, "N s/m"),
+    "friction_level": FieldRange(0.0, 1.0e9, "N"),
+    "motor_mass": FieldRange(0.0, 1.0e6, "kg"),
+    "coupling_stiffness": FieldRange(0.0, 1.0e12, "N/m"),
+    "coupling_damping": FieldRange(0.0, 1.0e9, "N s/m"),
+    "output_limit": FieldRange(0.0, 1.0e9, "N", open_low=True, unlimited=True),
+    "integral_limit": FieldRange(0.0, 1.0e9, "N", open_low=True, unlimited=True),
+    "tracking_time": FieldRange(0.0, 1.0e3, "s", open_low=True),
+    "velocity_window": FieldRange(1, 1000, "samples", integer=True),
+    "derivative_filter_time": FieldRange(0.0, 10.0, "s"),
+    "plant_mass": FieldRange(0.0, 1.0e6, "kg"),
+}
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """All controller settings; SI units (N, m, s).
 
@@ -94,49 +152,26 @@ class ControllerConfig:
         return self.strategy == "damped_reset" or self.strategy == "switched"
 
     def problems(self) -> list[str]:
-        """Every field outside its allowed range, each naming field and range."""
+        """Every field outside its allowed range (:data:`RANGES`), each naming field and range."""
         out: list[str] = []
 
         def check(name: str, ok: bool, allowed: str) -> None:
             if not ok:
                 out.append(f"{name}={getattr(self, name)!r} is outside the allowed range: {allowed}")
 
-        def finite_at_least(name: str, low: float, unit: str, strict: bool = False) -> None:
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float)) and math.isfinite(value) and (
-                value > low if strict else value >= low)
-            check(name, ok, f"finite, {'>' if strict else '>='} {low:g} {unit}")
-
         check("strategy", self.strategy in STRATEGIES, "one of " + ", ".join(STRATEGIES))
         check("antiwindup", self.antiwindup in ANTIWINDUP, "one of " + ", ".join(ANTIWINDUP))
         check("internal_force_source", self.internal_force_source in INTERNAL_FORCE_SOURCES,
               "one of " + ", ".join(INTERNAL_FORCE_SOURCES))
-        finite_at_least("kp", 0.0, "N/m", strict=True)
-        finite_at_least("ki", 0.0, "N/(m s)")
-        finite_at_least("kd", 0.0, "N s/m")
-        finite_at_least("kd_motor", 0.0, "N s/m")
-        check("alpha", isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha <= 1.0, "[0, 1]")
-        finite_at_least("eta1", 0.0, "N/s")
-        finite_at_least("eta2", 0.0, "N")
-        finite_at_least("pd_kd", 0.0, "N s/m")
-        finite_at_least("friction_level", 0.0, "N")
-        finite_at_least("motor_mass", 0.0, "kg")
-        finite_at_least("coupling_stiffness", 0.0, "N/m")
-        finite_at_least("coupling_damping", 0.0, "N s/m")
-        finite_at_least("plant_mass", 0.0, "kg")
-        check("output_limit", isinstance(self.output_limit, (int, float)) and self.output_limit > 0.0
-              and not math.isnan(self.output_limit), "> 0 N (inf for no limit)")
-        check("integral_limit", isinstance(self.integral_limit, (int, float))
-              and self.integral_limit > 0.0 and not math.isnan(self.integral_limit),
-              "> 0 N (inf for no limit)")
-        finite_at_least("tracking_time", 0.0, "s", strict=True)
-        finite_at_least("derivative_filter_time", 0.0, "s")
-        check("velocity_window", isinstance(self.velocity_window, int)
-              and 1 <= self.velocity_window <= 1000, "integer in [1, 1000] samples")
+        for name, field_range in RANGES.items():
+            value = getattr(self, name)
+            check(name, field_range.contains(value), field_range.text())
+        if out:
+            return out  # the rules below compare fields that must be in range first
         if self.strategy in ("pid", "reset_pid", "switched", "damped_reset"):
             check("ki", self.ki > 0.0, f"> 0 N/(m s) for strategy {self.strategy}")
         if self.strategy == "switched":
-            finite_at_least("pd_kp", 0.0, "N/m", strict=True)
+            check("pd_kp", self.pd_kp > 0.0, "> 0 N/m for strategy switched")
             check("friction_level", self.friction_level > 0.0,
                   "> 0 N for strategy switched (the F_s of switching condition 4.20c)")
             if self.internal_force_source == "acceleration":

@@ -22,6 +22,11 @@ anti-windup strategy decides what the integrator does meanwhile:
 ``integral_limit`` clamps ``i`` in every strategy.  A non-finite measurement or
 reference is refused: the output is 0 N (with friction, the stage stops), the
 fault is reported, and the state is left as it was.
+
+The finite-command rule: the command is always finite and within
+``[-output_limit, output_limit]``.  If the unsaturated output ``p + i + d`` is
+not finite (an overflow, a NaN), the output is 0 N with a fault, and the
+integral term keeps its value from before the sample.
 """
 from __future__ import annotations
 
@@ -151,6 +156,12 @@ class PidController:
         derivative = self._derivative_filter.update(
             -gains.kd * relative_velocity - self._motor_damping(motor_relative))
         unsaturated = proportional + self.integral + derivative
+        if not math.isfinite(unsaturated):
+            self._last_force = 0.0
+            return ControlOutput(0.0, error, proportional, self.integral, derivative, self.mode,
+                                 event=event, fault=f"non-finite command ({unsaturated!r} N = "
+                                 f"p {proportional!r} + i {self.integral!r} + d {derivative!r}): "
+                                 "command set to 0 N")
         limit = self.config.output_limit
         force = min(max(unsaturated, -limit), limit)
         output = ControlOutput(force, error, proportional, self.integral, derivative, self.mode,
