@@ -10,10 +10,23 @@
 A move request is one atomic ``set_parameters_atomically`` call on the
 controller node, so the target and the settings it names change together or
 not at all.  The request carries a unique ``goal_tag``; the controller echoes
-it on ``move/goal`` with the goal id.
+it on ``move/goal`` with the goal id, and again on the goal's ``move/result``.
+
+Before it sends, the client waits until its ``move/goal`` and ``move/result``
+subscriptions are matched with the controller's publishers, so the latched
+announcement of its goal cannot be missed.  What arrives is checked before it
+is believed: a message that is not a JSON object of the expected shape is
+dropped and listed in :attr:`StageClient.rejected`, and so is an announcement
+or result sent while anyone but the controller publishes on its topic, or a
+result that disagrees with its goal's announcement (tag, start time, strategy,
+setpoint) or with an earlier result of the same goal.  Anyone on the same ROS
+domain can still publish (see the security notes); these checks make a forged
+result detectable, not impossible.
 """
 from __future__ import annotations
 
+import json
+import time
 import uuid
 from dataclasses import dataclass
 
@@ -25,12 +38,17 @@ from std_srvs.srv import Trigger
 
 from stage_control import interface
 from stage_control.controllers import ControllerConfig
-from stage_control.ros_common import parse_json, spin_until
+from stage_control.ros_common import spin_until
 
 _FLOAT_FIELDS = {name for name in ControllerConfig.field_names()
                  if isinstance(getattr(ControllerConfig(), name), float)} | {
     "setpoint", "band", "dwell", "goal_timeout", "velocity_limit", "acceleration_limit",
     "jerk_limit", "snap_limit"}
+#: wall seconds a result or announcement waits before it is believed: a forger's publisher
+#: is then known to the graph even if its message overtook the discovery
+VERIFY_DELAY_S = 0.2
+#: how many rejected messages are kept for inspection
+MAX_REJECTED = 100
 
 
 @dataclass(frozen=True)
@@ -40,6 +58,36 @@ class MoveAnswer:
     accepted: bool
     goal_id: int | None
     reason: str
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _shape_problem(payload, required: dict) -> str:
+    """Why ``payload`` is not a JSON object with ``required`` fields of the right types."""
+    if not isinstance(payload, dict):
+        return f"not a JSON object: {type(payload).__name__}"
+    for name, check in required.items():
+        if name not in payload or not check(payload[name]):
+            return f"field {name!r} missing or of the wrong type ({payload.get(name)!r:.60})"
+    return ""
+
+
+def _goal_id(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value > 0
+
+
+_GOAL_FIELDS = {"goal_id": _goal_id, "tag": lambda v: isinstance(v, str),
+                "start_time_s": _number, "strategy": lambda v: isinstance(v, str),
+                "setpoint_m": _number}
+_RESULT_FIELDS = {"goal_id": _goal_id, "tag": lambda v: isinstance(v, str),
+                  "code": lambda v: v in interface.RESULT_CODES,
+                  "message": lambda v: isinstance(v, str), "end_time_s": _number}
+_FEEDBACK_FIELDS = {"goal_id": _goal_id, "time_s": _number,
+                    "error_m": lambda v: v is None or _number(v),
+                    "phase": lambda v: v in interface.PHASES,
+                    "resets": lambda v: isinstance(v, int) and not isinstance(v, bool)}
 
 
 class StageClient:
@@ -52,6 +100,7 @@ class StageClient:
             executor.add_node(node)
         self._executor = executor
         prefix = namespace.rstrip("/")
+        self._namespace = prefix or "/"
         controller = f"{prefix}/{interface.CONTROLLER_NODE}"
         self._parameters = node.create_client(SetParametersAtomically,
                                               f"{controller}/set_parameters_atomically")
@@ -59,24 +108,43 @@ class StageClient:
         self.results: dict[int, dict] = {}
         self.goals: dict[str, dict] = {}
         self.feedback: list[dict] = []
-        node.create_subscription(String, f"{prefix}/{interface.RESULT}", self._on_result,
-                                 interface.latched_qos())
-        node.create_subscription(String, f"{prefix}/{interface.GOAL}", self._on_goal,
-                                 interface.latched_qos())
+        #: ``(topic, reason, text)`` of every message that was not believed (the latest 100)
+        self.rejected: list[tuple[str, str, str]] = []
+        #: goal ids that got two different results that both looked genuine
+        self.conflicts: set[int] = set()
+        self._goals_by_id: dict[int, dict] = {}
+        self._unverified: list[tuple[float, str, dict]] = []  # (arrival, topic, payload)
+        self._topics = {interface.RESULT: f"{prefix}/{interface.RESULT}",
+                        interface.GOAL: f"{prefix}/{interface.GOAL}"}
+        self._result_subscription = node.create_subscription(
+            String, self._topics[interface.RESULT], lambda m: self._on_latched(interface.RESULT, m),
+            interface.latched_qos())
+        self._goal_subscription = node.create_subscription(
+            String, self._topics[interface.GOAL], lambda m: self._on_latched(interface.GOAL, m),
+            interface.latched_qos())
         node.create_subscription(String, f"{prefix}/{interface.FEEDBACK}", self._on_feedback,
                                  interface.stream_qos())
         self._feedback_callback = None
 
     def wait_for_server(self, timeout: float = 20.0) -> bool:
-        """True once the controller's parameter service answers."""
-        return self.spin_until(self._parameters.service_is_ready, timeout)
+        """True once the controller's parameter service answers and its ``move/goal`` and
+        ``move/result`` publishers are matched with this client's subscriptions."""
+        return self.spin_until(lambda: self._parameters.service_is_ready() and self._matched(),
+                               timeout)
 
     def request_move(self, target: float, timeout: float = 10.0, **settings) -> MoveAnswer:
         """Ask for a move to ``target`` (m) with optional settings (strategy, alpha, gains...)."""
         tag = f"{self.node.get_name()}-{uuid.uuid4().hex[:12]}"
         values = {"setpoint": target, "goal_tag": tag, **settings}
-        parameters = [Parameter(name, value=float(v) if name in _FLOAT_FIELDS and not isinstance(v, str)
-                                else v).to_parameter_msg() for name, v in values.items()]
+        for name, value in values.items():
+            if isinstance(value, str) and "\x00" in value:
+                return MoveAnswer(False, None, f"refused: {name} contains a NUL character, which "
+                                  "the middleware would cut off; not sent")
+        try:
+            parameters = [Parameter(name, value=float(v) if name in _FLOAT_FIELDS and _number(v)
+                                    else v).to_parameter_msg() for name, v in values.items()]
+        except (TypeError, ValueError) as error:
+            return MoveAnswer(False, None, f"refused: {error}; not sent")
         if not self.wait_for_server(timeout):
             return MoveAnswer(False, None, "controller not reachable (is the stage brought up?)")
         future = self._parameters.call_async(SetParametersAtomically.Request(parameters=parameters))
@@ -91,7 +159,9 @@ class StageClient:
         return MoveAnswer(True, goal_id, f"accepted goal {goal_id}")
 
     def wait_result(self, goal_id: int, timeout: float, on_feedback=None) -> dict | None:
-        """The result of ``goal_id`` (``None`` on timeout, wall seconds)."""
+        """The believed result of ``goal_id`` (``None`` on timeout, wall seconds).
+
+        A goal in :attr:`conflicts` got two different results: trust neither."""
         self._feedback_callback = on_feedback
         try:
             self.spin_until(lambda: goal_id in self.results, timeout)
@@ -108,21 +178,113 @@ class StageClient:
             return False, f"no answer within {timeout:g} s"
         return future.result().success, future.result().message
 
-    def _on_goal(self, message: String) -> None:
-        payload = parse_json(message)
-        self.goals[payload.get("tag", "")] = payload
+    def spin_until(self, predicate, timeout: float) -> bool:
+        """Process callbacks until ``predicate()`` holds or ``timeout`` wall seconds pass."""
+        def done():
+            self._verify_waiting()
+            return predicate()
+        return spin_until(self._executor, done, timeout)
 
-    def _on_result(self, message: String) -> None:
-        payload = parse_json(message)
-        self.results[payload["goal_id"]] = payload
+    # -- what arrives ------------------------------------------------------------------------
+    def _matched(self) -> bool:
+        """The controller's publishers of move/goal and move/result are matched with ours."""
+        return all(subscription.get_publisher_count() >= 1 and self._controller in self._senders(topic)
+                   for topic, subscription in self._subscriptions().items())
+
+    def _subscriptions(self) -> dict:
+        return {interface.GOAL: self._goal_subscription, interface.RESULT: self._result_subscription}
+
+    @property
+    def _controller(self) -> str:
+        return f"{self._namespace.rstrip('/')}/{interface.CONTROLLER_NODE}"
+
+    def _senders(self, topic: str) -> list[str]:
+        """Fully qualified names of the nodes the graph knows as publishers of ``topic``."""
+        return [f"{e.node_namespace.rstrip('/')}/{e.node_name}"
+                for e in self.node.get_publishers_info_by_topic(self._topics[topic])]
+
+    def _sender_problem(self, topic: str) -> str:
+        """Why the publishers on ``topic`` are not exactly the controller, or an empty string."""
+        senders, controller = self._senders(topic), self._controller
+        matched = self._subscriptions()[topic].get_publisher_count()
+        if senders != [controller] or matched > 1:
+            return (f"{topic} has {max(matched, len(senders))} publishers ({', '.join(senders) or 'none known'}); "
+                    f"only {controller} may publish it")
+        return ""
+
+    def _reject(self, topic: str, reason: str, text: str) -> None:
+        self.rejected.append((topic, reason, text[:200]))
+        del self.rejected[:-MAX_REJECTED]
+        self.node.get_logger().warn(f"ignored a {topic} message: {reason}")
+
+    def _parse(self, topic: str, message: String, required: dict):
+        try:
+            payload = json.loads(message.data)
+        except (ValueError, RecursionError) as error:
+            self._reject(topic, f"malformed JSON ({error})", message.data)
+            return None
+        problem = _shape_problem(payload, required)
+        if problem:
+            self._reject(topic, problem, message.data)
+            return None
+        return payload
+
+    def _on_latched(self, topic: str, message: String) -> None:
+        required = _GOAL_FIELDS if topic == interface.GOAL else _RESULT_FIELDS
+        payload = self._parse(topic, message, required)
+        if payload is None:
+            return
+        problem = self._sender_problem(topic)
+        if problem:
+            self._reject(topic, f"possibly forged: {problem}", message.data)
+            return
+        self._unverified.append((self._now(), topic, payload))
+        self._verify_waiting()
+
+    def _verify_waiting(self) -> None:
+        """Believe the messages that have waited VERIFY_DELAY_S with only the controller sending."""
+        now = self._now()
+        while self._unverified and now - self._unverified[0][0] >= VERIFY_DELAY_S:
+            _, topic, payload = self._unverified.pop(0)
+            problem = self._sender_problem(topic)
+            if not problem and topic == interface.RESULT:
+                problem = self._result_problem(payload)
+            if problem:
+                self._reject(topic, f"possibly forged: {problem}", json.dumps(payload))
+            elif topic == interface.GOAL:
+                self.goals[payload["tag"]] = payload
+                self._goals_by_id[payload["goal_id"]] = payload
+            else:
+                self.results[payload["goal_id"]] = payload
+
+    def _result_problem(self, result: dict) -> str:
+        """Why ``result`` disagrees with its goal or an earlier result, or an empty string."""
+        goal_id = result["goal_id"]
+        earlier = self.results.get(goal_id)
+        if earlier is not None and earlier != result:
+            self.conflicts.add(goal_id)
+            return f"a second, different result for goal {goal_id}"
+        goal = self._goals_by_id.get(goal_id)
+        if goal is None:
+            return ""  # ended before it started (no announcement), or announced before we joined
+        for field, goal_field in (("tag", "tag"), ("start_time_s", "start_time_s"),
+                                  ("strategy", "strategy"), ("setpoint_m", "setpoint_m")):
+            if result.get(field) != goal.get(goal_field):
+                return (f"{field}={result.get(field)!r:.60} does not match the announcement of goal "
+                        f"{goal_id} ({goal.get(goal_field)!r:.60})")
+        if not result["end_time_s"] >= goal["start_time_s"]:
+            return f"end_time_s={result['end_time_s']!r} is before the goal started"
+        return ""
 
     def _on_feedback(self, message: String) -> None:
-        payload = parse_json(message)
+        payload = self._parse(interface.FEEDBACK, message, _FEEDBACK_FIELDS)
+        if payload is None:
+            return
         self.feedback.append(payload)
         del self.feedback[:-1000]
         if self._feedback_callback is not None:
             self._feedback_callback(payload)
 
-    def spin_until(self, predicate, timeout: float) -> bool:
-        """Process callbacks until ``predicate()`` holds or ``timeout`` wall seconds pass."""
-        return spin_until(self._executor, predicate, timeout)
+    @staticmethod
+    def _now() -> float:
+        return time.monotonic()

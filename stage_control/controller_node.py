@@ -13,7 +13,17 @@ successful request, so the goal id is announced on the latched ``move/goal``
 topic, carrying the ``goal_tag`` string a client may set in the same request.  Feedback follows on ``move/feedback``, one result per goal on the
 latched ``move/result``; ``move/cancel`` (std_srvs/Trigger) cancels.  A new goal
 preempts the running one.  Gains may change between moves; a request that
-changes gains while a move runs without starting a new one is refused.
+changes gains while a move runs (or is accepted and waits for its first sample)
+without starting a new one is refused.
+
+Every request crosses one gate, :meth:`ControllerNode._refusal`: controller
+fields against their ranges (``controllers/config.py``), move settings against
+:data:`MOVE_RANGES`, the setpoint against the travel.  Every incoming reading is
+checked (shape, stamp) before use; a malformed one is dropped and counted on
+``/diagnostics``.  After the control law, :mod:`stage_control.safety` decides
+whether the loop diverged (non-finite state, outside the travel, saturated too
+long); a divergence or a non-finite command is a fault: 0 N from that sample
+on, the goal ends ``FAULT``, ``controller/state`` shows the phase ``faulted``.
 
 In lockstep the node answers the plant only while a move runs, so simulated
 time stands still between moves.  In realtime it controls on every sample and
@@ -22,6 +32,7 @@ holds the last setpoint between moves; if the carriage encoder goes silent for
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time as wall
 
@@ -35,8 +46,10 @@ from std_srvs.srv import Trigger
 from stage_control import interface
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
+from stage_control.controllers.config import RANGES, FieldRange
 from stage_control.goal import MoveGoal
 from stage_control.reference import MotionLimits, make_reference
+from stage_control.safety import DivergenceMonitor, SafetyLimits
 from stage_control.ros_common import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
 from stage_control.simulation import resolve_gains
@@ -47,23 +60,27 @@ assert interface.STATE_FIELDS == (
     "time", "goal_id", "reference", "reference_velocity", "measured_carriage", "measured_motor",
     "error", "force", "proportional", "integral", "derivative", "phase", "mode", "resets")
 
-#: parameter ranges of the controller fields (unit for the description)
-FIELD_UNITS = {
-    "kp": ("N/m", 0.0, None), "ki": ("N/(m s)", 0.0, None), "kd": ("N s/m", 0.0, None),
-    "kd_motor": ("N s/m", 0.0, None), "alpha": ("1", 0.0, 1.0), "eta1": ("N/s", 0.0, None),
-    "eta2": ("N", 0.0, None), "pd_kp": ("N/m", 0.0, None), "pd_kd": ("N s/m", 0.0, None),
-    "friction_level": ("N", 0.0, None), "motor_mass": ("kg", 0.0, None),
-    "coupling_stiffness": ("N/m", 0.0, None), "coupling_damping": ("N s/m", 0.0, None),
-    "output_limit": ("N", 0.0, None), "integral_limit": ("N", 0.0, None),
-    "tracking_time": ("s", 0.0, None), "derivative_filter_time": ("s", 0.0, None),
-    "plant_mass": ("kg", 0.0, None), "velocity_window": ("samples", 1, 1000),
-    "strategy": ("", None, None), "antiwindup": ("", None, None),
-    "internal_force_source": ("", None, None),
+#: units of the string fields (the numeric ones have theirs in config.RANGES)
+TEXT_FIELDS = ("strategy", "antiwindup", "internal_force_source")
+#: the node needs a finite command limit (the config also allows inf, for offline studies)
+OUTPUT_LIMIT = dataclasses.replace(RANGES["output_limit"], unlimited=False)
+#: allowed ranges of the move settings
+MOVE_RANGES = {
+    "band": FieldRange(1.0e-12, 1.0e-3, "m"),
+    "dwell": FieldRange(0.0, 3600.0, "s"),
+    "goal_timeout": FieldRange(1.0e-3, 3600.0, "s"),
+    "velocity_limit": FieldRange(1.0e-9, 10.0, "m/s"),
+    "acceleration_limit": FieldRange(1.0e-9, 1.0e4, "m/s^2"),
+    "jerk_limit": FieldRange(1.0e-9, 1.0e7, "m/s^3"),
+    "snap_limit": FieldRange(1.0e-9, 1.0e10, "m/s^4"),
 }
-MOVE_FIELDS = {"band": ("m", 1e-12, None), "dwell": ("s", 0.0, None),
-               "goal_timeout": ("s", 0.0, None), "velocity_limit": ("m/s", 0.0, None),
-               "acceleration_limit": ("m/s^2", 0.0, None), "jerk_limit": ("m/s^3", 0.0, None),
-               "snap_limit": ("m/s^4", 0.0, None), "reference": ("", None, None)}
+REFERENCES = ("step", "fourth_order")
+#: longest goal_tag (characters)
+MAX_TAG_LENGTH = 256
+#: a lockstep reading this many samples past the last one is taken as forged and dropped
+MAX_SAMPLE_JUMP = 1000
+#: a realtime reading stamped this far past the node's clock is dropped (s)
+MAX_FUTURE_STAMP_S = 1.0
 
 
 class ControllerNode(StageNode):
@@ -87,6 +104,13 @@ class ControllerNode(StageNode):
         self.stale_timeout = declare(self, "stale_timeout", 0.05,
                                      "realtime: fault when the carriage encoder is older (s)", low=1e-3,
                                      read_only=True)
+        self.safety = DivergenceMonitor(SafetyLimits(
+            self.travel[0], self.travel[1],
+            margin=declare(self, "travel_margin", 1.0e-3, "fault when a reading is this far "
+                           "outside the travel (m)", low=0.0, high=1.0, read_only=True),
+            saturation_timeout=declare(self, "saturation_timeout", 10.0, "fault when the command "
+                                       "stays saturated longer (s of stage time)", low=1e-3,
+                                       high=3600.0, read_only=True)))
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
                                           "target of the carriage (m); setting it starts a move")
@@ -101,6 +125,7 @@ class ControllerNode(StageNode):
         self.goal_count = 0
         self.hold_position = float(preset.start)
         self.faulted = ""
+        self.fault_count = 0
         self.last_sample = -1
         self.latest: dict[str, tuple[int, float]] = {}
         self.last_carriage_wall = None
@@ -121,15 +146,16 @@ class ControllerNode(StageNode):
         self.result_publisher = self.create_publisher(String, interface.RESULT, interface.latched_qos())
         self.goal_publisher = self.create_publisher(String, interface.GOAL, interface.latched_qos())
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
-        self.create_subscription(JointState, interface.CARRIAGE_ENCODER,
-                                 lambda m: self._on_reading("carriage", m), qos)
-        self.create_subscription(JointState, interface.MOTOR_ENCODER,
-                                 lambda m: self._on_reading("motor", m), qos)
-        self.create_service(Trigger, interface.CANCEL, self._on_cancel)
+        self.create_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
+            lambda m: self._on_reading("carriage", m), "carriage_reading"), qos)
+        self.create_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
+            lambda m: self._on_reading("motor", m), "motor_reading"), qos)
+        self.create_service(Trigger, interface.CANCEL, self.guard(
+            self._on_cancel, "cancel", answer=_refuse_trigger))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._config_publisher = publish_run_config(self)
         wall_clock = _wall_clock()
-        self.create_timer(1.0, self._publish_diagnostics, clock=wall_clock)
+        self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=wall_clock)
         if self.mode == "realtime":
             self.create_timer(self.stale_timeout / 2.0, self._check_stale, clock=wall_clock)
         for warning in self.config.warnings():
@@ -147,20 +173,29 @@ class ControllerNode(StageNode):
         base = ControllerConfig(strategy=preset.default_strategy)
         values = {}
         for name in ControllerConfig.field_names():
-            unit, low, high = FIELD_UNITS[name]
             value = defaults.get(name, getattr(base, name))
+            if name in TEXT_FIELDS:
+                values[name] = declare(self, name, value, f"controller field {name}, "
+                                       "see stage_control/controllers/config.py")
+                continue
+            field_range = OUTPUT_LIMIT if name == "output_limit" else RANGES[name]
             if isinstance(getattr(base, name), float):
                 value = float(value)
-            values[name] = declare(self, name, value, f"controller field {name} ({unit}), "
-                                   "see stage_control/controllers/config.py", low=low, high=high)
+            high = math.inf if field_range.unlimited else field_range.high
+            values[name] = declare(self, name, value, f"controller field {name}: "
+                                   f"{field_range.text()}, see stage_control/controllers/config.py",
+                                   low=field_range.low, high=high)
         limits = MotionLimits(**preset.motion_limits) if preset.motion_limits else MotionLimits()
         move_defaults = {"band": preset.band, "dwell": preset.dwell, "goal_timeout": preset.duration,
                          "velocity_limit": limits.velocity, "acceleration_limit": limits.acceleration,
                          "jerk_limit": limits.jerk, "snap_limit": limits.snap,
                          "reference": preset.reference}
-        for name, (unit, low, high) in MOVE_FIELDS.items():
-            values[name] = declare(self, name, move_defaults[name], f"move setting {name} ({unit})",
-                                   low=low, high=high)
+        for name, field_range in MOVE_RANGES.items():
+            values[name] = declare(self, name, float(move_defaults[name]),
+                                   f"move setting {name}: {field_range.text()}",
+                                   low=field_range.low, high=field_range.high)
+        values["reference"] = declare(self, "reference", move_defaults["reference"],
+                                      "move setting reference: " + " or ".join(REFERENCES))
         return values
 
     @staticmethod
@@ -187,20 +222,27 @@ class ControllerNode(StageNode):
         return SetParametersResult(successful=True, reason=f"accepted goal {goal_id}")
 
     def _refusal(self, candidate: dict, starts_move: bool) -> str:
-        """Why a request is refused, or an empty string."""
+        """Why a request is refused, or an empty string: the one gate of every setting."""
         try:
             config = self._config_from(candidate)
         except TypeError as error:
             return f"refused: {error}"
         problems = config.problems()
+        if not OUTPUT_LIMIT.contains(config.output_limit):
+            problems.append(f"output_limit={config.output_limit!r} is outside the allowed range: "
+                            f"{OUTPUT_LIMIT.text()}")
+        for name, field_range in MOVE_RANGES.items():
+            if not field_range.contains(candidate[name]):
+                problems.append(f"{name}={candidate[name]!r} is outside the allowed range: "
+                                f"{field_range.text()}")
         if problems:
             return "refused: " + problems[0]
-        if candidate["reference"] not in ("step", "fourth_order"):
-            return f"refused: reference={candidate['reference']!r}: allowed values are step, fourth_order"
-        for name in ("velocity_limit", "acceleration_limit", "jerk_limit", "snap_limit"):
-            value = candidate[name]
-            if not (math.isfinite(value) and value > 0.0):
-                return f"refused: {name}={value!r} is outside the allowed range: finite, > 0"
+        if candidate["reference"] not in REFERENCES:
+            return (f"refused: reference={candidate['reference']!r}: allowed values are "
+                    + ", ".join(REFERENCES))
+        tag = candidate["goal_tag"]
+        if not (isinstance(tag, str) and len(tag) <= MAX_TAG_LENGTH):
+            return f"refused: goal_tag: a string of at most {MAX_TAG_LENGTH} characters"
         setpoint = candidate["setpoint"]
         low, high = self.travel
         if not (isinstance(setpoint, float) and math.isfinite(setpoint) and low <= setpoint <= high):
@@ -208,10 +250,13 @@ class ControllerNode(StageNode):
                     "(travel limits)")
         if starts_move and self.faulted:
             return f"refused: controller is faulted ({self.faulted}); call move/cancel to clear"
-        if not starts_move and self.goal is not None:
+        waiting = self.goal if self.goal is not None else self._pending_goal
+        if not starts_move and waiting is not None:
             changed = [n for n in candidate if candidate[n] != self.values[n] and n != "goal_tag"]
             if changed:
-                return (f"refused: {', '.join(changed)} cannot change during move {self.goal.goal_id}; "
+                goal_id = self.goal.goal_id if self.goal is not None else self._pending_goal[0]
+                state = "" if self.goal is not None else " (accepted, waiting for its first sample)"
+                return (f"refused: {', '.join(changed)} cannot change during move {goal_id}{state}; "
                         "set them together with a new setpoint, or after the result")
         return ""
 
@@ -239,14 +284,14 @@ class ControllerNode(StageNode):
         else:
             self.controller.start_move()
         self.goal_count += 1
-        self._pending_goal = (self.goal_count, start, dict(self.values))
+        self._pending_goal = (self.goal_count, start, dict(self.values), self.config)
         if self.mode == "lockstep" and self.last_sample >= 0 and waiting_sample:
             # time stands still between moves: the waiting sample starts the move now
             self._control(self.last_sample)
         return self.goal_count
 
     def _activate_pending(self, time: float) -> None:
-        goal_id, start, values = self._pending_goal
+        goal_id, start, values, config = self._pending_goal
         self._pending_goal = None
         reference = make_reference(values["reference"], start, values["setpoint"],
                                    self._limits(values), start_time=time)
@@ -254,12 +299,12 @@ class ControllerNode(StageNode):
                              strategy=values["strategy"], reference=reference, start_time=time,
                              band=values["band"], dwell=values["dwell"],
                              timeout=values["goal_timeout"], sample_time=self.sample_time,
-                             controller=self.config.as_dict())
+                             controller=config.as_dict(), tag=values["goal_tag"])
         self.hold_position = values["setpoint"]
         self._resets_before = self.controller.reset_count
         self._switches_before = self.controller.switch_count
         self._next_feedback = time
-        self.goal_publisher.publish(json_message({**self.goal.description(), "tag": values["goal_tag"]}))
+        self.goal_publisher.publish(json_message(self.goal.description()))
 
     def _finish(self, code: str, message: str) -> None:
         goal, self.goal = self.goal, None
@@ -272,10 +317,10 @@ class ControllerNode(StageNode):
 
     def _drop_pending(self, code: str, message: str) -> int:
         """End an accepted goal that has not had a sample yet; returns its id."""
-        goal_id = self._pending_goal[0]
+        goal_id, values = self._pending_goal[0], self._pending_goal[2]
         self._pending_goal = None
         self.result_publisher.publish(json_message(
-            {"goal_id": goal_id, "code": code, "message": message,
+            {"goal_id": goal_id, "tag": values["goal_tag"], "code": code, "message": message,
              "end_time_s": self.last_sample * self.sample_time}))
         return goal_id
 
@@ -291,6 +336,7 @@ class ControllerNode(StageNode):
         elif self.faulted:
             response.success, response.message = True, f"fault cleared ({self.faulted})"
             self.faulted = ""
+            self.safety.reset()
         else:
             response.success, response.message = False, "no move to cancel"
         return response
@@ -298,13 +344,18 @@ class ControllerNode(StageNode):
     # -- the loop --------------------------------------------------------------------------
     goal: MoveGoal | None = None
     faulted = ""
+    fault_count = 0
     _pending_goal = None
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
     def _on_reading(self, joint: str, message: JointState) -> None:
+        problem = self._reading_problem(joint, message)
+        if problem:
+            self.count_drop(f"{joint}_reading", problem)
+            return
         k = sample_index(message.header.stamp, self.sample_time)
         repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
-        self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
+        self.latest[joint] = (k, float(message.position[0]))
         if joint == "carriage":
             self.last_carriage_wall = wall.monotonic()
         if not self._ready(k):
@@ -320,6 +371,26 @@ class ControllerNode(StageNode):
         if self.mode == "lockstep" and self.goal is None and self._pending_goal is None:
             return  # no move: let time stand still
         self._control(k)
+
+    def _reading_problem(self, joint: str, message: JointState) -> str:
+        """Why a reading cannot be used, or an empty string (a NaN position is used: it faults)."""
+        if len(message.position) != 1:
+            return f"{len(message.position)} positions, expected 1"
+        if len(message.name) not in (0, 1) or (message.name and message.name[0] != joint):
+            return f"joint names {list(message.name)[:3]!r}, expected [{joint!r}]"
+        stamp_msg = message.header.stamp
+        if stamp_msg.sec < 0 or stamp_msg.nanosec >= 1_000_000_000:
+            return f"stamp {stamp_msg.sec} s {stamp_msg.nanosec} ns is not a valid time"
+        k = sample_index(stamp_msg, self.sample_time)
+        if self.mode == "lockstep":
+            if self.last_sample >= 0 and k > self.last_sample + MAX_SAMPLE_JUMP:
+                return (f"sample {k} is more than {MAX_SAMPLE_JUMP} samples past the last one "
+                        f"({self.last_sample})")
+        else:
+            now = self.get_clock().now().nanoseconds * 1e-9
+            if k * self.sample_time > now + MAX_FUTURE_STAMP_S:
+                return f"stamped {k * self.sample_time - now:.3g} s in the future"
+        return ""
 
     def _ready(self, k: int) -> bool:
         """All readings the strategy needs for sample ``k`` are in."""
@@ -344,6 +415,12 @@ class ControllerNode(StageNode):
         reference = (self.goal.reference.sample(time) if self.goal is not None
                      else ReferenceSample(self.hold_position, 0.0))
         output = self.controller.update(Measurement(time, carriage, motor), reference)
+        fault = output.fault or self.safety.check(time, carriage, motor, output.force, output.saturated)
+        if fault:
+            output = dataclasses.replace(output, force=0.0, fault=fault)
+            self.faulted = fault
+            self.fault_count += 1
+            self.get_logger().error(f"fault: {fault}")
         self._publish_command(time, output.force)
         self.samples_processed += 1
         resets = self.controller.reset_count - self._resets_before
@@ -355,7 +432,6 @@ class ControllerNode(StageNode):
                 {"goal_id": goal_id, "kind": output.event.kind, "time_s": output.event.time,
                  "error_m": output.event.error, **output.event.values}))
         if output.fault:
-            self.faulted = output.fault
             if self.goal is not None:
                 self._finish(interface.FAULT, output.fault)
             return
@@ -380,7 +456,7 @@ class ControllerNode(StageNode):
         self.command_publisher.publish(message)
 
     def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
-        phase = self.goal.phase if self.goal is not None else ("faulted" if self.faulted else "idle")
+        phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None else "idle")
         message = self._state_message  # reused, layout set once; entries in STATE_FIELDS order
         message.data = [float(time), float(self.goal.goal_id if self.goal else 0),
                         float(reference.position), float(reference.velocity), float(carriage),
@@ -412,10 +488,17 @@ class ControllerNode(StageNode):
             status.level, status.message = DiagnosticStatus.OK, "idle"
         status.values = [KeyValue(key=k, value=str(v)) for k, v in (
             ("strategy", self.config.strategy), ("goals", self.goal_count),
-            ("samples", self.samples_processed), ("last_sample", self.last_sample))]
+            ("samples", self.samples_processed), ("last_sample", self.last_sample),
+            ("fault", self.faulted), ("faults", self.fault_count), *self.drop_values())]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_publisher.publish(array)
+
+
+def _refuse_trigger(request, response, reason: str):
+    """Answer of a Trigger request whose callback failed."""
+    response.success, response.message = False, f"refused: {reason}"
+    return response
 
 
 def _wall_clock():

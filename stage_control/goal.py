@@ -7,7 +7,10 @@ enough).  It then ends with ``SUCCEEDED``; a goal still running after its
 timeout ends with ``TIMEOUT``.  The other terminal codes (``PREEMPTED``,
 ``CANCELED``, ``FAULT``) are decided by the node.  The result carries the
 settling metrics of :mod:`stage_control.metrics` computed over the goal's own
-samples, so the bag analysis of the same samples gives the same numbers.
+samples, so the bag analysis of the same samples gives the same numbers.  The
+announcement and the result both carry the request's ``tag`` and the goal's
+``start_time_s``, so a client can check that a result answers the goal it saw
+announced.
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ class MoveGoal:
     timeout: float
     sample_time: float
     controller: dict = field(default_factory=dict)
+    tag: str = ""
     times: list = field(default_factory=list)
     measured: list = field(default_factory=list)
     forces: list = field(default_factory=list)
@@ -47,7 +51,7 @@ class MoveGoal:
                 "strategy": self.strategy, "start_time_s": self.start_time,
                 "reference_end_s": self.reference.end_time, "band_m": self.band,
                 "dwell_s": self.dwell, "timeout_s": self.timeout,
-                "sample_time_s": self.sample_time, "controller": self.controller}
+                "sample_time_s": self.sample_time, "controller": self.controller, "tag": self.tag}
 
     def update(self, time: float, measured_carriage: float, force: float, resets: int,
                switches: int) -> str | None:
@@ -79,12 +83,17 @@ class MoveGoal:
 
     def result(self, code: str, message: str) -> dict:
         """JSON-ready result (interface.RESULT) with the metrics of the goal's samples."""
-        payload = {"goal_id": self.goal_id, "code": code, "message": message,
+        payload = {"goal_id": self.goal_id, "tag": self.tag, "code": code, "message": message,
                    "strategy": self.strategy, "setpoint_m": self.setpoint,
+                   "start_time_s": self.start_time,
                    "end_time_s": self.times[-1] if self.times else self.start_time}
         if self.times:
-            metrics = compute_metrics(self.times, self.measured, self.setpoint, self.start,
-                                      self.reference.end_time, band=self.band, dwell=self.dwell,
-                                      resets=self.resets, switches=self.switches, force=self.forces)
-            payload.update(metrics.as_dict())
+            try:
+                metrics = compute_metrics(self.times, self.measured, self.setpoint, self.start,
+                                          self.reference.end_time, band=self.band, dwell=self.dwell,
+                                          resets=self.resets, switches=self.switches, force=self.forces)
+            except (ValueError, ArithmeticError) as error:  # a result goes out in any case
+                payload["metrics_error"] = f"{type(error).__name__}: {error}"
+            else:
+                payload.update(metrics.as_dict())
         return payload

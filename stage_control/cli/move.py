@@ -2,7 +2,9 @@
 
 Prints the immediate answer (accepted with its goal id, or refused with the
 reason).  With ``--wait`` it then prints feedback and the result; the exit
-status is 0 only when the move SUCCEEDED.  Without ``--wait`` it is 0 when the
+status is 0 only when the move SUCCEEDED, by a result the client believes (see
+:mod:`stage_control.client`: a result that looks forged is ignored and reported
+on stderr).  Without ``--wait`` it is 0 when the
 move was accepted.  A refused move exits with 1, a bad argument with 2.
 """
 from __future__ import annotations
@@ -59,10 +61,16 @@ def main(argv: list[str] | None = None) -> int:
 
         def show(feedback):
             if feedback["goal_id"] == answer.goal_id:
-                print(f"  t={feedback['time_s']:9.3f} s  error={feedback['error_m'] * 1e9:10.1f} nm  "
+                print(f"  t={feedback['time_s']:9.3f} s  error={_nm(feedback['error_m'])} nm  "
                       f"{feedback['phase']:<9} resets={feedback['resets']}", flush=True)
 
         result = client.wait_result(answer.goal_id, args.timeout, None if args.json else show)
+        for topic, reason, _ in client.rejected:
+            print(f"warning: ignored a {topic} message: {reason}", file=sys.stderr)
+        if answer.goal_id in client.conflicts:
+            print(f"goal {answer.goal_id}: two different results arrived; someone else publishes "
+                  "move/result, trust neither", file=sys.stderr)
+            return 1
         if result is None:
             print(f"no result within {args.timeout:g} s", file=sys.stderr)
             return 1
@@ -71,13 +79,19 @@ def main(argv: list[str] | None = None) -> int:
         else:
             settle = result.get("settling_time_s")
             print(f"goal {result['goal_id']}: {result['code']} - {result['message']}; "
-                  f"settling time {settle if settle is None else round(settle, 4)} s, "
-                  f"final error {result.get('final_error_m', float('nan')) * 1e9:.1f} nm, "
+                  f"settling time {settle if not isinstance(settle, (int, float)) else round(settle, 4)} s, "
+                  f"final error {_nm(result.get('final_error_m'))} nm, "
                   f"resets {result.get('resets')}")
         return 0 if result["code"] == interface.SUCCEEDED else 1
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _nm(metres) -> str:
+    """A length in m as nm for the summary lines (``nan`` when unknown)."""
+    value = metres * 1e9 if isinstance(metres, (int, float)) else float("nan")
+    return f"{value:10.1f}"
 
 
 if __name__ == "__main__":
