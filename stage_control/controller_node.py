@@ -306,9 +306,9 @@ class ControllerNode(StageNode):
         self._next_feedback = time
         self.goal_publisher.publish(json_message(self.goal.description()))
 
-    def _finish(self, code: str, message: str) -> None:
+    def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None
-        self.result_publisher.publish(json_message(goal.result(code, message)))
+        self.result_publisher.publish(json_message(goal.result(code, message, end_time)))
         self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
 
     def _reference_now(self) -> float:
@@ -366,7 +366,13 @@ class ControllerNode(StageNode):
             if repeated and self._answered is not None and self._answered[0] == k:
                 sample, force = self._answered
                 self._publish_command(sample * self.sample_time, force)  # our answer was lost
-            return
+                return
+            if not (repeated and k < self.last_sample):
+                return
+            # the plant still waits at k, so the readings past k were not its own (forged, or
+            # from a plant before a restart): go back to the plant's sample
+            self.count_drop(f"{joint}_reading", f"samples {k + 1}-{self.last_sample} were not "
+                            f"the plant's: back to sample {k}")
         self.last_sample = k
         if self.mode == "lockstep" and self.goal is None and self._pending_goal is None:
             return  # no move: let time stand still
@@ -433,7 +439,7 @@ class ControllerNode(StageNode):
                  "error_m": output.event.error, **output.event.values}))
         if output.fault:
             if self.goal is not None:
-                self._finish(interface.FAULT, output.fault)
+                self._finish(interface.FAULT, output.fault, end_time=time)
             return
         if self.goal is None:
             return

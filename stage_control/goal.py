@@ -81,12 +81,15 @@ class MoveGoal:
         """Latest carriage error (m), NaN before the first sample."""
         return self.measured[-1] - self.setpoint if self.measured else math.nan
 
-    def result(self, code: str, message: str) -> dict:
-        """JSON-ready result (interface.RESULT) with the metrics of the goal's samples."""
+    def result(self, code: str, message: str, end_time: float | None = None) -> dict:
+        """JSON-ready result (interface.RESULT) with the metrics of the goal's samples.
+
+        ``end_time`` (s) is the sample the goal ended at, if not its last one (a fault)."""
         payload = {"goal_id": self.goal_id, "tag": self.tag, "code": code, "message": message,
                    "strategy": self.strategy, "setpoint_m": self.setpoint,
                    "start_time_s": self.start_time,
-                   "end_time_s": self.times[-1] if self.times else self.start_time}
+                   "end_time_s": end_time if end_time is not None
+                   else self.times[-1] if self.times else self.start_time}
         if self.times:
             try:
                 metrics = compute_metrics(self.times, self.measured, self.setpoint, self.start,

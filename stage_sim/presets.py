@@ -120,7 +120,8 @@ PRESETS: dict[str, Preset] = {
         band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
         sources={"friction": "F_s = 1 N with F_c = 0.5 N and delta = 20 s/m: the thesis gives no "
                              "numbers; chosen so that PID (kp = 18, kd = 2.5, ki = 40) hunts as in Fig. 3.4",
-                 "gains": "Figs 3.3-3.4"},
+                 "gains": "Figs 3.3-3.4",
+                 "output_limit": "10 N with conditional integration, as single_mass"},
     ),
     "flexible_benchmark": Preset(
         name="flexible_benchmark",
