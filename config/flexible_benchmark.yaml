@@ -22,7 +22,7 @@
     pd_kp: 5000.0       # N/m, PD phase of the switched strategy (Sec. 4.6.1)
     pd_kd: 100.0        # N s/m
     alpha: 0.0
-    output_limit: 10.0  # N, chosen above every strategy's peak (presets.py)
+    output_limit: 100.0 # N, chosen far above every strategy's peak (presets.py)
     antiwindup: conditional_integration
     band: 1.0e-6        # m
     dwell: 0.5          # s

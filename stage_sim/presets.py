@@ -57,7 +57,7 @@ _IDEAL_ENCODER = EncoderSpec(resolution=1.0e-9)
 #: saturated move neither winds it up nor (as clamping would against a large P term) down.
 _ANTIWINDUP = "conditional_integration"
 _SINGLE_MASS_FORCE = {"output_limit": 10.0, "antiwindup": _ANTIWINDUP}
-_FLEXIBLE_FORCE = {"output_limit": 10.0, "antiwindup": _ANTIWINDUP}
+_FLEXIBLE_FORCE = {"output_limit": 100.0, "antiwindup": _ANTIWINDUP}
 
 # nano_stage actuator estimate (Sec. 2.2.1 gives the relations, not the numbers): a small DC
 # motor drives the spindle; the force on the motor side is u = I K_T / i with i = lead / (2 pi).
@@ -134,8 +134,9 @@ PRESETS: dict[str, Preset] = {
         sources={"plant": "Table 4.1: m1 = 1 kg, m2 = 0.1 kg, k = 1000 N/m, d = 10 N s/m, F_s = 0.5 N",
                  "gains": "Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc from Figs 4.4, 4.12-4.15",
                  "target": "5e-4 m, Fig. 4.4",
-                 "output_limit": "10 N with conditional integration: Ch. 4 has no saturation; chosen "
-                                 "above the 2.8 N peak of every strategy's default move, so the "
+                 "output_limit": "100 N with conditional integration: Ch. 4 has no saturation; chosen "
+                                 "far above the 2.8 N peak of every strategy's default move (and the "
+                                 "5 N a 5e-4 m error gives at the largest swept Kc = 1e4 N/m), so the "
                                  "Ch. 4 results do not change",
                  "td_motor": "Td1 = 0.02 s: Fig. 4.15 gives no value; chosen",
                  "eta1, eta2": "not given for Ch. 4; eta1 = ki * 1e-6/... chosen small, eta2 = 0.02 N < F_s",
