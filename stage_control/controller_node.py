@@ -49,9 +49,9 @@ from stage_control.controllers import (
 from stage_control.controllers.config import RANGES, FieldRange
 from stage_control.goal import MoveGoal
 from stage_control.reference import MotionLimits, make_reference
-from stage_control.safety import DivergenceMonitor, SafetyLimits
 from stage_control.ros_common import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
+from stage_control.safety import DivergenceMonitor, SafetyLimits
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
 
@@ -60,7 +60,7 @@ assert interface.STATE_FIELDS == (
     "time", "goal_id", "reference", "reference_velocity", "measured_carriage", "measured_motor",
     "error", "force", "proportional", "integral", "derivative", "phase", "mode", "resets")
 
-#: units of the string fields (the numeric ones have theirs in config.RANGES)
+#: controller fields that are names, not numbers (the numbers have their ranges in config.RANGES)
 TEXT_FIELDS = ("strategy", "antiwindup", "internal_force_source")
 #: the node needs a finite command limit (the config also allows inf, for offline studies)
 OUTPUT_LIMIT = dataclasses.replace(RANGES["output_limit"], unlimited=False)
@@ -104,13 +104,6 @@ class ControllerNode(StageNode):
         self.stale_timeout = declare(self, "stale_timeout", 0.05,
                                      "realtime: fault when the carriage encoder is older (s)", low=1e-3,
                                      read_only=True)
-        self.safety = DivergenceMonitor(SafetyLimits(
-            self.travel[0], self.travel[1],
-            margin=declare(self, "travel_margin", 1.0e-3, "fault when a reading is this far "
-                           "outside the travel (m)", low=0.0, high=1.0, read_only=True),
-            saturation_timeout=declare(self, "saturation_timeout", 10.0, "fault when the command "
-                                       "stays saturated longer (s of stage time)", low=1e-3,
-                                       high=3600.0, read_only=True)))
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
                                           "target of the carriage (m); setting it starts a move")
@@ -120,6 +113,13 @@ class ControllerNode(StageNode):
         if problems:
             raise ValueError(f"start parameters: {problems.removeprefix('refused: ')}")
         self.config = self._config_from(self.values)
+        self.safety = DivergenceMonitor(SafetyLimits(
+            self.travel[0], self.travel[1],
+            margin=declare(self, "travel_margin", 1.0e-3, "fault when a reading is this far "
+                           "outside the travel (m)", low=0.0, high=1.0, read_only=True),
+            saturation_timeout=declare(self, "saturation_timeout", 10.0, "fault when the command "
+                                       "stays saturated longer (s of stage time)", low=1e-3,
+                                       high=3600.0, read_only=True)))
         self.controller = None
         self.goal: MoveGoal | None = None
         self.goal_count = 0
@@ -355,7 +355,7 @@ class ControllerNode(StageNode):
             return
         k = sample_index(message.header.stamp, self.sample_time)
         repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
-        self.latest[joint] = (k, float(message.position[0]))
+        self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
         if joint == "carriage":
             self.last_carriage_wall = wall.monotonic()
         if not self._ready(k):
@@ -494,9 +494,10 @@ class ControllerNode(StageNode):
             status.level, status.message = DiagnosticStatus.OK, "idle"
         status.values = [KeyValue(key=k, value=str(v)) for k, v in (
             ("strategy", self.config.strategy), ("goals", self.goal_count),
-            ("samples", self.samples_processed), ("last_sample", self.last_sample),
-            ("fault", self.faulted), ("faults", self.fault_count), *self.drop_values())]
+            ("samples", self.samples_processed), ("last_sample", self.last_sample))]
         array = DiagnosticArray(status=[status])
+        status.values += [KeyValue(key=k, value=str(v)) for k, v in (
+            ("fault", self.faulted), ("faults", self.fault_count), *self.drop_values())]
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_publisher.publish(array)
 
