@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import pytest
 
-from ros_helpers import RosProbe, fresh_domain, start, stop, wait_until
+from ros_helpers import RosProbe, fresh_domain, start, stop
 from stage_control import interface
 from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample, make_controller
 from stage_control.controllers.config import RANGES
