@@ -8,7 +8,8 @@ PACKAGE = "stage_control"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_control.design", "stage_sim"],
+    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_control.design", "stage_sim",
+              "stage_control.bridge"],
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
@@ -37,6 +38,8 @@ setup(
             "controller_node = stage_control.controller_node:main",
             "recorder_node = stage_control.recorder_node:main",
             "stage-analyze = stage_control.cli.analyze:main",
+            "hardware_bridge = stage_control.bridge.bridge_node:main",
+            "stage-target-emulator = stage_control.cli.target_emulator:main",
         ],
     },
 )

@@ -1,0 +1,289 @@
+"""``hardware_bridge`` node: the encoder topics and the force command, served by a real-time target.
+
+Wiring only: packets are :mod:`.protocol`, force <-> voltage is :mod:`.amplifier`,
+the sequence and lateness rules are :mod:`.link`.  A receiver thread takes the
+target's SAMPLE datagrams from a UDP socket (loopback by default; another
+address only with ``allow_non_loopback``), converts the counts to metres with
+the encoder resolutions and publishes them on ``motor_encoder/position`` and
+``carriage_encoder/position``, exactly as the encoder nodes do, stamped with the
+target's sample time so both readings of a sample carry the same stamp.  Each
+``command`` (WrenchStamped, force.x in N) goes back as a COMMAND datagram with
+the amplifier voltage and the sequence of the newest sample published.
+Counters and round-trip statistics go to ``/diagnostics`` once a second; no
+datagram and no message can end the node (see msg_docs/bridge.md).
+"""
+from __future__ import annotations
+
+import ipaddress
+import math
+import socket
+import threading
+import time
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import WrenchStamped
+from sensor_msgs.msg import JointState
+
+from stage_control import interface
+from stage_control.bridge import protocol
+from stage_control.bridge.amplifier import AmplifierGains
+from stage_control.bridge.link import ACCEPTED, LatenessDetector, RollingStats, SequenceTracker
+from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
+from stage_sim.presets import PRESETS, get_preset
+
+NODE_NAME = "hardware_bridge"
+DEFAULT_BIND_PORT = 47810
+RECEIVE_POLL_S = 0.1
+RECEIVE_BUFFER_BYTES = 1 << 20
+
+
+class HardwareBridge(StageNode):
+    """UDP target <-> encoder topics and command (see the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        preset = get_preset(declare(self, "preset", "nano_stage",
+                                    "preset for the defaults: " + ", ".join(PRESETS), read_only=True))
+        self.bind_address = declare(self, "bind_address", "127.0.0.1",
+                                    "IPv4 address the bridge listens on", read_only=True)
+        self.bind_port = declare(self, "bind_port", DEFAULT_BIND_PORT,
+                                 "UDP port the bridge listens on (0 = any free port)", low=0,
+                                 high=65535, read_only=True)
+        allow_network = declare(self, "allow_non_loopback", False,
+                                "must be true to bind an address that is not loopback", read_only=True)
+        target_address = declare(self, "target_address", "",
+                                 "IPv4 address of the target; empty = answer wherever samples "
+                                 "come from", read_only=True)
+        target_port = declare(self, "target_port", 0,
+                              "UDP port of the target; 0 = the port the samples come from", low=0,
+                              high=65535, read_only=True)
+        self.resolution = {
+            "motor": declare(self, "motor_resolution", preset.motor_encoder.resolution,
+                             "motor encoder: metres per count (m)", low=1e-15, read_only=True),
+            "carriage": declare(self, "carriage_resolution", preset.load_encoder.resolution,
+                                "carriage encoder: metres per count (m)", low=1e-15, read_only=True)}
+        self.gains = AmplifierGains(
+            declare(self, "spindle_ratio", AmplifierGains.spindle_ratio,
+                    "i: carriage travel per spindle radian (m/rad)", low=1e-12, read_only=True),
+            declare(self, "amplifier_gain", AmplifierGains.amplifier_gain,
+                    "g_m: amplifier current per command volt (A/V)", low=1e-12, read_only=True),
+            declare(self, "torque_constant", AmplifierGains.torque_constant,
+                    "K_T: motor torque per ampere (N m/A)", low=1e-12, read_only=True),
+            declare(self, "voltage_limit", AmplifierGains.voltage_limit,
+                    "command voltage clamp +- (V)", low=1e-6, read_only=True))
+        sample_time = declare(self, "sample_time", preset.sample_time,
+                              "sample period of the target (s), for the defaults below", low=1e-6,
+                              high=0.1, read_only=True)
+        self.late_threshold = declare(self, "late_threshold", 2.0 * sample_time,
+                                      "a sample delayed this much more than the best recent one is "
+                                      "late (s)", low=0.0, read_only=True)
+        self.sample_timeout = declare(self, "sample_timeout", 0.1,
+                                      "no sample for this long (wall s): target silent (ERROR)",
+                                      low=1e-3, read_only=True)
+        self._check_address("bind_address", self.bind_address, allow_network)
+        self.fixed_target = None
+        if target_address:
+            self._check_address("target_address", target_address, allow_network)
+            self.fixed_target = (target_address, target_port or None)
+        self.tracker = SequenceTracker()
+        self.lateness = LatenessDetector(self.late_threshold)
+        self.rtt = RollingStats()
+        self.turnaround = RollingStats()
+        self.counts = {"datagrams": 0, "published": 0, "late": 0, "malformed": 0,
+                       "foreign_source": 0, "commands_sent": 0, "commands_clamped": 0,
+                       "commands_non_finite": 0, "commands_before_sample": 0, "send_errors": 0,
+                       "target_watchdog_trips": 0}
+        self.malformed_kinds: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._latest = None  # (session, sequence, reply address, monotonic publish time, answered)
+        self._target_status = 0
+        self._last_rtt_ns = 0
+        self._last_sample_wall: float | None = None
+        qos = interface.stream_qos()
+        self._messages = {joint: JointState(name=[joint]) for joint in ("motor", "carriage")}
+        self.publishers_by_joint = {
+            "motor": self.create_publisher(JointState, interface.MOTOR_ENCODER, qos),
+            "carriage": self.create_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
+        self.create_subscription(WrenchStamped, interface.COMMAND,
+                                 self.guard(self._on_command, "command"), qos)
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            self.socket.bind((self.bind_address, self.bind_port))
+        except OSError as error:
+            self.socket.close()
+            raise ValueError(f"bind_address={self.bind_address!r}, bind_port={self.bind_port}: "
+                             f"cannot bind: {error}") from None
+        self.socket.settimeout(RECEIVE_POLL_S)
+        self.bound = self.socket.getsockname()
+        self._config_publisher = publish_run_config(
+            self, {"bridge": {"listening": f"{self.bound[0]}:{self.bound[1]}",
+                              "newtons_per_volt": self.gains.newtons_per_volt,
+                              "protocol_version": protocol.VERSION}})
+        self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
+                          clock=_wall_clock())
+        self._running = True
+        self._receiver = threading.Thread(target=self._receive_loop, name="bridge-receive",
+                                          daemon=True)
+        self._receiver.start()
+        self.get_logger().info(
+            f"listening on udp {self.bound[0]}:{self.bound[1]}; {self.gains.newtons_per_volt:.4g} N/V, "
+            f"clamp +-{self.gains.voltage_limit:g} V")
+
+    @staticmethod
+    def _check_address(name: str, text: str, allow_network: bool) -> None:
+        try:
+            address = ipaddress.IPv4Address(text)
+        except ValueError:
+            raise ValueError(f"{name}={text!r}: must be an IPv4 address such as 127.0.0.1") from None
+        if not address.is_loopback and not allow_network:
+            raise ValueError(f"{name}={text!r}: not a loopback address; set "
+                             "allow_non_loopback:=true to use a network")
+
+    # -- target -> ROS ---------------------------------------------------------------------
+    def _receive_loop(self) -> None:
+        while self._running:
+            try:
+                data, source = self.socket.recvfrom(2048)
+            except TimeoutError:
+                continue
+            except OSError as error:
+                if not self._running:
+                    return
+                self.count_drop("receive", f"{type(error).__name__}: {error}")
+                continue
+            try:
+                self.on_datagram(data, source, time.monotonic())
+            except Exception as error:  # noqa: BLE001 - no datagram ends the receiver
+                self.count_drop("receive", f"{type(error).__name__}: {error}")
+
+    def on_datagram(self, data: bytes, source, arrival: float) -> None:
+        """One datagram from the network: validate, account, publish."""
+        with self._lock:
+            self.counts["datagrams"] += 1
+            if self.fixed_target is not None and source[0] != self.fixed_target[0]:
+                self.counts["foreign_source"] += 1
+                return
+            packet = protocol.decode(data)
+            if not isinstance(packet, protocol.Sample):
+                kind = packet.kind if isinstance(packet, protocol.DecodeError) else "type"
+                self.counts["malformed"] += 1
+                self.malformed_kinds[kind] = self.malformed_kinds.get(kind, 0) + 1
+                return
+            restarts = self.tracker.restarts + self.tracker.resyncs
+            if self.tracker.classify(packet.session, packet.sequence) != ACCEPTED:
+                return
+            if self.tracker.restarts + self.tracker.resyncs != restarts:
+                self.lateness.restart()
+            if self.lateness.is_late(arrival, packet.target_time_ns * 1e-9):
+                self.counts["late"] += 1
+            if packet.rtt_ns and packet.rtt_ns != self._last_rtt_ns:
+                self.rtt.add(packet.rtt_ns * 1e-3)
+            self._last_rtt_ns = packet.rtt_ns
+            if packet.status & protocol.STATUS_WATCHDOG and not \
+                    self._target_status & protocol.STATUS_WATCHDOG:
+                self.counts["target_watchdog_trips"] += 1
+            self._target_status = packet.status
+            self._last_sample_wall = arrival
+            reply = source
+            if self.fixed_target is not None:
+                reply = (self.fixed_target[0], self.fixed_target[1] or source[1])
+            faulted = bool(packet.status & protocol.STATUS_ENCODER_FAULT)
+            stamp = Time(sec=packet.target_time_ns // 1_000_000_000,
+                         nanosec=packet.target_time_ns % 1_000_000_000)
+            for joint, counts in (("motor", packet.motor_counts), ("carriage", packet.carriage_counts)):
+                message = self._messages[joint]
+                message.header.stamp = stamp
+                message.position = [math.nan if faulted else counts * self.resolution[joint]]
+                self.publishers_by_joint[joint].publish(message)
+            self.counts["published"] += 1
+            self._latest = [packet.session, packet.sequence, reply, time.monotonic(), False]
+
+    # -- ROS -> target ---------------------------------------------------------------------
+    def _on_command(self, message: WrenchStamped) -> None:
+        force = float(message.wrench.force.x)
+        with self._lock:
+            if self._latest is None:
+                self.counts["commands_before_sample"] += 1
+                return
+            session, sequence, reply, published, answered = self._latest
+            if not math.isfinite(force):
+                self.counts["commands_non_finite"] += 1  # sent as 0 V, the safe output
+            volts, clamped = self.gains.voltage(force)
+            self.counts["commands_clamped"] += clamped and math.isfinite(force)
+            if not answered:
+                self.turnaround.add((time.monotonic() - published) * 1e6)
+                self._latest[4] = True
+        packet = protocol.encode_command(protocol.Command(session, sequence,
+                                                          protocol.MODE_VOLTAGE, volts))
+        try:
+            self.socket.sendto(packet, reply)
+        except OSError as error:
+            with self._lock:
+                self.counts["send_errors"] += 1
+            self.count_drop("send", f"{type(error).__name__}: {error}")
+            return
+        with self._lock:
+            self.counts["commands_sent"] += 1
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def diagnostic_values(self) -> dict:
+        """Every counter and statistic, as published on /diagnostics."""
+        with self._lock:
+            tracker = self.tracker
+            values = {"received": tracker.accepted, "lost": tracker.lost,
+                      "duplicated": tracker.duplicated, "out_of_order": tracker.out_of_order,
+                      "target_restarts": tracker.restarts, "resyncs": tracker.resyncs,
+                      "highest_sequence": tracker.highest, **self.counts}
+            for kind in protocol.ERROR_KINDS + ("type",):
+                values[f"malformed_{kind}"] = self.malformed_kinds.get(kind, 0)
+            for name, stats in (("rtt", self.rtt), ("turnaround", self.turnaround)):
+                for key, value in stats.summary().items():
+                    values[f"{name}_{key}_us"] = round(value, 1) if math.isfinite(value) else "nan"
+            values["target_status"] = ",".join(protocol.status_names(self._target_status)) or "ok"
+            silent = (time.monotonic() - self._last_sample_wall
+                      if self._last_sample_wall is not None else math.inf)
+        values["last_sample_age_s"] = round(silent, 3) if math.isfinite(silent) else "never"
+        values.update(self.drop_values())
+        return values
+
+    def _publish_diagnostics(self) -> None:
+        values = self.diagnostic_values()
+        status = DiagnosticStatus(name=self.get_fully_qualified_name(),
+                                  hardware_id=f"udp://{self.bound[0]}:{self.bound[1]}")
+        age = values["last_sample_age_s"]
+        if age == "never":
+            status.level, status.message = DiagnosticStatus.WARN, "waiting for the target"
+        elif age > self.sample_timeout:
+            status.level, status.message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
+        elif values["target_status"] != "ok":
+            status.level, status.message = DiagnosticStatus.WARN, f"target: {values['target_status']}"
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "running"
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_publisher.publish(array)
+
+    def destroy_node(self) -> None:
+        self._running = False
+        if self._receiver.is_alive():
+            self._receiver.join(timeout=2.0 * RECEIVE_POLL_S + 1.0)
+        self.socket.close()
+        super().destroy_node()
+
+
+def _wall_clock():
+    from rclpy.clock import Clock, ClockType
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def main(args=None) -> None:
+    """Console script ``hardware_bridge``."""
+    spin_node(HardwareBridge, args)
+
+
+if __name__ == "__main__":
+    main()

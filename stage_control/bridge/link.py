@@ -1,0 +1,137 @@
+"""Host-side accounting of the sample stream: sequence rules, lateness and round-trip statistics.
+
+Pure bookkeeping, no sockets and no ROS; the rules are those of
+``msg_docs/bridge_protocol.md`` ("Sequence rules").
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+#: how far behind the newest sequence a sample is still recognised as duplicate or reordered
+SEQUENCE_WINDOW = 1024
+#: consecutive samples from behind the window after which the stream is taken up again there
+RESYNC_AFTER = 100
+
+ACCEPTED, DUPLICATE, OUT_OF_ORDER = "accepted", "duplicated", "out_of_order"
+
+
+class SequenceTracker:
+    """Classifies each valid sample by session and sequence; counts what the stream lost.
+
+    * first sample of a session, or the next sequence, or one after a gap: accepted
+      (a gap of n counts n lost);
+    * a sequence seen before (within :data:`SEQUENCE_WINDOW`): duplicated, dropped;
+    * an older sequence not seen before: out of order, dropped (it no longer counts as lost);
+    * anything further behind: out of order, dropped; after :data:`RESYNC_AFTER` of these
+      in a row the tracker starts again from them (counted in ``resyncs``);
+    * a new session value: the target restarted, counting starts again (``restarts``).
+    """
+
+    def __init__(self) -> None:
+        self.session: int | None = None
+        self.highest = -1
+        self._seen: set[int] = set()
+        self._behind_in_a_row = 0
+        self.accepted = self.lost = self.duplicated = self.out_of_order = 0
+        self.restarts = self.resyncs = 0
+
+    def classify(self, session: int, sequence: int) -> str:
+        """ACCEPTED, DUPLICATE or OUT_OF_ORDER for this sample, updating the counts."""
+        if session != self.session:
+            if self.session is not None:
+                self.restarts += 1
+            self._start(session, sequence)
+            return ACCEPTED
+        if sequence > self.highest:
+            self.lost += sequence - self.highest - 1
+            self._behind_in_a_row = 0
+            self._take(sequence)
+            return ACCEPTED
+        if sequence > self.highest - SEQUENCE_WINDOW:
+            self._behind_in_a_row = 0
+            if sequence in self._seen:
+                self.duplicated += 1
+                return DUPLICATE
+            self._seen.add(sequence)
+            self.lost -= 1  # it was counted lost when the gap opened
+            self.out_of_order += 1
+            return OUT_OF_ORDER
+        self._behind_in_a_row += 1
+        if self._behind_in_a_row >= RESYNC_AFTER:
+            self.resyncs += 1
+            self._start(session, sequence)
+            return ACCEPTED
+        self.out_of_order += 1
+        return OUT_OF_ORDER
+
+    def _start(self, session: int, sequence: int) -> None:
+        self.session, self.highest = session, sequence - 1
+        self._seen.clear()
+        self._behind_in_a_row = 0
+        self._take(sequence)
+
+    def _take(self, sequence: int) -> None:
+        self.highest = sequence
+        self.accepted += 1
+        self._seen.add(sequence)
+        if len(self._seen) > 2 * SEQUENCE_WINDOW:
+            floor = self.highest - SEQUENCE_WINDOW
+            self._seen = {s for s in self._seen if s > floor}
+
+
+class LatenessDetector:
+    """A sample is late when its transit delay exceeds the best recent one by ``threshold_s``.
+
+    Target and host clocks are unrelated, so only differences count: the delay of a
+    sample is ``arrival - target_time`` up to an unknown constant, and the smallest
+    delay of the last ``window`` samples stands for "on time" (a sliding minimum,
+    so a slow drift between the clocks does not accumulate).
+    """
+
+    def __init__(self, threshold_s: float, window: int = 1000) -> None:
+        self.threshold_s = threshold_s
+        self.window = window
+        self._minima: deque[tuple[int, float]] = deque()  # (index, delay), delays increasing
+        self._index = 0
+
+    def is_late(self, arrival_s: float, target_time_s: float) -> bool:
+        """Record one sample; True if it came ``threshold_s`` later than the best recent one."""
+        delay = arrival_s - target_time_s
+        while self._minima and self._minima[-1][1] >= delay:
+            self._minima.pop()
+        self._minima.append((self._index, delay))
+        while self._minima[0][0] <= self._index - self.window:
+            self._minima.popleft()
+        self._index += 1
+        return delay - self._minima[0][1] > self.threshold_s
+
+    def restart(self) -> None:
+        """Forget the history (a new target session has a new clock)."""
+        self._minima.clear()
+
+
+class RollingStats:
+    """Median, 99th percentile and maximum of the last ``window`` values (nearest rank)."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self._values: deque[float] = deque(maxlen=window)
+        self.count = 0
+
+    def add(self, value: float) -> None:
+        self._values.append(float(value))
+        self.count += 1
+
+    def summary(self) -> dict[str, float]:
+        """``{"median", "p99", "max"}`` of the window (NaN when empty)."""
+        if not self._values:
+            return {"median": math.nan, "p99": math.nan, "max": math.nan}
+        ordered = sorted(self._values)
+        return {"median": percentile(ordered, 50.0), "p99": percentile(ordered, 99.0),
+                "max": ordered[-1]}
+
+
+def percentile(ordered: list[float], percent: float) -> float:
+    """Nearest-rank percentile of an ascending list."""
+    rank = max(1, math.ceil(percent / 100.0 * len(ordered)))
+    return ordered[rank - 1]
