@@ -68,6 +68,7 @@ class EmulatedTarget:
         self.clamped = False
         self.rejected_last = False
         self.last_applied_sequence = -1
+        self.last_command_period = -1      # the sample period in which it arrived
         self.periods_without_command = 0
         self.watchdog_active = True        # no command yet: the output is 0 N
         self.watchdog_trips = 0
@@ -134,6 +135,7 @@ class EmulatedTarget:
         self.counters["commands_clamped"] += self.clamped
         self.counters["commands_applied"] += 1
         self.last_applied_sequence = packet.sequence
+        self.last_command_period = self.sequence
         self.periods_without_command = 0
         self.watchdog_active = False
         sent = self._send_times.get(packet.sequence)
@@ -169,7 +171,8 @@ class EmulatedTarget:
                 "watchdog_active": self.watchdog_active, "watchdog_trips": self.watchdog_trips,
                 "watchdog_trip_sequence": self.watchdog_trip_sequence,
                 "watchdog_periods": self.watchdog_periods,
-                "last_applied_sequence": self.last_applied_sequence, "rtt_us": self.rtt_ns / 1e3,
+                "last_applied_sequence": self.last_applied_sequence,
+                "last_command_period": self.last_command_period, "rtt_us": self.rtt_ns / 1e3,
                 "motor_position_m": positions[0], "carriage_position_m": positions[-1]}
 
 

@@ -1,0 +1,199 @@
+"""The hardware bridge with real processes: the test as a target, the emulator, the controller.
+
+* bad datagrams sent by the test are counted by kind and dropped; the bridge lives on;
+* loss injected by the emulator shows on /diagnostics with the emulator's own count;
+* controller (realtime) -> bridge -> UDP -> emulator settles a move as the simulator nodes do;
+* a controller that falls silent makes the emulator's watchdog force 0 N.
+
+Every set-up has its own ROS domain and its own UDP ports on loopback.
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import socket
+import statistics
+import struct
+import time
+import zlib
+
+import pytest
+
+from bridge_helpers import Emulator, free_udp_port
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from stage_control import interface
+
+NS = "/stage"
+BRIDGE = f"{NS}/hardware_bridge"
+STALE_TIMEOUT = 0.25  # s; as in test_node_faults, generous for a loaded machine
+COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
+I, G_M, K_T = 0.5e-3 / (2 * math.pi), 1.0, 0.0235  # the documented defaults (msg_docs/bridge.md)
+
+
+def _node(executable: str, domain: int, *params: str):
+    return start([bin_path(executable), "--ros-args", "-r", f"__ns:={NS}", *COMMON, *params], domain)
+
+
+def _bridge(domain: int, port: int, *params: str):
+    return _node("hardware_bridge", domain, "-p", f"bind_port:={port}", *params)
+
+
+class Watcher:
+    """Probe node: the bridge's /diagnostics values, encoder readings and commands."""
+
+    def __init__(self, domain: int, name: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import WrenchStamped
+        from sensor_msgs.msg import JointState
+        self.probe = RosProbe(domain, name)
+        self.diagnostics: list[tuple[float, dict, int]] = []  # (wall time, values, level)
+        self.readings = {"motor": [], "carriage": []}        # (stamp ns, position m)
+        self.commands: list[float] = []
+        node, qos = self.probe.node, interface.stream_qos()
+        node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on_diagnostics, 10)
+        for joint, topic in (("motor", interface.MOTOR_ENCODER), ("carriage", interface.CARRIAGE_ENCODER)):
+            node.create_subscription(JointState, f"{NS}/{topic}",
+                                     lambda m, j=joint: self.readings[j].append(
+                                         (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                          m.position[0])), qos)
+        node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}",
+                                 lambda m: self.commands.append(m.wrench.force.x), qos)
+        self.command_publisher = node.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}", qos)
+
+    def _on_diagnostics(self, message) -> None:
+        for status in message.status:
+            if status.name == BRIDGE:
+                values = {kv.key: kv.value for kv in status.values}
+                self.diagnostics.append((time.monotonic(), values, status.level))
+
+    def values_after(self, moment: float, predicate=lambda v: True, timeout: float = 10.0) -> dict:
+        """The first bridge diagnostics published after ``moment`` that satisfy ``predicate``."""
+        found = []
+
+        def ready():
+            found[:] = [v for t, v, _ in self.diagnostics if t > moment and predicate(v)]
+            return bool(found)
+        assert self.probe.spin_until(ready, timeout), self.diagnostics[-1:] or "no bridge diagnostics"
+        return found[0]
+
+    def close(self) -> None:
+        self.probe.close()
+
+
+def _sample(sequence: int, session: int = 77, carriage: int = 0, motor: int = 0, status: int = 0):
+    from stage_control.bridge import protocol
+    return protocol.encode_sample(protocol.Sample(session, sequence, sequence * 1_000_000, motor,
+                                                  carriage, status))
+
+
+def _with_crc(body: bytes) -> bytes:
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_newest_sample():
+    from geometry_msgs.msg import WrenchStamped
+    from stage_control.bridge import protocol
+    domain, port = fresh_domain(), free_udp_port()
+    bridge = _bridge(domain, port)
+    watcher = Watcher(domain, "bridge_packet_probe")
+    target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target.bind(("127.0.0.1", 0))
+    target.settimeout(5.0)
+    try:
+        watcher.values_after(0.0, timeout=30.0)  # the bridge is up
+        publisher = watcher.command_publisher
+        assert watcher.probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+        send = lambda data: target.sendto(data, ("127.0.0.1", port))  # noqa: E731
+        for k in range(10):
+            send(_sample(k, carriage=1000 + k, motor=-k))
+        good = _sample(20)
+        malformed = {
+            "length": [b"", good[:20], good + b"x"],
+            "magic": [b"ABCD" + good[4:]],
+            "version": [good[:4] + b"\x07" + good[5:]],
+            "checksum": [good[:-1] + bytes([good[-1] ^ 0xFF])],
+            "type": [protocol.encode_command(protocol.Command(77, 3, protocol.MODE_VOLTAGE, 1.0))],
+            "reserved": [_with_crc(good[:6] + b"\x01\x00" + good[8:52])],
+        }
+        for packets in malformed.values():
+            for packet in packets:
+                send(packet)
+        fuzz = random.Random(12)
+        for _ in range(200):
+            send(bytes(fuzz.randrange(256) for _ in range(fuzz.choice((4, 36, 56, 60)))))
+        send(_sample(12, carriage=1012))   # 10 and 11 are missing: 2 lost so far
+        send(_sample(10, carriage=1010))   # arrives after 12: out of order, no longer lost
+        send(_sample(5, carriage=5))       # a replay: duplicated
+        send(_sample(12, carriage=1012))   # a replay: duplicated
+        send(_sample(13, carriage=1013, motor=-13))
+        sent_at = time.monotonic()
+        values = watcher.values_after(sent_at, lambda v: v["received"] == "12")
+        expected = {"received": 12, "lost": 1, "out_of_order": 1, "duplicated": 2,
+                    "malformed": sum(map(len, malformed.values())) + 200, "highest_sequence": 13}
+        assert {k: int(values[k]) for k in expected} == expected, values
+        for kind, packets in malformed.items():
+            assert int(values[f"malformed_{kind}"]) >= len(packets), (kind, values)
+        # exactly the accepted samples reached the topics, in metres, stamped with target time
+        carriage = watcher.readings["carriage"]
+        assert [stamp for stamp, _ in carriage] == [k * 1_000_000 for k in (*range(10), 12, 13)]
+        assert [round(x / 1e-9) for _, x in carriage] == [1000 + k for k in (*range(10), 12, 13)]
+        assert watcher.readings["motor"][-1] == (13_000_000, pytest.approx(-13 * 1e-7, rel=1e-12))
+        # a force command goes back as a voltage, echoing session and sequence of sample 13
+        command = WrenchStamped()
+        for force in (12.5, math.nan, -1e9):
+            command.wrench.force.x = force
+            publisher.publish(command)
+        answers = [protocol.decode(target.recv(64)) for _ in range(3)]
+        assert all(isinstance(a, protocol.Command) for a in answers), answers
+        assert [(a.session, a.sequence, a.mode) for a in answers] == [(77, 13, 1)] * 3
+        assert answers[0].value == pytest.approx(12.5 * I / (G_M * K_T), rel=1e-12)
+        assert answers[1].value == 0.0          # non-finite force: the safe 0 V
+        assert answers[2].value == -10.0        # clamped to the voltage range
+        values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "3")
+        assert int(values["commands_non_finite"]) == 1 and int(values["commands_clamped"]) == 1
+        assert bridge.poll() is None
+    finally:
+        target.close()
+        watcher.close()
+        code, _, err = stop(bridge)
+    assert code == 0, err
+
+
+def test_binding_a_network_address_needs_allow_non_loopback():
+    domain = fresh_domain()
+    bridge = _bridge(domain, free_udp_port(), "-p", "bind_address:=0.0.0.0")
+    code, _, err = stop(bridge, timeout=30.0) if not wait_until(
+        lambda: bridge.poll() is not None, 30.0) else (bridge.returncode, "", bridge.stderr.read())
+    assert code == 2, err
+    assert "bind_address='0.0.0.0'" in err and "allow_non_loopback" in err, err
+
+
+def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
+    domain, port = fresh_domain(), free_udp_port()
+    bridge = _bridge(domain, port)
+    watcher = Watcher(domain, "bridge_loss_probe")
+    emulator = None
+    try:
+        watcher.values_after(0.0, timeout=30.0)
+        emulator = Emulator(domain, port, "--loss-rate", "0.05", "--seed", "4")
+        assert emulator.wait_for(lambda r: r["samples_taken"] >= 1500, 60.0), emulator.lines[-1:]
+        final = emulator.stop()
+        stopped_at = time.monotonic()
+        dropped = final["dropped_sequences"]
+        assert final["samples_dropped"] == len(dropped) > 0
+        values = watcher.values_after(stopped_at, lambda v: int(v["received"]) == final["samples_sent"])
+        # the bridge sees a gap only before a sample that arrived: count the drops inside its stream
+        first = min(set(range(final["samples_taken"])) - set(dropped))
+        highest = int(values["highest_sequence"])
+        inside = [s for s in dropped if first < s < highest]
+        assert int(values["lost"]) == len(inside), (values["lost"], len(inside))
+        assert highest <= final["sequence"]
+        assert int(values["duplicated"]) == int(values["out_of_order"]) == int(values["malformed"]) == 0
+    finally:
+        if emulator is not None and emulator.process.poll() is None:
+            emulator.stop()
+        watcher.close()
+        code, _, err = stop(bridge)
+    assert code == 0, err
