@@ -27,7 +27,7 @@ from stage_control import interface
 
 NS = "/stage"
 BRIDGE = f"{NS}/hardware_bridge"
-STALE_TIMEOUT = 0.25  # s; as in test_node_faults, generous for a loaded machine
+STALE_TIMEOUT = 3.0  # s; generous: at load averages above 10 the nodes here stall for over 1 s
 COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
 I, G_M, K_T = 0.5e-3 / (2 * math.pi), 1.0, 0.0235  # the documented defaults (msg_docs/bridge.md)
 
@@ -43,7 +43,7 @@ def _bridge(domain: int, port: int, *params: str):
 class Watcher:
     """Probe node: the bridge's /diagnostics values, encoder readings and commands."""
 
-    def __init__(self, domain: int, name: str) -> None:
+    def __init__(self, domain: int, name: str, readings: bool = True) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import WrenchStamped
         from sensor_msgs.msg import JointState
@@ -54,6 +54,8 @@ class Watcher:
         node, qos = self.probe.node, interface.stream_qos()
         node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on_diagnostics, 10)
         for joint, topic in (("motor", interface.MOTOR_ENCODER), ("carriage", interface.CARRIAGE_ENCODER)):
+            if not readings:
+                break
             node.create_subscription(JointState, f"{NS}/{topic}",
                                      lambda m, j=joint: self.readings[j].append(
                                          (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
@@ -197,3 +199,149 @@ def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
         watcher.close()
         code, _, err = stop(bridge)
     assert code == 0, err
+
+
+# -- the whole chain: controller (realtime) -> bridge -> UDP -> emulator -------------------
+MOVES = (1.0e-6, 0.0, 1.0e-6)   # m: three 1 um moves, there and back
+BAND = 1.0e-8                   # m, the nano_stage band
+MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 60.0}
+
+
+@pytest.fixture(scope="module")
+def simulated_runs():
+    """The same moves on the simulator nodes in realtime (plant, two encoders, controller)."""
+    from stage_control.client import StageClient
+    domain = fresh_domain()
+    processes = [_node("plant_node", domain, "-p", "mode:=realtime"),
+                 _node("motor_encoder_node", domain), _node("carriage_encoder_node", domain),
+                 _node("controller_node", domain, "-p", "mode:=realtime",
+                       "-p", f"stale_timeout:={STALE_TIMEOUT}")]
+    watcher = Watcher(domain, "simulated_probe", readings=False)
+    client = StageClient(watcher.probe.node, executor=watcher.probe.executor)
+    try:
+        assert client.wait_for_server(30.0)
+        assert watcher.probe.spin_until(lambda: len(watcher.commands) > 10, 30.0)
+        return [_moves_one(client, target)[0] for target in MOVES]
+    finally:
+        watcher.close()
+        for process in processes:
+            stop(process)
+
+
+def _moves_one(client, target, attempts: int = 3) -> list[dict]:
+    """One move's result.  A machine stall long enough to fault the controller on a silent
+    encoder (seen at load averages above 10 on this 2-core machine) is not the move's doing:
+    the fault is cleared and the move tried again, at most ``attempts`` times."""
+    failures = []
+    for attempt in range(1, attempts + 1):
+        answer = client.request_move(target, timeout=30.0, **MOVE_SETTINGS)
+        if not answer.accepted and "encoder silent" in answer.reason:
+            failures.append(answer.reason)
+            assert client.cancel()[0]
+            continue
+        assert answer.accepted, answer.reason
+        if answer.goal_id is None:  # accepted, but its announcement did not come in time
+            failures.append(answer.reason)
+            client.cancel()
+            continue
+        result = client.wait_result(answer.goal_id, 90.0)
+        assert result is not None, f"no result for the move to {target} m"
+        if result["code"] == interface.FAULT and "encoder silent" in result["message"]:
+            failures.append(result["message"])
+            assert client.cancel()[0]
+            continue
+        return [{**result, "attempts": attempt}]
+    pytest.fail(f"the move to {target} m failed {attempts} times: {failures}")
+
+
+@pytest.fixture(scope="module")
+def chain():
+    """Emulator + bridge + the real controller node in realtime mode, one set for the tests below."""
+    from stage_control.client import StageClient
+    domain, port = fresh_domain(), free_udp_port()
+    bridge = _bridge(domain, port)
+    controller = _node("controller_node", domain, "-p", "mode:=realtime",
+                       "-p", f"stale_timeout:={STALE_TIMEOUT}")
+    watcher = Watcher(domain, "chain_probe")
+    client = StageClient(watcher.probe.node, executor=watcher.probe.executor)
+    emulator = None
+    try:
+        assert client.wait_for_server(30.0)
+        watcher.values_after(0.0, timeout=30.0)
+        emulator = Emulator(domain, port, "--watchdog-periods", "200")
+        assert watcher.probe.spin_until(lambda: len(watcher.commands) > 10, 30.0), emulator.lines[-1:]
+        assert emulator.wait_for(lambda r: r["commands_applied"] > 10, 10.0), emulator.lines[-1:]
+        yield {"domain": domain, "bridge": bridge, "controller": controller, "watcher": watcher,
+               "client": client, "emulator": emulator}
+    finally:
+        watcher.close()
+        if controller.poll() is None:
+            os.kill(controller.pid, signal.SIGCONT)
+        stop(controller)
+        if emulator is not None and emulator.process.poll() is None:
+            emulator.stop()
+        code, _, err = stop(bridge)
+        assert code == 0, err
+
+
+class TestChain:
+    """Order matters: the move first, then the controller is silenced."""
+
+    def test_a_move_through_bridge_and_emulator_settles_like_the_simulator_nodes(
+            self, simulated_runs, chain):
+        client, emulator, watcher = chain["client"], chain["emulator"], chain["watcher"]
+        bridged = [_moves_one(client, target)[0] for target in MOVES]
+        for runs in (bridged, simulated_runs):
+            for result in runs:
+                assert result["code"] == interface.SUCCEEDED, result
+                assert abs(result["final_error_m"]) <= BAND, result
+                assert result["resets"] >= 1, result  # reset PID did its job, as in the simulation
+        bridge_times = [r["settling_time_s"] for r in bridged]
+        simulated_times = [r["settling_time_s"] for r in simulated_runs]
+        # realtime runs of this stage scatter (1-8 s here: when a reset fires depends on the
+        # delays); the bridged runs' median must lie within the simulated runs' range widened
+        # by that range (and at least 2 s) on either side
+        low, high = min(simulated_times), max(simulated_times)
+        margin = max(high - low, 2.0)
+        assert low - margin <= statistics.median(bridge_times) <= high + margin, \
+            (bridge_times, simulated_times)
+        # the readings on the topic are the emulator's true positions quantised to 1 nm
+        checked = 0
+        for report in [line for line in emulator.lines if line.get("event") == "report"][-20:]:
+            stamp = report["sequence"] * 1_000_000
+            readings = [x for t, x in watcher.readings["carriage"] if t == stamp]
+            if readings:
+                assert abs(readings[0] - report["carriage_position_m"]) <= 0.5e-9 + 1e-15
+                checked += 1
+        assert checked >= 5, checked
+        print(f"settling times: bridge {bridge_times}, simulator {simulated_times}")
+        values = watcher.values_after(time.monotonic())
+        assert int(values["malformed"]) == int(values["duplicated"]) == 0, values
+        assert int(values["lost"]) == 0, values  # loopback, no loss injected
+        # the command voltage became the controller's force again inside the emulator
+        report = emulator.latest()
+        recent = watcher.commands[-300:]
+        assert any(report["commanded_force_N"] == pytest.approx(f, rel=1e-12, abs=1e-12)
+                   for f in recent), (report["commanded_force_N"], recent[-5:])
+
+    def test_a_silent_controller_makes_the_emulator_force_zero_within_its_watchdog(self, chain):
+        emulator, controller, watcher = chain["emulator"], chain["controller"], chain["watcher"]
+        assert emulator.wait_for(lambda r: not r["watchdog_active"], 10.0), emulator.latest()
+        trips = emulator.latest()["watchdog_trips"]
+        controller.send_signal(signal.SIGSTOP)  # the ROS side falls silent, the bridge runs on
+        try:
+            assert emulator.wait_for(lambda r: r["watchdog_trips"] > trips and r["watchdog_active"],
+                                     20.0), emulator.latest()
+            report = emulator.latest()
+            assert report["force_N"] == 0.0
+            periods = report["watchdog_periods"]
+            # zero force from the period after the last command had been held for N periods
+            assert report["watchdog_trip_sequence"] - report["last_command_period"] == periods + 1
+            later = len(emulator.lines)
+            assert wait_until(lambda: len(emulator.lines) > later + 2, 5.0)
+            assert emulator.latest()["force_N"] == 0.0 and emulator.latest()["watchdog_active"]
+            values = watcher.values_after(time.monotonic(), lambda v: "watchdog" in v["target_status"])
+            assert int(values["target_watchdog_trips"]) >= 1
+            assert chain["bridge"].poll() is None
+        finally:
+            os.kill(controller.pid, signal.SIGCONT)
