@@ -1,0 +1,23 @@
+# The nano stage behind a real-time target: hardware_bridge instead of the plant and the two
+# encoder nodes, the controller in realtime mode. Start the target (or stage-target-emulator)
+# and the two nodes with this file (msg_docs/bridge.md); the bring-up does not start a bridge.
+/**/hardware_bridge:
+  ros__parameters:
+    preset: nano_stage
+    bind_address: 127.0.0.1      # a network address also needs allow_non_loopback: true
+    bind_port: 47810
+    motor_resolution: 1.0e-7     # m per count (motor encoder in carriage travel)
+    carriage_resolution: 1.0e-9  # m per count
+    spindle_ratio: 7.957747154594768e-05   # m/rad: 0.5 mm per spindle turn
+    amplifier_gain: 1.0          # A/V
+    torque_constant: 0.0235      # N m/A
+    voltage_limit: 10.0          # V
+/**/controller:
+  ros__parameters:
+    preset: nano_stage
+    mode: realtime
+    use_sim_time: false
+    strategy: reset_pid
+    alpha: 1.0
+    stale_timeout: 0.05   # s of wall time
+    goal_timeout: 120.0   # s
