@@ -321,6 +321,10 @@ class TestChain:
         values = watcher.values_after(time.monotonic())
         assert int(values["malformed"]) == int(values["duplicated"]) == 0, values
         assert int(values["lost"]) == 0, values  # loopback, no loss injected
+        # commands carry the sequence of their own sample, found through controller/state
+        assert int(values["commands_matched"]) >= 0.5 * int(values["commands_sent"]) > 0, values
+        print("bridge diagnostics:", {k: values[k] for k in (
+            "received", "late", "commands_sent", "commands_matched", "commands_unmatched")})
         # the command voltage became the controller's force again inside the emulator
         report = emulator.latest()
         recent = watcher.commands[-300:]

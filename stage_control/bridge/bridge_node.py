@@ -8,7 +8,8 @@ the encoder resolutions and publishes them on ``motor_encoder/position`` and
 ``carriage_encoder/position``, exactly as the encoder nodes do, stamped with the
 target's sample time so both readings of a sample carry the same stamp.  Each
 ``command`` (WrenchStamped, force.x in N) goes back as a COMMAND datagram with
-the amplifier voltage and the sequence of the newest sample published.
+the amplifier voltage and the sequence of the sample it was computed from, found
+through the controller's ``controller/state`` (:class:`.link.CommandMatcher`).
 Counters and round-trip statistics go to ``/diagnostics`` once a second; no
 datagram and no message can end the node (see msg_docs/bridge.md).
 """
@@ -24,11 +25,13 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
 from stage_control import interface
 from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
-from stage_control.bridge.link import ACCEPTED, LatenessDetector, RollingStats, SequenceTracker
+from stage_control.bridge.link import (
+    ACCEPTED, CommandMatcher, LatenessDetector, RollingStats, SequenceTracker)
 from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
 from stage_sim.presets import PRESETS, get_preset
 
@@ -36,6 +39,8 @@ NODE_NAME = "hardware_bridge"
 DEFAULT_BIND_PORT = 47810
 RECEIVE_POLL_S = 0.1
 RECEIVE_BUFFER_BYTES = 1 << 20
+TIME_FIELD = interface.state_index("time")    # s, k·Ts of the sample the command was computed from
+FORCE_FIELD = interface.state_index("force")  # N, the force of that command
 
 
 class HardwareBridge(StageNode):
@@ -78,6 +83,10 @@ class HardwareBridge(StageNode):
         self.late_threshold = declare(self, "late_threshold", 2.0 * sample_time,
                                       "a sample delayed this much more than the best recent one is "
                                       "late (s)", low=0.0, read_only=True)
+        self.state_wait = declare(self, "state_wait", 0.5 * sample_time,
+                                  "longest wait of a command for its controller/state, then it "
+                                  "answers the newest sample (s)", low=0.0, read_only=True)
+        self.sample_time = sample_time
         self.sample_timeout = declare(self, "sample_timeout", 0.1,
                                       "no sample for this long (wall s): target silent (ERROR)",
                                       low=1e-3, read_only=True)
@@ -90,13 +99,13 @@ class HardwareBridge(StageNode):
         self.lateness = LatenessDetector(self.late_threshold)
         self.rtt = RollingStats()
         self.turnaround = RollingStats()
+        self.matcher = CommandMatcher(self.state_wait)
         self.counts = {"datagrams": 0, "published": 0, "late": 0, "malformed": 0,
                        "foreign_source": 0, "commands_sent": 0, "commands_clamped": 0,
                        "commands_non_finite": 0, "commands_before_sample": 0, "send_errors": 0,
                        "target_watchdog_trips": 0}
         self.malformed_kinds: dict[str, int] = {}
         self._lock = threading.Lock()
-        self._latest = None  # (session, sequence, reply address, monotonic publish time, answered)
         self._target_status = 0
         self._last_rtt_ns = 0
         self._last_sample_wall: float | None = None
@@ -107,6 +116,8 @@ class HardwareBridge(StageNode):
             "carriage": self.create_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
         self.create_subscription(WrenchStamped, interface.COMMAND,
                                  self.guard(self._on_command, "command"), qos)
+        self.create_subscription(Float64MultiArray, interface.CONTROLLER_STATE,
+                                 self.guard(self._on_state, "state"), qos)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -147,7 +158,10 @@ class HardwareBridge(StageNode):
         while self._running:
             try:
                 data, source = self.socket.recvfrom(2048)
-            except TimeoutError:
+            except TimeoutError:  # quiet link: commands still waiting for their state go out now
+                with self._lock:
+                    due = self.matcher.expired(time.monotonic())
+                self._send(due)
                 continue
             except OSError as error:
                 if not self._running:
@@ -199,41 +213,70 @@ class HardwareBridge(StageNode):
                 message.position = [math.nan if faulted else counts * self.resolution[joint]]
                 self.publishers_by_joint[joint].publish(message)
             self.counts["published"] += 1
-            self._latest = [packet.session, packet.sequence, reply, time.monotonic(), False]
+            # what a command for this sample needs: session, sequence, address, publish time, answered
+            self.matcher.add_sample(round(packet.target_time_ns * 1e-9 / self.sample_time),
+                                    [packet.session, packet.sequence, reply, time.monotonic(), False])
+            due = self.matcher.expired(time.monotonic())
+        self._send(due)
 
     # -- ROS -> target ---------------------------------------------------------------------
     def _on_command(self, message: WrenchStamped) -> None:
         force = float(message.wrench.force.x)
         with self._lock:
-            if self._latest is None:
+            if self.matcher.newest() is None:
                 self.counts["commands_before_sample"] += 1
                 return
-            session, sequence, reply, published, answered = self._latest
-            if not math.isfinite(force):
-                self.counts["commands_non_finite"] += 1  # sent as 0 V, the safe output
-            volts, clamped = self.gains.voltage(force)
-            self.counts["commands_clamped"] += clamped and math.isfinite(force)
-            if not answered:
-                self.turnaround.add((time.monotonic() - published) * 1e6)
-                self._latest[4] = True
-        packet = protocol.encode_command(protocol.Command(session, sequence,
-                                                          protocol.MODE_VOLTAGE, volts))
-        try:
-            self.socket.sendto(packet, reply)
-        except OSError as error:
-            with self._lock:
-                self.counts["send_errors"] += 1
-            self.count_drop("send", f"{type(error).__name__}: {error}")
+            due = self.matcher.on_command(force, time.monotonic())
+        self._send(due)
+
+    def _on_state(self, message: Float64MultiArray) -> None:
+        """The controller's state names the sample (k·Ts) its last command was computed from."""
+        if len(message.data) <= max(TIME_FIELD, FORCE_FIELD):
+            self.count_drop("state", f"controller/state with {len(message.data)} entries")
+            return
+        time_s, force = float(message.data[TIME_FIELD]), float(message.data[FORCE_FIELD])
+        if not math.isfinite(time_s):
+            self.count_drop("state", f"controller/state time {time_s!r}")
             return
         with self._lock:
-            self.counts["commands_sent"] += 1
+            due = self.matcher.on_state(round(time_s / self.sample_time), force, time.monotonic())
+        self._send(due)
+
+    def _send(self, due) -> None:
+        """Send each ``(force, sample ref)`` as a COMMAND with the voltage for that force."""
+        for force, ref in due:
+            if ref is None:
+                continue
+            session, sequence, reply, published, answered = ref
+            with self._lock:
+                if not math.isfinite(force):
+                    self.counts["commands_non_finite"] += 1  # sent as 0 V, the safe output
+                volts, clamped = self.gains.voltage(force)
+                self.counts["commands_clamped"] += clamped and math.isfinite(force)
+            packet = protocol.encode_command(protocol.Command(session, sequence,
+                                                              protocol.MODE_VOLTAGE, volts))
+            try:
+                self.socket.sendto(packet, reply)
+            except OSError as error:
+                with self._lock:
+                    self.counts["send_errors"] += 1
+                self.count_drop("send", f"{type(error).__name__}: {error}")
+                continue
+            with self._lock:
+                self.counts["commands_sent"] += 1
+                if not answered:
+                    self.turnaround.add((time.monotonic() - published) * 1e6)
+                    ref[4] = True
 
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostic_values(self) -> dict:
         """Every counter and statistic, as published on /diagnostics."""
         with self._lock:
             tracker = self.tracker
-            values = {"received": tracker.accepted, "lost": tracker.lost,
+            values = {"commands_matched": self.matcher.matched,
+                      "commands_unmatched": self.matcher.unmatched,
+                      "commands_unknown_sample": self.matcher.unknown_sample,
+                      "received": tracker.accepted, "lost": tracker.lost,
                       "duplicated": tracker.duplicated, "out_of_order": tracker.out_of_order,
                       "target_restarts": tracker.restarts, "resyncs": tracker.resyncs,
                       "highest_sequence": tracker.highest, **self.counts}

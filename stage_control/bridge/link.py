@@ -6,7 +6,7 @@ Pure bookkeeping, no sockets and no ROS; the rules are those of
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections import OrderedDict, deque
 
 #: how far behind the newest sequence a sample is still recognised as duplicate or reordered
 SEQUENCE_WINDOW = 1024
@@ -135,3 +135,80 @@ def percentile(ordered: list[float], percent: float) -> float:
     """Nearest-rank percentile of an ascending list."""
     rank = max(1, math.ceil(percent / 100.0 * len(ordered)))
     return ordered[rank - 1]
+
+
+class CommandMatcher:
+    """Finds the sample each force command answers, from the controller's state messages.
+
+    In realtime the controller stamps its command with its own clock, so the command
+    alone does not say which sample it was computed from.  Right after each command the
+    controller publishes ``controller/state`` with the sample time k·Ts and the same force,
+    so a command is paired with the state that carries its force (bit for bit), whichever
+    of the two arrives first.  A command with no such state within ``timeout_s`` (a
+    controller that publishes no state, or the extra 0 N command of a stale fault) goes
+    out with the newest sample instead.  ``ref`` values are whatever the caller needs to
+    send (session, sequence, address); they are kept for the last ``window`` samples.
+    """
+
+    def __init__(self, timeout_s: float, window: int = 1000) -> None:
+        self.timeout_s = timeout_s
+        self.window = window
+        self._samples: OrderedDict[int, object] = OrderedDict()
+        self._forces: deque[tuple[float, float]] = deque()   # (force, arrival) waiting for a state
+        self._states: deque[tuple[int, float, float]] = deque()  # (k, force, arrival) waiting
+        self.matched = self.unmatched = self.unknown_sample = 0
+
+    def add_sample(self, index: int, ref) -> None:
+        """Sample ``index`` (round(target time / Ts)) was published; ``ref`` answers it."""
+        self._samples[index] = ref
+        self._samples.move_to_end(index)
+        while len(self._samples) > self.window:
+            self._samples.popitem(last=False)
+
+    def newest(self):
+        """``ref`` of the newest sample published, or None."""
+        return next(reversed(self._samples.values())) if self._samples else None
+
+    def on_command(self, force: float, now_s: float) -> list[tuple[float, object]]:
+        """A command arrived; the ``(force, ref)`` pairs to send now."""
+        for position, (index, state_force, _) in enumerate(self._states):
+            if _same(state_force, force):
+                for _ in range(position + 1):
+                    self._states.popleft()
+                return self._resolved(force, index)
+        self._forces.append((force, now_s))
+        return self.expired(now_s)
+
+    def on_state(self, index: int, force: float, now_s: float) -> list[tuple[float, object]]:
+        """The controller's state for sample ``index`` with ``force`` arrived."""
+        for position, (waiting, _) in enumerate(self._forces):
+            if _same(waiting, force):
+                earlier = [self._forces.popleft() for _ in range(position)]
+                self._forces.popleft()
+                newest = self.newest()
+                self.unmatched += len(earlier)
+                return [(f, newest) for f, _ in earlier] + self._resolved(force, index)
+        self._states.append((index, force, now_s))
+        return self.expired(now_s)
+
+    def expired(self, now_s: float) -> list[tuple[float, object]]:
+        """Commands that waited ``timeout_s`` for their state, to be sent with the newest sample."""
+        while self._states and now_s - self._states[0][2] >= self.timeout_s:
+            self._states.popleft()  # its command went out unmatched already, or never came
+        out = []
+        while self._forces and now_s - self._forces[0][1] >= self.timeout_s:
+            out.append((self._forces.popleft()[0], self.newest()))
+            self.unmatched += 1
+        return out
+
+    def _resolved(self, force: float, index: int) -> list[tuple[float, object]]:
+        ref = self._samples.get(index)
+        if ref is None:  # a sample this side never published: answer the newest instead
+            self.unknown_sample += 1
+            return [(force, self.newest())]
+        self.matched += 1
+        return [(force, ref)]
+
+
+def _same(a: float, b: float) -> bool:
+    return a == b or (a != a and b != b)
