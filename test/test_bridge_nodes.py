@@ -24,7 +24,9 @@ from bridge_helpers import Emulator, free_udp_port
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import interface
 
-NS = "/stage"
+# a namespace of this run only: the ROS domains of this machine's parallel test runs can
+# coincide, and a move request must reach this test's controller and no other
+NS = f"/bridge_test_{os.getpid()}"
 BRIDGE = f"{NS}/hardware_bridge"
 STALE_TIMEOUT = 3.0  # s; generous: at load averages above 10 the nodes here stall for over 1 s
 COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
@@ -218,9 +220,9 @@ def simulated_runs():
     from ros_helpers import start_nodes
     from stage_control.client import StageClient
     domain = fresh_domain()
-    processes = start_nodes(domain, "nano_stage")
+    processes = start_nodes(domain, "nano_stage", namespace=NS)
     watcher = Watcher(domain, "simulated_probe", readings=False)
-    client = StageClient(watcher.probe.node, executor=watcher.probe.executor)
+    client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     try:
         assert client.wait_for_server(30.0)
         return [_moves_one(client, target)[0] for target in MOVES]
@@ -265,7 +267,7 @@ def chain():
     controller = _node("controller_node", domain, "-p", "mode:=realtime",
                        "-p", f"stale_timeout:={STALE_TIMEOUT}")
     watcher = Watcher(domain, "chain_probe")
-    client = StageClient(watcher.probe.node, executor=watcher.probe.executor)
+    client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     emulator = None
     try:
         assert client.wait_for_server(30.0)

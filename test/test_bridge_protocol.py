@@ -248,6 +248,7 @@ def test_target_watchdog_holds_a_command_for_n_periods_then_forces_zero():
     held = AmplifierGains().force(0.05)[0]
     assert forces == [(held, False)] * 5 + [(0.0, True)] * 3
     assert target.watchdog_trips == 1 and target.watchdog_trip_sequence == 6
+    assert target.watchdog_trip_sequence - target.last_command_period == 5 + 1
     assert target.receive(_command(target, 8, 0.05), 0.0) and not target.watchdog_active
 
 
@@ -312,3 +313,11 @@ def test_commands_are_paired_with_the_sample_their_state_names():
     assert (matcher.matched, matcher.unmatched) == (4, 1)
     # a state naming a sample never published answers the newest one
     assert matcher.on_state(5, 9.0, 2.002) == [(9.0, "ref104")] and matcher.unknown_sample == 1
+
+
+@given(st.binary(max_size=80))
+@settings(max_examples=300, deadline=None)
+def test_the_target_never_raises_on_a_datagram(data):
+    target = EmulatedTarget("nano_stage", session=1)
+    target.tick(0.0)
+    assert target.receive(data, 0.0) is False  # random bytes are never a valid command
