@@ -354,3 +354,18 @@ class TestChain:
             assert chain["bridge"].poll() is None
         finally:
             os.kill(controller.pid, signal.SIGCONT)
+
+
+@pytest.mark.parametrize("arguments, named", [
+    (["--loss-rate", "2"], "--loss-rate"),
+    (["--watchdog-periods", "0"], "--watchdog-periods"),
+    (["--port", "70000"], "--port"),
+    (["--bind", "10.1.2.3"], "--allow-non-loopback"),
+    (["--torque-constant", "nan"], "--torque-constant"),
+])
+def test_emulator_refuses_bad_options_naming_them(arguments, named):
+    import subprocess
+    done = subprocess.run([bin_path("stage-target-emulator"), *arguments], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2, done
+    assert named in done.stderr, done.stderr
