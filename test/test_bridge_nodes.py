@@ -156,6 +156,14 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
         assert answers[2].value == -10.0        # clamped to the voltage range
         values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "3")
         assert int(values["commands_non_finite"]) == 1 and int(values["commands_clamped"]) == 1
+        # forged controller states (too short, non-finite time) are dropped and counted
+        from std_msgs.msg import Float64MultiArray
+        states = watcher.probe.node.create_publisher(
+            Float64MultiArray, f"{NS}/{interface.CONTROLLER_STATE}", interface.stream_qos())
+        assert watcher.probe.spin_until(lambda: states.get_subscription_count() >= 1, 10.0)
+        states.publish(Float64MultiArray(data=[]))
+        states.publish(Float64MultiArray(data=[math.nan] * len(interface.STATE_FIELDS)))
+        values = watcher.values_after(time.monotonic(), lambda v: v.get("dropped_state") == "2")
         assert bridge.poll() is None
     finally:
         target.close()
