@@ -1,0 +1,379 @@
+"""The hardware bridge with real processes: the test as a target, the emulator, the controller.
+
+* bad datagrams sent by the test are counted by kind and dropped; the bridge lives on;
+* loss injected by the emulator shows on /diagnostics with the emulator's own count;
+* controller (realtime) -> bridge -> UDP -> emulator settles a move as the simulator nodes do;
+* a controller that falls silent makes the emulator's watchdog force 0 N.
+
+Every set-up has its own ROS domain and its own UDP ports on loopback.
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import socket
+import struct
+import time
+import zlib
+
+import pytest
+
+from bridge_helpers import Emulator, free_udp_port
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from stage_control import interface
+
+# a namespace of this run only: the ROS domains of this machine's parallel test runs can
+# coincide, and a move request must reach this test's controller and no other
+NS = f"/bridge_test_{os.getpid()}"
+BRIDGE = f"{NS}/hardware_bridge"
+STALE_TIMEOUT = 3.0  # s; generous: at load averages above 10 the nodes here stall for over 1 s
+COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
+I, G_M, K_T = 0.5e-3 / (2 * math.pi), 1.0, 0.0235  # the documented defaults (msg_docs/bridge.md)
+
+
+def _node(executable: str, domain: int, *params: str):
+    return start([bin_path(executable), "--ros-args", "-r", f"__ns:={NS}", *COMMON, *params], domain)
+
+
+def _bridge(domain: int, port: int, *params: str):
+    return _node("hardware_bridge", domain, "-p", f"bind_port:={port}", *params)
+
+
+class Watcher:
+    """Probe node: the bridge's /diagnostics values, encoder readings and commands."""
+
+    def __init__(self, domain: int, name: str, readings: bool = True) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import WrenchStamped
+        from sensor_msgs.msg import JointState
+        self.probe = RosProbe(domain, name)
+        self.diagnostics: list[tuple[float, dict, int]] = []  # (wall time, values, level)
+        self.readings = {"motor": [], "carriage": []}        # (stamp ns, position m)
+        self.commands: list[float] = []
+        node, qos = self.probe.node, interface.stream_qos()
+        node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on_diagnostics, 10)
+        for joint, topic in (("motor", interface.MOTOR_ENCODER), ("carriage", interface.CARRIAGE_ENCODER)):
+            if not readings:
+                break
+            node.create_subscription(JointState, f"{NS}/{topic}",
+                                     lambda m, j=joint: self.readings[j].append(
+                                         (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                          m.position[0])), qos)
+        node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}",
+                                 lambda m: self.commands.append(m.wrench.force.x), qos)
+        self.command_publisher = node.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}", qos)
+
+    def _on_diagnostics(self, message) -> None:
+        for status in message.status:
+            if status.name == BRIDGE:
+                values = {kv.key: kv.value for kv in status.values}
+                self.diagnostics.append((time.monotonic(), values, status.level))
+
+    def values_after(self, moment: float, predicate=lambda v: True, timeout: float = 10.0) -> dict:
+        """The first bridge diagnostics published after ``moment`` that satisfy ``predicate``."""
+        found = []
+
+        def ready():
+            found[:] = [v for t, v, _ in self.diagnostics if t > moment and predicate(v)]
+            return bool(found)
+        assert self.probe.spin_until(ready, timeout), self.diagnostics[-1:] or "no bridge diagnostics"
+        return found[0]
+
+    def close(self) -> None:
+        self.probe.close()
+
+
+def _sample(sequence: int, session: int = 77, carriage: int = 0, motor: int = 0, status: int = 0):
+    from stage_control.bridge import protocol
+    return protocol.encode_sample(protocol.Sample(session, sequence, sequence * 1_000_000, motor,
+                                                  carriage, status))
+
+
+def _with_crc(body: bytes) -> bytes:
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_newest_sample():
+    from geometry_msgs.msg import WrenchStamped
+    from stage_control.bridge import protocol
+    domain, port = fresh_domain(), free_udp_port()
+    bridge = _bridge(domain, port)
+    watcher = Watcher(domain, "bridge_packet_probe")
+    target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target.bind(("127.0.0.1", 0))
+    target.settimeout(5.0)
+    try:
+        watcher.values_after(0.0, timeout=30.0)  # the bridge is up
+        publisher = watcher.command_publisher
+        assert watcher.probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+        send = lambda data: target.sendto(data, ("127.0.0.1", port))  # noqa: E731
+        for k in range(10):
+            send(_sample(k, carriage=1000 + k, motor=-k))
+        good = _sample(20)
+        malformed = {
+            "length": [b"", good[:20], good + b"x"],
+            "magic": [b"ABCD" + good[4:]],
+            "version": [good[:4] + b"\x07" + good[5:]],
+            "checksum": [good[:-1] + bytes([good[-1] ^ 0xFF])],
+            "type": [protocol.encode_command(protocol.Command(77, 3, protocol.MODE_VOLTAGE, 1.0))],
+            "reserved": [_with_crc(good[:6] + b"\x01\x00" + good[8:52])],
+        }
+        for packets in malformed.values():
+            for packet in packets:
+                send(packet)
+        fuzz = random.Random(12)
+        for _ in range(200):
+            send(bytes(fuzz.randrange(256) for _ in range(fuzz.choice((4, 36, 56, 60)))))
+        send(_sample(12, carriage=1012))   # 10 and 11 are missing: 2 lost so far
+        send(_sample(10, carriage=1010))   # arrives after 12: out of order, no longer lost
+        send(_sample(5, carriage=5))       # a replay: duplicated
+        send(_sample(12, carriage=1012))   # a replay: duplicated
+        send(_sample(13, carriage=1013, motor=-13))
+        sent_at = time.monotonic()
+        values = watcher.values_after(sent_at, lambda v: v["received"] == "12")
+        expected = {"received": 12, "lost": 1, "out_of_order": 1, "duplicated": 2,
+                    "malformed": sum(map(len, malformed.values())) + 200, "highest_sequence": 13}
+        assert {k: int(values[k]) for k in expected} == expected, values
+        for kind, packets in malformed.items():
+            assert int(values[f"malformed_{kind}"]) >= len(packets), (kind, values)
+        # exactly the accepted samples reached the topics, in metres, stamped with target time
+        carriage = watcher.readings["carriage"]
+        assert [stamp for stamp, _ in carriage] == [k * 1_000_000 for k in (*range(10), 12, 13)]
+        assert [round(x / 1e-9) for _, x in carriage] == [1000 + k for k in (*range(10), 12, 13)]
+        assert watcher.readings["motor"][-1] == (13_000_000, pytest.approx(-13 * 1e-7, rel=1e-12))
+        # a force command goes back as a voltage, echoing session and sequence of sample 13
+        command = WrenchStamped()
+        for force in (12.5, math.nan, -1e9):
+            command.wrench.force.x = force
+            publisher.publish(command)
+        answers = [protocol.decode(target.recv(64)) for _ in range(3)]
+        assert all(isinstance(a, protocol.Command) for a in answers), answers
+        assert [(a.session, a.sequence, a.mode) for a in answers] == [(77, 13, 1)] * 3
+        assert answers[0].value == pytest.approx(12.5 * I / (G_M * K_T), rel=1e-12)
+        assert answers[1].value == 0.0          # non-finite force: the safe 0 V
+        assert answers[2].value == -10.0        # clamped to the voltage range
+        values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "3")
+        assert int(values["commands_non_finite"]) == 1 and int(values["commands_clamped"]) == 1
+        # forged controller states (too short, non-finite time) are dropped and counted
+        from std_msgs.msg import Float64MultiArray
+        states = watcher.probe.node.create_publisher(
+            Float64MultiArray, f"{NS}/{interface.CONTROLLER_STATE}", interface.stream_qos())
+        assert watcher.probe.spin_until(lambda: states.get_subscription_count() >= 1, 10.0)
+        states.publish(Float64MultiArray(data=[]))
+        states.publish(Float64MultiArray(data=[math.nan] * len(interface.STATE_FIELDS)))
+        values = watcher.values_after(time.monotonic(), lambda v: v.get("dropped_state") == "2")
+        assert bridge.poll() is None
+    finally:
+        target.close()
+        watcher.close()
+        code, _, err = stop(bridge)
+    assert code == 0, err
+
+
+def test_binding_a_network_address_needs_allow_non_loopback():
+    domain = fresh_domain()
+    bridge = _bridge(domain, free_udp_port(), "-p", "bind_address:=0.0.0.0")
+    code, _, err = stop(bridge, timeout=30.0) if not wait_until(
+        lambda: bridge.poll() is not None, 30.0) else (bridge.returncode, "", bridge.stderr.read())
+    assert code == 2, err
+    assert "bind_address='0.0.0.0'" in err and "allow_non_loopback" in err, err
+
+
+def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
+    domain, port = fresh_domain(), free_udp_port()
+    bridge = _bridge(domain, port)
+    watcher = Watcher(domain, "bridge_loss_probe")
+    emulator = None
+    try:
+        watcher.values_after(0.0, timeout=30.0)
+        emulator = Emulator(domain, port, "--loss-rate", "0.05", "--seed", "4")
+        assert emulator.wait_for(lambda r: r["samples_taken"] >= 1500, 60.0), emulator.lines[-1:]
+        final = emulator.stop()
+        stopped_at = time.monotonic()
+        dropped = final["dropped_sequences"]
+        assert final["samples_dropped"] == len(dropped) > 0
+        values = watcher.values_after(stopped_at, lambda v: int(v["received"]) == final["samples_sent"])
+        # the bridge sees a gap only before a sample that arrived: count the drops inside its stream
+        first = min(set(range(final["samples_taken"])) - set(dropped))
+        highest = int(values["highest_sequence"])
+        inside = [s for s in dropped if first < s < highest]
+        assert int(values["lost"]) == len(inside), (values["lost"], len(inside))
+        assert highest <= final["sequence"]
+        assert int(values["duplicated"]) == int(values["out_of_order"]) == int(values["malformed"]) == 0
+    finally:
+        if emulator is not None and emulator.process.poll() is None:
+            emulator.stop()
+        watcher.close()
+        code, _, err = stop(bridge)
+    assert code == 0, err
+
+
+# -- the whole chain: controller (realtime) -> bridge -> UDP -> emulator -------------------
+MOVES = (1.0e-6, 0.0, 1.0e-6)   # m: three 1 um moves, there and back
+BAND = 1.0e-8                   # m, the nano_stage band
+MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
+
+
+@pytest.fixture(scope="module")
+def simulated_runs():
+    """The same moves on the simulator nodes (plant, two encoders, controller; lockstep).
+
+    Lockstep, not realtime: on this loaded machine the realtime simulator stage stalls for
+    seconds at a time while its plant keeps applying the held force, and then diverges (the
+    encoder nodes die on an infinite position), so it cannot serve as a reference.  Lockstep
+    runs the same nodes with the same physics, deterministically.
+    """
+    from ros_helpers import start_nodes
+    from stage_control.client import StageClient
+    domain = fresh_domain()
+    processes = start_nodes(domain, "nano_stage", namespace=NS)
+    watcher = Watcher(domain, "simulated_probe", readings=False)
+    client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
+    try:
+        assert client.wait_for_server(30.0)
+        return [_moves_one(client, target)[0] for target in MOVES]
+    finally:
+        watcher.close()
+        for process in processes.values():
+            stop(process)
+
+
+def _moves_one(client, target, attempts: int = 3) -> list[dict]:
+    """One move's result.  A machine stall long enough to fault the controller on a silent
+    encoder (seen at load averages above 10 on this 2-core machine) is not the move's doing:
+    the fault is cleared and the move tried again, at most ``attempts`` times."""
+    failures = []
+    for attempt in range(1, attempts + 1):
+        answer = client.request_move(target, timeout=30.0, **MOVE_SETTINGS)
+        if not answer.accepted and "encoder silent" in answer.reason:
+            failures.append(answer.reason)
+            assert client.cancel()[0]
+            continue
+        assert answer.accepted, answer.reason
+        if answer.goal_id is None:  # accepted, but its announcement did not come in time
+            failures.append(answer.reason)
+            client.cancel()
+            continue
+        result = client.wait_result(answer.goal_id, 180.0)
+        assert result is not None, f"no result for the move to {target} m"
+        if result["code"] == interface.FAULT and "encoder silent" in result["message"]:
+            failures.append(result["message"])
+            assert client.cancel()[0]
+            continue
+        return [{**result, "attempts": attempt}]
+    pytest.fail(f"the move to {target} m failed {attempts} times: {failures}")
+
+
+@pytest.fixture(scope="module")
+def chain():
+    """Emulator + bridge + the real controller node in realtime mode, one set for the tests below."""
+    from stage_control.client import StageClient
+    domain, port = fresh_domain(), free_udp_port()
+    bridge = _bridge(domain, port)
+    controller = _node("controller_node", domain, "-p", "mode:=realtime",
+                       "-p", f"stale_timeout:={STALE_TIMEOUT}")
+    watcher = Watcher(domain, "chain_probe")
+    client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
+    emulator = None
+    try:
+        assert client.wait_for_server(30.0)
+        watcher.values_after(0.0, timeout=30.0)
+        emulator = Emulator(domain, port, "--watchdog-periods", "200")
+        assert watcher.probe.spin_until(lambda: len(watcher.commands) > 10, 30.0), emulator.lines[-1:]
+        assert emulator.wait_for(lambda r: r["commands_applied"] > 10, 10.0), emulator.lines[-1:]
+        yield {"domain": domain, "bridge": bridge, "controller": controller, "watcher": watcher,
+               "client": client, "emulator": emulator}
+    finally:
+        watcher.close()
+        if controller.poll() is None:
+            os.kill(controller.pid, signal.SIGCONT)
+        stop(controller)
+        if emulator is not None and emulator.process.poll() is None:
+            emulator.stop()
+        code, _, err = stop(bridge)
+        assert code == 0, err
+
+
+class TestChain:
+    """Order matters: the move first, then the controller is silenced."""
+
+    def test_a_move_through_bridge_and_emulator_settles_like_the_simulator_nodes(
+            self, simulated_runs, chain):
+        client, emulator, watcher = chain["client"], chain["emulator"], chain["watcher"]
+        bridged = [_moves_one(client, target)[0] for target in MOVES]
+        for runs in (bridged, simulated_runs):
+            for result in runs:
+                assert result["code"] == interface.SUCCEEDED, result
+                assert abs(result["final_error_m"]) <= BAND, result
+        bridge_times = [r["settling_time_s"] for r in bridged]
+        simulated_times = [r["settling_time_s"] for r in simulated_runs]
+        # realtime runs scatter widely (0.6 s to 47 s measured here for the simulator nodes:
+        # when a reset fires, and whether the stage hunts first, depends on the delays of the
+        # loaded machine); the deterministic simulator runs must lie within the spread of the
+        # bridged realtime runs, widened by that spread (at least 5 s) on either side
+        low, high = min(bridge_times), max(bridge_times)
+        margin = max(high - low, 5.0)
+        assert all(low - margin <= t <= high + margin for t in simulated_times), \
+            (bridge_times, simulated_times)
+        # the readings on the topic are the emulator's true positions quantised to 1 nm
+        checked = 0
+        for report in [line for line in emulator.lines if line.get("event") == "report"][-20:]:
+            stamp = report["sequence"] * 1_000_000
+            readings = [x for t, x in watcher.readings["carriage"] if t == stamp]
+            if readings:
+                assert abs(readings[0] - report["carriage_position_m"]) <= 0.5e-9 + 1e-15
+                checked += 1
+        assert checked >= 5, checked
+        print(f"settling times: bridge {bridge_times}, simulator {simulated_times}; resets: bridge "
+              f"{[r['resets'] for r in bridged]}, simulator {[r['resets'] for r in simulated_runs]}")
+        values = watcher.values_after(time.monotonic())
+        assert int(values["malformed"]) == int(values["duplicated"]) == 0, values
+        assert int(values["lost"]) == 0, values  # loopback, no loss injected
+        # commands carry the sequence of their own sample, found through controller/state
+        assert int(values["commands_matched"]) >= 0.5 * int(values["commands_sent"]) > 0, values
+        print("bridge diagnostics:", {k: values[k] for k in (
+            "received", "late", "commands_sent", "commands_matched", "commands_unmatched")})
+        # the command voltage became the controller's force again inside the emulator
+        report = emulator.latest()
+        recent = watcher.commands[-300:]
+        assert any(report["commanded_force_N"] == pytest.approx(f, rel=1e-12, abs=1e-12)
+                   for f in recent), (report["commanded_force_N"], recent[-5:])
+
+    def test_a_silent_controller_makes_the_emulator_force_zero_within_its_watchdog(self, chain):
+        emulator, controller, watcher = chain["emulator"], chain["controller"], chain["watcher"]
+        assert emulator.wait_for(lambda r: not r["watchdog_active"], 10.0), emulator.latest()
+        trips = emulator.latest()["watchdog_trips"]
+        controller.send_signal(signal.SIGSTOP)  # the ROS side falls silent, the bridge runs on
+        try:
+            assert emulator.wait_for(lambda r: r["watchdog_trips"] > trips and r["watchdog_active"],
+                                     20.0), emulator.latest()
+            report = emulator.latest()
+            assert report["force_N"] == 0.0
+            periods = report["watchdog_periods"]
+            # zero force from the period after the last command had been held for N periods
+            assert report["watchdog_trip_sequence"] - report["last_command_period"] == periods + 1
+            later = len(emulator.lines)
+            assert wait_until(lambda: len(emulator.lines) > later + 2, 5.0)
+            assert emulator.latest()["force_N"] == 0.0 and emulator.latest()["watchdog_active"]
+            values = watcher.values_after(time.monotonic(), lambda v: "watchdog" in v["target_status"])
+            assert int(values["target_watchdog_trips"]) >= 1
+            assert chain["bridge"].poll() is None
+        finally:
+            os.kill(controller.pid, signal.SIGCONT)
+
+
+@pytest.mark.parametrize("arguments, named", [
+    (["--loss-rate", "2"], "--loss-rate"),
+    (["--watchdog-periods", "0"], "--watchdog-periods"),
+    (["--port", "70000"], "--port"),
+    (["--bind", "10.1.2.3"], "--allow-non-loopback"),
+    (["--torque-constant", "nan"], "--torque-constant"),
+])
+def test_emulator_refuses_bad_options_naming_them(arguments, named):
+    import subprocess
+    done = subprocess.run([bin_path("stage-target-emulator"), *arguments], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2, done
+    assert named in done.stderr, done.stderr
