@@ -8,7 +8,8 @@ Timing of one controller sample ``k`` at ``t_k = k Ts``:
    force held (zero-order hold) to ``t_{k+1}``.
 
 The ROS nodes run exactly this sequence, one message per step, so a lockstep
-run over ROS reproduces :func:`simulate`.
+run over ROS reproduces :func:`simulate`.  The loop itself is the compiled
+kernel of :mod:`stage_control.closed_loop`, which the sweeps share.
 """
 from __future__ import annotations
 
@@ -17,12 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stage_control.controllers import (
-    ControllerConfig, Measurement, gains_from_overall, make_controller)
+from stage_control.closed_loop import (
+    EVENT_KINDS, EVENT_VALUE_NAMES, MODES, SIGNALS, LoopSetup, controller_rows, run_lanes)
+from stage_control.controllers import ControllerConfig, ControllerEvent, gains_from_overall
 from stage_control.metrics import SettlingMetrics, compute_metrics
 from stage_control.reference import MotionLimits, make_reference
-from stage_sim.encoder import Encoder
-from stage_sim.integrator import MoreauStepper
 from stage_sim.presets import Preset, get_preset
 
 #: overrides that are given in the overall-gain form (4.3) rather than as controller fields
@@ -160,6 +160,7 @@ class Trace:
     events: list
     reference_end: float
     scenario: Scenario
+    fault_sample: int = -1           # first sample whose command was refused (0 N), or -1
 
     @property
     def error(self) -> np.ndarray:
@@ -178,39 +179,28 @@ class Trace:
 
 
 def simulate(scenario: Scenario) -> Trace:
-    """Run the closed loop of ``scenario`` and return its :class:`Trace`."""
+    """Run the closed loop of ``scenario`` (one lane of :mod:`stage_control.closed_loop`) and return its :class:`Trace`."""
     preset = scenario.preset
     plant = preset.plant
-    stepper = MoreauStepper(plant, scenario.sample_time / preset.substeps)
-    stepper.reset([scenario.start] * plant.dof)
-    motor_encoder, load_encoder = Encoder(preset.motor_encoder), Encoder(preset.load_encoder)
-    controller = make_controller(scenario.controller, scenario.sample_time)
-    reference = scenario.reference()
-    n, dof, contacts = scenario.samples, plant.dof, len(plant.contacts())
+    n = scenario.samples
     time = np.arange(n) * scenario.sample_time
-    positions, velocities = np.empty((n, dof)), np.empty((n, dof))
-    signals = {name: np.empty(n) for name in (
-        "measured_motor", "measured_load", "reference", "reference_velocity", "force",
-        "proportional", "integral", "derivative")}
-    friction = np.zeros((n, contacts))
-    modes = []
-    load = plant.load_index
-    for k in range(n):
-        state = stepper.state
-        positions[k], velocities[k] = state.positions, state.velocities
-        friction[k] = stepper.friction_forces
-        measurement = Measurement(float(time[k]), load_encoder.measure(state.positions[load]),
-                                  motor_encoder.measure(state.positions[0]))
-        ref = reference.sample(float(time[k]))
-        output = controller.update(measurement, ref)
-        for name, value in (("measured_motor", measurement.motor_position),
-                            ("measured_load", measurement.load_position),
-                            ("reference", ref.position), ("reference_velocity", ref.velocity),
-                            ("force", output.force), ("proportional", output.proportional),
-                            ("integral", output.integral), ("derivative", output.derivative)):
-            signals[name][k] = value
-        modes.append(output.mode)
-        stepper.advance(output.force, preset.substeps)
-    return Trace(time=time, positions=positions, velocities=velocities, friction=friction,
-                 modes=modes, events=list(controller.events), reference_end=reference.end_time,
-                 scenario=scenario, **signals)
+    reference = scenario.reference()
+    samples = [reference.sample(float(t)) for t in time]
+    reference_position = np.array([s.position for s in samples])
+    reference_velocity = np.array([s.velocity for s in samples])
+    gains, flags = controller_rows(scenario.controller, scenario.sample_time)
+    result = run_lanes(LoopSetup.from_preset(preset, reference_position, reference_velocity),
+                       gains[None], flags[None], np.full((1, plant.dof), scenario.start),
+                       np.zeros((1, plant.dof)), np.zeros(1), record_every=1)
+    signals = {name: result.signals[0, :, column].copy() for column, name in enumerate(SIGNALS)}
+    events = []
+    for k in np.flatnonzero(result.events[0]):
+        kind = EVENT_KINDS[result.events[0, k]]
+        values = {name: float(v) for name, v in zip(EVENT_VALUE_NAMES[kind], result.event_values[0, k])}
+        events.append(ControllerEvent(kind, float(time[k]),
+                                      float(signals["measured_load"][k] - reference_position[k]), values))
+    return Trace(time=time, positions=result.positions[0], velocities=result.velocities[0],
+                 friction=result.friction[0], modes=[MODES[m] for m in result.modes[0]], events=events,
+                 reference=reference_position, reference_velocity=reference_velocity,
+                 reference_end=reference.end_time, scenario=scenario,
+                 fault_sample=int(result.fault_sample[0]), **signals)

@@ -7,14 +7,19 @@ The nano stage has a rotary motor encoder with a transformed resolution of
 
 The noise is added before quantisation, as analogue interpolation noise is, so
 a still stage with noise makes the count dither by one or more increments.
-Each encoder owns a seeded random generator, so a run is reproducible and two
-processes that create the same encoder produce the same readings.
+Each encoder owns a seeded numpy generator (``numpy.random.default_rng(seed)``),
+so a run is reproducible and two processes that create the same encoder produce
+the same readings; :func:`noise_sequence` draws the same numbers in bulk for the
+compiled closed loop.  The quantiser itself is :func:`stage_sim.kernel.encoder_count`.
 """
 from __future__ import annotations
 
 import math
-import random
 from dataclasses import dataclass
+
+import numpy as np
+
+from stage_sim.kernel import encoder_count
 
 
 @dataclass(frozen=True)
@@ -40,6 +45,8 @@ class EncoderSpec:
             out.append(f"noise_std={self.noise_std!r}: must be >= 0 m")
         if not math.isfinite(self.offset):
             out.append(f"offset={self.offset!r}: must be finite")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            out.append(f"seed={self.seed!r}: must be an integer >= 0")
         return out
 
 
@@ -48,13 +55,26 @@ class Encoder:
 
     def __init__(self, spec: EncoderSpec) -> None:
         self.spec = spec
-        self._rng = random.Random(spec.seed)
+        self._rng = np.random.default_rng(spec.seed)
+
+    def _count(self, position: float) -> float:
+        noise = float(self._rng.normal(0.0, self.spec.noise_std)) if self.spec.noise_std > 0.0 else 0.0
+        return encoder_count(float(position), self.spec.offset, noise, self.spec.resolution)
 
     def counts(self, position: float) -> int:
         """Integer count for a true position in m."""
-        noise = self._rng.gauss(0.0, self.spec.noise_std) if self.spec.noise_std > 0.0 else 0.0
-        return round((position + self.spec.offset + noise) / self.spec.resolution)
+        return int(self._count(position))
 
     def measure(self, position: float) -> float:
         """Quantised reading in m."""
-        return self.counts(position) * self.spec.resolution
+        return self._count(position) * self.spec.resolution
+
+
+def noise_sequence(spec: EncoderSpec, readings: int) -> np.ndarray:
+    """The noise (m) an :class:`Encoder` of ``spec`` adds to its first ``readings`` readings.
+
+    Empty when the encoder has no noise.
+    """
+    if spec.noise_std == 0.0:
+        return np.zeros(0)
+    return np.random.default_rng(spec.seed).normal(0.0, spec.noise_std, readings)

@@ -29,6 +29,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from numba import njit
+
 
 @dataclass(frozen=True)
 class FrictionLaw:
@@ -96,12 +98,19 @@ class FrictionLaw:
 
     def ripple(self, position: float) -> float:
         """Position-dependent scale of the friction levels (App. D), >= 0."""
-        if self.ripple_amplitude == 0.0:
-            return 1.0
-        angle = 2.0 * math.pi * position / self.ripple_period + self.ripple_phase
-        return 1.0 + self.ripple_amplitude * math.sin(angle)
+        return ripple_scale(self.ripple_amplitude, self.ripple_period, self.ripple_phase, position)
 
 
+@njit(cache=True, nogil=True)
+def ripple_scale(amplitude: float, period: float, phase: float, position: float) -> float:
+    """``1 + a sin(2 pi x / p + phase)`` (App. D): the scale of the levels at ``position`` (m)."""
+    if amplitude == 0.0:
+        return 1.0
+    angle = 2.0 * math.pi * position / period + phase
+    return 1.0 + amplitude * math.sin(angle)
+
+
+@njit(cache=True, nogil=True)
 def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> float:
     """Friction level at sliding speed ``speed >= 0`` without the viscous part (3.2-3.3).
 

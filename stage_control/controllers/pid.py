@@ -28,7 +28,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from stage_control.controllers.config import ControllerConfig
+from stage_control.controllers.config import ANTIWINDUP, ControllerConfig
+from stage_control.controllers.laws import integral_flow, saturate
 from stage_control.controllers.signals import DifferenceVelocity, FirstOrderLowPass
 
 
@@ -195,22 +196,14 @@ class PidController:
         return ""
 
     def _clamp_integral(self, value: float) -> float:
-        limit = self.config.integral_limit
-        return min(max(value, -limit), limit)
+        return saturate(value, self.config.integral_limit)
 
     def _flow(self, error, proportional, derivative, force, unsaturated) -> None:
         """Discrete flow of the integral term over one sample (forward Euler)."""
         if self.mode == "pd":
             return
-        rate = self._integral_rate(error)
-        strategy = self.config.antiwindup
-        if strategy == "back_calculation":
-            rate += (force - unsaturated) / self.config.tracking_time
-        elif strategy == "conditional_integration" and force != unsaturated and rate * unsaturated > 0.0:
-            rate = 0.0
-        integral = self.integral + self.sample_time * rate
-        if strategy == "clamping":
-            limit = self.config.output_limit
-            rest = proportional + derivative
-            integral = min(max(integral, -limit - rest), limit - rest)
-        self.integral = self._clamp_integral(integral)
+        config = self.config
+        self.integral = integral_flow(
+            self.integral, self._integral_rate(error), proportional, derivative, force, unsaturated,
+            self.sample_time, ANTIWINDUP.index(config.antiwindup), config.tracking_time,
+            config.output_limit, config.integral_limit)

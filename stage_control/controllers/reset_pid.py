@@ -31,6 +31,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from numba import njit
+
 from stage_control.controllers.pid import PidController
 
 
@@ -42,16 +44,19 @@ class HybridState(NamedTuple):
     velocity: float
 
 
+@njit(cache=True, nogil=True)
 def flow_map(q: HybridState) -> float:
     """The controller's row of the flow map F: the rate of the integral term, ``i' = zeta`` (N/s)."""
     return q.zeta
 
 
+@njit(cache=True, nogil=True)
 def jump_map(q: HybridState, alpha: float) -> HybridState:
     """Jump map g of (3.13a): ``(zeta, phi, v) -> (zeta, -alpha phi, v)``."""
     return HybridState(q.zeta, -alpha * q.phi, q.velocity)
 
 
+@njit(cache=True, nogil=True)
 def in_jump_set(q: HybridState, eta1: float, eta2: float) -> bool:
     """Membership of the jump set D (3.13b)."""
     return (q.zeta * q.phi <= 0.0
@@ -60,6 +65,7 @@ def in_jump_set(q: HybridState, eta1: float, eta2: float) -> bool:
             and abs(q.phi) >= eta2)
 
 
+@njit(cache=True, nogil=True)
 def in_flow_set(q: HybridState, eta1: float, eta2: float) -> bool:
     """Membership of the flow set C (3.13c), the closure of the complement of D.
 

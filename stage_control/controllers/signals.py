@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from collections import deque
 
+from stage_control.controllers.laws import difference_velocity, low_pass, second_difference
+
 
 class DifferenceVelocity:
     """Windowed first difference of a sampled position (m -> m/s)."""
@@ -31,10 +33,8 @@ class DifferenceVelocity:
     def update(self, position: float) -> float:
         """Add a sample and return the velocity estimate."""
         self._history.append(position)
-        span = len(self._history) - 1
-        if span == 0:
-            return 0.0
-        return (self._history[-1] - self._history[0]) / (span * self.sample_time)
+        return difference_velocity(self._history[-1], self._history[0], len(self._history) - 1,
+                                   self.sample_time)
 
 
 class SecondDifference:
@@ -53,8 +53,7 @@ class SecondDifference:
         self._history.append(position)
         if len(self._history) < 3:
             return None
-        y0, y1, y2 = self._history
-        return (y2 - 2.0 * y1 + y0) / (self.sample_time * self.sample_time)
+        return second_difference(*self._history, self.sample_time)
 
 
 class FirstOrderLowPass:
@@ -70,8 +69,5 @@ class FirstOrderLowPass:
 
     def update(self, raw: float) -> float:
         """Filter one sample."""
-        if self.value is None or self.gain == 1.0:
-            self.value = raw
-        else:
-            self.value += self.gain * (raw - self.value)
+        self.value = raw if self.value is None else low_pass(self.value, raw, self.gain)
         return self.value

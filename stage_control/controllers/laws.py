@@ -1,0 +1,67 @@
+"""The controllers' arithmetic as small compiled functions, shared by the classes and the kernel.
+
+The controller classes (:mod:`stage_control.controllers.pid` and its
+subclasses, run per sample by the controller node) and the closed-loop lane
+kernel (:mod:`stage_control.closed_loop`) call these same functions, so every
+equation of the control laws is written once.  The reset controller's flow
+map, jump map, flow set and jump set are in :mod:`~stage_control.controllers.reset_pid`,
+the switching test of (4.20) in :mod:`~stage_control.controllers.switched`.
+"""
+from __future__ import annotations
+
+from numba import njit
+
+from stage_control.controllers.config import ANTIWINDUP
+
+#: anti-windup strategies by number, in the order of :data:`ANTIWINDUP`
+NO_ANTIWINDUP, CLAMPING, BACK_CALCULATION, CONDITIONAL_INTEGRATION = range(len(ANTIWINDUP))
+
+
+@njit(cache=True, nogil=True)
+def saturate(value, limit):
+    """``value`` clipped to ``[-limit, limit]`` (N; ``limit`` may be inf)."""
+    return min(max(value, -limit), limit)
+
+
+@njit(cache=True, nogil=True)
+def integral_flow(integral, rate, proportional, derivative, force, unsaturated, sample_time,
+                  antiwindup, tracking_time, output_limit, integral_limit):
+    """The integral term (N) after one sample of flow ``i' = rate`` (forward Euler, 3.7/4.3).
+
+    ``antiwindup`` is the index of the strategy in :data:`ANTIWINDUP`:
+    back-calculation adds ``(u - u_unsat) / T_t`` to the rate; conditional
+    integration stops while saturated and the rate drives further into
+    saturation; clamping keeps ``p + i + d`` within the output limit.  The
+    integral limit clamps the result in every strategy.
+    """
+    if antiwindup == BACK_CALCULATION:
+        rate += (force - unsaturated) / tracking_time
+    elif antiwindup == CONDITIONAL_INTEGRATION and force != unsaturated and rate * unsaturated > 0.0:
+        rate = 0.0
+    value = integral + sample_time * rate
+    if antiwindup == CLAMPING:
+        rest = proportional + derivative
+        value = min(max(value, -output_limit - rest), output_limit - rest)
+    return saturate(value, integral_limit)
+
+
+@njit(cache=True, nogil=True)
+def difference_velocity(newest, oldest, span, sample_time):
+    """Windowed first difference ``(y_k - y_(k-N)) / (N Ts)`` (m/s); 0 before a second sample."""
+    if span == 0:
+        return 0.0
+    return (newest - oldest) / (span * sample_time)
+
+
+@njit(cache=True, nogil=True)
+def second_difference(oldest, middle, newest, sample_time):
+    """``(y_(k-2) - 2 y_(k-1) + y_k) / Ts^2`` (m/s^2), centred on the previous sample."""
+    return (newest - 2.0 * middle + oldest) / (sample_time * sample_time)
+
+
+@njit(cache=True, nogil=True)
+def low_pass(previous, raw, gain):
+    """One backward-Euler step of the first-order derivative filter, ``gain = Ts / (tau + Ts)``."""
+    if gain == 1.0:
+        return raw
+    return previous + gain * (raw - previous)
