@@ -1,4 +1,4 @@
-"""Batch simulator against the single-run simulator; sweep classes against single runs; the CLI.
+"""Batch lanes against single runs; sweep classes against single runs; the CLI.
 
 Runs are kept short (a few seconds of simulated time) so the whole file stays
 well under a minute; the long sweeps of Figs 4.5/4.6 are in ``bench/sweep.py``.
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from stage_control.cli import sweep as sweep_cli
-from stage_control.design.batch import BatchSetup, Lanes, simulate_batch, simulate_parallel
+from stage_control.design.batch import BatchSetup, Lanes, simulate_batch
 from stage_control.design.stability import equilibrium_set
 from stage_control.design.sweep import (
     InitialCondition, SweepSpec, parse_initial_conditions, run_sweeps)
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def batch_of(scenarios, record_every=1):
     preset = scenarios[0].preset
     setup = BatchSetup.from_preset(preset, scenarios[0].target)
-    lanes = Lanes.from_configs([s.controller for s in scenarios],
+    lanes = Lanes.from_configs([s.controller for s in scenarios], preset.sample_time,
                                np.full((preset.plant.dof, len(scenarios)), preset.start))
     duration = scenarios[0].duration
     return simulate_batch(setup, lanes, duration, duration / 4, record_every=record_every)
@@ -33,33 +33,39 @@ def batch_of(scenarios, record_every=1):
 @pytest.mark.parametrize("preset, runs, duration", [
     ("flexible_benchmark", [("pd", {"kc": 8000.0}), ("pid", {"kc": 4000.0}),
                             ("reset_pid", {"kc": 2500.0, "alpha": 0.3}),
-                            ("damped_reset", {"kc": 2500.0, "alpha": 0.8})], 0.6),
+                            ("damped_reset", {"kc": 2500.0, "alpha": 0.8}), ("switched", {})], 0.6),
     ("single_mass_stribeck", [("pid", {}), ("reset_pid", {})], 3.0),   # Stribeck bounds per step
+    ("nano_stage", [("pid", {}), ("reset_pid", {}), ("switched", {}),
+                    ("reset_pid", {"output_limit": 12.0, "antiwindup": "back_calculation"})], 1.0),
 ])
 def test_lanes_reproduce_single_runs(preset, runs, duration):
     scenarios = [build_scenario(preset, strategy, duration=duration, **gains) for strategy, gains in runs]
     result = batch_of(scenarios)
     for lane, scenario in enumerate(scenarios):
         trace = simulate(scenario)
-        np.testing.assert_allclose(result.trajectory[:, :, lane], trace.positions, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(result.positions[:, lane], trace.positions[-1], rtol=0, atol=1e-15)
-        np.testing.assert_allclose(result.velocities[:, lane], trace.velocities[-1], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(result.trajectory[:, :, lane], trace.positions)
+        np.testing.assert_array_equal(result.positions[:, lane], trace.positions[-1])
+        np.testing.assert_array_equal(result.velocities[:, lane], trace.velocities[-1])
         window = trace.time >= result.window_start
-        np.testing.assert_allclose(result.window_range[: trace.positions.shape[1], lane],
-                                   np.ptp(trace.positions[window], axis=0), rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(result.window_range[: trace.positions.shape[1], lane],
+                                      np.ptp(trace.positions[window], axis=0))
+        assert result.event_counts[0, lane] == sum(e.kind == "reset" for e in trace.events)
+        assert result.event_counts[1, lane] == sum(e.kind == "switch" for e in trace.events)
         if scenario.controller.strategy == "pid":   # no jump at the last sample to tell apart
-            assert result.integral[lane] == pytest.approx(trace.integral[-1], abs=1e-12)
+            assert result.integral[lane] == trace.integral[-1]
 
 
-def test_parallel_chunks_equal_one_process():
-    setup = BatchSetup.from_preset(get_preset("flexible_benchmark"))
+def test_threads_equal_one_thread():
+    preset = get_preset("flexible_benchmark")
+    setup = BatchSetup.from_preset(preset)
     kc = np.array([3000.0, 5000.0, 7000.0, 9000.0, 6000.0])
-    lanes = Lanes.build(np.zeros((2, kc.size)), kp=kc, ki=15.0 * kc, kd=0.02 * kc,
-                        reset=[False, True, False, True, False], eta1=1e-4, eta2=0.02, alpha=0.5)
+    strategies = ["pid", "reset_pid", "pid", "reset_pid", "pid"]
+    configs = [build_scenario("flexible_benchmark", s, kc=k, alpha=0.5).controller for s, k in zip(strategies, kc)]
+    lanes = Lanes.from_configs(configs, preset.sample_time, np.zeros((2, kc.size)))
     seen = []
-    one = simulate_parallel(setup, lanes, 0.2, 0.1, workers=1, progress=lambda d, t: seen.append((d, t)))
-    many = Lanes.concatenate([lanes] * 8)     # enough lanes for two processes
-    two = simulate_parallel(setup, many, 0.2, 0.1, workers=2)
+    one = simulate_batch(setup, lanes, 0.2, 0.1, workers=1, progress=lambda d, t: seen.append((d, t)))
+    many = Lanes.concatenate([lanes] * 8)
+    two = simulate_batch(setup, many, 0.2, 0.1, workers=2)
     np.testing.assert_array_equal(np.tile(one.positions, 8), two.positions)
     np.testing.assert_array_equal(np.tile(one.half_max, 8), two.half_max)
     assert seen[-1][0] == seen[-1][1] == kc.size * 2000
@@ -142,3 +148,16 @@ def test_cli_rejects_bad_arguments(args, name, capsys):
         sweep_cli.main(list(args))
     assert exit_info.value.code == 2
     assert name in capsys.readouterr().err
+
+
+def test_nano_stage_sweeps_run_with_micro_slip_and_every_strategy():
+    # the numpy batch refused this preset (micro-slip contact); the kernel runs it like simulate()
+    specs = [SweepSpec("nano_stage", strategy, (1.0e7, 1.2e7), duration=1.0) for strategy in ("pid", "switched")]
+    specs.append(SweepSpec("nano_stage", "reset_pid", (1.0e7,), alphas=(0.0, 1.0), duration=1.0))
+    results = run_sweeps(specs, workers=2)
+    for result in results:
+        assert result.points and all(p.classification != "diverged" for p in result.points)
+    reset = results[2]
+    step = next(p for p in reset.points if p.alpha == 1.0 and p.initial_condition == 0)
+    trace = simulate(build_scenario("nano_stage", "reset_pid", duration=1.0, kp=1.0e7, alpha=1.0))
+    assert step.final["x1"] == pytest.approx(trace.positions[-1, 0] - trace.scenario.target, abs=1e-15)

@@ -1,7 +1,7 @@
 """``stage-sweep``: bifurcation sweep over the overall gain Kc (Sec. 4.4) and alpha (Sec. 4.6.2).
 
-For every gain (and alpha), every initial condition is simulated with the batch
-simulator and classified as equilibrium, limit cycle, undetermined or diverged
+For every gain (and alpha), every initial condition is simulated as one lane of the
+compiled closed-loop kernel and classified as equilibrium, limit cycle, undetermined or diverged
 (:mod:`stage_control.design.sweep`).  Prints a table, or one JSON object with
 ``--json``; ``--plot`` draws the bifurcation diagram (Figs 4.5/4.6) and
 ``--phase-plane KC`` the x1-x2 trajectories at one gain (Figs 4.7/4.8).
@@ -18,9 +18,11 @@ import time
 import numpy as np
 
 from stage_control.cli.common import finite_float, json_safe
-from stage_control.design.batch import BATCH_STRATEGIES, RESET_STRATEGIES
+from stage_control.controllers import STRATEGIES
+from stage_control.design.batch import RESET_STRATEGIES
 from stage_control.design.stability import preset_gain_range
-from stage_control.design.sweep import SweepSpec, parse_initial_conditions, phase_plane, run_sweep
+from stage_control.design.sweep import (
+    SweepSpec, linear_strategy, parse_initial_conditions, phase_plane, run_sweep)
 from stage_sim.presets import PRESETS, get_preset
 
 MAX_KC_STEPS = 10000
@@ -51,7 +53,7 @@ def alpha_list(text: str) -> tuple[float, ...]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-sweep", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="flexible_benchmark")
-    parser.add_argument("--strategy", choices=BATCH_STRATEGIES, default="pid")
+    parser.add_argument("--strategy", choices=STRATEGIES, default="pid")
     gains = parser.add_argument_group("gains, overall form (4.3): kp = Kc, kd = Kc Td, ki = Kc/Ti")
     gains.add_argument("--kc-min", type=finite_float(0.0, strict_low=True, unit="N/m"), required=True)
     gains.add_argument("--kc-max", type=finite_float(0.0, strict_low=True, unit="N/m"), required=True)
@@ -85,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="distance to the equilibrium set that counts as inside "
                           "(default: 1%% of the step, at least 2 encoder counts)")
     run.add_argument("--workers", type=positive_int(1, max(1, os.cpu_count() or 1)),
-                     default=min(2, os.cpu_count() or 1), help="processes (default: 2)")
+                     default=min(2, os.cpu_count() or 1), help="threads running the lanes (default: 2)")
     output = parser.add_argument_group("output")
     output.add_argument("--json", action="store_true", help="print one JSON object")
     output.add_argument("--plot", metavar="FILE",
@@ -153,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
         parser.error(str(error))
     bar.close()
-    linear = preset_gain_range(preset, args.strategy, args.td, args.ti, args.td_motor)
+    linear = preset_gain_range(preset, linear_strategy(args.strategy), args.td, args.ti, args.td_motor)
     outside = [kc for kc in kc_values if not linear.contains(kc)]
     if outside:
         print(f"warning: {len(outside)} swept gain(s) lie outside the linear stability range "

@@ -4,8 +4,8 @@
   friction-free closed loop is asymptotically stable (4.12-4.13), the
   Routh-Hurwitz test (App. F), Assumption 1 (Sec. 3.3.2) and the analytic
   equilibrium sets with friction (4.10-4.11, App. E).
-* :mod:`stage_control.design.batch`: many closed-loop runs at once, vectorised
-  over lanes with numpy, with the discretisation of :func:`stage_control.simulation.simulate`.
+* :mod:`stage_control.design.batch`: many closed-loop runs at once, lanes of
+  the compiled kernel that :func:`stage_control.simulation.simulate` runs too.
 * :mod:`stage_control.design.sweep`: the simulation-based bifurcation analysis
   of Sec. 4.4 (equilibrium or limit cycle per gain and initial condition).
 

@@ -2,7 +2,9 @@
 
 For every overall gain ``Kc`` (and every reset factor ``alpha``) and every
 initial condition, one lane of :mod:`stage_control.design.batch` runs the
-closed loop with a step reference; the long-run behaviour is then classified
+closed loop with a step reference on the compiled kernel, with everything the
+preset has (micro-slip, noise, limits; every strategy, the switched one
+classified against the equilibrium set of the PID it ends in); the long-run behaviour is then classified
 from the final window (the last ``window`` seconds):
 
 * ``limit_cycle``: a persistent oscillation, the dashed branches of Figs
@@ -13,8 +15,9 @@ from the final window (the last ``window`` seconds):
   ``tolerance`` of the equilibrium set of App. E (4.10-4.11, see
   :func:`stage_control.design.stability.equilibrium_set`) and the velocities
   are below ``velocity_tolerance``;
-* ``diverged``: a state is no longer finite (a gain outside the linear
-  stability range, 4.12-4.13);
+* ``diverged``: a state is no longer finite, or the command overflowed and
+  the lane was stopped with 0 N (a gain outside the linear stability range,
+  4.12-4.13);
 * ``undetermined``: none of these, e.g. an oscillation that still decays, or a
   run at rest outside the set.
 
@@ -35,8 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stage_control.design.batch import (
-    BATCH_STRATEGIES, RESET_STRATEGIES, BatchResult, BatchSetup, Lanes, simulate_parallel)
+from stage_control.controllers import STRATEGIES
+from stage_control.design.batch import RESET_STRATEGIES, BatchResult, BatchSetup, Lanes, simulate_batch
 from stage_control.design.stability import equilibrium_set, state_names
 from stage_control.simulation import build_scenario
 from stage_sim.presets import get_preset
@@ -238,8 +241,8 @@ class _Plan:
 
 
 def _plan(spec: SweepSpec) -> _Plan:
-    if spec.strategy not in BATCH_STRATEGIES:
-        raise ValueError(f"strategy={spec.strategy!r}: allowed values are {', '.join(BATCH_STRATEGIES)}")
+    if spec.strategy not in STRATEGIES:
+        raise ValueError(f"strategy={spec.strategy!r}: allowed values are {', '.join(STRATEGIES)}")
     if not spec.kc_values:
         raise ValueError("kc_values: at least one gain is needed")
     preset = get_preset(spec.preset)
@@ -281,7 +284,7 @@ def _plan(spec: SweepSpec) -> _Plan:
     positions = np.array([[target + e for e in ic.position_errors] for ic in starts]).T
     velocities = np.array([list(ic.velocities) for ic in starts]).T
     integral = np.array([ic.integral for ic in starts])
-    lanes = Lanes.from_configs(configs, positions, velocities, integral)
+    lanes = Lanes.from_configs(configs, preset.sample_time, positions, velocities, integral)
     return _Plan(spec, BatchSetup.from_preset(preset, target), lanes, configs, keys, initial_conditions,
                  alphas, target, duration, window, cycle_threshold, tolerance)
 
@@ -297,11 +300,13 @@ def _classify(plan: _Plan, batch: BatchResult) -> SweepResult:
     sets = {}
     for (kc, _, _), config in zip(plan.keys, plan.configs):
         if kc not in sets:
-            sets[kc] = equilibrium_set(plant, plan.spec.strategy, config.kp, config.ki, position=plan.target)
+            sets[kc] = equilibrium_set(plant, linear_strategy(plan.spec.strategy), config.kp, config.ki,
+                                       position=plan.target)
     points = []
     for lane, (kc, alpha, index) in enumerate(plan.keys):
         state = final[:, lane]
-        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(ranges[:, lane]))):
+        if (batch.fault_sample[lane] >= 0 or not np.all(np.isfinite(state))
+                or not np.all(np.isfinite(ranges[:, lane]))):
             label = "diverged"
         elif _persists(halves[:, load_row, lane], plan.cycle_threshold):
             label = "limit_cycle"
@@ -314,6 +319,11 @@ def _classify(plan: _Plan, batch: BatchResult) -> SweepResult:
     return SweepResult(plan.spec.preset, plan.spec.strategy, tuple(float(k) for k in plan.spec.kc_values),
                        plan.alphas, plan.initial_conditions, plan.target, plan.duration, plan.window,
                        plan.cycle_threshold, plan.tolerance, velocity_tolerance, points, sets)
+
+
+def linear_strategy(strategy: str) -> str:
+    """The strategy whose linear analysis (App. E/F) applies: the switched one ends as PID."""
+    return "pid" if strategy == "switched" else strategy
 
 
 def _xi(batch: BatchResult, plan: _Plan) -> np.ndarray:
@@ -349,7 +359,7 @@ def run_sweeps(specs: list[SweepSpec], workers: int = 2, progress=None) -> list[
 
     Mixing strategies in one batch costs little: the batch time is dominated by
     the number of samples, not of lanes.  ``progress(done, total)`` as in
-    :func:`~stage_control.design.batch.simulate_parallel`.
+    :func:`~stage_control.design.batch.simulate_batch`.
     """
     plans = [_plan(spec) for spec in specs]
     first = plans[0]
@@ -357,8 +367,8 @@ def run_sweeps(specs: list[SweepSpec], workers: int = 2, progress=None) -> list[
         if (plan.setup, plan.duration, plan.window) != (first.setup, first.duration, first.window):
             raise ValueError("run_sweeps: all sweeps need the same preset, target, duration and window")
     lanes = Lanes.concatenate([plan.lanes for plan in plans])
-    batch = simulate_parallel(first.setup, lanes, first.duration, first.window, workers=workers,
-                              progress=progress)
+    batch = simulate_batch(first.setup, lanes, first.duration, first.window, workers=workers,
+                           progress=progress)
     results, start = [], 0
     for plan in plans:
         stop = start + plan.lanes.count
@@ -384,11 +394,11 @@ def phase_plane(spec: SweepSpec, kc: float, record_every: int = 10) -> tuple[lis
     alphas = spec.alphas[:1] if spec.alphas else None
     plan = _plan(SweepSpec(spec.preset, spec.strategy, (kc,), spec.initial_conditions, alphas, spec.target,
                            spec.duration, spec.window, spec.cycle_threshold, spec.tolerance, spec.overrides))
-    batch = simulate_parallel(plan.setup, plan.lanes, plan.duration, plan.window, workers=1,
-                              record_every=record_every)
+    batch = simulate_batch(plan.setup, plan.lanes, plan.duration, plan.window, record_every=record_every)
     errors = batch.trajectory - plan.target
     trajectories = [(ic.label, errors[:, 0, lane], errors[:, 1, lane])
                     for lane, ic in enumerate(plan.initial_conditions)]
     config = plan.configs[0]
-    eq_set = equilibrium_set(preset.plant, spec.strategy, config.kp, config.ki, position=plan.target)
+    eq_set = equilibrium_set(preset.plant, linear_strategy(spec.strategy), config.kp, config.ki,
+                             position=plan.target)
     return trajectories, eq_set.intervals()["x2"]
