@@ -32,17 +32,24 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from numba import njit
 
+from stage_control.controllers import laws as controllers_laws, reset_pid, switched
 from stage_control.controllers.config import ANTIWINDUP, INTERNAL_FORCE_SOURCES, STRATEGIES, ControllerConfig
 from stage_control.controllers.laws import (
     difference_velocity, integral_flow, low_pass, saturate, second_difference)
 from stage_control.controllers.reset_pid import HybridState, flow_map, in_flow_set, in_jump_set, jump_map
 from stage_control.controllers.switched import (
     internal_force_from_acceleration, internal_force_from_model, switching_condition)
+from stage_sim import friction, kernel as stage_kernel
 from stage_sim.encoder import noise_sequence
-from stage_sim.kernel import INTERIOR, PlantArrays, advance_plant, encoder_count
+from stage_sim.compiled import drop_stale_caches, entry_point, kernel_piece
+from stage_sim.kernel import (
+    CONTACTS, FRICTION, INTERIOR, POSITION, VELOCITY, PlantArrays, advance_plant, encoder_count)
 from stage_sim.presets import Preset
+
+# the lane loop inlines the compiled pieces of these files: recompile when one changes
+drop_stale_caches(__file__, [__file__, controllers_laws.__file__, reset_pid.__file__, switched.__file__,
+                             stage_kernel.__file__, friction.__file__])
 
 #: strategies by number, in the order of :data:`STRATEGIES`
 PD, PID, RESET_PID, SWITCHED, DAMPED_RESET = range(len(STRATEGIES))
@@ -93,7 +100,7 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
     return gains, flags
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def _push(history, count, value):
     """Append ``value`` to a full-length history kept oldest first; returns the new count."""
     size = history.shape[0]
@@ -106,8 +113,8 @@ def _push(history, count, value):
     return count
 
 
-@njit(cache=True, nogil=True)
-def run_lane(lane, plant_args, substeps, sample_time, reference_position, reference_velocity,
+@kernel_piece
+def run_lane(lane, plant, substeps, sample_time, reference_position, reference_velocity,
              encoders, load_noise, motor_noise, gains, flags, initial_positions, initial_velocities,
              initial_integral, window_start, second_half_start, record_every,
              final_state, half_max, half_min, trace_positions, trace_velocities, trace_friction,
@@ -120,30 +127,30 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
     (half 1 from ``second_half_start``); ``final_state`` is that state at the
     last sample.  Every ``record_every``-th sample (0: none) is written to the traces.
     """
-    free_v, free_q, free_u, impulse, delassus, slopes, contact_mass, laws, step = plant_args
     load_resolution, load_offset, motor_resolution, motor_offset = encoders
     samples = reference_position.shape[0]
     dof = initial_positions.shape[1]
     load = dof - 1
-    contacts = slopes.shape[0]
+    contacts = int(plant[CONTACTS])
     g = gains[lane]
     strategy = flags[lane, STRATEGY]
     antiwindup = flags[lane, ANTIWINDUP_STRATEGY]
     window = flags[lane, VELOCITY_WINDOW]
     from_model = flags[lane, INTERNAL_FORCE_SOURCE] == FORCE_FROM_MODEL
-    kp, ki, kd, kd_motor = g[KP], g[KI], g[KD], g[KD_MOTOR]
+    kp, ki, kd, kd_motor, alpha, eta1, eta2 = g[KP], g[KI], g[KD], g[KD_MOTOR], g[ALPHA], g[ETA1], g[ETA2]
+    pd_kp, pd_kd, friction_level, motor_mass = g[PD_KP], g[PD_KD], g[FRICTION_LEVEL], g[MOTOR_MASS]
+    coupling_stiffness, coupling_damping = g[COUPLING_STIFFNESS], g[COUPLING_DAMPING]
+    output_limit, integral_limit, tracking_time, filter_gain = (
+        g[OUTPUT_LIMIT], g[INTEGRAL_LIMIT], g[TRACKING_TIME], g[FILTER_GAIN])
     resets = strategy == RESET_PID or strategy == DAMPED_RESET
     needs_motor = strategy == SWITCHED or strategy == DAMPED_RESET
     xi_scale = -1.0 / ki if strategy != PD and ki > 0.0 else 0.0
     load_row = lane if load_noise.shape[0] > 1 else 0
     motor_row = lane if motor_noise.shape[0] > 1 else 0
 
-    positions = initial_positions[lane].copy()
-    velocities = initial_velocities[lane].copy()
-    deflections = np.zeros(contacts)
-    friction = np.zeros(contacts)
-    stuck = np.zeros(contacts, dtype=np.bool_)
-    regimes = np.full(contacts, INTERIOR, dtype=np.int64)
+    state = (initial_positions[lane, 0], initial_positions[lane, dof - 1] if dof == 2 else 0.0,
+             initial_velocities[lane, 0], initial_velocities[lane, dof - 1] if dof == 2 else 0.0,
+             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(INTERIOR), float(INTERIOR))
     integral = initial_integral[lane]
     load_history = np.empty(window + 1)
     motor_history = np.empty(window + 1)
@@ -165,9 +172,9 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
             half = 1 if k >= second_half_start else 0
             for row in range(states):
                 if row < dof:
-                    value = positions[row]
+                    value = state[POSITION + row]
                 elif row < 2 * dof:
-                    value = velocities[row - dof]
+                    value = state[VELOCITY + row - dof]
                 else:
                     value = xi_scale * integral
                 if k >= window_start:
@@ -178,14 +185,16 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
         recorded = record_every > 0 and k % record_every == 0
         slot = k // record_every if recorded else 0
         if recorded:
-            trace_positions[lane, slot] = positions
-            trace_velocities[lane, slot] = velocities
-            trace_friction[lane, slot] = friction
+            for index in range(dof):
+                trace_positions[lane, slot, index] = state[POSITION + index]
+                trace_velocities[lane, slot, index] = state[VELOCITY + index]
+            for index in range(contacts):
+                trace_friction[lane, slot, index] = state[FRICTION + index]
         # -- encoders (stage_sim.encoder) ------------------------------------------------------
         noise = load_noise[load_row, k] if load_noise.shape[1] > 0 else 0.0
-        measured_load = encoder_count(positions[load], load_offset, noise, load_resolution) * load_resolution
+        measured_load = encoder_count(state[POSITION + load], load_offset, noise, load_resolution) * load_resolution
         noise = motor_noise[motor_row, k] if motor_noise.shape[1] > 0 else 0.0
-        measured_motor = encoder_count(positions[0], motor_offset, noise, motor_resolution) * motor_resolution
+        measured_motor = encoder_count(state[POSITION], motor_offset, noise, motor_resolution) * motor_resolution
         reference, reference_rate = reference_position[k], reference_velocity[k]
         # -- controller (stage_control.controllers) --------------------------------------------
         event = NO_EVENT
@@ -221,13 +230,13 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
             if resets:
                 # jump map on the jump set (3.13a-b), then flow only on the flow set (3.13c)
                 q = HybridState(-ki * error, -kp * error + integral, relative_velocity)
-                if in_jump_set(q, g[ETA1], g[ETA2]):
-                    after = jump_map(q, g[ALPHA])
-                    integral = saturate(after.phi + kp * error, g[INTEGRAL_LIMIT])
+                if in_jump_set(q, eta1, eta2):
+                    after = jump_map(q, alpha)
+                    integral = saturate(after.phi + kp * error, integral_limit)
                     event = RESET_EVENT
                     values = (q.zeta, q.phi, after.phi, q.velocity)
                     q = HybridState(-ki * error, -kp * error + integral, relative_velocity)
-                flowing = in_flow_set(q, g[ETA1], g[ETA2])
+                flowing = in_flow_set(q, eta1, eta2)
                 rate = flow_map(q)
             else:
                 rate = -ki * error
@@ -238,35 +247,35 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
                 internal_force = 0.0
                 if from_model:
                     internal_force = internal_force_from_model(
-                        g[COUPLING_STIFFNESS], g[COUPLING_DAMPING], measured_load, measured_motor,
+                        coupling_stiffness, coupling_damping, measured_load, measured_motor,
                         load_velocity, motor_velocity)
                 else:
                     motor_position_count = _push(motor_positions, motor_position_count, measured_motor)
                     known = motor_position_count == 3 and force_count == 2
                     if known:
                         internal_force = internal_force_from_acceleration(
-                            forces[1], forces[0], g[MOTOR_MASS],
+                            forces[1], forces[0], motor_mass,
                             second_difference(motor_positions[0], motor_positions[1], motor_positions[2],
                                               sample_time))
                 if known:
                     internal_force_count = _push(internal_forces, internal_force_count, abs(internal_force))
                     if internal_force_count == 3 and switching_condition(
                             armed, load_velocity, internal_forces[0], internal_forces[1], internal_forces[2],
-                            g[FRICTION_LEVEL]):
+                            friction_level):
                         # bumpless: the integral term takes the PD force the stuck carriage feels
-                        held = -g[PD_KP] * error - g[PD_KD] * relative_velocity
+                        held = -pd_kp * error - pd_kd * relative_velocity
                         switched = True
                         mode = MODE_PID
-                        integral = saturate(held - (-kp * error - kd * relative_velocity), g[INTEGRAL_LIMIT])
+                        integral = saturate(held - (-kp * error - kd * relative_velocity), integral_limit)
                         event = SWITCH_EVENT
-                        values = (math.copysign(internal_forces[1], internal_force), g[FRICTION_LEVEL],
+                        values = (math.copysign(internal_forces[1], internal_force), friction_level,
                                   0.0, 0.0)
                         rate = -ki * error
-            gain_p, gain_d = (g[PD_KP], g[PD_KD]) if strategy == SWITCHED and not switched else (kp, kd)
+            gain_p, gain_d = (pd_kp, pd_kd) if strategy == SWITCHED and not switched else (kp, kd)
             proportional = -gain_p * error
             motor_damping = kd_motor * motor_relative if strategy == DAMPED_RESET else 0.0
             raw = -gain_d * relative_velocity - motor_damping
-            derivative = low_pass(filtered, raw, g[FILTER_GAIN]) if filter_started else raw
+            derivative = low_pass(filtered, raw, filter_gain) if filter_started else raw
             filtered = derivative
             filter_started = True
             unsaturated = proportional + integral + derivative
@@ -276,11 +285,11 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
                 if fault_sample[lane] < 0:
                     fault_sample[lane] = k
             else:
-                force = saturate(unsaturated, g[OUTPUT_LIMIT])
+                force = saturate(unsaturated, output_limit)
                 if mode != MODE_PD and flowing:
                     integral = integral_flow(integral, rate, proportional, derivative, force, unsaturated,
-                                             sample_time, antiwindup, g[TRACKING_TIME], g[OUTPUT_LIMIT],
-                                             g[INTEGRAL_LIMIT])
+                                             sample_time, antiwindup, tracking_time, output_limit,
+                                             integral_limit)
         if strategy == SWITCHED:
             force_count = _push(forces, force_count, force)
         if event != NO_EVENT:
@@ -298,19 +307,18 @@ def run_lane(lane, plant_args, substeps, sample_time, reference_position, refere
                 trace_event_values[lane, slot, column] = values[column]
         # -- plant (stage_sim.kernel), force held to the next sample ------------------------------
         if k < samples - 1:
-            advance_plant(positions, velocities, deflections, friction, stuck, regimes, force, substeps,
-                          free_v, free_q, free_u, impulse, delassus, slopes, contact_mass, laws, step)
+            state = advance_plant(state, force, substeps, plant)
 
 
-@njit(cache=True, nogil=True)
-def run_lane_range(first, stop, plant_args, substeps, sample_time, reference_position, reference_velocity,
+@entry_point
+def run_lane_range(first, stop, plant, substeps, sample_time, reference_position, reference_velocity,
                    encoders, load_noise, motor_noise, gains, flags, initial_positions, initial_velocities,
                    initial_integral, window_start, second_half_start, record_every,
                    final_state, half_max, half_min, trace_positions, trace_velocities, trace_friction,
                    trace_signals, trace_modes, trace_events, trace_event_values, event_counts, fault_sample):
     """:func:`run_lane` for lanes ``first`` to ``stop - 1`` (the GIL is released meanwhile)."""
     for lane in range(first, stop):
-        run_lane(lane, plant_args, substeps, sample_time, reference_position, reference_velocity,
+        run_lane(lane, plant, substeps, sample_time, reference_position, reference_velocity,
                  encoders, load_noise, motor_noise, gains, flags, initial_positions, initial_velocities,
                  initial_integral, window_start, second_half_start, record_every,
                  final_state, half_max, half_min, trace_positions, trace_velocities, trace_friction,
@@ -413,7 +421,7 @@ def run_lanes(setup: LoopSetup, gains: np.ndarray, flags: np.ndarray, positions:
         event_values=np.zeros((lanes, recorded, EVENT_VALUES)),
         event_counts=np.zeros((lanes, 2), dtype=np.int64), fault_sample=np.full(lanes, -1, dtype=np.int64))
     arguments = (
-        setup.plant.as_args(), int(setup.substeps), float(setup.sample_time),
+        setup.plant.vector(), int(setup.substeps), float(setup.sample_time),
         np.ascontiguousarray(setup.reference_position, dtype=float),
         np.ascontiguousarray(setup.reference_velocity, dtype=float),
         (float(setup.load_resolution), float(setup.load_offset),

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stage_sim.kernel import encoder_count
+from stage_sim.kernel import encoder_count_from_python
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ class Encoder:
 
     def _count(self, position: float) -> float:
         noise = float(self._rng.normal(0.0, self.spec.noise_std)) if self.spec.noise_std > 0.0 else 0.0
-        return encoder_count(float(position), self.spec.offset, noise, self.spec.resolution)
+        return encoder_count_from_python(float(position), self.spec.offset, noise, self.spec.resolution)
 
     def counts(self, position: float) -> int:
         """Integer count for a true position in m."""

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from numba import njit
+from stage_sim.compiled import kernel_piece, python_twin
 
 
 @dataclass(frozen=True)
@@ -98,10 +98,10 @@ class FrictionLaw:
 
     def ripple(self, position: float) -> float:
         """Position-dependent scale of the friction levels (App. D), >= 0."""
-        return ripple_scale(self.ripple_amplitude, self.ripple_period, self.ripple_phase, position)
+        return _ripple_scale(self.ripple_amplitude, self.ripple_period, self.ripple_phase, position)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def ripple_scale(amplitude: float, period: float, phase: float, position: float) -> float:
     """``1 + a sin(2 pi x / p + phase)`` (App. D): the scale of the levels at ``position`` (m)."""
     if amplitude == 0.0:
@@ -110,13 +110,17 @@ def ripple_scale(amplitude: float, period: float, phase: float, position: float)
     return 1.0 + amplitude * math.sin(angle)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> float:
     """Friction level at sliding speed ``speed >= 0`` without the viscous part (3.2-3.3).
 
     Equals ``F_s`` at zero speed and tends to ``F_c`` at high speed.
     """
     return static - (static - coulomb) * shape * speed / (1.0 + shape * speed)
+
+
+_ripple_scale = python_twin(ripple_scale)
+_sliding_level = python_twin(sliding_level)
 
 
 def friction_bounds(law: FrictionLaw, position: float, velocity: float) -> tuple[float, float]:
@@ -129,8 +133,8 @@ def friction_bounds(law: FrictionLaw, position: float, velocity: float) -> tuple
     """
     scale = law.ripple(position)
     speed = abs(velocity)
-    upper = sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, speed)
-    lower = sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, speed)
+    upper = _sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, speed)
+    lower = _sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, speed)
     return scale * lower, scale * upper
 
 
@@ -142,11 +146,11 @@ def friction_force_set(law: FrictionLaw, position: float, velocity: float) -> tu
     """
     scale = law.ripple(position)
     if velocity > 0.0:
-        level = scale * sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, velocity)
+        level = scale * _sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, velocity)
         force = level + law.viscous * velocity
         return force, force
     if velocity < 0.0:
-        level = scale * sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, -velocity)
+        level = scale * _sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, -velocity)
         force = -level + law.viscous * velocity
         return force, force
     return -scale * law.static_neg, scale * law.static_pos

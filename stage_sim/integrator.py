@@ -29,9 +29,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from stage_sim.kernel import INTERIOR, PlantArrays, advance_plant
+from stage_sim.kernel import (
+    DEFLECTION, FRICTION, INTERIOR, POSITION, REGIME, STATE_SIZE, STUCK, VELOCITY, PlantArrays,
+    advance_plant_from_python)
 from stage_sim.plant import PlantModel
 
 
@@ -52,18 +52,10 @@ class MoreauStepper:
     """
 
     def __init__(self, plant: PlantModel, step: float) -> None:
-        self.arrays = PlantArrays.from_plant(plant, step)
+        self._plant_vector = PlantArrays.from_plant(plant, step).vector()
         self.plant = plant
         self.step = step
         self._contacts = plant.contacts()
-        contacts = len(self._contacts)
-        self._positions = np.zeros(plant.dof)
-        self._velocities = np.zeros(plant.dof)
-        self._deflections = np.zeros(contacts)
-        self._friction = np.zeros(contacts)
-        self._stuck = np.zeros(contacts, dtype=np.bool_)
-        self._regimes = np.full(contacts, INTERIOR, dtype=np.int64)
-        self._plant_args = self.arrays.as_args()
         self.reset()
 
     @property
@@ -83,21 +75,27 @@ class MoreauStepper:
         if len(state.positions) != dof or len(state.velocities) != dof:
             raise ValueError(f"positions and velocities need {dof} entries")
         self.state = state
-        self._regimes[:] = INTERIOR
+        self._regimes = [float(INTERIOR)] * 2
         self.friction_forces = [0.0] * contacts
         self.stuck = [False] * contacts
 
     def advance(self, force: float, steps: int = 1) -> None:
         """Take ``steps`` steps with the actuator force ``force`` (N) held constant."""
+        if steps <= 0:
+            return
         state = self.state
-        self._positions[:] = state.positions
-        self._velocities[:] = state.velocities
-        self._deflections[:] = state.deflections
-        advance_plant(self._positions, self._velocities, self._deflections, self._friction,
-                      self._stuck, self._regimes, float(force), int(steps), *self._plant_args)
-        state.positions = self._positions.tolist()
-        state.velocities = self._velocities.tolist()
-        state.deflections = self._deflections.tolist()
-        if steps > 0:
-            self.friction_forces = self._friction.tolist()
-            self.stuck = self._stuck.tolist()
+        dof, contacts = self.plant.dof, len(self._contacts)
+        packed = [0.0] * STATE_SIZE
+        packed[POSITION:POSITION + dof] = state.positions
+        packed[VELOCITY:VELOCITY + dof] = state.velocities
+        packed[DEFLECTION:DEFLECTION + contacts] = state.deflections
+        packed[FRICTION:FRICTION + contacts] = self.friction_forces
+        packed[STUCK:STUCK + contacts] = [1.0 if s else 0.0 for s in self.stuck]
+        packed[REGIME:REGIME + 2] = self._regimes
+        new = advance_plant_from_python(tuple(packed), float(force), int(steps), self._plant_vector)
+        state.positions = list(new[POSITION:POSITION + dof])
+        state.velocities = list(new[VELOCITY:VELOCITY + dof])
+        state.deflections = list(new[DEFLECTION:DEFLECTION + contacts])
+        self.friction_forces = list(new[FRICTION:FRICTION + contacts])
+        self.stuck = [s != 0.0 for s in new[STUCK:STUCK + contacts]]
+        self._regimes = list(new[REGIME:REGIME + 2])

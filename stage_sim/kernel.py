@@ -29,12 +29,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from stage_sim import friction
+from stage_sim.compiled import drop_stale_caches, kernel_piece, python_twin
 from stage_sim.friction import ripple_scale, sliding_level
 from stage_sim.plant import PlantModel
 
-#: columns of a contact's row in :attr:`PlantArrays.laws`
+#: columns of a contact's law, in :attr:`PlantArrays.laws` and in the plant vector
 (STATIC_POS, STATIC_NEG, COULOMB_POS, COULOMB_NEG, STRIBECK_SHAPE, RIPPLE_AMPLITUDE,
  RIPPLE_PERIOD, RIPPLE_PHASE, ASPERITY_STIFFNESS, CONSTANT_BOUNDS) = range(10)
 LAW_COLUMNS = 10
@@ -47,10 +48,23 @@ _REGIMES = np.array([[INTERIOR, INTERIOR], [INTERIOR, LOWER], [INTERIOR, UPPER],
                      [LOWER, INTERIOR], [LOWER, LOWER], [LOWER, UPPER],
                      [UPPER, INTERIOR], [UPPER, LOWER], [UPPER, UPPER]], dtype=np.int64)
 
+#: layout of the plant vector (:meth:`PlantArrays.vector`): counts, the rows of
+#: ``S^-1 R`` and ``-h S^-1 K`` (row-major 2x2), ``h S^-1 B``, the step, ``G`` (2x2),
+#: then one block per contact: its mass, slope, impulse column (2) and law
+DOF, CONTACTS, FREE_FROM_VELOCITY, FREE_FROM_POSITION, FREE_FROM_FORCE, STEP, DELASSUS = 0, 1, 2, 6, 10, 12, 13
+CONTACT_BLOCKS = 17
+CONTACT_MASS, CONTACT_SLOPE, CONTACT_IMPULSE, CONTACT_LAW = 0, 1, 2, 4
+CONTACT_STRIDE = CONTACT_LAW + LAW_COLUMNS
+PLANT_VECTOR_SIZE = CONTACT_BLOCKS + 2 * CONTACT_STRIDE
+#: layout of a plant state (a tuple of floats): positions (m), velocities (m/s),
+#: asperity deflections (m), friction forces (N), stuck flags and regimes, two slots each
+POSITION, VELOCITY, DEFLECTION, FRICTION, STUCK, REGIME = 0, 2, 4, 6, 8, 10
+STATE_SIZE = 12
+
 
 @dataclass(frozen=True)
 class PlantArrays:
-    """A plant and step ``h`` (s) as the arrays the compiled step takes.
+    """A plant and step ``h`` (s) as the numbers the compiled step takes.
 
     ``free_from_velocity`` ``S^-1 R`` and ``free_from_position`` ``-h S^-1 K``
     are ``(dof, dof)``; ``free_from_force`` ``h S^-1 B`` (m/s per N) is ``(dof,)``;
@@ -59,6 +73,7 @@ class PlantArrays:
     ``slopes`` the law's slope in stick (``k_a h + c_a`` N s/m, :data:`RIGID`
     for Coulomb), ``contact_mass`` the mass index of each contact and ``laws``
     one row per contact (columns :data:`STATIC_POS` ... :data:`CONSTANT_BOUNDS`).
+    :meth:`vector` packs them for the compiled functions.
     """
 
     step: float
@@ -94,9 +109,9 @@ class PlantArrays:
                                               and law.coulomb_neg == law.static_neg)))
         return cls(
             step=float(h),
-            free_from_velocity=np.ascontiguousarray(s_inv @ r_matrix),
-            free_from_position=np.ascontiguousarray(-h * s_inv @ stiff),
-            free_from_force=np.ascontiguousarray(h * s_inv[:, 0]),
+            free_from_velocity=s_inv @ r_matrix,
+            free_from_position=-h * s_inv @ stiff,
+            free_from_force=h * s_inv[:, 0],
             impulse_columns=np.array([h * s_inv[:, j] for j in indices]).reshape(len(indices), plant.dof),
             delassus=np.array([[h * s_inv[a, b] for b in indices] for a in indices]).reshape(
                 len(indices), len(indices)),
@@ -105,41 +120,70 @@ class PlantArrays:
             contact_mass=np.array(indices, dtype=np.int64),
             laws=laws)
 
-    def as_args(self) -> tuple:
-        """The arrays in the order of the compiled functions' plant arguments."""
-        return (self.free_from_velocity, self.free_from_position, self.free_from_force,
-                self.impulse_columns, self.delassus, self.slopes, self.contact_mass, self.laws,
-                self.step)
+    def vector(self) -> tuple:
+        """The plant as one tuple of floats in the layout :data:`DOF` ... :data:`CONTACT_BLOCKS`."""
+        dof, contacts = self.free_from_force.shape[0], self.slopes.shape[0]
+        out = np.zeros(PLANT_VECTOR_SIZE)
+        out[DOF], out[CONTACTS], out[STEP] = dof, contacts, self.step
+        for row in range(dof):
+            for column in range(dof):
+                out[FREE_FROM_VELOCITY + 2 * row + column] = self.free_from_velocity[row, column]
+                out[FREE_FROM_POSITION + 2 * row + column] = self.free_from_position[row, column]
+            out[FREE_FROM_FORCE + row] = self.free_from_force[row]
+        for c in range(contacts):
+            for d in range(contacts):
+                out[DELASSUS + 2 * c + d] = self.delassus[c, d]
+            base = CONTACT_BLOCKS + c * CONTACT_STRIDE
+            out[base + CONTACT_MASS] = self.contact_mass[c]
+            out[base + CONTACT_SLOPE] = self.slopes[c]
+            out[base + CONTACT_IMPULSE:base + CONTACT_IMPULSE + dof] = self.impulse_columns[c]
+            out[base + CONTACT_LAW:base + CONTACT_STRIDE] = self.laws[c]
+        return tuple(float(v) for v in out)
 
 
-@njit(cache=True, nogil=True)
-def contact_bounds(law, position, velocity):
-    """``(lower, upper)`` of the friction force of one contact over a step, N (3.2-3.3, App. D).
+def rest_state(positions, velocities) -> tuple:
+    """A plant state at ``positions``/``velocities`` (one or two masses), asperities relaxed."""
+    state = [0.0] * STATE_SIZE
+    for index, (x, v) in enumerate(zip(positions, velocities)):
+        state[POSITION + index], state[VELOCITY + index] = float(x), float(v)
+    return tuple(state)
+
+
+@kernel_piece
+def contact_bounds(plant, contact, position, velocity):
+    """``(lower, upper)`` of the friction force of contact ``contact`` over a step, N (3.2-3.3, App. D).
 
     The levels are taken at the state at the start of the step; in stick the
     interval is the full static band.
     """
-    if law[CONSTANT_BOUNDS] != 0.0:
-        return law[STATIC_NEG], law[STATIC_POS]
-    scale = ripple_scale(law[RIPPLE_AMPLITUDE], law[RIPPLE_PERIOD], law[RIPPLE_PHASE], position)
+    law = CONTACT_BLOCKS + contact * CONTACT_STRIDE + CONTACT_LAW
+    if plant[law + CONSTANT_BOUNDS] != 0.0:
+        return plant[law + STATIC_NEG], plant[law + STATIC_POS]
+    scale = ripple_scale(plant[law + RIPPLE_AMPLITUDE], plant[law + RIPPLE_PERIOD],
+                         plant[law + RIPPLE_PHASE], position)
     speed = abs(velocity)
-    upper = sliding_level(law[STATIC_POS], law[COULOMB_POS], law[STRIBECK_SHAPE], speed)
-    lower = sliding_level(law[STATIC_NEG], law[COULOMB_NEG], law[STRIBECK_SHAPE], speed)
+    shape = plant[law + STRIBECK_SHAPE]
+    upper = sliding_level(plant[law + STATIC_POS], plant[law + COULOMB_POS], shape, speed)
+    lower = sliding_level(plant[law + STATIC_NEG], plant[law + COULOMB_NEG], shape, speed)
     return scale * lower, scale * upper
 
 
-@njit(cache=True, nogil=True)
-def free_velocity(free_v, free_q, free_u, positions, velocities, force, mass):
-    """Velocity of mass ``mass`` (m/s) after the step without friction (trapezoidal rule)."""
-    value = 0.0
-    for other in range(positions.shape[0]):
-        value += free_v[mass, other] * velocities[other]
-    for other in range(positions.shape[0]):
-        value += free_q[mass, other] * positions[other]
-    return value + free_u[mass] * force
+@kernel_piece
+def free_velocity(plant, positions, velocities, force, mass):
+    """Velocity of mass ``mass`` (m/s) after the step without friction (trapezoidal rule).
+
+    ``positions``/``velocities`` are pairs (the second unused with one mass).
+    """
+    row = 2 * mass
+    if plant[DOF] == 1.0:
+        return (plant[FREE_FROM_VELOCITY] * velocities[0] + plant[FREE_FROM_POSITION] * positions[0]
+                + plant[FREE_FROM_FORCE] * force)
+    return (plant[FREE_FROM_VELOCITY + row] * velocities[0] + plant[FREE_FROM_VELOCITY + row + 1] * velocities[1]
+            + plant[FREE_FROM_POSITION + row] * positions[0] + plant[FREE_FROM_POSITION + row + 1] * positions[1]
+            + plant[FREE_FROM_FORCE + mass] * force)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def solve_one_contact(w0, anchor, delassus, slope, lower, upper):
     """Friction force (N) of a single contact and whether it sticks.
 
@@ -156,7 +200,7 @@ def solve_one_contact(w0, anchor, delassus, slope, lower, upper):
     return demand, rigid
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def _constraint_row(contact, regime, w0, anchor, lower, upper, g_first, g_second, slope):
     """One row ``(a0, a1, rhs)`` of the 2x2 system of a stick/slip combination."""
     unit_first = 1.0 if contact == 0 else 0.0
@@ -170,134 +214,147 @@ def _constraint_row(contact, regime, w0, anchor, lower, upper, g_first, g_second
     return unit_first + slope * g_first, unit_second + slope * g_second, anchor + slope * w0
 
 
-@njit(cache=True, nogil=True)
-def _law_violation(contact, regime, first, second, w0, anchor, lower, upper, delassus, slope):
-    """How far forces ``(first, second)`` are from the law of ``contact`` in ``regime``."""
-    g_first, g_second = delassus[contact, 0], delassus[contact, 1]
-    force = first if contact == 0 else second
-    w = w0 - g_first * first - g_second * second
+@kernel_piece
+def _law_violation(regime, force, w, anchor, lower, upper, g_own, slope):
+    """How far ``force`` (N) at contact velocity ``w`` is from the contact's law in ``regime``."""
     if regime == INTERIOR:
         return max(force - upper, -lower - force)
     # the demand of the unsaturated law must lie beyond the bound
     if slope == RIGID:
         excess = -w if regime == UPPER else w
-        return excess * (1.0 / delassus[contact, contact])
+        return excess * (1.0 / g_own)
     demand = anchor + slope * w
     return (upper - demand) if regime == UPPER else (demand + lower)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def solve_two_contacts(w0_first, w0_second, anchors, lowers, uppers, delassus, slopes, regimes):
     """Forces (N) of two coupled contacts: the unique consistent stick/slip combination.
 
-    Tries the combination of the previous step first (``regimes``, updated in
-    place), then the other eight; stops at the first that satisfies both laws.
+    ``delassus`` is ``(G00, G01, G10, G11)``; tries the combination of the
+    previous step (``regimes``) first, then the other eight, and stops at the
+    first that satisfies both laws.  Returns the forces and the regimes found.
     """
-    w0 = (w0_first, w0_second)
+    g00, g01, g10, g11 = delassus
     best_violation, best_first, best_second = math.inf, 0.0, 0.0
-    best_regimes = (regimes[0], regimes[1])
+    best_regimes = regimes
     for attempt in range(10):
         if attempt == 0:
-            first_regime, second_regime = regimes[0], regimes[1]
+            first_regime, second_regime = regimes
         else:
             first_regime, second_regime = _REGIMES[attempt - 1, 0], _REGIMES[attempt - 1, 1]
             if first_regime == regimes[0] and second_regime == regimes[1]:
                 continue
-        a00, a01, b0 = _constraint_row(0, first_regime, w0[0], anchors[0], lowers[0], uppers[0],
-                                       delassus[0, 0], delassus[0, 1], slopes[0])
-        a10, a11, b1 = _constraint_row(1, second_regime, w0[1], anchors[1], lowers[1], uppers[1],
-                                       delassus[1, 0], delassus[1, 1], slopes[1])
+        a00, a01, b0 = _constraint_row(0, first_regime, w0_first, anchors[0], lowers[0], uppers[0],
+                                       g00, g01, slopes[0])
+        a10, a11, b1 = _constraint_row(1, second_regime, w0_second, anchors[1], lowers[1], uppers[1],
+                                       g10, g11, slopes[1])
         det = a00 * a11 - a01 * a10
         if det == 0.0:
             continue
         first = (b0 * a11 - a01 * b1) / det
         second = (a00 * b1 - b0 * a10) / det
-        violation = max(0.0, _law_violation(0, first_regime, first, second, w0[0], anchors[0],
-                                            lowers[0], uppers[0], delassus, slopes[0]))
-        violation = max(violation, _law_violation(1, second_regime, first, second, w0[1], anchors[1],
-                                                  lowers[1], uppers[1], delassus, slopes[1]))
+        violation = max(0.0, _law_violation(first_regime, first, w0_first - g00 * first - g01 * second,
+                                            anchors[0], lowers[0], uppers[0], g00, slopes[0]))
+        violation = max(violation, _law_violation(second_regime, second,
+                                                  w0_second - g10 * first - g11 * second,
+                                                  anchors[1], lowers[1], uppers[1], g11, slopes[1]))
         if violation < best_violation:
             best_violation, best_first, best_second = violation, first, second
             best_regimes = (first_regime, second_regime)
         if violation <= 1e-12 * (1.0 + max(abs(first), abs(second))):
             break
-    regimes[0], regimes[1] = best_regimes
-    return best_first, best_second
+    return best_first, best_second, best_regimes
 
 
-@njit(cache=True, nogil=True)
-def moreau_step(positions, velocities, deflections, friction, stuck, regimes, force,
-                free_v, free_q, free_u, impulse, delassus, slopes, contact_mass, laws, step):
-    """One Moreau step of length ``step`` (s) with actuator force ``force`` (N), in place.
-
-    ``positions``/``velocities`` (m, m/s) have one entry per mass;
-    ``deflections`` (m, asperity), ``friction`` (N, resisting + motion),
-    ``stuck`` and ``regimes`` one per contact.
-    """
-    dof = positions.shape[0]
-    contacts = slopes.shape[0]
-    new_first = free_velocity(free_v, free_q, free_u, positions, velocities, force, 0)
-    new_second = free_velocity(free_v, free_q, free_u, positions, velocities, force, 1) if dof == 2 else 0.0
-    lowers = (0.0, 0.0)
-    uppers = (0.0, 0.0)
+@kernel_piece
+def moreau_step(state, force, plant):
+    """One Moreau step with actuator force ``force`` (N): the next plant state (layout :data:`POSITION` ...)."""
+    dof = int(plant[DOF])
+    contacts = int(plant[CONTACTS])
+    step = plant[STEP]
+    positions = (state[POSITION], state[POSITION + 1])
+    velocities = (state[VELOCITY], state[VELOCITY + 1])
+    deflection_0, deflection_1 = state[DEFLECTION], state[DEFLECTION + 1]
+    friction_0, friction_1 = state[FRICTION], state[FRICTION + 1]
+    stuck_0, stuck_1 = state[STUCK] != 0.0, state[STUCK + 1] != 0.0
+    regime_0, regime_1 = int(state[REGIME]), int(state[REGIME + 1])
+    new_0 = free_velocity(plant, positions, velocities, force, 0)
+    new_1 = free_velocity(plant, positions, velocities, force, 1) if dof == 2 else 0.0
+    first, second = CONTACT_BLOCKS, CONTACT_BLOCKS + CONTACT_STRIDE
+    j0, j1 = int(plant[first + CONTACT_MASS]), int(plant[second + CONTACT_MASS])
+    k_a0, k_a1 = plant[first + CONTACT_LAW + ASPERITY_STIFFNESS], plant[second + CONTACT_LAW + ASPERITY_STIFFNESS]
+    lower_0 = upper_0 = lower_1 = upper_1 = 0.0
     if contacts == 1:
-        j = contact_mass[0]
-        lower, upper = contact_bounds(laws[0], positions[j], velocities[j])
-        lowers, uppers = (lower, 0.0), (upper, 0.0)
-        w0 = new_second if j == 1 else new_first
-        force_0, stuck_0 = solve_one_contact(w0, laws[0, ASPERITY_STIFFNESS] * deflections[0],
-                                             delassus[0, 0], slopes[0], lower, upper)
-        new_first -= impulse[0, 0] * force_0
+        lower_0, upper_0 = contact_bounds(plant, 0, positions[j0], velocities[j0])
+        friction_0, stuck_0 = solve_one_contact(new_1 if j0 == 1 else new_0, k_a0 * deflection_0,
+                                                plant[DELASSUS], plant[first + CONTACT_SLOPE], lower_0, upper_0)
+        new_0 -= plant[first + CONTACT_IMPULSE] * friction_0
         if dof == 2:
-            new_second -= impulse[0, 1] * force_0
-        friction[0], stuck[0] = force_0, stuck_0
+            new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction_0
     elif contacts == 2:
-        j0, j1 = contact_mass[0], contact_mass[1]
-        lower_0, upper_0 = contact_bounds(laws[0], positions[j0], velocities[j0])
-        lower_1, upper_1 = contact_bounds(laws[1], positions[j1], velocities[j1])
-        lowers, uppers = (lower_0, lower_1), (upper_0, upper_1)
-        anchors = (laws[0, ASPERITY_STIFFNESS] * deflections[0], laws[1, ASPERITY_STIFFNESS] * deflections[1])
-        w0_0 = new_second if j0 == 1 else new_first
-        w0_1 = new_second if j1 == 1 else new_first
-        force_0, force_1 = solve_two_contacts(w0_0, w0_1, anchors, lowers, uppers, delassus, slopes, regimes)
-        for c, value in ((0, force_0), (1, force_1)):
-            if value != 0.0:
-                new_first -= impulse[c, 0] * value
-                if dof == 2:
-                    new_second -= impulse[c, 1] * value
-            friction[c] = value
-            stuck[c] = regimes[c] == INTERIOR and slopes[c] == RIGID
-    for c in range(contacts):
-        if stuck[c]:
-            if contact_mass[c] == 1:
-                new_second = 0.0
-            else:
-                new_first = 0.0
-    for c in range(contacts):
-        k_a = laws[c, ASPERITY_STIFFNESS]
-        if k_a != 0.0:
-            stretched = deflections[c] + step * (new_second if contact_mass[c] == 1 else new_first)
-            deflections[c] = min(max(stretched, -lowers[c] / k_a), uppers[c] / k_a)
-    positions[0] += 0.5 * step * (velocities[0] + new_first)
-    velocities[0] = new_first
-    if dof == 2:
-        positions[1] += 0.5 * step * (velocities[1] + new_second)
-        velocities[1] = new_second
+        lower_0, upper_0 = contact_bounds(plant, 0, positions[j0], velocities[j0])
+        lower_1, upper_1 = contact_bounds(plant, 1, positions[j1], velocities[j1])
+        slopes = (plant[first + CONTACT_SLOPE], plant[second + CONTACT_SLOPE])
+        friction_0, friction_1, (regime_0, regime_1) = solve_two_contacts(
+            new_1 if j0 == 1 else new_0, new_1 if j1 == 1 else new_0,
+            (k_a0 * deflection_0, k_a1 * deflection_1), (lower_0, lower_1), (upper_0, upper_1),
+            (plant[DELASSUS], plant[DELASSUS + 1], plant[DELASSUS + 2], plant[DELASSUS + 3]),
+            slopes, (regime_0, regime_1))
+        if friction_0 != 0.0:
+            new_0 -= plant[first + CONTACT_IMPULSE] * friction_0
+            if dof == 2:
+                new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction_0
+        if friction_1 != 0.0:
+            new_0 -= plant[second + CONTACT_IMPULSE] * friction_1
+            if dof == 2:
+                new_1 -= plant[second + CONTACT_IMPULSE + 1] * friction_1
+        stuck_0 = regime_0 == INTERIOR and slopes[0] == RIGID
+        stuck_1 = regime_1 == INTERIOR and slopes[1] == RIGID
+    # stick is exact zero velocity of the contact's mass
+    if contacts >= 1 and stuck_0:
+        if j0 == 1:
+            new_1 = 0.0
+        else:
+            new_0 = 0.0
+    if contacts == 2 and stuck_1:
+        if j1 == 1:
+            new_1 = 0.0
+        else:
+            new_0 = 0.0
+    # asperity deflections of micro-slip contacts, within the band's elastic range
+    if contacts >= 1 and k_a0 != 0.0:
+        deflection_0 = min(max(deflection_0 + step * (new_1 if j0 == 1 else new_0), -lower_0 / k_a0),
+                           upper_0 / k_a0)
+    if contacts == 2 and k_a1 != 0.0:
+        deflection_1 = min(max(deflection_1 + step * (new_1 if j1 == 1 else new_0), -lower_1 / k_a1),
+                           upper_1 / k_a1)
+    x0 = positions[0] + 0.5 * step * (velocities[0] + new_0)
+    x1 = positions[1] + 0.5 * step * (velocities[1] + new_1) if dof == 2 else 0.0
+    return (x0, x1, new_0, new_1, deflection_0, deflection_1, friction_0, friction_1,
+            1.0 if stuck_0 else 0.0, 1.0 if stuck_1 else 0.0, float(regime_0), float(regime_1))
 
 
-@njit(cache=True, nogil=True)
-def advance_plant(positions, velocities, deflections, friction, stuck, regimes, force, steps,
-                  free_v, free_q, free_u, impulse, delassus, slopes, contact_mass, laws, step):
-    """``steps`` Moreau steps with ``force`` (N) held (zero-order hold), in place."""
+@kernel_piece
+def advance_plant(state, force, steps, plant):
+    """The plant state after ``steps`` Moreau steps with ``force`` (N) held (zero-order hold)."""
     for _ in range(steps):
-        moreau_step(positions, velocities, deflections, friction, stuck, regimes, force,
-                    free_v, free_q, free_u, impulse, delassus, slopes, contact_mass, laws, step)
+        state = moreau_step(state, force, plant)
+    return state
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def encoder_count(position, offset, noise, resolution):
     """Encoder count (an integer, as float) of a true position: ``round((x + offset + n) / res)``.
 
     Rounds half to even, as Python's ``round``.
     """
     return np.rint((position + offset + noise) / resolution)
+
+
+# the cached twins below inline the friction levels of stage_sim.friction
+drop_stale_caches(__file__, [__file__, friction.__file__])
+
+#: the plant step and the quantiser as cached entry points for the per-sample classes
+advance_plant_from_python = python_twin(advance_plant)
+encoder_count_from_python = python_twin(encoder_count)

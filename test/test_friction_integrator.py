@@ -6,6 +6,7 @@ import pytest
 
 from stage_sim.encoder import Encoder, EncoderSpec
 from stage_sim.friction import FrictionLaw, friction_bounds, friction_force_set, sliding_level
+from reference_stepper import ReferenceStepper
 from stage_sim.integrator import MoreauStepper
 from stage_sim.plant import PlantModel
 from stage_sim.presets import PRESETS
@@ -143,19 +144,24 @@ def test_convergence_first_order_or_better_against_a_fine_reference():
     two_mass(FrictionLaw(static_pos=0.5, asperity_stiffness=2.0e5, asperity_damping=20.0)),
     one_mass(FrictionLaw(static_pos=1.0, coulomb_pos=0.6, stribeck_shape=20.0, viscous=0.5)),
     one_mass(FrictionLaw(static_pos=1.0, asperity_stiffness=1.0e5, asperity_damping=10.0)),
-], ids=["load", "motor-stribeck", "asym-ripple", "microslip", "1dof-stribeck", "1dof-microslip"])
-def test_one_contact_fast_path_equals_the_general_step(plant):
+    two_mass(FrictionLaw(static_pos=0.5, coulomb_pos=0.4, stribeck_shape=30.0),
+             motor_law=FrictionLaw(static_pos=0.4, asperity_stiffness=1.0e5, asperity_damping=5.0)),
+    two_mass(FrictionLaw(static_pos=0.2), motor_law=FrictionLaw(static_pos=0.3)),
+], ids=["load", "motor-stribeck", "asym-ripple", "microslip", "1dof-stribeck", "1dof-microslip",
+        "two-contacts-microslip", "two-rigid-contacts"])
+def test_compiled_step_equals_the_pure_python_stepper(plant):
     h = 1.0e-4
-    fast, general = MoreauStepper(plant, h), MoreauStepper(plant, h)
+    compiled, reference = MoreauStepper(plant, h), ReferenceStepper(plant, h)
     for k in range(3000):
         force = _drive(k * h)
-        fast.advance(force)
-        general._one_step(force)
-        for a, b in zip(fast.state.positions + fast.state.velocities + fast.state.deflections,
-                        general.state.positions + general.state.velocities + general.state.deflections):
+        compiled.advance(force)
+        reference.advance(force)
+        for a, b in zip(compiled.state.positions + compiled.state.velocities + compiled.state.deflections,
+                        reference.state.positions + reference.state.velocities + reference.state.deflections):
             assert a == pytest.approx(b, rel=1e-9, abs=1e-15)
-        assert fast.stuck == general.stuck
-        assert fast.friction_forces[0] == pytest.approx(general.friction_forces[0], rel=1e-9, abs=1e-12)
+        assert compiled.stuck == reference.stuck
+        for a, b in zip(compiled.friction_forces, reference.friction_forces):
+            assert a == pytest.approx(b, rel=1e-9, abs=1e-12)
 
 
 def test_two_contacts_keep_the_stick_invariants():

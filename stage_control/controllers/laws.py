@@ -9,7 +9,7 @@ the switching test of (4.20) in :mod:`~stage_control.controllers.switched`.
 """
 from __future__ import annotations
 
-from numba import njit
+from stage_sim.compiled import kernel_piece, python_twin
 
 from stage_control.controllers.config import ANTIWINDUP
 
@@ -17,13 +17,13 @@ from stage_control.controllers.config import ANTIWINDUP
 NO_ANTIWINDUP, CLAMPING, BACK_CALCULATION, CONDITIONAL_INTEGRATION = range(len(ANTIWINDUP))
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def saturate(value, limit):
     """``value`` clipped to ``[-limit, limit]`` (N; ``limit`` may be inf)."""
     return min(max(value, -limit), limit)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def integral_flow(integral, rate, proportional, derivative, force, unsaturated, sample_time,
                   antiwindup, tracking_time, output_limit, integral_limit):
     """The integral term (N) after one sample of flow ``i' = rate`` (forward Euler, 3.7/4.3).
@@ -45,7 +45,7 @@ def integral_flow(integral, rate, proportional, derivative, force, unsaturated, 
     return saturate(value, integral_limit)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def difference_velocity(newest, oldest, span, sample_time):
     """Windowed first difference ``(y_k - y_(k-N)) / (N Ts)`` (m/s); 0 before a second sample."""
     if span == 0:
@@ -53,13 +53,13 @@ def difference_velocity(newest, oldest, span, sample_time):
     return (newest - oldest) / (span * sample_time)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def second_difference(oldest, middle, newest, sample_time):
     """``(y_(k-2) - 2 y_(k-1) + y_k) / Ts^2`` (m/s^2), centred on the previous sample."""
     return (newest - 2.0 * middle + oldest) / (sample_time * sample_time)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def low_pass(previous, raw, gain):
     """One backward-Euler step of the first-order derivative filter, ``gain = Ts / (tau + Ts)``."""
     if gain == 1.0:

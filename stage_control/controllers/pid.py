@@ -30,6 +30,9 @@ from dataclasses import dataclass, field
 
 from stage_control.controllers.config import ANTIWINDUP, ControllerConfig
 from stage_control.controllers.laws import integral_flow, saturate
+from stage_sim.compiled import python_twin
+
+_integral_flow, _saturate = python_twin(integral_flow), python_twin(saturate)
 from stage_control.controllers.signals import DifferenceVelocity, FirstOrderLowPass
 
 
@@ -196,14 +199,14 @@ class PidController:
         return ""
 
     def _clamp_integral(self, value: float) -> float:
-        return saturate(value, self.config.integral_limit)
+        return _saturate(value, self.config.integral_limit)
 
     def _flow(self, error, proportional, derivative, force, unsaturated) -> None:
         """Discrete flow of the integral term over one sample (forward Euler)."""
         if self.mode == "pd":
             return
         config = self.config
-        self.integral = integral_flow(
+        self.integral = _integral_flow(
             self.integral, self._integral_rate(error), proportional, derivative, force, unsaturated,
             self.sample_time, ANTIWINDUP.index(config.antiwindup), config.tracking_time,
             config.output_limit, config.integral_limit)

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from numba import njit
+from stage_sim.compiled import kernel_piece, python_twin
 
 from stage_control.controllers.pid import PidController
 
@@ -44,19 +44,19 @@ class HybridState(NamedTuple):
     velocity: float
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def flow_map(q: HybridState) -> float:
     """The controller's row of the flow map F: the rate of the integral term, ``i' = zeta`` (N/s)."""
     return q.zeta
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def jump_map(q: HybridState, alpha: float) -> HybridState:
     """Jump map g of (3.13a): ``(zeta, phi, v) -> (zeta, -alpha phi, v)``."""
     return HybridState(q.zeta, -alpha * q.phi, q.velocity)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def in_jump_set(q: HybridState, eta1: float, eta2: float) -> bool:
     """Membership of the jump set D (3.13b)."""
     return (q.zeta * q.phi <= 0.0
@@ -65,7 +65,7 @@ def in_jump_set(q: HybridState, eta1: float, eta2: float) -> bool:
             and abs(q.phi) >= eta2)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def in_flow_set(q: HybridState, eta1: float, eta2: float) -> bool:
     """Membership of the flow set C (3.13c), the closure of the complement of D.
 
@@ -77,6 +77,10 @@ def in_flow_set(q: HybridState, eta1: float, eta2: float) -> bool:
                                 and abs(q.zeta) > eta1
                                 and abs(q.phi) > eta2)
     return not strictly_inside_jump_set
+
+
+_flow_map, _jump_map, _in_jump_set, _in_flow_set = (
+    python_twin(flow_map), python_twin(jump_map), python_twin(in_jump_set), python_twin(in_flow_set))
 
 
 class ResetPidController(PidController):
@@ -99,8 +103,8 @@ class ResetPidController(PidController):
         config = self.config
         q = self.hybrid_state(error, relative_velocity)
         event = None
-        if in_jump_set(q, config.eta1, config.eta2):
-            after = jump_map(q, config.alpha)
+        if _in_jump_set(q, config.eta1, config.eta2):
+            after = _jump_map(q, config.alpha)
             self.integral = self._clamp_integral(after.phi + config.kp * error)
             event = self._record("reset", measurement.time, error, zeta=q.zeta, phi_before=q.phi,
                                  phi_after=after.phi, velocity=q.velocity)
@@ -110,8 +114,8 @@ class ResetPidController(PidController):
 
     def _flow(self, error, proportional, derivative, force, unsaturated) -> None:
         """Flow over one sample, only while q is in C."""
-        if in_flow_set(self._state_after_jumps, self.config.eta1, self.config.eta2):
+        if _in_flow_set(self._state_after_jumps, self.config.eta1, self.config.eta2):
             super()._flow(error, proportional, derivative, force, unsaturated)
 
     def _integral_rate(self, error: float) -> float:
-        return flow_map(self._state_after_jumps)
+        return _flow_map(self._state_after_jumps)

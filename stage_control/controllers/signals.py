@@ -16,6 +16,10 @@ from __future__ import annotations
 from collections import deque
 
 from stage_control.controllers.laws import difference_velocity, low_pass, second_difference
+from stage_sim.compiled import python_twin
+
+_difference_velocity, _second_difference, _low_pass = (
+    python_twin(difference_velocity), python_twin(second_difference), python_twin(low_pass))
 
 
 class DifferenceVelocity:
@@ -33,7 +37,7 @@ class DifferenceVelocity:
     def update(self, position: float) -> float:
         """Add a sample and return the velocity estimate."""
         self._history.append(position)
-        return difference_velocity(self._history[-1], self._history[0], len(self._history) - 1,
+        return _difference_velocity(self._history[-1], self._history[0], len(self._history) - 1,
                                    self.sample_time)
 
 
@@ -53,7 +57,7 @@ class SecondDifference:
         self._history.append(position)
         if len(self._history) < 3:
             return None
-        return second_difference(*self._history, self.sample_time)
+        return _second_difference(*self._history, self.sample_time)
 
 
 class FirstOrderLowPass:
@@ -69,5 +73,5 @@ class FirstOrderLowPass:
 
     def update(self, raw: float) -> float:
         """Filter one sample."""
-        self.value = raw if self.value is None else low_pass(self.value, raw, self.gain)
+        self.value = raw if self.value is None else _low_pass(self.value, raw, self.gain)
         return self.value

@@ -25,21 +25,21 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from stage_sim.compiled import kernel_piece, python_twin
 
 from stage_control.controllers.config import ControllerConfig
 from stage_control.controllers.pid import PidController
 from stage_control.controllers.signals import SecondDifference
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def internal_force_from_model(stiffness, damping, load_position, motor_position, load_velocity,
                               motor_velocity):
     """F_int = k (x2 - x1) + d (x2' - x1') of (4.19), N, from the coupling model."""
     return stiffness * (load_position - motor_position) + damping * (load_velocity - motor_velocity)
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def internal_force_from_acceleration(previous_force, earlier_force, motor_mass, motor_acceleration):
     """F_int = u - m1 x1'' of (4.19), N; ``u`` is the mean of the two commands around the
     previous sample, where the second difference is centred."""
@@ -47,7 +47,7 @@ def internal_force_from_acceleration(previous_force, earlier_force, motor_mass, 
     return applied - motor_mass * motor_acceleration
 
 
-@njit(cache=True, nogil=True)
+@kernel_piece
 def switching_condition(armed, load_velocity, before, peak, after, friction_level):
     """All of (4.20) on the last three ``|F_int|`` (N): carriage still (a), a peak (b), below F_s (c).
 
@@ -55,6 +55,11 @@ def switching_condition(armed, load_velocity, before, peak, after, friction_leve
     """
     peaked = peak > before and after <= peak
     return armed and load_velocity == 0.0 and peaked and peak <= friction_level
+
+
+_internal_force_from_model, _internal_force_from_acceleration, _switching_condition = (
+    python_twin(internal_force_from_model), python_twin(internal_force_from_acceleration),
+    python_twin(switching_condition))
 
 
 class SwitchedController(PidController):
@@ -100,13 +105,13 @@ class SwitchedController(PidController):
         """F_int of (4.19) in N at this sample (``None`` until it can be computed)."""
         config = self.config
         if config.internal_force_source == "model":
-            return internal_force_from_model(config.coupling_stiffness, config.coupling_damping,
+            return _internal_force_from_model(config.coupling_stiffness, config.coupling_damping,
                                              measurement.load_position, measurement.motor_position,
                                              load_velocity, motor_velocity)
         acceleration = self._motor_acceleration.update(measurement.motor_position)
         if acceleration is None or len(self._forces) < 2:
             return None
-        return internal_force_from_acceleration(self._forces[-1], self._forces[-2], config.motor_mass,
+        return _internal_force_from_acceleration(self._forces[-1], self._forces[-2], config.motor_mass,
                                                 acceleration)
 
     def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative):
@@ -120,7 +125,7 @@ class SwitchedController(PidController):
         history = self._internal_forces
         history.append(abs(force))
         del history[:-3]
-        if len(history) < 3 or not switching_condition(self._armed, load_velocity, *history,
+        if len(history) < 3 or not _switching_condition(self._armed, load_velocity, *history,
                                                         self.config.friction_level):
             return None
         self._switch_bumplessly(error, relative_velocity)
