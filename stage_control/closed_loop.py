@@ -145,8 +145,8 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     resets = strategy == RESET_PID or strategy == DAMPED_RESET
     needs_motor = strategy == SWITCHED or strategy == DAMPED_RESET
     xi_scale = -1.0 / ki if strategy != PD and ki > 0.0 else 0.0
-    load_row = lane if load_noise.shape[0] > 1 else 0
-    motor_row = lane if motor_noise.shape[0] > 1 else 0
+    load_row = lane if load_noise.shape[0] > 1 else lane - lane     # one row per lane or one shared
+    motor_row = lane if motor_noise.shape[0] > 1 else lane - lane
 
     state = (initial_positions[lane, 0], initial_positions[lane, dof - 1] if dof == 2 else 0.0,
              initial_velocities[lane, 0], initial_velocities[lane, dof - 1] if dof == 2 else 0.0,
