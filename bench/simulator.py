@@ -1,5 +1,6 @@
 """Closed-loop simulator throughput: ``simulate`` against a naive scalar loop of the same model.
 
+``simulate`` runs one lane of the compiled kernel (:mod:`stage_control.closed_loop`).
 Both run the 2-DOF ``flexible_benchmark`` (Table 4.1, Coulomb friction on the
 load) under its default PID for the same simulated time, in this process, one
 after the other.  The naive loop is what one writes first: per integration
@@ -112,6 +113,7 @@ def main(argv=None) -> int:
     scenario = build_scenario("flexible_benchmark", "pid", duration=args.duration)
     steps = (scenario.samples) * scenario.preset.substeps
 
+    simulate(build_scenario("flexible_benchmark", "pid", duration=0.01))   # load the compiled kernel first
     start = time.perf_counter()
     trace = simulate(scenario)
     simulator_s = time.perf_counter() - start

@@ -141,14 +141,6 @@ class PlantArrays:
         return tuple(float(v) for v in out)
 
 
-def rest_state(positions, velocities) -> tuple:
-    """A plant state at ``positions``/``velocities`` (one or two masses), asperities relaxed."""
-    state = [0.0] * STATE_SIZE
-    for index, (x, v) in enumerate(zip(positions, velocities)):
-        state[POSITION + index], state[VELOCITY + index] = float(x), float(v)
-    return tuple(state)
-
-
 @kernel_piece
 def contact_bounds(plant, contact, position, velocity):
     """``(lower, upper)`` of the friction force of contact ``contact`` over a step, N (3.2-3.3, App. D).
