@@ -19,10 +19,13 @@ timing of :mod:`stage_control.simulation`: at sample ``k`` (``t_k = k Ts``)
 
 A non-finite measurement or reference, or a non-finite unsaturated command,
 gives 0 N with the controller state kept, and marks the lane faulted at that
-sample (``fault_sample``), as the controller classes do.
+sample (``fault_sample``): the refusal rule of the controller classes.
 
 Lanes are independent and the compiled functions release the GIL, so
-:func:`run_lanes` runs contiguous chunks of lanes on threads.
+:func:`run_lanes` runs contiguous chunks of lanes on threads.  Measured with
+``bench/sweep.py`` (best of three on the shared 2-core machine), two threads
+run 1.9 times the lanes of one; numba's ``prange`` did the same, and worker
+processes lose their first second to start-up and loading the kernel.
 """
 from __future__ import annotations
 
