@@ -30,6 +30,7 @@ setup(
             "stage-move = stage_control.cli.move:main",
             "stage-demo = stage_control.cli.demo:main",
             "stage-bringup = stage_control.bringup:main",
+            "stage_container = stage_control.container:main",
             "plant_node = stage_sim.plant_node:main",
             "motor_encoder_node = stage_sim.encoder_node:motor_main",
             "carriage_encoder_node = stage_sim.encoder_node:carriage_main",

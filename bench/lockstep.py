@@ -1,11 +1,13 @@
 """Lockstep throughput over ROS against a raw rclpy ping-pong with the same hops.
 
-Both run in this one invocation, one after the other, each on its own private
-``ROS_DOMAIN_ID`` with localhost discovery, every node in its own process:
+Four runs in this one invocation, one after the other, each on its own private
+``ROS_DOMAIN_ID`` with localhost discovery:
 
 * **lockstep**: the stage's plant, motor and carriage encoders and controller
-  (``nano_stage`` parameters, lockstep, no recorder), started as the bring-up
-  starts them.  One long move (PID, ``goal_timeout`` of stage time, a dwell
+  (``nano_stage`` parameters, lockstep, no recorder), each in its own process,
+  as ``stage-bringup --no-compose`` starts them.
+* **composed**: the same four nodes in one ``stage_container`` process on one
+  events executor, as ``stage-bringup`` (``--compose``) starts them.  One long move (PID, ``goal_timeout`` of stage time, a dwell
   too long to ever settle, so it ends with TIMEOUT) runs; samples per wall
   second = samples of the goal (from ``move/goal`` start and the result's
   ``end_time_s``) over the wall time between the goal announcement and the result.
@@ -15,9 +17,12 @@ Both run in this one invocation, one after the other, each on its own private
   each publish a one-joint JointState -> a joiner waits for both readings of ``k``
   and answers with a WrenchStamped -> the source publishes ``k + 1``.  No
   physics, no control law: the transport floor.
+* **in-process ping-pong**: the same four bare nodes in one process on one
+  events executor: the floor of the composed stage.
 
-Last line: ``lockstep_samples_per_s=<float> pingpong_samples_per_s=<float> ratio=<float>``
-(ratio = lockstep / ping-pong).
+In each run, the move (or ping-pong) lasts ``--duration`` s of stage time at 1 kHz.
+Last line: ``lockstep_samples_per_s= composed_samples_per_s= pingpong_samples_per_s=
+inproc_pingpong_samples_per_s= ratio=`` with ratio = composed / in-process ping-pong.
 """
 from __future__ import annotations
 
@@ -51,10 +56,9 @@ def _spin(node, until=lambda: False) -> None:
         executor.spin_once(timeout_sec=0.1)
 
 
-def _role_relay(index: int) -> None:
+def _relay_node(index: int):
     import rclpy
     from sensor_msgs.msg import JointState
-    rclpy.init()
     node = rclpy.create_node(f"pp_relay_{index}")
     qos = interface.stream_qos()
     publisher = node.create_publisher(JointState, RELAY_TOPICS[index], qos)
@@ -68,14 +72,13 @@ def _role_relay(index: int) -> None:
         publisher.publish(message)
 
     node.create_subscription(JointState, "pp/state", on_state, qos)
-    _spin(node)
+    return node
 
 
-def _role_joiner() -> None:
+def _joiner_node():
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
-    rclpy.init()
     node = rclpy.create_node("pp_joiner")
     qos = interface.stream_qos()
     publisher = node.create_publisher(WrenchStamped, "pp/command", qos)
@@ -92,15 +95,15 @@ def _role_joiner() -> None:
 
     for index, topic in enumerate(RELAY_TOPICS):
         node.create_subscription(JointState, topic, lambda m, i=index: on_reading(i, m), qos)
-    _spin(node)
+    return node
 
 
-def _role_source(samples: int) -> None:
+def _run_source(samples: int, others=()) -> None:
+    """The source (and ``others`` nodes, in-process) on one events executor; prints the JSON report."""
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
     from stage_control.ros_common import stamp
-    rclpy.init()
     node = rclpy.create_node("pp_source")
     qos = interface.stream_qos()
     publisher = node.create_publisher(JointState, "pp/state", qos)
@@ -129,14 +132,17 @@ def _role_source(samples: int) -> None:
     deadline = time.monotonic() + 60.0
     from rclpy.experimental import EventsExecutor
     executor = EventsExecutor()
-    executor.add_node(node)
+    for each in (node, *others):
+        executor.add_node(each)
     # every hop matched before the first sample
     while time.monotonic() < deadline and not (
             publisher.get_subscription_count() >= 2 and node.count_publishers("pp/command") >= 1
             and all(node.count_publishers(t) >= 1 for t in RELAY_TOPICS)
             and node.count_subscribers("pp/command") >= 1):
         executor.spin_once(timeout_sec=0.05)
-    time.sleep(0.5)  # let the joiner's and relays' own matching settle
+    settle = time.monotonic() + 0.5  # let the joiner's and relays' own matching settle
+    while time.monotonic() < settle:
+        executor.spin_once(timeout_sec=0.05)
     state["start"] = time.perf_counter()
     publish()
     last_k, last_progress = 0, time.monotonic()
@@ -149,6 +155,19 @@ def _role_source(samples: int) -> None:
             last_progress = time.monotonic()
     end = state["end"] or time.perf_counter()  # a stalled run reports the samples it did
     print(json.dumps({"samples": state["k"], "seconds": end - state["start"]}), flush=True)
+
+
+def _role(role: str, samples: int) -> None:
+    import rclpy
+    rclpy.init()
+    if role == "source":
+        _run_source(samples)
+    elif role == "inproc":  # all four in this process, on the source's executor
+        _run_source(samples, (_relay_node(0), _relay_node(1), _joiner_node()))
+    elif role == "joiner":
+        _spin(_joiner_node())
+    else:
+        _spin(_relay_node(int(role[-1])))
 
 
 # -- the parent -----------------------------------------------------------------------------
@@ -172,19 +191,21 @@ def _stop(processes) -> None:
             process.wait()
 
 
-def run_pingpong(domain: int, samples: int) -> float:
+def run_pingpong(domain: int, samples: int, in_process: bool = False) -> float:
+    """Raw ping-pong rate (samples/s): four processes, or the same four nodes in one process."""
     env = _env(domain)
     me = [sys.executable, str(Path(__file__).resolve()), "--role"]
-    others = [subprocess.Popen(me + [role], env=env, start_new_session=True)
-              for role in ("relay0", "relay1", "joiner")]
-    source = subprocess.Popen(me + ["source", "--samples", str(samples)], env=env,
-                              stdout=subprocess.PIPE, text=True, start_new_session=True)
+    others = [] if in_process else [subprocess.Popen(me + [role], env=env, start_new_session=True)
+                                    for role in ("relay0", "relay1", "joiner")]
+    source = subprocess.Popen(me + ["inproc" if in_process else "source", "--samples", str(samples)],
+                              env=env, stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
         out, _ = source.communicate(timeout=300)
     finally:
         _stop(others + [source])
     report = json.loads(out.strip().splitlines()[-1])
-    print(f"pingpong: {report['samples']} samples in {report['seconds']:.2f} s", file=sys.stderr)
+    label = "inproc_pingpong" if in_process else "pingpong"
+    print(f"{label}: {report['samples']} samples in {report['seconds']:.2f} s", file=sys.stderr)
     return report["samples"] / report["seconds"]
 
 
@@ -199,15 +220,22 @@ def _profiled(command: list[str], name: str, directory: Path) -> list[str]:
     return [command[0], "-c", code, *command[3:]]
 
 
-def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | None = None) -> float:
+def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | None = None,
+                 composed: bool = False) -> float:
     import rclpy
     from rclpy.context import Context
     from stage_control import bringup
     from stage_control.client import StageClient
     env = _env(domain)
     params = bringup.resolve_config("nano_stage")
-    commands = {name: bringup.node_command(target, "/stage", params, []) for name, target in bringup.NODES}
-    if profile is not None:
+    if composed:
+        report = Path(os.devnull)
+        commands = {bringup.CONTAINER: bringup.container_command(
+            [name for name, _ in bringup.NODES], "/stage", params, [], report)}
+    else:
+        commands = {name: bringup.node_command(target, "/stage", params, [])
+                    for name, target in bringup.NODES}
+    if profile is not None and not composed:
         profile.mkdir(parents=True, exist_ok=True)
         commands = {name: _profiled(command, name, profile) for name, command in commands.items()}
     processes = [subprocess.Popen(command, env=env, start_new_session=True)
@@ -241,7 +269,8 @@ def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | No
         rclpy.try_shutdown(context=context)
         _stop(processes)
     samples = round((result["end_time_s"] - goal["start_time_s"]) / goal["sample_time_s"]) + 1
-    print(f"lockstep: {samples} samples in {elapsed:.2f} s ({result['code']})", file=sys.stderr)
+    label = "composed" if composed else "lockstep"
+    print(f"{label}: {samples} samples in {elapsed:.2f} s ({result['code']})", file=sys.stderr)
     return samples / elapsed
 
 
@@ -253,24 +282,24 @@ def main(argv=None) -> None:
     parser.add_argument("--profile", type=Path, metavar="DIR",
                         help="run the stage's nodes under cProfile, stats to DIR/<node>.prof")
     parser.add_argument("--no-pingpong", action="store_true", help="lockstep only (with --profile)")
-    parser.add_argument("--role", choices=("source", "relay0", "relay1", "joiner"),
+    parser.add_argument("--role", choices=("source", "inproc", "relay0", "relay1", "joiner"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--samples", type=int, default=20000, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.role == "source":
-        return _role_source(args.samples)
-    if args.role in ("relay0", "relay1"):
-        return _role_relay(int(args.role[-1]))
-    if args.role == "joiner":
-        return _role_joiner()
-    domains = random.Random(os.getpid() ^ time.time_ns()).sample(range(100, 150), 2)  # tests draw 150-229
+    if args.role is not None:
+        return _role(args.role, args.samples)
+    domains = random.Random(os.getpid() ^ time.time_ns()).sample(range(100, 150), 4)  # tests draw 150-229
     lockstep = run_lockstep(domains[0], args.duration, args.strategy, args.profile)
     if args.no_pingpong:
         print(f"lockstep_samples_per_s={lockstep:.1f}")
         return None
-    pingpong = run_pingpong(domains[1], round(args.duration / 1e-3))
-    print(f"lockstep_samples_per_s={lockstep:.1f} pingpong_samples_per_s={pingpong:.1f} "
-          f"ratio={lockstep / pingpong:.3f}")
+    composed = run_lockstep(domains[1], args.duration, args.strategy, composed=True)
+    samples = round(args.duration / 1e-3)
+    pingpong = run_pingpong(domains[2], samples)
+    inproc = run_pingpong(domains[3], samples, in_process=True)
+    print(f"lockstep_samples_per_s={lockstep:.1f} composed_samples_per_s={composed:.1f} "
+          f"pingpong_samples_per_s={pingpong:.1f} inproc_pingpong_samples_per_s={inproc:.1f} "
+          f"ratio={composed / inproc:.3f}")
 
 
 if __name__ == "__main__":

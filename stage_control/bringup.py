@@ -1,19 +1,24 @@
-"""``stage-bringup [CONFIG]``: start the stage's nodes as separate processes and supervise them.
+"""``stage-bringup [CONFIG]``: start the stage's nodes and supervise them.
 
 Starts plant, both encoders, the controller and (unless ``--no-record``) the
-recorder, each in its own process in the namespace (default ``/stage``) with
-the parameter file ``CONFIG`` (a path, or the name of a shipped setup such as
-``nano_stage``; default: the simulated nano stage in lockstep).  It waits until
-every node is discovered, then supervises: SIGINT/SIGTERM are forwarded to all
-nodes, and if one node exits the others are stopped and the command exits
-non-zero naming it.  This stands in for ``ros2 launch`` where that is missing.
+recorder in the namespace (default ``/stage``) with the parameter file
+``CONFIG`` (a path, or the name of a shipped setup such as ``nano_stage``;
+default: the simulated nano stage in lockstep).  By default (``--compose``) the
+four nodes of the loop run together in one ``stage_container`` process and the
+recorder in its own; ``--no-compose`` starts every node in its own process.
+It waits until every node is discovered, then supervises: SIGINT/SIGTERM are
+forwarded to all processes, and if a node exits or fails the others are stopped
+and the command exits non-zero naming it.  This stands in for ``ros2 launch``
+where that is missing.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,6 +35,8 @@ NODES = (
     (interface.CONTROLLER_NODE, "stage_control.controller_node:main"),
 )
 RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
+#: the process holding the composed nodes, as the supervisor names it
+CONTAINER = "stage_container"
 STOP_GRACE_S = 5.0
 
 
@@ -67,20 +74,48 @@ def node_command(target: str, namespace: str, params_file: Path, extra: list[str
             "--params-file", str(params_file), *extra]
 
 
-class Supervisor:
-    """Starts the node processes and stops them all together."""
+def container_command(names, namespace: str, params_file: Path, extra: list[str],
+                      failure_report: Path) -> list[str]:
+    """Command line of one ``stage_container`` process running the nodes ``names``."""
+    code = "import sys; from stage_control.container import main; sys.exit(main(sys.argv))"
+    return [sys.executable, "-c", code, "--nodes", ",".join(names),
+            "--failure-report", str(failure_report), "--ros-args", "-r", f"__ns:={namespace}",
+            "--params-file", str(params_file), *extra]
 
-    def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]]) -> None:
+
+class Supervisor:
+    """Starts the node processes (or the container and the rest) and stops them all together."""
+
+    def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]],
+                 composed=()) -> None:
         self.namespace = namespace
         self.processes: dict[str, subprocess.Popen] = {}
+        self._report_dir = tempfile.TemporaryDirectory(prefix="stage_bringup_")
+        self.failure_report = Path(self._report_dir.name) / "failure.json"
+        if composed:
+            container_extra = [arg for name in composed for arg in extra.get(name, [])]
+            self.processes[CONTAINER] = subprocess.Popen(
+                container_command(composed, namespace, params_file, container_extra,
+                                  self.failure_report), start_new_session=True)
         for name, target in nodes:
-            self.processes[name] = subprocess.Popen(
-                node_command(target, namespace, params_file, extra.get(name, [])),
-                start_new_session=True)
+            if name not in composed:
+                self.processes[name] = subprocess.Popen(
+                    node_command(target, namespace, params_file, extra.get(name, [])),
+                    start_new_session=True)
 
     def dead(self) -> list[tuple[str, int]]:
-        """Nodes whose process has exited, with the exit code."""
-        return [(name, p.returncode) for name, p in self.processes.items() if p.poll() is not None]
+        """Nodes whose process has exited, with the exit code; a composed node as the container named it."""
+        return [(self._failed_name(name), p.returncode) for name, p in self.processes.items()
+                if p.poll() is not None]
+
+    def _failed_name(self, process_name: str) -> str:
+        if process_name != CONTAINER:
+            return process_name
+        try:
+            report = json.loads(self.failure_report.read_text())
+        except (OSError, ValueError):
+            return f"{CONTAINER} (no node named)"
+        return f"{report['node']} (in {CONTAINER}: {report['reason']})"
 
     def stop(self) -> None:
         """SIGINT to every node, SIGKILL to those still running after the grace time."""
@@ -94,6 +129,7 @@ class Supervisor:
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+        self._report_dir.cleanup()
 
 
 def wait_discovered(namespace: str, names, timeout: float, supervisor: Supervisor,
@@ -126,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
     parser.add_argument("--record-dir", metavar="DIR", help="folder for the bags (recorder output_dir)")
     parser.add_argument("--timeout", type=float, default=30.0, help="discovery time-out (s)")
+    parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
+                        help="run plant, encoders and controller in one stage_container process "
+                             "(default; --no-compose: one process per node)")
     args = parser.parse_args(argv)
     try:
         params_file = resolve_config(args.config)
@@ -146,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         extra[interface.PLANT_NODE] = ["-p", "wait_for_recorder:=true"]
         if args.record_dir:
             extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
-    supervisor = Supervisor(args.namespace, params_file, nodes, extra)
+    composed = [name for name, _ in NODES] if args.compose else []
+    supervisor = Supervisor(args.namespace, params_file, nodes, extra, composed)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor,
                                   stop_requested)
@@ -158,8 +198,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"stage-bringup: not discovered within {args.timeout:g} s: {', '.join(missing)}",
                   file=sys.stderr)
             return 1
+        layout = f"{', '.join(composed)} composed in one process" if composed else "one process each"
         print(f"stage-bringup: {', '.join(n for n, _ in nodes)} up in {args.namespace} "
-              f"({params_file.name}); Ctrl-C stops", flush=True)
+              f"({params_file.name}; {layout}); Ctrl-C stops", flush=True)
         while not stop_requested:
             if supervisor.dead():
                 return _report_death(supervisor, "; stopping the others")

@@ -9,6 +9,7 @@ import math
 import signal
 import sys
 import time
+import traceback
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -19,6 +20,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_service import ParameterService
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 from std_msgs.msg import String
 
 from stage_control import __version__, interface
@@ -33,43 +35,105 @@ DRAIN_MAX_S = 10.0
 
 
 def spin_node(node_factory, args=None) -> None:
-    """Jazzy main pattern: init, spin, clean shutdown on Ctrl-C (SIGINT) or SIGTERM.
+    """Jazzy main pattern for one node: :func:`spin_nodes` with a single factory."""
+    spin_nodes([node_factory], args)
 
-    The events executor does not notice rclpy's own signal handling, so the
-    node installs Python handlers that end the spin loop between events.  A
-    node with a ``housekeeping()`` method gets it called after every slice
-    (at least every ``SPIN_SLICE_S`` of wall time), independent of sim time.
-    A node with an ``activity()`` counter is drained on a stop request: it spins
-    on until the counter has stood still for ``DRAIN_QUIET_S`` (at most
-    ``DRAIN_MAX_S``), so messages already received are not lost.
+
+def spin_nodes(node_factories, args=None, on_failure=None) -> None:
+    """Init, spin every node on one executor, clean shutdown on Ctrl-C (SIGINT) or SIGTERM.
+
+    Used for one node per process (:func:`spin_node`) and for the composed stage
+    (:mod:`stage_control.container`), so both share what follows.
+
+    * The events executor does not notice rclpy's own signal handling, so Python
+      handlers complete a stop future that ends the spin (within ``SPIN_SLICE_S``).
+    * A node with a ``housekeeping()`` method gets it called after every slice
+      (at least every ``SPIN_SLICE_S`` of wall time), independent of sim time.
+    * On a stop request the nodes with an ``activity()`` counter are drained: the
+      executor spins on until every counter has stood still for ``DRAIN_QUIET_S``
+      (at most ``DRAIN_MAX_S``), so messages already received are not lost.
+    * Supervision: a callback exception that escapes (a callback not wrapped by
+      :meth:`StageNode.guard`) or a node whose ``worker_failure()`` returns a reason
+      (a dead worker thread) ends the spin: the failing node is named on stderr and
+      to ``on_failure(node_name, reason)``, every node is destroyed and the process
+      exits with status 1.  A bad start parameter exits with status 2.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop_requested = []
+    stop_requested = Future()
+
+    def on_signal(*_):
+        if not stop_requested.done():
+            stop_requested.set_result(True)
+
     for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop_requested.append(True))
-    node = None
+        signal.signal(signum, on_signal)
+    nodes = []
     try:
         try:
-            node = node_factory()
+            for factory in node_factories:
+                nodes.append(factory())
         except ValueError as error:  # a bad parameter: say which, exit 2, no traceback
             print(f"error: {error}", file=sys.stderr)
             raise SystemExit(2) from None
         executor = _executor()
-        executor.add_node(node)
-        housekeeping = getattr(node, "housekeeping", None)
-        while not stop_requested and rclpy.ok():
-            executor.spin_once(timeout_sec=SPIN_SLICE_S)
-            if housekeeping is not None:
-                housekeeping()
-        activity = getattr(node, "activity", None)
-        if activity is not None and rclpy.ok():
-            _drain(executor, activity)
+        for node in nodes:
+            executor.add_node(node)
+        housekeeping = [h for h in (getattr(n, "housekeeping", None) for n in nodes) if h]
+        supervised = [n for n in nodes if hasattr(n, "worker_failure")]
+        try:
+            while not stop_requested.done() and rclpy.ok():
+                # events are dispatched inside the executor for a whole slice (no Python loop per event)
+                executor.spin_until_future_complete(stop_requested, timeout_sec=SPIN_SLICE_S)
+                for run in housekeeping:
+                    run()
+                for node in supervised:
+                    reason = node.worker_failure()
+                    if reason:
+                        raise NodeFailure(node.get_name(), reason)
+            activities = [a for a in (getattr(n, "activity", None) for n in nodes) if a]
+            if activities and rclpy.ok():
+                _drain(executor, lambda: tuple(activity() for activity in activities))
+        except NodeFailure as failure:
+            _report_failure(failure.node_name, failure.reason, on_failure)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            raise
+        except Exception as error:  # noqa: BLE001 - an escaped callback exception: name the node
+            traceback.print_exc()
+            _report_failure(_node_of(error, nodes), f"{type(error).__name__}: {error}", on_failure)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
+        for node in reversed(nodes):
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+class NodeFailure(Exception):
+    """A node of the spin loop can no longer work (e.g. its worker thread ended)."""
+
+    def __init__(self, node_name: str, reason: str) -> None:
+        super().__init__(f"{node_name}: {reason}")
+        self.node_name, self.reason = node_name, reason
+
+
+def _report_failure(node_name: str, reason: str, on_failure) -> None:
+    """Name the failed node on stderr (and to ``on_failure``); exit status 1 after clean-up."""
+    print(f"node {node_name} failed: {reason}", file=sys.stderr, flush=True)
+    if on_failure is not None:
+        on_failure(node_name, reason)
+    raise SystemExit(1)
+
+
+def _node_of(error: BaseException, nodes) -> str:
+    """Name of the node whose method raised ``error`` (innermost frame), or ``unknown``."""
+    name = "unknown"
+    frame = error.__traceback__
+    while frame is not None:
+        owner = frame.tb_frame.f_locals.get("self")
+        if any(owner is node for node in nodes):
+            name = owner.get_name()
+        frame = frame.tb_next
+    return name
 
 
 class StageNode(Node):
@@ -199,7 +263,7 @@ def spin_until(executor, predicate, timeout: float) -> bool:
 
 
 def _drain(executor, activity) -> None:
-    """Spin until ``activity()`` stops changing (bounded)."""
+    """Spin until ``activity()`` (any comparable value) stops changing (bounded)."""
     deadline = time.monotonic() + DRAIN_MAX_S
     last, quiet_since = activity(), time.monotonic()
     while time.monotonic() < deadline and time.monotonic() - quiet_since < DRAIN_QUIET_S:
