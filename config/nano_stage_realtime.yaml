@@ -16,5 +16,5 @@
     mode: realtime
     strategy: reset_pid
     alpha: 1.0
-    stale_timeout: 0.05   # s of wall time
+    stale_samples: 100    # sample periods (100 ms at 1 kHz) of carriage-encoder silence before a fault
     goal_timeout: 120.0   # s

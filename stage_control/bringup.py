@@ -75,10 +75,11 @@ def node_command(target: str, namespace: str, params_file: Path, extra: list[str
 
 
 def container_command(names, namespace: str, params_file: Path, extra: list[str],
-                      failure_report: Path) -> list[str]:
-    """Command line of one ``stage_container`` process running the nodes ``names``."""
+                      failure_report: Path, components=()) -> list[str]:
+    """Command line of one ``stage_container`` process running the nodes ``names`` (and ``components``)."""
     code = "import sys; from stage_control.container import main; sys.exit(main(sys.argv))"
-    return [sys.executable, "-c", code, "--nodes", ",".join(names),
+    loaded = [arg for component in components for arg in ("--component", component)]
+    return [sys.executable, "-c", code, "--nodes", ",".join(names), *loaded,
             "--failure-report", str(failure_report), "--ros-args", "-r", f"__ns:={namespace}",
             "--params-file", str(params_file), *extra]
 
@@ -87,7 +88,7 @@ class Supervisor:
     """Starts the node processes (or the container and the rest) and stops them all together."""
 
     def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]],
-                 composed=()) -> None:
+                 composed=(), components=()) -> None:
         self.namespace = namespace
         self.processes: dict[str, subprocess.Popen] = {}
         self._report_dir = tempfile.TemporaryDirectory(prefix="stage_bringup_")
@@ -96,7 +97,7 @@ class Supervisor:
             container_extra = [arg for name in composed for arg in extra.get(name, [])]
             self.processes[CONTAINER] = subprocess.Popen(
                 container_command(composed, namespace, params_file, container_extra,
-                                  self.failure_report), start_new_session=True)
+                                  self.failure_report, components), start_new_session=True)
         for name, target in nodes:
             if name not in composed:
                 self.processes[name] = subprocess.Popen(
@@ -165,7 +166,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
                         help="run plant, encoders and controller in one stage_container process "
                              "(default; --no-compose: one process per node)")
+    parser.add_argument("--component", action="append", default=[], metavar="MODULE:CALLABLE",
+                        help="with --compose: load one more node factory into the stage container")
     args = parser.parse_args(argv)
+    if args.component and not args.compose:
+        parser.error("--component: needs --compose (components load into the stage container)")
     try:
         params_file = resolve_config(args.config)
     except FileNotFoundError as error:
@@ -186,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.record_dir:
             extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
     composed = [name for name, _ in NODES] if args.compose else []
-    supervisor = Supervisor(args.namespace, params_file, nodes, extra, composed)
+    supervisor = Supervisor(args.namespace, params_file, nodes, extra, composed, args.component)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor,
                                   stop_requested)

@@ -18,7 +18,9 @@ changes gains while a move runs without starting a new one is refused.
 In lockstep the node answers the plant only while a move runs, so simulated
 time stands still between moves.  In realtime it controls on every sample and
 holds the last setpoint between moves; if the carriage encoder goes silent for
-``stale_timeout`` it commands 0 N and faults (cleared by ``move/cancel``).
+more than ``stale_samples`` sample periods it commands 0 N and faults (cleared by
+``move/cancel``); its loop statistics (period p50/p99, missed and stale
+readings) go on ``/diagnostics``.
 """
 from __future__ import annotations
 
@@ -36,11 +38,17 @@ from stage_control import interface
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
 from stage_control.goal import MoveGoal
+from stage_control.loop_stats import LoopStatistics, silence_fault
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.ros_common import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
+
+#: realtime: default stale limit in sample periods (measured, see msg_docs/parameters.md)
+DEFAULT_STALE_SAMPLES = 100
+#: realtime: the stale check runs at least this far apart (wall s)
+STALE_CHECK_MIN_S = 1e-3
 
 # _publish_state writes the entries in this order without looking the names up
 assert interface.STATE_FIELDS == (
@@ -84,9 +92,12 @@ class ControllerNode(StageNode):
         self.feedback_period = declare(self, "feedback_period", 0.05,
                                        "feedback every this much stage time (s)", low=1e-3, high=0.1,
                                        read_only=True)
-        self.stale_timeout = declare(self, "stale_timeout", 0.05,
-                                     "realtime: fault when the carriage encoder is older (s)", low=1e-3,
-                                     read_only=True)
+        self.stale_samples = declare(
+            self, "stale_samples", DEFAULT_STALE_SAMPLES,
+            "realtime: fault when the carriage encoder has been silent for more than this many "
+            "sample periods Ts", low=2, high=1_000_000, read_only=True)
+        self.loop = LoopStatistics()
+        self.missed_samples = self.stale_readings = 0
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
                                           "target of the carriage (m); setting it starts a move")
@@ -131,7 +142,9 @@ class ControllerNode(StageNode):
         wall_clock = _wall_clock()
         self.create_timer(1.0, self._publish_diagnostics, clock=wall_clock)
         if self.mode == "realtime":
-            self.create_timer(self.stale_timeout / 2.0, self._check_stale, clock=wall_clock)
+            check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
+            self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
+                              clock=wall_clock)
         for warning in self.config.warnings():
             self.get_logger().warn(warning)
 
@@ -303,6 +316,8 @@ class ControllerNode(StageNode):
 
     def _on_reading(self, joint: str, message: JointState) -> None:
         k = sample_index(message.header.stamp, self.sample_time)
+        if self.mode == "realtime" and joint == "carriage":
+            self._note_realtime_reading(k, message)
         repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
         self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
         if joint == "carriage":
@@ -390,12 +405,27 @@ class ControllerNode(StageNode):
                         float(interface.MODES.index(output.mode)), float(resets)]
         self.state_publisher.publish(message)
 
+    def _note_realtime_reading(self, k: int, message: JointState) -> None:
+        """Loop statistics of a carriage reading: its period, missed samples, lateness.
+
+        A gap of n sample periods between readings counts n - 1 missed samples; a
+        reading older than one sample period when it arrives (by the stamp the
+        plant gave its sample) is stale.
+        """
+        period = self.loop.tick(wall.monotonic())
+        if period is not None:
+            self.missed_samples += max(0, round(period / self.sample_time) - 1)
+        stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        if self.get_clock().now().nanoseconds - stamp_ns > self.sample_time * 1e9:
+            self.stale_readings += 1
+
     def _check_stale(self) -> None:
+        """Realtime: fault to 0 N when the carriage encoder is silent for more than stale_samples Ts."""
         if self.last_carriage_wall is None or self.faulted:
             return
         age = wall.monotonic() - self.last_carriage_wall
-        if age > self.stale_timeout:
-            self.faulted = f"carriage encoder silent for {age:.3f} s (> stale_timeout {self.stale_timeout:g} s)"
+        if age > self.stale_samples * self.sample_time:
+            self.faulted = silence_fault("carriage encoder", age, self.sample_time, self.stale_samples)
             self._publish_command(self.last_sample * self.sample_time, 0.0)
             self.get_logger().error(self.faulted + ": commanding 0 N")
             if self.goal is not None:
@@ -410,9 +440,12 @@ class ControllerNode(StageNode):
             status.level, status.message = DiagnosticStatus.OK, f"goal {self.goal.goal_id}: {self.goal.phase}"
         else:
             status.level, status.message = DiagnosticStatus.OK, "idle"
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
-            ("strategy", self.config.strategy), ("goals", self.goal_count),
-            ("samples", self.samples_processed), ("last_sample", self.last_sample))]
+        values = [("strategy", self.config.strategy), ("goals", self.goal_count),
+                  ("samples", self.samples_processed), ("last_sample", self.last_sample)]
+        if self.mode == "realtime":
+            values += self.loop.values(self.missed_samples, self.stale_readings)
+            values.append(("stale_samples", self.stale_samples))
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_publisher.publish(array)

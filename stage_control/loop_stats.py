@@ -17,35 +17,36 @@ BINS = 10_000
 
 
 class LoopStatistics:
-    """Periods (s), missed and stale sample counts of one realtime loop."""
+    """Periods (s) between the samples of one realtime loop, and the number of samples."""
 
     def __init__(self) -> None:
         self._run = np.zeros(BINS + 1, dtype=np.int64)
         self._window = np.zeros(BINS + 1, dtype=np.int64)
         self._last_tick: float | None = None
         self.samples = 0
-        self.missed = 0
-        self.stale = 0
 
-    def tick(self, now: float) -> None:
-        """One sample at monotonic wall time ``now`` (s)."""
+    def tick(self, now: float) -> float | None:
+        """One sample at monotonic wall time ``now`` (s); the period since the last one (s)."""
         self.samples += 1
+        period = None
         if self._last_tick is not None:
-            index = min(int((now - self._last_tick) / BIN_S), BINS)
+            period = now - self._last_tick
+            index = min(int(period / BIN_S), BINS)
             self._run[index] += 1
             self._window[index] += 1
         self._last_tick = now
+        return period
 
     def restart_period(self) -> None:
         """Forget the last tick (after a pause), so the pause is not counted as one period."""
         self._last_tick = None
 
-    def values(self) -> list[tuple[str, str]]:
+    def values(self, missed: int, stale: int) -> list[tuple[str, str]]:
         """``(key, value)`` pairs for a diagnostic status; starts a new window.
 
         ``period_*_ms`` are over the window since the previous call (``nan`` without
-        periods), ``run_period_p99_ms`` over the whole run; counts and fractions of
-        missed and stale samples are over the whole run.
+        periods), ``run_period_p99_ms`` over the whole run; ``missed`` and ``stale``
+        are counts of the whole run, given with their fraction of the samples.
         """
         window = _percentiles_ms(self._window)
         run = _percentiles_ms(self._run)
@@ -54,8 +55,8 @@ class LoopStatistics:
         return [("period_p50_ms", f"{window[0]:.3f}"), ("period_p99_ms", f"{window[1]:.3f}"),
                 ("period_max_ms", f"{window[2]:.3f}"), ("run_period_p99_ms", f"{run[1]:.3f}"),
                 ("loop_samples", str(self.samples)),
-                ("missed", str(self.missed)), ("missed_fraction", f"{fraction(self.missed):.6f}"),
-                ("stale", str(self.stale)), ("stale_fraction", f"{fraction(self.stale):.6f}")]
+                ("missed", str(missed)), ("missed_fraction", f"{fraction(missed):.6f}"),
+                ("stale", str(stale)), ("stale_fraction", f"{fraction(stale):.6f}")]
 
 
 def _percentiles_ms(histogram: np.ndarray) -> tuple[float, float, float]:

@@ -11,14 +11,21 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   plant also waits while the recorder is more than ``recorder_window`` samples
   behind (``recorder/progress``), so a loaded machine slows the run down instead
   of dropping samples from the bag; after 2 s of recorder silence it goes on.
-* ``realtime``: a wall-clock timer advances one sample per tick with the latest
-  command held (zero-order hold); ticks without a new command are counted.
+* ``realtime``: a tick every Ts of wall time (``tick_source``: a thread with
+  absolute monotonic deadlines that hands the tick to the executor, or an rclpy
+  timer) advances one sample with the latest command held (zero-order hold).
+  Ticks without a new command are counted (missed), so are commands that
+  arrive after the plant has moved on (stale); after ``command_timeout_samples``
+  silent periods the watchdog applies 0 N until commands come back.  Loop
+  statistics (period p50/p99, missed, stale) go on ``/diagnostics``.
 
 See msg_docs/ for every topic, service and parameter.
 """
 from __future__ import annotations
 
 import dataclasses
+import sys
+import threading
 import time as wall_time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -28,6 +35,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from stage_control import interface
+from stage_control.loop_stats import LoopStatistics
 from stage_control.ros_common import (
     StageNode, declare, publish_run_config, sample_index, spin_node, stamp)
 from stage_sim.friction import FrictionLaw
@@ -37,6 +45,12 @@ from stage_sim.presets import PRESETS, get_preset
 
 RESEND_PERIOD_S = 0.2
 RECORDER_SILENCE_S = 2.0
+#: realtime: a tick thread this many periods late restarts its schedule from now
+TICK_RESYNC_PERIODS = 5
+#: realtime: the interpreter's thread switch interval, in sample periods
+SWITCH_INTERVAL_PERIODS = 0.1
+#: realtime: diagnostics go to WARN above this fraction of samples without a new command
+LOOP_WARN_FRACTION = 1e-3
 
 #: friction fields that can be overridden by parameters ``friction_<motor|carriage>.<field>``
 FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
@@ -98,7 +112,7 @@ class PlantNode(StageNode):
         if self.mode == "lockstep":
             self.create_timer(RESEND_PERIOD_S, self._on_resend_timer, clock=_wall_clock())
         else:
-            self.create_timer(self.sample_time, self._realtime_tick)
+            self._start_realtime()
         self._publish_state()
         self.get_logger().info(
             f"{preset_name} plant ({self.plant.dof} masses), {self.mode}, Ts={self.sample_time:g} s")
@@ -166,9 +180,7 @@ class PlantNode(StageNode):
     def _on_command(self, message: WrenchStamped) -> None:
         force = float(message.wrench.force.x)
         if self.mode == "realtime":
-            if force == force and abs(force) != float("inf"):
-                self.force = force
-                self._command_fresh = True
+            self._on_realtime_command(message, force)
             return
         if sample_index(message.header.stamp, self.sample_time) != self.sample:
             self.stale_commands += 1
@@ -212,24 +224,133 @@ class PlantNode(StageNode):
         self.sample += 1
         self._publish_state()
 
-    def _realtime_tick(self) -> None:
-        if self.paused:
+    # -- realtime ------------------------------------------------------------------------
+    def _start_realtime(self) -> None:
+        """Realtime parameters, loop statistics and the tick source (timer or thread)."""
+        self.tick_source = declare(
+            self, "tick_source", "thread",
+            "realtime tick source: thread (absolute monotonic deadlines, the tick runs on the "
+            "executor) or timer (an rclpy steady-clock timer)", read_only=True)
+        if self.tick_source not in ("thread", "timer"):
+            raise ValueError(f"tick_source={self.tick_source!r}: allowed values are thread, timer")
+        self.command_timeout_samples = declare(
+            self, "command_timeout_samples", 20,
+            "realtime watchdog: after this many sample periods without a command the plant applies "
+            "0 N until commands come back", low=1, high=100000, read_only=True)
+        self.loop = LoopStatistics()
+        self.watchdog_trips = 0
+        self._silent_ticks = 0
+        self._commands_heard = False
+        tick = self.guard(self._realtime_tick, "realtime_tick")
+        self._tick_error = ""
+        self._tick_stop = threading.Event()
+        self._tick_thread = None
+        # a thread waiting for the GIL gets it within a fraction of a period, not the 5 ms default
+        sys.setswitchinterval(min(sys.getswitchinterval(), self.sample_time * SWITCH_INTERVAL_PERIODS))
+        if self.tick_source == "timer":
+            self.create_timer(self.sample_time, tick, clock=_wall_clock())
+        else:
+            self._tick_thread = threading.Thread(target=self._run_ticks, args=(tick,),
+                                                 name="plant_ticks", daemon=True)
+            self._tick_thread.start()
+
+    def _run_ticks(self, tick) -> None:
+        """Tick thread: hands ``tick`` to the node's executor at absolute deadlines k * Ts.
+
+        Deadlines do not drift with the time a tick takes; after a stall of more than
+        ``TICK_RESYNC_PERIODS`` periods the schedule restarts from now instead of
+        bursting the missed ticks.
+        """
+        try:
+            next_tick = wall_time.monotonic()
+            while not self._tick_stop.is_set():
+                next_tick += self.sample_time
+                delay = next_tick - wall_time.monotonic()
+                if delay > 0.0:
+                    wall_time.sleep(delay)
+                elif delay < -TICK_RESYNC_PERIODS * self.sample_time:
+                    next_tick = wall_time.monotonic()
+                executor = self.executor
+                if executor is not None and not self._tick_stop.is_set():
+                    executor.create_task(tick)
+        except Exception as error:  # noqa: BLE001 - reported by worker_failure(), the node is supervised
+            self._tick_error = f"tick thread ended: {type(error).__name__}: {error}"
+
+    def worker_failure(self) -> str:
+        """Why the realtime tick thread no longer runs, or an empty string (see ``spin_nodes``)."""
+        thread = getattr(self, "_tick_thread", None)
+        if thread is None or self._tick_stop.is_set():
+            return ""
+        if self._tick_error:
+            return self._tick_error
+        return "" if thread.is_alive() else "tick thread ended"
+
+    def _on_realtime_command(self, message: WrenchStamped, force: float) -> None:
+        """Latest finite command, held from the next tick on; one older than the last state is stale."""
+        if force != force or abs(force) == float("inf"):
             return
-        if not self._command_fresh:
+        sent = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        state = self._state_message.header.stamp
+        if sent < state.sec * 1_000_000_000 + state.nanosec:
+            self.stale_commands += 1  # computed before the plant's latest sample: it arrived late
+        if self._silent_ticks >= self.command_timeout_samples:
+            self.get_logger().info(f"commands back after {self._silent_ticks} silent sample periods")
+        if not self._commands_heard:  # the loop statistics count from the first command on
+            self.loop = LoopStatistics()
+            self.missed_commands = self.stale_commands = 0
+        self.force = force
+        self._command_fresh = True
+        self._commands_heard = True
+        self._silent_ticks = 0
+
+    def _realtime_tick(self) -> None:
+        """One sample with the held command; the watchdog turns a silence into 0 N."""
+        if self.paused:
+            self.loop.restart_period()
+            return
+        self.loop.tick(wall_time.monotonic())
+        if not self._command_fresh and self._commands_heard:
             self.missed_commands += 1
+            self._silent_ticks += 1
+            if self._silent_ticks == self.command_timeout_samples:
+                self.watchdog_trips += 1
+                self.force = 0.0
+                self.get_logger().warn(
+                    f"no command for {self._silent_ticks} sample periods "
+                    f"(command_timeout_samples): applying 0 N until commands come back")
         self._command_fresh = False
         self._advance(self.force)
 
+    def destroy_node(self) -> None:
+        """Stop the realtime tick thread (if any), then destroy the node."""
+        stop = getattr(self, "_tick_stop", None)
+        if stop is not None:
+            stop.set()
+        super().destroy_node()
+
     def _publish_diagnostics(self) -> None:
-        """Sample count and the commands that were missing (realtime) or stale (lockstep)."""
+        """Sample count, missed (realtime) and stale commands; in realtime the loop statistics
+        and the command watchdog."""
         status = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id="stage_sim",
                                   level=DiagnosticStatus.OK,
                                   message="paused" if self.paused else self.mode)
-        if self.missed_commands:
-            status.level = DiagnosticStatus.WARN
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
-            ("sample", self.sample), ("missed_commands", self.missed_commands),
-            ("stale_commands", self.stale_commands))]
+        values = [("sample", self.sample), ("missed_commands", self.missed_commands),
+                  ("stale_commands", self.stale_commands)]
+        if self.mode == "realtime":
+            watchdog_active = self._silent_ticks >= self.command_timeout_samples
+            values += self.loop.values(self.missed_commands, self.stale_commands)
+            values += [("tick_source", self.tick_source),
+                       ("command_timeout_samples", self.command_timeout_samples),
+                       ("watchdog_trips", self.watchdog_trips), ("watchdog_active", watchdog_active)]
+            if watchdog_active:
+                status.level = DiagnosticStatus.WARN
+                status.message = (f"no command for {self._silent_ticks} sample periods: "
+                                  "applying 0 N")
+            elif self.missed_commands > LOOP_WARN_FRACTION * max(self.loop.samples, 1):
+                status.level = DiagnosticStatus.WARN
+                status.message = (f"realtime: {self.missed_commands} of {self.loop.samples} "
+                                  "samples without a new command: the machine does not keep up")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.diagnostics_publisher.publish(array)

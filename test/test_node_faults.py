@@ -44,7 +44,7 @@ def realtime():
         "motor_encoder": _node("motor_encoder_node", domain),
         "carriage_encoder": _node("carriage_encoder_node", domain),
         "controller": _node("controller_node", domain, "-p", "mode:=realtime",
-                            "-p", f"stale_timeout:={STALE_TIMEOUT}"),
+                            "-p", f"stale_samples:={round(STALE_TIMEOUT / 1e-3)}"),
     }
     probe = RosProbe(domain, "fault_probe")
     commands: list[tuple[float, float]] = []    # (wall time received, force)
@@ -216,7 +216,7 @@ def _alive(pid: int) -> bool:
 
 def _bringup(domain: int):
     """A lockstep bring-up without recorder, with its four node processes."""
-    bringup = start([bin_path("stage-bringup"), "--no-record"], domain)
+    bringup = start([bin_path("stage-bringup"), "--no-record", "--no-compose"], domain)
     probe = RosProbe(domain, "bringup_probe")
     from stage_control.client import StageClient
     client = StageClient(probe.node, executor=probe.executor)

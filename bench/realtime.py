@@ -1,0 +1,139 @@
+"""Realtime loop at 1 kHz: missed and stale commands and the tick period, as the plant reports them.
+
+Starts the realtime nano stage (``config/nano_stage_realtime.yaml``) the way
+``stage-bringup`` does (composed by default, ``--no-compose`` for one process
+per node, no recorder) on a private ``ROS_DOMAIN_ID``, waits until the loop runs,
+commands a 1 um move (reset PID, held afterwards) and lets it run for
+``--duration`` s of wall time.  The numbers are the plant's own loop statistics
+from its last ``/diagnostics`` status (counted from the first command on):
+missed = ticks without a new command, stale = commands that arrived after the
+plant had moved on, period = wall time between ticks.  ``--hog`` runs a busy
+loop pinned to the last core meanwhile (the degraded case).
+
+Last line: ``missed_fraction=<float> stale_fraction=<float> period_p99_ms=<float>``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stage_control import interface  # noqa: E402
+
+NS = "/stage"
+
+
+def _env(domain: int) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+def _hog() -> subprocess.Popen:
+    """A busy loop on the last core."""
+    code = ("import os; os.sched_setaffinity(0, {os.cpu_count() - 1})\n"
+            "while True: pass")
+    return subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+
+
+def _stop(processes) -> None:
+    for process in processes:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 10.0
+    for process in processes:
+        try:
+            process.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[str, dict[str, str]]:
+    """Last diagnostic values of plant and controller after ``duration`` s of realtime control."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from stage_control import bringup
+    from stage_control.client import StageClient
+    domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 150)  # tests draw 150-229
+    env = _env(domain)
+    params = bringup.resolve_config("nano_stage_realtime")
+    extra = ["-p", f"tick_source:={tick_source}"]
+    if composed:
+        commands = [bringup.container_command([n for n, _ in bringup.NODES], NS, params, extra,
+                                              Path(os.devnull))]
+    else:
+        commands = [bringup.node_command(target, NS, params, extra if name == "plant" else [])
+                    for name, target in bringup.NODES]
+    processes = [subprocess.Popen(command, env=env, start_new_session=True) for command in commands]
+    helpers = []
+    os.environ.update(env)
+    context = Context()
+    rclpy.init(context=context, args=["--ros-args"])
+    node = rclpy.create_node("realtime_bench", context=context)
+    latest: dict[str, dict[str, str]] = {}
+
+    def on_diagnostics(message):
+        for status in message.status:
+            latest[status.name] = {value.key: value.value for value in status.values}
+
+    node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, on_diagnostics, 10)
+    try:
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        client = StageClient(node, executor=executor)
+        if not client.wait_for_server(60.0):
+            raise RuntimeError("controller not reachable")
+        plant, controller = f"{NS}/{interface.PLANT_NODE}", f"{NS}/{interface.CONTROLLER_NODE}"
+        if not client.spin_until(lambda: int(latest.get(plant, {}).get("loop_samples", 0)) > 100, 60.0):
+            raise RuntimeError("the realtime loop does not run")
+        answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, goal_timeout=duration + 60)
+        if not answer.accepted:
+            raise RuntimeError(answer.reason)
+        if hog:
+            helpers.append(_hog())
+        started = time.monotonic()
+        client.spin_until(lambda: time.monotonic() - started >= duration, duration + 5.0)
+        seen = len(latest)  # one more report of each, covering the whole run
+        latest.clear()
+        client.spin_until(lambda: plant in latest and controller in latest, 5.0)
+        if controller not in latest and seen:
+            raise RuntimeError("no controller diagnostics after the run")
+        return {"plant": latest[plant], "controller": latest[controller]}
+    finally:
+        _stop(helpers)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        _stop(processes)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of control")
+    parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
+                        help="one stage_container process (default) or one process per node")
+    parser.add_argument("--tick-source", choices=("thread", "timer"), default="thread")
+    parser.add_argument("--hog", action="store_true", help="busy loop on the last core meanwhile")
+    args = parser.parse_args(argv)
+    report = run(args.duration, args.compose, args.tick_source, args.hog)
+    for name, values in report.items():
+        print(f"{name}: " + " ".join(f"{k}={v}" for k, v in values.items()), file=sys.stderr)
+    plant = report["plant"]
+    print(f"missed_fraction={float(plant['missed_fraction']):.6f} "
+          f"stale_fraction={float(plant['stale_fraction']):.6f} "
+          f"period_p99_ms={float(plant['run_period_p99_ms']):.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,109 @@
+"""The composed stage: plant, encoders and controller in one stage_container process.
+
+Real processes as a user starts them (``stage-bringup``, whose default is
+``--compose``, and ``stage_container``), each on its own domain.  What the
+separate-process stage guarantees must hold here too: lockstep equals the
+in-process simulation (recorded in a real bag), a failing node is named and
+ends the bring-up non-zero, SIGTERM shuts down cleanly with readable bags.
+"""
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from stage_control import analysis, bringup, interface
+from stage_control.simulation import build_scenario, simulate
+
+TEST_DIR = str(Path(__file__).resolve().parent)
+
+
+def _client(domain, recorder: bool = True):
+    from stage_control.client import StageClient
+    probe = RosProbe(domain, "compose_test_client")
+    client = StageClient(probe.node, executor=probe.executor)
+    assert client.wait_for_server(40.0), "the composed stage did not come up"
+    if recorder:
+        topic = f"/stage/{interface.CONTROLLER_STATE}"
+        assert probe.spin_until(lambda: probe.node.count_subscribers(topic) >= 1, 30.0)
+    return probe, client
+
+
+def test_composed_lockstep_run_in_a_bag_equals_the_in_process_simulation(tmp_path):
+    domain = fresh_domain()
+    stage = start([bin_path("stage-bringup"), "--record-dir", str(tmp_path / "bags")], domain)
+    probe, client = _client(domain)
+    try:
+        scenario = build_scenario("nano_stage", "reset_pid", alpha=1.0)
+        answer = client.request_move(scenario.target, **scenario.controller.as_dict(),
+                                     band=scenario.band, dwell=scenario.dwell, goal_timeout=30.0)
+        assert answer.accepted, answer.reason
+        result = client.wait_result(answer.goal_id, 120.0)
+        assert result is not None and result["code"] == interface.SUCCEEDED, result
+    finally:
+        probe.close()
+        code, out, err = stop(stage, signal.SIGTERM, timeout=30.0)  # recorder drained, bags closed
+    assert code == 0, err
+    assert "composed in one process" in out, out
+    runs = analysis.load_runs([tmp_path / "bags"])
+    assert [run.goal_id for run in runs] == [answer.goal_id]
+    run = runs[0]
+    trace = simulate(dataclasses.replace(scenario, duration=result["end_time_s"]))
+    samples = np.rint(run.true_state.time / scenario.sample_time).astype(int)
+    assert set(range(len(trace.time))) <= set(samples), "the bag misses plant samples"
+    inside = samples < len(trace.time)  # the state after the last command may be in the bag too
+    error = np.abs(run.true_state.position[inside] - trace.positions[samples[inside]])
+    assert np.max(error) <= 1e-12
+    assert len(run.state["time"]) == len(trace.time)
+    assert np.max(np.abs(run.state["force"] - trace.force)) <= 1e-9  # N, same commands
+    assert run.summary()["code"] == interface.SUCCEEDED
+
+
+def test_a_failing_composed_node_is_named_and_ends_the_bringup_non_zero():
+    domain = fresh_domain()
+    stage = start([bin_path("stage-bringup"), "--no-record",
+                   "--component", "faulty_components:RaisingNode"], domain, PYTHONPATH=TEST_DIR)
+    try:
+        assert wait_until(lambda: stage.poll() is not None, 60.0), "the failure was not noticed"
+    finally:
+        code, out, err = stop(stage, signal.SIGKILL)
+    assert code == 1, err
+    assert "node faulty (in stage_container" in err, err
+    assert "a composed callback failed on purpose" in err, err
+
+
+def test_a_dead_tick_thread_is_named_and_ends_the_container_non_zero(tmp_path):
+    report = tmp_path / "failure.json"
+    params = bringup.resolve_config("nano_stage_realtime")
+    command = [bin_path("stage_container"), "--nodes", "motor_encoder,carriage_encoder,controller",
+               "--component", "faulty_components:TicksDieAfterAWhile", "--failure-report", str(report),
+               "--ros-args", "-r", "__ns:=/stage", "--params-file", str(params)]
+    container = start(command, fresh_domain(), PYTHONPATH=TEST_DIR)
+    try:
+        assert wait_until(lambda: container.poll() is not None, 60.0), "the dead thread was not noticed"
+    finally:
+        code, out, err = stop(container, signal.SIGKILL)
+    assert code == 1, err
+    assert "node plant failed: tick thread ended" in err, err
+    import json
+    assert json.loads(report.read_text())["node"] == "plant"
+
+
+def test_container_refuses_an_unknown_node_naming_the_allowed_ones():
+    import subprocess
+    done = subprocess.run([bin_path("stage_container"), "--nodes", "plant,gripper"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "gripper" in done.stderr and "carriage_encoder" in done.stderr, done.stderr
+
+
+def test_bringup_refuses_a_component_without_compose():
+    import subprocess
+    done = subprocess.run([bin_path("stage-bringup"), "--no-compose", "--component", "x:y"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "--compose" in done.stderr, done.stderr
