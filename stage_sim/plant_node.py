@@ -47,6 +47,8 @@ RESEND_PERIOD_S = 0.2
 RECORDER_SILENCE_S = 2.0
 #: realtime: a tick thread this many periods late restarts its schedule from now
 TICK_RESYNC_PERIODS = 5
+#: realtime: default watchdog time in sample periods (measured, see msg_docs/parameters.md)
+DEFAULT_COMMAND_TIMEOUT_SAMPLES = 50
 #: realtime: the interpreter's thread switch interval, in sample periods
 SWITCH_INTERVAL_PERIODS = 0.1
 #: realtime: diagnostics go to WARN above this fraction of samples without a new command
@@ -234,7 +236,7 @@ class PlantNode(StageNode):
         if self.tick_source not in ("thread", "timer"):
             raise ValueError(f"tick_source={self.tick_source!r}: allowed values are thread, timer")
         self.command_timeout_samples = declare(
-            self, "command_timeout_samples", 20,
+            self, "command_timeout_samples", DEFAULT_COMMAND_TIMEOUT_SAMPLES,
             "realtime watchdog: after this many sample periods without a command the plant applies "
             "0 N until commands come back", low=1, high=100000, read_only=True)
         self.loop = LoopStatistics()

@@ -1,0 +1,175 @@
+"""Realtime with real processes: loop statistics on /diagnostics, the plant's command watchdog,
+faults in the composed stage.
+
+Nothing here asserts a rate or a wall time: counts, the watchdog time in sample
+periods, and that the numbers on /diagnostics agree with each other.
+"""
+from __future__ import annotations
+
+import math
+import signal
+
+import pytest
+
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
+from stage_control import interface
+
+NS = "/stage"
+LOOP_KEYS = ("period_p50_ms", "period_p99_ms", "run_period_p99_ms", "loop_samples",
+             "missed", "missed_fraction", "stale", "stale_fraction")
+
+
+def _collect_diagnostics(probe) -> dict[str, list]:
+    """name of the node -> list of its statuses as {key: value} (plus level and message)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    seen: dict[str, list] = {}
+
+    def on_diagnostics(message):
+        for status in message.status:
+            values = {v.key: v.value for v in status.values}
+            values.update(level=status.level, message=status.message)
+            seen.setdefault(status.name, []).append(values)
+
+    probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, on_diagnostics, 50)
+    return seen
+
+
+def _check_loop_values(values: dict) -> None:
+    for key in LOOP_KEYS:
+        assert key in values, (key, values)
+    samples, missed, stale = (int(values[k]) for k in ("loop_samples", "missed", "stale"))
+    assert samples > 0
+    assert 0 <= missed <= samples and 0 <= stale
+    assert float(values["missed_fraction"]) == pytest.approx(missed / samples, abs=1e-6)
+    assert float(values["stale_fraction"]) == pytest.approx(stale / samples, abs=1e-6)
+    p50, p99 = float(values["period_p50_ms"]), float(values["period_p99_ms"])
+    assert 0.0 < p50 <= p99 and math.isfinite(p99)
+
+
+def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
+    from sensor_msgs.msg import JointState
+    from stage_control.client import StageClient
+    domain = fresh_domain()
+    stage = start([bin_path("stage-bringup"), "nano_stage_realtime", "--no-record"], domain)
+    probe = RosProbe(domain, "realtime_probe")
+    diagnostics = _collect_diagnostics(probe)
+    fake_carriage = probe.node.create_publisher(JointState, f"{NS}/{interface.CARRIAGE_ENCODER}",
+                                                interface.stream_qos())
+    client = StageClient(probe.node, executor=probe.executor)
+    plant, controller = f"{NS}/{interface.PLANT_NODE}", f"{NS}/{interface.CONTROLLER_NODE}"
+    try:
+        assert client.wait_for_server(40.0), "the composed realtime stage did not come up"
+        answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
+                                     goal_timeout=100.0)
+        assert answer.accepted, answer.reason
+        # two reports of each after the move started: the loop has run for a while
+        count = {name: len(diagnostics.get(name, [])) for name in (plant, controller)}
+        assert probe.spin_until(lambda: all(len(diagnostics.get(n, [])) >= count[n] + 2
+                                            for n in (plant, controller)), 30.0), diagnostics.keys()
+        for name in (plant, controller):
+            _check_loop_values(diagnostics[name][-1])
+        assert int(diagnostics[plant][-1]["watchdog_trips"]) >= 0  # a stalled machine may trip it
+        assert diagnostics[plant][-1]["command_timeout_samples"] == "50"
+        assert diagnostics[controller][-1]["stale_samples"] == "100"
+        # a NaN carriage reading faults the composed controller to 0 N; nothing dies
+        assert probe.spin_until(lambda: fake_carriage.get_subscription_count() >= 1, 10.0)
+        reading = JointState(name=["carriage"], position=[math.nan])
+        reading.header.stamp = probe.node.get_clock().now().to_msg()
+        fake_carriage.publish(reading)
+        result = client.wait_result(answer.goal_id, 10.0)
+        assert result is not None and result["code"] == interface.FAULT, result
+        assert "non-finite" in result["message"], result
+        assert stage.poll() is None, "the bring-up ended after a fault"
+        ok, message = client.cancel()
+        assert ok and "fault cleared" in message, message
+    finally:
+        probe.close()
+        code, out, err = stop(stage, signal.SIGINT, timeout=30.0)
+    assert code == 0, err
+
+
+def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resumes():
+    """The test probe is the controller: it answers every state, falls silent, then answers again."""
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    timeout_samples = 25
+    domain = fresh_domain()
+    plant = start([bin_path("plant_node"), "--ros-args", "-r", f"__ns:={NS}", "-p", "mode:=realtime",
+                   "-p", f"command_timeout_samples:={timeout_samples}"], domain)
+    probe = RosProbe(domain, "watchdog_probe")
+    diagnostics = _collect_diagnostics(probe)
+    commands = probe.node.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}",
+                                           interface.stream_qos())
+    applied: list[float] = []  # effort[0] of every state: the force the plant applied
+    answer = {"force": None, "sent": 0}
+
+    def on_state(state):
+        applied.append(state.effort[0])
+        if answer["force"] is not None:
+            command = WrenchStamped()
+            command.header.stamp = probe.node.get_clock().now().to_msg()
+            answer["sent"] += 1
+            command.wrench.force.x = answer["force"] + 1e-6 * answer["sent"]  # every one distinct
+            commands.publish(command)
+
+    deep = QoSProfile(depth=5000, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE)
+    probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}", on_state, deep)
+    name = f"{NS}/{interface.PLANT_NODE}"
+    try:
+        assert probe.spin_until(lambda: commands.get_subscription_count() >= 1 and applied, 30.0)
+        answer["force"] = 1.0
+        assert probe.spin_until(lambda: answer["sent"] >= 300, 30.0)
+        answer["force"] = None  # silence
+        last_sent = 1.0 + 1e-6 * answer["sent"]
+        assert probe.spin_until(lambda: applied[-1] == 0.0, 10.0), applied[-5:]
+        assert probe.spin_until(lambda: diagnostics.get(name) and
+                                diagnostics[name][-1]["watchdog_active"] == "True", 10.0)
+        status = diagnostics[name][-1]
+        assert status["watchdog_trips"] == "1" and "0 N" in status["message"], status
+        # the last command was applied at the tick after it came and held for timeout - 1 more
+        held = [i for i, force in enumerate(applied) if force == pytest.approx(last_sent, abs=1e-12)]
+        assert len(held) == timeout_samples, (len(held), applied[-40:])
+        assert held == list(range(held[0], held[0] + timeout_samples))
+        assert all(force == 0.0 for force in applied[held[-1] + 1:])
+        # commands come back: they are applied again, the watchdog is no longer active
+        answer["force"] = 2.0
+        assert probe.spin_until(lambda: applied[-1] > 1.5, 10.0), applied[-5:]
+        count = len(diagnostics[name])
+        assert probe.spin_until(lambda: len(diagnostics[name]) > count, 10.0)
+        status = diagnostics[name][-1]
+        assert status["watchdog_active"] == "False" and status["watchdog_trips"] == "1", status
+        _check_loop_values(status)
+    finally:
+        probe.close()
+        code, out, err = stop(plant)
+    assert code == 0, err
+
+
+def test_stale_fault_names_age_periods_and_limit():
+    from stage_control.loop_stats import silence_fault
+    text = silence_fault("carriage encoder", 0.0573, 1e-3, 100)
+    assert text == ("carriage encoder silent for 57.3 ms = 57.3 sample periods "
+                    "(limit stale_samples=100, 100.0 ms at Ts=1 ms)")
+
+
+def test_loop_statistics_percentiles_against_numpy():
+    import numpy as np
+    from stage_control.loop_stats import BIN_S, LoopStatistics
+    periods = np.random.default_rng(3).uniform(0.8e-3, 3e-3, 5000)
+    stats = LoopStatistics()
+    now = 10.0
+    stats.tick(now)
+    for period in periods:
+        now += period
+        stats.tick(now)
+    values = dict(stats.values(missed=7, stale=2))
+    for key, q in (("period_p50_ms", 50), ("period_p99_ms", 99)):
+        assert float(values[key]) == pytest.approx(np.percentile(periods, q) * 1e3, abs=BIN_S * 1e3 * 1.01)
+    assert float(values["period_max_ms"]) == pytest.approx(periods.max() * 1e3, abs=BIN_S * 1e3 * 1.01)
+    assert values["loop_samples"] == "5001" and values["missed"] == "7"
+    assert float(values["missed_fraction"]) == pytest.approx(7 / 5001, abs=1e-6)
+    # the window restarts after a report; the run-wide p99 does not
+    after = dict(stats.values(missed=7, stale=2))
+    assert after["period_p50_ms"] == "nan" and after["run_period_p99_ms"] == values["run_period_p99_ms"]
