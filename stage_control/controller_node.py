@@ -98,6 +98,7 @@ class ControllerNode(StageNode):
             "sample periods Ts", low=2, high=1_000_000, read_only=True)
         self.loop = LoopStatistics()
         self.missed_samples = self.stale_readings = 0
+        self._last_reading_stamp_ns = None
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
                                           "target of the carriage (m); setting it starts a move")
@@ -406,16 +407,18 @@ class ControllerNode(StageNode):
         self.state_publisher.publish(message)
 
     def _note_realtime_reading(self, k: int, message: JointState) -> None:
-        """Loop statistics of a carriage reading: its period, missed samples, lateness.
+        """Loop statistics of a carriage reading: its arrival period, missed samples, lateness.
 
-        A gap of n sample periods between readings counts n - 1 missed samples; a
-        reading older than one sample period when it arrives (by the stamp the
-        plant gave its sample) is stale.
+        A gap of n sample periods between the stamps of successive readings (the
+        plant's tick times) counts n - 1 missed samples; a reading older than one
+        sample period when it arrives is stale.
         """
-        period = self.loop.tick(wall.monotonic())
-        if period is not None:
-            self.missed_samples += max(0, round(period / self.sample_time) - 1)
+        self.loop.tick(wall.monotonic())
         stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        if self._last_reading_stamp_ns is not None:
+            gap = (stamp_ns - self._last_reading_stamp_ns) * 1e-9
+            self.missed_samples += max(0, round(gap / self.sample_time) - 1)
+        self._last_reading_stamp_ns = stamp_ns
         if self.get_clock().now().nanoseconds - stamp_ns > self.sample_time * 1e9:
             self.stale_readings += 1
 

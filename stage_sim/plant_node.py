@@ -230,9 +230,9 @@ class PlantNode(StageNode):
     def _start_realtime(self) -> None:
         """Realtime parameters, loop statistics and the tick source (timer or thread)."""
         self.tick_source = declare(
-            self, "tick_source", "thread",
-            "realtime tick source: thread (absolute monotonic deadlines, the tick runs on the "
-            "executor) or timer (an rclpy steady-clock timer)", read_only=True)
+            self, "tick_source", "timer",
+            "realtime tick source: timer (an rclpy steady-clock timer) or thread (absolute "
+            "monotonic deadlines, the tick runs on the executor)", read_only=True)
         if self.tick_source not in ("thread", "timer"):
             raise ValueError(f"tick_source={self.tick_source!r}: allowed values are thread, timer")
         self.command_timeout_samples = declare(
@@ -244,6 +244,7 @@ class PlantNode(StageNode):
         self._silent_ticks = 0
         self._commands_heard = False
         tick = self.guard(self._realtime_tick, "realtime_tick")
+        self._tick_queued = False
         self._tick_error = ""
         self._tick_stop = threading.Event()
         self._tick_thread = None
@@ -259,9 +260,10 @@ class PlantNode(StageNode):
     def _run_ticks(self, tick) -> None:
         """Tick thread: hands ``tick`` to the node's executor at absolute deadlines k * Ts.
 
-        Deadlines do not drift with the time a tick takes; after a stall of more than
-        ``TICK_RESYNC_PERIODS`` periods the schedule restarts from now instead of
-        bursting the missed ticks.
+        Deadlines do not drift with the time a tick takes.  A deadline whose previous
+        tick still waits in the executor queues nothing (no burst of late ticks), and
+        after a stall of more than ``TICK_RESYNC_PERIODS`` periods the schedule restarts
+        from now.
         """
         try:
             next_tick = wall_time.monotonic()
@@ -273,7 +275,8 @@ class PlantNode(StageNode):
                 elif delay < -TICK_RESYNC_PERIODS * self.sample_time:
                     next_tick = wall_time.monotonic()
                 executor = self.executor
-                if executor is not None and not self._tick_stop.is_set():
+                if executor is not None and not self._tick_queued and not self._tick_stop.is_set():
+                    self._tick_queued = True
                     executor.create_task(tick)
         except Exception as error:  # noqa: BLE001 - reported by worker_failure(), the node is supervised
             self._tick_error = f"tick thread ended: {type(error).__name__}: {error}"
@@ -307,6 +310,7 @@ class PlantNode(StageNode):
 
     def _realtime_tick(self) -> None:
         """One sample with the held command; the watchdog turns a silence into 0 N."""
+        self._tick_queued = False
         if self.paused:
             self.loop.restart_period()
             return
