@@ -82,7 +82,8 @@ def test_a_dead_tick_thread_is_named_and_ends_the_container_non_zero(tmp_path):
     params = bringup.resolve_config("nano_stage_realtime")
     command = [bin_path("stage_container"), "--nodes", "motor_encoder,carriage_encoder,controller",
                "--component", "faulty_components:TicksDieAfterAWhile", "--failure-report", str(report),
-               "--ros-args", "-r", "__ns:=/stage", "--params-file", str(params)]
+               "--ros-args", "-r", "__ns:=/stage", "--params-file", str(params),
+               "-p", "tick_source:=thread"]
     container = start(command, fresh_domain(), PYTHONPATH=TEST_DIR)
     try:
         assert wait_until(lambda: container.poll() is not None, 60.0), "the dead thread was not noticed"
