@@ -69,7 +69,7 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[st
     domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 150)  # tests draw 150-229
     env = _env(domain)
     params = bringup.resolve_config("nano_stage_realtime")
-    extra = ["-p", f"tick_source:={tick_source}"]
+    extra = ["-p", f"tick_source:={tick_source}"] if tick_source else []
     if composed:
         commands = [bringup.container_command([n for n, _ in bringup.NODES], NS, params, extra,
                                               Path(os.devnull))]
@@ -123,7 +123,8 @@ def main(argv=None) -> None:
     parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of control")
     parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
                         help="one stage_container process (default) or one process per node")
-    parser.add_argument("--tick-source", choices=("thread", "timer"), default="thread")
+    parser.add_argument("--tick-source", choices=("thread", "timer"),
+                        help="the plant's tick_source (default: the node's default)")
     parser.add_argument("--hog", action="store_true", help="busy loop on the last core meanwhile")
     args = parser.parse_args(argv)
     report = run(args.duration, args.compose, args.tick_source, args.hog)

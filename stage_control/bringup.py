@@ -4,8 +4,9 @@ Starts plant, both encoders, the controller and (unless ``--no-record``) the
 recorder in the namespace (default ``/stage``) with the parameter file
 ``CONFIG`` (a path, or the name of a shipped setup such as ``nano_stage``;
 default: the simulated nano stage in lockstep).  By default (``--compose``) the
-four nodes of the loop run together in one ``stage_container`` process and the
-recorder in its own; ``--no-compose`` starts every node in its own process.
+four nodes of the loop run together in one ``stage_container`` process, with
+the recorder in lockstep and beside it in realtime; ``--no-compose`` starts
+every node in its own process.
 It waits until every node is discovered, then supervises: SIGINT/SIGTERM are
 forwarded to all processes, and if a node exits or fails the others are stopped
 and the command exits non-zero naming it.  This stands in for ``ros2 launch``
@@ -38,6 +39,8 @@ RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
 #: the process holding the composed nodes, as the supervisor names it
 CONTAINER = "stage_container"
 STOP_GRACE_S = 5.0
+#: prctl option: signal sent to this process when its parent dies (linux/prctl.h)
+PR_SET_PDEATHSIG = 1
 
 
 def config_directory() -> Path:
@@ -74,6 +77,17 @@ def node_command(target: str, namespace: str, params_file: Path, extra: list[str
             "--params-file", str(params_file), *extra]
 
 
+def plant_mode(params_file: Path) -> str:
+    """The plant's ``mode`` in a parameter file (``lockstep`` when the file does not set it)."""
+    import yaml
+    with open(params_file, encoding="utf-8") as stream:
+        document = yaml.safe_load(stream) or {}
+    for key, section in document.items():
+        if str(key).split("/")[-1] == interface.PLANT_NODE and isinstance(section, dict):
+            return str((section.get("ros__parameters") or {}).get("mode", "lockstep"))
+    return "lockstep"
+
+
 def container_command(names, namespace: str, params_file: Path, extra: list[str],
                       failure_report: Path, components=()) -> list[str]:
     """Command line of one ``stage_container`` process running the nodes ``names`` (and ``components``)."""
@@ -84,8 +98,21 @@ def container_command(names, namespace: str, params_file: Path, extra: list[str]
             "--params-file", str(params_file), *extra]
 
 
+def _end_with_parent() -> None:
+    """In a child before exec (Linux): SIGTERM when the bring-up dies, even by SIGKILL."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the bring-up's own stop() remains
+        pass
+
+
 class Supervisor:
-    """Starts the node processes (or the container and the rest) and stops them all together."""
+    """Starts the node processes (or the container and the rest) and stops them all together.
+
+    Each child runs in its own session (a Ctrl-C in the terminal reaches only the
+    bring-up, which forwards it) and is ended by the kernel if the bring-up dies.
+    """
 
     def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]],
                  composed=(), components=()) -> None:
@@ -97,12 +124,13 @@ class Supervisor:
             container_extra = [arg for name in composed for arg in extra.get(name, [])]
             self.processes[CONTAINER] = subprocess.Popen(
                 container_command(composed, namespace, params_file, container_extra,
-                                  self.failure_report, components), start_new_session=True)
+                                  self.failure_report, components),
+                start_new_session=True, preexec_fn=_end_with_parent)
         for name, target in nodes:
             if name not in composed:
                 self.processes[name] = subprocess.Popen(
                     node_command(target, namespace, params_file, extra.get(name, [])),
-                    start_new_session=True)
+                    start_new_session=True, preexec_fn=_end_with_parent)
 
     def dead(self) -> list[tuple[str, int]]:
         """Nodes whose process has exited, with the exit code; a composed node as the container named it."""
@@ -191,6 +219,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.record_dir:
             extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
     composed = [name for name, _ in NODES] if args.compose else []
+    if composed and not args.no_record and plant_mode(params_file) == "lockstep":
+        # on the loop's own executor the recorder cannot fall silent while the plant runs, so
+        # wait_for_recorder keeps every sample; in realtime it keeps its own process, where a
+        # slow bag write cannot delay a tick
+        composed.append(interface.RECORDER_NODE)
     supervisor = Supervisor(args.namespace, params_file, nodes, extra, composed, args.component)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor,

@@ -446,7 +446,8 @@ class ControllerNode(StageNode):
         values = [("strategy", self.config.strategy), ("goals", self.goal_count),
                   ("samples", self.samples_processed), ("last_sample", self.last_sample)]
         if self.mode == "realtime":
-            values += self.loop.values(self.missed_samples, self.stale_readings)
+            values += self.loop.values(self.missed_samples, self.stale_readings,
+                                       periods=self.loop.samples + self.missed_samples)
             values.append(("stale_samples", self.stale_samples))
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         array = DiagnosticArray(status=[status])

@@ -41,20 +41,22 @@ class LoopStatistics:
         """Forget the last tick (after a pause), so the pause is not counted as one period."""
         self._last_tick = None
 
-    def values(self, missed: int, stale: int) -> list[tuple[str, str]]:
+    def values(self, missed: int, stale: int, periods: int | None = None) -> list[tuple[str, str]]:
         """``(key, value)`` pairs for a diagnostic status; starts a new window.
 
         ``period_*_ms`` are over the window since the previous call (``nan`` without
         periods), ``run_period_p99_ms`` over the whole run; ``missed`` and ``stale``
-        are counts of the whole run, given with their fraction of the samples.
+        are counts of the whole run, given as fractions of ``periods`` (the sample
+        periods they are counted in; default: the samples counted here).
         """
         window = _percentiles_ms(self._window)
         run = _percentiles_ms(self._run)
         self._window[:] = 0
-        fraction = (lambda count: count / self.samples) if self.samples else (lambda count: 0.0)
+        periods = self.samples if periods is None else periods
+        fraction = (lambda count: count / periods) if periods else (lambda count: 0.0)
         return [("period_p50_ms", f"{window[0]:.3f}"), ("period_p99_ms", f"{window[1]:.3f}"),
                 ("period_max_ms", f"{window[2]:.3f}"), ("run_period_p99_ms", f"{run[1]:.3f}"),
-                ("loop_samples", str(self.samples)),
+                ("loop_samples", str(self.samples)), ("periods", str(periods)),
                 ("missed", str(missed)), ("missed_fraction", f"{fraction(missed):.6f}"),
                 ("stale", str(stale)), ("stale_fraction", f"{fraction(stale):.6f}")]
 

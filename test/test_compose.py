@@ -108,3 +108,21 @@ def test_bringup_refuses_a_component_without_compose():
     done = subprocess.run([bin_path("stage-bringup"), "--no-compose", "--component", "x:y"],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "--compose" in done.stderr, done.stderr
+
+
+def test_the_container_ends_when_the_bringup_is_killed():
+    import os
+    from test_node_faults import _alive, _children
+    stage = start([bin_path("stage-bringup"), "--no-record"], fresh_domain())
+    children = {}
+    try:
+        assert wait_until(lambda: children.update(_children(stage.pid)) or children, 30.0)
+        assert any("stage_control.container" in cmdline for cmdline in children.values()), children
+        os.kill(stage.pid, signal.SIGKILL)
+        assert wait_until(lambda: not any(_alive(pid) for pid in children), 15.0), \
+            "the container outlived its bring-up"
+    finally:
+        stop(stage, signal.SIGKILL)
+        for pid in children:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)

@@ -15,7 +15,7 @@ from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
 from stage_control import interface
 
 NS = "/stage"
-LOOP_KEYS = ("period_p50_ms", "period_p99_ms", "run_period_p99_ms", "loop_samples",
+LOOP_KEYS = ("period_p50_ms", "period_p99_ms", "run_period_p99_ms", "loop_samples", "periods",
              "missed", "missed_fraction", "stale", "stale_fraction")
 
 
@@ -37,11 +37,12 @@ def _collect_diagnostics(probe) -> dict[str, list]:
 def _check_loop_values(values: dict) -> None:
     for key in LOOP_KEYS:
         assert key in values, (key, values)
-    samples, missed, stale = (int(values[k]) for k in ("loop_samples", "missed", "stale"))
-    assert samples > 0
-    assert 0 <= missed <= samples and 0 <= stale
-    assert float(values["missed_fraction"]) == pytest.approx(missed / samples, abs=1e-6)
-    assert float(values["stale_fraction"]) == pytest.approx(stale / samples, abs=1e-6)
+    samples, periods, missed, stale = (int(values[k]) for k in ("loop_samples", "periods", "missed",
+                                                                "stale"))
+    assert 0 < samples <= periods
+    assert 0 <= missed <= periods and 0 <= stale <= samples
+    assert float(values["missed_fraction"]) == pytest.approx(missed / periods, abs=1e-6)
+    assert float(values["stale_fraction"]) == pytest.approx(stale / periods, abs=1e-6)
     p50, p99 = float(values["period_p50_ms"]), float(values["period_p99_ms"])
     assert 0.0 < p50 <= p99 and math.isfinite(p99)
 
