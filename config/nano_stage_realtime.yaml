@@ -1,9 +1,12 @@
 # The simulated nano stage on wall-clock time (realtime): the plant ticks at 1 kHz with the
 # last command held; the controller faults to 0 N if the carriage encoder goes silent.
+# stage-bringup runs plant, encoders and controller in one process (it holds 1 kHz only so).
 /**/plant:
   ros__parameters:
     preset: nano_stage
     mode: realtime
+    tick_source: timer            # steady-clock timer (or thread: absolute deadlines)
+    command_timeout_samples: 50   # sample periods without a command before the plant applies 0 N
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage

@@ -318,7 +318,7 @@ class ControllerNode(StageNode):
     def _on_reading(self, joint: str, message: JointState) -> None:
         k = sample_index(message.header.stamp, self.sample_time)
         if self.mode == "realtime" and joint == "carriage":
-            self._note_realtime_reading(k, message)
+            self._note_realtime_reading(message)
         repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
         self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
         if joint == "carriage":
@@ -406,7 +406,7 @@ class ControllerNode(StageNode):
                         float(interface.MODES.index(output.mode)), float(resets)]
         self.state_publisher.publish(message)
 
-    def _note_realtime_reading(self, k: int, message: JointState) -> None:
+    def _note_realtime_reading(self, message: JointState) -> None:
         """Loop statistics of a carriage reading: its arrival period, missed samples, lateness.
 
         A gap of n sample periods between the stamps of successive readings (the
