@@ -7,7 +7,8 @@ commands a 1 um move (reset PID, held afterwards) and lets it run for
 ``--duration`` s of wall time.  The numbers are the plant's own loop statistics
 from its last ``/diagnostics`` status (counted from the first command on):
 missed = ticks without a new command, stale = commands that arrived after the
-plant had moved on, period = wall time between ticks.  ``--hog`` runs a busy
+plant had moved on, period = wall time between ticks (its ``skipped_periods``,
+ticks that never happened because one came late, are printed on stderr).  ``--hog`` runs a busy
 loop pinned to the last core meanwhile (the degraded case).
 
 Last line: ``missed_fraction=<float> stale_fraction=<float> period_p99_ms=<float>``.

@@ -241,6 +241,7 @@ class PlantNode(StageNode):
             "0 N until commands come back", low=1, high=100000, read_only=True)
         self.loop = LoopStatistics()
         self.watchdog_trips = 0
+        self.skipped_periods = 0
         self._silent_ticks = 0
         self._commands_heard = False
         tick = self.guard(self._realtime_tick, "realtime_tick")
@@ -302,7 +303,7 @@ class PlantNode(StageNode):
             self.get_logger().info(f"commands back after {self._silent_ticks} silent sample periods")
         if not self._commands_heard:  # the loop statistics count from the first command on
             self.loop = LoopStatistics()
-            self.missed_commands = self.stale_commands = 0
+            self.missed_commands = self.stale_commands = self.skipped_periods = 0
         self.force = force
         self._command_fresh = True
         self._commands_heard = True
@@ -314,7 +315,9 @@ class PlantNode(StageNode):
         if self.paused:
             self.loop.restart_period()
             return
-        self.loop.tick(wall_time.monotonic())
+        period = self.loop.tick(wall_time.monotonic())
+        if period is not None:  # a tick this late stands for the ticks that did not happen
+            self.skipped_periods += max(0, round(period / self.sample_time) - 1)
         if not self._command_fresh and self._commands_heard:
             self.missed_commands += 1
             self._silent_ticks += 1
@@ -345,7 +348,7 @@ class PlantNode(StageNode):
         if self.mode == "realtime":
             watchdog_active = self._silent_ticks >= self.command_timeout_samples
             values += self.loop.values(self.missed_commands, self.stale_commands)
-            values += [("tick_source", self.tick_source),
+            values += [("skipped_periods", self.skipped_periods), ("tick_source", self.tick_source),
                        ("command_timeout_samples", self.command_timeout_samples),
                        ("watchdog_trips", self.watchdog_trips), ("watchdog_active", watchdog_active)]
             if watchdog_active:

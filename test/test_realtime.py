@@ -70,6 +70,7 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         for name in (plant, controller):
             _check_loop_values(diagnostics[name][-1])
         assert int(diagnostics[plant][-1]["watchdog_trips"]) >= 0  # a stalled machine may trip it
+        assert int(diagnostics[plant][-1]["skipped_periods"]) >= 0
         assert diagnostics[plant][-1]["command_timeout_samples"] == "50"
         assert diagnostics[controller][-1]["stale_samples"] == "100"
         # a NaN carriage reading faults the composed controller to 0 N; nothing dies
