@@ -1,6 +1,7 @@
 # The simulated nano stage on wall-clock time (realtime): the plant ticks at 1 kHz with the
 # last command held; the controller faults to 0 N if the carriage encoder goes silent.
-# stage-bringup runs plant, encoders and controller in one process (it holds 1 kHz only so).
+# stage-bringup runs plant, encoders and controller in one process: far fewer missed 1 kHz
+# deadlines than one process per node (msg_docs/ros2_cli.md).
 /**/plant:
   ros__parameters:
     preset: nano_stage
