@@ -38,7 +38,8 @@ NODES = (
 RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
 #: the process holding the composed nodes, as the supervisor names it
 CONTAINER = "stage_container"
-STOP_GRACE_S = 5.0
+#: wall seconds a node may take to stop before it is killed: more than its drain (ros_common)
+STOP_GRACE_S = 15.0
 #: prctl option: signal sent to this process when its parent dies (linux/prctl.h)
 PR_SET_PDEATHSIG = 1
 

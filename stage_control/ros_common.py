@@ -50,8 +50,10 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
     * A node with a ``housekeeping()`` method gets it called after every slice
       (at least every ``SPIN_SLICE_S`` of wall time), independent of sim time.
     * On a stop request the nodes with an ``activity()`` counter are drained: the
-      executor spins on until every counter has stood still for ``DRAIN_QUIET_S``
-      (at most ``DRAIN_MAX_S``), so messages already received are not lost.
+      other nodes are destroyed first (a composed plant would keep re-sending its
+      state), then the executor spins on until every counter has stood still for
+      ``DRAIN_QUIET_S`` (at most ``DRAIN_MAX_S``), so messages already received are
+      not lost.
     * Supervision: a callback exception that escapes (a callback not wrapped by
       :meth:`StageNode.guard`) or a node whose ``worker_failure()`` returns a reason
       (a dead worker thread) ends the spin: the failing node is named on stderr and
@@ -90,9 +92,13 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
                     reason = node.worker_failure()
                     if reason:
                         raise NodeFailure(node.get_name(), reason)
-            activities = [a for a in (getattr(n, "activity", None) for n in nodes) if a]
-            if activities and rclpy.ok():
-                _drain(executor, lambda: tuple(activity() for activity in activities))
+            draining = [n for n in nodes if hasattr(n, "activity")]
+            if draining and rclpy.ok():
+                # the others go first, so that nothing new arrives while the rest is drained
+                for node in [n for n in nodes if n not in draining]:
+                    nodes.remove(node)
+                    node.destroy_node()
+                _drain(executor, lambda: tuple(node.activity() for node in draining))
         except NodeFailure as failure:
             _report_failure(failure.node_name, failure.reason, on_failure)
         except (KeyboardInterrupt, ExternalShutdownException):

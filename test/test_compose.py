@@ -116,8 +116,9 @@ def test_the_container_ends_when_the_bringup_is_killed():
     stage = start([bin_path("stage-bringup"), "--no-record"], fresh_domain())
     children = {}
     try:
-        assert wait_until(lambda: children.update(_children(stage.pid)) or children, 30.0)
-        assert any("stage_control.container" in cmdline for cmdline in children.values()), children
+        # a child shows the bring-up's command line until it has exec'd: wait for the container's
+        assert wait_until(lambda: children.update(_children(stage.pid)) or any(
+            "stage_control.container" in cmdline for cmdline in children.values()), 30.0), children
         os.kill(stage.pid, signal.SIGKILL)
         assert wait_until(lambda: not any(_alive(pid) for pid in children), 15.0), \
             "the container outlived its bring-up"

@@ -130,7 +130,12 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
         assert probe.spin_until(lambda: answer["sent"] >= 100, 30.0)
         answer["force"] = None  # silence
         last_sent = 1.0 + 1e-6 * answer["sent"]
-        assert probe.spin_until(lambda: applied[-1] == 0.0, 10.0), applied[-5:]
+
+        def zero_after_last_command() -> bool:
+            applied_last = [i for i, f in enumerate(applied) if f == pytest.approx(last_sent, abs=1e-12)]
+            return bool(applied_last) and 0.0 in applied[applied_last[-1] + 1:]
+
+        assert probe.spin_until(zero_after_last_command, 10.0), applied[-5:]
         assert probe.spin_until(lambda: diagnostics.get(name) and
                                 diagnostics[name][-1]["watchdog_active"] == "True", 10.0)
         status = diagnostics[name][-1]
