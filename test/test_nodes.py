@@ -20,7 +20,9 @@ from stage_control.simulation import build_scenario, simulate
 @pytest.fixture(scope="module")
 def stage():
     domain = fresh_domain()
-    bringup = start([bin_path("stage-bringup"), "--no-record"], domain)
+    # one process per node: the test probe keeps up with that pace and sees (almost) every
+    # state; the composed stage, about three times faster, has its own tests (test_compose.py)
+    bringup = start([bin_path("stage-bringup"), "--no-record", "--no-compose"], domain)
     probe = RosProbe(domain)
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
