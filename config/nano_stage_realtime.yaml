@@ -1,9 +1,13 @@
 # The simulated nano stage on wall-clock time (realtime): the plant ticks at 1 kHz with the
 # last command held; the controller faults to 0 N if the carriage encoder goes silent.
+# stage-bringup runs plant, encoders and controller in one process: far fewer missed 1 kHz
+# deadlines than one process per node (msg_docs/ros2_cli.md).
 /**/plant:
   ros__parameters:
     preset: nano_stage
     mode: realtime
+    tick_source: timer            # steady-clock timer (or thread: absolute deadlines)
+    command_timeout_samples: 50   # sample periods without a command before the plant applies 0 N
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage
@@ -16,5 +20,5 @@
     mode: realtime
     strategy: reset_pid
     alpha: 1.0
-    stale_timeout: 0.05   # s of wall time
+    stale_samples: 100    # sample periods (100 ms at 1 kHz) of carriage-encoder silence before a fault
     goal_timeout: 120.0   # s

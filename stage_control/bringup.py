@@ -1,19 +1,25 @@
-"""``stage-bringup [CONFIG]``: start the stage's nodes as separate processes and supervise them.
+"""``stage-bringup [CONFIG]``: start the stage's nodes and supervise them.
 
 Starts plant, both encoders, the controller and (unless ``--no-record``) the
-recorder, each in its own process in the namespace (default ``/stage``) with
-the parameter file ``CONFIG`` (a path, or the name of a shipped setup such as
-``nano_stage``; default: the simulated nano stage in lockstep).  It waits until
-every node is discovered, then supervises: SIGINT/SIGTERM are forwarded to all
-nodes, and if one node exits the others are stopped and the command exits
-non-zero naming it.  This stands in for ``ros2 launch`` where that is missing.
+recorder in the namespace (default ``/stage``) with the parameter file
+``CONFIG`` (a path, or the name of a shipped setup such as ``nano_stage``;
+default: the simulated nano stage in lockstep).  By default (``--compose``) the
+four nodes of the loop run together in one ``stage_container`` process, with
+the recorder in lockstep and beside it in realtime; ``--no-compose`` starts
+every node in its own process.
+It waits until every node is discovered, then supervises: SIGINT/SIGTERM are
+forwarded to all processes, and if a node exits or fails the others are stopped
+and the command exits non-zero naming it.  This stands in for ``ros2 launch``
+where that is missing.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,7 +36,12 @@ NODES = (
     (interface.CONTROLLER_NODE, "stage_control.controller_node:main"),
 )
 RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
-STOP_GRACE_S = 5.0
+#: the process holding the composed nodes, as the supervisor names it
+CONTAINER = "stage_container"
+#: wall seconds a node may take to stop before it is killed: more than its drain (ros_common)
+STOP_GRACE_S = 15.0
+#: prctl option: signal sent to this process when its parent dies (linux/prctl.h)
+PR_SET_PDEATHSIG = 1
 
 
 def config_directory() -> Path:
@@ -67,20 +78,74 @@ def node_command(target: str, namespace: str, params_file: Path, extra: list[str
             "--params-file", str(params_file), *extra]
 
 
-class Supervisor:
-    """Starts the node processes and stops them all together."""
+def plant_mode(params_file: Path) -> str:
+    """The plant's ``mode`` in a parameter file (``lockstep`` when the file does not set it)."""
+    import yaml
+    with open(params_file, encoding="utf-8") as stream:
+        document = yaml.safe_load(stream) or {}
+    for key, section in document.items():
+        if str(key).split("/")[-1] == interface.PLANT_NODE and isinstance(section, dict):
+            return str((section.get("ros__parameters") or {}).get("mode", "lockstep"))
+    return "lockstep"
 
-    def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]]) -> None:
+
+def container_command(names, namespace: str, params_file: Path, extra: list[str],
+                      failure_report: Path, components=()) -> list[str]:
+    """Command line of one ``stage_container`` process running the nodes ``names`` (and ``components``)."""
+    code = "import sys; from stage_control.container import main; sys.exit(main(sys.argv))"
+    loaded = [arg for component in components for arg in ("--component", component)]
+    return [sys.executable, "-c", code, "--nodes", ",".join(names), *loaded,
+            "--failure-report", str(failure_report), "--ros-args", "-r", f"__ns:={namespace}",
+            "--params-file", str(params_file), *extra]
+
+
+def _end_with_parent() -> None:
+    """In a child before exec (Linux): SIGTERM when the bring-up dies, even by SIGKILL."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the bring-up's own stop() remains
+        pass
+
+
+class Supervisor:
+    """Starts the node processes (or the container and the rest) and stops them all together.
+
+    Each child runs in its own session (a Ctrl-C in the terminal reaches only the
+    bring-up, which forwards it) and is ended by the kernel if the bring-up dies.
+    """
+
+    def __init__(self, namespace: str, params_file: Path, nodes, extra: dict[str, list[str]],
+                 composed=(), components=()) -> None:
         self.namespace = namespace
         self.processes: dict[str, subprocess.Popen] = {}
+        self._report_dir = tempfile.TemporaryDirectory(prefix="stage_bringup_")
+        self.failure_report = Path(self._report_dir.name) / "failure.json"
+        if composed:
+            container_extra = [arg for name in composed for arg in extra.get(name, [])]
+            self.processes[CONTAINER] = subprocess.Popen(
+                container_command(composed, namespace, params_file, container_extra,
+                                  self.failure_report, components),
+                start_new_session=True, preexec_fn=_end_with_parent)
         for name, target in nodes:
-            self.processes[name] = subprocess.Popen(
-                node_command(target, namespace, params_file, extra.get(name, [])),
-                start_new_session=True)
+            if name not in composed:
+                self.processes[name] = subprocess.Popen(
+                    node_command(target, namespace, params_file, extra.get(name, [])),
+                    start_new_session=True, preexec_fn=_end_with_parent)
 
     def dead(self) -> list[tuple[str, int]]:
-        """Nodes whose process has exited, with the exit code."""
-        return [(name, p.returncode) for name, p in self.processes.items() if p.poll() is not None]
+        """Nodes whose process has exited, with the exit code; a composed node as the container named it."""
+        return [(self._failed_name(name), p.returncode) for name, p in self.processes.items()
+                if p.poll() is not None]
+
+    def _failed_name(self, process_name: str) -> str:
+        if process_name != CONTAINER:
+            return process_name
+        try:
+            report = json.loads(self.failure_report.read_text())
+        except (OSError, ValueError):
+            return f"{CONTAINER} (no node named)"
+        return f"{report['node']} (in {CONTAINER}: {report['reason']})"
 
     def stop(self) -> None:
         """SIGINT to every node, SIGKILL to those still running after the grace time."""
@@ -94,6 +159,7 @@ class Supervisor:
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+        self._report_dir.cleanup()
 
 
 def wait_discovered(namespace: str, names, timeout: float, supervisor: Supervisor,
@@ -126,7 +192,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
     parser.add_argument("--record-dir", metavar="DIR", help="folder for the bags (recorder output_dir)")
     parser.add_argument("--timeout", type=float, default=30.0, help="discovery time-out (s)")
+    parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
+                        help="run plant, encoders and controller in one stage_container process "
+                             "(default; --no-compose: one process per node)")
+    parser.add_argument("--component", action="append", default=[], metavar="MODULE:CALLABLE",
+                        help="with --compose: load one more node factory into the stage container")
     args = parser.parse_args(argv)
+    if args.component and not args.compose:
+        parser.error("--component: needs --compose (components load into the stage container)")
     try:
         params_file = resolve_config(args.config)
     except FileNotFoundError as error:
@@ -146,7 +219,13 @@ def main(argv: list[str] | None = None) -> int:
         extra[interface.PLANT_NODE] = ["-p", "wait_for_recorder:=true"]
         if args.record_dir:
             extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
-    supervisor = Supervisor(args.namespace, params_file, nodes, extra)
+    composed = [name for name, _ in NODES] if args.compose else []
+    if composed and not args.no_record and plant_mode(params_file) == "lockstep":
+        # on the loop's own executor the recorder cannot fall silent while the plant runs, so
+        # wait_for_recorder keeps every sample; in realtime it keeps its own process, where a
+        # slow bag write cannot delay a tick
+        composed.append(interface.RECORDER_NODE)
+    supervisor = Supervisor(args.namespace, params_file, nodes, extra, composed, args.component)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor,
                                   stop_requested)
@@ -158,8 +237,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"stage-bringup: not discovered within {args.timeout:g} s: {', '.join(missing)}",
                   file=sys.stderr)
             return 1
+        layout = f"{', '.join(composed)} composed in one process" if composed else "one process each"
         print(f"stage-bringup: {', '.join(n for n, _ in nodes)} up in {args.namespace} "
-              f"({params_file.name}); Ctrl-C stops", flush=True)
+              f"({params_file.name}; {layout}); Ctrl-C stops", flush=True)
         while not stop_requested:
             if supervisor.dead():
                 return _report_death(supervisor, "; stopping the others")
