@@ -124,7 +124,8 @@ sys.exit(service.run())
 """
 
 
-def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_path):
+@pytest.mark.parametrize("compose", ["true", "false"])
+def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_path, compose):
     """Where launch_ros is installed (a full ROS 2 install): the launch file as ros2 launch runs it."""
     pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
     from ros_helpers import RosProbe, fresh_domain, ros_env, stop
@@ -136,7 +137,7 @@ def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_pat
     bags = tmp_path / "bags"
     process = subprocess.Popen(
         [sys.executable, "-c", LAUNCH_RUNNER, str(launch_file), "namespace:=/lt",
-         f"record_dir:={bags}"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+         f"record_dir:={bags}", f"compose:={compose}"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, start_new_session=True)
     probe = RosProbe(domain, "launch_probe")
     try:
