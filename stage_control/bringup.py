@@ -7,10 +7,19 @@ the parameter file ``CONFIG`` (a path, or the name of a shipped setup such as
 every node is discovered, then supervises: SIGINT/SIGTERM are forwarded to all
 nodes, and if one node exits the others are stopped and the command exits
 non-zero naming it.  This stands in for ``ros2 launch`` where that is missing.
+
+While it supervises it also watches ``/diagnostics``: a node whose status turns
+WARN or ERROR (a lockstep stall names what the plant waits for) and a node that
+has been silent there for ``--heartbeat-timeout`` s (frozen, or starved) are
+reported on stderr.  Discovery is localhost-only unless ``--discovery`` or the
+environment (``ROS_AUTOMATIC_DISCOVERY_RANGE``) says otherwise
+(``msg_docs/security.md``).
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import signal
 import subprocess
 import sys
@@ -21,6 +30,7 @@ import rclpy
 from rclpy.signals import SignalHandlerOptions
 
 from stage_control import interface
+from stage_control.node_health import DISCOVERY_RANGES, set_discovery_range
 
 #: (node name, "module:function") of every process, in start order
 NODES = (
@@ -31,6 +41,8 @@ NODES = (
 )
 RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
 STOP_GRACE_S = 5.0
+#: a node silent on /diagnostics this long (wall s) is reported (every node reports at 1 Hz)
+HEARTBEAT_TIMEOUT_S = 3.0
 
 
 def config_directory() -> Path:
@@ -112,6 +124,77 @@ def wait_discovered(namespace: str, names, timeout: float, supervisor: Superviso
         node.destroy_node()
 
 
+def record_dir_problem(path: str) -> str:
+    """Why the bags cannot go into ``path`` (created if missing), or an empty string."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        return f"cannot create it: {error.strerror or error}"
+    if not folder.is_dir():
+        return "not a folder"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return "not writable"
+    return ""
+
+
+class HealthWatch:
+    """Reports on stderr what ``/diagnostics`` says about the stage's nodes.
+
+    A status that turns WARN or ERROR, or back to OK, is printed once per change
+    of level; a node silent for ``heartbeat_timeout`` s is printed once, and again
+    when it is heard from.
+    """
+
+    LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
+
+    def __init__(self, namespace: str, names, heartbeat_timeout: float) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        self.node = rclpy.create_node("stage_bringup_health", namespace=namespace)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        prefix = namespace.rstrip("/") + "/"
+        self.heartbeat_timeout = heartbeat_timeout
+        now = time.monotonic()
+        self.heard = {prefix + name: now for name in names}
+        self.level: dict[str, int] = {}
+        self.silent: set[str] = set()
+        self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on_array, 50)
+
+    def _on_array(self, array) -> None:
+        for status in array.status:
+            if status.name not in self.heard:
+                continue
+            self.heard[status.name] = time.monotonic()
+            if status.name in self.silent:
+                self.silent.discard(status.name)
+                _say(f"{status.name} reports again")
+            level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
+                else int(status.level)
+            if level != self.level.get(status.name, 0):
+                _say(f"{status.name} {self.LEVELS.get(level, level)}: {status.message}")
+            self.level[status.name] = level
+
+    def spin(self, seconds: float) -> None:
+        """Process diagnostics for ``seconds``, then check the heartbeats."""
+        self.executor.spin_once(timeout_sec=seconds)
+        now = time.monotonic()
+        for name, heard in self.heard.items():
+            if name not in self.silent and now - heard > self.heartbeat_timeout:
+                self.silent.add(name)
+                _say(f"{name} silent on /diagnostics for {now - heard:.1f} s "
+                     "(frozen, stopped or starved of CPU)")
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=0.1)
+        self.node.destroy_node()
+
+
+def _say(text: str) -> None:
+    print(f"stage-bringup: {text}", file=sys.stderr, flush=True)
+
+
 def _report_death(supervisor: Supervisor, context: str) -> int:
     """Name the first node that exited; the exit status of the bring-up (1)."""
     name, code = supervisor.dead()[0]
@@ -126,11 +209,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
     parser.add_argument("--record-dir", metavar="DIR", help="folder for the bags (recorder output_dir)")
     parser.add_argument("--timeout", type=float, default=30.0, help="discovery time-out (s)")
+    parser.add_argument("--discovery", choices=DISCOVERY_RANGES,
+                        help="DDS discovery range (default: ROS_AUTOMATIC_DISCOVERY_RANGE if set, "
+                             "else localhost)")
+    parser.add_argument("--heartbeat-timeout", type=float, default=HEARTBEAT_TIMEOUT_S,
+                        metavar="S", help="report a node silent on /diagnostics this long (s)")
     args = parser.parse_args(argv)
     try:
         params_file = resolve_config(args.config)
     except FileNotFoundError as error:
         parser.error(str(error))
+    if args.record_dir is not None and not args.no_record:
+        problem = record_dir_problem(args.record_dir)
+        if problem:
+            print(f"stage-bringup: --record-dir {args.record_dir}: {problem}", file=sys.stderr)
+            return 2
+    if not args.heartbeat_timeout > 0:
+        print(f"stage-bringup: --heartbeat-timeout {args.heartbeat_timeout}: must be > 0 s",
+              file=sys.stderr)
+        return 2
+    set_discovery_range(args.discovery)     # inherited by every node process
     nodes = list(NODES) + ([] if args.no_record else [RECORDER])
     stop_requested = []
 
@@ -145,7 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         # lockstep plants wait for a lagging recorder instead of losing samples from the bag
         extra[interface.PLANT_NODE] = ["-p", "wait_for_recorder:=true"]
         if args.record_dir:
-            extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={args.record_dir}"]
+            # absolute and JSON-quoted: a name like 123 or true stays a string in the YAML value
+            folder = json.dumps(str(Path(args.record_dir).resolve()))
+            extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={folder}"]
     supervisor = Supervisor(args.namespace, params_file, nodes, extra)
     try:
         missing = wait_discovered(args.namespace, [n for n, _ in nodes], args.timeout, supervisor,
@@ -160,10 +260,14 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"stage-bringup: {', '.join(n for n, _ in nodes)} up in {args.namespace} "
               f"({params_file.name}); Ctrl-C stops", flush=True)
-        while not stop_requested:
-            if supervisor.dead():
-                return _report_death(supervisor, "; stopping the others")
-            time.sleep(0.1)
+        health = HealthWatch(args.namespace, [n for n, _ in nodes], args.heartbeat_timeout)
+        try:
+            while not stop_requested:
+                if supervisor.dead():
+                    return _report_death(supervisor, "; stopping the others")
+                health.spin(0.1)
+        finally:
+            health.close()
         return 0
     finally:
         supervisor.stop()

@@ -4,31 +4,37 @@ Subscribes to every topic of :data:`stage_control.recording.RECORDED_TOPICS`
 with ``raw=True`` and hands the CDR bytes to a
 :class:`stage_control.recording.Recorder`, which splits and writes the bags.
 Parameters, QoS, bag layout and crash safety: ``msg_docs/recorder.md``.
+Messages that cannot be recorded (forged or malformed goal, result or
+configuration messages, unreadable bytes) are dropped and counted; the counts,
+and the samples found missing from the bags, go on ``/diagnostics`` once a second.
 """
 from __future__ import annotations
 
 import importlib
 import time
 
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rosgraph_msgs.msg import Clock
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from stage_control import interface
 from stage_control.cdr import header_stamp_ns
-from stage_control.ros_common import StageNode, spin_node
-
-TICK_S = 0.1
-#: the recorder reports how far it has written every this many plant samples (recorder/progress)
-PROGRESS_EVERY = 10
+from stage_control.node_health import diagnostic_array, set_discovery_range
 from stage_control.recording import (
     BEST_EFFORT, LATCHED, MODES, RECORDED_TOPICS, STORAGES, Recorder, RecorderConfig,
     qos_to_rosbags)
+from stage_control.ros_common import StageNode, spin_node
 
+#: housekeeping period (wall s): segment rotation and expiry of superseded goals
+TICK_S = 0.1
+#: health report period on /diagnostics (wall s)
+DIAGNOSTICS_S = 1.0
+#: the recorder reports how far it has written every this many plant samples (recorder/progress)
+PROGRESS_EVERY = 10
 #: subscription history: deep enough that a burst at the per-sample rate is never overwritten
 SUBSCRIPTION_DEPTH = 1000
-#: housekeeping period (wall s): segment rotation and expiry of superseded goals
 
 
 def _message_class(msgtype: str):
@@ -80,27 +86,52 @@ class RecorderNode(StageNode):
         names = {}
         for name, msgtype, kind, _ in RECORDED_TOPICS:
             subscription = self.create_subscription(
-                _message_class(msgtype), name, lambda raw, n=name: self._on_raw(n, raw),
+                _message_class(msgtype), name,
+                self.guard(lambda raw, n=name: self._on_raw(n, raw), name),
                 _subscription_qos(kind), raw=True)
             names[subscription.topic_name] = name
             self._subscriptions_by_topic[name] = subscription.topic_name
             self._fallback_qos[subscription.topic_name] = [qos_to_rosbags(_contract_qos(kind))]
         self._next_tick = time.monotonic() + TICK_S
+        self._next_diagnostics = time.monotonic() + DIAGNOSTICS_S
         self._states_recorded = 0
         self._received = 0
         self._progress = self.create_publisher(Clock, interface.RECORDER_PROGRESS, 10)
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.recorder = Recorder(config, names, self._now_ns, self._offered_qos,
-                                 log=self.get_logger().info)
+                                 log=self.get_logger().info, count_drop=self.count_drop)
         self.get_logger().info(
             f"recording {len(names)} topics into {config.output_dir}/ "
             f"({config.mode}, {config.storage}, segments of {config.segment_s:g} s)")
 
     def housekeeping(self) -> None:
-        """Close and rotate segments, every :data:`TICK_S` of wall time (called between events)."""
+        """Rotate segments every :data:`TICK_S` and report health every :data:`DIAGNOSTICS_S`
+        of wall time (called between events)."""
         now = time.monotonic()
         if now >= self._next_tick:
-            self.recorder.tick(now)
             self._next_tick = now + TICK_S
+            self.guard(self.recorder.tick, "housekeeping")(now)
+        if now >= self._next_diagnostics:
+            self._next_diagnostics = now + DIAGNOSTICS_S
+            self.guard(self._publish_diagnostics, "diagnostics")()
+
+    def _publish_diagnostics(self) -> None:
+        """Received, bags written, samples lost; ERROR once samples are lost, WARN on drops."""
+        recorder = self.recorder
+        if recorder.lost_samples:
+            level = DiagnosticStatus.ERROR
+            message = (f"{recorder.lost_samples} samples missing from the bags "
+                       f"(last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})")
+        else:
+            level = DiagnosticStatus.WARN if self.drops else DiagnosticStatus.OK
+            message = "recording"
+        values = [("received", self._received), ("bags_written", len(recorder.bags_written)),
+                  ("lost_samples", recorder.lost_samples)]
+        if recorder.last_gap is not None:
+            values += [("last_gap_first_sample", recorder.last_gap[0]),
+                       ("last_gap_last_sample", recorder.last_gap[1])]
+        self.diagnostics_publisher.publish(
+            diagnostic_array(self, level, message, values, "stage_control"))
 
     def activity(self) -> int:
         """Messages received so far (the spin loop drains until it stands still)."""
@@ -132,7 +163,8 @@ def _time_from_ns(nanoseconds: int) -> Time:
 
 
 def main(args=None) -> None:
-    """Console script ``recorder_node``."""
+    """Console script ``recorder_node`` (localhost-only discovery unless the environment says otherwise)."""
+    set_discovery_range()
     spin_node(RecorderNode, args)
 
 

@@ -15,11 +15,17 @@ the topic's fully qualified name.  Everything else lives here:
   ``segment_s`` of wall time) is lost.
 * :class:`Recorder`: one bag per goal (from the goal message to its result) or
   one continuous bag with goal markers, and the time stamp of every message.
+* :func:`goal_fields` / :func:`result_fields`: the one check every goal and
+  result message passes before it opens, names or ends a bag; a message that
+  fails it is dropped and counted, never raised.
+* :class:`SampleGaps`: samples of ``true_state`` missing from a bag (lockstep),
+  written to the bag's ``custom_data`` under :data:`LOST_KEY`.
 """
 from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import struct
 import time
@@ -59,10 +65,22 @@ RUN_CONFIG_KEY = "stage_control/run_config"
 #: custom_data key with the goals recorded in the bag (JSON list of goal messages)
 GOALS_KEY = "stage_control/goals"
 
+#: custom_data key with the samples of true_state missing from the bag (JSON, see SampleGaps)
+LOST_KEY = "stage_control/lost_samples"
+
+#: goal ids the recorder accepts (the controller counts from 1)
+MAX_GOAL_ID = 2**31 - 1
+#: a strategy name that may become part of a bag name
+STRATEGY_PATTERN = re.compile(r"[a-z][a-z0-9_]{0,31}")
+#: gaps listed in a bag's metadata; beyond that only the count and the last gap grow
+MAX_GAPS_LISTED = 100
+
 #: a superseded goal's bag is closed after this long (wall s) without messages or result
 RESULT_GRACE_S = 2.0
 #: a finished goal's bag is closed after this long (wall s) without messages still in flight
 RESULT_TAIL_S = 0.5
+#: results kept for goals whose goal message has not arrived yet
+MAX_EARLY_RESULTS = 100
 #: recent messages kept for the bag of a goal whose goal message arrives after them
 PREROLL = 50000
 
@@ -113,12 +131,88 @@ def qos_to_rosbags(profile):
 
 
 def bag_name(wall_time: float, goal_id: int | None = None, strategy: str | None = None) -> str:
-    """``YYYYmmdd-HHMMSS_goal0003_reset_pid`` (local time), or ``..._continuous``."""
+    """``YYYYmmdd-HHMMSS_goal0003_reset_pid`` (local time), or ``..._continuous``.
+
+    ``goal_id`` and ``strategy`` must have passed :func:`goal_fields`; anything else raises.
+    """
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(wall_time))
     if goal_id is None:
         return f"{stamp}_continuous"
-    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in str(strategy or "unknown"))
-    return f"{stamp}_goal{int(goal_id):04d}_{safe}"
+    if not _valid_goal_id(goal_id) or not STRATEGY_PATTERN.fullmatch(str(strategy)):
+        raise ValueError(f"bag name from goal_id={goal_id!r}, strategy={strategy!r}")
+    return f"{stamp}_goal{goal_id:04d}_{strategy}"
+
+
+def _valid_goal_id(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= MAX_GOAL_ID
+
+
+def _goal_id_problem(payload: dict) -> str:
+    value = payload.get("goal_id")
+    if not _valid_goal_id(value):
+        return f"goal_id={value!r}: must be an integer in [1, {MAX_GOAL_ID}]"
+    return ""
+
+
+def _time_problem(payload: dict, key: str) -> str:
+    value = payload.get(key)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and 0.0 <= value <= 4.1e9):            # NaN fails too; huge ints compare fine
+        return f"{key}={str(value)[:40]}: must be a number of seconds in [0, 4.1e9]"
+    return ""
+
+
+def goal_fields(payload: dict) -> tuple[int, int, str] | str:
+    """``(goal_id, start time in ns, strategy)`` of a goal message, or why it is refused."""
+    problem = _goal_id_problem(payload) or _time_problem(payload, "start_time_s")
+    strategy = payload.get("strategy")
+    if not problem and not (isinstance(strategy, str) and STRATEGY_PATTERN.fullmatch(strategy)):
+        problem = (f"strategy={str(strategy)[:40]!r}: must match {STRATEGY_PATTERN.pattern} "
+                   "(it becomes part of the bag name)")
+    if problem:
+        return problem
+    return payload["goal_id"], round(payload["start_time_s"] * 1e9), strategy
+
+
+def result_fields(payload: dict) -> tuple[int, int | None] | str:
+    """``(goal_id, end time in ns or None)`` of a result message, or why it is refused."""
+    problem = _goal_id_problem(payload)
+    if problem:
+        return problem
+    if "end_time_s" not in payload:
+        return payload["goal_id"], None
+    problem = _time_problem(payload, "end_time_s")
+    return problem or (payload["goal_id"], round(payload["end_time_s"] * 1e9))
+
+
+class SampleGaps:
+    """Samples of ``true_state`` that never reached a bag, from the gaps in their stamps.
+
+    In lockstep every state is stamped exactly ``k * Ts``, so a jump from sample
+    ``k`` to ``k + n`` (n > 1) means ``n - 1`` samples were lost on the way (the
+    recorder fell further behind than the publisher's history).  Repeated or
+    older stamps (re-sent states) are not gaps.
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.gaps: list[list[int]] = []      # [first, last] sample index of each gap
+        self._last: int | None = None
+
+    def note(self, sample: int) -> bool:
+        """Record that sample ``sample`` was written; True when it closes a new gap."""
+        last, self._last = self._last, sample if self._last is None else max(self._last, sample)
+        if last is None or sample <= last + 1:
+            return False
+        self.count += sample - last - 1
+        if len(self.gaps) < MAX_GAPS_LISTED:
+            self.gaps.append([last + 1, sample - 1])
+        else:
+            self.gaps[-1] = [self.gaps[-1][0], sample - 1]
+        return True
+
+    def as_json(self) -> str:
+        return json.dumps({"count": self.count, "gaps": self.gaps})
 
 
 def _yaml():
@@ -154,6 +248,7 @@ class SegmentedBag:
         self._segment = 0
         self._opened_at = 0.0
         self.message_count = 0
+        self.lost = SampleGaps()
 
     # -- writing -------------------------------------------------------------------------------
     def write(self, topic: str, msgtype: str, stamp_ns: int, data) -> None:
@@ -169,6 +264,13 @@ class SegmentedBag:
                 offered_qos_profiles=self._qos[topic])
             self._connections[topic] = connection
         self._writer.write(connection, stamp_ns, data)
+
+    def note_sample(self, sample: int) -> int:
+        """Record a ``true_state`` sample index written; returns the samples newly found lost."""
+        before = self.lost.count
+        if self.lost.note(sample):
+            self.custom_data[LOST_KEY] = self.lost.as_json()
+        return self.lost.count - before
 
     def segment_age(self, now: float) -> float:
         """Wall seconds since the open segment was started (0 when none is open)."""
@@ -276,6 +378,12 @@ class Recorder:
     :data:`PREROLL` messages.  A goal's bag is closed once its result is written
     and nothing was routed to it for :data:`RESULT_TAIL_S`; a superseded goal
     without a result, after :data:`RESULT_GRACE_S` of quiet.
+
+    Goal and result messages pass :func:`goal_fields` / :func:`result_fields`;
+    what fails, and any message that cannot be read, is dropped and reported
+    through ``count_drop(kind, reason)``.  When the plant's ``run_config`` says
+    lockstep, the samples missing from ``true_state`` are counted per bag
+    (:class:`SampleGaps`) and in :attr:`lost_samples`.
     """
 
     config: RecorderConfig
@@ -283,6 +391,7 @@ class Recorder:
     now_ns: Callable[[], int]
     offered_qos: Callable[[str], list]
     log: Callable[[str], None] = print
+    count_drop: Callable[[str, str], None] = lambda kind, reason: None
     bags_written: list[Path] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -299,10 +408,22 @@ class Recorder:
         self._continuous: SegmentedBag | None = None
         self._goal_markers: list[dict] = []
         self._preroll: deque = deque(maxlen=PREROLL)
+        self._sample_time_ns: int | None = None   # lockstep plant's Ts; None: no gap accounting
+        self.lost_samples = 0
+        self.last_gap: list[int] | None = None
 
     # -- input ---------------------------------------------------------------------------------
     def on_message(self, topic: str, raw) -> None:
-        """One received message (CDR bytes) on the fully qualified ``topic``."""
+        """One received message (CDR bytes) on the fully qualified ``topic``.
+
+        A message that cannot be read is dropped and counted; nothing raises.
+        """
+        try:
+            self._on_message(topic, raw)
+        except (ValueError, TypeError, OverflowError, struct.error, UnicodeDecodeError) as error:
+            self.count_drop(self.topics.get(topic, topic), f"{type(error).__name__}: {error}")
+
+    def _on_message(self, topic: str, raw) -> None:
         msgtype, has_header = self._types[topic]
         stamp = header_stamp_ns(raw) if has_header else self.now_ns()
         role = self.topics[topic]
@@ -313,7 +434,7 @@ class Recorder:
         elif self.config.mode == "continuous":
             if role == interface.RUN_CONFIG:
                 self._remember_run_config(raw)
-            self._continuous_bag().write(topic, msgtype, stamp, raw)
+            self._write_bag(self._continuous_bag(), topic, stamp, raw)
         elif role == interface.RUN_CONFIG:
             self._remember_run_config(raw)
             for entry in self._goals:
@@ -358,8 +479,19 @@ class Recorder:
         return owner
 
     def _write(self, entry: _GoalBag, topic: str, stamp: int, raw) -> None:
-        entry.bag.write(topic, self._types[topic][0], stamp, raw)
+        self._write_bag(entry.bag, topic, stamp, raw)
         entry.last_write = time.monotonic()
+
+    def _write_bag(self, bag: SegmentedBag, topic: str, stamp: int, raw) -> None:
+        bag.write(topic, self._types[topic][0], stamp, raw)
+        if self._sample_time_ns and self.topics[topic] == interface.TRUE_STATE:
+            sample = round(stamp / self._sample_time_ns)
+            lost = bag.note_sample(sample)
+            if lost:
+                self.lost_samples += lost
+                self.last_gap = bag.lost.gaps[-1]
+                self.count_drop("lost_sample_gap", f"{lost} samples of true_state missing "
+                                f"before sample {sample} in {bag.path.name}")
 
     def _continuous_bag(self) -> SegmentedBag:
         if self._continuous is None:
@@ -373,12 +505,26 @@ class Recorder:
 
     def _remember_run_config(self, raw) -> None:
         payload = _json(raw)
-        self._run_configs[str(payload.get("node", "?"))] = (bytes(raw), payload)
+        node = payload.get("node")
+        if not (isinstance(node, str) and 0 < len(node) <= 255):
+            raise ValueError(f"run_config node={str(node)[:40]!r}: must be a node name")
+        self._run_configs[node] = (bytes(raw), payload)
         self._update_run_config()
+        parameters = payload.get("parameters")
+        if isinstance(parameters, dict) and "sample_time" in parameters and \
+                parameters.get("mode") in ("lockstep", "realtime"):   # the plant's configuration
+            sample_time = parameters["sample_time"]
+            lockstep = parameters["mode"] == "lockstep" and isinstance(sample_time, float) and \
+                math.isfinite(sample_time) and 1e-6 <= sample_time <= 0.1
+            self._sample_time_ns = round(sample_time * 1e9) if lockstep else None
 
     def _on_goal(self, topic: str, raw, stamp: int) -> None:
         goal = _json(raw)
-        goal_id = int(goal.get("goal_id", 0))
+        fields = goal_fields(goal)
+        if isinstance(fields, str):
+            self.count_drop(interface.GOAL, fields)
+            return
+        goal_id, start_ns, strategy = fields
         if self.config.mode == "continuous":
             if all(marker.get("goal_id") != goal_id for marker in self._goal_markers):
                 self._goal_markers.append(goal)
@@ -387,13 +533,11 @@ class Recorder:
             return
         if goal_id in self._finished or any(e.goal_id == goal_id for e in self._goals):
             return                      # a latched goal delivered again, or already finished
-        start = goal.get("start_time_s")
-        start_ns = round(start * 1e9) if isinstance(start, (int, float)) else stamp
         for entry in self._goals:
             entry.superseded = True
             if entry.end_ns is None or entry.end_ns > start_ns:
                 entry.end_ns = start_ns
-        bag = self._new_bag(bag_name(time.time(), goal_id, goal.get("strategy")))
+        bag = self._new_bag(bag_name(time.time(), goal_id, strategy))
         bag.custom_data[GOALS_KEY] = json.dumps([goal])
         entry = _GoalBag(bag, goal_id, start_ns, last_write=time.monotonic())
         self._goals.append(entry)
@@ -411,7 +555,11 @@ class Recorder:
 
     def _on_result(self, topic: str, raw, stamp: int) -> None:
         result = _json(raw)
-        goal_id = int(result.get("goal_id", 0))
+        fields = result_fields(result)
+        if isinstance(fields, str):
+            self.count_drop(interface.RESULT, fields)
+            return
+        goal_id, end_ns = fields
         if self.config.mode == "continuous":
             self._continuous_bag().write(topic, self._types[topic][0], stamp, raw)
             for marker in self._goal_markers:
@@ -422,13 +570,14 @@ class Recorder:
         entry = next((e for e in self._goals if e.goal_id == goal_id), None)
         if entry is None and goal_id not in self._finished:
             # topics are delivered independently: the result may overtake its goal message
+            if len(self._early_results) >= MAX_EARLY_RESULTS:   # forged ones must not pile up
+                self._early_results.pop(next(iter(self._early_results)))
             self._early_results[goal_id] = (topic, raw, stamp)
             return
         if entry is not None:
             self._write(entry, topic, stamp, raw)
-            end = result.get("end_time_s")
-            if isinstance(end, (int, float)):
-                entry.end_ns = min(round(end * 1e9), entry.end_ns or 2**63 - 1)
+            if end_ns is not None:
+                entry.end_ns = min(end_ns, entry.end_ns or 2**63 - 1)
             entry.done = True
         self._finished.add(goal_id)
 
@@ -466,10 +615,11 @@ def _goal_id(role: str, raw) -> int | None:
     if role == interface.CONTROLLER_STATE:
         values = float64_array(raw)
         index = interface.state_index("goal_id")
-        return int(values[index]) if len(values) > index else -1
+        value = values[index] if len(values) > index else -1.0
+        return int(value) if math.isfinite(value) and 1 <= value <= MAX_GOAL_ID else -1
     if role in (interface.CONTROLLER_EVENTS, interface.FEEDBACK):
         value = _json(raw).get("goal_id")
-        return int(value) if isinstance(value, (int, float)) else -1
+        return value if _valid_goal_id(value) else -1
     return None
 
 

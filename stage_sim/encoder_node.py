@@ -6,12 +6,20 @@ reading carries the time stamp of the state it measured.  A re-sent state of a
 sample already measured gets the same reading again (the noise is drawn once
 per sample), so runs stay reproducible.  A hardware bridge publishes the same
 topic with the same message.
+
+A state that cannot be measured (no position for this joint, a non-finite
+position, a corrupt stamp) is dropped and counted, and the encoder goes on with
+the next one; the counts are on ``/diagnostics`` once a second.
 """
 from __future__ import annotations
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 
 from stage_control import interface
+from stage_control.node_health import (
+    diagnostic_array, finite_problem, set_discovery_range, stamp_problem)
 from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
 from stage_sim.encoder import Encoder, EncoderSpec
 from stage_sim.presets import PRESETS, get_preset
@@ -45,13 +53,31 @@ class EncoderNode(StageNode):
         self._last_published_time = None
         qos = interface.stream_qos()
         self._message = JointState(name=[joint])
+        self.published = 0
         self.publisher = self.create_publisher(JointState, TOPICS[joint], qos)
-        self.create_subscription(JointState, interface.TRUE_STATE, self._on_state, qos)
+        self.create_subscription(JointState, interface.TRUE_STATE,
+                                 self.guard(self._on_state, "true_state"), qos)
+        self.diagnostics_publisher = self.create_publisher(
+            DiagnosticArray, interface.DIAGNOSTICS, 10)
+        self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))  # runs while stage time stands still
         publish_run_config(self, {"encoder": {"joint": joint, "resolution": spec.resolution,
                                               "noise_std": spec.noise_std, "offset": spec.offset,
                                               "seed": spec.seed}})
 
+    def _state_problem(self, state: JointState) -> str:
+        """Why ``state`` cannot be measured, or an empty string."""
+        if len(state.position) <= self.index:
+            return (f"true_state has {len(state.position)} positions: needs "
+                    f"{self.index + 1} ({self.joint} is entry {self.index})")
+        return (finite_problem(f"position[{self.index}]", state.position[self.index])
+                or stamp_problem(state.header.stamp))
+
     def _on_state(self, state: JointState) -> None:
+        problem = self._state_problem(state)
+        if problem:
+            self.count_drop("true_state", problem)
+            return
         # a re-sent state (same stamp, same position) gets the same reading; a reset plant
         # re-sends its sample with new positions, which must be measured again
         key = (state.header.stamp.sec, state.header.stamp.nanosec, state.position[self.index])
@@ -69,13 +95,22 @@ class EncoderNode(StageNode):
         message.header.stamp = state.header.stamp
         message.position = [reading]
         self.publisher.publish(message)
+        self.published += 1
+
+    def _publish_diagnostics(self) -> None:
+        """Readings published and states dropped; WARN once a state was dropped."""
+        level = DiagnosticStatus.WARN if self.drops else DiagnosticStatus.OK
+        self.diagnostics_publisher.publish(diagnostic_array(
+            self, level, f"{self.joint} encoder", [("published", self.published)], "stage_sim"))
 
 
 def motor_main(args=None) -> None:
-    """Console script ``motor_encoder_node``."""
+    """Console script ``motor_encoder_node`` (localhost-only discovery unless the environment says otherwise)."""
+    set_discovery_range()
     spin_node(lambda: EncoderNode("motor"), args)
 
 
 def carriage_main(args=None) -> None:
-    """Console script ``carriage_encoder_node``."""
+    """Console script ``carriage_encoder_node`` (localhost-only discovery unless the environment says otherwise)."""
+    set_discovery_range()
     spin_node(lambda: EncoderNode("carriage"), args)

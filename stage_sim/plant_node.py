@@ -7,10 +7,23 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   ``k``; only that command advances the plant by one sample.  While no command
   comes (no move active) simulated time stands still.  The state is re-sent
   every 0.2 s of wall time while waiting, so late joiners catch up.
+  Only commands for a running move are applied: the plant follows ``move/goal``
+  and ``move/result``, and a command that arrives while no move runs (after the
+  last sample of the last result) is counted as ``idle_commands`` and ignored.
+  Commands with a non-finite force, a corrupt stamp or another frame than
+  ``motor`` are dropped and counted.
 * With ``wait_for_recorder`` (set by the bring-up when it records) a lockstep
   plant also waits while the recorder is more than ``recorder_window`` samples
   behind (``recorder/progress``), so a loaded machine slows the run down instead
-  of dropping samples from the bag; after 2 s of recorder silence it goes on.
+  of dropping samples from the bag.  Only a recorder silent for
+  ``recorder_timeout`` s (dead, or frozen) stops the wait: the plant goes on,
+  reports it on ``/diagnostics`` (ERROR) and the recorder, if it comes back,
+  writes the samples it missed into the bag's metadata.
+* Stall watchdog (lockstep): a move that has made no progress for
+  ``stall_timeout`` s of wall time is reported on ``/diagnostics`` (ERROR,
+  naming what the plant waits for: the command of sample k, or the recorder).
+* Travel: hard end-stops at ``travel_min``/``travel_max`` (:mod:`stage_sim.travel`),
+  in both modes; every hit is counted and reported.
 * ``realtime``: a wall-clock timer advances one sample per tick with the latest
   command held (zero-order hold); ticks without a new command are counted.
 
@@ -19,24 +32,33 @@ See msg_docs/ for every topic, service and parameter.
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import time as wall_time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from stage_control import interface
+from stage_control.node_health import (
+    diagnostic_array, finite_problem, set_discovery_range, stamp_problem)
 from stage_control.ros_common import (
     StageNode, declare, publish_run_config, sample_index, spin_node, stamp)
 from stage_sim.friction import FrictionLaw
 from stage_sim.integrator import MoreauStepper
 from stage_sim.plant import PlantModel
 from stage_sim.presets import PRESETS, get_preset
+from stage_sim.travel import clamp_to_travel
 
 RESEND_PERIOD_S = 0.2
-RECORDER_SILENCE_S = 2.0
+#: period (wall s) of the lockstep stall check
+STALL_CHECK_S = 0.1
+#: the frame every command must carry (msg_docs/topics.md)
+COMMAND_FRAME = "motor"
 
 #: friction fields that can be overridden by parameters ``friction_<motor|carriage>.<field>``
 FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
@@ -67,6 +89,21 @@ class PlantNode(StageNode):
         self.recorder_window = declare(self, "recorder_window", 50,
                                        "samples the recorder may lag behind", low=1, high=10000,
                                        read_only=True)
+        self.recorder_timeout = declare(
+            self, "recorder_timeout", 10.0,
+            "lockstep: wall s of recorder silence after which the plant stops waiting for it",
+            low=0.1, high=3600.0, read_only=True)
+        self.stall_timeout = declare(
+            self, "stall_timeout", 2.0,
+            "lockstep: wall s without progress during a move before a stall is reported",
+            low=0.05, high=3600.0, read_only=True)
+        self.travel = (declare(self, "travel_min", float(preset.travel[0]),
+                               "lower end-stop of every mass (m)", read_only=True),
+                       declare(self, "travel_max", float(preset.travel[1]),
+                               "upper end-stop of every mass (m)", read_only=True))
+        if not self.travel[0] < self.travel[1] or not self.travel[0] <= initial <= self.travel[1]:
+            raise ValueError(f"travel_min={self.travel[0]!r}, travel_max={self.travel[1]!r}: need "
+                             f"travel_min < travel_max with initial_position={initial!r} between")
         self.plant = self._plant_from_parameters(preset.plant)
         self.stepper = MoreauStepper(self.plant, self.sample_time / substeps)
         self.substeps = substeps
@@ -77,6 +114,15 @@ class PlantNode(StageNode):
         self.paused = False
         self.missed_commands = 0
         self.stale_commands = 0
+        self.idle_commands = 0
+        self.end_stop_hits = 0
+        self.recorder_timeouts = 0
+        self._active_goals: set[int] = set()
+        self._finished_goals: set[int] = set()
+        self._last_end_sample = -1          # last sample of the last finished move
+        self._progress_wall = wall_time.monotonic()
+        self._stall = ""                    # what a stalled lockstep loop waits for
+        self._recorder_given_up = False
         self._command_fresh = False
         self._pending_force: float | None = None
         self._recorded_sample = -1
@@ -87,16 +133,26 @@ class PlantNode(StageNode):
         self._clock_message = Clock()
         self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
-        self.create_subscription(WrenchStamped, interface.COMMAND, self._on_command, qos)
-        self.create_service(Trigger, interface.PLANT_RESET, self._on_reset)
-        self.create_service(SetBool, interface.PLANT_PAUSE, self._on_pause)
+        self.create_subscription(WrenchStamped, interface.COMMAND,
+                                 self.guard(self._on_command, "command"), qos)
+        self.create_service(Trigger, interface.PLANT_RESET, self.guard(self._on_reset, "reset"))
+        self.create_service(SetBool, interface.PLANT_PAUSE, self.guard(self._on_pause, "pause"))
         if self.wait_for_recorder and self.mode == "lockstep":
-            self.create_subscription(Clock, interface.RECORDER_PROGRESS, self._on_recorder_progress, 10)
+            self.create_subscription(Clock, interface.RECORDER_PROGRESS,
+                                     self.guard(self._on_recorder_progress, "recorder_progress"), 10)
+        if self.mode == "lockstep":
+            latched = interface.latched_qos()
+            self.create_subscription(String, interface.GOAL, self.guard(self._on_goal, "goal"), latched)
+            self.create_subscription(String, interface.RESULT, self.guard(self._on_result, "result"),
+                                     latched)
         self._config_publisher = publish_run_config(self, {"plant": _plant_description(self.plant)})
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
-        self.create_timer(1.0, self._publish_diagnostics, clock=_wall_clock())
+        self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=_wall_clock())
         if self.mode == "lockstep":
-            self.create_timer(RESEND_PERIOD_S, self._on_resend_timer, clock=_wall_clock())
+            self.create_timer(RESEND_PERIOD_S, self.guard(self._on_resend_timer, "resend"),
+                              clock=_wall_clock())
+            self.create_timer(STALL_CHECK_S, self.guard(self._check_stall, "stall_check"),
+                              clock=_wall_clock())
         else:
             self.create_timer(self.sample_time, self._realtime_tick)
         self._publish_state()
@@ -163,18 +219,29 @@ class PlantNode(StageNode):
                    for j, force in zip(self.stepper.contact_indices, self.stepper.friction_forces))
 
     # -- callbacks -------------------------------------------------------------------------
+    def _command_problem(self, message: WrenchStamped) -> str:
+        """Why a command cannot be applied, or an empty string."""
+        if message.header.frame_id != COMMAND_FRAME:
+            return f"frame_id={message.header.frame_id[:40]!r}: must be {COMMAND_FRAME!r}"
+        return (finite_problem("wrench.force.x", message.wrench.force.x)
+                or stamp_problem(message.header.stamp))
+
     def _on_command(self, message: WrenchStamped) -> None:
+        problem = self._command_problem(message)
+        if problem:
+            self.count_drop("command", problem)
+            return
         force = float(message.wrench.force.x)
         if self.mode == "realtime":
-            if force == force and abs(force) != float("inf"):
-                self.force = force
-                self._command_fresh = True
+            self.force = force
+            self._command_fresh = True
             return
         if sample_index(message.header.stamp, self.sample_time) != self.sample:
             self.stale_commands += 1
             return
-        if force != force or abs(force) == float("inf"):
-            force = 0.0  # a non-finite command is never applied: the safe force is zero
+        if not self._active_goals and self.sample > self._last_end_sample:
+            self.idle_commands += 1     # no move runs: nobody asked for this sample
+            return
         if self.paused:
             self._pending_force = force
             return
@@ -184,16 +251,69 @@ class PlantNode(StageNode):
         self._advance(force)
 
     def _recorder_lags(self) -> bool:
-        """Lockstep with a recorder: it is too far behind and was heard from recently."""
-        if not self.wait_for_recorder:
+        """Lockstep with a recorder: it is too far behind, and not silent past recorder_timeout."""
+        if not self.wait_for_recorder or self.sample - self._recorded_sample <= self.recorder_window:
             return False
-        silent = wall_time.monotonic() - self._recorder_heard > RECORDER_SILENCE_S
-        return not silent and self.sample - self._recorded_sample > self.recorder_window
+        if wall_time.monotonic() - self._recorder_heard <= self.recorder_timeout:
+            return True
+        if not self._recorder_given_up:
+            self._recorder_given_up = True
+            self.recorder_timeouts += 1
+            self.get_logger().error(
+                f"recorder silent for more than recorder_timeout={self.recorder_timeout:g} s: going "
+                f"on without it from sample {self.sample}; the bag will miss samples")
+        return False
 
     def _on_recorder_progress(self, message: Clock) -> None:
+        if stamp_problem(message.clock):
+            self.count_drop("recorder_progress", stamp_problem(message.clock))
+            return
         self._recorded_sample = sample_index(message.clock, self.sample_time)
         self._recorder_heard = wall_time.monotonic()
+        self._recorder_given_up = False
         self._release_waiting()
+
+    def _on_goal(self, message: String) -> None:
+        """A move starts: commands for it are applied from now on."""
+        payload = _move_message(message)
+        if isinstance(payload, str):
+            self.count_drop("goal", payload)
+            return
+        if payload["goal_id"] not in self._finished_goals:
+            self._active_goals.add(payload["goal_id"])
+            self._progress_wall = wall_time.monotonic()
+
+    def _on_result(self, message: String) -> None:
+        """A move ended; its last command (the sample in ``end_time_s``) may still be on its way."""
+        payload = _move_message(message)
+        end = payload.get("end_time_s") if isinstance(payload, dict) else None
+        if not isinstance(payload, str) and finite_problem("end_time_s", _number(end), 4.1e9):
+            payload = f"end_time_s={str(end)[:40]}: must be a finite number of seconds"
+        if isinstance(payload, str):
+            self.count_drop("result", payload)
+            return
+        self._active_goals.discard(payload["goal_id"])
+        self._finished_goals.add(payload["goal_id"])
+        # never later than now: a forged result cannot open a window for future commands
+        end_sample = min(round(end / self.sample_time), self.sample)
+        self._last_end_sample = max(self._last_end_sample, end_sample)
+
+    def _check_stall(self) -> None:
+        """Lockstep watchdog: a running move without progress for stall_timeout wall s."""
+        stalled_s = wall_time.monotonic() - self._progress_wall
+        if self.paused or not self._active_goals or stalled_s <= self.stall_timeout:
+            self._stall = ""
+            return
+        if self._waiting_force is not None:
+            waits_for = (f"the recorder (recorded up to sample {self._recorded_sample}, "
+                         f"plant at sample {self.sample})")
+        else:
+            waits_for = f"the command of sample {self.sample}"
+        onset = not self._stall
+        self._stall = f"stalled for {stalled_s:.1f} s: waiting for {waits_for}"
+        if onset:
+            self.get_logger().error(self._stall)
+            self._publish_diagnostics()
 
     def _release_waiting(self) -> None:
         if self._waiting_force is not None and not self._recorder_lags():
@@ -209,8 +329,19 @@ class PlantNode(StageNode):
     def _advance(self, force: float) -> None:
         self.force = force
         self.stepper.advance(force, self.substeps)
+        self._stop_at_travel_ends()
         self.sample += 1
+        self._progress_wall = wall_time.monotonic()
         self._publish_state()
+
+    def _stop_at_travel_ends(self) -> None:
+        state = self.stepper.state
+        positions, velocities, hit = clamp_to_travel(state.positions, state.velocities, *self.travel)
+        if hit:
+            self.stepper.reset(positions, velocities)
+            self.end_stop_hits += 1
+            self.count_drop("end_stop", f"sample {self.sample}: a mass hit an end-stop of the "
+                            f"travel [{self.travel[0]:g}, {self.travel[1]:g}] m")
 
     def _realtime_tick(self) -> None:
         if self.paused:
@@ -221,18 +352,20 @@ class PlantNode(StageNode):
         self._advance(self.force)
 
     def _publish_diagnostics(self) -> None:
-        """Sample count and the commands that were missing (realtime) or stale (lockstep)."""
-        status = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id="stage_sim",
-                                  level=DiagnosticStatus.OK,
-                                  message="paused" if self.paused else self.mode)
-        if self.missed_commands:
-            status.level = DiagnosticStatus.WARN
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
-            ("sample", self.sample), ("missed_commands", self.missed_commands),
-            ("stale_commands", self.stale_commands))]
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self.diagnostics_publisher.publish(array)
+        """Sample count, refused commands, end-stop hits; a stall or a lost recorder is ERROR."""
+        level, message = DiagnosticStatus.OK, "paused" if self.paused else self.mode
+        if self.missed_commands or self.end_stop_hits:
+            level = DiagnosticStatus.WARN
+        if self._recorder_given_up:
+            level, message = DiagnosticStatus.ERROR, (
+                f"recorder silent for more than {self.recorder_timeout:g} s: running on without it")
+        if self._stall:
+            level, message = DiagnosticStatus.ERROR, self._stall
+        values = [("sample", self.sample), ("missed_commands", self.missed_commands),
+                  ("stale_commands", self.stale_commands), ("idle_commands", self.idle_commands),
+                  ("end_stop_hits", self.end_stop_hits), ("recorder_timeouts", self.recorder_timeouts)]
+        self.diagnostics_publisher.publish(
+            diagnostic_array(self, level, message, values, "stage_sim"))
 
     def _on_reset(self, request, response):
         self.stepper.reset([self.initial_position] * self.plant.dof)
@@ -252,6 +385,25 @@ class PlantNode(StageNode):
         return response
 
 
+def _number(value) -> float:
+    """``value`` as a float if it is a JSON number, else NaN."""
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+
+
+def _move_message(message: String) -> dict | str:
+    """The JSON object of a goal or result message with a valid ``goal_id``, or why not."""
+    try:
+        payload = json.loads(message.data)
+    except ValueError as error:
+        return f"not JSON: {error}"
+    if not isinstance(payload, dict):
+        return "not a JSON object"
+    goal_id = payload.get("goal_id")
+    if isinstance(goal_id, bool) or not isinstance(goal_id, int) or not 1 <= goal_id < 2**31:
+        return f"goal_id={str(goal_id)[:40]}: must be an integer in [1, 2147483647]"
+    return payload
+
+
 def _wall_clock():
     from rclpy.clock import Clock as RosClock, ClockType
     return RosClock(clock_type=ClockType.STEADY_TIME)
@@ -265,7 +417,8 @@ def _plant_description(plant: PlantModel) -> dict:
 
 
 def main(args=None) -> None:
-    """Console script ``plant_node``."""
+    """Console script ``plant_node`` (localhost-only discovery unless the environment says otherwise)."""
+    set_discovery_range()
     spin_node(PlantNode, args)
 
 
