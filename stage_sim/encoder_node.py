@@ -25,6 +25,8 @@ from stage_sim.encoder import Encoder, EncoderSpec
 from stage_sim.presets import PRESETS, get_preset
 
 TOPICS = {"motor": interface.MOTOR_ENCODER, "carriage": interface.CARRIAGE_ENCODER}
+#: largest |position| (m) an encoder reads; beyond it a state is corrupt (and the count would overflow)
+MAX_POSITION_M = 1.0e3
 
 
 class EncoderNode(StageNode):
@@ -70,7 +72,7 @@ class EncoderNode(StageNode):
         if len(state.position) <= self.index:
             return (f"true_state has {len(state.position)} positions: needs "
                     f"{self.index + 1} ({self.joint} is entry {self.index})")
-        return (finite_problem(f"position[{self.index}]", state.position[self.index])
+        return (finite_problem(f"position[{self.index}]", state.position[self.index], MAX_POSITION_M)
                 or stamp_problem(state.header.stamp))
 
     def _on_state(self, state: JointState) -> None:
