@@ -227,3 +227,60 @@ def test_sqlite3_storage(tmp_path):
     assert list(bag.glob("*.db3"))
     messages, _ = read_rosbags(bag)
     assert len(messages["/stage/controller/state"]) == 50
+
+
+# -- samples missing from true_state (no ROS graph: the Recorder fed CDR bytes) -------------------
+def _in_process_recorder(folder):
+    from stage_control.recording import RECORDED_TOPICS, Recorder, RecorderConfig
+    topics = {f"/stage/{name}" if not name.startswith("/") else name: name
+              for name, *_ in RECORDED_TOPICS}
+    return Recorder(RecorderConfig(output_dir=str(folder)), topics, now_ns=lambda: 0,
+                    offered_qos=lambda topic: [], log=lambda text: None)
+
+
+def _feed(recorder, plant_mode: str, samples, sample_time=1e-3):
+    """The plant's run_config, one goal, then the true_state of each sample index in ``samples``."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from stage_control import cdr, interface
+    from stage_control.ros_common import stamp
+
+    def send(topic, message):
+        raw = serialize_message(message)
+        if isinstance(message, JointState):
+            raw = raw[:cdr.message_length(raw, "sensor_msgs/msg/JointState")]
+        recorder.on_message(f"/stage/{topic}", raw)
+
+    send(interface.RUN_CONFIG, String(data=interface.encode_json(
+        {"node": "/stage/plant", "parameters": {"mode": plant_mode, "sample_time": sample_time}})))
+    send(interface.GOAL, String(data=interface.encode_json(
+        {"goal_id": 1, "start_time_s": 0.0, "strategy": "pid"})))
+    for k in samples:
+        state = JointState(name=["motor", "carriage"], position=[0.0, 0.0])
+        state.header.stamp = stamp(k * sample_time)
+        send(interface.TRUE_STATE, state)
+    recorder.close()
+
+
+def test_samples_missing_from_true_state_are_counted_in_the_bag_metadata(tmp_path):
+    import json
+    from ruamel.yaml import YAML
+    from stage_control.recording import LOST_KEY
+    # 0-9, then 15-20 (10-14 lost), 20 again (a re-send, not a gap), then 23 (21-22 lost)
+    recorder = _in_process_recorder(tmp_path / "bags")
+    _feed(recorder, "lockstep", [*range(10), *range(15, 21), 20, 23])
+    assert recorder.lost_samples == 7 and recorder.last_gap == [21, 22]
+    (bag,) = (tmp_path / "bags").iterdir()
+    info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert json.loads(info["custom_data"][LOST_KEY]) == {"count": 7, "gaps": [[10, 14], [21, 22]]}
+    from rosbags.highlevel import AnyReader
+    with AnyReader([bag]) as reader:                  # still a valid bag, with what arrived
+        assert sum(1 for c, *_ in reader.messages() if c.topic == "/stage/true_state") == 18
+
+
+def test_a_realtime_plant_gets_no_gap_accounting(tmp_path):
+    """Realtime stamps are wall times, not k * Ts: a jump in them says nothing about loss."""
+    recorder = _in_process_recorder(tmp_path / "bags")
+    _feed(recorder, "realtime", [0, 1, 5])
+    assert recorder.lost_samples == 0
