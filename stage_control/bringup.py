@@ -42,7 +42,7 @@ NODES = (
 RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
 STOP_GRACE_S = 5.0
 #: a node silent on /diagnostics this long (wall s) is reported (every node reports at 1 Hz)
-HEARTBEAT_TIMEOUT_S = 3.0
+HEARTBEAT_TIMEOUT_S = 5.0
 
 
 def config_directory() -> Path:
