@@ -421,3 +421,62 @@ def test_a_latched_poison_goal_does_not_stop_a_later_recorder(recorder, tmp_path
     finally:
         code, _, err = stop(later)
     assert code == 0, err
+
+
+# -- bring-up: unusable record folders, discovery range -------------------------------------------
+def test_bringup_refuses_an_unusable_record_dir_in_one_line(tmp_path):
+    import subprocess
+    from ros_helpers import ros_env
+    (tmp_path / "123").write_text("a file, not a folder")
+    for folder, reason in (("123", "File exists"), ("123/bags", "Not a directory")):
+        run = subprocess.run([bin_path("stage-bringup"), "--record-dir", folder], cwd=tmp_path,
+                             env=ros_env(fresh_domain()), capture_output=True, text=True, timeout=60)
+        assert run.returncode == 2, run.stderr
+        assert run.stderr.strip().splitlines() == [f"stage-bringup: --record-dir {folder}: "
+                                                   + run.stderr.split(": ", 2)[2].strip()]
+        assert reason in run.stderr and "Traceback" not in run.stderr
+
+
+def test_discovery_is_localhost_unless_the_user_chose(monkeypatch):
+    from stage_control.node_health import set_discovery_range
+    monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE", raising=False)
+    monkeypatch.delenv("ROS_LOCALHOST_ONLY", raising=False)
+    assert set_discovery_range() == "LOCALHOST"
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
+    assert set_discovery_range() == "SUBNET"            # the user's setting is kept
+    assert set_discovery_range("localhost") == "LOCALHOST"   # an explicit choice wins
+    assert set_discovery_range("subnet") == "SUBNET"
+
+
+def test_bringup_starts_its_nodes_localhost_only_by_default():
+    """With no discovery setting in the environment, every node process gets LOCALHOST."""
+    import os
+    import signal as signals
+    import subprocess
+    from ros_helpers import ros_env
+    env = ros_env(fresh_domain())
+    env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    bringup = subprocess.Popen([bin_path("stage-bringup"), "--no-record"], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    try:
+        children: list[int] = []
+
+        def find_children() -> bool:
+            children[:] = [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
+                           and _parent(p) == bringup.pid]
+            return len(children) == 4
+        assert wait_until(find_children, 30.0), children
+        for pid in children:
+            environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+            assert b"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in environ
+    finally:
+        os.killpg(bringup.pid, signals.SIGINT)
+        stop(bringup, timeout=20.0)
+
+
+def _parent(proc: Path) -> int:
+    try:
+        return int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return -1

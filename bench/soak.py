@@ -1,0 +1,134 @@
+"""Soak: N random moves through a brought-up, recording stage; every bag must read back.
+
+Starts ``stage-bringup`` (nano stage, lockstep, recorder on) as a user would, on
+its own ``ROS_DOMAIN_ID`` with localhost discovery, then commands ``--moves``
+random moves one after the other through ``StageClient`` (random step of
+0.5-3 um up or down inside the travel, reset PID with a random alpha in
+[0.8, 1], ``goal_timeout`` 10 s of stage time) and waits for each result.  At
+the end the stage is stopped (SIGINT) and every bag is opened with the rosbags
+reader; a bag is readable when it opens, holds its goal message and at least
+one ``true_state``.  The recorder's resident memory (VmRSS) is sampled after
+each move: ``rss_growth_mb`` is the growth from the first to the last move.
+
+Last line: ``moves= succeeded= bags_readable= rss_growth_mb=`` (plus the RSS
+after the first move and the wall time, for the record).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stage_control import interface  # noqa: E402
+from stage_sim.presets import PRESETS  # noqa: E402
+
+
+#: targets keep this far from either end of the travel (m)
+END_MARGIN_M = 5.0e-6
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _recorder_pid(bringup_pid: int) -> int | None:
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            parent = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            command = (entry / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if parent == bringup_pid and "recorder_node" in command:
+            return int(entry.name)
+    return None
+
+
+def _bag_readable(bag: Path) -> bool:
+    from rosbags.highlevel import AnyReader
+    try:
+        with AnyReader([bag]) as reader:
+            topics = {connection.topic for connection, *_ in reader.messages()}
+    except Exception:  # noqa: BLE001 - any failure to read is "not readable"
+        return False
+    return f"/stage/{interface.GOAL}" in topics and f"/stage/{interface.TRUE_STATE}" in topics
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--moves", type=int, default=100)
+    parser.add_argument("--record-dir", default="soak_bags", help="folder for the bags")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: random)")
+    args = parser.parse_args(argv)
+    if args.moves < 1:
+        parser.error(f"--moves {args.moves}: must be >= 1")
+    rng = random.Random(args.seed)
+    domain = args.domain if args.domain is not None else random.Random(os.getpid()).randrange(100, 230)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    os.environ.update(env)
+    bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), "nano_stage",
+                                "--record-dir", args.record_dir], env=env, start_new_session=True)
+    import rclpy
+    from stage_control.client import StageClient
+    rclpy.init(args=["--ros-args"])
+    node = rclpy.create_node("soak_client")
+    client = StageClient(node)
+    started = time.monotonic()
+    succeeded, rss = 0, []
+    low, high = PRESETS["nano_stage"].travel
+    position = PRESETS["nano_stage"].start
+    try:
+        if not client.wait_for_server(60.0):
+            print("error: the stage did not come up within 60 s", file=sys.stderr)
+            return 1
+        for move in range(args.moves):
+            # away from the end-stops (the nano stage starts on its lower one): a move that
+            # overshoots into a stop is a different experiment
+            step = rng.choice((-1, 1)) * rng.uniform(0.5e-6, 3e-6)
+            target = min(max(position + step, low + END_MARGIN_M), high - END_MARGIN_M)
+            answer = client.request_move(target, strategy="reset_pid",
+                                         alpha=rng.uniform(0.8, 1.0), goal_timeout=10.0)
+            result = client.wait_result(answer.goal_id, 120.0) if answer.goal_id else None
+            code = result["code"] if result else (
+                "NO RESULT" if answer.accepted else f"REFUSED ({answer.reason})")
+            succeeded += code == interface.SUCCEEDED
+            position = target
+            recorder = _recorder_pid(bringup.pid)
+            rss.append(_rss_mb(recorder) if recorder else float("nan"))
+            print(f"move {move + 1}: target {target:.9f} m -> {code}; recorder RSS {rss[-1]:.1f} MB",
+                  flush=True)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        if bringup.poll() is None:
+            bringup.send_signal(signal.SIGINT)
+        try:
+            bringup.wait(30.0)
+        except subprocess.TimeoutExpired:
+            os.killpg(bringup.pid, signal.SIGKILL)
+            bringup.wait()
+    bags = sorted(p for p in Path(args.record_dir).iterdir() if not p.name.startswith("."))
+    readable = sum(_bag_readable(bag) for bag in bags)
+    print(f"bags: {len(bags)} in {args.record_dir}/, wall time {time.monotonic() - started:.1f} s")
+    print(f"moves={args.moves} succeeded={succeeded} bags_readable={readable} "
+          f"rss_growth_mb={rss[-1] - rss[0]:.1f} rss_first_mb={rss[0]:.1f} bags={len(bags)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""A short soak through ``bench/soak.py``: three random moves with bags, as a user runs it.
+
+The record folder is called ``123`` on purpose: a numeric name once reached the
+recorder as an integer parameter and ended the bring-up in a traceback.  The
+bags are read back here with the mcap library, independently of the soak's own
+rosbags check.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from ros_helpers import fresh_domain, ros_env
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _last_line_fields(text: str) -> dict[str, str]:
+    last = [line for line in text.splitlines() if line.startswith("moves=")][-1]
+    return dict(item.split("=", 1) for item in last.split())
+
+
+def _mcap_messages(bag: Path) -> int:
+    from mcap.reader import make_reader
+    count = 0
+    for segment in sorted(bag.glob("*.mcap")):
+        with segment.open("rb") as stream:
+            count += sum(1 for _ in make_reader(stream).iter_messages())
+    return count
+
+
+def test_three_random_moves_all_succeed_with_readable_bags(tmp_path):
+    domain = fresh_domain()
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "soak.py"), "--moves", "3",
+                          "--record-dir", "123", "--domain", str(domain)],
+                         cwd=tmp_path, env=ros_env(domain), capture_output=True, text=True,
+                         timeout=240)
+    assert run.returncode == 0, run.stderr[-3000:]
+    fields = _last_line_fields(run.stdout)
+    assert fields["moves"] == "3"
+    assert fields["succeeded"] == "3", run.stdout
+    assert fields["bags_readable"] == "3", run.stdout
+    bags = sorted(p for p in (tmp_path / "123").iterdir() if not p.name.startswith("."))
+    assert len(bags) == 3 and all(_mcap_messages(bag) > 0 for bag in bags)
+    assert "Traceback" not in run.stderr
