@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -142,7 +143,7 @@ class HealthWatch:
     """Reports on stderr what ``/diagnostics`` says about the stage's nodes.
 
     A status that turns WARN or ERROR, or back to OK, is printed once per change
-    of level; a node silent for ``heartbeat_timeout`` s is printed once, and again
+    of level or of the kind of message (its text with the numbers left out); a node silent for ``heartbeat_timeout`` s is printed once, and again
     when it is heard from.
     """
 
@@ -158,7 +159,7 @@ class HealthWatch:
         self.heartbeat_timeout = heartbeat_timeout
         now = time.monotonic()
         self.heard = {prefix + name: now for name in names}
-        self.level: dict[str, int] = {}
+        self.level: dict[str, tuple[int, str]] = {}
         self.silent: set[str] = set()
         self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on_array, 50)
 
@@ -172,9 +173,11 @@ class HealthWatch:
                 _say(f"{status.name} reports again")
             level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
                 else int(status.level)
-            if level != self.level.get(status.name, 0):
+            # a new level, or a new kind of message at the same level (numbers aside)
+            kind = (level, re.sub(r"[0-9.]+", "#", status.message))
+            if kind != self.level.get(status.name, (0, kind[1])):
                 _say(f"{status.name} {self.LEVELS.get(level, level)}: {status.message}")
-            self.level[status.name] = level
+            self.level[status.name] = kind
 
     def spin(self, seconds: float) -> None:
         """Process diagnostics for ``seconds``, then check the heartbeats."""

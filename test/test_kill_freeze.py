@@ -81,12 +81,14 @@ class Stage:
     def latest(self, node: str):
         return self.status.get(node, [(0.0, 0, "", {})])[-1]
 
-    def wait_status(self, node: str, predicate, timeout: float):
-        """The first status of ``node`` for which ``predicate(level, message, values)`` holds."""
+    def wait_status(self, node: str, predicate, timeout: float, after: float):
+        """The first status of ``node`` received after wall time ``after`` for which
+        ``predicate(level, message, values)`` holds."""
         found = []
 
         def check():
-            found[:] = [s for s in self.status.get(node, []) if predicate(*s[1:])][:1]
+            found[:] = [s for s in self.status.get(node, [])
+                        if s[0] >= after and predicate(*s[1:])][:1]
             return bool(found)
         self.probe.spin_until(check, timeout)
         return found[0] if found else None
@@ -168,7 +170,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
         os.kill(encoder, signal.SIGSTOP)
         stall = stage.wait_status("plant", lambda level, message, _: level == 2 and
                                   "waiting for the command of sample" in message,
-                                  STALL_TIMEOUT + SLACK)
+                                  STALL_TIMEOUT + SLACK, frozen_at)
         assert stall is not None, stage.latest("plant")
         assert stall[0] - frozen_at <= STALL_TIMEOUT + SLACK
         assert stage.err_line("plant ERROR: stalled", frozen_at, SLACK), \
@@ -184,16 +186,17 @@ def test_lockstep_freeze_and_kill(tmp_path):
         frozen_at = time.monotonic()
         os.kill(recorder, signal.SIGSTOP)
         waiting = stage.wait_status("plant", lambda level, message, _: level == 2 and
-                                    "waiting for the recorder" in message, STALL_TIMEOUT + SLACK)
+                                    "waiting for the recorder" in message, STALL_TIMEOUT + SLACK,
+                                    frozen_at)
         assert waiting is not None, [(round(t - frozen_at, 2), m) for t, _, m, _ in stage.status["plant"][-12:]]
         gave_up = stage.wait_status("plant", lambda level, message, _: "recorder silent" in message,
-                                    RECORDER_TIMEOUT + SLACK)
+                                    RECORDER_TIMEOUT + SLACK, frozen_at)
         assert gave_up is not None and gave_up[0] - frozen_at <= RECORDER_TIMEOUT + SLACK
         going_on = _sample(stage)
         assert stage.probe.spin_until(lambda: _sample(stage) > going_on + 500, 20.0)
         os.kill(recorder, signal.SIGCONT)
         lost = stage.wait_status("recorder", lambda level, _, values:
-                                 int(values.get("lost_samples", 0)) > 0, 10.0)
+                                 int(values.get("lost_samples", 0)) > 0, 10.0, frozen_at)
         assert lost is not None and lost[1] == 2, stage.latest("recorder")
 
         # the move ends; the bag says what it lacks, and the rest adds up
