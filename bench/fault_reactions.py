@@ -26,6 +26,11 @@ from ros_helpers import fresh_domain, wait_until  # noqa: E402
 from stage_control import bringup  # noqa: E402
 
 
+def _since(t0: float, when) -> float:
+    """Seconds from ``t0`` to ``when``; NaN when the reaction was not seen (15 s)."""
+    return when - t0 if when is not None else float("nan")
+
+
 def _lockstep(folder: Path) -> dict[str, float]:
     times = {}
     config = scenarios._config(folder, "nano_stage", {"stall_timeout": scenarios.STALL_TIMEOUT,
@@ -38,9 +43,9 @@ def _lockstep(folder: Path) -> dict[str, float]:
         t0 = time.monotonic()
         os.kill(encoder, signal.SIGSTOP)
         stall = stage.wait_status("plant", lambda lv, m, _: lv == 2 and "waiting for the command" in m, 15, t0)
-        times["encoder_freeze_stall_s"] = stall[0] - t0
-        times["encoder_freeze_bringup_s"] = stage.err_line("plant ERROR: stalled", t0, 15) - t0
-        times["encoder_freeze_silent_s"] = stage.err_line("carriage_encoder silent", t0, 15) - t0
+        times["encoder_freeze_stall_s"] = _since(t0, stall[0] if stall else None)
+        times["encoder_freeze_bringup_s"] = _since(t0, stage.err_line("plant ERROR: stalled", t0, 15))
+        times["encoder_freeze_silent_s"] = _since(t0, stage.err_line("carriage_encoder silent", t0, 15))
         os.kill(encoder, signal.SIGCONT)
         resumed = scenarios._sample(stage)
         stage.probe.spin_until(lambda: scenarios._sample(stage) > resumed + 100, 20.0)
@@ -48,18 +53,18 @@ def _lockstep(folder: Path) -> dict[str, float]:
         t0 = time.monotonic()
         os.kill(recorder, signal.SIGSTOP)
         waiting = stage.wait_status("plant", lambda lv, m, _: "waiting for the recorder" in m, 15, t0)
-        times["recorder_freeze_wait_reported_s"] = waiting[0] - t0
+        times["recorder_freeze_wait_reported_s"] = _since(t0, waiting[0] if waiting else None)
         gave_up = stage.wait_status("plant", lambda lv, m, _: "recorder silent" in m, 15, t0)
-        times["recorder_freeze_gave_up_s"] = gave_up[0] - t0
+        times["recorder_freeze_gave_up_s"] = _since(t0, gave_up[0] if gave_up else None)
         going_on = scenarios._sample(stage)       # run on well past the publisher's history
         stage.probe.spin_until(lambda: scenarios._sample(stage) > going_on + 500, 20.0)
         os.kill(recorder, signal.SIGCONT)
         lost = stage.wait_status("recorder", lambda lv, _, v: int(v.get("lost_samples", 0)) > 0, 15, t0)
-        times["recorder_lost_samples"] = float(lost[3]["lost_samples"])
+        times["recorder_lost_samples"] = float(lost[3]["lost_samples"]) if lost else float("nan")
         t0 = time.monotonic()
         os.kill(recorder, signal.SIGKILL)
         wait_until(lambda: stage.process.poll() is not None, 20.0)
-        times["recorder_kill_named_s"] = stage.err_line("node recorder exited", t0, 5) - t0
+        times["recorder_kill_named_s"] = _since(t0, stage.err_line("node recorder exited", t0, 5))
     finally:
         stage.close()
     return times
@@ -79,12 +84,12 @@ def _realtime(folder: Path) -> dict[str, float]:
         result = stage.client.wait_result(answer.goal_id, 10.0)   # FAULT: carriage encoder silent
         times["realtime_plant_freeze_fault_result_s"] = time.monotonic() - t0
         times["realtime_fault_code_is_fault"] = float(bool(result) and result["code"] == "FAULT")
-        times["realtime_plant_freeze_silent_s"] = stage.err_line("plant silent", t0, 15) - t0
+        times["realtime_plant_freeze_silent_s"] = _since(t0, stage.err_line("plant silent", t0, 15))
         os.kill(plant, signal.SIGCONT)
         t0 = time.monotonic()
         os.kill(stage.pid("motor_main"), signal.SIGKILL)
         wait_until(lambda: stage.process.poll() is not None, 20.0)
-        times["realtime_encoder_kill_named_s"] = stage.err_line("node motor_encoder exited", t0, 5) - t0
+        times["realtime_encoder_kill_named_s"] = _since(t0, stage.err_line("node motor_encoder exited", t0, 5))
     finally:
         stage.close()
     return times

@@ -6,7 +6,8 @@ the bring-up prints it and names the node that went silent.  A frozen recorder
 first holds the plant (no sample lost); once it has been silent longer than
 ``recorder_timeout`` the plant goes on, and the recorder, thawed, writes how
 many samples it missed (and where) into the bag's metadata.  A killed recorder
-is named by the bring-up, and its bag stays readable.  Realtime: a frozen plant
+is named by the bring-up, and its bag stays readable.  A frozen plant cannot
+report itself; the bring-up names it once its status stops.  Realtime: a frozen plant
 is reported silent by the bring-up and the controller faults to 0 N; a killed
 encoder is named.  Reaction times are measured against the configured limits.
 """
@@ -180,6 +181,18 @@ def test_lockstep_freeze_and_kill(tmp_path):
         resumed = _sample(stage)
         assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, 20.0), \
             "the loop did not resume"
+
+        # a frozen plant cannot report itself: the bring-up names it once it falls silent
+        plant = stage.pid("plant_node")
+        frozen_at = time.monotonic()
+        os.kill(plant, signal.SIGSTOP)
+        assert stage.err_line("plant silent on /diagnostics", frozen_at, HEARTBEAT + SLACK), \
+            [line for _, line in stage.err if "stage-bringup" in line]
+        os.kill(plant, signal.SIGCONT)
+        assert stage.err_line("plant reports again", frozen_at, 10.0)
+        resumed = _sample(stage)
+        assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, 20.0), \
+            "the loop did not resume after the plant was thawed"
 
         # a frozen recorder: the plant waits, then (recorder_timeout) goes on and says so
         recorder = stage.pid("recorder_node")
