@@ -37,7 +37,7 @@ def _lockstep(folder: Path) -> dict[str, float]:
                                                       "recorder_timeout": scenarios.RECORDER_TIMEOUT})
     stage = scenarios.Stage(fresh_domain(), config, folder / "bags")
     try:
-        assert stage.client.wait_for_server(60.0)
+        assert stage.up()
         scenarios._long_move(stage)
         encoder = stage.pid("carriage_main")
         t0 = time.monotonic()
@@ -75,9 +75,8 @@ def _realtime(folder: Path) -> dict[str, float]:
     stage = scenarios.Stage(fresh_domain(), bringup.resolve_config("nano_stage_realtime"),
                             folder / "bags_rt")
     try:
-        assert stage.client.wait_for_server(60.0)
-        stage.client.cancel()
-        answer = stage.client.request_move(1.0e-6, strategy="pid", goal_timeout=600.0)
+        assert stage.up()
+        answer = scenarios._realtime_move(stage)
         plant = stage.pid("plant_node")
         t0 = time.monotonic()
         os.kill(plant, signal.SIGSTOP)

@@ -162,6 +162,7 @@ class Run:
     state: dict                            # STATE_FIELDS name -> array, this goal's samples
     events: list
     true_state: JointStates | None = None  # the plant's state during the goal (if loaded)
+    lost_samples: dict | None = None       # the bag's stage_control/lost_samples, if it has one
 
     @property
     def goal_id(self) -> int:
@@ -233,6 +234,7 @@ class Run:
             "reference_end_s": float(self.goal["reference_end_s"]),
             "alpha": controller.get("alpha"), "controller": controller,
             "samples": int(len(time)),
+            "lost_samples": (self.lost_samples or {}).get("count", 0),
             **self.metrics(band).as_dict(),
             "reported": self.result,
         }
@@ -347,6 +349,7 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
             raise ValueError(f"{path}: controller/state has {table.shape[1]} fields, "
                              f"expected {len(fields)} ({', '.join(fields)})")
         joint_states = decode_joint_states(raws[interface.TRUE_STATE]) if true_state else None
+        lost = _lost_samples(path)
         for goal_id in sorted(goals):
             if not table.size:
                 break
@@ -365,8 +368,20 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
             runs.append(Run(bag=str(path), goal=goals[goal_id], result=results.get(goal_id),
                             run_config=configs, state=state,
                             events=[e for e in events if e.get("goal_id") == goal_id],
-                            true_state=plant))
+                            true_state=plant, lost_samples=lost))
     return runs
+
+
+def _lost_samples(path: Path) -> dict | None:
+    """The recorder's count of samples missing from the bag (metadata custom_data), if any."""
+    from ruamel.yaml import YAML
+    from stage_control.recording import LOST_KEY
+    try:
+        info = YAML(typ="safe").load((Path(path) / "metadata.yaml").read_text())
+        text = (info["rosbag2_bagfile_information"].get("custom_data") or {}).get(LOST_KEY)
+        return json.loads(text) if text else None
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
 
 
 # -- comparison -------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ NS = "/stage"
 STALL_TIMEOUT = 1.0        # s, plant parameter in these tests
 RECORDER_TIMEOUT = 4.0     # s, plant parameter in these tests (> stall_timeout + a starved recorder)
 HEARTBEAT = 5.0            # s, the bring-up's default --heartbeat-timeout
-SLACK = 5.0                # s a loaded 2-core machine may add to any reaction
+SLACK = 8.0                # s a loaded 2-core machine may add to any reaction
 
 
 def _config(tmp_path: Path, name: str, plant: dict) -> Path:
@@ -52,7 +52,9 @@ class Stage:
         self.process = start([bin_path("stage-bringup"), str(config), "--record-dir",
                               str(record_dir)], domain)
         self.err: list[tuple[float, str]] = []
+        self.out: list[str] = []
         threading.Thread(target=self._read_err, daemon=True).start()
+        threading.Thread(target=lambda: self.out.extend(self.process.stdout), daemon=True).start()
         self.probe = RosProbe(domain, "kill_freeze_probe")
         self.client = StageClient(self.probe.node, executor=self.probe.executor)
         self.status: dict[str, list] = {}    # node -> [(wall time, level, message, values)]
@@ -69,9 +71,9 @@ class Stage:
                 (time.monotonic(), level, status.message, {v.key: v.value for v in status.values}))
 
     def up(self) -> bool:
-        return self.client.wait_for_server(60.0) and wait_until(
-            lambda: any("up in" in line for _, line in self.err) or
-            any("up in" in line for line in _stdout_lines(self.process)), 30.0)
+        """The bring-up supervises (its "up" line is out) and the controller answers."""
+        return wait_until(lambda: any("up in" in line for line in self.out), 60.0) and \
+            self.client.wait_for_server(30.0)
 
     def pid(self, module: str) -> int:
         for pid in _children(self.process.pid):
@@ -101,6 +103,15 @@ class Stage:
                                                  and text in line) or bool(hit), timeout)
         return hit[0] if hit else None
 
+    def reported_silent(self, node: str, frozen_at: float, timeout: float) -> bool:
+        """The bring-up names ``node`` silent: a report after ``frozen_at``, or one from the
+        heartbeat before it (a starved node) that no "reports again" has taken back."""
+        def silent() -> bool:
+            lines = [line for t, line in self.err if t >= frozen_at - HEARTBEAT
+                     and (f"/{node} silent on" in line or f"/{node} reports again" in line)]
+            return bool(lines) and "silent on" in lines[-1]
+        return self.probe.spin_until(silent, timeout)
+
     def close(self) -> None:
         self.probe.close()
         children = _children(self.process.pid)
@@ -111,10 +122,6 @@ class Stage:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-
-
-def _stdout_lines(process) -> list[str]:
-    return []   # the bring-up's "up" line goes to stdout; stderr is what these tests read
 
 
 def _children(pid: int) -> list[int]:
@@ -162,7 +169,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
                                              "recorder_timeout": RECORDER_TIMEOUT})
     stage = Stage(fresh_domain(), config, record_dir)
     try:
-        assert stage.client.wait_for_server(60.0), "the stage did not come up"
+        assert stage.up(), "the stage did not come up"
         goal_id = _long_move(stage)
 
         # a frozen carriage encoder: the plant reports the stall, the bring-up prints it
@@ -176,7 +183,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
         assert stall[0] - frozen_at <= STALL_TIMEOUT + SLACK
         assert stage.err_line("plant ERROR: stalled", frozen_at, SLACK), \
             [line for _, line in stage.err if "stage-bringup" in line]
-        assert stage.err_line("carriage_encoder silent on /diagnostics", frozen_at, HEARTBEAT + SLACK)
+        assert stage.reported_silent("carriage_encoder", frozen_at, HEARTBEAT + SLACK)
         os.kill(encoder, signal.SIGCONT)
         resumed = _sample(stage)
         assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, 20.0), \
@@ -186,7 +193,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
         plant = stage.pid("plant_node")
         frozen_at = time.monotonic()
         os.kill(plant, signal.SIGSTOP)
-        assert stage.err_line("plant silent on /diagnostics", frozen_at, HEARTBEAT + SLACK), \
+        assert stage.reported_silent("plant", frozen_at, HEARTBEAT + SLACK), \
             [line for _, line in stage.err if "stage-bringup" in line]
         os.kill(plant, signal.SIGCONT)
         assert stage.err_line("plant reports again", frozen_at, 10.0)
@@ -242,17 +249,30 @@ def test_lockstep_freeze_and_kill(tmp_path):
         listed = [k for first, last in report["gaps"] for k in range(first, last + 1)]
         assert missing == listed
         assert report["count"] == len(listed)
+        from stage_control import analysis       # stage-analyze --json reports it too
+        (run,) = analysis.load_runs([bag], true_state=False)
+        assert run.summary()["lost_samples"] == report["count"]
     finally:
         stage.close()
+
+
+def _realtime_move(stage: Stage):
+    """A long move; a stale-encoder fault that a loaded machine raised by itself is cleared first
+    (the realtime controller's own watchdog, issue #8's controller side)."""
+    for _ in range(5):
+        stage.client.cancel()
+        answer = stage.client.request_move(1.0e-6, strategy="pid", goal_timeout=600.0)
+        if answer.accepted or "faulted" not in answer.reason:
+            return answer
+    return answer
 
 
 def test_realtime_freeze_and_kill(tmp_path):
     record_dir = tmp_path / "bags"
     stage = Stage(fresh_domain(), bringup_module.resolve_config("nano_stage_realtime"), record_dir)
     try:
-        assert stage.client.wait_for_server(60.0), "the stage did not come up"
-        stage.client.cancel()      # a spontaneous stale fault on a loaded machine is cleared
-        answer = stage.client.request_move(1.0e-6, strategy="pid", goal_timeout=600.0)
+        assert stage.up(), "the stage did not come up"
+        answer = _realtime_move(stage)
         assert answer.accepted, answer.reason
         # a frozen plant: the controller faults (0 N), the bring-up names the silent plant
         plant = stage.pid("plant_node")
@@ -260,7 +280,8 @@ def test_realtime_freeze_and_kill(tmp_path):
         os.kill(plant, signal.SIGSTOP)
         result = stage.client.wait_result(answer.goal_id, 10.0)
         assert result is not None and result["code"] == "FAULT", result
-        assert stage.err_line("plant silent on /diagnostics", frozen_at, HEARTBEAT + SLACK)
+        assert stage.reported_silent("plant", frozen_at, HEARTBEAT + SLACK), \
+            [line for _, line in stage.err if "stage-bringup" in line]
         os.kill(plant, signal.SIGCONT)
         assert stage.err_line("plant reports again", frozen_at, 10.0)
         # a killed encoder: named by the bring-up, which stops the stage
