@@ -142,6 +142,14 @@ def test_bag_reads_back_with_rosbags_and_mcap_identically(recorded):
     for goal_id, bag in enumerate(sorted(bags.iterdir()), start=1):
         messages, _ = read_rosbags(bag)
         mcap = read_mcap(bag)
+        # the recorder's own health status is recorded too; the stage's messages are compared
+        messages["/diagnostics"] = [(s, m) for s, m in messages.get("/diagnostics", [])
+                                    if m.status[0].name != "/stage/recorder"]
+        mcap["/diagnostics"] = [m for m in mcap.get("/diagnostics", [])
+                                if m.status[0].name != "/stage/recorder"]
+        for readout in (messages, mcap):
+            if not readout["/diagnostics"]:
+                del readout["/diagnostics"]
         want = expected(goal_id)
         assert Counter({t: len(m) for t, m in messages.items()}) == Counter(
             {t: len(m) for t, m in want.items()})
