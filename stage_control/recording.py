@@ -490,8 +490,8 @@ class Recorder:
             if lost:
                 self.lost_samples += lost
                 self.last_gap = bag.lost.gaps[-1]
-                self.count_drop("lost_sample_gap", f"{lost} samples of true_state missing "
-                                f"before sample {sample} in {bag.path.name}")
+                self.log(f"{lost} samples of true_state missing before sample {sample} "
+                         f"in {bag.path.name}")
 
     def _continuous_bag(self) -> SegmentedBag:
         if self._continuous is None:
