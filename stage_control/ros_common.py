@@ -25,6 +25,7 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from stage_control import __version__, interface
+from stage_control.node_health import set_discovery_range
 
 SPIN_SLICE_S = 0.1
 #: a dropped message or refused request is logged at most once per this many wall seconds per kind
@@ -61,6 +62,7 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
       to ``on_failure(node_name, reason)``, every node is destroyed and the process
       exits with status 1.  A bad start parameter exits with status 2.
     """
+    set_discovery_range()  # localhost-only unless the user chose otherwise (msg_docs/security.md)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop_requested = Future()
 

@@ -176,7 +176,7 @@ PRESETS: dict[str, Preset] = {
         },
         default_strategy="reset_pid",
         motion_limits={"velocity": 1.0e-3, "acceleration": 1.0e-2, "jerk": 1.0, "snap": 100.0},
-        travel=(0.0, 0.04),
+        travel=(-0.02, 0.02),
         sources={"plant": "Table 2.3: m1 = 171 kg, m2 = 1.6 kg, k = 1.7e6 N/m, d = 550 N s/m, "
                           "d_f1 = 20000 N s/m (back-EMF and viscous friction), d_f2 = 10 N s/m",
                  "friction": "estimate; the thesis gives no friction numbers in the text, only the "
@@ -219,7 +219,7 @@ PRESETS: dict[str, Preset] = {
                               "sample time; motion_limits stay for longer moves with "
                               "reference='fourth_order'",
                  "sample_time": "1 kHz (the ROS lockstep target) with 10 integration steps",
-                 "travel": "4 cm workspace (App. D.2)"},
+                 "travel": "4 cm workspace (App. D.2), centred on the start, so that the stage can move both ways"},
     ),
 }
 

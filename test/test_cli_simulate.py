@@ -45,7 +45,7 @@ def test_overrides_reach_the_controller():
 @pytest.mark.parametrize("args, named, allowed", [
     (("--alpha", "1.5"), "--alpha", "[0, 1]"),
     (("--dt", "0"), "--dt", "[1e-06, 0.1]"),
-    (("--preset", "nano_stage", "--target", "0.5"), "target", "[0, 0.04]"),
+    (("--preset", "nano_stage", "--target", "0.5"), "target", "[-0.02, 0.02]"),
     (("--duration", "-1"), "--duration", "(0, 3600]"),
     (("--kp", "nan"), "--kp", "(0, inf)"),
     (("--strategy", "bang_bang"), "--strategy", "pid"),
