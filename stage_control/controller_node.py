@@ -48,7 +48,8 @@ from std_srvs.srv import Trigger
 from stage_control import interface
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
-from stage_control.controllers.config import RANGES, FieldRange
+from stage_control.controllers.config import (
+    ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.goal import MoveGoal
 from stage_control.loop_stats import LoopStatistics, silence_fault
 from stage_control.reference import MotionLimits, make_reference
@@ -70,6 +71,8 @@ assert interface.STATE_FIELDS == (
 
 #: controller fields that are names, not numbers (the numbers have their ranges in config.RANGES)
 TEXT_FIELDS = ("strategy", "antiwindup", "internal_force_source")
+ALLOWED_TEXT = {"strategy": STRATEGIES, "antiwindup": ANTIWINDUP,
+                "internal_force_source": INTERNAL_FORCE_SOURCES}
 #: the node needs a finite command limit (the config also allows inf, for offline studies)
 OUTPUT_LIMIT = dataclasses.replace(RANGES["output_limit"], unlimited=False)
 #: allowed ranges of the move settings
@@ -83,6 +86,9 @@ MOVE_RANGES = {
     "snap_limit": FieldRange(1.0e-9, 1.0e10, "m/s^4"),
 }
 REFERENCES = ("step", "fourth_order")
+#: move settings: given in a request with ``setpoint`` they apply to that move only; set on
+#: their own they become the settings of later moves (as gains and strategy do)
+MOVE_SETTINGS = tuple(MOVE_RANGES) + ("reference",)
 #: longest goal_tag (characters)
 MAX_TAG_LENGTH = 256
 #: a lockstep reading this many samples past the last one is taken as forged and dropped
@@ -93,6 +99,8 @@ MAX_FUTURE_STAMP_S = 1.0
 
 class ControllerNode(StageNode):
     """Closes the loop on the encoder topics and serves moves (see the module docstring)."""
+
+    action_parameters = ("setpoint",)
 
     def __init__(self) -> None:
         super().__init__(interface.CONTROLLER_NODE)
@@ -118,9 +126,13 @@ class ControllerNode(StageNode):
         self._last_reading_stamp_ns = None
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
-                                          "target of the carriage (m); setting it starts a move")
-        self.values["goal_tag"] = declare(self, "goal_tag", "",
-                                          "free text echoed on move/goal to match a request")
+                                          "target of the carriage (m); setting it starts a move",
+                                          low=self.travel[0], high=self.travel[1])
+        self.values["goal_tag"] = declare(
+            self, "goal_tag", "", "free text echoed on move/goal and move/result; belongs to the "
+            "one request that sets it with setpoint", constraints=f"at most {MAX_TAG_LENGTH} "
+            "characters; only together with setpoint")
+        self._request_settings: dict = {}
         problems = self._refusal(self.values, starts_move=False)
         if problems:
             raise ValueError(f"start parameters: {problems.removeprefix('refused: ')}")
@@ -164,6 +176,7 @@ class ControllerNode(StageNode):
             lambda m: self._on_reading("motor", m), "motor_reading"), qos)
         self.create_service(Trigger, interface.CANCEL, self.guard(
             self._on_cancel, "cancel", answer=_refuse_trigger))
+        self.add_pre_set_parameters_callback(self._take_move_settings)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._config_publisher = publish_run_config(self)
         wall_clock = _wall_clock()
@@ -190,7 +203,8 @@ class ControllerNode(StageNode):
             value = defaults.get(name, getattr(base, name))
             if name in TEXT_FIELDS:
                 values[name] = declare(self, name, value, f"controller field {name}, "
-                                       "see stage_control/controllers/config.py")
+                                       "see stage_control/controllers/config.py",
+                                       constraints="one of " + ", ".join(ALLOWED_TEXT[name]))
                 continue
             field_range = OUTPUT_LIMIT if name == "output_limit" else RANGES[name]
             if isinstance(getattr(base, name), float):
@@ -209,28 +223,51 @@ class ControllerNode(StageNode):
                                    f"move setting {name}: {field_range.text()}",
                                    low=field_range.low, high=field_range.high)
         values["reference"] = declare(self, "reference", move_defaults["reference"],
-                                      "move setting reference: " + " or ".join(REFERENCES))
+                                      "move setting reference: " + " or ".join(REFERENCES),
+                                      constraints="one of " + ", ".join(REFERENCES))
         return values
 
     @staticmethod
     def _config_from(values: dict) -> ControllerConfig:
         return ControllerConfig(**{name: values[name] for name in ControllerConfig.field_names()})
 
+    def _take_move_settings(self, parameters):
+        """Pre-set: a move request's own settings and tag go to its goal, not into the store.
+
+        So a later request with ``setpoint`` alone runs with the stored settings, and
+        ``goal_tag`` never outlives the request that set it.
+        """
+        self._request_settings = {}
+        if not any(p.name == "setpoint" for p in parameters):
+            return parameters
+        kept = []
+        for parameter in parameters:
+            if parameter.name in MOVE_SETTINGS or parameter.name == "goal_tag":
+                self._request_settings[parameter.name] = parameter.value
+            else:
+                kept.append(parameter)
+        return kept
+
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         """Validate a request as a whole; a request with ``setpoint`` starts a move."""
+        request_settings, self._request_settings = self._request_settings, {}
         candidate = dict(self.values)
         for parameter in parameters:
             if parameter.name in candidate:
                 candidate[parameter.name] = parameter.value
         starts_move = any(p.name == "setpoint" for p in parameters)
-        reason = self._refusal(candidate, starts_move)
+        if not starts_move and candidate["goal_tag"] != "":
+            return SetParametersResult(successful=False, reason=(
+                "refused: goal_tag names one move request: set it together with setpoint"))
+        move_values = {**candidate, **request_settings}
+        reason = self._refusal(move_values, starts_move)
         if reason:
             return SetParametersResult(successful=False, reason=reason)
         self.values = candidate
         self.config = self._config_from(candidate)
         if not starts_move:
             return SetParametersResult(successful=True, reason="applied; takes effect with the next move")
-        goal_id = self._start_goal()
+        goal_id = self._start_goal(move_values)
         for warning in self.config.warnings():
             self.get_logger().warn(warning)
         return SetParametersResult(successful=True, reason=f"accepted goal {goal_id}")
@@ -280,8 +317,8 @@ class ControllerNode(StageNode):
                             values["jerk_limit"], values["snap_limit"])
 
     # -- moves -----------------------------------------------------------------------------
-    def _start_goal(self) -> int:
-        """Create the goal (preempting a running one); it starts with the next sample."""
+    def _start_goal(self, values: dict) -> int:
+        """Create the goal of ``values`` (preempting a running one); it starts with the next sample."""
         start = self.hold_position
         waiting_sample = self.goal is None and self._pending_goal is None and (
             self._answered is None or self._answered[0] != self.last_sample)
@@ -298,7 +335,7 @@ class ControllerNode(StageNode):
         else:
             self.controller.start_move()
         self.goal_count += 1
-        self._pending_goal = (self.goal_count, start, dict(self.values), self.config)
+        self._pending_goal = (self.goal_count, start, dict(values), self.config)
         if self.mode == "lockstep" and self.last_sample >= 0 and waiting_sample:
             # time stands still between moves: the waiting sample starts the move now
             self._control(self.last_sample)
@@ -447,6 +484,10 @@ class ControllerNode(StageNode):
         self.samples_processed += 1
         resets = self.controller.reset_count - self._resets_before
         switches = self.controller.switch_count - self._switches_before
+        code = None
+        if self.goal is not None and not output.fault:
+            # first the goal's phase at this sample, so that the state published shows it
+            code = self.goal.update(time, carriage, output.force, resets, switches)
         self._publish_state(time, reference, carriage, motor, output, resets)
         goal_id = self.goal.goal_id if self.goal is not None else 0
         if output.event is not None:
@@ -459,7 +500,6 @@ class ControllerNode(StageNode):
             return
         if self.goal is None:
             return
-        code = self.goal.update(time, carriage, output.force, resets, switches)
         if time >= self._next_feedback or code is not None:
             self._next_feedback = time + self.feedback_period
             self.feedback_publisher.publish(json_message(

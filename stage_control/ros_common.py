@@ -159,6 +159,11 @@ class StageNode(Node):
       :meth:`drop_values`.
     """
 
+    #: parameters whose setting starts an action (the controller's ``setpoint``): a
+    #: ``set_parameters`` request of several parameters, which is how ``ros2 param load``
+    #: applies a file, leaves them out with a reason
+    action_parameters: tuple[str, ...] = ()
+
     def __init__(self, name: str, **kwargs) -> None:
         super().__init__(name, start_parameter_services=False, **kwargs)
         self.drops: dict[str, int] = {}
@@ -215,7 +220,14 @@ class GuardedParameterService(ParameterService):
 
     def _set_parameters_callback(self, request, response):
         node = self._get_node()
+        from_file = len(request.parameters) > 1  # how ros2 param load applies a parameter file
         for message in request.parameters:
+            if from_file and message.name in node.action_parameters:
+                response.results.append(SetParametersResult(successful=False, reason=(
+                    f"not loaded: setting {message.name} starts a move, and a parameter file "
+                    f"(ros2 param load) sets settings only; set {message.name} alone or in an "
+                    "atomic request")))
+                continue
             response.results.append(self._apply(node, [message], "set_parameters"))
         return response
 
@@ -343,13 +355,17 @@ def _executor():
 
 
 def declare(node, name: str, default, description: str, *, low: float | None = None,
-            high: float | None = None, read_only: bool = False):
+            high: float | None = None, read_only: bool = False, constraints: str = ""):
     """Declare a parameter with a descriptor (range for numbers) and return its value.
+
+    ``constraints`` is what ``ros2 param describe`` shows as the additional constraints
+    (e.g. the allowed values of a string).
 
     A start-up override of a double written as an integer or a numeric string
     (``-p kp:=20000000``) is taken as the double, as the parameter services do.
     """
-    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    descriptor = ParameterDescriptor(description=description, read_only=read_only,
+                                     additional_constraints=constraints)
     override = node._parameter_overrides.get(name)  # rclpy keeps the --ros-args -p values here
     if isinstance(default, float) and override is not None:
         node._parameter_overrides[name] = _as_double(override)

@@ -109,15 +109,23 @@ def test_numbers_as_the_command_line_writes_them_set_double_parameters(stage):
     assert not words.successful and "type" in words.reason.lower(), words.reason
 
 
-def test_a_dumped_parameter_file_loads_back(stage, tmp_path):
-    """``ros2 param dump`` then ``ros2 param load`` (rclpy's own loading path): every entry applies."""
+def test_a_dumped_parameter_file_loads_back_and_starts_no_move(stage, tmp_path):
+    """``ros2 param dump`` then ``ros2 param load`` (rclpy's own loading path).
+
+    Every setting applies; ``setpoint`` is left out with a reason, so loading a file never
+    starts a move.
+    """
     import yaml
     from rclpy.parameter_client import AsyncParameterClient
+    from std_msgs.msg import String
+    from stage_control import interface
     _, probe = stage
+    announcements = []
+    probe.node.create_subscription(String, f"{NS}/{interface.GOAL}", announcements.append,
+                                   interface.latched_qos())
     before = _controller_parameters(probe)
-    settings = {name: value for name, value in before.items() if name not in ("setpoint", "goal_tag")}
     nested: dict = {}
-    for name, value in settings.items():  # as ros2 param dump nests dotted names
+    for name, value in before.items():  # as ros2 param dump nests dotted names
         *parents, leaf = name.split(".")
         level = nested
         for parent in parents:
@@ -125,13 +133,18 @@ def test_a_dumped_parameter_file_loads_back(stage, tmp_path):
         level[leaf] = value
     dump = tmp_path / "controller.yaml"
     dump.write_text(yaml.dump({f"{NS}/controller": {"ros__parameters": nested}}, default_flow_style=False))
+    loaded = list(yaml.safe_load(dump.read_text())[f"{NS}/controller"]["ros__parameters"])
     client = AsyncParameterClient(probe.node, f"{NS}/controller")
     assert probe.spin_until(lambda: client.services_are_ready(), 20.0)
     future = client.load_parameter_file(str(dump))
     assert probe.spin_until(future.done, 20.0)
-    failed = [(name, r.reason) for name, r in zip(settings, future.result().results) if not r.successful]
+    results = dict(zip(loaded, future.result().results))
+    assert not results["setpoint"].successful and "not loaded" in results["setpoint"].reason
+    failed = [(name, r.reason) for name, r in results.items() if not r.successful and name != "setpoint"]
     assert not failed, failed
     assert _controller_parameters(probe) == before
+    probe.spin_until(lambda: announcements, 1.0)
+    assert announcements == [], "loading a parameter file started a move"
 
 
 @pytest.mark.parametrize("executable,override", [
