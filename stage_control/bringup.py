@@ -112,7 +112,10 @@ def container_command(names, namespace: str, params_file: Path, extra: list[str]
 
 
 def _end_with_parent() -> None:
-    """In a child before exec (Linux): SIGTERM when the bring-up dies, even by SIGKILL."""
+    """SIGTERM to this process when its parent dies, even by SIGKILL (Linux; a no-op elsewhere).
+
+    Runs in every node process before exec, and in the bring-up itself.
+    """
     try:
         import ctypes
         ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -312,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    # `ros2 run` does not forward SIGTERM: when the process that started the bring-up dies,
+    # the bring-up gets SIGTERM and stops its nodes instead of leaving them orphaned
+    _end_with_parent()
     rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
     extra = {}
     if not args.no_record:

@@ -38,7 +38,7 @@ import dataclasses
 import math
 import time as wall
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
@@ -52,6 +52,7 @@ from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.goal import MoveGoal
 from stage_control.loop_stats import LoopStatistics, silence_fault
+from stage_control.node_health import diagnostic_array
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.ros_common import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
@@ -557,26 +558,21 @@ class ControllerNode(StageNode):
                 self._finish(interface.FAULT, self.faulted)
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(name=f"{self.get_fully_qualified_name()}",
-                                  hardware_id="stage_control")
         if self.faulted:
-            status.level, status.message = DiagnosticStatus.ERROR, self.faulted
+            level, message = DiagnosticStatus.ERROR, self.faulted
         elif self.goal is not None:
-            status.level, status.message = DiagnosticStatus.OK, f"goal {self.goal.goal_id}: {self.goal.phase}"
+            level, message = DiagnosticStatus.OK, f"goal {self.goal.goal_id}: {self.goal.phase}"
         else:
-            status.level, status.message = DiagnosticStatus.OK, "idle"
+            level, message = DiagnosticStatus.OK, "idle"
         values = [("strategy", self.config.strategy), ("goals", self.goal_count),
                   ("samples", self.samples_processed), ("last_sample", self.last_sample)]
         if self.mode == "realtime":
             values += self.loop.values(self.missed_samples, self.stale_readings,
                                        periods=self.loop.samples + self.missed_samples)
             values.append(("stale_samples", self.stale_samples))
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in values]
-        array = DiagnosticArray(status=[status])
-        status.values += [KeyValue(key=k, value=str(v)) for k, v in (
-            ("fault", self.faulted), ("faults", self.fault_count), *self.drop_values())]
-        array.header.stamp = self.get_clock().now().to_msg()
-        self.diagnostics_publisher.publish(array)
+        values += [("fault", self.faulted), ("faults", self.fault_count)]
+        self.diagnostics_publisher.publish(
+            diagnostic_array(self, level, message, values, "stage_control"))
 
 
 def _refuse_trigger(request, response, reason: str):

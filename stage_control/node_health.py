@@ -32,14 +32,19 @@ def finite_problem(name: str, value: float, limit: float = math.inf) -> str:
 
 
 def diagnostic_array(node, level: int, message: str, values, hardware_id: str):
-    """A ``DiagnosticArray`` with one status of ``node``: level, message, values and drop counts."""
+    """A ``DiagnosticArray`` with one status of ``node``: level, message, values and drop counts.
+
+    The stamp is wall-clock (system) time for every node, also for one on sim time, so that
+    monitors compare the statuses of all nodes on one time axis.
+    """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.clock import Clock, ClockType
     status = DiagnosticStatus(name=node.get_fully_qualified_name(), hardware_id=hardware_id,
                               level=level, message=message)
     status.values = [KeyValue(key=key, value=str(value))
                      for key, value in [*values, *node.drop_values()]]
     array = DiagnosticArray(status=[status])
-    array.header.stamp = node.get_clock().now().to_msg()
+    array.header.stamp = Clock(clock_type=ClockType.SYSTEM_TIME).now().to_msg()
     return array
 
 

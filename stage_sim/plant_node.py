@@ -126,6 +126,7 @@ class PlantNode(StageNode):
         self.initial_position = initial
         self.stepper.reset([initial] * self.plant.dof)
         self.sample = 0
+        self._clock_warned = False
         self.force = 0.0
         self.paused = False
         self.missed_commands = 0
@@ -492,6 +493,11 @@ class PlantNode(StageNode):
                 level = DiagnosticStatus.WARN
                 message = (f"realtime: {self.missed_commands} of {self.loop.samples} "
                            "samples without a new command: the machine does not keep up")
+        if self.mode == "lockstep":
+            clocks = self.count_publishers(self.clock_publisher.topic_name)
+            values.append(("clock_publishers", clocks))
+            if clocks > 1:
+                level, message = DiagnosticStatus.WARN, self._second_clock_warning(clocks)
         if self._recorder_given_up:
             level, message = DiagnosticStatus.ERROR, (
                 f"recorder silent for more than {self.recorder_timeout:g} s: running on without it")
@@ -499,6 +505,16 @@ class PlantNode(StageNode):
             level, message = DiagnosticStatus.ERROR, self._stall
         self.diagnostics_publisher.publish(
             diagnostic_array(self, level, message, values, "stage_sim"))
+
+    def _second_clock_warning(self, clocks: int) -> str:
+        """Say once in the log (and on every status) that another plant publishes the clock."""
+        text = (f"{clocks} publishers on {self.clock_publisher.topic_name}: another "
+                "simulated stage in this domain; give each stage its own clock "
+                "(-r /clock:=<namespace>/clock on its plant and recorder, msg_docs/ros2_cli.md)")
+        if not self._clock_warned:
+            self._clock_warned = True
+            self.get_logger().warn(text)
+        return text
 
     def _on_reset(self, request, response):
         self.stepper.reset([self.initial_position] * self.plant.dof)

@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import analysis, bringup, interface
@@ -125,5 +124,29 @@ def test_the_container_ends_when_the_bringup_is_killed():
     finally:
         stop(stage, signal.SIGKILL)
         for pid in children:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_the_bringup_stops_its_nodes_when_its_parent_dies_without_forwarding_a_signal():
+    """As under ``ros2 run``, whose SIGTERM is not passed on: the parent dies, the bring-up follows."""
+    import os
+    from test_node_faults import _alive, _children
+    parent_code = ("import subprocess, sys, time; child = subprocess.Popen(sys.argv[1:]); "
+                   "print(child.pid, flush=True); time.sleep(600)")
+    parent = start([sys.executable, "-c", parent_code, bin_path("stage-bringup"), "--no-record"],
+                   fresh_domain())
+    bringup_pid = int(parent.stdout.readline())
+    children = {}
+    try:
+        assert wait_until(lambda: children.update(_children(bringup_pid)) or any(
+            "stage_control.container" in cmdline for cmdline in children.values()), 30.0), children
+        os.kill(parent.pid, signal.SIGKILL)   # no signal reaches the bring-up
+        assert wait_until(lambda: not _alive(bringup_pid), 25.0), "the bring-up outlived its parent"
+        assert wait_until(lambda: not any(_alive(pid) for pid in children), 15.0), \
+            "a node outlived the bring-up"
+    finally:
+        stop(parent, signal.SIGKILL)
+        for pid in [bringup_pid, *children]:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)

@@ -20,7 +20,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import bringup as bringup_module, interface

@@ -22,7 +22,7 @@ import threading
 import time
 
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -32,6 +32,7 @@ from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import (
     ACCEPTED, CommandMatcher, LatenessDetector, RollingStats, SequenceTracker)
+from stage_control.node_health import diagnostic_array
 from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
 from stage_sim.presets import PRESETS, get_preset
 
@@ -289,26 +290,21 @@ class HardwareBridge(StageNode):
             silent = (time.monotonic() - self._last_sample_wall
                       if self._last_sample_wall is not None else math.inf)
         values["last_sample_age_s"] = round(silent, 3) if math.isfinite(silent) else "never"
-        values.update(self.drop_values())
         return values
 
     def _publish_diagnostics(self) -> None:
         values = self.diagnostic_values()
-        status = DiagnosticStatus(name=self.get_fully_qualified_name(),
-                                  hardware_id=f"udp://{self.bound[0]}:{self.bound[1]}")
         age = values["last_sample_age_s"]
         if age == "never":
-            status.level, status.message = DiagnosticStatus.WARN, "waiting for the target"
+            level, message = DiagnosticStatus.WARN, "waiting for the target"
         elif age > self.sample_timeout:
-            status.level, status.message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
+            level, message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
         elif values["target_status"] != "ok":
-            status.level, status.message = DiagnosticStatus.WARN, f"target: {values['target_status']}"
+            level, message = DiagnosticStatus.WARN, f"target: {values['target_status']}"
         else:
-            status.level, status.message = DiagnosticStatus.OK, "running"
-        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self.diagnostics_publisher.publish(array)
+            level, message = DiagnosticStatus.OK, "running"
+        self.diagnostics_publisher.publish(diagnostic_array(
+            self, level, message, values.items(), f"udp://{self.bound[0]}:{self.bound[1]}"))
 
     def destroy_node(self) -> None:
         self._running = False
