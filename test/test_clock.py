@@ -16,7 +16,7 @@ def _statuses(domain, done, seconds=30.0):
     probe = RosProbe(domain, "clock_probe")
     seen = {}
     probe.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: seen.update(
-        {s.name: s for s in m.status if s.name.endswith("/plant")}), 10)
+        {s.name: s for s in m.status if s.name in ("/stageA/plant", "/stageB/plant")}), 10)
     try:
         probe.spin_until(lambda: len(seen) == 2 and done(seen), seconds)
         return seen
