@@ -19,3 +19,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   pip_quiet install --no-deps -e "$root"
   echo "$want" > "$stamp"
 fi
+# compile the numba kernels into their cache once, so that the first test, node or demo run
+# does not spend half a minute compiling (about a second when the cache is warm)
+"$venv/bin/python" "$root/scripts/compile_kernels.py"
