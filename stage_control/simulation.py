@@ -76,17 +76,20 @@ class Scenario:
         return int(round(self.duration / self.sample_time)) + 1
 
 
-def build_scenario(preset_name: str, strategy: str | None = None, *, target: float | None = None,
+def build_scenario(preset_name: str | Preset, strategy: str | None = None, *, target: float | None = None,
                    duration: float | None = None, sample_time: float | None = None,
                    band: float | None = None, dwell: float | None = None,
                    **gain_overrides) -> Scenario:
     """A :class:`Scenario` from a preset's defaults and overrides.
 
+    ``preset_name`` is a preset name or a :class:`Preset` itself (e.g. one read
+    by :func:`stage_sim.presets.load_preset_file`).
+
     ``gain_overrides`` are controller fields (``kp``, ``alpha``, ...) or the
     overall-gain keys of :func:`resolve_gains`; ``None`` values are ignored.
     Raises ``ValueError`` naming the first bad argument.
     """
-    preset = get_preset(preset_name)
+    preset = preset_name if isinstance(preset_name, Preset) else get_preset(preset_name)
     strategy = strategy or preset.default_strategy
     gains = preset.gains(strategy)
     overrides = {k: v for k, v in gain_overrides.items() if v is not None}

@@ -230,3 +230,77 @@ def get_preset(name: str) -> Preset:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"preset={name!r}: allowed values are {', '.join(PRESETS)}") from None
+
+
+#: plant fields a preset file may set (SI units), and the friction fields of one contact
+PRESET_FILE_PLANT_KEYS = ("masses", "stiffness", "damping", "ground_damping")
+PRESET_FILE_FRICTION_KEYS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
+                             "stribeck_shape", "asperity_stiffness", "asperity_damping")
+#: controller model fields that follow a preset file's 2-mass plant when the base preset has them
+_MODEL_GAIN_KEYS = ("motor_mass", "coupling_stiffness", "coupling_damping", "plant_mass")
+
+
+def load_preset_file(path) -> Preset:
+    """A preset from a JSON file: a ``base`` preset with measured plant (and friction) values.
+
+    The file (as written by ``stage-identify fit``) holds ``base`` (a preset
+    name), optionally ``name``, ``plant`` (``masses`` in kg, ``stiffness`` N/m,
+    ``damping`` and ``ground_damping`` N s/m), ``friction`` (one contact's
+    :class:`~stage_sim.friction.FrictionLaw` fields, replacing the base's
+    first contact, ``contact`` its mass index) and ``sources``.  The model
+    fields of the base's controller defaults (motor mass, coupling stiffness
+    and damping, total mass) follow the new plant.  ``ValueError`` names the
+    first bad field; nothing is registered globally.
+    """
+    import json
+    from dataclasses import replace
+    from pathlib import Path
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"preset file {str(path)!r}: {error}") from None
+    if not isinstance(data, dict) or "base" not in data:
+        raise ValueError(f"preset file {str(path)!r}: needs a JSON object with 'base' "
+                         f"(one of {', '.join(PRESETS)})")
+    base = get_preset(str(data["base"]))
+    unknown = set(data) - {"base", "name", "description", "plant", "friction", "contact", "sources"}
+    if unknown:
+        raise ValueError(f"preset file: unknown key(s) {', '.join(sorted(unknown))}")
+    plant_fields = dict(data.get("plant", {}))
+    bad = set(plant_fields) - set(PRESET_FILE_PLANT_KEYS)
+    if bad:
+        raise ValueError(f"preset file plant: unknown field(s) {', '.join(sorted(bad))}; "
+                         f"allowed: {', '.join(PRESET_FILE_PLANT_KEYS)}")
+    for key in ("masses", "ground_damping"):
+        if key in plant_fields:
+            plant_fields[key] = tuple(float(v) for v in plant_fields[key])
+    friction = list(base.plant.friction)
+    if "friction" in data:
+        law_fields = dict(data["friction"])
+        bad = set(law_fields) - set(PRESET_FILE_FRICTION_KEYS)
+        if bad:
+            raise ValueError(f"preset file friction: unknown field(s) {', '.join(sorted(bad))}; "
+                             f"allowed: {', '.join(PRESET_FILE_FRICTION_KEYS)}")
+        contact = int(data.get("contact", next((j for j, law in enumerate(friction) if law), 0)))
+        dof = len(plant_fields.get("masses", base.plant.masses))
+        if not 0 <= contact < dof:
+            raise ValueError(f"preset file contact={contact!r}: allowed range is [0, {dof - 1}]")
+        friction = (friction + [None] * dof)[:dof]
+        friction[contact] = FrictionLaw(**law_fields)
+    try:
+        plant = replace(base.plant, friction=tuple(friction), **plant_fields,
+                        name=str(data.get("name", base.plant.name)))
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"preset file plant: {error}") from None
+    gains = {strategy: dict(values) for strategy, values in base.strategy_gains.items()}
+    common = gains.setdefault("common", {})
+    if plant.dof == 2:
+        model = {"motor_mass": plant.masses[0], "coupling_stiffness": plant.stiffness,
+                 "coupling_damping": plant.damping, "plant_mass": sum(plant.masses)}
+        common.update({key: model[key] for key in _MODEL_GAIN_KEYS if key in common})
+    sources = dict(base.sources)
+    sources.update({str(k): str(v) for k, v in dict(data.get("sources", {})).items()})
+    return replace(base, name=str(data.get("name", base.name)),
+                   description=str(data.get("description", base.description)),
+                   plant=plant, strategy_gains=gains, sources=sources)

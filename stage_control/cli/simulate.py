@@ -13,12 +13,14 @@ import sys
 from stage_control.cli.common import TABLE_HEADER, finite_float, format_metrics_row, json_safe
 from stage_control.controllers import STRATEGIES
 from stage_control.simulation import build_scenario, simulate
-from stage_sim.presets import PRESETS
+from stage_sim.presets import PRESETS, load_preset_file
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-simulate", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="nano_stage")
+    parser.add_argument("--preset-file", metavar="FILE",
+                        help="a JSON preset file (e.g. from stage-identify fit); overrides --preset")
     parser.add_argument("--strategy", choices=STRATEGIES, default=None,
                         help="controller (default: the preset's)")
     gains = parser.add_argument_group("gains, 1-DOF form (3.7)")
@@ -52,8 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        preset = load_preset_file(args.preset_file) if args.preset_file else args.preset
         scenario = build_scenario(
-            args.preset, args.strategy, target=args.target, duration=args.duration,
+            preset, args.strategy, target=args.target, duration=args.duration,
             sample_time=args.dt, band=args.band, kp=args.kp, ki=args.ki, kd=args.kd, kc=args.kc,
             td=args.td, ti=args.ti, kc_pd=args.kc_pd, td_motor=args.td_motor, alpha=args.alpha,
             eta1=args.eta1, eta2=args.eta2)
@@ -63,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: {warning}", file=sys.stderr)
     trace = simulate(scenario)
     metrics = trace.metrics()
-    result = {"preset": args.preset, "strategy": scenario.controller.strategy,
+    result = {"preset": scenario.preset.name, "strategy": scenario.controller.strategy,
               "target_m": scenario.target, "duration_s": scenario.duration,
               "sample_time_s": scenario.sample_time, "controller": scenario.controller.as_dict(),
               **metrics.as_dict()}
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(json_safe(result), allow_nan=False))
     else:
         print(TABLE_HEADER)
-        print(format_metrics_row(f"{args.preset}/{scenario.controller.strategy}", result))
+        print(format_metrics_row(f"{scenario.preset.name}/{scenario.controller.strategy}", result))
         if args.plot:
             print(f"plot written to {args.plot}")
     return 0
