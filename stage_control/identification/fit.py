@@ -7,9 +7,11 @@ zero-order hold at the controller's sample time when one is given (the loop
 holds ``u`` over each sample, so this is the exact sampled plant).  Identified
 ``d_f1, d_f2`` therefore include any viscous friction.
 
-The residual per frequency is ``w (log G_model - log G_measured)`` split into
-real and imaginary parts (log-magnitude and phase), with ``w = |G| / std(G)``
-from the estimator's variance or ``sqrt(g^2 / (1 - g^2))`` from the coherence.
+The residual per frequency is the relative complex error
+``w (G_model / G_measured - 1)`` split into real and imaginary parts (no phase
+wrapping, so no false minima half a turn away), with ``w = |G| / std(G)`` from
+the estimator's variance (the residual is then the error in standard
+deviations) or ``sqrt(g^2 / (1 - g^2))`` from the coherence.
 Parameters are fitted in logarithms (they are all positive); 95 % confidence
 intervals come from the Jacobian at the optimum, ``cov = s^2 (J^T J)^-1``.
 """
@@ -68,12 +70,10 @@ def model_frf(plant: PlantModel, frequency, sample_time: float | None = None,
     else:
         a, b, c, _, _ = signal.cont2discrete((a, b, c, np.zeros((1, 1))), sample_time, method="zoh")
         points = np.exp(1j * omega * sample_time)
-    # modal form: one eigen-decomposition instead of one solve per frequency
-    eigenvalues, vectors = np.linalg.eig(a)
-    left = (c @ vectors).ravel()
-    right = np.linalg.solve(vectors, b).ravel()
-    residues = left * right
-    return np.sum(residues[None, :] / (points[:, None] - eigenvalues[None, :]), axis=1)
+    # one batched solve (not a modal sum: a free rigid body makes A defective)
+    matrices = points[:, None, None] * np.eye(a.shape[0])[None] - a[None]
+    solved = np.linalg.solve(matrices, np.broadcast_to(b, (len(points),) + b.shape))
+    return (c @ solved)[:, 0, 0]
 
 
 def resonance_hz(plant: PlantModel) -> float:
@@ -131,13 +131,31 @@ def _weights(estimate: FrfEstimate, weighting: str) -> np.ndarray:
     return np.ones(len(estimate.frequency))
 
 
+#: a start far from the truth can end in a local minimum of the FRF error; the fit also
+#: starts from the start value with the stiffness (which places the resonance) scaled by these
+STIFFNESS_START_FACTORS = (0.25, 0.5, 2.0, 4.0)
+
+
+def _starts(start: np.ndarray, free: tuple) -> list[np.ndarray]:
+    """The given start and, when the stiffness is free, starts with it scaled."""
+    out = [start]
+    if "stiffness" in free:
+        index = free.index("stiffness")
+        for factor in STIFFNESS_START_FACTORS:
+            shifted = start.copy()
+            shifted[index] += math.log(factor)
+            out.append(shifted)
+    return out
+
+
 def fit_two_mass(estimate: FrfEstimate, initial: PlantModel, free=("stiffness", "damping"),
                  band: tuple[float, float] | None = None, sample_time: float | None = None,
                  weighting: str = "variance") -> FitResult:
     """Fit the ``free`` parameters of ``initial`` (a 2-mass plant) to ``estimate`` over ``band`` (Hz).
 
     ``initial`` gives the start values of the free parameters and the values of
-    the others (its friction is ignored).  Raises ``ValueError`` naming a bad argument.
+    the others (its friction is ignored); the best of several starts is kept
+    (:data:`STIFFNESS_START_FACTORS`).  Raises ``ValueError`` naming a bad argument.
     """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r}: allowed values are {', '.join(WEIGHTINGS)}")
@@ -158,7 +176,7 @@ def fit_two_mass(estimate: FrfEstimate, initial: PlantModel, free=("stiffness", 
         raise ValueError(f"only {int(mask.sum())} usable frequencies in the band: need more than "
                          f"{len(free)} (the number of free parameters)")
     frequency = estimate.frequency[mask]
-    log_measured = np.log(estimate.plant[mask])
+    measured = estimate.plant[mask]
     w = weights[mask]
 
     def plant_of(theta):
@@ -167,13 +185,15 @@ def fit_two_mass(estimate: FrfEstimate, initial: PlantModel, free=("stiffness", 
         return linear_plant(trial)
 
     def residuals(theta):
-        log_model = np.log(model_frf(plant_of(theta), frequency, sample_time))
-        error = log_model - log_measured
-        error = error.real + 1j * np.angle(np.exp(1j * error.imag))   # phase wrapped to (-pi, pi]
+        error = model_frf(plant_of(theta), frequency, sample_time) / measured - 1.0
         return np.concatenate([w * error.real, w * error.imag])
 
     start = np.log([values[name] for name in free])
-    solution = optimize.least_squares(residuals, start, method="lm", x_scale="jac")
+    solution = None
+    for candidate in _starts(start, free):
+        trial = optimize.least_squares(residuals, candidate, method="lm", x_scale="jac")
+        if solution is None or trial.cost < solution.cost:
+            solution = trial
     jacobian = solution.jac
     dof = max(1, 2 * len(frequency) - len(free))
     scale = 2.0 * solution.cost / dof

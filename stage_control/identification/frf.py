@@ -59,7 +59,7 @@ class FrfEstimate:
         return (self.frequency >= low) & (self.frequency <= high)
 
     def weights(self) -> np.ndarray:
-        """Least-squares weights of the log-FRF residuals: ``|G| / std(G)`` per frequency."""
+        """Least-squares weights of relative FRF residuals: ``|G| / std(G)`` per frequency."""
         std = np.sqrt(np.maximum(self.variance, 1e-300))
         return np.abs(self.plant) / std
 
