@@ -8,7 +8,7 @@ PACKAGE = "stage_control"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_control.design", "stage_sim",
+    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_control.design", "stage_control.identification", "stage_sim",
               "stage_control.bridge"],
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
@@ -38,6 +38,7 @@ setup(
             "controller_node = stage_control.controller_node:main",
             "recorder_node = stage_control.recorder_node:main",
             "stage-analyze = stage_control.cli.analyze:main",
+            "stage-identify = stage_control.cli.identify:main",
             "hardware_bridge = stage_control.bridge.bridge_node:main",
             "stage-target-emulator = stage_control.cli.target_emulator:main",
         ],

@@ -48,6 +48,7 @@ from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
 from stage_control.controllers.config import RANGES, FieldRange
 from stage_control.goal import MoveGoal
+from stage_control.identification import experiment as experiments
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.ros_common import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
@@ -109,6 +110,7 @@ class ControllerNode(StageNode):
                                           "target of the carriage (m); setting it starts a move")
         self.values["goal_tag"] = declare(self, "goal_tag", "",
                                           "free text echoed on move/goal to match a request")
+        self._declare_experiment()
         problems = self._refusal(self.values, starts_move=False)
         if problems:
             raise ValueError(f"start parameters: {problems.removeprefix('refused: ')}")
@@ -140,6 +142,9 @@ class ControllerNode(StageNode):
             label=",".join(interface.STATE_FIELDS), size=len(interface.STATE_FIELDS),
             stride=len(interface.STATE_FIELDS))]
         self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
+        self.excitation_publisher = self.create_publisher(WrenchStamped, interface.EXCITATION, qos)
+        self._excitation_message = WrenchStamped()
+        self._excitation_message.header.frame_id = "motor"
         self.state_publisher = self.create_publisher(Float64MultiArray, interface.CONTROLLER_STATE, qos)
         self.event_publisher = self.create_publisher(String, interface.CONTROLLER_EVENTS, qos)
         self.feedback_publisher = self.create_publisher(String, interface.FEEDBACK, qos)
@@ -258,7 +263,7 @@ class ControllerNode(StageNode):
                 state = "" if self.goal is not None else " (accepted, waiting for its first sample)"
                 return (f"refused: {', '.join(changed)} cannot change during move {goal_id}{state}; "
                         "set them together with a new setpoint, or after the result")
-        return ""
+        return self._experiment_refusal(candidate, starts_move)
 
     @staticmethod
     def _limits(values: dict) -> MotionLimits:
@@ -293,8 +298,12 @@ class ControllerNode(StageNode):
     def _activate_pending(self, time: float) -> None:
         goal_id, start, values, config = self._pending_goal
         self._pending_goal = None
-        reference = make_reference(values["reference"], start, values["setpoint"],
-                                   self._limits(values), start_time=time)
+        self.experiment = self._plan_experiment(values, start, time)
+        self._experiment_first = round(time / self.sample_time)
+        reference = (self.experiment.reference if self.experiment is not None
+                     and self.experiment.reference is not None
+                     else make_reference(values["reference"], start, values["setpoint"],
+                                         self._limits(values), start_time=time))
         self.goal = MoveGoal(goal_id=goal_id, setpoint=values["setpoint"], start=start,
                              strategy=values["strategy"], reference=reference, start_time=time,
                              band=values["band"], dwell=values["dwell"],
@@ -308,6 +317,7 @@ class ControllerNode(StageNode):
 
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None
+        self.experiment = None
         self.result_publisher.publish(json_message(goal.result(code, message, end_time)))
         self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
 
@@ -346,6 +356,8 @@ class ControllerNode(StageNode):
     faulted = ""
     fault_count = 0
     _pending_goal = None
+    experiment: experiments.Experiment | None = None
+    _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
     def _on_reading(self, joint: str, message: JointState) -> None:
@@ -421,6 +433,8 @@ class ControllerNode(StageNode):
         reference = (self.goal.reference.sample(time) if self.goal is not None
                      else ReferenceSample(self.hold_position, 0.0))
         output = self.controller.update(Measurement(time, carriage, motor), reference)
+        if self.experiment is not None and self.goal is not None:
+            output = self._experiment_output(k, output)
         fault = output.fault or self.safety.check(time, carriage, motor, output.force, output.saturated)
         if fault:
             output = dataclasses.replace(output, force=0.0, fault=fault)
@@ -444,6 +458,11 @@ class ControllerNode(StageNode):
         if self.goal is None:
             return
         code = self.goal.update(time, carriage, output.force, resets, switches)
+        if self.experiment is not None:
+            if self.experiment.done(k - self._experiment_first, carriage):
+                self._finish_experiment(time, carriage)
+                return
+            code = None  # an experiment ends by its own rule, not by the in-position test
         if time >= self._next_feedback or code is not None:
             self._next_feedback = time + self.feedback_period
             self.feedback_publisher.publish(json_message(
@@ -453,6 +472,65 @@ class ControllerNode(StageNode):
             self._finish(code, f"in position: within {self.goal.band:g} m for {self.goal.dwell:g} s")
         elif code == interface.TIMEOUT:
             self._finish(code, f"not in position after {self.goal.timeout:g} s")
+
+    # -- identification experiments (stage_control/identification/experiment.py) ------------
+    def _declare_experiment(self) -> None:
+        """The experiment settings, in ``values`` so they change only together with a setpoint."""
+        limit = self.values["output_limit"]
+        for name, value in experiments.default_settings(self.sample_time, limit).items():
+            unit = experiments.SETTINGS.get(name, ("",))[0]
+            description = ("identification experiment: " + ", ".join(experiments.EXPERIMENTS)
+                           if name == "experiment" else f"experiment setting {name} ({unit})" if unit
+                           else f"experiment setting {name}")
+            self.values[name] = declare(self, name, value, description)
+
+    def _experiment_refusal(self, candidate: dict, starts_move: bool) -> str:
+        """Why the experiment settings of a request are refused (planned in full when it starts one)."""
+        problems = experiments.settings_problems(candidate)
+        if problems:
+            return "refused: " + problems[0]
+        if not starts_move or candidate["experiment"] == "none":
+            return ""
+        start = self._reference_now() if self.goal is not None else self.hold_position
+        try:
+            self._plan_experiment(candidate, start, 0.0)
+        except ValueError as error:
+            return f"refused: {error}"
+        return ""
+
+    def _plan_experiment(self, values: dict, start: float, time: float):
+        """The planned experiment of ``values`` (``None`` for a plain move)."""
+        if values["experiment"] == "none":
+            return None
+        return experiments.plan(values, start, values["setpoint"], self.sample_time,
+                                values["output_limit"], start_time=time)
+
+    def _experiment_output(self, k: int, output: ControlOutput) -> ControlOutput:
+        """The command with the experiment's force: ``u + d_s`` (Fig. 2.4), or the open-loop ramp."""
+        sample = k - self._experiment_first
+        limit = self.config.output_limit
+        if self.experiment.kind == "force_ramp":
+            injected, force = 0.0, self.experiment.open_loop_force(sample)
+        else:
+            injected = self.experiment.excitation(sample)
+            force = output.force + injected
+        message = self._excitation_message
+        message.header.stamp = stamp(k * self.sample_time)
+        message.wrench.force.x = float(injected)
+        self.excitation_publisher.publish(message)
+        saturated = abs(force) >= limit
+        return dataclasses.replace(output, force=max(-limit, min(limit, force)),
+                                   saturated=saturated or output.saturated)
+
+    def _finish_experiment(self, time: float, carriage: float) -> None:
+        """End the experiment with a result; the stage then holds where it is."""
+        kind, summary = self.experiment.kind, self.experiment.summary or {}
+        if kind == "force_ramp":
+            # the open-loop ramp left the controller's integral meaningless: start afresh
+            self.controller = make_controller(self.config, self.sample_time)
+        self.hold_position = carriage
+        details = ", ".join(f"{key}={value:.6g}" for key, value in summary.items())
+        self._finish(interface.SUCCEEDED, f"experiment {kind} done ({details})")
 
     def _publish_command(self, time: float, force: float) -> None:
         self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None

@@ -17,6 +17,7 @@ TRUE_STATE = "true_state"                 # sensor_msgs/JointState, plant -> enc
 MOTOR_ENCODER = "motor_encoder/position"  # sensor_msgs/JointState, one joint "motor"
 CARRIAGE_ENCODER = "carriage_encoder/position"  # sensor_msgs/JointState, one joint "carriage"
 COMMAND = "command"                       # geometry_msgs/WrenchStamped, force.x in N
+EXCITATION = "excitation"                 # geometry_msgs/WrenchStamped, force.x = injected d_s in N
 CONTROLLER_STATE = "controller/state"     # std_msgs/Float64MultiArray, layout STATE_FIELDS
 CONTROLLER_EVENTS = "controller/events"   # std_msgs/String, one JSON object per reset/switch
 FEEDBACK = "move/feedback"                # std_msgs/String, JSON, >= 10 Hz of stage time

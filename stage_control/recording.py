@@ -44,6 +44,7 @@ RECORDED_TOPICS = (
     (interface.MOTOR_ENCODER, "sensor_msgs/msg/JointState", STREAM, True),
     (interface.CARRIAGE_ENCODER, "sensor_msgs/msg/JointState", STREAM, True),
     (interface.COMMAND, "geometry_msgs/msg/WrenchStamped", STREAM, True),
+    (interface.EXCITATION, "geometry_msgs/msg/WrenchStamped", STREAM, True),
     (interface.CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray", STREAM, False),
     (interface.CONTROLLER_EVENTS, "std_msgs/msg/String", STREAM, False),
     (interface.FEEDBACK, "std_msgs/msg/String", STREAM, False),

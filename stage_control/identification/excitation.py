@@ -136,3 +136,32 @@ def multisine(sample_time: float, period_samples: int, band: tuple[float, float]
         angle = -np.pi * index * (index - 1) / count
     amplitudes = np.full(count, rms * math.sqrt(2.0 / count))
     return Multisine(sample_time, int(period_samples), bins.astype(float), amplitudes, angle)
+
+
+def detect_multisine(values, sample_time: float, tolerance: float = 1e-9) -> Multisine | None:
+    """The multisine a recorded excitation repeats, or ``None`` if it is not periodic.
+
+    The period is the smallest shift ``N`` (at most half the record) with
+    ``|x[n + N] - x[n]| <= tolerance max|x|`` for every ``n``; bins, amplitudes
+    and phases come from the DFT of the last whole period.
+    """
+    values = np.asarray(values, dtype=float)
+    scale = np.max(np.abs(values)) if len(values) else 0.0
+    if scale == 0.0 or len(values) < 8:
+        return None
+    limit = tolerance * scale
+    for shift in np.flatnonzero(np.abs(values[1:len(values) // 2 + 1] - values[0]) <= limit) + 1:
+        if np.max(np.abs(values[shift:] - values[:-shift])) <= limit:
+            break
+    else:
+        return None
+    period = int(shift)
+    one = values[len(values) - period * (len(values) // period):][:period]
+    spectrum = np.fft.rfft(one)
+    bins = np.flatnonzero(np.abs(spectrum) > 1e-6 * np.max(np.abs(spectrum)))
+    bins = bins[(bins > 0) & (bins < period / 2)]
+    if len(bins) == 0:
+        return None
+    amplitudes = 2.0 * np.abs(spectrum[bins]) / period
+    phases = np.angle(spectrum[bins]) + np.pi / 2.0
+    return Multisine(sample_time, period, bins.astype(float), amplitudes, phases)

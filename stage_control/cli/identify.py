@@ -1,0 +1,259 @@
+"""``stage-identify``: identification of a stage from recorded experiments (thesis Ch. 2).
+
+Subcommands, each on bags recorded during the controller's experiment modes
+(or any bag with the contract's topics):
+
+* ``frf``: closed-loop FRF of every goal with an excitation (three-point
+  method; on a multisine also the local polynomial method) and the fitted
+  2-mass model;
+* ``fit``: as ``frf``, and writes the fitted model as a preset file that
+  ``stage-simulate --preset-file`` reads;
+* ``breakaway``: every goal is one open-loop force ramp;
+* ``friction-curve``: every goal is one constant-velocity run.
+
+``--json`` prints one object; ``--plot DIR`` writes PNG figures.  A bag that
+lacks what the analysis needs exits with status 2 and a message naming it;
+nothing is written then.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from stage_control import interface
+from stage_control.cli.common import finite_float, json_safe
+from stage_control.identification import excitation, fit, frf, friction as friction_id
+from stage_control.identification.bags import load_records
+from stage_sim.presets import PRESETS, get_preset
+
+#: a record needs at least this many samples for one Welch frame of 16 and two multisine periods
+MIN_SAMPLES = 64
+
+
+class AnalysisError(ValueError):
+    """A bag cannot give what the subcommand needs (the message names it)."""
+
+
+def _excited(records):
+    chosen = [r for r in records if len(r.time) >= MIN_SAMPLES and np.std(r.excitation) > 0.0]
+    if chosen:
+        return chosen
+    if not any(r.has_excitation_topic for r in records):
+        raise AnalysisError(f"no '{interface.EXCITATION}' topic in the bag(s): record an experiment "
+                            "(experiment=noise or multisine) so that d_s is published")
+    if all(len(r.time) < MIN_SAMPLES for r in records):
+        raise AnalysisError(f"every goal is too short: fewer than {MIN_SAMPLES} samples")
+    raise AnalysisError("the excitation topic holds only zeros: nothing was injected")
+
+
+def _initial_plant(args, record):
+    name = args.initial_preset or record.preset or "nano_stage"
+    plant = get_preset(name).plant
+    if plant.dof != 2:
+        raise AnalysisError(f"--initial-preset={name!r} is a 1-mass plant; the fit needs a 2-mass start")
+    values = fit.parameter_values(plant)
+    for item in filter(None, (args.start or "").split(",")):
+        key, _, text = item.partition("=")
+        if key not in values:
+            raise AnalysisError(f"--start {key!r}: choose from {', '.join(fit.PARAMETERS)}")
+        try:
+            values[key] = float(text)
+        except ValueError:
+            raise AnalysisError(f"--start {key}={text!r}: not a number") from None
+    try:
+        return name, fit.linear_plant(values, name=name)
+    except ValueError as error:
+        raise AnalysisError(f"--start: {error}") from None
+
+
+def _frf_result(args, record) -> tuple[dict, list, fit.FitResult, str]:
+    ts = record.sample_time
+    estimates = []
+    design = excitation.detect_multisine(record.excitation, ts)
+    if design is not None and len(record.time) >= 2 * design.period_samples:
+        estimates.append(frf.local_polynomial(record.excitation, record.force, record.carriage, ts,
+                                              design))
+    if args.frame_length is not None and args.frame_length > len(record.time):
+        raise AnalysisError(f"--frame-length={args.frame_length}: the record has only "
+                            f"{len(record.time)} samples")
+    estimates.append(frf.three_point(record.excitation, record.force, record.carriage, ts,
+                                     frame_length=args.frame_length, overlap=args.overlap))
+    best = estimates[0]
+    base, start = _initial_plant(args, record)
+    nyquist = 0.5 / ts
+    band = tuple(args.band) if args.band else (best.frequency.min(), min(best.frequency.max(), 0.9 * nyquist))
+    free = tuple(args.free.split(","))
+    result = fit.fit_two_mass(best, start, free=free, band=band, sample_time=ts,
+                              weighting=args.weighting)
+    near = best.band(0.8 * result.resonance_hz, 1.2 * result.resonance_hz)
+    welch = estimates[-1]
+    welch_near = welch.band(0.8 * result.resonance_hz, 1.2 * result.resonance_hz)
+    coherence = (float(min(welch.coherence_s[welch_near].min(), welch.coherence_ps[welch_near].min()))
+                 if welch_near.any() else math.nan)
+    summary = {"bag_goal": record.label, "method": best.method,
+               "methods": [e.method for e in estimates], "samples": int(len(record.time)),
+               "samples_left_out": record.left_out, "sample_time_s": ts, "band_hz": list(band),
+               "coherence_min_near_resonance": coherence, "initial_preset": base,
+               "welch": welch.settings, **result.as_dict()}
+    if len(estimates) == 2:
+        lpm = estimates[0]
+        common = lpm.band(*band) & near
+        if common.any():
+            relative_lpm = np.mean(lpm.variance[common] / np.abs(lpm.plant[common]) ** 2)
+            at = np.interp(lpm.frequency[common], welch.frequency,
+                           welch.variance / np.abs(welch.plant) ** 2)
+            summary["lpm_over_welch_variance"] = float(relative_lpm / np.mean(at))
+        summary["crest_factor"] = design.crest_factor()
+    return summary, estimates, result, base
+
+
+def command_frf(args, write_preset: bool = False) -> dict:
+    records = _excited(load_records(args.bags))
+    record = records[-1] if args.goal is None else next(
+        (r for r in records if r.label.endswith(f"#{args.goal}")), None)
+    if record is None:
+        raise AnalysisError(f"--goal={args.goal}: no goal with an excitation has that id "
+                            f"(found: {', '.join(r.label for r in records)})")
+    summary, estimates, result, base = _frf_result(args, record)
+    outputs = []
+    if write_preset:
+        values = result.values
+        preset = {"base": base, "name": args.name or f"{base}_identified",
+                  "description": f"{base} with the 2-mass model fitted to {record.label}",
+                  "plant": {"masses": [values["motor_mass"], values["load_mass"]],
+                            "stiffness": values["stiffness"], "damping": values["damping"],
+                            "ground_damping": [values["motor_ground_damping"],
+                                               values["load_ground_damping"]]},
+                  "sources": {"plant": f"stage-identify fit of {record.label} ({summary['method']}, "
+                                       f"free: {', '.join(result.free)})"}}
+        outputs.append((Path(args.output), json.dumps(json_safe(preset), indent=2, allow_nan=False)))
+        summary["preset_file"] = str(args.output)
+    if args.plot:
+        from stage_control.identification.plots import plot_frf
+        summary["plots"] = plot_frf(estimates, result, args.plot, record.sample_time)
+    for path, text in outputs:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(path.suffix + ".partial")
+        partial.write_text(text + "\n")
+        partial.replace(path)
+    return summary
+
+
+def command_breakaway(args) -> dict:
+    records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
+    if not records:
+        raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
+    ramps = []
+    for record in records:
+        resolution = args.resolution or get_preset(record.preset or "nano_stage").load_encoder.resolution
+        ramps.append(friction_id.breakaway(record.force, record.carriage, record.sample_time, resolution,
+                                           args.slip_velocity))
+    summary = {"ramps": [r.as_dict() for r in ramps]}
+    for direction, key in ((1, "static_friction_pos_n"), (-1, "static_friction_neg_n")):
+        values = [r.global_slip_n for r in ramps if r.direction == direction and math.isfinite(r.global_slip_n)]
+        summary[key] = float(np.mean(values)) if values else math.nan
+    if args.plot:
+        from stage_control.identification.plots import plot_breakaway
+        summary["plots"] = plot_breakaway(records, ramps, args.plot)
+    return summary
+
+
+def command_friction_curve(args) -> dict:
+    records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
+    points = [friction_id.steady_point(r.force, r.carriage, r.sample_time, args.settle_fraction)
+              for r in records]
+    if len(points) < 3:
+        raise AnalysisError(f"friction-curve needs at least 3 constant-velocity goals; found {len(points)}")
+    velocity, force = (np.array(v) for v in zip(*points))
+    static = tuple(args.static) if args.static else None
+    curves = friction_id.fit_friction_curve(velocity, force, static=static)
+    summary = {"points": [{"velocity_m_per_s": v, "force_n": f} for v, f in points],
+               "directions": [c.as_dict() for c in curves]}
+    for key, field in (("coulomb_friction_n", "coulomb_n"), ("static_friction_n", "static_n"),
+                       ("viscous_ns_per_m", "viscous_ns_per_m"),
+                       ("stribeck_velocity_m_per_s", "stribeck_velocity_m_per_s")):
+        summary[key] = float(np.mean([getattr(c, field) for c in curves]))
+    if args.plot:
+        from stage_control.identification.plots import plot_friction_curve
+        summary["plots"] = plot_friction_curve(velocity, force, curves, args.plot)
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stage-identify", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(name, help_text):
+        command = sub.add_parser(name, help=help_text)
+        command.add_argument("bags", nargs="+", help="bag folders or folders of bags")
+        command.add_argument("--json", action="store_true", help="print one JSON object")
+        command.add_argument("--plot", metavar="DIR", help="write PNG figures into DIR")
+        return command
+
+    for name, text in (("frf", "closed-loop FRF and the fitted 2-mass model"),
+                       ("fit", "as frf, and write the fitted model as a preset file")):
+        command = common(name, text)
+        command.add_argument("--goal", type=int, help="goal id (default: the last goal with an excitation)")
+        command.add_argument("--frame-length", type=int, help="Welch frame (samples; default a tenth of the record)")
+        command.add_argument("--overlap", type=int, help="Welch overlap (samples; default half a frame)")
+        command.add_argument("--band", type=finite_float(0.0, strict_low=True, unit="Hz"), nargs=2,
+                             metavar=("LOW", "HIGH"), help="fit band (Hz)")
+        command.add_argument("--free", default="stiffness,damping",
+                             help="fitted parameters, comma separated: " + ", ".join(fit.PARAMETERS))
+        command.add_argument("--weighting", choices=fit.WEIGHTINGS, default="variance")
+        command.add_argument("--initial-preset", choices=sorted(PRESETS),
+                             help="start values and fixed parameters (default: the bag's preset)")
+        command.add_argument("--start", metavar="NAME=VALUE,...",
+                             help="start values that override the preset's (SI units), e.g. "
+                                  "stiffness=2e6,damping=300")
+        if name == "fit":
+            command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
+            command.add_argument("--name", help="name of the written preset")
+    command = common("breakaway", "static friction from open-loop force ramps")
+    command.add_argument("--resolution", type=finite_float(0.0, strict_low=True, unit="m"),
+                         help="encoder count (m; default: the bag's preset's carriage encoder)")
+    command.add_argument("--slip-velocity", type=finite_float(0.0, strict_low=True, unit="m/s"),
+                         default=1e-6, help="speed that counts as sliding (m/s)")
+    command = common("friction-curve", "friction characteristic from constant-velocity runs")
+    command.add_argument("--settle-fraction", type=finite_float(0.0, 0.99), default=0.3,
+                         help="leading part of each run left out (fraction)")
+    command.add_argument("--static", type=finite_float(0.0, strict_low=True, unit="N"), nargs=2,
+                         metavar=("POS", "NEG"), help="static friction per direction (N), e.g. from breakaway")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.plot:
+        from stage_control.plotting import require_matplotlib
+        problem = require_matplotlib()
+        if problem:
+            print(problem, file=sys.stderr)
+            return 2
+    try:
+        if args.command in ("frf", "fit"):
+            summary = command_frf(args, write_preset=args.command == "fit")
+        elif args.command == "breakaway":
+            summary = command_breakaway(args)
+        else:
+            summary = command_friction_curve(args)
+    except (AnalysisError, ValueError, FileNotFoundError) as error:
+        print(f"stage-identify {args.command}: {error}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(json_safe(summary), allow_nan=False))
+    else:
+        for key, value in summary.items():
+            if not isinstance(value, (list, dict)):
+                print(f"{key}: {value}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
