@@ -1,0 +1,134 @@
+"""Identification through the running nodes and recorded bags (nano_stage simulated, truth known).
+
+One bring-up with the recorder runs, in this order: three constant-velocity runs
+upwards, a force ramp up and one down (breakaway), three constant-velocity runs
+downwards, and a 6 s noise experiment at 0.1 mm/s under PD (Sec. 2.3.1).  The
+bags are then analysed by the ``stage-identify`` console script.  Lengths are
+chosen for the ~200 lockstep samples/s of the one-process-per-node stage on the
+shared machine: about 11 s of stage time in all.  (The in-process tests of
+test_identification.py use the full 40 s record of Table 2.2.)
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from ros_helpers import RosProbe, bin_path, fresh_domain, start_nodes, stop
+from stage_control import interface
+from stage_sim.presets import get_preset
+
+NANO = get_preset("nano_stage")
+PD = {"strategy": "pd", "kp": 1.0e7, "kd": 2.0e3, "ki": 0.0}
+LAW = NANO.plant.friction[0]
+
+
+def _identify(*args) -> dict:
+    done = subprocess.run([bin_path("stage-identify"), *args, "--json"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("identification")
+    folders = {name: root / name for name in ("cv", "ramps", "noise")}
+    domain = fresh_domain()
+    nodes = start_nodes(domain, record_dir=root / "all")
+    probe = RosProbe(domain, "identification_test")
+    from stage_control.client import StageClient
+    client = StageClient(probe.node, executor=probe.executor)
+    answers = {}
+    position = NANO.start
+    try:
+        assert client.wait_for_server(30.0)
+        topic = f"/stage/{interface.CONTROLLER_STATE}"
+        assert probe.spin_until(lambda: probe.node.count_subscribers(topic) >= 1, 30.0)
+
+        def run(name, target, **settings):
+            answer = client.request_move(target, **PD, **settings)
+            assert answer.accepted, (name, answer.reason)
+            result = client.wait_result(answer.goal_id, 120.0)
+            assert result is not None and result["code"] == interface.SUCCEEDED, (name, result)
+            assert result["message"].startswith(f"experiment {settings['experiment']} done")
+            answers.setdefault(name, []).append(answer.goal_id)
+            return result
+
+        refusals = {
+            "output_limit": dict(experiment="noise", excitation_rms=500.0),
+            "Nyquist": dict(experiment="noise", excitation_band_high=700.0),
+            "fewer than 2 periods": dict(experiment="multisine", multisine_period=20.0),
+            "ramp_force_max": dict(experiment="force_ramp", ramp_force_max=1.0e3),
+            "experiment=": dict(experiment="chirp"),
+        }
+        for words, settings in refusals.items():
+            answer = client.request_move(1.0e-3, **PD, **settings)
+            assert not answer.accepted and words in answer.reason, (words, answer.reason)
+        for speed, seconds in ((5e-5, 0.6), (2e-4, 0.6), (1e-3, 0.6)):
+            position += speed * seconds
+            run("cv", position, experiment="constant_velocity", experiment_velocity=speed)
+        for direction in (1, -1):
+            result = run("ramps", position + direction * 2e-6, experiment="force_ramp",
+                         ramp_rate=20.0, ramp_force_max=15.0)
+            position = result["final_error_m"] + position + direction * 2e-6
+        for speed, seconds in ((5e-5, 0.5), (2e-4, 0.5), (1e-3, 0.5)):
+            position -= speed * seconds
+            run("cv", position, experiment="constant_velocity", experiment_velocity=speed)
+        run("noise", position + 6e-4, experiment="noise", excitation_rms=2.0, excitation_band_low=1.0,
+            excitation_band_high=450.0, experiment_velocity=1e-4)
+    finally:
+        probe.close()
+        outputs = {name: stop(process) for name, process in nodes.items()}
+    assert all(code == 0 for code, _, _ in outputs.values()), outputs
+    for name, goal_ids in answers.items():
+        folders[name].mkdir()
+        for goal_id in goal_ids:
+            (bag,) = (root / "all").glob(f"*_goal{goal_id:04d}_*")
+            bag.rename(folders[name] / bag.name)
+    return folders
+
+
+def test_noise_experiment_gives_resonance_stiffness_and_damping(bags, tmp_path):
+    from stage_control.identification import fit
+    truth = fit.linear_plant(fit.parameter_values(NANO.plant))
+    # start far from the truth: k 1.5x, d 0.5x
+    start = f"stiffness={1.5 * truth.stiffness},damping={0.5 * truth.damping}"
+    summary = _identify("frf", str(bags["noise"]), "--start", start, "--plot", str(tmp_path / "plots"))
+    assert summary["method"] == "three_point"
+    assert abs(summary["resonance_hz"] / fit.resonance_hz(truth) - 1.0) < 0.03
+    assert abs(summary["k_fit"] / truth.stiffness - 1.0) < 0.10
+    assert abs(summary["d_fit"] / truth.damping - 1.0) < 0.30
+    assert summary["coherence_min_near_resonance"] > 0.9
+    assert (tmp_path / "plots" / "frf_bode.png").stat().st_size > 0
+    preset_file = tmp_path / "fitted.json"
+    written = _identify("fit", str(bags["noise"]), "--start", start, "--output", str(preset_file))
+    assert written["preset_file"] == str(preset_file)
+    simulated = subprocess.run([bin_path("stage-simulate"), "--preset-file", str(preset_file),
+                                "--duration", "1", "--json"], capture_output=True, text=True, timeout=120)
+    assert simulated.returncode == 0, simulated.stderr
+    assert json.loads(simulated.stdout)["preset"] == "nano_stage_identified"
+
+
+def test_breakaway_and_friction_curve_from_the_recorded_runs(bags):
+    breakaway = _identify("breakaway", str(bags["ramps"]))
+    assert abs(breakaway["static_friction_pos_n"] / LAW.static_pos - 1.0) < 0.05
+    assert abs(breakaway["static_friction_neg_n"] / LAW.static_neg - 1.0) < 0.05
+    curve = _identify("friction-curve", str(bags["cv"]), "--static",
+                      str(breakaway["static_friction_pos_n"]), str(breakaway["static_friction_neg_n"]))
+    viscous = sum(NANO.plant.ground_damping) + LAW.viscous
+    for direction in curve["directions"]:
+        coulomb = LAW.coulomb_pos if direction["direction"] > 0 else LAW.coulomb_neg
+        assert abs(direction["coulomb_n"] / coulomb - 1.0) < 0.05, direction
+        assert abs(direction["viscous_ns_per_m"] / viscous - 1.0) < 0.10, direction
+
+
+def test_bags_without_what_the_analysis_needs_are_refused_and_nothing_is_written(bags, tmp_path):
+    output = tmp_path / "never.json"
+    done = subprocess.run([bin_path("stage-identify"), "fit", str(bags["cv"]), "--output", str(output)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "excitation" in done.stderr and not output.exists()
+    done = subprocess.run([bin_path("stage-identify"), "frf", str(tmp_path)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2 and "metadata.yaml" in done.stderr
