@@ -332,3 +332,61 @@ def test_bad_preset_files_are_refused_naming_the_field(tmp_path, content, messag
     path.write_text(content)
     with pytest.raises(ValueError, match=message):
         load_preset_file(path)
+
+
+# ---- experiment plans (what the controller node samples) -----------------------------------
+
+def _settings(**changes):
+    from stage_control.identification import experiment
+    settings = experiment.default_settings(1e-3, 188.5)
+    settings.update(changes)
+    return settings
+
+
+def test_a_noise_plan_runs_at_its_velocity_to_the_setpoint_with_its_excitation():
+    from stage_control.identification import experiment
+    plan = experiment.plan(_settings(experiment="noise", excitation_rms=2.0, experiment_velocity=1e-4),
+                           start=1e-3, setpoint=1.5e-3, sample_time=1e-3, force_limit=188.5, start_time=2.0)
+    assert plan.samples == 5001 and math.isclose(plan.reference.end_time, 7.0)
+    assert math.isclose(plan.reference.sample(4.5).position, 1e-3 + 2.5e-4)
+    assert plan.reference.sample(4.5).velocity == 1e-4 and plan.reference.sample(9.0).position == 1.5e-3
+    assert math.isclose(np.sqrt(np.mean(plan.injected ** 2)), 2.0, rel_tol=1e-9)
+    assert plan.excitation(-1) == 0.0 and plan.excitation(plan.samples) == 0.0
+    assert not plan.done(plan.samples - 2, 0.0) and plan.done(plan.samples - 1, 0.0)
+
+
+def test_a_multisine_plan_repeats_and_is_found_again_in_the_record():
+    from stage_control.identification import experiment
+    plan = experiment.plan(_settings(experiment="multisine", multisine_period=0.5, excitation_band_high=200.0),
+                           start=0.0, setpoint=3e-4, sample_time=1e-3, force_limit=188.5)
+    found = excitation.detect_multisine(plan.injected, 1e-3)
+    assert found.period_samples == 500 and found.bins[0] == 1 and found.bins[-1] == 100
+    assert np.allclose(found.period(), plan.injected[:500], atol=1e-9)
+    assert plan.summary["crest_factor"] > 1.0
+    assert excitation.detect_multisine(excitation.band_limited_noise(3000, 1e-3, 1.0, (1.0, 100.0)), 1e-3) is None
+
+
+def test_a_force_ramp_plan_rises_and_ends_by_distance_or_force():
+    from stage_control.identification import experiment
+    plan = experiment.plan(_settings(experiment="force_ramp", ramp_rate=20.0, ramp_force_max=15.0),
+                           start=1e-3, setpoint=1e-3 - 2e-6, sample_time=1e-3, force_limit=188.5)
+    assert plan.open_loop_force(100) == pytest.approx(-2.0) and plan.open_loop_force(10000) == -15.0
+    assert not plan.done(10, 1e-3 - 1e-6) and plan.done(10, 1e-3 - 2e-6) and plan.done(750, 1e-3)
+
+
+@pytest.mark.parametrize("changes, setpoint, words", [
+    (dict(experiment="chirp"), 1e-3, "experiment="),
+    (dict(experiment="noise", excitation_rms=100.0), 1e-3, "output_limit"),
+    (dict(experiment="noise", excitation_band_high=600.0), 1e-3, "Nyquist"),
+    (dict(experiment="noise", excitation_rms=-1.0), 1e-3, "excitation_rms"),
+    (dict(experiment="multisine", multisine_period=8.0), 1e-3, "fewer than 2 periods"),
+    (dict(experiment="force_ramp", ramp_force_max=500.0), 1e-3, "ramp_force_max"),
+    (dict(experiment="constant_velocity", experiment_velocity=1e-7), 1e-3, "longer than 3600"),
+    (dict(experiment="constant_velocity"), 0.0, "must differ"),
+    (dict(experiment="noise", multisine_grid="octave"), 1e-3, "multisine_grid"),
+])
+def test_bad_experiment_settings_are_refused_naming_the_field(changes, setpoint, words):
+    from stage_control.identification import experiment
+    with pytest.raises(ValueError, match=words):
+        experiment.plan(_settings(**changes), start=0.0, setpoint=setpoint, sample_time=1e-3,
+                        force_limit=188.5)

@@ -143,7 +143,7 @@ def detect_multisine(values, sample_time: float, tolerance: float = 1e-9) -> Mul
 
     The period is the smallest shift ``N`` (at most half the record) with
     ``|x[n + N] - x[n]| <= tolerance max|x|`` for every ``n``; bins, amplitudes
-    and phases come from the DFT of the last whole period.
+    and phases (relative to the first sample) come from the DFT of the first period.
     """
     values = np.asarray(values, dtype=float)
     scale = np.max(np.abs(values)) if len(values) else 0.0
@@ -156,7 +156,7 @@ def detect_multisine(values, sample_time: float, tolerance: float = 1e-9) -> Mul
     else:
         return None
     period = int(shift)
-    one = values[len(values) - period * (len(values) // period):][:period]
+    one = values[:period]
     spectrum = np.fft.rfft(one)
     bins = np.flatnonzero(np.abs(spectrum) > 1e-6 * np.max(np.abs(spectrum)))
     bins = bins[(bins > 0) & (bins < period / 2)]
