@@ -11,7 +11,10 @@ Subcommands, each on bags recorded during the controller's experiment modes
 * ``breakaway``: every goal is one open-loop force ramp;
 * ``friction-curve``: every goal is one constant-velocity run.
 
-``--json`` prints one object; ``--plot DIR`` writes PNG figures.  A bag that
+``--run`` first brings the stage up (``stage-bringup CONFIG --record-dir DIR``
+as a subprocess), runs the subcommand's experiments through the client and
+analyses the bags it recorded.  ``--json`` prints one object; ``--plot DIR``
+writes PNG figures.  A bag that
 lacks what the analysis needs exits with status 2 and a message naming it;
 nothing is written then.
 """
@@ -184,15 +187,88 @@ def command_friction_curve(args) -> dict:
     return summary
 
 
+def _experiment_requests(args, start: float) -> list[dict]:
+    """The requests ``--run`` sends for the subcommand, from the position held at bring-up."""
+    pd = {"strategy": "pd", "kp": args.kp, "kd": args.kd, "ki": 0.0}
+    if args.command in ("frf", "fit"):
+        kind = "multisine" if args.multisine else "noise"
+        return [{"target": start + args.velocity * args.seconds, **pd, "experiment": kind,
+                 "excitation_rms": args.rms, "experiment_velocity": args.velocity,
+                 "excitation_band_low": args.excitation_band[0],
+                 "excitation_band_high": args.excitation_band[1]}]
+    if args.command == "breakaway":
+        return [{"target": start + direction * args.ramp_distance, **pd, "experiment": "force_ramp",
+                 "ramp_rate": args.ramp_rate, "ramp_force_max": args.ramp_force_max}
+                for direction in (1.0, -1.0)]
+    requests, position = [], start
+    for sign in (1.0, -1.0):
+        for speed in args.velocities:
+            position += sign * speed * args.seconds
+            requests.append({"target": position, **pd, "experiment": "constant_velocity",
+                             "experiment_velocity": speed})
+    return requests
+
+
+def run_experiments(args, folder: Path) -> None:
+    """Bring the stage up recording into ``folder``, run the experiments, shut it down."""
+    import os
+    import signal
+    import subprocess
+
+    if args.config not in PRESETS:
+        raise AnalysisError(f"--config={args.config!r}: --run needs a shipped setup name "
+                            f"({', '.join(sorted(PRESETS))}) to know where the stage starts")
+    bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), args.config,
+                                "--record-dir", str(folder)], env=dict(os.environ),
+                               stdout=sys.stderr.fileno())   # stdout stays one JSON object
+    import rclpy
+    from stage_control.client import StageClient
+    rclpy.init()
+    node = rclpy.create_node("stage_identify")
+    try:
+        client = StageClient(node)
+        if not client.wait_for_server(60.0):
+            raise AnalysisError("--run: the controller did not come up within 60 s")
+        recorder_ready = client.spin_until(
+            lambda: node.count_subscribers(f"/stage/{interface.CONTROLLER_STATE}") >= 1, 60.0)
+        if not recorder_ready:
+            raise AnalysisError("--run: the recorder did not come up within 60 s")
+        for request in _experiment_requests(args, get_preset(args.config).start):
+            answer = client.request_move(request.pop("target"), **request)
+            if not answer.accepted:
+                raise AnalysisError(f"--run: experiment refused: {answer.reason}")
+            result = client.wait_result(answer.goal_id, args.run_timeout)
+            if result is None or result.get("code") != interface.SUCCEEDED:
+                raise AnalysisError(f"--run: experiment goal {answer.goal_id} ended with {result}")
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        bringup.send_signal(signal.SIGINT)
+        try:
+            bringup.wait(60.0)
+        except subprocess.TimeoutExpired:
+            bringup.kill()
+            bringup.wait()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-identify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(name, help_text):
         command = sub.add_parser(name, help=help_text)
-        command.add_argument("bags", nargs="+", help="bag folders or folders of bags")
+        command.add_argument("bags", nargs="+", help="bag folders or folders of bags (with --run: "
+                             "the folder to record into)")
         command.add_argument("--json", action="store_true", help="print one JSON object")
         command.add_argument("--plot", metavar="DIR", help="write PNG figures into DIR")
+        run = command.add_argument_group("--run: bring up the stage and record the experiments first")
+        run.add_argument("--run", action="store_true")
+        run.add_argument("--config", default="nano_stage", help="shipped setup of stage-bringup")
+        run.add_argument("--kp", type=finite_float(0.0, strict_low=True, unit="N/m"), default=1.0e7,
+                         help="stabilising PD, N/m")
+        run.add_argument("--kd", type=finite_float(0.0, unit="N s/m"), default=2.0e3, help="N s/m")
+        run.add_argument("--run-timeout", type=finite_float(0.0, strict_low=True, unit="s"),
+                         default=600.0, help="wall seconds per experiment")
         return command
 
     for name, text in (("frf", "closed-loop FRF and the fitted 2-mass model"),
@@ -211,6 +287,15 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--start", metavar="NAME=VALUE,...",
                              help="start values that override the preset's (SI units), e.g. "
                                   "stiffness=2e6,damping=300")
+        command.add_argument("--seconds", type=finite_float(0.0, 3600.0, strict_low=True, unit="s"),
+                             default=40.0, help="--run: record length (s; Table 2.2: 40)")
+        command.add_argument("--velocity", type=finite_float(0.0, strict_low=True, unit="m/s"),
+                             default=1.0e-4, help="--run: carrier velocity (m/s)")
+        command.add_argument("--rms", type=finite_float(0.0, strict_low=True, unit="N"), default=2.0,
+                             help="--run: excitation rms (N)")
+        command.add_argument("--excitation-band", type=finite_float(0.0, strict_low=True, unit="Hz"),
+                             nargs=2, default=(1.0, 450.0), metavar=("LOW", "HIGH"))
+        command.add_argument("--multisine", action="store_true", help="--run: a multisine, not noise")
         if name == "fit":
             command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
             command.add_argument("--name", help="name of the written preset")
@@ -219,11 +304,21 @@ def build_parser() -> argparse.ArgumentParser:
                          help="encoder count (m; default: the bag's preset's carriage encoder)")
     command.add_argument("--slip-velocity", type=finite_float(0.0, strict_low=True, unit="m/s"),
                          default=1e-6, help="speed that counts as sliding (m/s)")
+    command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
+                         help="--run: force ramp rate (N/s)")
+    command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
+                         default=50.0, help="--run: highest ramp force (N)")
+    command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
+                         default=2e-6, help="--run: the ramp ends after this travel (m)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")
     command.add_argument("--settle-fraction", type=finite_float(0.0, 0.99), default=0.3,
                          help="leading part of each run left out (fraction)")
     command.add_argument("--static", type=finite_float(0.0, strict_low=True, unit="N"), nargs=2,
                          metavar=("POS", "NEG"), help="static friction per direction (N), e.g. from breakaway")
+    command.add_argument("--velocities", type=finite_float(0.0, strict_low=True, unit="m/s"), nargs="+",
+                         default=[5e-5, 2e-4, 1e-3], help="--run: run velocities (m/s), each both ways")
+    command.add_argument("--seconds", type=finite_float(0.0, 3600.0, strict_low=True, unit="s"),
+                         default=0.6, help="--run: length of each run (s)")
     return parser
 
 
@@ -237,6 +332,13 @@ def main(argv: list[str] | None = None) -> int:
             print(problem, file=sys.stderr)
             return 2
     try:
+        if args.run:
+            if len(args.bags) != 1:
+                raise AnalysisError("--run records into one folder: give exactly one")
+            folder = Path(args.bags[0])
+            if folder.exists() and any(folder.iterdir()):
+                raise AnalysisError(f"--run: {folder} is not empty; record into a new folder")
+            run_experiments(args, folder)
         if args.command in ("frf", "fit"):
             summary = command_frf(args, write_preset=args.command == "fit")
         elif args.command == "breakaway":
