@@ -188,7 +188,10 @@ def test_refused_requests_change_nothing_and_accepted_ones_exactly_what_they_sai
     expected = dict(before)
     for group in entries:
         for parameter in group:
-            expected[parameter.name] = parameter_value_to_python(parameter.value)
+            value = parameter_value_to_python(parameter.value)
+            if isinstance(before.get(parameter.name), float) and type(value) is int:
+                value = float(value)  # an integer accepted for a double parameter is stored as a double
+            expected[parameter.name] = value
     for result in results:
         assert result.successful or result.reason, "a refusal must say why"
         OUTCOMES["accepted" if result.successful else "refused"] += 1

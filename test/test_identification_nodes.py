@@ -2,10 +2,11 @@
 
 One bring-up with the recorder runs, in this order: three constant-velocity runs
 upwards, a force ramp up and one down (breakaway), three constant-velocity runs
-downwards, and a 6 s noise experiment at 0.1 mm/s under PD (Sec. 2.3.1).  The
+downwards, a 6 s noise experiment at 0.1 mm/s under PD (Sec. 2.3.1) and a 3 s multisine
+(six periods of 0.5 s).  The
 bags are then analysed by the ``stage-identify`` console script.  Lengths are
 chosen for the ~200 lockstep samples/s of the one-process-per-node stage on the
-shared machine: about 11 s of stage time in all.  (The in-process tests of
+shared machine: about 14 s of stage time in all.  (The in-process tests of
 test_identification.py use the full 40 s record of Table 2.2.)
 """
 from __future__ import annotations
@@ -34,7 +35,7 @@ def _identify(*args) -> dict:
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory):
     root = tmp_path_factory.mktemp("identification")
-    folders = {name: root / name for name in ("cv", "ramps", "noise")}
+    folders = {name: root / name for name in ("cv", "ramps", "noise", "multisine")}
     domain = fresh_domain()
     nodes = start_nodes(domain, record_dir=root / "all")
     probe = RosProbe(domain, "identification_test")
@@ -78,6 +79,10 @@ def bags(tmp_path_factory):
             run("cv", position, experiment="constant_velocity", experiment_velocity=speed)
         run("noise", position + 6e-4, experiment="noise", excitation_rms=2.0, excitation_band_low=1.0,
             excitation_band_high=450.0, experiment_velocity=1e-4)
+        position += 6e-4
+        run("multisine", position + 3e-4, experiment="multisine", excitation_rms=2.0,
+            excitation_band_low=2.0, excitation_band_high=450.0, multisine_period=0.5,
+            experiment_velocity=1e-4)
     finally:
         probe.close()
         outputs = {name: stop(process) for name, process in nodes.items()}
@@ -109,6 +114,21 @@ def test_noise_experiment_gives_resonance_stiffness_and_damping(bags, tmp_path):
                                 "--duration", "1", "--json"], capture_output=True, text=True, timeout=120)
     assert simulated.returncode == 0, simulated.stderr
     assert json.loads(simulated.stdout)["preset"] == "nano_stage_identified"
+
+
+def test_multisine_experiment_is_analysed_by_lpm_with_less_variance_than_welch(bags):
+    from stage_control.identification import fit
+    truth = fit.linear_plant(fit.parameter_values(NANO.plant))
+    summary = _identify("frf", str(bags["multisine"]), "--start",
+                        f"stiffness={1.5 * truth.stiffness},damping={0.5 * truth.damping}")
+    assert summary["methods"] == ["lpm", "three_point"] and summary["method"] == "lpm"
+    assert abs(summary["resonance_hz"] / fit.resonance_hz(truth) - 1.0) < 0.03
+    assert abs(summary["k_fit"] / truth.stiffness - 1.0) < 0.10
+    assert abs(summary["d_fit"] / truth.damping - 1.0) < 0.30
+    print(f"LPM / Welch variance near the resonance, same 3 s record: "
+          f"{summary['lpm_over_welch_variance']:.3f}")
+    assert summary["lpm_over_welch_variance"] < 1.0
+    assert summary["crest_factor"] > 1.0
 
 
 def test_breakaway_and_friction_curve_from_the_recorded_runs(bags):
