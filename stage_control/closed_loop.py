@@ -9,7 +9,7 @@ timing of :mod:`stage_control.simulation`: at sample ``k`` (``t_k = k Ts``)
    noise drawn beforehand by :func:`stage_sim.encoder.noise_sequence`);
 2. the controller of the lane's strategy forms the force, as the classes of
    :mod:`stage_control.controllers` do and with the same compiled functions:
-   windowed difference velocities, the jump map / jump set / flow set / flow
+   windowed difference velocities, the stick test's count-interval velocity, the jump map / jump set / flow set / flow
    map of the reset strategies (3.13, :mod:`~stage_control.controllers.reset_pid`),
    the switching conditions (4.20, :mod:`~stage_control.controllers.switched`),
    derivative filter, saturation and the integral flow with anti-windup
@@ -39,7 +39,8 @@ import numpy as np
 from stage_control.controllers import laws as controllers_laws, reset_pid, switched
 from stage_control.controllers.config import ANTIWINDUP, INTERNAL_FORCE_SOURCES, STRATEGIES, ControllerConfig
 from stage_control.controllers.laws import (
-    difference_velocity, integral_flow, low_pass, saturate, second_difference)
+    count_interval_velocity, difference_velocity, integral_flow, low_pass, saturate, second_difference,
+    stick_hold_samples)
 from stage_control.controllers.reset_pid import HybridState, flow_map, in_flow_set, in_jump_set, jump_map
 from stage_control.controllers.switched import (
     internal_force_from_acceleration, internal_force_from_model, switching_condition)
@@ -72,8 +73,8 @@ EVENT_VALUES = 4
  COUPLING_STIFFNESS, COUPLING_DAMPING, OUTPUT_LIMIT, INTEGRAL_LIMIT, TRACKING_TIME, FILTER_GAIN) = range(17)
 GAIN_COLUMNS = 17
 #: columns of a lane's integer settings
-STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE = range(4)
-FLAG_COLUMNS = 4
+STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD = range(5)
+FLAG_COLUMNS = 5
 FORCE_FROM_ACCELERATION, FORCE_FROM_MODEL = range(len(INTERNAL_FORCE_SOURCES))
 #: columns of the recorded signals
 (MEASURED_MOTOR, MEASURED_LOAD, FORCE, PROPORTIONAL, INTEGRAL, DERIVATIVE) = range(6)
@@ -100,6 +101,7 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
     flags[ANTIWINDUP_STRATEGY] = ANTIWINDUP.index(config.antiwindup)
     flags[VELOCITY_WINDOW] = config.velocity_window
     flags[INTERNAL_FORCE_SOURCE] = INTERNAL_FORCE_SOURCES.index(config.internal_force_source)
+    flags[STICK_HOLD] = stick_hold_samples.py_func(config.stick_time, sample_time)
     return gains, flags
 
 
@@ -139,6 +141,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     strategy = flags[lane, STRATEGY]
     antiwindup = flags[lane, ANTIWINDUP_STRATEGY]
     window = flags[lane, VELOCITY_WINDOW]
+    stick_hold = flags[lane, STICK_HOLD]
     from_model = flags[lane, INTERNAL_FORCE_SOURCE] == FORCE_FROM_MODEL
     kp, ki, kd, kd_motor, alpha, eta1, eta2 = g[KP], g[KI], g[KD], g[KD_MOTOR], g[ALPHA], g[ETA1], g[ETA2]
     pd_kp, pd_kd, friction_level, motor_mass = g[PD_KP], g[PD_KD], g[FRICTION_LEVEL], g[MOTOR_MASS]
@@ -158,6 +161,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     load_history = np.empty(window + 1)
     motor_history = np.empty(window + 1)
     load_count = motor_count = 0
+    stick_changed_at, stick_held, stick_unchanged, stick_interval = 0.0, 0.0, -1, 0
     filtered = 0.0
     filter_started = False
     switched = False
@@ -224,6 +228,10 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
             load_velocity = difference_velocity(load_history[load_count - 1], load_history[0],
                                                 load_count - 1, sample_time)
             relative_velocity = load_velocity - reference_rate
+            stick_velocity, stick_changed_at, stick_held, stick_unchanged, stick_interval = (
+                count_interval_velocity(measured_load, stick_changed_at, stick_held, stick_unchanged,
+                                        stick_interval, stick_hold, sample_time))
+            stick_relative = stick_velocity - reference_rate
             motor_relative = math.nan
             if needs_motor:
                 motor_count = _push(motor_history, motor_count, measured_motor)
@@ -232,13 +240,13 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
             flowing = True
             if resets:
                 # jump map on the jump set (3.13a-b), then flow only on the flow set (3.13c)
-                q = HybridState(-ki * error, -kp * error + integral, relative_velocity)
+                q = HybridState(-ki * error, -kp * error + integral, stick_relative)
                 if in_jump_set(q, eta1, eta2):
                     after = jump_map(q, alpha)
                     integral = saturate(after.phi + kp * error, integral_limit)
                     event = RESET_EVENT
                     values = (q.zeta, q.phi, after.phi, q.velocity)
-                    q = HybridState(-ki * error, -kp * error + integral, relative_velocity)
+                    q = HybridState(-ki * error, -kp * error + integral, stick_relative)
                 flowing = in_flow_set(q, eta1, eta2)
                 rate = flow_map(q)
             else:
@@ -357,14 +365,17 @@ class LoopSetup:
 
     @classmethod
     def from_preset(cls, preset: Preset, reference_position: np.ndarray,
-                    reference_velocity: np.ndarray) -> "LoopSetup":
+                    reference_velocity: np.ndarray, sample_time: float | None = None) -> "LoopSetup":
         """The setup of ``preset`` for these reference samples, its encoders' noise drawn for every sample.
 
         Every lane reads the same noise, that of a single run with the preset's seeds.
+        ``sample_time`` (s) replaces the preset's; the plant still takes the
+        preset's number of substeps per sample.
         """
         samples = len(reference_position)
-        return cls(PlantArrays.from_plant(preset.plant, preset.sample_time / preset.substeps),
-                   preset.plant.dof, preset.substeps, preset.sample_time,
+        sample_time = preset.sample_time if sample_time is None else float(sample_time)
+        return cls(PlantArrays.from_plant(preset.plant, sample_time / preset.substeps),
+                   preset.plant.dof, preset.substeps, sample_time,
                    np.asarray(reference_position, dtype=float), np.asarray(reference_velocity, dtype=float),
                    preset.load_encoder.resolution, preset.load_encoder.offset,
                    preset.motor_encoder.resolution, preset.motor_encoder.offset,

@@ -189,7 +189,8 @@ def simulate(scenario: Scenario) -> Trace:
     reference_position = np.array([s.position for s in samples])
     reference_velocity = np.array([s.velocity for s in samples])
     gains, flags = controller_rows(scenario.controller, scenario.sample_time)
-    result = run_lanes(LoopSetup.from_preset(preset, reference_position, reference_velocity),
+    result = run_lanes(LoopSetup.from_preset(preset, reference_position, reference_velocity,
+                                             scenario.sample_time),
                        gains[None], flags[None], np.full((1, plant.dof), scenario.start),
                        np.zeros((1, plant.dof)), np.zeros(1), record_every=1)
     signals = {name: result.signals[0, :, column].copy() for column, name in enumerate(SIGNALS)}

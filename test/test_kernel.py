@@ -104,6 +104,8 @@ FEATURES = {
     "integral-limit": dict(integral_limit=0.3),
     "derivative-filter": dict(derivative_filter_time=0.004),
     "velocity-window": dict(velocity_window=5),
+    "stick-time": dict(stick_time=0.02),
+    "fine-sample-time": dict(sample_time=1.0e-4),
 }
 
 

@@ -163,3 +163,13 @@ def test_nano_stage_pid_misses_10_nm_in_120_s_while_reset_alpha_1_settles_in_abo
     assert fast.settled and fast.settling_time_s <= 10.0 and fast.resets >= 1
     _, milder = run("nano_stage", "reset_pid", alpha=0.8, duration=15.0)
     assert milder.settled and milder.settling_time_s > fast.settling_time_s
+
+
+def test_reset_count_converges_as_the_sample_time_shrinks():
+    """single_mass, alpha = 1: the stick test means the same at 1-10 kHz (issue 13: 16 -> 257 with a
+    one-sample difference; 17 at every step in two continuous-time references)."""
+    counts = {ts: run("single_mass", "reset_pid", sample_time=ts, alpha=1.0)[1].resets
+              for ts in (1.0e-3, 5.0e-4, 2.0e-4, 1.0e-4)}
+    finest = counts[1.0e-4]
+    assert all(abs(count - finest) <= 2 for count in counts.values()), counts
+    assert abs(finest - 17) <= 2, counts

@@ -79,6 +79,7 @@ RANGES = {
     "integral_limit": FieldRange(0.0, 1.0e9, "N", open_low=True, unlimited=True),
     "tracking_time": FieldRange(0.0, 1.0e3, "s", open_low=True),
     "velocity_window": FieldRange(1, 1000, "samples", integer=True),
+    "stick_time": FieldRange(0.0, 10.0, "s"),
     "derivative_filter_time": FieldRange(0.0, 10.0, "s"),
     "plant_mass": FieldRange(0.0, 1.0e6, "kg"),
 }
@@ -101,7 +102,9 @@ class ControllerConfig:
     Output: output_limit (N) with an anti-windup strategy; integral_limit (N)
       clamps the integral term separately; tracking_time (s) for back-calculation.
     Signals: velocity_window (samples) of the encoder difference; the D term
-      may be low-pass filtered with derivative_filter_time (s).
+      may be low-pass filtered with derivative_filter_time (s); the stick test
+      of the reset strategies reads zero velocity once the carriage encoder has
+      not counted for stick_time (s, at least one sample).
     plant_mass (kg, 0 = unknown) enables the check of Assumption 1.
     """
 
@@ -125,6 +128,7 @@ class ControllerConfig:
     integral_limit: float = math.inf
     tracking_time: float = 0.1
     velocity_window: int = 1
+    stick_time: float = 1.0e-3
     derivative_filter_time: float = 0.0
     plant_mass: float = 0.0
 

@@ -9,6 +9,8 @@ the switching test of (4.20) in :mod:`~stage_control.controllers.switched`.
 """
 from __future__ import annotations
 
+import math
+
 from stage_sim.compiled import kernel_piece, python_twin
 
 from stage_control.controllers.config import ANTIWINDUP
@@ -65,3 +67,32 @@ def low_pass(previous, raw, gain):
     if gain == 1.0:
         return raw
     return previous + gain * (raw - previous)
+
+
+@kernel_piece
+def stick_hold_samples(stick_time, sample_time):
+    """Samples without a count change after which the stick test reads zero velocity (>= 1)."""
+    return max(1, int(math.ceil(stick_time / sample_time - 1.0e-9)))
+
+
+@kernel_piece
+def count_interval_velocity(position, changed_at, held_velocity, unchanged, interval, hold_samples,
+                            sample_time):
+    """One sample of the stick test's velocity estimate (see :mod:`~stage_control.controllers.signals`).
+
+    The state is ``(changed_at, held_velocity, unchanged, interval)``: the
+    reading (m) at the last count change, the velocity (m/s) measured over the
+    interval that ended there, the samples since (-1 before the first sample)
+    and the length of that interval (samples).  The estimate reads zero once
+    the samples since the last change reach ``hold_samples`` and twice the last
+    interval.  Returns ``(velocity, changed_at, held_velocity, unchanged, interval)``.
+    """
+    if unchanged < 0:
+        return 0.0, position, 0.0, 0, 0
+    elapsed = unchanged + 1
+    if position != changed_at:
+        rate = (position - changed_at) / (elapsed * sample_time)
+        return rate, position, rate, 0, elapsed
+    if elapsed >= hold_samples and elapsed >= 2 * interval:
+        return 0.0, changed_at, held_velocity, elapsed, interval
+    return held_velocity, changed_at, held_velocity, elapsed, interval

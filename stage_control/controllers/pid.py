@@ -38,7 +38,8 @@ from stage_control.controllers.laws import integral_flow, saturate
 from stage_sim.compiled import python_twin
 
 _integral_flow, _saturate = python_twin(integral_flow), python_twin(saturate)
-from stage_control.controllers.signals import DifferenceVelocity, FirstOrderLowPass
+from stage_control.controllers.signals import (
+    CountIntervalVelocity, DifferenceVelocity, FirstOrderLowPass)
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ class PidController:
         self.integral = 0.0
         self._load_velocity = DifferenceVelocity(sample_time, config.velocity_window)
         self._motor_velocity = DifferenceVelocity(sample_time, config.velocity_window)
+        self._stick_velocity = CountIntervalVelocity(sample_time, config.stick_time)
         self._derivative_filter = FirstOrderLowPass(sample_time, config.derivative_filter_time)
         self._last_force = 0.0
 
@@ -125,6 +127,7 @@ class PidController:
         self._event_counts = {}
         self._load_velocity.reset()
         self._motor_velocity.reset()
+        self._stick_velocity.reset()
         self._derivative_filter.reset()
         self._last_force = 0.0
 
@@ -141,6 +144,8 @@ class PidController:
                              f"{self.config.strategy!r}; build a new controller instead")
         self.config = config
         self._derivative_filter = FirstOrderLowPass(self.sample_time, config.derivative_filter_time)
+        self._stick_velocity.hold_samples = CountIntervalVelocity(
+            self.sample_time, config.stick_time).hold_samples
 
     def update(self, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
         """One sample: returns the force to hold until the next sample."""
@@ -151,10 +156,12 @@ class PidController:
         error = measurement.load_position - reference.position
         load_velocity = self._load_velocity.update(measurement.load_position)
         relative_velocity = load_velocity - reference.velocity
+        stick_relative = self._stick_velocity.update(measurement.load_position) - reference.velocity
         motor_relative = math.nan
         if self.config.needs_motor_encoder:
             motor_relative = self._motor_velocity.update(measurement.motor_position) - reference.velocity
-        event = self._discrete_step(measurement, error, load_velocity, relative_velocity, motor_relative)
+        event = self._discrete_step(measurement, error, load_velocity, relative_velocity, motor_relative,
+                                    stick_relative)
         gains = self._gains()
         proportional = -gains.kp * error
         derivative = self._derivative_filter.update(
@@ -187,8 +194,11 @@ class PidController:
         """Rate of the integral term, ``i' = -ki e`` (N/s)."""
         return -self._gains().ki * error
 
-    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative):
-        """Jumps of a hybrid strategy before the output is formed; PID has none."""
+    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative,
+                       stick_relative):
+        """Jumps of a hybrid strategy before the output is formed; PID has none.
+
+        ``stick_relative`` (m/s) is the stick test's velocity minus the reference velocity."""
         return None
 
     def _record(self, kind: str, time: float, error: float, **values) -> ControllerEvent:

@@ -5,7 +5,8 @@ measurements and the controller's own integral term ``i``:
 
     zeta = -ki e            generalised position error (N/s)
     phi  = -kp e + i        P plus I force, the force the stage feels in stick (N)
-    v    = y' - r'          load velocity relative to the reference (m/s)
+    v    = y' - r'          load velocity relative to the reference (m/s), from the
+                            count-interval estimate of controllers.signals
 
 Closed loop (per unit mass, as the thesis writes it)::
 
@@ -21,8 +22,8 @@ integrator reset (3.10e), ``z3+ = -alpha z3 - (1 + alpha) kp/ki e``, expressed i
 the integral term: ``i+ = -alpha phi + kp e``.
 
 Reading the four conditions of D: the stage has overshot (``zeta phi <= 0``),
-it has stopped or reverses against the force (``phi v <= 0``; with the windowed
-difference velocity this is exact once the encoder stands still), it is still
+it has stopped or reverses against the force (``phi v <= 0``; the velocity
+reads zero once the encoder has not counted for ``stick_time``), it is still
 outside the accuracy band (``|zeta| >= eta1``, e.g. ``eta1 = ki . 10 nm``) and
 the force is worth resetting (``|phi| >= eta2``).  ``eta2`` must lie below the
 static friction, or ``|phi| <= F_s`` in stick makes D unreachable.
@@ -99,16 +100,17 @@ class ResetPidController(PidController):
         return HybridState(-self.config.ki * error, -self.config.kp * error + self.integral,
                            relative_velocity)
 
-    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative):
+    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative,
+                       stick_relative):
         config = self.config
-        q = self.hybrid_state(error, relative_velocity)
+        q = self.hybrid_state(error, stick_relative)
         event = None
         if _in_jump_set(q, config.eta1, config.eta2):
             after = _jump_map(q, config.alpha)
             self.integral = self._clamp_integral(after.phi + config.kp * error)
             event = self._record("reset", measurement.time, error, zeta=q.zeta, phi_before=q.phi,
                                  phi_after=after.phi, velocity=q.velocity)
-            q = self.hybrid_state(error, relative_velocity)
+            q = self.hybrid_state(error, stick_relative)
         self._state_after_jumps = q
         return event
 

@@ -114,7 +114,8 @@ class SwitchedController(PidController):
         return _internal_force_from_acceleration(self._forces[-1], self._forces[-2], config.motor_mass,
                                                 acceleration)
 
-    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative):
+    def _discrete_step(self, measurement, error, load_velocity, relative_velocity, motor_relative,
+                       stick_relative):
         if self._switched:
             return None
         self._armed = self._armed or load_velocity != 0.0
