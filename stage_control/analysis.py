@@ -162,6 +162,8 @@ class Run:
     state: dict                            # STATE_FIELDS name -> array, this goal's samples
     events: list
     true_state: JointStates | None = None  # the plant's state during the goal (if loaded)
+    held: dict | None = None               # STATE_FIELDS name -> array, samples after the goal
+                                           # (goal id 0, holding its setpoint) until the next goal
 
     @property
     def goal_id(self) -> int:
@@ -218,6 +220,22 @@ class Run:
             dwell=float(goal.get("dwell_s") or 0.0), resets=self.resets(),
             switches=self.switches(), force=self.state["force"])
 
+    def settled_at(self, band: float | None = None) -> float | None:
+        """``settled_at_s`` (stage s) over the goal's samples and the held ones up to the next goal.
+
+        ``None`` if the carriage was outside the band at the last of them (or
+        inside for less than the dwell): in position once, perhaps, but not settled."""
+        if not self.held or not len(self.held["time"]):
+            return self.metrics(band).settled_at_s
+        goal = self.goal
+        time = np.concatenate((self.state["time"], self.held["time"]))
+        measured = np.concatenate((self.state["measured_carriage"], self.held["measured_carriage"]))
+        return compute_metrics(
+            time, measured, float(goal["setpoint_m"]), float(goal.get("start_m", 0.0)),
+            float(goal["reference_end_s"]),
+            band=float(goal.get("band_m") or 1e-8) if band is None else band,
+            dwell=float(goal.get("dwell_s") or 0.0)).settled_at_s
+
     def summary(self, band: float | None = None) -> dict:
         """The JSON object of ``stage-analyze --json`` for this run."""
         controller = dict(self.goal.get("controller") or {})
@@ -234,6 +252,9 @@ class Run:
             "alpha": controller.get("alpha"), "controller": controller,
             "samples": int(len(time)),
             **self.metrics(band).as_dict(),
+            "held_s": float(self.held["time"][-1] - time[-1]) if self.held and len(self.held["time"]) else 0.0,
+            "settled_at_s": self.settled_at(band),
+            "left_band": sum(1 for e in self.events if e.get("kind") == "left_band"),
             "reported": self.result,
         }
 
@@ -356,6 +377,7 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
             if not len(rows):
                 continue
             state = {name: rows[:, i] for i, name in enumerate(fields)}
+            held = _held_after(table, rows[-1, 0], goal_id)
             plant = None
             if joint_states is not None:
                 inside = ((joint_states.time >= rows[0, 0] - STAMP_TOLERANCE_S)
@@ -365,26 +387,45 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
             runs.append(Run(bag=str(path), goal=goals[goal_id], result=results.get(goal_id),
                             run_config=configs, state=state,
                             events=[e for e in events if e.get("goal_id") == goal_id],
-                            true_state=plant))
+                            true_state=plant, held=held))
     return runs
 
 
+def _held_after(table: np.ndarray, last_time: float, goal_id: int) -> dict:
+    """Samples without a goal (goal id 0) after ``last_time`` and before any other goal's sample."""
+    fields = interface.STATE_FIELDS
+    time, ids = table[:, 0], table[:, fields.index("goal_id")]
+    later_goals = time[(time > last_time) & (ids != 0) & (ids != goal_id)]
+    until = later_goals.min() if later_goals.size else np.inf
+    rows = table[(ids == 0) & (time > last_time) & (time < until)]
+    _, unique = np.unique(rows[:, 0], return_index=True)
+    rows = rows[unique]
+    return {name: rows[:, i] for i, name in enumerate(fields)}
+
+
 # -- comparison -------------------------------------------------------------------------------
-COMPARISON_HEADER = (f"{'run':<44} {'strategy':<12} {'alpha':>5} {'code':<9} {'t_s [s]':>9} "
+COMPARISON_HEADER = (f"{'run':<44} {'strategy':<12} {'alpha':>5} {'code':<9} {'t_in [s]':>9} "
+                     f"{'t_s [s]':>9} "
                      f"{'resets':>6} {'e_final[nm]':>11} {'overshoot[nm]':>13} {'sticks':>6} "
                      f"{'cycle':>5}")
 
 
 def comparison_rows(summaries: list[dict]) -> list[str]:
-    """The comparison table (Sec. 3.5.2 style: strategy, alpha, settling time, resets, error)."""
+    """The comparison table (Sec. 3.5.2 style: strategy, alpha, settling time, resets, error).
+
+    ``t_in`` is the first in-position (``in_position_s``), ``t_s`` the settled-for-good
+    time (``settled_at_s`` over the samples up to the next move, from the end of the
+    reference); ``-`` when there is none."""
     rows = [COMPARISON_HEADER]
     for s in summaries:
         alpha = s.get("alpha")
-        settle = s.get("settling_time_s")
+        entered, settled_at = s.get("in_position_s"), s.get("settled_at_s")
+        settle = None if settled_at is None else settled_at - s["reference_end_s"]
         rows.append(
             f"{Path(s['bag']).name[-38:] + '#' + str(s['goal_id']):<44} {s['strategy']:<12} "
             f"{(f'{alpha:.2f}' if isinstance(alpha, (int, float)) else '-'):>5} "
-            f"{(s.get('code') or '-'):<9} {(f'{settle:9.4f}' if settle is not None else '-'):>9} "
+            f"{(s.get('code') or '-'):<9} {(f'{entered:9.4f}' if entered is not None else '-'):>9} "
+            f"{(f'{settle:9.4f}' if settle is not None else '-'):>9} "
             f"{s['resets']:6d} {s['final_error_m'] * 1e9:11.2f} {s['overshoot_m'] * 1e9:13.2f} "
             f"{s['stick_phases']:6d} {'yes' if s['limit_cycle'] else 'no':>5}")
     return rows

@@ -308,6 +308,7 @@ class ControllerNode(StageNode):
 
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None
+        self._band_watch = goal.band_watch() if code == interface.SUCCEEDED else None
         self.result_publisher.publish(json_message(goal.result(code, message, end_time)))
         self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
 
@@ -343,6 +344,7 @@ class ControllerNode(StageNode):
 
     # -- the loop --------------------------------------------------------------------------
     goal: MoveGoal | None = None
+    _band_watch = None   # after SUCCEEDED: the band test until the next move (goal.BandWatch)
     faulted = ""
     fault_count = 0
     _pending_goal = None
@@ -374,8 +376,11 @@ class ControllerNode(StageNode):
             self.count_drop(f"{joint}_reading", f"samples {k + 1}-{self.last_sample} were not "
                             f"the plant's: back to sample {k}")
         self.last_sample = k
-        if self.mode == "lockstep" and self.goal is None and self._pending_goal is None:
-            return  # no move: let time stand still
+        if self._band_watch is not None and not self._band_watch.active(k * self.sample_time):
+            self._band_watch = None
+        if self.mode == "lockstep" and self.goal is None and self._pending_goal is None \
+                and self._band_watch is None:
+            return  # no move and no band to watch: let time stand still
         self._control(k)
 
     def _reading_problem(self, joint: str, message: JointState) -> str:
@@ -442,6 +447,9 @@ class ControllerNode(StageNode):
                 self._finish(interface.FAULT, output.fault, end_time=time)
             return
         if self.goal is None:
+            left = self._band_watch.update(time, carriage) if self._band_watch is not None else None
+            if left is not None:
+                self.event_publisher.publish(json_message(left))
             return
         code = self.goal.update(time, carriage, output.force, resets, switches)
         if time >= self._next_feedback or code is not None:

@@ -7,7 +7,13 @@ enough).  It then ends with ``SUCCEEDED``; a goal still running after its
 timeout ends with ``TIMEOUT``.  The other terminal codes (``PREEMPTED``,
 ``CANCELED``, ``FAULT``) are decided by the node.  The result carries the
 settling metrics of :mod:`stage_control.metrics` computed over the goal's own
-samples, so the bag analysis of the same samples gives the same numbers.  The
+samples, so the bag analysis of the same samples gives the same numbers: at
+``SUCCEEDED`` the goal's samples end at the first in-position, so its
+``in_position_s`` and ``settling_time_s`` agree and ``settled_at_s`` is the
+entry so far.  Whether the stage stays there is known only later: after the
+result a :class:`BandWatch` keeps testing the band until the next move and
+reports every exit (``left_band``), and ``stage-analyze`` computes
+``settled_at_s`` over all samples up to the next move.  The
 announcement and the result both carry the request's ``tag`` and the goal's
 ``start_time_s``, so a client can check that a result answers the goal it saw
 announced.
@@ -77,6 +83,10 @@ class MoveGoal:
             return interface.TIMEOUT
         return None
 
+    def band_watch(self) -> "BandWatch":
+        """The watch that keeps testing this goal's band after it ended in position."""
+        return BandWatch(self.goal_id, self.setpoint, self.band, self.start_time + self.timeout)
+
     def error(self) -> float:
         """Latest carriage error (m), NaN before the first sample."""
         return self.measured[-1] - self.setpoint if self.measured else math.nan
@@ -100,3 +110,36 @@ class MoveGoal:
             else:
                 payload.update(metrics.as_dict())
         return payload
+
+
+@dataclass
+class BandWatch:
+    """The band test of a move that ended in position, kept running until the next move.
+
+    :meth:`update` returns a ``left_band`` event (JSON-ready, as on
+    ``controller/events``) each time the error goes from inside the band to
+    outside; ``exits`` counts them.  The watch lasts to ``until`` (stage s: the
+    end of the goal's timeout), so a lockstep stage keeps its clock running
+    that long after the result.
+    """
+
+    goal_id: int
+    setpoint: float
+    band: float
+    until: float = math.inf
+    inside: bool = True
+    exits: int = 0
+
+    def active(self, time: float) -> bool:
+        """Whether the watch still runs at ``time`` (s)."""
+        return time <= self.until
+
+    def update(self, time: float, measured_carriage: float) -> dict | None:
+        """Test one sample (s, m); the event if the carriage has just left the band."""
+        error = measured_carriage - self.setpoint
+        was_inside, self.inside = self.inside, abs(error) <= self.band
+        if was_inside and not self.inside:
+            self.exits += 1
+            return {"goal_id": self.goal_id, "kind": "left_band", "time_s": time, "error_m": error,
+                    "band_m": self.band, "exits": self.exits}
+        return None

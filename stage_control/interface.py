@@ -18,7 +18,7 @@ MOTOR_ENCODER = "motor_encoder/position"  # sensor_msgs/JointState, one joint "m
 CARRIAGE_ENCODER = "carriage_encoder/position"  # sensor_msgs/JointState, one joint "carriage"
 COMMAND = "command"                       # geometry_msgs/WrenchStamped, force.x in N
 CONTROLLER_STATE = "controller/state"     # std_msgs/Float64MultiArray, layout STATE_FIELDS
-CONTROLLER_EVENTS = "controller/events"   # std_msgs/String, one JSON object per reset/switch
+CONTROLLER_EVENTS = "controller/events"   # std_msgs/String, one JSON object per reset/switch/left_band
 FEEDBACK = "move/feedback"                # std_msgs/String, JSON, >= 10 Hz of stage time
 RESULT = "move/result"                    # std_msgs/String, JSON, latched (action-status QoS)
 GOAL = "move/goal"                        # std_msgs/String, JSON, latched: every accepted goal

@@ -4,11 +4,23 @@ All metrics are computed on the *measured* load position (the carriage
 encoder), which is what the controller and the user see, in simulation and on
 hardware alike.
 
-* Settling time: the run is settled when the error is inside the band from some
-  instant to the end of the run, for at least the dwell time (an in-position
-  window, as stage controllers report it).  The settling time is that instant
-  (the last entry into the band) minus the end of the reference, and zero if the
-  error never left the band after the reference ended.
+* Two criteria of "there":
+
+  - *In position* (``in_position_s``): the first time after the end of the
+    reference that the error entered the band and then stayed inside it for
+    the dwell time (an in-position window, as stage vendors define it; the rule
+    a move's ``SUCCEEDED`` is decided by, :mod:`stage_control.goal`), counted
+    from the end of the reference.  A stage that later leaves the band was
+    still in position once.
+  - *Settled for good* (``settled_at_s``, stage time, and ``settling_time_s``,
+    the same counted from the end of the reference): the run is settled when
+    the error is inside the band from some instant to the end of the samples
+    (for a recorded move: until the next move), for at least the dwell time.
+    That instant is the last entry into the band, or the end of the reference
+    if the error never left the band after it.  ``None`` if the run ends
+    outside the band or inside for less than the dwell.
+
+  A hunting controller can be in position early and never settled.
 * Overshoot: the largest excursion past the target in the direction of the move.
 * Stick phases: runs of identical encoder readings lasting at least
   ``min_stick`` seconds, after the end of the reference.
@@ -36,6 +48,8 @@ class SettlingMetrics:
 
     settled: bool
     settling_time_s: float | None
+    settled_at_s: float | None
+    in_position_s: float | None
     final_error_m: float
     overshoot_m: float
     resets: int
@@ -66,6 +80,26 @@ def settling_time(time, error, reference_end: float, band: float, dwell: float) 
     if time[-1] - entered < dwell:
         return None
     return float(entered - reference_end)
+
+
+def in_position_time(time, error, reference_end: float, band: float, dwell: float) -> float | None:
+    """First entry into the band after ``reference_end`` that held for ``dwell``, from ``reference_end``.
+
+    The rule of :meth:`stage_control.goal.MoveGoal.update`: only samples from
+    the end of the reference on count; ``None`` if no stay lasted the dwell.
+    """
+    time = np.asarray(time, dtype=float)
+    inside = np.abs(np.asarray(error, dtype=float)) <= band
+    after = time >= reference_end
+    time, inside = time[after], inside[after]
+    if not inside.any():
+        return None
+    edges = np.diff(np.concatenate(([0], inside.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    held = time[ends] - time[starts] >= dwell
+    if not held.any():
+        return None
+    return float(time[starts[np.argmax(held)]] - reference_end)
 
 
 def stick_phases(time, position, start_time: float, min_duration: float = MIN_STICK_S):
@@ -130,6 +164,7 @@ def compute_metrics(time, measured_load, target: float, start: float, reference_
     error = measured_load - target
     direction = 1.0 if target >= start else -1.0
     settle = settling_time(time, error, reference_end, band, dwell)
+    in_position = in_position_time(time, error, reference_end, band, dwell)
     sticks, stick_time = stick_phases(time, measured_load, reference_end)
     cycling, amplitude, period = (False, None, None) if settle is not None else limit_cycle(
         time, error, reference_end, band)
@@ -137,6 +172,8 @@ def compute_metrics(time, measured_load, target: float, start: float, reference_
     return SettlingMetrics(
         settled=settle is not None,
         settling_time_s=settle,
+        settled_at_s=None if settle is None else reference_end + settle,
+        in_position_s=in_position,
         final_error_m=float(error[-1]),
         overshoot_m=max(0.0, float(np.max(direction * error))),
         resets=int(resets),

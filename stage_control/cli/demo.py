@@ -3,10 +3,15 @@
 For each controller (PID, then reset PID for every ``--alphas`` value) it brings
 the simulated ``nano_stage`` up from rest (plant, encoders, controller and
 recorder as separate processes, lockstep), commands the same 1 um move through
-the setpoint service, waits for the result and shuts the stage down, which
-closes that run's bag.  Then it analyses the bags alone, prints the comparison
-table (Sec. 3.5.2) next to the in-process simulation of the same setup, and
-writes the plots.
+the setpoint service, waits for the result, keeps the stage holding the setpoint
+until ``--hold`` seconds of stage time have passed since the move started (120 s,
+the span of Fig. 3.8, so that a controller that is in position once but keeps
+hunting shows as such: the controller reports each exit from the band on
+``controller/events``) and shuts the stage down, which closes that run's bag.
+Then it analyses the bags alone and prints both criteria per controller: the
+first in-position (``t_in``, what ``SUCCEEDED`` means) and settled for good
+(``t_s``: never left the band again up to the end of the hold), next to the
+in-process simulation of the same setup, and writes the plots.
 """
 from __future__ import annotations
 
@@ -47,10 +52,12 @@ def _environment() -> dict:
     return env
 
 
-def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, env: dict) -> dict | None:
-    """Bring the stage up, make the move, shut down; returns the result message."""
+def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, hold: float,
+            env: dict) -> dict | None:
+    """Bring the stage up, make the move, hold to ``hold`` s of stage time, shut down; the result."""
     import rclpy
     from rclpy.context import Context
+    from std_msgs.msg import Float64MultiArray
     from stage_control.client import StageClient
     bringup = subprocess.Popen(
         [str(Path(sys.executable).parent / "stage-bringup"), "nano_stage", "--record-dir", str(bags)],
@@ -75,9 +82,16 @@ def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, env:
             print(f"  refused: {answer.reason}")
             return None
         started = time.monotonic()
+        stage_time = [0.0]
+        node.create_subscription(Float64MultiArray, state_topic,
+                                 lambda message: stage_time.__setitem__(0, message.data[0]),
+                                 interface.stream_qos())
         result = client.wait_result(answer.goal_id, timeout * 20.0 + 60.0)
         if result is not None:
+            until = result["start_time_s"] + hold
+            client.spin_until(lambda: stage_time[0] >= until, hold * 20.0 + 60.0)
             result["wall_s"] = time.monotonic() - started
+            result["held_to_s"] = stage_time[0]
         return result
     finally:
         node.destroy_node()
@@ -95,7 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--alphas", type=_alphas, default=[0.0, 0.3, 0.8, 1.0],
                         help="reset scaling factors to run (default 0,0.3,0.8,1)")
     parser.add_argument("--timeout", type=finite_float(0.0, 3600.0, strict_low=True, unit="s"),
-                        default=30.0, help="goal timeout in stage seconds (default 30)")
+                        default=120.0, help="goal timeout in stage seconds (default 120)")
+    parser.add_argument("--hold", type=finite_float(0.0, 3600.0, strict_low=True, unit="s"),
+                        default=120.0, help="stage seconds from the start of each move to the "
+                                            "end of its run (default 120, as Fig. 3.8)")
     args = parser.parse_args(argv)
     output = Path(args.output).resolve()
     bags = output / "bags"
@@ -105,23 +122,25 @@ def main(argv: list[str] | None = None) -> int:
     env = _environment()
     runs = [("pid", None)] + [("reset_pid", alpha) for alpha in args.alphas]
     print(f"stage-demo: nano_stage, {TARGET_M * 1e6:g} um move, band 10 nm, "
-          f"timeout {args.timeout:g} s; ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}", flush=True)
+          f"timeout {args.timeout:g} s, held to {args.hold:g} s; "
+          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}", flush=True)
     results = []
     for strategy, alpha in runs:
         label = strategy + ("" if alpha is None else f" alpha={alpha:g}")
         print(f"- {label}: ", end="", flush=True)
-        result = run_one(strategy, alpha, bags, args.timeout, env)
+        result = run_one(strategy, alpha, bags, args.timeout, args.hold, env)
         if result is None:
             print("no result")
             return 1
-        settle = result.get("settling_time_s")
-        print(f"{result['code']} (settling {'-' if settle is None else f'{settle:.3f} s'}, "
-              f"{result.get('resets', 0)} resets; {result['wall_s']:.1f} s wall)", flush=True)
+        entered = result.get("in_position_s")
+        print(f"{result['code']} (in position {'-' if entered is None else f'{entered:.3f} s'}, "
+              f"{result.get('resets', 0)} resets; held to {result['held_to_s']:.1f} s; "
+              f"{result['wall_s']:.1f} s wall)", flush=True)
         results.append((strategy, alpha, result))
-    return report(results, bags, output / "plots", args.timeout)
+    return report(results, bags, output / "plots", args.timeout, args.hold)
 
 
-def report(results, bags: Path, plots: Path, timeout: float) -> int:
+def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int:
     """Analyse the bags, compare with the in-process simulation, write the plots."""
     from stage_control import analysis
     from stage_control.plotting import require_matplotlib
@@ -132,20 +151,28 @@ def report(results, bags: Path, plots: Path, timeout: float) -> int:
         print(f"stage-demo: {len(runs)} recorded runs for {len(results)} moves", file=sys.stderr)
         return 1
     print("\nfrom the bags (stage-analyze) and from the in-process simulation of the same setup:")
-    header = (f"{'controller':<20} {'code':<10} {'t_s bag [s]':>11} {'t_s sim [s]':>11} "
-              f"{'resets':>6} {'e_final [nm]':>12} {'overshoot [nm]':>14}")
+    header = (f"{'controller':<20} {'code':<10} {'t_in [s]':>9} {'t_s bag [s]':>11} "
+              f"{'t_s sim [s]':>11} {'left':>4} {'resets':>6} {'e_end [nm]':>10} "
+              f"{'overshoot [nm]':>14}")
     print(header)
     print("-" * len(header))
     for (strategy, alpha, result), run in zip(results, runs):
-        metrics = run.metrics()
+        summary = run.summary()
+        settled_at = summary["settled_at_s"]
+        settle = None if settled_at is None else settled_at - summary["reference_end_s"]
+        last = run.held if run.held and len(run.held["time"]) else run.state
+        end_error = float(last["measured_carriage"][-1]) - summary["target_m"]
+        span = float(last["time"][-1]) - float(run.state["time"][0])
         scenario = build_scenario("nano_stage", strategy, alpha=alpha)
-        trace = simulate(dataclasses.replace(scenario, duration=result["end_time_s"]))
-        simulated = trace.metrics().settling_time_s
+        simulated = simulate(dataclasses.replace(scenario, duration=span)).metrics().settling_time_s
         label = strategy + ("" if alpha is None else f" alpha={alpha:g}")
-        print(f"{label:<20} {result['code']:<10} {_seconds(metrics.settling_time_s):>11} "
-              f"{_seconds(simulated):>11} {metrics.resets:6d} {metrics.final_error_m * 1e9:12.1f} "
-              f"{metrics.overshoot_m * 1e9:14.1f}")
-    print(f"\n('-' = not in the 10 nm band for 0.5 s within {timeout:g} s)")
+        print(f"{label:<20} {result['code']:<10} {_seconds(summary['in_position_s']):>9} "
+              f"{_seconds(settle):>11} {_seconds(simulated):>11} {summary['left_band']:4d} "
+              f"{summary['resets']:6d} {end_error * 1e9:10.1f} {summary['overshoot_m'] * 1e9:14.1f}")
+    print(f"\nt_in: first in the 10 nm band for 0.5 s (the move's SUCCEEDED; '-': not within "
+          f"{timeout:g} s); t_s: in the band from then on to the end of the {hold:g} s hold "
+          f"('-': never); left: exits from the band after the result (controller/events); "
+          f"resets: until the result; e_end: at the end of the hold")
     problem = require_matplotlib()
     if problem:
         print(f"plots skipped: {problem}")
