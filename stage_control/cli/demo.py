@@ -30,6 +30,8 @@ from stage_control import interface
 from stage_control.cli.common import finite_float
 
 TARGET_M = 1.0e-6
+#: the hold ends at the last controlled sample at or before its end (s)
+HOLD_TOLERANCE_S = 0.01
 
 
 def _alphas(text: str) -> list[float]:
@@ -88,7 +90,8 @@ def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, hold
                                  interface.stream_qos())
         result = client.wait_result(answer.goal_id, timeout * 20.0 + 60.0)
         if result is not None:
-            until = result["start_time_s"] + hold
+            # the controller watches the band, and a lockstep clock runs, to the goal's timeout
+            until = result["start_time_s"] + min(hold, timeout) - HOLD_TOLERANCE_S
             client.spin_until(lambda: stage_time[0] >= until, hold * 20.0 + 60.0)
             result["wall_s"] = time.monotonic() - started
             result["held_to_s"] = stage_time[0]
