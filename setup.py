@@ -38,6 +38,7 @@ setup(
             "controller_node = stage_control.controller_node:main",
             "recorder_node = stage_control.recorder_node:main",
             "stage-analyze = stage_control.cli.analyze:main",
+            "stage-repeat = stage_control.cli.repeat:main",
             "hardware_bridge = stage_control.bridge.bridge_node:main",
             "stage-target-emulator = stage_control.cli.target_emulator:main",
         ],
