@@ -166,6 +166,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     filter_started = False
     switched = False
     armed = False
+    still_samples = 0                # samples in a row whose stick velocity read zero (4.20a)
     forces = np.zeros(2)             # the last two commands, oldest first (switched strategy)
     force_count = 0
     motor_positions = np.zeros(3)    # for the second difference of the motor position
@@ -253,6 +254,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
                 rate = -ki * error
             if strategy == SWITCHED and not switched:
                 armed = armed or load_velocity != 0.0
+                still_samples = still_samples + 1 if stick_velocity == 0.0 else 0
                 motor_velocity = motor_relative + (load_velocity - relative_velocity)
                 known = True
                 internal_force = 0.0
@@ -271,7 +273,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
                 if known:
                     internal_force_count = _push(internal_forces, internal_force_count, abs(internal_force))
                     if internal_force_count == 3 and switching_condition(
-                            armed, load_velocity, internal_forces[0], internal_forces[1], internal_forces[2],
+                            armed, still_samples, internal_forces[0], internal_forces[1], internal_forces[2],
                             friction_level):
                         # bumpless: the integral term takes the PD force the stuck carriage feels
                         held = -pd_kp * error - pd_kd * relative_velocity

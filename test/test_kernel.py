@@ -69,7 +69,7 @@ PRESET_RUNS = [
     ("single_mass_stribeck", "reset_pid", 6.0),
     ("flexible_benchmark", "pd", 0.6), ("flexible_benchmark", "pid", 0.6),
     ("flexible_benchmark", "reset_pid", 1.0), ("flexible_benchmark", "damped_reset", 0.6),
-    ("flexible_benchmark", "switched", 0.6),
+    ("flexible_benchmark", "switched", 1.0),
     ("nano_stage", "pd", 1.5), ("nano_stage", "pid", 1.5), ("nano_stage", "reset_pid", 1.5),
     ("nano_stage", "damped_reset", 1.5), ("nano_stage", "switched", 1.5),
 ]
@@ -91,7 +91,7 @@ def test_the_comparison_sees_resets_and_switches():
     # the hybrid strategies above do jump within their runs, so the event comparison is not empty
     assert len(simulate(build_scenario("nano_stage", "reset_pid", duration=1.5)).events) >= 2
     assert any(e.kind == "switch" for e in simulate(
-        build_scenario("flexible_benchmark", "switched", duration=0.6, target=0.01)).events)
+        build_scenario("flexible_benchmark", "switched", duration=1.0, target=0.01)).events)
     assert any(e.kind == "reset" for e in simulate(
         build_scenario("single_mass", "reset_pid", duration=3.0)).events)
 
@@ -117,7 +117,7 @@ def test_limits_filter_and_window_agree(name):
 
 
 def test_switched_from_the_motor_acceleration_agrees():
-    assert_agrees(build_scenario("flexible_benchmark", "switched", duration=0.6, target=0.01,
+    assert_agrees(build_scenario("flexible_benchmark", "switched", duration=1.0, target=0.01,
                                  internal_force_source="acceleration"))
 
 

@@ -173,3 +173,17 @@ def test_reset_count_converges_as_the_sample_time_shrinks():
     finest = counts[1.0e-4]
     assert all(abs(count - finest) <= 2 for count in counts.values()), counts
     assert abs(finest - 17) <= 2, counts
+
+
+def test_switched_beats_pid_2500_and_switches_inside_a_stick_fig_4_12(switched_runs):
+    """The switch of (4.20) waits for the maximum of |F_int| within the stick, not the kink as the
+    carriage first sticks (issue 13: switching at that kink, 0.168 s, made it slip again and lose)."""
+    switched, pid = switched_runs
+    assert switched.metrics().settling_time_s < pid.metrics().settling_time_s
+    switch = next(e for e in switched.events if e.kind == "switch")
+    k = int(round(switch.time / switched.scenario.sample_time))
+    still = int(round(switched.scenario.controller.stick_time / switched.scenario.sample_time))
+    before = switched.measured_load[k - still - 2:k + 1]
+    assert np.all(before == before[-1])                      # the carriage encoder stood still
+    after = switched.measured_load[k:k + still]
+    assert np.all(after == after[0])                         # and still does right after the switch

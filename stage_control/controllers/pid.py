@@ -101,6 +101,7 @@ class PidController:
         self._load_velocity = DifferenceVelocity(sample_time, config.velocity_window)
         self._motor_velocity = DifferenceVelocity(sample_time, config.velocity_window)
         self._stick_velocity = CountIntervalVelocity(sample_time, config.stick_time)
+        self.stick_velocity = 0.0   # m/s, the stick test's estimate at the last sample
         self._derivative_filter = FirstOrderLowPass(sample_time, config.derivative_filter_time)
         self._last_force = 0.0
 
@@ -156,7 +157,8 @@ class PidController:
         error = measurement.load_position - reference.position
         load_velocity = self._load_velocity.update(measurement.load_position)
         relative_velocity = load_velocity - reference.velocity
-        stick_relative = self._stick_velocity.update(measurement.load_position) - reference.velocity
+        self.stick_velocity = self._stick_velocity.update(measurement.load_position)
+        stick_relative = self.stick_velocity - reference.velocity
         motor_relative = math.nan
         if self.config.needs_motor_encoder:
             motor_relative = self._motor_velocity.update(measurement.motor_position) - reference.velocity

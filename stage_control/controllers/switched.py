@@ -5,8 +5,9 @@ than under PID before it hunts (Figs 4.5/4.6), but PD leaves an error.  So the
 move starts with PD (``pd_kp``, ``pd_kd``) and switches to PID (``kp, ki, kd``)
 once the carriage is stuck for good, which is when all of (4.20) hold:
 
-    (4.20a)  x2' = 0                (carriage encoder still over the velocity window)
-    (4.20b)  d/dt F_int = 0         (a local maximum of |F_int|: it rose, then fell)
+    (4.20a)  x2' = 0                (the stick test's velocity, controllers.signals)
+    (4.20b)  d/dt F_int = 0         (a local maximum of |F_int|: it rose, then fell,
+                                     all three samples in stick)
     (4.20c)  |F_int| <= F_s         (``friction_level``)
 
 with the internal force on the carriage (4.19), from one of two sources:
@@ -16,6 +17,11 @@ with the internal force on the carriage (4.19), from one of two sources:
 
 While stuck under PD the force is constant and the motor rings down, so the
 first peak of ``|F_int|`` below ``F_s`` means the carriage will stay stuck.
+The peak must lie inside the stick: the sample before it, the peak and the
+sample after are all read as stuck.  The instant the carriage sticks, ``|F_int|``
+stops rising with a kink (the friction takes over the load), and that kink
+is not the maximum (4.20b) asks for: the motor is still swinging, and the
+internal force can rise past F_s again and break the carriage loose.
 The switch is armed only once the carriage has moved: the stick before the
 move starts is not the stick the strategy waits for.
 The switch is bumpless: the integral term starts at the value that keeps the
@@ -48,13 +54,15 @@ def internal_force_from_acceleration(previous_force, earlier_force, motor_mass, 
 
 
 @kernel_piece
-def switching_condition(armed, load_velocity, before, peak, after, friction_level):
+def switching_condition(armed, still_samples, before, peak, after, friction_level):
     """All of (4.20) on the last three ``|F_int|`` (N): carriage still (a), a peak (b), below F_s (c).
 
-    ``armed`` is False until the carriage has moved in this move.
+    ``armed`` is False until the carriage has moved in this move; ``still_samples``
+    counts the samples up to this one whose stick velocity read zero, and all
+    three must be among them.
     """
     peaked = peak > before and after <= peak
-    return armed and load_velocity == 0.0 and peaked and peak <= friction_level
+    return armed and still_samples >= 3 and peaked and peak <= friction_level
 
 
 _internal_force_from_model, _internal_force_from_acceleration, _switching_condition = (
@@ -70,6 +78,7 @@ class SwitchedController(PidController):
         self._motor_acceleration = SecondDifference(sample_time)
         self._switched = False
         self._armed = False
+        self._still_samples = 0
         self._pd_gains: tuple[ControllerConfig, ControllerConfig] | None = None
         self._forces: list[float] = []
         self._internal_forces: list[float] = []
@@ -83,6 +92,7 @@ class SwitchedController(PidController):
         self._motor_acceleration.reset()
         self._switched = False
         self._armed = False
+        self._still_samples = 0
         self._forces = []
         self._internal_forces = []
 
@@ -90,6 +100,7 @@ class SwitchedController(PidController):
         """Every move starts in PD and switches once (4.20)."""
         self._switched = False
         self._armed = False
+        self._still_samples = 0
         self._internal_forces = []
 
     def _gains(self) -> ControllerConfig:
@@ -119,6 +130,7 @@ class SwitchedController(PidController):
         if self._switched:
             return None
         self._armed = self._armed or load_velocity != 0.0
+        self._still_samples = self._still_samples + 1 if self.stick_velocity == 0.0 else 0
         motor_velocity = motor_relative + (load_velocity - relative_velocity)
         force = self.internal_force(measurement, load_velocity, motor_velocity)
         if force is None:
@@ -126,7 +138,7 @@ class SwitchedController(PidController):
         history = self._internal_forces
         history.append(abs(force))
         del history[:-3]
-        if len(history) < 3 or not _switching_condition(self._armed, load_velocity, *history,
+        if len(history) < 3 or not _switching_condition(self._armed, self._still_samples, *history,
                                                         self.config.friction_level):
             return None
         self._switch_bumplessly(error, relative_velocity)
