@@ -30,6 +30,8 @@ from stage_control import interface
 from stage_control.cli.common import finite_float
 
 TARGET_M = 1.0e-6
+#: shipped setup: nano_stage with a continuous recorder, so the bag keeps the held samples
+DEMO_SETUP = "nano_stage_demo"
 #: the hold ends at the last controlled sample at or before its end (s)
 HOLD_TOLERANCE_S = 0.01
 
@@ -62,7 +64,7 @@ def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, hold
     from std_msgs.msg import Float64MultiArray
     from stage_control.client import StageClient
     bringup = subprocess.Popen(
-        [str(Path(sys.executable).parent / "stage-bringup"), "nano_stage", "--record-dir", str(bags)],
+        [str(Path(sys.executable).parent / "stage-bringup"), DEMO_SETUP, "--record-dir", str(bags)],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     context = Context()
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
