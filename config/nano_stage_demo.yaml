@@ -1,6 +1,7 @@
-# stage-demo's setup: nano_stage (config/nano_stage.yaml) with the recorder in continuous mode,
-# so each run's bag also holds the samples after the result (the controller holding the
-# setpoint and watching the band) that per-goal bags leave out.
+# stage-demo's setup: nano_stage (config/nano_stage.yaml) with the lockstep clock running on
+# after a result (controller band_watch_time) and the recorder in continuous mode, so each
+# run's bag also holds the samples after the result (the controller holding the setpoint and
+# watching the band) that per-goal bags leave out.
 # The simulated nano-positioning stage of Ch. 2 (Table 2.3) in lockstep, controlled by reset PID.
 # One file for the whole setup; node keys match any namespace (/**). Units: SI (m, s, N, kg).
 # Encoders and controller take their time stamps from the messages (k * Ts); only the
@@ -33,6 +34,7 @@
     band: 1.0e-8        # m, 10 nm in-position band
     dwell: 0.5          # s
     goal_timeout: 120.0 # s of stage time
+    band_watch_time: 120.0  # s: the lockstep clock runs on after a result, to watch the band
 /**/recorder:
   ros__parameters:
     use_sim_time: true

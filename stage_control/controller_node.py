@@ -101,6 +101,10 @@ class ControllerNode(StageNode):
         self.feedback_period = declare(self, "feedback_period", 0.05,
                                        "feedback every this much stage time (s)", low=1e-3, high=0.1,
                                        read_only=True)
+        self.band_watch_time = declare(self, "band_watch_time", 0.0,
+                                       "lockstep: stage time (s) the clock runs on after a "
+                                       "SUCCEEDED result while the band is watched", low=0.0,
+                                       high=3600.0, read_only=True)
         self.stale_timeout = declare(self, "stale_timeout", 0.05,
                                      "realtime: fault when the carriage encoder is older (s)", low=1e-3,
                                      read_only=True)
@@ -309,6 +313,8 @@ class ControllerNode(StageNode):
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None
         self._band_watch = goal.band_watch() if code == interface.SUCCEEDED else None
+        self._clock_runs_until = (goal.times[-1] + self.band_watch_time
+                                  if code == interface.SUCCEEDED and goal.times else -math.inf)
         self.result_publisher.publish(json_message(goal.result(code, message, end_time)))
         self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
 
@@ -345,6 +351,7 @@ class ControllerNode(StageNode):
     # -- the loop --------------------------------------------------------------------------
     goal: MoveGoal | None = None
     _band_watch = None   # after SUCCEEDED: the band test until the next move (goal.BandWatch)
+    _clock_runs_until = -math.inf   # lockstep: stage time to which the clock runs without a goal
     faulted = ""
     fault_count = 0
     _pending_goal = None
@@ -376,11 +383,9 @@ class ControllerNode(StageNode):
             self.count_drop(f"{joint}_reading", f"samples {k + 1}-{self.last_sample} were not "
                             f"the plant's: back to sample {k}")
         self.last_sample = k
-        if self._band_watch is not None and not self._band_watch.active(k * self.sample_time):
-            self._band_watch = None
         if self.mode == "lockstep" and self.goal is None and self._pending_goal is None \
-                and self._band_watch is None:
-            return  # no move and no band to watch: let time stand still
+                and k * self.sample_time > self._clock_runs_until:
+            return  # no move (and no band_watch_time left): let time stand still
         self._control(k)
 
     def _reading_problem(self, joint: str, message: JointState) -> str:

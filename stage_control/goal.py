@@ -85,7 +85,7 @@ class MoveGoal:
 
     def band_watch(self) -> "BandWatch":
         """The watch that keeps testing this goal's band after it ended in position."""
-        return BandWatch(self.goal_id, self.setpoint, self.band, self.start_time + self.timeout)
+        return BandWatch(self.goal_id, self.setpoint, self.band)
 
     def error(self) -> float:
         """Latest carriage error (m), NaN before the first sample."""
@@ -118,21 +118,16 @@ class BandWatch:
 
     :meth:`update` returns a ``left_band`` event (JSON-ready, as on
     ``controller/events``) each time the error goes from inside the band to
-    outside; ``exits`` counts them.  The watch lasts to ``until`` (stage s: the
-    end of the goal's timeout), so a lockstep stage keeps its clock running
-    that long after the result.
+    outside; ``exits`` counts them.  It tests the samples there are: in
+    lockstep the clock stands still after a result unless the controller's
+    ``band_watch_time`` keeps it running.
     """
 
     goal_id: int
     setpoint: float
     band: float
-    until: float = math.inf
     inside: bool = True
     exits: int = 0
-
-    def active(self, time: float) -> bool:
-        """Whether the watch still runs at ``time`` (s)."""
-        return time <= self.until
 
     def update(self, time: float, measured_carriage: float) -> dict | None:
         """Test one sample (s, m); the event if the carriage has just left the band."""

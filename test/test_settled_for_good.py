@@ -86,9 +86,11 @@ def test_nano_stage_pid_is_in_position_once_and_hunts_for_120_s():
 
 
 def test_the_controller_node_publishes_left_band_after_a_succeeded_move():
-    """A PID move with a 2 ms dwell is in position on its way through the band and overshoots it."""
+    """A PID move with a 2 ms dwell is in position on its way through the band and overshoots it.
+
+    The demo's setup keeps the lockstep clock running after the result (band_watch_time)."""
     domain = fresh_domain()
-    bringup = start([bin_path("stage-bringup"), "--no-record"], domain)
+    bringup = start([bin_path("stage-bringup"), "nano_stage_demo", "--no-record"], domain)
     probe = RosProbe(domain)
     try:
         from std_msgs.msg import String
