@@ -40,6 +40,7 @@ setup(
             "recorder_node = stage_control.recorder_node:main",
             "stage-analyze = stage_control.cli.analyze:main",
             "stage-identify = stage_control.cli.identify:main",
+            "stage-repeat = stage_control.cli.repeat:main",
             "hardware_bridge = stage_control.bridge.bridge_node:main",
             "stage-target-emulator = stage_control.cli.target_emulator:main",
         ],

@@ -122,6 +122,10 @@ class ControllerNode(StageNode):
         self.feedback_period = declare(self, "feedback_period", 0.05,
                                        "feedback every this much stage time (s)", low=1e-3, high=0.1,
                                        read_only=True)
+        self.band_watch_time = declare(self, "band_watch_time", 0.0,
+                                       "lockstep: stage time (s) the clock runs on after a "
+                                       "SUCCEEDED result while the band is watched", low=0.0,
+                                       high=3600.0, read_only=True)
         self.stale_samples = declare(
             self, "stale_samples", DEFAULT_STALE_SAMPLES,
             "realtime: fault when the carriage encoder has been silent for more than this many "
@@ -374,7 +378,12 @@ class ControllerNode(StageNode):
 
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None
+        # the band is watched after a move that got in position, not after an experiment
+        in_position = code == interface.SUCCEEDED and self.experiment is None
         self.experiment = None
+        self._band_watch = goal.band_watch() if in_position else None
+        self._clock_runs_until = (goal.times[-1] + self.band_watch_time
+                                  if in_position and goal.times else -math.inf)
         self.result_publisher.publish(json_message(goal.result(code, message, end_time)))
         self.get_logger().info(f"goal {goal.goal_id}: {code} ({message})")
 
@@ -410,6 +419,8 @@ class ControllerNode(StageNode):
 
     # -- the loop --------------------------------------------------------------------------
     goal: MoveGoal | None = None
+    _band_watch = None   # after SUCCEEDED: the band test until the next move (goal.BandWatch)
+    _clock_runs_until = -math.inf   # lockstep: stage time to which the clock runs without a goal
     faulted = ""
     fault_count = 0
     _pending_goal = None
@@ -445,8 +456,9 @@ class ControllerNode(StageNode):
             self.count_drop(f"{joint}_reading", f"samples {k + 1}-{self.last_sample} were not "
                             f"the plant's: back to sample {k}")
         self.last_sample = k
-        if self.mode == "lockstep" and self.goal is None and self._pending_goal is None:
-            return  # no move: let time stand still
+        if self.mode == "lockstep" and self.goal is None and self._pending_goal is None \
+                and k * self.sample_time > self._clock_runs_until:
+            return  # no move (and no band_watch_time left): let time stand still
         self._control(k)
 
     def _reading_problem(self, joint: str, message: JointState) -> str:
@@ -519,6 +531,9 @@ class ControllerNode(StageNode):
                 self._finish(interface.FAULT, output.fault, end_time=time)
             return
         if self.goal is None:
+            left = self._band_watch.update(time, carriage) if self._band_watch is not None else None
+            if left is not None:
+                self.event_publisher.publish(json_message(left))
             return
         if self.experiment is not None:
             if self.experiment.done(k - self._experiment_first, carriage):

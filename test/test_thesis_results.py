@@ -163,3 +163,27 @@ def test_nano_stage_pid_misses_10_nm_in_120_s_while_reset_alpha_1_settles_in_abo
     assert fast.settled and fast.settling_time_s <= 10.0 and fast.resets >= 1
     _, milder = run("nano_stage", "reset_pid", alpha=0.8, duration=15.0)
     assert milder.settled and milder.settling_time_s > fast.settling_time_s
+
+
+def test_reset_count_converges_as_the_sample_time_shrinks():
+    """single_mass, alpha = 1: the stick test means the same at 1-10 kHz (issue 13: 16 -> 257 with a
+    one-sample difference; 17 at every step in two continuous-time references)."""
+    counts = {ts: run("single_mass", "reset_pid", sample_time=ts, alpha=1.0)[1].resets
+              for ts in (1.0e-3, 5.0e-4, 2.0e-4, 1.0e-4)}
+    finest = counts[1.0e-4]
+    assert all(abs(count - finest) <= 2 for count in counts.values()), counts
+    assert abs(finest - 17) <= 2, counts
+
+
+def test_switched_beats_pid_2500_and_switches_inside_a_stick_fig_4_12(switched_runs):
+    """The switch of (4.20) waits for the maximum of |F_int| within the stick, not the kink as the
+    carriage first sticks (issue 13: switching at that kink, 0.168 s, made it slip again and lose)."""
+    switched, pid = switched_runs
+    assert switched.metrics().settling_time_s < pid.metrics().settling_time_s
+    switch = next(e for e in switched.events if e.kind == "switch")
+    k = int(round(switch.time / switched.scenario.sample_time))
+    still = int(round(switched.scenario.controller.stick_time / switched.scenario.sample_time))
+    before = switched.measured_load[k - still - 2:k + 1]
+    assert np.all(before == before[-1])                      # the carriage encoder stood still
+    after = switched.measured_load[k:k + still]
+    assert np.all(after == after[0])                         # and still does right after the switch
