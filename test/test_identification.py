@@ -390,3 +390,25 @@ def test_bad_experiment_settings_are_refused_naming_the_field(changes, setpoint,
     with pytest.raises(ValueError, match=words):
         experiment.plan(_settings(**changes), start=0.0, setpoint=setpoint, sample_time=1e-3,
                         force_limit=188.5)
+
+
+def test_stage_stability_takes_a_fitted_preset_file(tmp_path):
+    """The design loop: a preset file with a stiffer coupling gives that plant's PID range."""
+    import subprocess
+    from ros_helpers import bin_path
+    from stage_control.design.stability import preset_gain_range
+    path = tmp_path / "stiffer.json"
+    path.write_text(json.dumps({"base": "flexible_benchmark", "name": "flexible_stiffer",
+                                "plant": {"stiffness": 2000.0}}))
+    run = subprocess.run([bin_path("stage-stability"), "--preset-file", str(path), "--strategy",
+                          "pid", "--json"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    answer = json.loads(run.stdout)
+    expected = preset_gain_range(load_preset_file(path), "pid")
+    shipped = preset_gain_range(get_preset("flexible_benchmark"), "pid")
+    assert answer["preset"] == "flexible_stiffer"
+    assert answer["kc_max"] == pytest.approx(expected.kc_max) and expected.kc_max != pytest.approx(
+        shipped.kc_max)
+    bad = subprocess.run([bin_path("stage-stability"), "--preset-file", str(tmp_path / "none.json")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--preset-file" in bad.stderr

@@ -17,7 +17,7 @@ from stage_control.design.stability import (
     INTEGRATING_STRATEGIES, assumption_one, characteristic_polynomial, is_hurwitz, overall_gains,
     preset_gain_range)
 from stage_control.simulation import resolve_gains
-from stage_sim.presets import PRESETS, get_preset
+from stage_sim.presets import PRESETS, get_preset, load_preset_file
 
 STRATEGIES = ("pd", "pid", "damped_reset")
 
@@ -25,6 +25,8 @@ STRATEGIES = ("pd", "pid", "damped_reset")
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-stability", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="flexible_benchmark")
+    parser.add_argument("--preset-file", metavar="FILE",
+                        help="a JSON preset file (e.g. from stage-identify fit); overrides --preset")
     parser.add_argument("--strategy", choices=STRATEGIES, default="pid")
     parser.add_argument("--td", type=finite_float(0.0, unit="s"), help="derivative time Td (default: preset's)")
     parser.add_argument("--ti", type=finite_float(0.0, strict_low=True, unit="s"),
@@ -53,13 +55,16 @@ def routh_check(plant, strategy: str, stability) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    preset = get_preset(args.preset)
+    try:
+        preset = load_preset_file(args.preset_file) if args.preset_file else get_preset(args.preset)
+    except (OSError, ValueError) as error:
+        parser.error(f"argument --preset-file: {error}")
     try:
         stability = preset_gain_range(preset, args.strategy, args.td, args.ti, args.td_motor)
     except ValueError as error:
         parser.error(str(error))
     result = stability.as_dict()
-    result["preset"] = args.preset
+    result["preset"] = preset.name
     result["routh_hurwitz_check"] = routh_check(preset.plant, args.strategy, stability)
     if preset.plant.dof == 1:
         # Assumption 1 concerns the PID gain set, also when the PD range is asked for
