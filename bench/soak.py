@@ -43,6 +43,7 @@ def _rss_mb(pid: int) -> float:
 
 
 def _recorder_pid(bringup_pid: int) -> int | None:
+    """The process the recorder runs in: its own, or the stage container it is composed into."""
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -51,7 +52,7 @@ def _recorder_pid(bringup_pid: int) -> int | None:
             command = (entry / "cmdline").read_bytes().decode(errors="replace")
         except OSError:
             continue
-        if parent == bringup_pid and "recorder_node" in command:
+        if parent == bringup_pid and ("recorder_node" in command or "stage_control.container" in command):
             return int(entry.name)
     return None
 

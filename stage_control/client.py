@@ -90,6 +90,10 @@ _FEEDBACK_FIELDS = {"goal_id": _goal_id, "time_s": _number,
                     "resets": lambda v: isinstance(v, int) and not isinstance(v, bool)}
 
 
+#: the name the ROS graph reports for a publisher whose node it does not know yet
+UNKNOWN_NODE_NAME = "_NODE_NAME_UNKNOWN_"
+
+
 class StageClient:
     """Talks to the controller node in ``namespace`` through ``node``."""
 
@@ -204,10 +208,15 @@ class StageClient:
                 for e in self.node.get_publishers_info_by_topic(self._topics[topic])]
 
     def _sender_problem(self, topic: str) -> str:
-        """Why the publishers on ``topic`` are not exactly the controller, or an empty string."""
+        """Why the publishers on ``topic`` are not exactly the controller, or an empty string.
+
+        Right after discovery the graph may know a publisher before its node's name
+        (``_NODE_NAME_UNKNOWN_``); a single such publisher is taken as the controller.
+        """
         senders, controller = self._senders(topic), self._controller
         matched = self._subscriptions()[topic].get_publisher_count()
-        if senders != [controller] or matched > 1:
+        named = [sender for sender in senders if not sender.endswith(UNKNOWN_NODE_NAME)]
+        if len(senders) > 1 or matched > 1 or named not in ([controller], []):
             return (f"{topic} has {max(matched, len(senders))} publishers ({', '.join(senders) or 'none known'}); "
                     f"only {controller} may publish it")
         return ""

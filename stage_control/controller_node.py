@@ -374,7 +374,9 @@ class ControllerNode(StageNode):
         self._resets_before = self.controller.reset_count
         self._switches_before = self.controller.switch_count
         self._next_feedback = time
-        self.goal_publisher.publish(json_message(self.goal.description()))
+        # band_watch_s tells the plant how long after a SUCCEEDED result it still takes commands
+        self.goal_publisher.publish(json_message({**self.goal.description(),
+                                                  "band_watch_s": self.band_watch_time}))
 
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None

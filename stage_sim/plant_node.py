@@ -137,6 +137,8 @@ class PlantNode(StageNode):
         self._active_goals: set[int] = set()
         self._finished_goals: set[int] = set()
         self._last_end_sample = -1          # last sample of the last finished move
+        self._band_watch_samples: dict[int, int] = {}   # goal id -> samples watched after SUCCEEDED
+        self._watch_end_sample = -1         # last sample of the band watch after a result
         self._progress_wall = wall_time.monotonic()
         self._stall = ""                    # what a stalled lockstep loop waits for
         self._recorder_given_up = False
@@ -255,7 +257,7 @@ class PlantNode(StageNode):
         if sample_index(message.header.stamp, self.sample_time) != self.sample:
             self.stale_commands += 1
             return
-        if not self._active_goals and self.sample > self._last_end_sample:
+        if not self._active_goals and self.sample > max(self._last_end_sample, self._watch_end_sample):
             self.idle_commands += 1     # no move runs: nobody asked for this sample
             return
         if self.paused:
@@ -298,6 +300,9 @@ class PlantNode(StageNode):
         if payload["goal_id"] not in self._finished_goals:
             self._active_goals.add(payload["goal_id"])
             self._progress_wall = wall_time.monotonic()
+            watch = _number(payload.get("band_watch_s", 0.0))
+            if not finite_problem("band_watch_s", watch, 3600.0) and watch > 0.0:
+                self._band_watch_samples[payload["goal_id"]] = round(watch / self.sample_time)
 
     def _on_result(self, message: String) -> None:
         """A move ended; its last command (the sample in ``end_time_s``) may still be on its way."""
@@ -313,6 +318,10 @@ class PlantNode(StageNode):
         # never later than now: a forged result cannot open a window for future commands
         end_sample = min(round(end / self.sample_time), self.sample)
         self._last_end_sample = max(self._last_end_sample, end_sample)
+        # after SUCCEEDED the controller may watch the band for band_watch_s: the clock runs on
+        watched = self._band_watch_samples.pop(payload["goal_id"], 0)
+        if payload.get("code") == "SUCCEEDED" and watched:
+            self._watch_end_sample = max(self._watch_end_sample, end_sample + watched)
 
     def _check_stall(self) -> None:
         """Lockstep watchdog: a running move without progress for stall_timeout wall s."""

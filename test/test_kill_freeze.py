@@ -48,7 +48,8 @@ class Stage:
     def __init__(self, domain: int, config: Path, record_dir: Path) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from stage_control.client import StageClient
-        self.process = start([bin_path("stage-bringup"), str(config), "--record-dir",
+        # one process per node: each is frozen and killed on its own
+        self.process = start([bin_path("stage-bringup"), str(config), "--no-compose", "--record-dir",
                               str(record_dir)], domain)
         self.err: list[tuple[float, str]] = []
         self.out: list[str] = []

@@ -456,7 +456,7 @@ def test_bringup_starts_its_nodes_localhost_only_by_default():
     from ros_helpers import ros_env
     env = ros_env(fresh_domain())
     env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE")
-    bringup = subprocess.Popen([bin_path("stage-bringup"), "--no-record"], env=env,
+    bringup = subprocess.Popen([bin_path("stage-bringup"), "--no-record", "--no-compose"], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
     try:

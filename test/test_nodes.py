@@ -100,8 +100,8 @@ def test_feedback_arrives_at_ten_hertz_of_stage_time_or_faster(stage):
 
 
 @pytest.mark.parametrize("settings, words", [
-    ({"target": math.nan}, ["setpoint", "allowed range"]),
-    ({"target": 0.5}, ["setpoint", "[-0.02, 0.02]"]),
+    ({"target": math.nan}, ["setpoint", "-0.02", "0.02"]),
+    ({"target": 0.5}, ["setpoint", "-0.02", "0.02"]),
     ({"target": 1e-6, "strategy": "fuzzy"}, ["strategy", "reset_pid"]),
     ({"target": 1e-6, "alpha": 1.5}, ["alpha", "1.0"]),
     ({"target": 1e-6, "eta2": -1.0}, ["eta2"]),
