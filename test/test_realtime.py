@@ -115,6 +115,7 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
         applied.append(state.effort[0])
         if answer["force"] is not None:
             command = WrenchStamped()
+            command.header.frame_id = "motor"  # the plant drops commands in any other frame
             command.header.stamp = probe.node.get_clock().now().to_msg()
             answer["sent"] += 1
             command.wrench.force.x = answer["force"] + 1e-6 * answer["sent"]  # every one distinct
