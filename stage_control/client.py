@@ -19,7 +19,8 @@ is believed: a message that is not a JSON object of the expected shape is
 dropped and listed in :attr:`StageClient.rejected`, and so is an announcement
 or result sent while anyone but the controller publishes on its topic, or a
 result that disagrees with its goal's announcement (tag, start time, strategy,
-setpoint) or with an earlier result of the same goal.  Anyone on the same ROS
+setpoint) or with an earlier result of the same goal.  A goal id announced again
+for another goal (a restarted controller counts from 1 again) names the new goal.  Anyone on the same ROS
 domain can still publish (see the security notes); these checks make a forged
 result detectable, not impossible.
 """
@@ -261,10 +262,20 @@ class StageClient:
             if problem:
                 self._reject(topic, f"possibly forged: {problem}", json.dumps(payload))
             elif topic == interface.GOAL:
+                self._forget_an_earlier_goal_of_the_same_id(payload)
                 self.goals[payload["tag"]] = payload
                 self._goals_by_id[payload["goal_id"]] = payload
             else:
                 self.results[payload["goal_id"]] = payload
+
+    def _forget_an_earlier_goal_of_the_same_id(self, goal: dict) -> None:
+        """A restarted controller counts its goals from 1 again: an announcement that
+        reuses a goal id for another goal (tag, start time) makes that id a new goal."""
+        earlier = self._goals_by_id.get(goal["goal_id"])
+        if earlier is not None and (earlier["tag"], earlier["start_time_s"]) != (
+                goal["tag"], goal["start_time_s"]):
+            self.results.pop(goal["goal_id"], None)
+            self.conflicts.discard(goal["goal_id"])
 
     def _result_problem(self, result: dict) -> str:
         """Why ``result`` disagrees with its goal or an earlier result, or an empty string."""

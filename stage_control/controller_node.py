@@ -448,6 +448,11 @@ class ControllerNode(StageNode):
             # only a re-sent reading means the plant is still waiting; the other encoder's
             # first reading of an answered sample does not
             if repeated and self._answered is not None and self._answered[0] == k:
+                if self._pending_goal is not None:
+                    # the plant still waits at k: it lost or refused our answer (no move ran
+                    # when it came), so sample k + 1, the pending goal's first, only comes
+                    # once the plant takes k.  Announce the goal now, from k + 1.
+                    self._activate_pending((k + 1) * self.sample_time)
                 sample, force = self._answered
                 self._publish_command(sample * self.sample_time, force)  # our answer was lost
                 return

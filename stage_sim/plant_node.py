@@ -8,8 +8,9 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   comes (no move active) simulated time stands still.  The state is re-sent
   every 0.2 s of wall time while waiting, so late joiners catch up.
   Only commands for a running move are applied: the plant follows ``move/goal``
-  and ``move/result``, and a command that arrives while no move runs (after the
-  last sample of the last result) is counted as ``idle_commands`` and ignored.
+  and ``move/result`` (:mod:`stage_sim.move_gate`: a move is its goal id and start
+  time), and a command that arrives while no move runs (after the last sample of
+  the last result, and its band watch) is counted as ``idle_commands`` and ignored.
   Commands with a non-finite force, a corrupt stamp or another frame than
   ``motor`` are dropped and counted.
 * With ``wait_for_recorder`` (set by the bring-up when it records) a lockstep
@@ -21,7 +22,9 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   writes the samples it missed into the bag's metadata.
 * Stall watchdog (lockstep): a move that has made no progress for
   ``stall_timeout`` s of wall time is reported on ``/diagnostics`` (ERROR,
-  naming what the plant waits for: the command of sample k, or the recorder).
+  naming what the plant waits for: the command of sample k, or the recorder),
+  and so are commands re-sent for ``stall_timeout`` s that the plant refuses
+  because it knows of no running move.
 * Travel: hard end-stops at ``travel_min``/``travel_max`` (:mod:`stage_sim.travel`),
   in both modes; every hit is counted and reported.
 * ``realtime``: a tick every Ts of wall time (``tick_source``: a thread with
@@ -58,6 +61,7 @@ from stage_control.ros_common import (
     StageNode, declare, publish_run_config, sample_index, spin_node, stamp)
 from stage_sim.friction import FrictionLaw
 from stage_sim.integrator import MoreauStepper
+from stage_sim.move_gate import MoveGate
 from stage_sim.plant import PlantModel
 from stage_sim.presets import PRESETS, get_preset
 from stage_sim.travel import clamp_to_travel
@@ -134,11 +138,8 @@ class PlantNode(StageNode):
         self.idle_commands = 0
         self.end_stop_hits = 0
         self.recorder_timeouts = 0
-        self._active_goals: set[int] = set()
-        self._finished_goals: set[int] = set()
-        self._last_end_sample = -1          # last sample of the last finished move
-        self._band_watch_samples: dict[int, int] = {}   # goal id -> samples watched after SUCCEEDED
-        self._watch_end_sample = -1         # last sample of the band watch after a result
+        self.moves = MoveGate(self.sample_time)  # lockstep: which samples take commands
+        self._idle_refusals: tuple[int, float, float] | None = None  # (sample, first, last wall s)
         self._progress_wall = wall_time.monotonic()
         self._stall = ""                    # what a stalled lockstep loop waits for
         self._recorder_given_up = False
@@ -257,8 +258,12 @@ class PlantNode(StageNode):
         if sample_index(message.header.stamp, self.sample_time) != self.sample:
             self.stale_commands += 1
             return
-        if not self._active_goals and self.sample > max(self._last_end_sample, self._watch_end_sample):
+        if not self.moves.takes_command(self.sample):
             self.idle_commands += 1     # no move runs: nobody asked for this sample
+            now = wall_time.monotonic()
+            first = (self._idle_refusals[1] if self._idle_refusals is not None
+                     and self._idle_refusals[0] == self.sample else now)
+            self._idle_refusals = (self.sample, first, now)
             return
         if self.paused:
             self._pending_force = force
@@ -294,42 +299,30 @@ class PlantNode(StageNode):
     def _on_goal(self, message: String) -> None:
         """A move starts: commands for it are applied from now on."""
         payload = _move_message(message)
-        if isinstance(payload, str):
-            self.count_drop("goal", payload)
+        problem = payload if isinstance(payload, str) else self.moves.announced(payload)
+        if problem:
+            self.count_drop("goal", problem)
             return
-        if payload["goal_id"] not in self._finished_goals:
-            self._active_goals.add(payload["goal_id"])
-            self._progress_wall = wall_time.monotonic()
-            watch = _number(payload.get("band_watch_s", 0.0))
-            if not finite_problem("band_watch_s", watch, 3600.0) and watch > 0.0:
-                self._band_watch_samples[payload["goal_id"]] = round(watch / self.sample_time)
+        self._progress_wall = wall_time.monotonic()
 
     def _on_result(self, message: String) -> None:
         """A move ended; its last command (the sample in ``end_time_s``) may still be on its way."""
         payload = _move_message(message)
-        end = payload.get("end_time_s") if isinstance(payload, dict) else None
-        if not isinstance(payload, str) and finite_problem("end_time_s", _number(end), 4.1e9):
-            payload = f"end_time_s={str(end)[:40]}: must be a finite number of seconds"
-        if isinstance(payload, str):
-            self.count_drop("result", payload)
-            return
-        self._active_goals.discard(payload["goal_id"])
-        self._finished_goals.add(payload["goal_id"])
-        # never later than now: a forged result cannot open a window for future commands
-        end_sample = min(round(end / self.sample_time), self.sample)
-        self._last_end_sample = max(self._last_end_sample, end_sample)
-        # after SUCCEEDED the controller may watch the band for band_watch_s: the clock runs on
-        watched = self._band_watch_samples.pop(payload["goal_id"], 0)
-        if payload.get("code") == "SUCCEEDED" and watched:
-            self._watch_end_sample = max(self._watch_end_sample, end_sample + watched)
+        problem = payload if isinstance(payload, str) else self.moves.ended(payload, self.sample)
+        if problem:
+            self.count_drop("result", problem)
 
     def _check_stall(self) -> None:
         """Lockstep watchdog: a running move without progress for stall_timeout wall s."""
         stalled_s = wall_time.monotonic() - self._progress_wall
-        if self.paused or not self._active_goals or stalled_s <= self.stall_timeout:
+        if not self.paused and self._refused_for() > self.stall_timeout:
+            stalled_s = self._refused_for()
+            waits_for = (f"a move on move/goal: commands for sample {self.sample} arrive but no "
+                         f"move runs (last: {self.moves.last_ended or 'none'})")
+        elif self.paused or not self.moves.running or stalled_s <= self.stall_timeout:
             self._stall = ""
             return
-        if self._waiting_force is not None:
+        elif self._waiting_force is not None:
             waits_for = (f"the recorder (recorded up to sample {self._recorded_sample}, "
                          f"plant at sample {self.sample})")
         else:
@@ -340,15 +333,26 @@ class PlantNode(StageNode):
             self.get_logger().error(self._stall)
             self._publish_diagnostics()
 
+    def _refused_for(self) -> float:
+        """Wall seconds for which commands of the current sample keep being refused as idle
+        (the controller re-sends its answer while the plant waits: a move it runs is unknown here)."""
+        if self._idle_refusals is None or self._idle_refusals[0] != self.sample:
+            return 0.0
+        now = wall_time.monotonic()
+        if now - self._idle_refusals[2] > 3 * RESEND_PERIOD_S:
+            return 0.0   # no longer asked: time stands still between moves
+        return now - self._idle_refusals[1]
+
     def _release_waiting(self) -> None:
         if self._waiting_force is not None and not self._recorder_lags():
             force, self._waiting_force = self._waiting_force, None
             self._advance(force)
 
     def _on_resend_timer(self) -> None:
+        """Re-send the state while the plant waits for its command (not while a pause holds it)."""
         if self._waiting_force is not None:
             self._release_waiting()  # the recorder may have gone silent
-        else:
+        elif self._pending_force is None:
             self._publish_state()
 
     def _advance(self, force: float) -> None:
@@ -543,22 +547,14 @@ class PlantNode(StageNode):
         return response
 
 
-def _number(value) -> float:
-    """``value`` as a float if it is a JSON number, else NaN."""
-    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
-
-
 def _move_message(message: String) -> dict | str:
-    """The JSON object of a goal or result message with a valid ``goal_id``, or why not."""
+    """The JSON object of a goal or result message, or why not."""
     try:
         payload = json.loads(message.data)
-    except ValueError as error:
+    except (ValueError, RecursionError) as error:
         return f"not JSON: {error}"
     if not isinstance(payload, dict):
         return "not a JSON object"
-    goal_id = payload.get("goal_id")
-    if isinstance(goal_id, bool) or not isinstance(goal_id, int) or not 1 <= goal_id < 2**31:
-        return f"goal_id={str(goal_id)[:40]}: must be an integer in [1, 2147483647]"
     return payload
 
 

@@ -155,3 +155,48 @@ def test_two_stage_moves_started_together_both_see_their_goal(stage):
             lines = out.strip().splitlines()
             assert lines and lines[0].startswith("accepted goal"), (out, err)
             assert any(line.startswith("goal ") for line in lines), (out, err)  # and its result
+
+
+def test_a_forged_result_naming_the_next_goal_id_does_not_stop_that_goal(stage):
+    """The plant follows move/result too: a result that names a goal id before that goal
+    exists (no start time, or another one) must not close the move when it comes."""
+    from std_msgs.msg import String
+    client = stage["client"]
+    client.spin_until(lambda: False, 1.0)   # take every announcement so far
+    next_id = max(goal["goal_id"] for goal in client.goals.values()) + 1
+    publisher = _forge(stage, interface.RESULT)
+    assert stage["probe"].spin_until(lambda: publisher.get_subscription_count() >= 2, 10.0)  # + plant
+    for forged in ({"goal_id": next_id, "tag": "", "code": interface.SUCCEEDED, "message": "",
+                    "end_time_s": 1.0},
+                   {"goal_id": next_id, "tag": "", "code": interface.SUCCEEDED, "message": "",
+                    "start_time_s": 0.0, "end_time_s": 1.0}):
+        publisher.publish(String(data=json.dumps(forged)))
+    stage["probe"].spin_until(lambda: False, 0.5)   # let them reach the plant
+    _retire(stage, publisher)
+    answer = client.request_move(0.5e-6, strategy="reset_pid", alpha=1.0, dwell=0.2, goal_timeout=5.0)
+    assert answer.accepted and answer.goal_id == next_id, answer
+    result = client.wait_result(answer.goal_id, 60.0)
+    assert result is not None and result["code"] in (interface.SUCCEEDED, interface.TIMEOUT), result
+
+
+def test_a_restarted_controller_counts_goals_from_one_and_its_moves_run(stage):
+    """A controller restarted under a running plant starts its goal ids at 1 again: the plant
+    and a client that lived through the restart take them as new goals."""
+    from stage_control import bringup
+    from ros_helpers import start
+    client, processes = stage["client"], stage["processes"]
+    assert 1 in client.results   # goal 1 of the first controller ended earlier in this module
+    stop(processes[interface.CONTROLLER_NODE])
+    processes[interface.CONTROLLER_NODE] = start(bringup.node_command(
+        dict(bringup.NODES)[interface.CONTROLLER_NODE], NS, bringup.resolve_config("nano_stage"), []),
+        stage["domain"])
+    assert client.spin_until(lambda: client._matched() and not client._sender_problem(interface.RESULT),
+                             30.0), "restarted controller not seen"
+    for target in (0.8e-6, 1.2e-6):
+        answer = client.request_move(target, strategy="reset_pid", alpha=1.0, dwell=0.2,
+                                     goal_timeout=5.0, timeout=30.0)
+        assert answer.accepted and answer.goal_id is not None, answer.reason
+        result = client.wait_result(answer.goal_id, 60.0)
+        assert result is not None and result["setpoint_m"] == target, result
+        assert result["code"] in (interface.SUCCEEDED, interface.TIMEOUT), result
+    assert answer.goal_id == 2 and not client.conflicts

@@ -207,6 +207,18 @@ def _pause(stage, paused: bool) -> None:
     assert _call(stage, stage["pause"], SetBool.Request(data=paused)).success
 
 
+def _quiet(stage, still_s=0.3, timeout=5.0) -> None:
+    """Wait until the controller has published no new state for ``still_s`` s (a paused plant)."""
+    import time
+    states, last = stage["seen"]["states"], [len(stage["seen"]["states"]), time.monotonic()]
+
+    def still():
+        if len(states) != last[0]:
+            last[:] = [len(states), time.monotonic()]
+        return time.monotonic() - last[1] >= still_s
+    assert stage["probe"].spin_until(still, timeout), "the controller still runs while paused"
+
+
 def _settle_at(stage, target=0.0):
     _, result = _move(stage, target, strategy="reset_pid", alpha=1.0, dwell=0.5, goal_timeout=10.0)
     assert result["code"] in (interface.SUCCEEDED, interface.TIMEOUT), result
@@ -267,6 +279,7 @@ def test_a_pending_goal_keeps_its_settings_and_move_goal_announces_what_runs(sta
     assert client.spin_until(lambda: any(f["goal_id"] == first.goal_id for f in client.feedback), 20)
     _pause(stage, True)  # no new sample: the next goal stays pending
     try:
+        _quiet(stage)  # readings the plant sent before the pause still reach the controller
         second = client.request_move(3.0e-6, strategy="reset_pid", alpha=0.5, kp=1.0e7,
                                      dwell=100.0, goal_timeout=200.0, timeout=2.0)
         assert second.accepted and second.goal_id is None  # pending: not announced yet
@@ -341,7 +354,7 @@ def test_a_reading_outside_the_travel_is_a_fault_with_zero_newton(stage):
         from stage_control.ros_common import stamp
         time_index = interface.state_index("time")
         assert stage["probe"].spin_until(lambda: seen["states"], 5.0)
-        stage["probe"].spin_until(lambda: False, 0.3)  # take what is still queued
+        _quiet(stage)  # take what is still queued
         states, commands = len(seen["states"]), len(seen["commands"])
         last = round(seen["states"][-1][time_index] / 1e-3)
         for k in range(last + 1, last + 20):  # the first one past the controller's last sample counts
