@@ -175,15 +175,19 @@ def goal_fields(payload: dict) -> tuple[int, int, str] | str:
     return payload["goal_id"], round(payload["start_time_s"] * 1e9), strategy
 
 
-def result_fields(payload: dict) -> tuple[int, int | None] | str:
-    """``(goal_id, end time in ns or None)`` of a result message, or why it is refused."""
+def result_fields(payload: dict) -> tuple[int, int | None, int | None] | str:
+    """``(goal_id, start time in ns or None, end time in ns or None)`` of a result message,
+    or why it is refused.  A result without a start time is of a goal that never started."""
     problem = _goal_id_problem(payload)
     if problem:
         return problem
-    if "end_time_s" not in payload:
-        return payload["goal_id"], None
-    problem = _time_problem(payload, "end_time_s")
-    return problem or (payload["goal_id"], round(payload["end_time_s"] * 1e9))
+    times = []
+    for key in ("start_time_s", "end_time_s"):
+        problem = _time_problem(payload, key) if key in payload else ""
+        if problem:
+            return problem
+        times.append(round(payload[key] * 1e9) if key in payload else None)
+    return payload["goal_id"], times[0], times[1]
 
 
 class SampleGaps:
@@ -360,6 +364,11 @@ class _GoalBag:
     superseded: bool = False             # a newer goal exists
     last_write: float = 0.0              # wall time (time.monotonic) of the last message
 
+    @property
+    def key(self) -> tuple[int, int]:
+        """What names the goal: its id and start time (ids start again with a new controller)."""
+        return self.goal_id, self.start_ns
+
 
 @dataclass
 class Recorder:
@@ -404,8 +413,9 @@ class Recorder:
         self._root = Path(self.config.output_dir)
         self._run_configs: dict[str, tuple[bytes, dict]] = {}
         self._goals: list[_GoalBag] = []
-        self._finished: set[int] = set()
-        self._early_results: dict[int, tuple] = {}
+        # goals are known by (goal id, start ns): a restarted controller counts from 1 again
+        self._finished: set[tuple[int, int]] = set()
+        self._early_results: dict[tuple[int, int], tuple] = {}
         self._continuous: SegmentedBag | None = None
         self._goal_markers: list[dict] = []
         self._preroll: deque = deque(maxlen=PREROLL)
@@ -468,9 +478,13 @@ class Recorder:
     # -- routing -------------------------------------------------------------------------------
     def _route(self, role: str, raw) -> _GoalBag | None:
         """The open goal a per-sample message belongs to (see the class docstring)."""
-        goal_id = _goal_id(role, raw)
-        if goal_id is not None:
-            return next((e for e in self._goals if e.goal_id == goal_id), None)
+        carried = _goal_id(role, raw)
+        if carried is not None:
+            # the newest goal of that id that had started by then: after a controller restart
+            # an older goal of the same id may still be open
+            goal_id, time = carried
+            return next((e for e in reversed(self._goals) if e.goal_id == goal_id
+                         and not time * 1e9 < e.start_ns - 1), None)
         stamp = header_stamp_ns(raw)                    # Clock has the same layout
         owner = None
         for entry in self._goals:
@@ -526,13 +540,14 @@ class Recorder:
             self.count_drop(interface.GOAL, fields)
             return
         goal_id, start_ns, strategy = fields
+        key = (goal_id, start_ns)
         if self.config.mode == "continuous":
-            if all(marker.get("goal_id") != goal_id for marker in self._goal_markers):
+            if all(_marker_key(marker) != key for marker in self._goal_markers):
                 self._goal_markers.append(goal)
                 self._continuous_markers()
             self._continuous_bag().write(topic, self._types[topic][0], stamp, raw)
             return
-        if goal_id in self._finished or any(e.goal_id == goal_id for e in self._goals):
+        if key in self._finished or any(e.key == key for e in self._goals):
             return                      # a latched goal delivered again, or already finished
         for entry in self._goals:
             entry.superseded = True
@@ -551,8 +566,8 @@ class Recorder:
             if self._route(role, old_raw) is entry:
                 self._write(entry, old_topic, old_stamp, old_raw)
         bag.rotate()                    # the configuration is on disk before the move goes on
-        if goal_id in self._early_results:
-            self._on_result(*self._early_results.pop(goal_id))
+        if key in self._early_results:
+            self._on_result(*self._early_results.pop(key))
 
     def _on_result(self, topic: str, raw, stamp: int) -> None:
         result = _json(raw)
@@ -560,31 +575,34 @@ class Recorder:
         if isinstance(fields, str):
             self.count_drop(interface.RESULT, fields)
             return
-        goal_id, end_ns = fields
+        goal_id, start_ns, end_ns = fields
         if self.config.mode == "continuous":
             self._continuous_bag().write(topic, self._types[topic][0], stamp, raw)
             for marker in self._goal_markers:
-                if marker.get("goal_id") == goal_id:
+                if _marker_key(marker) == (goal_id, start_ns):
                     marker["result_code"] = result.get("code")
             self._continuous_markers()
             return
-        entry = next((e for e in self._goals if e.goal_id == goal_id), None)
-        if entry is None and goal_id not in self._finished:
+        if start_ns is None:
+            return                      # the goal never started: it has no bag
+        key = (goal_id, start_ns)
+        entry = next((e for e in self._goals if e.key == key), None)
+        if entry is None and key not in self._finished:
             # topics are delivered independently: the result may overtake its goal message
             if len(self._early_results) >= MAX_EARLY_RESULTS:   # forged ones must not pile up
                 self._early_results.pop(next(iter(self._early_results)))
-            self._early_results[goal_id] = (topic, raw, stamp)
+            self._early_results[key] = (topic, raw, stamp)
             return
         if entry is not None:
             self._write(entry, topic, stamp, raw)
             if end_ns is not None:
                 entry.end_ns = min(end_ns, entry.end_ns or 2**63 - 1)
             entry.done = True
-        self._finished.add(goal_id)
+        self._finished.add(key)
 
     def _close_goal(self, entry: _GoalBag) -> None:
         self._goals.remove(entry)
-        self._finished.add(entry.goal_id)
+        self._finished.add(entry.key)
         self._finish(entry.bag)
 
     def _finish(self, bag: SegmentedBag) -> None:
@@ -611,16 +629,25 @@ class Recorder:
         self._continuous.custom_data[GOALS_KEY] = json.dumps(self._goal_markers)
 
 
-def _goal_id(role: str, raw) -> int | None:
-    """The goal id a message carries (controller state, events, feedback), else ``None``."""
+def _marker_key(goal: dict) -> tuple[int, int]:
+    """(goal id, start ns) of a goal message that passed :func:`goal_fields`."""
+    return goal["goal_id"], round(goal["start_time_s"] * 1e9)
+
+
+def _goal_id(role: str, raw) -> tuple[int, float] | None:
+    """``(goal id, stage time in s)`` a message carries (controller state, events, feedback),
+    else ``None``; an invalid id is -1, an unknown time NaN."""
     if role == interface.CONTROLLER_STATE:
         values = float64_array(raw)
-        index = interface.state_index("goal_id")
+        index, time_index = interface.state_index("goal_id"), interface.state_index("time")
         value = values[index] if len(values) > index else -1.0
-        return int(value) if math.isfinite(value) and 1 <= value <= MAX_GOAL_ID else -1
+        time = values[time_index] if len(values) > time_index else math.nan
+        return (int(value) if math.isfinite(value) and 1 <= value <= MAX_GOAL_ID else -1), time
     if role in (interface.CONTROLLER_EVENTS, interface.FEEDBACK):
-        value = _json(raw).get("goal_id")
-        return value if _valid_goal_id(value) else -1
+        payload = _json(raw)
+        value, time = payload.get("goal_id"), payload.get("time_s")
+        time = float(time) if isinstance(time, (int, float)) and not isinstance(time, bool) else math.nan
+        return (value if _valid_goal_id(value) else -1), time
     return None
 
 

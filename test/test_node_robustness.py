@@ -244,7 +244,8 @@ def test_idle_plant_state_never_changes_on_random_commands(plant, drawn):
 def test_plant_during_a_move_drops_malformed_commands_and_stops_at_the_end_stop(plant):
     from std_msgs.msg import String
     k, _ = _current(plant)
-    plant["goal"].publish(String(data=json.dumps({"goal_id": 1, "start_time_s": k * 1e-3,
+    start_time = k * 1e-3
+    plant["goal"].publish(String(data=json.dumps({"goal_id": 1, "start_time_s": start_time,
                                                   "strategy": "pid"})))
     states = plant["states"]
     # malformed commands for the current sample: none of them may advance it
@@ -275,6 +276,7 @@ def test_plant_during_a_move_drops_malformed_commands_and_stops_at_the_end_stop(
         lambda: plant["diagnostics"].value("plant", "end_stop_hits") >= len(top), 5.0)
     # the move ends: its last sample may still be commanded, nothing after it
     plant["result"].publish(String(data=json.dumps({"goal_id": 1, "code": "CANCELED",
+                                                    "start_time_s": start_time,
                                                     "end_time_s": (k - 1) * 1e-3})))
     time.sleep(0.3)  # the assertion is that nothing happens: give the result time to arrive
     idle = plant["diagnostics"].value("plant", "idle_commands")

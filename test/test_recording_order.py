@@ -1,6 +1,8 @@
 """The recorder's routing on its own (no ROS graph): messages fed as CDR bytes in a chosen order."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from rclpy.serialization import serialize_message
 
 import fake_stage
@@ -37,4 +39,60 @@ def test_a_result_that_overtakes_its_goal_message_is_kept(tmp_path):
     runs = analysis.load_runs([tmp_path / "bags"], true_state=False)
     assert [run.goal_id for run in runs] == [1]
     assert runs[0].result is not None and runs[0].result["goal_id"] == 1
+    assert len(runs[0].state["time"]) == 50
+
+
+def _renumbered(messages, goal_id):
+    """The same messages with every goal id set to ``goal_id`` (a controller counting anew)."""
+    import json
+
+    from std_msgs.msg import Float64MultiArray, String
+    out = []
+    for topic, message in messages:
+        if isinstance(message, String):
+            payload = json.loads(message.data)
+            if "goal_id" in payload:
+                payload["goal_id"] = goal_id
+            message = String(data=json.dumps(payload))
+        elif isinstance(message, Float64MultiArray):
+            data = list(message.data)
+            data[interface.state_index("goal_id")] = float(goal_id)
+            message = Float64MultiArray(data=data)
+        out.append((topic, message))
+    return out
+
+
+def _feed(recorder, messages):
+    for topic, message in messages:
+        full = topic if topic.startswith("/") else f"/stage/{topic}"
+        recorder.on_message(full, _raw(topic, message))
+
+
+def test_a_restarted_controller_reusing_goal_ids_gets_a_bag_per_goal(tmp_path):
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, list(fake_stage.goal_messages(1, 50)))
+    _feed(recorder, _renumbered(fake_stage.goal_messages(2, 50), 1))  # goal 1 of the new controller
+    recorder.close()
+    runs = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    assert [run.goal_id for run in runs] == [1, 1]
+    assert runs[0].goal["start_time_s"] < runs[1].goal["start_time_s"]
+    assert all(run.result is not None and len(run.state["time"]) == 50 for run in runs)
+
+
+def test_an_early_result_naming_a_later_goal_id_without_its_start_does_not_end_it(tmp_path):
+    import json
+
+    from std_msgs.msg import String
+    messages = list(fake_stage.goal_messages(1, 50))
+    forged = {"goal_id": 1, "code": interface.SUCCEEDED, "message": "", "end_time_s": 0.5}
+    stale = dict(forged, start_time_s=0.25, message="stale")   # an earlier controller's goal 1
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, [(interface.RESULT, String(data=json.dumps(p))) for p in (forged, stale)])
+    _feed(recorder, messages)
+    recorder.close()
+    runs = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    assert [run.goal_id for run in runs] == [1]
+    assert runs[0].result["message"] == "in position"   # the real result, the only one in the bag
+    from test_recorder import topic_count
+    assert topic_count(Path(runs[0].bag), "/move/result") == 1
     assert len(runs[0].state["time"]) == 50
