@@ -360,9 +360,8 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
     fields = interface.STATE_FIELDS
     for path in bag_folders(bag_paths):
         raws = _read_bag(path, true_state)
-        goals = {int(g["goal_id"]): g for g in _json_messages(raws[interface.GOAL]) if "goal_id" in g}
-        results = {int(r["goal_id"]): r for r in _json_messages(raws[interface.RESULT])
-                   if "goal_id" in r}
+        goals = _goals_in_order(_json_messages(raws[interface.GOAL]))
+        results = _results_by_goal(_json_messages(raws[interface.RESULT]))
         configs = {str(c.get("node")): c for c in _json_messages(raws[interface.RUN_CONFIG])}
         events = _json_messages(raws[interface.CONTROLLER_EVENTS])
         table = decode_float64_arrays(raws[interface.CONTROLLER_STATE])
@@ -371,25 +370,33 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
                              f"expected {len(fields)} ({', '.join(fields)})")
         joint_states = decode_joint_states(raws[interface.TRUE_STATE]) if true_state else None
         lost = _lost_samples(path)
-        for goal_id in sorted(goals):
+        for index, goal in enumerate(goals):
             if not table.size:
                 break
-            rows = table[table[:, fields.index("goal_id")] == goal_id]
+            goal_id, start = int(goal["goal_id"]), float(goal["start_time_s"])
+            # the next goal of the same id (a restarted controller counts from 1 again) ends it
+            until = next((float(g["start_time_s"]) for g in goals[index + 1:]
+                          if int(g["goal_id"]) == goal_id), np.inf)
+            times = table[:, 0]
+            rows = table[(table[:, fields.index("goal_id")] == goal_id)
+                         & (times >= start - STAMP_TOLERANCE_S) & (times < until - STAMP_TOLERANCE_S)]
             _, unique = np.unique(rows[:, 0], return_index=True)   # sorted by time, no repeats
             rows = rows[unique]
             if not len(rows):
                 continue
             state = {name: rows[:, i] for i, name in enumerate(fields)}
-            held = _held_after(table, rows[-1, 0], goal_id)
+            held = _held_after(table, rows[-1, 0], goal_id, until)
             plant = None
             if joint_states is not None:
                 inside = ((joint_states.time >= rows[0, 0] - STAMP_TOLERANCE_S)
                           & (joint_states.time <= rows[-1, 0] + STAMP_TOLERANCE_S))
                 plant = JointStates(*(getattr(joint_states, f)[inside]
                                       for f in ("time", "position", "velocity", "effort")))
-            runs.append(Run(bag=str(path), goal=goals[goal_id], result=results.get(goal_id),
+            result = results.get((goal_id, start), results.get((goal_id, None)))
+            runs.append(Run(bag=str(path), goal=goal, result=result,
                             run_config=configs, state=state,
-                            events=[e for e in events if e.get("goal_id") == goal_id],
+                            events=[e for e in events if e.get("goal_id") == goal_id
+                                    and _within(e.get("time_s"), start, until)],
                             true_state=plant, lost_samples=lost, held=held))
     return runs
 
@@ -406,12 +413,39 @@ def _lost_samples(path: Path) -> dict | None:
         return None
 
 
-def _held_after(table: np.ndarray, last_time: float, goal_id: int) -> dict:
-    """Samples without a goal (goal id 0) after ``last_time`` and before any other goal's sample."""
+def _goals_in_order(goals: list[dict]) -> list[dict]:
+    """Goal messages with an id and a start time, once each (latched ones repeat), by start."""
+    unique = {}
+    for goal in goals:
+        if isinstance(goal.get("goal_id"), int) and isinstance(goal.get("start_time_s"), (int, float)):
+            unique.setdefault((goal["goal_id"], float(goal["start_time_s"])), goal)
+    return [unique[key] for key in sorted(unique, key=lambda key: (key[1], key[0]))]
+
+
+def _results_by_goal(results: list[dict]) -> dict:
+    """Results by (goal id, start time s), or (goal id, None) for those without a start time."""
+    out = {}
+    for result in results:
+        if isinstance(result.get("goal_id"), int):
+            start = result.get("start_time_s")
+            out[(result["goal_id"], float(start) if isinstance(start, (int, float)) else None)] = result
+    return out
+
+
+def _within(time, start: float, until: float) -> bool:
+    """An event's stage time (s) lies in its goal's span (an event without a time does)."""
+    if not isinstance(time, (int, float)):
+        return True
+    return start - STAMP_TOLERANCE_S <= time < until - STAMP_TOLERANCE_S
+
+
+def _held_after(table: np.ndarray, last_time: float, goal_id: int, until: float) -> dict:
+    """Samples without a goal (goal id 0) after ``last_time``, before any other goal's sample
+    and before ``until`` (s, the start of the next goal of the same id)."""
     fields = interface.STATE_FIELDS
     time, ids = table[:, 0], table[:, fields.index("goal_id")]
     later_goals = time[(time > last_time) & (ids != 0) & (ids != goal_id)]
-    until = later_goals.min() if later_goals.size else np.inf
+    until = min(until, later_goals.min()) if later_goals.size else until
     rows = table[(ids == 0) & (time > last_time) & (time < until)]
     _, unique = np.unique(rows[:, 0], return_index=True)
     rows = rows[unique]

@@ -626,7 +626,7 @@ class Recorder:
             bag.custom_data[RUN_CONFIG_KEY] = text
 
     def _continuous_markers(self) -> None:
-        self._continuous.custom_data[GOALS_KEY] = json.dumps(self._goal_markers)
+        self._continuous_bag().custom_data[GOALS_KEY] = json.dumps(self._goal_markers)
 
 
 def _marker_key(goal: dict) -> tuple[int, int]:

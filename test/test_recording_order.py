@@ -96,3 +96,18 @@ def test_an_early_result_naming_a_later_goal_id_without_its_start_does_not_end_i
     from test_recorder import topic_count
     assert topic_count(Path(runs[0].bag), "/move/result") == 1
     assert len(runs[0].state["time"]) == 50
+
+
+def test_a_continuous_bag_with_reused_goal_ids_analyses_as_separate_runs(tmp_path):
+    topics = {f"/stage/{name}" if not name.startswith("/") else name: name
+              for name, *_ in RECORDED_TOPICS}
+    recorder = Recorder(RecorderConfig(output_dir=str(tmp_path / "bags"), mode="continuous"), topics,
+                        now_ns=lambda: 0, offered_qos=lambda topic: [], log=lambda text: None)
+    _feed(recorder, list(fake_stage.goal_messages(1, 50)))
+    _feed(recorder, _renumbered(fake_stage.goal_messages(2, 50), 1))
+    recorder.close()
+    runs = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    assert [(run.goal_id, run.goal["start_time_s"]) for run in runs] == [(1, 1.0), (1, 1.15)]
+    assert [len(run.state["time"]) for run in runs] == [50, 50]
+    assert [len(run.events) for run in runs] == [2, 2]   # reset events at samples 20 and 40
+    assert all(run.result["start_time_s"] == run.goal["start_time_s"] for run in runs)
