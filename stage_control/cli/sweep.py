@@ -5,6 +5,12 @@ compiled closed-loop kernel and classified as equilibrium, limit cycle, undeterm
 (:mod:`stage_control.design.sweep`).  Prints a table, or one JSON object with
 ``--json``; ``--plot`` draws the bifurcation diagram (Figs 4.5/4.6) and
 ``--phase-plane KC`` the x1-x2 trajectories at one gain (Figs 4.7/4.8).
+
+``--damped-reset-td1 T1,T2,..`` is the other mode: the Td1 sweep of damped reset
+(4.21) against plain reset PID on the step of Figs 4.13-4.15
+(:mod:`stage_control.design.reset_sweep`): settling time against alpha per Td1,
+the largest safe alpha, the best alpha and its gain over plain reset PID, and
+the chosen Td1; ``--plot`` draws settling time against alpha.
 Bad values exit with status 2 and a message naming the argument and its range.
 """
 from __future__ import annotations
@@ -21,6 +27,7 @@ from stage_control.cli.common import finite_float, json_safe
 from stage_control.controllers import STRATEGIES
 from stage_control.design.batch import RESET_STRATEGIES
 from stage_control.design.stability import preset_gain_range
+from stage_control.design.reset_sweep import FIG_4_14_TARGET_M, ResetSweepSpec, sweep_reset_alpha
 from stage_control.design.sweep import (
     SweepSpec, linear_strategy, parse_initial_conditions, phase_plane, run_sweep)
 from stage_sim.presets import PRESETS, get_preset
@@ -50,13 +57,28 @@ def alpha_list(text: str) -> tuple[float, ...]:
     return values
 
 
+def td1_list(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated motor derivative times Td1, each in (0, 10] s."""
+    parse_one = finite_float(0.0, 10.0, strict_low=True, unit="s")
+    values = tuple(parse_one(part) for part in text.split(",") if part.strip())
+    if not values:
+        raise argparse.ArgumentTypeError("needs at least one Td1 in (0, 10] s")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-sweep", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="flexible_benchmark")
-    parser.add_argument("--strategy", choices=STRATEGIES, default="pid")
+    parser.add_argument("--strategy", choices=STRATEGIES, help="controller (default pid)")
+    parser.add_argument("--damped-reset-td1", type=td1_list, metavar="T1,T2,..",
+                        help="Td1 sweep mode (s): damped reset at each Td1 and plain reset PID, each over "
+                             "--alpha-sweep (default 0, 0.1, .., 1), step --target (default 5e-5 m), "
+                             "Kc from --kc-min = --kc-max (default: the preset's)")
     gains = parser.add_argument_group("gains, overall form (4.3): kp = Kc, kd = Kc Td, ki = Kc/Ti")
-    gains.add_argument("--kc-min", type=finite_float(0.0, strict_low=True, unit="N/m"), required=True)
-    gains.add_argument("--kc-max", type=finite_float(0.0, strict_low=True, unit="N/m"), required=True)
+    gains.add_argument("--kc-min", type=finite_float(0.0, strict_low=True, unit="N/m"),
+                       help="smallest gain (required, except with --damped-reset-td1)")
+    gains.add_argument("--kc-max", type=finite_float(0.0, strict_low=True, unit="N/m"),
+                       help="largest gain (required, except with --damped-reset-td1)")
     gains.add_argument("--kc-steps", type=positive_int(1, MAX_KC_STEPS), default=20,
                        help="number of gains, evenly spaced from --kc-min to --kc-max (default 20)")
     gains.add_argument("--td", type=finite_float(0.0, unit="s"), help="derivative time Td (default: preset's)")
@@ -127,6 +149,12 @@ class ProgressBar:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.damped_reset_td1 is not None:
+        return _td1_main(parser, args)
+    for name in ("kc_min", "kc_max"):
+        if getattr(args, name) is None:
+            parser.error(f"argument --{name.replace('_', '-')} is required (except with --damped-reset-td1)")
+    args.strategy = args.strategy or "pid"
     if args.kc_min > args.kc_max:
         parser.error(f"argument --kc-min: {args.kc_min:g} is outside the allowed range "
                      f"(0, --kc-max={args.kc_max:g}] N/m")
@@ -171,6 +199,111 @@ def main(argv: list[str] | None = None) -> int:
     else:
         _print_table(result, output)
     return 0
+
+
+#: arguments of the gain sweep that the Td1 sweep does not take
+_NOT_IN_TD1_MODE = ("strategy", "kc_steps", "td", "ti", "td_motor", "eta1", "eta2", "initial_conditions",
+                    "window", "cycle_threshold", "tolerance", "phase_plane")
+
+
+def _td1_main(parser, args) -> int:
+    """``--damped-reset-td1``: the Td1 sweep of damped reset against plain reset PID."""
+    defaults = build_parser().parse_args(["--damped-reset-td1", "1"])
+    for name in _NOT_IN_TD1_MODE:
+        if getattr(args, name) != getattr(defaults, name):
+            parser.error(f"argument --{name.replace('_', '-')}: not used with --damped-reset-td1 "
+                         "(it sweeps reset_pid and damped_reset over Td1 and alpha)")
+    if (args.kc_min is None) != (args.kc_max is None) or (args.kc_min is not None and args.kc_min != args.kc_max):
+        parser.error("argument --kc-min/--kc-max: with --damped-reset-td1 give one gain as "
+                     "--kc-min K --kc-max K, or neither (the preset's)")
+    spec = ResetSweepSpec(preset=args.preset, td1_values=args.damped_reset_td1,
+                          target=FIG_4_14_TARGET_M if args.target is None else args.target,
+                          duration=args.duration, kc=args.kc_min,
+                          **({"alphas": tuple(sorted(set(args.alpha_sweep)))} if args.alpha_sweep else {}))
+    if args.plot:
+        from stage_control.plotting import require_matplotlib
+        problem = require_matplotlib()
+        if problem:
+            print(problem, file=sys.stderr)
+            return 2
+    try:
+        result = sweep_reset_alpha(spec, workers=args.workers)
+    except ValueError as error:
+        parser.error(str(error))
+    output = result.as_dict()
+    if args.plot:
+        plot_td1_sweep(result, args.plot)
+        output["plot"] = args.plot
+    if args.json:
+        print(json.dumps(json_safe(output), allow_nan=False))
+    else:
+        print("\n".join(td1_table_rows(result)))
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def _seconds(value) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def td1_table_rows(result) -> list[str]:
+    """The Td1 sweep as text: settling time (s, ``-`` not settled) per alpha, then the summary per curve."""
+    alphas = result.spec.alphas
+    rows = [f"{result.spec.preset}: step {result.spec.target:g} m, Kc = {result.kc:g} N/m, {result.duration:g} s "
+            f"runs, settled for good in {result.band:g} m for {result.dwell:g} s; settling time [s] per alpha",
+            f"{'controller':<22}" + "".join(f"{a:>7g}" for a in alphas)]
+    curves = (result.plain,) + result.damped
+    for curve in curves:
+        rows.append(f"{_curve_label(curve):<22}" + "".join(f"{_seconds(p.settling_time_s):>7}"
+                                                         for p in curve.points))
+    rows.append("")
+    rows.append(f"{'controller':<22} {'safe alpha':>10} {'best alpha':>10} {'best [s]':>9} "
+                f"{'no reset [s]':>12} {'gain':>6}")
+    for curve in curves:
+        best = curve.best
+        gain = result.gain(curve)
+        safe = curve.largest_safe_alpha
+        rows.append(f"{_curve_label(curve):<22} {'-' if safe is None else f'{safe:g}':>10} "
+                    f"{'-' if best is None else f'{best.alpha:g}':>10} "
+                    f"{_seconds(None if best is None else best.settling_time_s):>9} "
+                    f"{_seconds(curve.without_reset.settling_time_s):>12} "
+                    f"{'-' if gain is None else f'{gain:.2f}':>6}")
+    chosen = result.chosen()
+    rows.append("chosen Td1: " + ("none settles" if chosen is None else
+                                  f"{chosen.td1:g} s (largest safe alpha, then largest gain)"))
+    return rows
+
+
+def _curve_label(curve) -> str:
+    return "reset_pid" if curve.strategy == "reset_pid" else f"damped Td1={curve.td1:g} s"
+
+
+def plot_td1_sweep(result, path: str) -> None:
+    """Settling time against alpha, one line per curve; a cross at the top where a run does not settle."""
+    from stage_control.plotting import _pyplot
+    plt = _pyplot()
+    figure, ax = plt.subplots(figsize=(8, 4.5))
+    ceiling = result.duration
+    for index, curve in enumerate((result.plain,) + result.damped):
+        color = "black" if curve.strategy == "reset_pid" else f"C{index - 1}"
+        alphas = [p.alpha for p in curve.points]
+        times = [p.settling_time_s if p.settling_time_s is not None else np.nan for p in curve.points]
+        ax.plot(alphas, times, "o-", color=color, ms=4, lw=1.2 if curve.strategy == "reset_pid" else 0.9,
+                label=_curve_label(curve))
+        misses = [p.alpha for p in curve.points if p.settling_time_s is None]
+        ax.plot(misses, [ceiling] * len(misses), "x", color=color, ms=6)
+        safe = curve.largest_safe_alpha
+        if safe is not None:
+            ax.axvline(safe, color=color, lw=0.5, ls=":")
+    ax.set_xlabel("alpha")
+    ax.set_ylabel("settling time [s] (x: not settled)")
+    ax.set_ylim(0.0, ceiling * 1.05)
+    ax.set_title(f"{result.spec.preset}, {result.spec.target:g} m step: damped reset (4.21) against reset PID")
+    ax.legend(fontsize=7, ncol=2)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
 
 
 def _plots(args, result, spec, output: dict) -> str:
