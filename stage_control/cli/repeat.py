@@ -9,6 +9,16 @@ Every controller makes the same move (``--step``, default 1 um) from every
 start, in process on the compiled kernel (one lane per controller, one kernel
 call per start), over ``--duration`` (120 s).
 
+``--nodes`` makes the same moves through the ROS nodes instead: for every start
+and controller it brings up a fresh stage (``stage-bringup`` of the preset's
+shipped setup, lockstep, the plant starting at the carriage offset, the clock
+running ``--duration`` s past the move's result), makes the move through the
+setpoint service, records it to its own bag under ``--bags`` and shuts the
+stage down.  The report is then computed from the bags alone and compared with
+the in-process run of the same starts (exit status 1 if any number differs).
+The spindle orientation has no plant parameter: it is written beside each bag
+(``start.json``), and presets whose friction depends on it are refused.
+
 Per controller it reports the settled-for-good time (last entry into the 10 nm
 band, held for the dwell to the end) as min / median / max over the settled
 runs, the fraction of runs settled, and the consecutive-reset episodes: two or
@@ -25,6 +35,7 @@ import json
 import math
 import statistics
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -85,11 +96,44 @@ def consecutive_reset_episodes(reset_times, gap: float) -> int:
     return episodes
 
 
+def run_outcome(lane: int, offset: float, orientation: float, time, measured_load, target: float,
+                band: float, dwell: float, reset_times, burst_gap: float) -> dict:
+    """One run's outcome from its samples: stage time (s, 0 at the move's start) and carriage readings (m)."""
+    from stage_control.metrics import settling_time
+    return {"controller": lane, "carriage_offset_m": offset, "orientation_rad": orientation,
+            "settling_time_s": settling_time(time, np.asarray(measured_load) - target, 0.0, band, dwell),
+            "resets": len(reset_times),
+            "consecutive_reset_episodes": consecutive_reset_episodes(reset_times, burst_gap)}
+
+
+def summarise(controllers, runs: list[dict]) -> list[dict]:
+    """Per controller: min / median / max settling over the settled runs, fraction settled, reset bursts."""
+    summaries = []
+    for lane, (strategy, alpha) in enumerate(controllers):
+        mine = [r for r in runs if r["controller"] == lane]
+        times = [r["settling_time_s"] for r in mine if r["settling_time_s"] is not None]
+        summaries.append({
+            "strategy": strategy, "alpha": alpha, "runs": len(mine), "settled": len(times),
+            "fraction_settled": len(times) / len(mine) if mine else 0.0,
+            "settling_min_s": min(times) if times else None,
+            "settling_median_s": statistics.median(times) if times else None,
+            "settling_max_s": max(times) if times else None,
+            "consecutive_reset_episodes": sum(r["consecutive_reset_episodes"] for r in mine)})
+    return summaries
+
+
+def _outcome(preset_name: str, step: float, duration: float, controllers, runs: list[dict]) -> dict:
+    from stage_control.simulation import build_scenario
+    base = build_scenario(preset_name, "pid")
+    return {"preset": preset_name, "step_m": step, "duration_s": duration, "band_m": base.band,
+            "dwell_s": base.dwell, "sample_time_s": base.preset.sample_time,
+            "controllers": summarise(controllers, runs), "runs": runs}
+
+
 def repeat(preset_name: str, controllers, starts, step: float, duration: float, burst_gap: float,
            keep_errors: bool = False) -> dict:
-    """Every controller from every start; per-run outcomes and per-controller summaries."""
+    """Every controller from every start, in process; per-run outcomes and per-controller summaries."""
     from stage_control.closed_loop import EVENT_KINDS, LoopSetup, controller_rows, run_lanes
-    from stage_control.metrics import settling_time
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
     preset = base.preset
@@ -107,29 +151,210 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
         result = run_lanes(setup, gains, flags, np.full((lanes, dof), offset), np.zeros((lanes, dof)),
                            np.zeros(lanes), record_every=1, workers=2)
         for lane in range(lanes):
-            error = result.signals[lane, :, 1] - (offset + step)
-            settle = settling_time(time, error, 0.0, base.band, base.dwell)
-            resets = time[result.events[lane] == reset_code]
-            run = {"controller": lane, "carriage_offset_m": offset, "orientation_rad": orientation,
-                   "settling_time_s": settle, "resets": int(resets.size),
-                   "consecutive_reset_episodes": consecutive_reset_episodes(resets, burst_gap)}
+            measured = result.signals[lane, :, 1]
+            run = run_outcome(lane, offset, orientation, time, measured, offset + step, base.band,
+                              base.dwell, time[result.events[lane] == reset_code], burst_gap)
             if keep_errors:
-                run["error"] = error
+                run["error"] = measured - (offset + step)
             runs.append(run)
-    summaries = []
-    for lane, (strategy, alpha) in enumerate(controllers):
-        mine = [r for r in runs if r["controller"] == lane]
-        times = [r["settling_time_s"] for r in mine if r["settling_time_s"] is not None]
-        summaries.append({
-            "strategy": strategy, "alpha": alpha, "runs": len(mine), "settled": len(times),
-            "fraction_settled": len(times) / len(mine) if mine else 0.0,
-            "settling_min_s": min(times) if times else None,
-            "settling_median_s": statistics.median(times) if times else None,
-            "settling_max_s": max(times) if times else None,
-            "consecutive_reset_episodes": sum(r["consecutive_reset_episodes"] for r in mine)})
-    return {"preset": preset_name, "step_m": step, "duration_s": duration, "band_m": base.band,
-            "dwell_s": base.dwell, "sample_time_s": preset.sample_time, "controllers": summaries,
-            "runs": runs}
+    return _outcome(preset_name, step, duration, controllers, runs)
+
+
+# -- through the nodes, one recorded bag per move ------------------------------------------------
+#: extra stage seconds a move through the nodes may take in wall time, as a factor (lockstep is slower)
+WALL_PER_STAGE_S = 20.0
+#: beside each move's bag: the spindle orientation (rad), which no node parameter holds
+START_FILE = "start.json"
+
+
+def node_setup(preset_name: str, offset: float, duration: float, path: Path) -> Path:
+    """The shipped setup of ``preset_name`` for one move from ``offset`` (m), written to ``path``.
+
+    The plant starts at ``offset`` at rest; the goal times out after
+    ``duration`` s and a result in position keeps the lockstep clock running
+    ``duration`` s more (``band_watch_time``), so every move covers at least
+    ``duration`` s of stage time; the recorder writes one continuous bag.
+    """
+    import yaml
+    from stage_control import interface
+    from stage_control.bringup import resolve_config
+    document = yaml.safe_load(resolve_config(preset_name).read_text()) or {}
+    sections = {str(key).split("/")[-1]: key for key in document}
+    for node in (interface.PLANT_NODE, interface.CONTROLLER_NODE, interface.RECORDER_NODE):
+        document.setdefault(sections.get(node, f"/**/{node}"), {}).setdefault("ros__parameters", {})
+    parameters = {node: document[sections.get(node, f"/**/{node}")]["ros__parameters"]
+                  for node in (interface.PLANT_NODE, interface.CONTROLLER_NODE, interface.RECORDER_NODE)}
+    parameters[interface.PLANT_NODE]["initial_position"] = float(offset)
+    parameters[interface.CONTROLLER_NODE].update(goal_timeout=float(duration), band_watch_time=float(duration))
+    parameters[interface.RECORDER_NODE]["mode"] = "continuous"
+    path.write_text(yaml.safe_dump(document, sort_keys=False))
+    return path
+
+
+def _environment() -> dict:
+    """The user's ROS domain (or a random private one), localhost-only discovery unless set."""
+    import os
+    import random
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 199)))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+def move_through_nodes(params_file: Path, record_dir: Path, strategy: str, alpha: float | None,
+                       target: float, duration: float, env: dict) -> str:
+    """Bring a stage up, make one move, hold it to ``duration`` s of stage time, shut down.
+
+    Returns ``""`` or what went wrong.  The bag in ``record_dir`` holds the move.
+    """
+    import os
+    import signal
+    import subprocess
+    import rclpy
+    from rclpy.context import Context
+    from std_msgs.msg import Float64MultiArray
+    from stage_control import interface
+    from stage_control.client import StageClient
+    bringup = subprocess.Popen(
+        [str(Path(sys.executable).parent / "stage-bringup"), str(params_file), "--record-dir", str(record_dir)],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    context = Context()
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    rclpy.init(context=context, args=["--ros-args"])
+    node = rclpy.create_node("stage_repeat", context=context)
+    try:
+        client = StageClient(node)
+        state_topic = f"/stage/{interface.CONTROLLER_STATE}"
+        ready = client.wait_for_server(60.0) and client.spin_until(
+            lambda: node.count_subscribers(state_topic) >= 1, 30.0)
+        if not ready or bringup.poll() is not None:
+            return f"bring-up failed: {bringup.stderr.read() if bringup.poll() is not None else 'timeout'}"
+        settings = {"strategy": strategy}
+        if alpha is not None:
+            settings["alpha"] = alpha
+        answer = client.request_move(target, **settings)
+        if not answer.accepted or answer.goal_id is None:
+            return f"move refused: {answer.reason}"
+        stage_time = [-math.inf]
+        node.create_subscription(Float64MultiArray, state_topic,
+                                 lambda message: stage_time.__setitem__(0, message.data[0]),
+                                 interface.stream_qos())
+        result = client.wait_result(answer.goal_id, duration * WALL_PER_STAGE_S + 60.0)
+        if result is None:
+            return "no result"
+        end = result["start_time_s"] + duration
+        if not client.spin_until(lambda: stage_time[0] >= end - 1e-9, duration * WALL_PER_STAGE_S + 60.0):
+            return f"the stage did not run to {end:g} s"
+        return ""
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        bringup.send_signal(signal.SIGINT)
+        try:
+            bringup.wait(30.0)
+        except subprocess.TimeoutExpired:
+            os.killpg(bringup.pid, signal.SIGKILL)
+
+
+def repeat_through_nodes(preset_name: str, controllers, starts, step: float, duration: float,
+                         burst_gap: float, bags: Path, keep_errors: bool = False) -> dict:
+    """Every controller from every start through a freshly brought-up stage, one bag per move;
+    the report is then computed from the bags alone (:func:`outcome_from_bags`)."""
+    import tempfile
+    env = _environment()
+    bags.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
+        for index, (offset, orientation) in enumerate(starts):
+            params = node_setup(preset_name, offset, duration, Path(scratch) / f"start{index:03d}.yaml")
+            for lane, (strategy, alpha) in enumerate(controllers):
+                folder = bags / f"start{index:03d}_controller{lane:02d}"
+                folder.mkdir()
+                (folder / START_FILE).write_text(json.dumps({"orientation_rad": orientation}))
+                problem = move_through_nodes(params, folder, strategy, alpha, offset + step, duration, env)
+                if problem:
+                    raise RuntimeError(f"start {index}, {strategy} alpha={alpha}: {problem}")
+    return outcome_from_bags(bags, preset_name, controllers, step, duration, burst_gap, keep_errors)
+
+
+def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, duration: float,
+                      burst_gap: float, keep_errors: bool = False) -> dict:
+    """The report of :func:`repeat` from the bags of :func:`repeat_through_nodes` alone.
+
+    Per bag (one move): the controller from the goal, the start from the
+    plant's recorded ``initial_position``, the orientation from :data:`START_FILE`
+    beside the bag (0 if absent);
+    the move's samples and the held ones after its result, the first
+    ``duration`` s of them; the resets where the recorded reset count grows.
+    """
+    from stage_control import analysis
+    from stage_control.interface import PLANT_NODE
+    folders = analysis.bag_folders(sorted(p for p in Path(bags).iterdir() if p.is_dir()))
+    runs = []
+    for run in analysis.load_runs(folders, true_state=False):
+        strategy = run.goal["strategy"]
+        alpha = run.goal["controller"].get("alpha") if strategy != "pid" else None
+        key = (strategy, None if alpha is None else float(alpha))
+        if key not in controllers:
+            raise ValueError(f"{run.bag}: controller {key} is not one of {controllers}")
+        start_file = Path(run.bag).parent / START_FILE
+        orientation = (float(json.loads(start_file.read_text())["orientation_rad"]) if start_file.is_file()
+                       else 0.0)
+        offset = float(run.node_config(PLANT_NODE)["parameters"]["initial_position"])
+        held = run.held if run.held else {name: np.empty(0) for name in run.state}
+        series = {name: np.concatenate((run.state[name], held[name]))
+                  for name in ("time", "measured_carriage", "resets")}
+        sample_time = float(run.goal["sample_time_s"])
+        samples = int(round(duration / sample_time)) + 1
+        index = np.rint((series["time"][:samples] - run.goal["start_time_s"]) / sample_time)
+        if len(index) < samples or np.any(index != np.arange(samples)):
+            raise ValueError(f"{run.bag}: the first {samples} samples of the move ({duration:g} s) are not all "
+                             f"in the bag ({len(index)} recorded)")
+        time = index * sample_time
+        counts = np.concatenate(([0.0], series["resets"][:samples]))
+        reset_times = np.repeat(time, np.maximum(np.diff(counts), 0).astype(int))
+        measured, target = series["measured_carriage"][:samples], float(run.goal["setpoint_m"])
+        outcome = run_outcome(controllers.index(key), offset, orientation, time, measured, target,
+                              float(run.goal["band_m"]), float(run.goal["dwell_s"]), reset_times, burst_gap)
+        if keep_errors:
+            outcome["error"] = measured - target
+        runs.append(outcome)
+    outcome = _outcome(preset_name, step, duration, controllers, runs)
+    outcome["bags"] = [str(folder) for folder in folders]
+    return outcome
+
+
+def _nodes_problem(args) -> str:
+    """Why ``--nodes`` cannot run these arguments, or ``""``."""
+    from stage_control.bringup import resolve_config
+    from stage_sim.presets import get_preset
+    try:
+        resolve_config(args.preset)
+    except FileNotFoundError as error:
+        return f"--nodes: --preset={args.preset!r} has no shipped setup to bring up ({error})"
+    if any(law is not None and law.ripple_amplitude > 0.0 for law in get_preset(args.preset).plant.friction):
+        return (f"--nodes: preset {args.preset!r} has position-dependent friction, and the plant node has no "
+                "parameter for the spindle orientation that varies it; use the in-process mode")
+    if Path(args.bags).exists():
+        return f"--bags={args.bags!r}: exists already; give a new folder"
+    return ""
+
+
+def differences(outcome: dict, other: dict) -> list[str]:
+    """Runs and summaries of two reports that differ, as sentences (empty: the same numbers)."""
+    out = []
+    if len(outcome["runs"]) != len(other["runs"]):
+        return [f"{len(outcome['runs'])} runs against {len(other['runs'])}"]
+    fields = ("controller", "carriage_offset_m", "orientation_rad", "settling_time_s", "resets",
+              "consecutive_reset_episodes")
+    for number, (mine, theirs) in enumerate(zip(outcome["runs"], other["runs"])):
+        for name in fields:
+            if mine[name] != theirs[name]:
+                out.append(f"run {number}: {name} {mine[name]!r} against {theirs[name]!r}")
+    for mine, theirs in zip(outcome["controllers"], other["controllers"]):
+        if mine != theirs:
+            out.append(f"{_label(mine)}: summary {mine} against {theirs}")
+    return out
 
 
 def _label(summary: dict) -> str:
@@ -191,6 +416,12 @@ def main(argv: list[str] | None = None) -> int:
                         default=120.0, help="stage seconds per run (default 120)")
     parser.add_argument("--burst-gap", type=finite_float(0.0, 10.0, strict_low=True, unit="s"),
                         default=0.05, help="resets closer than this (s) form a burst (default 0.05)")
+    parser.add_argument("--nodes", action="store_true",
+                        help="run every move through a freshly brought-up stage (stage-bringup of the preset's "
+                             "shipped setup, lockstep), one bag per move; report from the bags, checked against "
+                             "the in-process run of the same starts")
+    parser.add_argument("--bags", metavar="DIR", default="repeat_bags",
+                        help="with --nodes: folder for the bags, must not exist yet (default repeat_bags)")
     parser.add_argument("--json", action="store_true", help="print a JSON object instead of the table")
     parser.add_argument("--plot", metavar="FILE", help="write a PNG like Fig. 3.9")
     args = parser.parse_args(argv)
@@ -205,21 +436,39 @@ def main(argv: list[str] | None = None) -> int:
     from stage_sim.presets import PRESETS
     if args.preset not in PRESETS:
         parser.error(f"--preset={args.preset!r}: allowed values are {', '.join(PRESETS)}")
-    outcome = repeat(args.preset, args.controllers, draw_starts(args.seed, args.runs), args.step,
-                     args.duration, args.burst_gap, keep_errors=bool(args.plot))
+    starts = draw_starts(args.seed, args.runs)
+    if args.nodes:
+        problem = _nodes_problem(args)
+        if problem:
+            parser.error(problem)
+        try:
+            outcome = repeat_through_nodes(args.preset, args.controllers, starts, args.step, args.duration,
+                                           args.burst_gap, Path(args.bags), keep_errors=bool(args.plot))
+        except (RuntimeError, ValueError) as error:
+            print(f"stage-repeat: --nodes: {error}", file=sys.stderr)
+            return 1
+        in_process = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap)
+        outcome["differences_from_in_process"] = differences(outcome, in_process)
+    else:
+        outcome = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap,
+                         keep_errors=bool(args.plot))
     if args.plot:
         write_plot(outcome, args.plot)
     for run in outcome["runs"]:
         run.pop("error", None)
     if args.json:
         print(json.dumps(json_safe(outcome), allow_nan=False))
-        return 0
+        return 1 if outcome.get("differences_from_in_process") else 0
     print(f"stage-repeat: {args.preset}, {args.step * 1e6:g} um, {args.runs} starts (seed {args.seed}), "
           f"{args.duration:g} s each")
     print("\n".join(table_rows(outcome)))
+    if args.nodes:
+        found = outcome["differences_from_in_process"]
+        print(f"from {len(outcome['bags'])} bags in {args.bags}/; the in-process run of the same starts "
+              + ("gives the same numbers for every run" if not found else "differs:\n  " + "\n  ".join(found)))
     if args.plot:
         print(f"plot: {args.plot}")
-    return 0
+    return 1 if outcome.get("differences_from_in_process") else 0
 
 
 if __name__ == "__main__":
