@@ -8,6 +8,8 @@
   the compiled kernel that :func:`stage_control.simulation.simulate` runs too.
 * :mod:`stage_control.design.sweep`: the simulation-based bifurcation analysis
   of Sec. 4.4 (equilibrium or limit cycle per gain and initial condition).
+* :mod:`stage_control.design.reset_sweep`: Td1 of damped reset (4.21) chosen by
+  a sweep over Td1 and alpha against plain reset PID (Sec. 4.6.2, Figs 4.13-4.15).
 
 Pure numerics: no ROS imports here.
 """
