@@ -20,9 +20,15 @@ Measures, in one run on this machine:
 * lanes on one thread, two threads (the kernel releases the GIL), two
   processes and numba's ``prange``, side by side (``parallel_*`` lines);
 * ``nano_s``: a ``nano_stage`` reset-PID sweep of 200 lanes x 20 s (micro-slip
-  contact, Stribeck), which the earlier numpy batch could not run.
+  contact, Stribeck), which the earlier numpy batch could not run;
+* ``td1_sweep_s``: the Td1 sweep of damped reset (``stage-sweep --damped-reset-td1``,
+  :mod:`stage_control.design.reset_sweep`) of ``test_damped_reset_sweep.py``
+  (18 runs of 20 s, every sample recorded for the settling metrics), and
+  ``td1_ratio``: the same runs one :func:`simulate` at a time over the sweep's
+  time; their settling times are checked to be equal.
 
-The last line is ``sweep_s= lane_steps_per_s= single_steps_per_s= ratio= c_lane_steps_per_s= ratio_to_c=``.
+The last line is ``sweep_s= lane_steps_per_s= single_steps_per_s= ratio= c_lane_steps_per_s= ratio_to_c=
+td1_sweep_s= td1_ratio=``.
 Usage: ``python bench/sweep.py [--workers N] [--gains N] [--duration S]``.
 """
 from __future__ import annotations
@@ -45,6 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stage_control.closed_loop import run_lane, run_lanes  # noqa: E402
 from stage_control.design.batch import BatchSetup, Lanes, sample_count  # noqa: E402
+from stage_control.design.reset_sweep import NO_RESET_ETA1, ResetSweepSpec, sweep_reset_alpha  # noqa: E402
 from stage_control.design.stability import preset_gain_range  # noqa: E402
 from stage_control.design.sweep import SweepSpec, run_sweeps  # noqa: E402
 from stage_control.simulation import build_scenario, simulate  # noqa: E402
@@ -263,6 +270,26 @@ def nano_sweep_seconds(lanes: int = 200, duration: float = 20.0, workers: int = 
     return elapsed
 
 
+def td1_sweep_timing(workers: int) -> tuple[float, float]:
+    """Wall s of a small Td1 sweep as lanes, and of the same runs one ``simulate()`` at a time."""
+    spec = ResetSweepSpec(PRESET, (0.005, 0.02), (0.0, 0.2, 0.3, 0.8, 1.0))
+    started = time.perf_counter()
+    result = sweep_reset_alpha(spec, workers=workers)
+    batch_s = time.perf_counter() - started
+    started = time.perf_counter()
+    for curve in (result.plain,) + result.damped:
+        extra = {"td_motor": curve.td1} if curve.strategy == "damped_reset" else {}
+        runs = [(p.alpha, {}, p.metrics) for p in curve.points]
+        runs.append((spec.alphas[0], {"eta1": NO_RESET_ETA1}, curve.without_reset))
+        for alpha, resets_off, expected in runs:
+            metrics = simulate(build_scenario(PRESET, curve.strategy, target=spec.target, alpha=alpha,
+                                              **extra, **resets_off)).metrics()
+            if metrics.settling_time_s != expected.settling_time_s:
+                raise SystemExit(f"Td1 sweep: {curve.strategy} Td1={curve.td1} alpha={alpha}: lane "
+                                 f"{expected.settling_time_s} s, simulate() {metrics.settling_time_s} s")
+    return batch_s, time.perf_counter() - started
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2)
@@ -301,9 +328,13 @@ def main() -> int:
               f"limit-cycle onset Kc = {result.limit_cycle_onset_kc} N/m (thesis fold {thesis:g}), {counts}")
     print(f"{swept} lanes x {args.duration:g} s on {args.workers} thread(s), {os.cpu_count()} cores")
     print(f"nano_s={nano_sweep_seconds(workers=args.workers):.3f}")
+    td1_batch_s, td1_single_s = td1_sweep_timing(args.workers)
+    print(f"Td1 sweep (18 runs x 20 s): lanes {td1_batch_s:.2f} s, one simulate() at a time "
+          f"{td1_single_s:.2f} s, same settling times")
     print(f"sweep_s={sweep_s:.3f} lane_steps_per_s={lane_rate:.6g} single_steps_per_s={single:.6g} "
           f"ratio={lane_rate / single:.6g} c_lane_steps_per_s={c_rate:.6g} "
-          f"ratio_to_c={kernel_one_thread / c_rate:.6g}")
+          f"ratio_to_c={kernel_one_thread / c_rate:.6g} td1_sweep_s={td1_batch_s:.3f} "
+          f"td1_ratio={td1_single_s / td1_batch_s:.4g}")
     return 0
 
 

@@ -161,8 +161,8 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
 
 
 # -- through the nodes, one recorded bag per move ------------------------------------------------
-#: extra stage seconds a move through the nodes may take in wall time, as a factor (lockstep is slower)
-WALL_PER_STAGE_S = 20.0
+#: wall seconds a move through the nodes may take per stage second (lockstep on a loaded machine)
+WALL_S_PER_STAGE_S = 20.0
 #: beside each move's bag: the spindle orientation (rad), which no node parameter holds
 START_FILE = "start.json"
 
@@ -240,11 +240,11 @@ def move_through_nodes(params_file: Path, record_dir: Path, strategy: str, alpha
         node.create_subscription(Float64MultiArray, state_topic,
                                  lambda message: stage_time.__setitem__(0, message.data[0]),
                                  interface.stream_qos())
-        result = client.wait_result(answer.goal_id, duration * WALL_PER_STAGE_S + 60.0)
+        result = client.wait_result(answer.goal_id, duration * WALL_S_PER_STAGE_S + 60.0)
         if result is None:
             return "no result"
         end = result["start_time_s"] + duration
-        if not client.spin_until(lambda: stage_time[0] >= end - 1e-9, duration * WALL_PER_STAGE_S + 60.0):
+        if not client.spin_until(lambda: stage_time[0] >= end - 1e-9, duration * WALL_S_PER_STAGE_S + 60.0):
             return f"the stage did not run to {end:g} s"
         return ""
     finally:
