@@ -279,8 +279,8 @@ def td1_sweep_timing(workers: int) -> tuple[float, float]:
     started = time.perf_counter()
     for curve in (result.plain,) + result.damped:
         extra = {"td_motor": curve.td1} if curve.strategy == "damped_reset" else {}
-        runs = [(p.alpha, {}, p.metrics) for p in curve.points]
-        runs.append((spec.alphas[0], {"eta1": NO_RESET_ETA1}, curve.without_reset))
+        runs = [(p.alpha, {}, p.metrics[0]) for p in curve.points]
+        runs.append((spec.alphas[0], {"eta1": NO_RESET_ETA1}, curve.without_reset.metrics[0]))
         for alpha, resets_off, expected in runs:
             metrics = simulate(build_scenario(PRESET, curve.strategy, target=spec.target, alpha=alpha,
                                               **extra, **resets_off)).metrics()

@@ -3,7 +3,9 @@
 The sweep (lanes of the batch kernel) is checked against single runs of
 :func:`simulate` at the points it picks, and the claims are asserted on those
 single runs: plain reset PID is safe up to alpha = 0.2 and hunts above, damped
-reset at the chosen Td1 is safe over a larger alpha range and settles faster.
+reset at the chosen Td1 is safe over a larger alpha range and settles faster; on
+the thesis' step alone that gain is the damping's, over two step sizes the
+chosen Td1 is one at which the resets do the work.
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ def test_sweep_points_are_single_runs(sweep):
         td1 = None if curve.strategy == "reset_pid" else curve.td1
         for point in curve.points[:3]:
             m = single(curve.strategy, point.alpha, td1)
-            assert (m.settling_time_s, m.resets) == (point.settling_time_s, point.metrics.resets)
+            assert (m.settling_time_s, m.resets) == (point.settling_time_s, point.metrics[0].resets)
 
 
 def test_plain_reset_is_safe_to_alpha_0_2_as_fig_4_14(sweep):
@@ -77,7 +79,7 @@ def test_preset_td1_shows_the_thesis_mechanism_shorter_sticks_with_larger_alpha(
     curve = sweep.damped[1]
     times = {p.alpha: p.settling_time_s for p in curve.points}
     assert times[0.2] > times[0.3] > times[0.8]
-    assert all(p.metrics.resets >= 2 for p in curve.points if p.alpha <= 0.8)
+    assert all(p.metrics[0].resets >= 2 for p in curve.points if p.alpha <= 0.8)
     assert curve.largest_safe_alpha == 0.8
     assert sweep.gain(curve) > 1.0
 
@@ -100,3 +102,25 @@ def test_spec_refuses_bad_fields():
         sweep_reset_alpha(ResetSweepSpec(FLEX, (0.01,), (0.5, 0.2)))
     with pytest.raises(ValueError, match="td1_values"):
         sweep_reset_alpha(ResetSweepSpec(FLEX, (-1.0,)))
+
+
+def test_over_several_step_sizes_the_choice_needs_the_reset():
+    """With the 3x step as well, Td1 = 0.005 s loses alpha = 1 and the sweep picks 0.015 s, safe to 1."""
+    sweep = sweep_reset_alpha(ResetSweepSpec(FLEX, (0.005, 0.015), (0.0, 0.2, 0.3, 0.9, 1.0), STEP,
+                                             step_scales=(1.0, 3.0)))
+    assert sweep.targets == pytest.approx((STEP, 3.0 * STEP))
+    light, chosen = sweep.damped
+    assert light.largest_safe_alpha == 0.9
+    assert sweep.chosen() is chosen and chosen.largest_safe_alpha == 1.0
+    assert chosen.best.alpha == 0.9
+    # independently: single runs at both step sizes
+    big = 3.0 * STEP
+    assert not simulate(build_scenario(FLEX, "damped_reset", target=big, alpha=1.0, td_motor=0.005)).metrics().settled
+    times = [simulate(build_scenario(FLEX, "damped_reset", target=t, alpha=0.9, td_motor=0.015)).metrics()
+             for t in (STEP, big)]
+    assert all(m.settled and m.resets >= 1 for m in times)
+    assert chosen.best.settling_time_s == max(m.settling_time_s for m in times)
+    plain = [simulate(build_scenario(FLEX, "reset_pid", target=t, alpha=sweep.plain.best.alpha)).metrics()
+             for t in (STEP, big)]
+    gain = max(m.settling_time_s for m in plain) / chosen.best.settling_time_s
+    assert gain == pytest.approx(sweep.gain(chosen), rel=1e-12) and gain > 3.0

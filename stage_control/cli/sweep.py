@@ -66,6 +66,15 @@ def td1_list(text: str) -> tuple[float, ...]:
     return values
 
 
+def scale_list(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated step multiples, each in (0, 100]."""
+    parse_one = finite_float(0.0, 100.0, strict_low=True)
+    values = tuple(parse_one(part) for part in text.split(",") if part.strip())
+    if not values:
+        raise argparse.ArgumentTypeError("needs at least one step multiple in (0, 100]")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-sweep", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="flexible_benchmark")
@@ -74,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Td1 sweep mode (s): damped reset at each Td1 and plain reset PID, each over "
                              "--alpha-sweep (default 0, 0.1, .., 1), step --target (default 5e-5 m), "
                              "Kc from --kc-min = --kc-max (default: the preset's)")
+    parser.add_argument("--step-scales", type=scale_list, metavar="S1,S2,..",
+                        help="with --damped-reset-td1: step sizes as multiples of the step, each in (0, 100]; "
+                             "a point is safe only if it settles at every size (default 1)")
     gains = parser.add_argument_group("gains, overall form (4.3): kp = Kc, kd = Kc Td, ki = Kc/Ti")
     gains.add_argument("--kc-min", type=finite_float(0.0, strict_low=True, unit="N/m"),
                        help="smallest gain (required, except with --damped-reset-td1)")
@@ -151,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.damped_reset_td1 is not None:
         return _td1_main(parser, args)
+    if args.step_scales is not None:
+        parser.error("argument --step-scales: only with --damped-reset-td1")
     for name in ("kc_min", "kc_max"):
         if getattr(args, name) is None:
             parser.error(f"argument --{name.replace('_', '-')} is required (except with --damped-reset-td1)")
@@ -218,7 +232,7 @@ def _td1_main(parser, args) -> int:
                      "--kc-min K --kc-max K, or neither (the preset's)")
     spec = ResetSweepSpec(preset=args.preset, td1_values=args.damped_reset_td1,
                           target=FIG_4_14_TARGET_M if args.target is None else args.target,
-                          duration=args.duration, kc=args.kc_min,
+                          duration=args.duration, kc=args.kc_min, step_scales=args.step_scales or (1.0,),
                           **({"alphas": tuple(sorted(set(args.alpha_sweep)))} if args.alpha_sweep else {}))
     if args.plot:
         from stage_control.plotting import require_matplotlib
@@ -250,8 +264,10 @@ def _seconds(value) -> str:
 def td1_table_rows(result) -> list[str]:
     """The Td1 sweep as text: settling time (s, ``-`` not settled) per alpha, then the summary per curve."""
     alphas = result.spec.alphas
-    rows = [f"{result.spec.preset}: step {result.spec.target:g} m, Kc = {result.kc:g} N/m, {result.duration:g} s "
-            f"runs, settled for good in {result.band:g} m for {result.dwell:g} s; settling time [s] per alpha",
+    steps = ", ".join(f"{target:g}" for target in result.targets)
+    worst = " (the slowest of the steps)" if len(result.targets) > 1 else ""
+    rows = [f"{result.spec.preset}: step to {steps} m, Kc = {result.kc:g} N/m, {result.duration:g} s "
+            f"runs, settled for good in {result.band:g} m for {result.dwell:g} s; settling time [s]{worst} per alpha",
             f"{'controller':<22}" + "".join(f"{a:>7g}" for a in alphas)]
     curves = (result.plain,) + result.damped
     for curve in curves:
@@ -299,7 +315,8 @@ def plot_td1_sweep(result, path: str) -> None:
     ax.set_xlabel("alpha")
     ax.set_ylabel("settling time [s] (x: not settled)")
     ax.set_ylim(0.0, ceiling * 1.05)
-    ax.set_title(f"{result.spec.preset}, {result.spec.target:g} m step: damped reset (4.21) against reset PID")
+    steps = ", ".join(f"{target:g}" for target in result.targets)
+    ax.set_title(f"{result.spec.preset}, step to {steps} m: damped reset (4.21) against reset PID", fontsize=9)
     ax.legend(fontsize=7, ncol=2)
     figure.tight_layout()
     figure.savefig(path, dpi=110)

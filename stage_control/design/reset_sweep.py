@@ -13,7 +13,10 @@ every ``Td1``, the step at every ``alpha`` as lanes of the compiled kernel
 (:mod:`stage_control.design.batch`, the loop :func:`~stage_control.simulation.simulate`
 runs), and reads each lane with the settling metrics of a single run
 (:func:`stage_control.metrics.compute_metrics`: settled for good in the
-preset's band and dwell).  Per curve (one ``Td1``) it reports:
+preset's band and dwell).  With ``step_scales`` it makes every move at several
+step sizes (multiples of the step); a point then settles only if it settles
+at every size, and its settling time is the slowest of them.  Per curve (one
+``Td1``) it reports:
 
 * the settling time against alpha, with the resets and whether the run hunts;
 * the *largest safe alpha*: the largest swept alpha for which it and every
@@ -33,14 +36,14 @@ Pure numerics: no ROS imports here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from stage_control.closed_loop import EVENT_KINDS, run_lanes
 from stage_control.design.batch import BatchSetup, Lanes, sample_count
 from stage_control.metrics import SettlingMetrics, compute_metrics
-from stage_control.simulation import build_scenario
+from stage_control.simulation import build_scenario, scenario_problems
 
 #: the thesis' setup of Figs 4.13-4.15
 FIG_4_14_PRESET = "flexible_benchmark"
@@ -59,7 +62,8 @@ class ResetSweepSpec:
     """Preset, step and run length; the ``Td1`` values (s) and alphas to sweep.
 
     ``kc`` (N/m) defaults to the preset's damped-reset gain, ``target`` (m) to
-    the 5e-5 m step of Figs 4.13-4.15, ``duration`` (s) to the preset's run
+    the 5e-5 m step of Figs 4.13-4.15; ``step_scales`` are the step sizes as
+    multiples of ``target - start`` (default the step alone); ``duration`` (s) to the preset's run
     length (20 s for the benchmark: long enough that a run which sits inside
     the band while its integrator creeps out again is not counted as settled).
     """
@@ -70,6 +74,7 @@ class ResetSweepSpec:
     target: float = FIG_4_14_TARGET_M
     duration: float | None = None
     kc: float | None = None
+    step_scales: tuple[float, ...] = (1.0,)
 
     def problems(self) -> list[str]:
         """Settings outside their ranges, as sentences naming the field."""
@@ -86,6 +91,10 @@ class ResetSweepSpec:
             out.append("alphas: must be strictly increasing")
         if self.duration is not None and not (math.isfinite(self.duration) and 0.0 < self.duration <= 3600.0):
             out.append(f"duration={self.duration!r} is outside the allowed range (0, 3600] s")
+        if not self.step_scales:
+            out.append("step_scales: at least one step size is needed")
+        out += [f"step_scales: {v!r} is outside the allowed range (0, 100]"
+                for v in self.step_scales if not (math.isfinite(v) and 0.0 < v <= 100.0)]
         if self.kc is not None and not (math.isfinite(self.kc) and self.kc > 0.0):
             out.append(f"kc={self.kc!r} is outside the allowed range (0, inf) N/m")
         return out
@@ -93,20 +102,26 @@ class ResetSweepSpec:
 
 @dataclass(frozen=True)
 class AlphaPoint:
-    """One run: its alpha and what the settling metrics read from it."""
+    """One alpha of one controller: the settling metrics of its move at every step size of the spec."""
 
     alpha: float
-    metrics: SettlingMetrics
+    metrics: tuple[SettlingMetrics, ...]
+
+    @property
+    def settled(self) -> bool:
+        """Settled for good at every step size."""
+        return all(m.settled for m in self.metrics)
 
     @property
     def settling_time_s(self) -> float | None:
-        return self.metrics.settling_time_s
+        """The slowest settling time over the step sizes; ``None`` if one does not settle."""
+        return max(m.settling_time_s for m in self.metrics) if self.settled else None
 
-    def as_dict(self) -> dict:
-        m = self.metrics
-        return {"alpha": self.alpha, "settling_time_s": m.settling_time_s, "settled": m.settled,
-                "resets": m.resets, "limit_cycle": m.limit_cycle, "final_error_m": m.final_error_m,
-                "stick_time_s": m.stick_time_s}
+    def as_dict(self, targets) -> dict:
+        return {"alpha": self.alpha, "settling_time_s": self.settling_time_s, "settled": self.settled,
+                "moves": [{"target_m": target, "settling_time_s": m.settling_time_s, "resets": m.resets,
+                           "limit_cycle": m.limit_cycle, "final_error_m": m.final_error_m,
+                           "stick_time_s": m.stick_time_s} for target, m in zip(targets, self.metrics)]}
 
 
 @dataclass(frozen=True)
@@ -116,14 +131,14 @@ class AlphaCurve:
     strategy: str
     td1: float
     points: tuple[AlphaPoint, ...]
-    without_reset: SettlingMetrics
+    without_reset: AlphaPoint
 
     @property
     def largest_safe_alpha(self) -> float | None:
         """Largest swept alpha that settles together with every smaller swept alpha; ``None`` if the first does not."""
         safe = None
         for point in self.points:
-            if not point.metrics.settled:
+            if not point.settled:
                 break
             safe = point.alpha
         return safe
@@ -136,14 +151,14 @@ class AlphaCurve:
             return None
         return min((p for p in self.points if p.alpha <= limit), key=lambda p: p.settling_time_s)
 
-    def as_dict(self) -> dict:
+    def as_dict(self, targets) -> dict:
         best = self.best
         return {"strategy": self.strategy, "td1_s": self.td1,
                 "largest_safe_alpha": self.largest_safe_alpha,
                 "best_alpha": None if best is None else best.alpha,
                 "best_settling_time_s": None if best is None else best.settling_time_s,
                 "without_reset_settling_time_s": self.without_reset.settling_time_s,
-                "points": [p.as_dict() for p in self.points]}
+                "points": [p.as_dict(targets) for p in self.points]}
 
 
 @dataclass(frozen=True)
@@ -152,6 +167,7 @@ class ResetSweep:
 
     spec: ResetSweepSpec
     kc: float
+    targets: tuple[float, ...]
     duration: float
     band: float
     dwell: float
@@ -177,10 +193,11 @@ class ResetSweep:
 
     def as_dict(self) -> dict:
         chosen = self.chosen()
-        return {"preset": self.spec.preset, "target_m": self.spec.target, "duration_s": self.duration,
-                "kc": self.kc, "band_m": self.band, "dwell_s": self.dwell,
-                "alphas": list(self.spec.alphas), "plain_reset": self.plain.as_dict(),
-                "damped_reset": [{**c.as_dict(), "gain_over_plain_reset": self.gain(c)} for c in self.damped],
+        return {"preset": self.spec.preset, "target_m": self.spec.target, "targets_m": list(self.targets),
+                "duration_s": self.duration, "kc": self.kc, "band_m": self.band, "dwell_s": self.dwell,
+                "alphas": list(self.spec.alphas), "plain_reset": self.plain.as_dict(self.targets),
+                "damped_reset": [{**c.as_dict(self.targets), "gain_over_plain_reset": self.gain(c)}
+                                 for c in self.damped],
                 "chosen_td1_s": None if chosen is None else chosen.td1}
 
 
@@ -204,20 +221,28 @@ def sweep_reset_alpha(spec: ResetSweepSpec = ResetSweepSpec(), workers: int = 2)
         scenarios += [_controller(spec, strategy, td1, float(a), True) for a in spec.alphas]
         scenarios.append(_controller(spec, strategy, td1, float(spec.alphas[0]), False))
     first = scenarios[0]
-    metrics = _run(first, [s.controller for s in scenarios], workers)
+    targets = tuple(first.start + scale * (first.target - first.start) for scale in spec.step_scales)
+    for target in targets:
+        problems = scenario_problems(replace(first, target=target))
+        if problems:
+            raise ValueError(f"step_scales: {problems[0]}")
+    configs = [s.controller for s in scenarios]
+    by_target = [_run(first, target, configs, workers) for target in targets]
+    metrics = [tuple(moves[lane] for moves in by_target) for lane in range(len(configs))]
     out, index = [], 0
     for strategy, td1 in curves:
         points = tuple(AlphaPoint(float(a), metrics[index + k]) for k, a in enumerate(spec.alphas))
         index += len(spec.alphas)
-        out.append(AlphaCurve(strategy, td1, points, metrics[index]))
+        out.append(AlphaCurve(strategy, td1, points, AlphaPoint(float(spec.alphas[0]), metrics[index])))
         index += 1
-    return ResetSweep(spec, first.controller.kp, first.duration, first.band, first.dwell, out[0], tuple(out[1:]))
+    return ResetSweep(spec, first.controller.kp, targets, first.duration, first.band, first.dwell, out[0],
+                      tuple(out[1:]))
 
 
-def _run(scenario, configs, workers: int) -> list[SettlingMetrics]:
-    """Settling metrics of a step from the preset's start for every controller in ``configs``."""
+def _run(scenario, target: float, configs, workers: int) -> list[SettlingMetrics]:
+    """Settling metrics of a step from the preset's start to ``target`` (m) for every controller in ``configs``."""
     preset = scenario.preset
-    setup = BatchSetup.from_preset(preset, scenario.target)
+    setup = BatchSetup.from_preset(preset, target)
     samples = sample_count(scenario.duration, preset.sample_time)
     time = np.arange(samples) * preset.sample_time
     loop = setup.loop_setup(samples)
@@ -230,7 +255,7 @@ def _run(scenario, configs, workers: int) -> list[SettlingMetrics]:
                            lanes.integral, record_every=1, workers=workers)
         for lane in range(len(chunk)):
             out.append(compute_metrics(
-                time, result.signals[lane, :, 1], scenario.target, scenario.start, 0.0,
+                time, result.signals[lane, :, 1], target, scenario.start, 0.0,
                 band=scenario.band, dwell=scenario.dwell,
                 resets=int(np.count_nonzero(result.events[lane] == RESET_CODE)),
                 force=result.signals[lane, :, 2]))
