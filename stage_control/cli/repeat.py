@@ -191,17 +191,6 @@ def node_setup(preset_name: str, offset: float, duration: float, path: Path) -> 
     return path
 
 
-def _environment() -> dict:
-    """The user's ROS domain (or a random private one), localhost-only discovery unless set."""
-    import os
-    import random
-    env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 199)))
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
-
-
 def move_through_nodes(params_file: Path, record_dir: Path, strategy: str, alpha: float | None,
                        target: float, duration: float, env: dict) -> str:
     """Bring a stage up, make one move, hold it to ``duration`` s of stage time, shut down.
@@ -262,7 +251,8 @@ def repeat_through_nodes(preset_name: str, controllers, starts, step: float, dur
     """Every controller from every start through a freshly brought-up stage, one bag per move;
     the report is then computed from the bags alone (:func:`outcome_from_bags`)."""
     import tempfile
-    env = _environment()
+    from stage_control.cli.demo import _environment
+    env = _environment()   # the demo's: the user's domain or a random private one, localhost-only
     bags.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
         for index, (offset, orientation) in enumerate(starts):
