@@ -29,7 +29,8 @@ at every size, and its settling time is the slowest of them.  Per curve (one
   best alpha separates what the resets gain from what the damping alone gains.
 
 The gain of a ``Td1`` is the best settling time of plain reset PID divided by
-its own.  :meth:`ResetSweep.chosen` picks the ``Td1`` with the largest gain.
+its own.  :meth:`ResetSweep.chosen` picks the ``Td1`` with the largest safe
+alpha, and among those the largest gain.
 
 Pure numerics: no ROS imports here.
 """
