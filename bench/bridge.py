@@ -30,9 +30,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from stage_control.bridge import protocol  # noqa: E402
 from stage_control.bridge.link import percentile  # noqa: E402
+from processes import stop_all  # noqa: E402
 
 PERIOD_S = 1.0e-3
 
@@ -113,16 +115,6 @@ def _start(command, env):
                             start_new_session=True)
 
 
-def _stop(process) -> None:
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(10.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="measured time of each run (s)")
@@ -146,7 +138,7 @@ def main() -> None:
         bridge, bridge_sent, bridge_answered = _run_target(port, args.seconds, args.timeout, 3.0)
     finally:
         for process in processes:
-            _stop(process)
+            stop_all([process])
     echo_port = _free_port()
     echo_process = _start([sys.executable, __file__, "--echo", str(echo_port)], env)
     try:

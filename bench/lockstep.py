@@ -38,8 +38,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from stage_control import interface  # noqa: E402
+from processes import ros_env, stop_all  # noqa: E402
 
 RELAY_TOPICS = ("pp/relay_a", "pp/relay_b")
 
@@ -171,29 +173,9 @@ def _role(role: str, samples: int) -> None:
 
 
 # -- the parent -----------------------------------------------------------------------------
-def _env(domain: int) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
-
-
-def _stop(processes) -> None:
-    for process in processes:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-    deadline = time.monotonic() + 10.0
-    for process in processes:
-        try:
-            process.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
 def run_pingpong(domain: int, samples: int, in_process: bool = False) -> float:
     """Raw ping-pong rate (samples/s): four processes, or the same four nodes in one process."""
-    env = _env(domain)
+    env = ros_env(domain)
     me = [sys.executable, str(Path(__file__).resolve()), "--role"]
     others = [] if in_process else [subprocess.Popen(me + [role], env=env, start_new_session=True)
                                     for role in ("relay0", "relay1", "joiner")]
@@ -202,7 +184,7 @@ def run_pingpong(domain: int, samples: int, in_process: bool = False) -> float:
     try:
         out, _ = source.communicate(timeout=300)
     finally:
-        _stop(others + [source])
+        stop_all(others + [source])
     report = json.loads(out.strip().splitlines()[-1])
     label = "inproc_pingpong" if in_process else "pingpong"
     print(f"{label}: {report['samples']} samples in {report['seconds']:.2f} s", file=sys.stderr)
@@ -226,7 +208,7 @@ def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | No
     from rclpy.context import Context
     from stage_control import bringup
     from stage_control.client import StageClient
-    env = _env(domain)
+    env = ros_env(domain)
     params = bringup.resolve_config("nano_stage")
     if composed:
         report = Path(os.devnull)
@@ -267,7 +249,7 @@ def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | No
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-        _stop(processes)
+        stop_all(processes)
     samples = round((result["end_time_s"] - goal["start_time_s"]) / goal["sample_time_s"]) + 1
     label = "composed" if composed else "lockstep"
     print(f"{label}: {samples} samples in {elapsed:.2f} s ({result['code']})", file=sys.stderr)

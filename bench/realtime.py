@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import random
-import signal
 import subprocess
 import sys
 import time
@@ -26,17 +25,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from stage_control import interface  # noqa: E402
 
+from processes import ros_env, stop_all  # noqa: E402
+
 NS = "/stage"
-
-
-def _env(domain: int) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
 
 
 def _hog() -> subprocess.Popen:
@@ -44,19 +39,6 @@ def _hog() -> subprocess.Popen:
     code = ("import os; os.sched_setaffinity(0, {os.cpu_count() - 1})\n"
             "while True: pass")
     return subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
-
-
-def _stop(processes) -> None:
-    for process in processes:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-    deadline = time.monotonic() + 10.0
-    for process in processes:
-        try:
-            process.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[str, dict[str, str]]:
@@ -68,7 +50,7 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[st
     from stage_control import bringup
     from stage_control.client import StageClient
     domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 150)  # tests draw 150-229
-    env = _env(domain)
+    env = ros_env(domain)
     params = bringup.resolve_config("nano_stage_realtime")
     extra = ["-p", f"tick_source:={tick_source}"] if tick_source else []
     if composed:
@@ -113,10 +95,10 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[st
             raise RuntimeError("no controller diagnostics after the run")
         return {"plant": latest[plant], "controller": latest[controller]}
     finally:
-        _stop(helpers)
+        stop_all(helpers)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-        _stop(processes)
+        stop_all(processes)
 
 
 def main(argv=None) -> None:

@@ -64,3 +64,17 @@ def test_plot_writes_a_png(tmp_path):
     assert result.returncode == 0, result.stderr
     assert target.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert str(target) in result.stdout
+
+
+@pytest.mark.parametrize("module, argv", [
+    ("analyze", ["bags", "--plot", "plots"]), ("simulate", ["--duration", "0.01", "--plot", "x.png"]),
+    ("repeat", ["--plot", "x.png"]), ("identify", ["frf", "bags", "--plot", "plots"])])
+def test_plot_without_matplotlib_exits_2_naming_the_option(module, argv, monkeypatch, capsys, tmp_path):
+    import importlib
+
+    from stage_control import plotting
+    monkeypatch.setattr(plotting, "require_matplotlib", lambda: "matplotlib is not installed")
+    monkeypatch.chdir(tmp_path)
+    main = importlib.import_module(f"stage_control.cli.{module}").main
+    assert main(argv) == 2
+    assert "--plot: matplotlib is not installed" in capsys.readouterr().err

@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float, json_safe, plotting_refused
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,12 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from stage_control import analysis
-    if args.plot:
-        from stage_control.plotting import require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(f"stage-analyze: --plot: {problem}", file=sys.stderr)
-            return 2
+    if args.plot and plotting_refused("stage-analyze"):
+        return 2
     try:
         runs = analysis.load_runs(args.bags, true_state=bool(args.plot))
     except FileNotFoundError as error:

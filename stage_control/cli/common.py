@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 
 def finite_float(low: float | None = None, high: float | None = None, *, strict_low: bool = False,
@@ -49,3 +50,13 @@ def json_safe(value):
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     return value
+
+
+def plotting_refused(prog: str) -> bool:
+    """True (after saying why on stderr) when ``--plot`` was asked for without matplotlib:
+    the command then exits with status 2 before doing any work."""
+    from stage_control.plotting import require_matplotlib
+    problem = require_matplotlib()
+    if problem:
+        print(f"{prog}: --plot: {problem}", file=sys.stderr)
+    return bool(problem)

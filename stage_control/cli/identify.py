@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from stage_control import interface
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float, json_safe, plotting_refused
 from stage_control.identification import excitation, fit, frf, friction as friction_id
 from stage_control.identification.bags import load_records
 from stage_sim.presets import PRESETS, get_preset
@@ -325,12 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.plot:
-        from stage_control.plotting import require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(problem, file=sys.stderr)
-            return 2
+    if args.plot and plotting_refused("stage-identify"):
+        return 2
     try:
         if args.run:
             if len(args.bags) != 1:

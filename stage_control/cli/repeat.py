@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float, json_safe, plotting_refused
 
 SPINDLE_LEAD_M = 5.0e-4                  # carriage travel per spindle turn (App. D.1)
 CARRIAGE_SPREAD_M = 1.0e-6               # Sec. 3.5.4
@@ -417,12 +417,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not 1 <= args.runs <= 1000:
         parser.error(f"--runs={args.runs}: must be in [1, 1000]")
-    if args.plot:
-        from stage_control.plotting import require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(f"stage-repeat: --plot: {problem}", file=sys.stderr)
-            return 2
+    if args.plot and plotting_refused("stage-repeat"):
+        return 2
     from stage_sim.presets import PRESETS
     if args.preset not in PRESETS:
         parser.error(f"--preset={args.preset!r}: allowed values are {', '.join(PRESETS)}")

@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from stage_control.cli.common import TABLE_HEADER, finite_float, format_metrics_row, json_safe
+from stage_control.cli.common import TABLE_HEADER, finite_float, format_metrics_row, json_safe, plotting_refused
 from stage_control.controllers import STRATEGIES
 from stage_control.simulation import build_scenario, simulate
 from stage_sim.presets import PRESETS, load_preset_file
@@ -71,11 +71,9 @@ def main(argv: list[str] | None = None) -> int:
               "sample_time_s": scenario.sample_time, "controller": scenario.controller.as_dict(),
               **metrics.as_dict()}
     if args.plot:
-        from stage_control.plotting import plot_trace, require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(problem, file=sys.stderr)
+        if plotting_refused("stage-simulate"):
             return 2
+        from stage_control.plotting import plot_trace
         plot_trace(trace, args.plot)
         result["plot"] = args.plot
     if args.json:

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float, json_safe, plotting_refused
 from stage_control.controllers import STRATEGIES
 from stage_control.design.batch import RESET_STRATEGIES
 from stage_control.design.stability import preset_gain_range
@@ -234,12 +234,8 @@ def _td1_main(parser, args) -> int:
                           target=FIG_4_14_TARGET_M if args.target is None else args.target,
                           duration=args.duration, kc=args.kc_min, step_scales=args.step_scales or (1.0,),
                           **({"alphas": tuple(sorted(set(args.alpha_sweep)))} if args.alpha_sweep else {}))
-    if args.plot:
-        from stage_control.plotting import require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(problem, file=sys.stderr)
-            return 2
+    if args.plot and plotting_refused("stage-sweep"):
+        return 2
     try:
         result = sweep_reset_alpha(spec, workers=args.workers)
     except ValueError as error:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from stage_sim.compiled import kernel_piece, python_twin
+from stage_sim.compiled import kernel_piece
 
 from stage_control.controllers.config import ANTIWINDUP
 
