@@ -17,17 +17,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import random
 import shutil
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from stage_control import interface
 from stage_control.cli.common import finite_float
+from stage_control.cli.session import BringupFailed, local_environment, stage_session
 
 TARGET_M = 1.0e-6
 #: shipped setup: nano_stage with a continuous recorder, so the bag keeps the held samples
@@ -47,65 +43,30 @@ def _alphas(text: str) -> list[float]:
     return values
 
 
-def _environment() -> dict:
-    """Localhost-only discovery on the user's domain, or a random private one."""
-    env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 199)))
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
-
-
 def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, hold: float,
             env: dict) -> dict | None:
     """Bring the stage up, make the move, hold to ``hold`` s of stage time, shut down; the result."""
-    import rclpy
-    from rclpy.context import Context
-    from std_msgs.msg import Float64MultiArray
-    from stage_control.client import StageClient
-    bringup = subprocess.Popen(
-        [str(Path(sys.executable).parent / "stage-bringup"), DEMO_SETUP, "--record-dir", str(bags)],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    context = Context()
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    rclpy.init(context=context, args=["--ros-args"])
-    node = rclpy.create_node("stage_demo", context=context)
     try:
-        client = StageClient(node)
-        state_topic = f"/stage/{interface.CONTROLLER_STATE}"
-        ready = client.wait_for_server(60.0) and client.spin_until(
-            lambda: node.count_subscribers(state_topic) >= 1, 30.0)
-        if not ready or bringup.poll() is not None:
-            print(f"  bring-up failed: {bringup.stderr.read() if bringup.poll() is not None else 'timeout'}")
-            return None
-        settings = {"strategy": strategy, "goal_timeout": timeout}
-        if alpha is not None:
-            settings["alpha"] = alpha
-        answer = client.request_move(TARGET_M, **settings)
-        if not answer.accepted:
-            print(f"  refused: {answer.reason}")
-            return None
-        started = time.monotonic()
-        stage_time = [0.0]
-        node.create_subscription(Float64MultiArray, state_topic,
-                                 lambda message: stage_time.__setitem__(0, message.data[0]),
-                                 interface.stream_qos())
-        result = client.wait_result(answer.goal_id, timeout * 20.0 + 60.0)
-        if result is not None:
-            # the controller watches the band, and a lockstep clock runs, to the goal's timeout
-            until = result["start_time_s"] + min(hold, timeout) - HOLD_TOLERANCE_S
-            client.spin_until(lambda: stage_time[0] >= until, hold * 20.0 + 60.0)
-            result["wall_s"] = time.monotonic() - started
-            result["held_to_s"] = stage_time[0]
-        return result
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        bringup.send_signal(signal.SIGINT)
-        try:
-            bringup.wait(30.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(bringup.pid, signal.SIGKILL)
+        with stage_session(DEMO_SETUP, bags, env, "stage_demo") as session:
+            settings = {"strategy": strategy, "goal_timeout": timeout}
+            if alpha is not None:
+                settings["alpha"] = alpha
+            answer = session.client.request_move(TARGET_M, **settings)
+            if not answer.accepted:
+                print(f"  refused: {answer.reason}")
+                return None
+            started = time.monotonic()
+            result = session.client.wait_result(answer.goal_id, timeout * 20.0 + 60.0)
+            if result is not None:
+                # the controller watches the band, and a lockstep clock runs, to the goal's timeout
+                session.run_to(result["start_time_s"] + min(hold, timeout) - HOLD_TOLERANCE_S,
+                               hold * 20.0 + 60.0)
+                result["wall_s"] = time.monotonic() - started
+                result["held_to_s"] = session.stage_time
+            return result
+    except BringupFailed as error:
+        print(f"  {error}")
+        return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     if bags.is_dir():
         shutil.rmtree(bags)  # the demo's own folder: each run of the demo starts afresh
     bags.mkdir(parents=True)
-    env = _environment()
+    env = local_environment()
     runs = [("pid", None)] + [("reset_pid", alpha) for alpha in args.alphas]
     print(f"stage-demo: nano_stage, {TARGET_M * 1e6:g} um move, band 10 nm, "
           f"timeout {args.timeout:g} s, held to {args.hold:g} s; "

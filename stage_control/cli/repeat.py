@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.session import BringupFailed, local_environment, stage_session
 
 SPINDLE_LEAD_M = 5.0e-4                  # carriage travel per spindle turn (App. D.1)
 CARRIAGE_SPREAD_M = 1.0e-6               # Sec. 3.5.4
@@ -197,53 +198,23 @@ def move_through_nodes(params_file: Path, record_dir: Path, strategy: str, alpha
 
     Returns ``""`` or what went wrong.  The bag in ``record_dir`` holds the move.
     """
-    import os
-    import signal
-    import subprocess
-    import rclpy
-    from rclpy.context import Context
-    from std_msgs.msg import Float64MultiArray
-    from stage_control import interface
-    from stage_control.client import StageClient
-    bringup = subprocess.Popen(
-        [str(Path(sys.executable).parent / "stage-bringup"), str(params_file), "--record-dir", str(record_dir)],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    context = Context()
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    rclpy.init(context=context, args=["--ros-args"])
-    node = rclpy.create_node("stage_repeat", context=context)
     try:
-        client = StageClient(node)
-        state_topic = f"/stage/{interface.CONTROLLER_STATE}"
-        ready = client.wait_for_server(60.0) and client.spin_until(
-            lambda: node.count_subscribers(state_topic) >= 1, 30.0)
-        if not ready or bringup.poll() is not None:
-            return f"bring-up failed: {bringup.stderr.read() if bringup.poll() is not None else 'timeout'}"
-        settings = {"strategy": strategy}
-        if alpha is not None:
-            settings["alpha"] = alpha
-        answer = client.request_move(target, **settings)
-        if not answer.accepted or answer.goal_id is None:
-            return f"move refused: {answer.reason}"
-        stage_time = [-math.inf]
-        node.create_subscription(Float64MultiArray, state_topic,
-                                 lambda message: stage_time.__setitem__(0, message.data[0]),
-                                 interface.stream_qos())
-        result = client.wait_result(answer.goal_id, duration * WALL_S_PER_STAGE_S + 60.0)
-        if result is None:
-            return "no result"
-        end = result["start_time_s"] + duration
-        if not client.spin_until(lambda: stage_time[0] >= end - 1e-9, duration * WALL_S_PER_STAGE_S + 60.0):
-            return f"the stage did not run to {end:g} s"
-        return ""
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        bringup.send_signal(signal.SIGINT)
-        try:
-            bringup.wait(30.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(bringup.pid, signal.SIGKILL)
+        with stage_session(params_file, record_dir, env, "stage_repeat") as session:
+            settings = {"strategy": strategy}
+            if alpha is not None:
+                settings["alpha"] = alpha
+            answer = session.client.request_move(target, **settings)
+            if not answer.accepted or answer.goal_id is None:
+                return f"move refused: {answer.reason}"
+            result = session.client.wait_result(answer.goal_id, duration * WALL_S_PER_STAGE_S + 60.0)
+            if result is None:
+                return "no result"
+            end = result["start_time_s"] + duration
+            if not session.run_to(end, duration * WALL_S_PER_STAGE_S + 60.0):
+                return f"the stage did not run to {end:g} s"
+            return ""
+    except BringupFailed as error:
+        return str(error)
 
 
 def repeat_through_nodes(preset_name: str, controllers, starts, step: float, duration: float,
@@ -251,8 +222,7 @@ def repeat_through_nodes(preset_name: str, controllers, starts, step: float, dur
     """Every controller from every start through a freshly brought-up stage, one bag per move;
     the report is then computed from the bags alone (:func:`outcome_from_bags`)."""
     import tempfile
-    from stage_control.cli.demo import _environment
-    env = _environment()   # the demo's: the user's domain or a random private one, localhost-only
+    env = local_environment()   # the user's domain or a random private one, localhost-only
     bags.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
         for index, (offset, orientation) in enumerate(starts):
