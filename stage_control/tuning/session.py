@@ -89,8 +89,9 @@ def controller(preset, strategy: str, theta: dict) -> ControllerConfig:
 
 def safe_set_for(preset, setup: TuneSetup) -> SafeSet:
     """The safe set of ``setup`` on ``preset``, anchored at the start set (which must be safe)."""
-    base_config = build_scenario(preset, setup.strategy).controller
-    return SafeSet(list(setup.bounds), GainBase.from_config(preset.plant, base_config), setup.start)
+    scenario = build_scenario(preset, setup.strategy)
+    return SafeSet(list(setup.bounds), GainBase.from_config(scenario.preset.plant, scenario.controller),
+                   setup.start)
 
 
 @dataclass(frozen=True)
