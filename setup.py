@@ -41,6 +41,8 @@ setup(
             "stage-analyze = stage_control.cli.analyze:main",
             "stage-identify = stage_control.cli.identify:main",
             "stage-repeat = stage_control.cli.repeat:main",
+            "stage-tune = stage_control.cli.tune:main",
+            "stage-montecarlo = stage_control.cli.montecarlo:main",
             "hardware_bridge = stage_control.bridge.bridge_node:main",
             "stage-target-emulator = stage_control.cli.target_emulator:main",
         ],

@@ -5,7 +5,8 @@ round ``k`` makes moves ``k N .. k N + N - 1`` of the schedule with the
 commanded set, scores them with :func:`~stage_control.tuning.cost.batch_cost`
 and feeds the cost back.  If a move faults, tuning stops and the result's
 ``final_set`` is the last commanded set whose moves all completed (the start
-estimate if none did): the last safe set is restored.
+estimate if none did): the last safe set is restored.  A run that completes
+leaves the final estimate (without perturbation) as ``final_set``.
 
 :func:`fixed_sets` runs the same moves with sets held fixed (the exhaustive
 grid of the comparison), and :func:`quantile_of_moves` scores any range of moves.
@@ -152,7 +153,7 @@ def tune(preset, setup: TuneSetup, window: float, runner: Runner,
         records.append(record)
         if report is not None:
             report(record)
-    return TuneResult(records, last_safe)
+    return TuneResult(records, seeker.estimate_set())
 
 
 def fixed_sets(preset, strategy: str, sets: list[dict], moves: list[int], runner: Runner):
