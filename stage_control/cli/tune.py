@@ -16,7 +16,14 @@ Prints one line per round (cost, settled fraction, commanded set, estimate);
 friction level over the moves.  ``--compare`` also runs every alpha of a grid
 held fixed on the same last ``--last-moves`` moves and prints the tuned
 quantile against the best fixed alpha (chosen in hindsight) and alpha = 0.3.
-Bad arguments exit with status 2.
+``--nodes`` makes every move through the ROS nodes instead: per move it
+brings up the stage (``stage-bringup`` of ``--config``, lockstep, recorder in
+continuous mode into its own bag folder under ``--record-dir``) with the
+move's friction level and start written into the plant's parameters,
+commands the move through the setpoint service with the commanded set, holds
+the setpoint for the window, shuts the stage down and scores the move from its
+bag alone.  Lockstep runs reproduce the in-process kernel, so both ways give
+the same tuning run.  Bad arguments exit with status 2.
 """
 from __future__ import annotations
 
@@ -97,7 +104,137 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--csv", metavar="FILE", help="write one row per move")
     parser.add_argument("--plot", metavar="FILE", help="write a PNG of cost and parameters over the moves")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--nodes", action="store_true",
+                        help="make every move through the nodes (one bring-up and one bag per move)")
+    parser.add_argument("--config", default="nano_stage_demo",
+                        help="--nodes: parameter file or shipped setup (default nano_stage_demo)")
+    parser.add_argument("--record-dir", default="tune_bags", help="--nodes: folder of the bags (default tune_bags)")
     return parser
+
+
+#: the plant's friction parameters of the contact on each mass (msg_docs/parameters.md)
+_FRICTION_PREFIX = {(2, 0): "friction_motor", (2, 1): "friction_carriage", (1, 0): "friction_carriage"}
+_FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg")
+_TUNED_FIELDS = ("alpha", "eta1", "eta2", "kp", "ki", "kd", "kd_motor")
+HOLD_TOLERANCE_S = 0.01
+
+
+def _move_parameters(base: dict, schedule, move: int, window: float) -> dict:
+    """The parameter file of one move: the move's start and friction level on the plant, the window on the controller."""
+    from stage_control.tuning.uncertainty import varied_friction
+    preset = schedule.preset
+    start, level = float(schedule.starts()[move]), float(schedule.levels()[move])
+    varied = varied_friction(preset, level=level)
+    data = {key: {"ros__parameters": dict(value.get("ros__parameters", {}))} for key, value in base.items()}
+    plant = next(v for k, v in data.items() if k.rsplit("/", 1)[-1] == "plant")["ros__parameters"]
+    plant["initial_position"] = start
+    for index, law in enumerate(varied.plant.friction):
+        if law is not None:
+            prefix = _FRICTION_PREFIX[(preset.plant.dof, index)]
+            for name in _FRICTION_FIELDS:
+                plant[f"{prefix}.{name}"] = float(getattr(law, name))
+    controller = next(v for k, v in data.items() if k.rsplit("/", 1)[-1] == "controller")["ros__parameters"]
+    controller["band_watch_time"] = float(window)
+    controller["goal_timeout"] = float(window)
+    return data
+
+
+def _node_move(schedule, config, move: int, base: dict, folder, window: float, burst_gap: float, env: dict):
+    """One move through a freshly brought-up stage; its :class:`MoveOutcome` read from its bag."""
+    import os
+    import signal
+    import subprocess
+    from pathlib import Path
+
+    import rclpy
+    import yaml
+    from rclpy.context import Context
+    from std_msgs.msg import Float64MultiArray
+
+    from stage_control import analysis, interface
+    from stage_control.client import StageClient
+    from stage_control.metrics import settling_time
+    from stage_control.tuning.moves import MoveOutcome
+    from stage_control.cli.repeat import consecutive_reset_episodes
+    folder = Path(folder)
+    bags = folder / f"move{move:05d}"
+    bags.mkdir(parents=True, exist_ok=True)
+    parameters = folder / f"move{move:05d}.yaml"
+    parameters.write_text(yaml.safe_dump(_move_parameters(base, schedule, move, window)))
+    start, level = float(schedule.starts()[move]), float(schedule.levels()[move])
+    bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), str(parameters),
+                                "--record-dir", str(bags)], env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, start_new_session=True)
+    context = Context()
+    rclpy.init(context=context, args=["--ros-args"])
+    node = rclpy.create_node("stage_tune", context=context)
+    result = None
+    try:
+        client = StageClient(node)
+        state_topic = f"/stage/{interface.CONTROLLER_STATE}"
+        ready = client.wait_for_server(60.0) and client.spin_until(
+            lambda: node.count_subscribers(state_topic) >= 1, 30.0)
+        if not ready or bringup.poll() is not None:
+            raise RuntimeError(f"bring-up failed for move {move}")
+        settings = {"strategy": config.strategy, "goal_timeout": window,
+                    **{name: float(getattr(config, name)) for name in _TUNED_FIELDS}}
+        answer = client.request_move(start + schedule.step, **settings)
+        if not answer.accepted or answer.goal_id is None:
+            raise RuntimeError(f"move {move} refused: {answer.reason}")
+        stage_time = [0.0]
+        node.create_subscription(Float64MultiArray, state_topic,
+                                 lambda message: stage_time.__setitem__(0, message.data[0]), interface.stream_qos())
+        result = client.wait_result(answer.goal_id, window * 50.0 + 60.0)
+        if result is not None:
+            until = float(result["start_time_s"]) + window - HOLD_TOLERANCE_S
+            client.spin_until(lambda: stage_time[0] >= until, window * 50.0 + 60.0)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        bringup.send_signal(signal.SIGINT)
+        try:
+            bringup.wait(30.0)
+        except subprocess.TimeoutExpired:
+            os.killpg(bringup.pid, signal.SIGKILL)
+    if result is None or result.get("code") == "FAULT":
+        return MoveOutcome(move, None, 0, 0, True, level)
+    run = next(r for r in analysis.load_runs([bags], true_state=False) if r.goal_id == answer.goal_id)
+    goal = run.goal
+    held = run.held if run.held and len(run.held["time"]) else None
+
+    def series(name):
+        return np.concatenate((run.state[name], held[name])) if held else np.asarray(run.state[name])
+    time, measured, count = series("time"), series("measured_carriage"), series("resets")
+    begin = float(goal["start_time_s"])
+    keep = time <= begin + window + HOLD_TOLERANCE_S
+    time, measured, count = time[keep], measured[keep], count[keep]
+    settle = settling_time(time - begin, measured - float(goal["setpoint_m"]),
+                           float(goal["reference_end_s"]) - begin, float(goal["band_m"]), float(goal["dwell_s"]))
+    # the controller's reset counter of every sample, held ones included (their events belong to no goal)
+    resets = list(time[1:][np.diff(count) > 0]) + ([float(time[0])] if count.size and count[0] > 0 else [])
+    resets.sort()
+    return MoveOutcome(move, settle, len(resets), consecutive_reset_episodes(resets, burst_gap), False, level)
+
+
+def node_runner(schedule, config_name: str, record_dir: str, window: float, burst_gap: float):
+    """A runner for :func:`~stage_control.tuning.session.tune` that makes each move through the nodes."""
+    import os
+    import random
+
+    import yaml
+
+    from stage_control.bringup import resolve_config
+    base = yaml.safe_load(resolve_config(config_name).read_text())
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 199)))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+
+    def run(configs, moves):
+        return [[_node_move(schedule, config, move, base, record_dir, window, burst_gap, env) for move in moves]
+                for config in configs]
+    return run
 
 
 def _settings(args, parser):
@@ -245,7 +382,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{setup.iterations} rounds x {setup.moves_per_iteration} moves of {args.step * 1e6:g} um, "
               f"{args.window:g} s each; friction level {args.level_start:g} -> {args.level_end:g} (seed {args.seed})")
         print(f"{'round':>5} {'move':>6} {'cost [s]':>9} {'settled':>8}  {'commanded':<28}    estimate")
-    result = tune(args.preset, setup, args.window, schedule_runner(schedule, setup.cost.burst_gap_s), report)
+    if args.nodes:
+        try:
+            runner = node_runner(schedule, args.config, args.record_dir, args.window, setup.cost.burst_gap_s)
+        except FileNotFoundError as error:
+            parser.error(f"--config: {error}")
+    else:
+        runner = schedule_runner(schedule, setup.cost.burst_gap_s)
+    result = tune(args.preset, setup, args.window, runner, report)
     comparison = compare(args, setup, schedule, result) if args.compare and result.records else None
     if args.csv and result.records:
         write_csv(args.csv, result)
