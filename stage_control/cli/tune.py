@@ -140,7 +140,10 @@ def _move_parameters(base: dict, schedule, move: int, window: float) -> dict:
 
 
 def _node_move(schedule, config, move: int, base: dict, folder, window: float, burst_gap: float, env: dict):
-    """One move through a freshly brought-up stage; its :class:`MoveOutcome` read from its bag."""
+    """One move through a freshly brought-up stage; its :class:`MoveOutcome` read from its bag.
+
+    A stage that does not come up, a refused move, no result or a FAULT result is a faulted
+    move (tuning stops and keeps the last safe set)."""
     import os
     import signal
     import subprocess
@@ -175,12 +178,14 @@ def _node_move(schedule, config, move: int, base: dict, folder, window: float, b
         ready = client.wait_for_server(60.0) and client.spin_until(
             lambda: node.count_subscribers(state_topic) >= 1, 30.0)
         if not ready or bringup.poll() is not None:
-            raise RuntimeError(f"bring-up failed for move {move}")
+            print(f"stage-tune: move {move}: the stage did not come up", file=sys.stderr)
+            return MoveOutcome(move, None, 0, 0, True, level)
         settings = {"strategy": config.strategy, "goal_timeout": window,
                     **{name: float(getattr(config, name)) for name in _TUNED_FIELDS}}
         answer = client.request_move(start + schedule.step, **settings)
         if not answer.accepted or answer.goal_id is None:
-            raise RuntimeError(f"move {move} refused: {answer.reason}")
+            print(f"stage-tune: move {move}: {answer.reason}", file=sys.stderr)
+            return MoveOutcome(move, None, 0, 0, True, level)
         stage_time = [0.0]
         node.create_subscription(Float64MultiArray, state_topic,
                                  lambda message: stage_time.__setitem__(0, message.data[0]), interface.stream_qos())
