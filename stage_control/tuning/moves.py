@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stage_control.cli.repeat import consecutive_reset_episodes
 from stage_control.closed_loop import EVENT_KINDS, LoopSetup, controller_rows, run_lanes
 from stage_control.controllers import ControllerConfig
 from stage_control.metrics import settling_time
@@ -102,11 +103,6 @@ class MoveOutcome:
     level: float
 
 
-def _episodes(reset_times, gap: float) -> int:
-    from stage_control.cli.repeat import consecutive_reset_episodes
-    return consecutive_reset_episodes(reset_times, gap)
-
-
 def run_moves(schedule: MoveSchedule, configs: list[ControllerConfig], moves, burst_gap: float = 0.05,
               fault_error: float | None = None, workers: int = 1) -> list[list[MoveOutcome]]:
     """``outcomes[c][i]``: controller ``configs[c]`` on move ``moves[i]`` (see the module docstring)."""
@@ -135,6 +131,6 @@ def run_moves(schedule: MoveSchedule, configs: list[ControllerConfig], moves, bu
             faulted = bool(result.fault_sample[lane] >= 0 or not np.all(np.abs(error) <= limit))
             settle = None if faulted else settling_time(time, error, 0.0, schedule.band_m, schedule.dwell_s)
             resets = time[result.events[lane] == RESET]
-            out[lane].append(MoveOutcome(move, settle, int(resets.size), _episodes(resets, burst_gap),
+            out[lane].append(MoveOutcome(move, settle, int(resets.size), consecutive_reset_episodes(resets, burst_gap),
                                          faulted, level))
     return out

@@ -54,9 +54,8 @@ class Bound:
         if self.name not in TUNABLE:
             raise ValueError(f"parameter {self.name!r}: allowed values are {', '.join(TUNABLE)}")
         positive = self.name in LOG_SCALE
-        floor = 0.0
         ok = (math.isfinite(self.low) and math.isfinite(self.high) and self.low < self.high
-              and (self.low > floor if positive else self.low >= floor))
+              and (self.low > 0.0 if positive else self.low >= 0.0))
         if self.name == "alpha":
             ok = ok and self.high <= 1.0
         if not ok:
