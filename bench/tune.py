@@ -1,6 +1,6 @@
 """Benchmark of stage-tune: moves until the tuner is within 10 % of the best fixed alpha, per seed.
 
-For each seed (``--seeds``, default 0-3) on the shipped nano_stage with the static friction
+For each seed (``--seeds``, default 0-7) on the shipped nano_stage with the static friction
 level ramped from 1.0 to 1.1 times the preset's over ``rounds x moves`` moves (the defaults of
 ``stage-tune``), in one run:
 
@@ -15,7 +15,7 @@ level ramped from 1.0 to 1.1 times the preset's over ``rounds x moves`` moves (t
 
 The last line is ``moves_to_converge= tuned_p90_s= best_fixed_p90_s=`` for the first seed; a
 line per seed above it gives all of them, with the ratio and alpha = 0.3 on the same moves.
-Usage: ``python bench/tune.py [--seeds 0,1,2,3] [--window-moves 40]``.
+Usage: ``python bench/tune.py [--seeds 0,1,2,3,4,5,6,7] [--window-moves 40]``.
 """
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ def one_seed(seed: int, window_moves: int) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", default="0,1,2,3")
+    parser.add_argument("--seeds", default="0,1,2,3,4,5,6,7")
     parser.add_argument("--window-moves", type=int, default=40)
     args = parser.parse_args()
     rows = [one_seed(int(s), args.window_moves) for s in args.seeds.split(",")]

@@ -20,7 +20,7 @@ at iteration ``k``:
 
 Gains and their meaning (all in normalised units, a full bound range = 1):
 
-* ``amplitude`` ``a``: perturbation, 0.08 by default (8 % of the range);
+* ``amplitude`` ``a``: perturbation, 0.1 by default (10 % of the range);
 * ``gain`` ``gamma``: step per unit of estimated gradient, in 1 / (cost unit); 0.002 by
   default, so that the batch-to-batch scatter of a settling cost (a few tenths of a
   second) moves ``u_hat`` by only about 0.01, while a cliff (seconds) takes a full step;
@@ -52,7 +52,7 @@ FREQUENCIES = (1.0, 0.72, 0.46, 0.31, 0.19)
 class SeekerGains:
     """The documented gains of :class:`ExtremumSeeker` (normalised units, see the module docstring)."""
 
-    amplitude: float = 0.08
+    amplitude: float = 0.1
     gain: float = 0.002
     max_step: float = 0.05
     washout: float = 0.5
