@@ -187,3 +187,15 @@ def compute_metrics(time, measured_load, target: float, start: float, reference_
         band_m=band,
         dwell_s=dwell,
     )
+
+
+def consecutive_reset_episodes(reset_times, gap: float) -> int:
+    """Runs of two or more resets, each less than ``gap`` s after the one before."""
+    episodes, previous, in_episode = 0, None, False
+    for t in reset_times:
+        close = previous is not None and t - previous < gap
+        if close and not in_episode:
+            episodes += 1
+        in_episode = close
+        previous = t
+    return episodes

@@ -7,7 +7,8 @@ import math
 import pytest
 
 from stage_control.cli import repeat
-from stage_control.cli.repeat import consecutive_reset_episodes, draw_starts
+from stage_control.cli.repeat import draw_starts
+from stage_control.metrics import consecutive_reset_episodes
 
 ARGS = ["--controllers", "0.5,0.75", "--runs", "3", "--duration", "15", "--json"]
 

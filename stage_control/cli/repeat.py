@@ -41,6 +41,7 @@ import numpy as np
 
 from stage_control.cli.common import finite_float, json_safe, plotting_refused
 from stage_control.cli.session import BringupFailed, local_environment, stage_session
+from stage_control.metrics import consecutive_reset_episodes
 
 SPINDLE_LEAD_M = 5.0e-4                  # carriage travel per spindle turn (App. D.1)
 CARRIAGE_SPREAD_M = 1.0e-6               # Sec. 3.5.4
@@ -83,18 +84,6 @@ def _oriented(preset, orientation: float):
             law = dataclasses.replace(law, ripple_phase=(law.ripple_phase + shift) % (2.0 * math.pi))
         laws.append(law)
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=tuple(laws)))
-
-
-def consecutive_reset_episodes(reset_times, gap: float) -> int:
-    """Runs of two or more resets, each less than ``gap`` s after the one before."""
-    episodes, previous, in_episode = 0, None, False
-    for t in reset_times:
-        close = previous is not None and t - previous < gap
-        if close and not in_episode:
-            episodes += 1
-        in_episode = close
-        previous = t
-    return episodes
 
 
 def run_outcome(lane: int, offset: float, orientation: float, time, measured_load, target: float,

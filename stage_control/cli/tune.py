@@ -144,63 +144,35 @@ def _node_move(schedule, config, move: int, base: dict, folder, window: float, b
 
     A stage that does not come up, a refused move, no result or a FAULT result is a faulted
     move (tuning stops and keeps the last safe set)."""
-    import os
-    import signal
-    import subprocess
     from pathlib import Path
 
-    import rclpy
     import yaml
-    from rclpy.context import Context
-    from std_msgs.msg import Float64MultiArray
 
-    from stage_control import analysis, interface
-    from stage_control.client import StageClient
-    from stage_control.metrics import settling_time
+    from stage_control import analysis
+    from stage_control.cli.session import BringupFailed, stage_session
+    from stage_control.metrics import consecutive_reset_episodes, settling_time
     from stage_control.tuning.moves import MoveOutcome
-    from stage_control.cli.repeat import consecutive_reset_episodes
     folder = Path(folder)
     bags = folder / f"move{move:05d}"
     bags.mkdir(parents=True, exist_ok=True)
     parameters = folder / f"move{move:05d}.yaml"
     parameters.write_text(yaml.safe_dump(_move_parameters(base, schedule, move, window)))
     start, level = float(schedule.starts()[move]), float(schedule.levels()[move])
-    bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), str(parameters),
-                                "--record-dir", str(bags)], env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True, start_new_session=True)
-    context = Context()
-    rclpy.init(context=context, args=["--ros-args"])
-    node = rclpy.create_node("stage_tune", context=context)
-    result = None
     try:
-        client = StageClient(node)
-        state_topic = f"/stage/{interface.CONTROLLER_STATE}"
-        ready = client.wait_for_server(60.0) and client.spin_until(
-            lambda: node.count_subscribers(state_topic) >= 1, 30.0)
-        if not ready or bringup.poll() is not None:
-            print(f"stage-tune: move {move}: the stage did not come up", file=sys.stderr)
-            return MoveOutcome(move, None, 0, 0, True, level)
-        settings = {"strategy": config.strategy, "goal_timeout": window,
-                    **{name: float(getattr(config, name)) for name in _TUNED_FIELDS}}
-        answer = client.request_move(start + schedule.step, **settings)
-        if not answer.accepted or answer.goal_id is None:
-            print(f"stage-tune: move {move}: {answer.reason}", file=sys.stderr)
-            return MoveOutcome(move, None, 0, 0, True, level)
-        stage_time = [0.0]
-        node.create_subscription(Float64MultiArray, state_topic,
-                                 lambda message: stage_time.__setitem__(0, message.data[0]), interface.stream_qos())
-        result = client.wait_result(answer.goal_id, window * 50.0 + 60.0)
-        if result is not None:
-            until = float(result["start_time_s"]) + window - HOLD_TOLERANCE_S
-            client.spin_until(lambda: stage_time[0] >= until, window * 50.0 + 60.0)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        bringup.send_signal(signal.SIGINT)
-        try:
-            bringup.wait(30.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(bringup.pid, signal.SIGKILL)
+        with stage_session(parameters, bags, env, "stage_tune") as session:
+            settings = {"strategy": config.strategy, "goal_timeout": window,
+                        **{name: float(getattr(config, name)) for name in _TUNED_FIELDS}}
+            answer = session.client.request_move(start + schedule.step, **settings)
+            if not answer.accepted or answer.goal_id is None:
+                print(f"stage-tune: move {move}: {answer.reason}", file=sys.stderr)
+                return MoveOutcome(move, None, 0, 0, True, level)
+            result = session.client.wait_result(answer.goal_id, window * 50.0 + 60.0)
+            if result is not None:
+                session.run_to(float(result["start_time_s"]) + window - HOLD_TOLERANCE_S,
+                               window * 50.0 + 60.0)
+    except BringupFailed as error:
+        print(f"stage-tune: move {move}: {error}", file=sys.stderr)
+        return MoveOutcome(move, None, 0, 0, True, level)
     if result is None or result.get("code") == "FAULT":
         return MoveOutcome(move, None, 0, 0, True, level)
     run = next(r for r in analysis.load_runs([bags], true_state=False) if r.goal_id == answer.goal_id)
@@ -223,18 +195,12 @@ def _node_move(schedule, config, move: int, base: dict, folder, window: float, b
 
 def node_runner(schedule, config_name: str, record_dir: str, window: float, burst_gap: float):
     """A runner for :func:`~stage_control.tuning.session.tune` that makes each move through the nodes."""
-    import os
-    import random
-
     import yaml
 
     from stage_control.bringup import resolve_config
+    from stage_control.cli.session import local_environment
     base = yaml.safe_load(resolve_config(config_name).read_text())
-    env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 199)))
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    env = local_environment()
 
     def run(configs, moves):
         return [[_node_move(schedule, config, move, base, record_dir, window, burst_gap, env) for move in moves]

@@ -9,7 +9,7 @@ the window, ``window + unsettled_penalty`` seconds.  The batch cost is
 
 with ``Q_q`` the ``q``-quantile (linear interpolation between order statistics,
 numpy's default) and an episode two or more resets less than ``burst_gap``
-apart (:func:`stage_control.cli.repeat.consecutive_reset_episodes`; the elastic
+apart (:func:`stage_control.metrics.consecutive_reset_episodes`; the elastic
 overshoot after a large reset, Sec. 3.5.3).  Seconds throughout.
 """
 from __future__ import annotations

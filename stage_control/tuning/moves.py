@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stage_control.cli.repeat import consecutive_reset_episodes
+from stage_control.metrics import consecutive_reset_episodes
 from stage_control.closed_loop import EVENT_KINDS, LoopSetup, controller_rows, run_lanes
 from stage_control.controllers import ControllerConfig
 from stage_control.metrics import settling_time
