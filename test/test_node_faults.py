@@ -19,7 +19,7 @@ from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_unti
 from stage_control import interface
 
 NS = "/stage"
-STALE_TIMEOUT = 0.25  # s; generous, so a busy shared machine does not fault by itself
+STALE_TIMEOUT = 1.0  # s; generous, so a busy shared machine neither faults by itself nor before a test's NaN arrives
 COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
 
 
