@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -193,8 +194,7 @@ def run_pingpong(domain: int, samples: int, in_process: bool = False) -> float:
 
 def _profiled(command: list[str], name: str, directory: Path) -> list[str]:
     """The node command of the bring-up, run under cProfile (stats to ``directory/name.prof``)."""
-    module, function = command[2].split("from ")[1].split(" import ")[0], command[2].split(
-        " import ")[1].split(" as ")[0]
+    module, function = re.search(r"from (\S+) import (\w+)", command[2]).groups()
     code = (f"import cProfile, sys; from {module} import {function} as main; "
             f"profile = cProfile.Profile(); profile.enable()\n"
             f"try:\n    main(sys.argv)\nfinally:\n    profile.disable(); "
@@ -217,7 +217,7 @@ def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | No
     else:
         commands = {name: bringup.node_command(target, "/stage", params, [])
                     for name, target in bringup.NODES}
-    if profile is not None and not composed:
+    if profile is not None:
         profile.mkdir(parents=True, exist_ok=True)
         commands = {name: _profiled(command, name, profile) for name, command in commands.items()}
     processes = [subprocess.Popen(command, env=env, start_new_session=True)
@@ -264,6 +264,8 @@ def main(argv=None) -> None:
     parser.add_argument("--profile", type=Path, metavar="DIR",
                         help="run the stage's nodes under cProfile, stats to DIR/<node>.prof")
     parser.add_argument("--no-pingpong", action="store_true", help="lockstep only (with --profile)")
+    parser.add_argument("--compose", action="store_true",
+                        help="with --no-pingpong: the composed stage instead of one process per node")
     parser.add_argument("--role", choices=("source", "inproc", "relay0", "relay1", "joiner"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--samples", type=int, default=20000, help=argparse.SUPPRESS)
@@ -271,10 +273,11 @@ def main(argv=None) -> None:
     if args.role is not None:
         return _role(args.role, args.samples)
     domains = random.Random(os.getpid() ^ time.time_ns()).sample(range(100, 150), 4)  # tests draw 150-229
-    lockstep = run_lockstep(domains[0], args.duration, args.strategy, args.profile)
     if args.no_pingpong:
-        print(f"lockstep_samples_per_s={lockstep:.1f}")
+        rate = run_lockstep(domains[0], args.duration, args.strategy, args.profile, composed=args.compose)
+        print(f"{'composed' if args.compose else 'lockstep'}_samples_per_s={rate:.1f}")
         return None
+    lockstep = run_lockstep(domains[0], args.duration, args.strategy, args.profile)
     composed = run_lockstep(domains[1], args.duration, args.strategy, composed=True)
     samples = round(args.duration / 1e-3)
     pingpong = run_pingpong(domains[2], samples)
