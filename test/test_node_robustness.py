@@ -284,6 +284,17 @@ def test_plant_during_a_move_drops_malformed_commands_and_stops_at_the_end_stop(
     assert plant["probe"].spin_until(
         lambda: plant["diagnostics"].value("plant", "idle_commands") == idle + 1, 5.0)
     assert _current(plant)[0] == k
+    # a controller that keeps re-sending its answer while the plant knows of no move: a stall
+    # (the default stall_timeout is 2 s), naming the move that ended last
+    latest = plant["diagnostics"].latest
+    started = time.monotonic()
+    while time.monotonic() - started < 6.0 and "no move runs" not in latest[f"{NS}/plant"][1]:
+        plant["command"].publish(_command(*_stamp_of(k), 0.0))
+        plant["probe"].spin_until(lambda: False, 0.1)
+    level, message, _ = latest[f"{NS}/plant"]
+    assert level == 2 and f"commands for sample {k} arrive but no move runs" in message, message
+    assert "goal 1 " in message, message
+    assert _current(plant)[0] == k
 
 
 # -- recorder -----------------------------------------------------------------------------------
