@@ -137,6 +137,27 @@ class StageClient:
         return self.spin_until(lambda: self._parameters.service_is_ready() and self._matched(),
                                timeout)
 
+    def wait_for_state_subscribers(self, count: int, timeout: float = 30.0) -> bool:
+        """True once the controller reports on ``/diagnostics`` at least ``count`` subscriptions
+        matched with its ``controller/state`` publisher (the recorder's among them, so that a bag
+        gets the first sample of the next move: discovery may match one pair of nodes seconds
+        after another)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        reported = [-1]
+        name = self._controller
+
+        def on_diagnostics(message) -> None:
+            for status in message.status:
+                if status.name == name:
+                    value = next((kv.value for kv in status.values if kv.key == "state_subscribers"), "")
+                    reported[0] = int(value) if value.isdigit() else -1
+        subscription = self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS,
+                                                     on_diagnostics, 10)
+        try:
+            return self.spin_until(lambda: reported[0] >= count, timeout)
+        finally:
+            self.node.destroy_subscription(subscription)
+
     def request_move(self, target: float, timeout: float = 10.0, **settings) -> MoveAnswer:
         """Ask for a move to ``target`` (m) with optional settings (strategy, alpha, gains...)."""
         tag = f"{self.node.get_name()}-{uuid.uuid4().hex[:12]}"

@@ -65,6 +65,12 @@ from stage_sim.presets import PRESETS, get_preset
 DEFAULT_STALE_SAMPLES = 100
 #: realtime: the stale check runs at least this far apart (wall s)
 STALE_CHECK_MIN_S = 1e-3
+#: lockstep: a move requested while time stands still starts once every subscriber of
+#: controller/state, command and move/feedback is matched (a recorder that joined just
+#: before gets the first sample),
+#: checked this often (wall s), and at the latest after STATE_MATCH_WAIT_S
+STATE_MATCH_CHECK_S = 0.01
+STATE_MATCH_WAIT_S = 2.0
 
 # _publish_state writes the entries in this order without looking the names up
 assert interface.STATE_FIELDS == (
@@ -197,6 +203,9 @@ class ControllerNode(StageNode):
         if self.mode == "realtime":
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
+                              clock=wall_clock)
+        else:
+            self.create_timer(STATE_MATCH_CHECK_S, self.guard(self._start_waiting_goal, "goal_start"),
                               clock=wall_clock)
         for warning in self.config.warnings():
             self.get_logger().warn(warning)
@@ -335,8 +344,6 @@ class ControllerNode(StageNode):
     def _start_goal(self, values: dict) -> int:
         """Create the goal of ``values`` (preempting a running one); it starts with the next sample."""
         start = self.hold_position
-        waiting_sample = self.goal is None and self._pending_goal is None and (
-            self._answered is None or self._answered[0] != self.last_sample)
         if self.goal is not None:
             start = self._reference_now()
             self._finish(interface.PREEMPTED, "preempted by a new goal")
@@ -351,10 +358,23 @@ class ControllerNode(StageNode):
             self.controller.start_move()
         self.goal_count += 1
         self._pending_goal = (self.goal_count, start, dict(values), self.config)
-        if self.mode == "lockstep" and self.last_sample >= 0 and waiting_sample:
-            # time stands still between moves: the waiting sample starts the move now
-            self._control(self.last_sample)
+        self._pending_since = wall.monotonic()
+        if self.mode == "lockstep":
+            self._start_waiting_goal()
         return self.goal_count
+
+    def _start_waiting_goal(self) -> None:
+        """Lockstep: time stands still at an unanswered sample, so that sample starts the
+        pending move, once every subscriber the graph shows of controller/state, command and
+        move/feedback is matched with our publisher (or STATE_MATCH_WAIT_S after the request)."""
+        if self._pending_goal is None or self.goal is not None or self.last_sample < 0 or (
+                self._answered is not None and self._answered[0] == self.last_sample):
+            return   # no move waits, or the next sample starts it
+        matched = all(publisher.get_subscription_count() >= self.count_subscribers(publisher.topic_name)
+                      for publisher in (self.state_publisher, self.command_publisher,
+                                        self.feedback_publisher))
+        if matched or wall.monotonic() - self._pending_since >= STATE_MATCH_WAIT_S:
+            self._control(self.last_sample)
 
     def _activate_pending(self, time: float) -> None:
         goal_id, start, values, config = self._pending_goal
@@ -426,6 +446,7 @@ class ControllerNode(StageNode):
     faulted = ""
     fault_count = 0
     _pending_goal = None
+    _pending_since = 0.0     # wall s (monotonic) at which the pending goal was accepted
     experiment: experiments.Experiment | None = None
     _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
@@ -670,7 +691,8 @@ class ControllerNode(StageNode):
         else:
             level, message = DiagnosticStatus.OK, "idle"
         values = [("strategy", self.config.strategy), ("goals", self.goal_count),
-                  ("samples", self.samples_processed), ("last_sample", self.last_sample)]
+                  ("samples", self.samples_processed), ("last_sample", self.last_sample),
+                  ("state_subscribers", self.state_publisher.get_subscription_count())]
         if self.mode == "realtime":
             values += self.loop.values(self.missed_samples, self.stale_readings,
                                        periods=self.loop.samples + self.missed_samples)

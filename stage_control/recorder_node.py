@@ -35,6 +35,13 @@ DIAGNOSTICS_S = 1.0
 PROGRESS_EVERY = 10
 #: subscription history: deep enough that a burst at the per-sample rate is never overwritten
 SUBSCRIPTION_DEPTH = 1000
+#: the first progress report waits until every publisher of a recorded topic is matched, at
+#: most this long (wall s) after the first plant state (then it names the unmatched topics)
+READY_WAIT_S = 5.0
+#: topics whose publishers send while the lockstep loop stands still (the plant re-sends its
+#: state, the encoders measure it again): one message from each proves the publisher sends to us
+SENT_WHILE_IDLE = (interface.TRUE_STATE, interface.CLOCK, interface.MOTOR_ENCODER,
+                   interface.CARRIAGE_ENCODER)
 
 
 def _message_class(msgtype: str):
@@ -82,6 +89,7 @@ class RecorderNode(StageNode):
         if problems:
             raise ValueError("; ".join(problems))
         self._subscriptions_by_topic = {}
+        self._recorded_subscriptions = []
         self._fallback_qos = {}
         names = {}
         for name, msgtype, kind, _ in RECORDED_TOPICS:
@@ -91,11 +99,16 @@ class RecorderNode(StageNode):
                 _subscription_qos(kind), raw=True)
             names[subscription.topic_name] = name
             self._subscriptions_by_topic[name] = subscription.topic_name
+            self._recorded_subscriptions.append(subscription)
             self._fallback_qos[subscription.topic_name] = [qos_to_rosbags(_contract_qos(kind))]
         self._next_tick = time.monotonic() + TICK_S
         self._next_diagnostics = time.monotonic() + DIAGNOSTICS_S
         self._states_recorded = 0
         self._received = 0
+        self._ready = False              # every publisher of a recorded topic is matched
+        self._last_state_ns: int | None = None
+        self._heard: set[str] = set()    # recorded topics (contract names) a message came on
+        self._first_state_wall: float | None = None
         self._progress = self.create_publisher(Clock, interface.RECORDER_PROGRESS, 10)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.recorder = Recorder(config, names, self._now_ns, self._offered_qos,
@@ -139,11 +152,37 @@ class RecorderNode(StageNode):
 
     def _on_raw(self, name: str, raw: bytes) -> None:
         self._received += 1
+        self._heard.add(name)
         self.recorder.on_message(self._subscriptions_by_topic[name], raw)
         if name == interface.TRUE_STATE:
             self._states_recorded += 1
-            if self._states_recorded % PROGRESS_EVERY == 0:
-                self._progress.publish(Clock(clock=_time_from_ns(header_stamp_ns(raw))))
+            stamp_ns = header_stamp_ns(raw)
+            if not self._ready:
+                self._ready = self._became_ready()
+                if self._ready:   # the plant takes no command before it hears from us
+                    self._progress.publish(Clock(clock=_time_from_ns(stamp_ns)))
+            elif self._states_recorded % PROGRESS_EVERY == 0 or stamp_ns == self._last_state_ns:
+                # every few samples, and at once on a re-sent state (the plant waits)
+                self._progress.publish(Clock(clock=_time_from_ns(stamp_ns)))
+            self._last_state_ns = stamp_ns
+
+    def _became_ready(self) -> bool:
+        """Every publisher the graph shows on a recorded topic is matched with our subscription
+        (so the first samples of a move are not lost to discovery), or READY_WAIT_S have passed."""
+        unmatched = [s.topic_name for s in self._recorded_subscriptions
+                     if s.get_publisher_count() < self.count_publishers(s.topic_name)]
+        unmatched += [self._subscriptions_by_topic[name] for name in SENT_WHILE_IDLE
+                      if name not in self._heard
+                      and self.count_publishers(self._subscriptions_by_topic[name]) > 0]
+        if not unmatched:
+            return True
+        now = time.monotonic()
+        self._first_state_wall = self._first_state_wall or now
+        if now - self._first_state_wall < READY_WAIT_S:
+            return False
+        self.get_logger().warn(f"recording although not matched yet with every publisher of "
+                               f"{', '.join(unmatched)} after {READY_WAIT_S:g} s")
+        return True
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds

@@ -204,6 +204,11 @@ class SampleGaps:
         self.gaps: list[list[int]] = []      # [first, last] sample index of each gap
         self._last: int | None = None
 
+    def expect_from(self, sample: int) -> None:
+        """The bag's first sample should be ``sample`` (a goal's start): a later first one is a gap."""
+        if self._last is None:
+            self._last = sample - 1
+
     def note(self, sample: int) -> bool:
         """Record that sample ``sample`` was written; True when it closes a new gap."""
         last, self._last = self._last, sample if self._last is None else max(self._last, sample)
@@ -556,6 +561,8 @@ class Recorder:
         bag = self._new_bag(bag_name(time.time(), goal_id, strategy))
         bag.custom_data[GOALS_KEY] = json.dumps([goal])
         entry = _GoalBag(bag, goal_id, start_ns, last_write=time.monotonic())
+        if self._sample_time_ns:   # samples of the goal that never arrive count as lost, its first too
+            bag.lost.expect_from(round(start_ns / self._sample_time_ns))
         self._goals.append(entry)
         self._update_run_config()
         config_topic = self._by_role[interface.RUN_CONFIG]

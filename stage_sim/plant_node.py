@@ -145,7 +145,7 @@ class PlantNode(StageNode):
         self._command_fresh = False
         self._pending_force: float | None = None
         self._recorded_sample = -1
-        self._recorder_heard = wall_time.monotonic()
+        self._recorder_heard: float | None = None   # wall s of the last recorder/progress
         self._waiting_force: float | None = None
         qos = interface.stream_qos()
         self._state_message = JointState(name=list(interface.JOINTS))
@@ -273,9 +273,13 @@ class PlantNode(StageNode):
         self._advance(force)
 
     def _recorder_lags(self) -> bool:
-        """Lockstep with a recorder: it is too far behind, and not silent past recorder_timeout."""
-        if not self.wait_for_recorder or self.sample - self._recorded_sample <= self.recorder_window:
-            return False
+        """Lockstep with a recorder: it has not reported yet (it reports once it is matched with
+        every publisher it records) or is too far behind, and not silent past recorder_timeout."""
+        if not self.wait_for_recorder or (
+                self._recorded_sample >= 0 and self.sample - self._recorded_sample <= self.recorder_window):
+            return False   # the recorder has reported (it is matched with every publisher) and keeps up
+        if self._recorder_heard is None:
+            self._recorder_heard = wall_time.monotonic()   # never heard: the timeout runs from now
         if wall_time.monotonic() - self._recorder_heard <= self.recorder_timeout:
             return True
         if not self._recorder_given_up:
@@ -348,9 +352,12 @@ class PlantNode(StageNode):
             self._advance(force)
 
     def _on_resend_timer(self) -> None:
-        """Re-send the state while the plant waits for its command (not while a pause holds it)."""
+        """Re-send the state while the plant waits for its command or for the recorder (not
+        while a pause holds it): a recorder that matched late still gets this sample."""
         if self._waiting_force is not None:
-            self._release_waiting()  # the recorder may have gone silent
+            self._release_waiting()  # the recorder may have caught up, or gone silent
+            if self._waiting_force is not None:
+                self._publish_state()
         elif self._pending_force is None:
             self._publish_state()
 

@@ -19,6 +19,7 @@ def _client(domain):
     assert client.wait_for_server(30.0)
     topic = f"/stage/{interface.CONTROLLER_STATE}"
     assert probe.spin_until(lambda: probe.node.count_subscribers(topic) >= 1, 30.0)  # the recorder
+    assert client.wait_for_state_subscribers(1, 30.0)   # ... and the controller knows it
     return probe, client
 
 

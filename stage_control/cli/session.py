@@ -63,8 +63,10 @@ def stage_session(setup: str | Path, record_dir: Path, env: dict, node_name: str
         state_topic = f"/stage/{interface.CONTROLLER_STATE}"
         node.create_subscription(Float64MultiArray, state_topic, session._on_state,
                                  interface.stream_qos())
+        # the recorder and us, seen by us and by the controller
         ready = session.client.wait_for_server(60.0) and session.client.spin_until(
-            lambda: node.count_subscribers(state_topic) >= 2, 30.0)   # the recorder and us
+            lambda: node.count_subscribers(state_topic) >= 2, 30.0) and \
+            session.client.wait_for_state_subscribers(2, 30.0)
         if not ready or bringup.poll() is not None:
             raise BringupFailed("bring-up failed: " + (bringup.stderr.read() if bringup.poll() is not None
                                                        else "timeout"))
