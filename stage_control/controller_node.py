@@ -66,10 +66,10 @@ DEFAULT_STALE_SAMPLES = 100
 #: realtime: the stale check runs at least this far apart (wall s)
 STALE_CHECK_MIN_S = 1e-3
 #: lockstep: a move requested while time stands still starts once every subscriber of
-#: controller/state, command and move/feedback is matched (a recorder that joined just
-#: before gets the first sample),
-#: checked this often (wall s), and at the latest after STATE_MATCH_WAIT_S
+#: controller/state, command and move/feedback is matched, so that a recorder that joined
+#: just before gets the first sample; checked this often (wall s) ...
 STATE_MATCH_CHECK_S = 0.01
+#: ... and started at the latest this long (wall s) after the request
 STATE_MATCH_WAIT_S = 2.0
 
 # _publish_state writes the entries in this order without looking the names up
