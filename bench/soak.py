@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import random
-import signal
 import subprocess
 import sys
 import time
@@ -26,9 +25,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from stage_control import interface  # noqa: E402
 from stage_sim.presets import PRESETS  # noqa: E402
+from processes import stop_all  # noqa: E402
 
 
 #: targets keep this far from either end of the travel (m)
@@ -116,13 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        if bringup.poll() is None:
-            bringup.send_signal(signal.SIGINT)
-        try:
-            bringup.wait(30.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(bringup.pid, signal.SIGKILL)
-            bringup.wait()
+        stop_all([bringup], timeout=30.0)
     bags = sorted(p for p in Path(args.record_dir).iterdir() if not p.name.startswith("."))
     readable = sum(_bag_readable(bag) for bag in bags)
     print(f"bags: {len(bags)} in {args.record_dir}/, wall time {time.monotonic() - started:.1f} s")

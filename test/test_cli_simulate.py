@@ -68,7 +68,8 @@ def test_plot_writes_a_png(tmp_path):
 
 @pytest.mark.parametrize("module, argv", [
     ("analyze", ["bags", "--plot", "plots"]), ("simulate", ["--duration", "0.01", "--plot", "x.png"]),
-    ("repeat", ["--plot", "x.png"]), ("identify", ["frf", "bags", "--plot", "plots"])])
+    ("repeat", ["--plot", "x.png"]), ("identify", ["frf", "bags", "--plot", "plots"]),
+    ("tune", ["--plot", "x.png"]), ("montecarlo", ["--plot", "x.png"])])
 def test_plot_without_matplotlib_exits_2_naming_the_option(module, argv, monkeypatch, capsys, tmp_path):
     import importlib
 

@@ -22,7 +22,7 @@ import sys
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float, json_safe, plotting_refused
 
 
 def parse_values(text: str) -> tuple[float, ...]:
@@ -181,12 +181,8 @@ def write_plot(path: str, spec, rows: list[dict], times: np.ndarray) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.plot:
-        from stage_control.plotting import require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(f"stage-montecarlo: --plot: {problem}", file=sys.stderr)
-            return 2
+    if args.plot and plotting_refused("stage-montecarlo"):
+        return 2
     spec = _spec(args, parser)
     from stage_control.tuning.montecarlo import FACTORS, best, chart, summarise
 

@@ -34,7 +34,7 @@ import sys
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float, json_safe, plotting_refused
 
 SAFE_ADVICE_ALPHA = 0.3      # the thesis' "use a low alpha" (Sec. 5.2), as a fixed reference
 
@@ -333,12 +333,8 @@ def write_plot(path: str, result, comparison: dict | None) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.plot:
-        from stage_control.plotting import require_matplotlib
-        problem = require_matplotlib()
-        if problem:
-            print(f"stage-tune: --plot: {problem}", file=sys.stderr)
-            return 2
+    if args.plot and plotting_refused("stage-tune"):
+        return 2
     setup, schedule = _settings(args, parser)
     from stage_control.tuning.session import schedule_runner, tune
 
