@@ -204,9 +204,10 @@ class ControllerNode(StageNode):
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
                               clock=wall_clock)
-        else:
-            self.create_timer(STATE_MATCH_CHECK_S, self.guard(self._start_waiting_goal, "goal_start"),
-                              clock=wall_clock)
+        else:   # runs only while a move waits for its publishers to be matched
+            self._goal_start_timer = self.create_timer(
+                STATE_MATCH_CHECK_S, self.guard(self._start_waiting_goal, "goal_start"), clock=wall_clock)
+            self._goal_start_timer.cancel()
         for warning in self.config.warnings():
             self.get_logger().warn(warning)
 
@@ -369,12 +370,16 @@ class ControllerNode(StageNode):
         move/feedback is matched with our publisher (or STATE_MATCH_WAIT_S after the request)."""
         if self._pending_goal is None or self.goal is not None or self.last_sample < 0 or (
                 self._answered is not None and self._answered[0] == self.last_sample):
+            self._goal_start_timer.cancel()
             return   # no move waits, or the next sample starts it
         matched = all(publisher.get_subscription_count() >= self.count_subscribers(publisher.topic_name)
                       for publisher in (self.state_publisher, self.command_publisher,
                                         self.feedback_publisher))
         if matched or wall.monotonic() - self._pending_since >= STATE_MATCH_WAIT_S:
+            self._goal_start_timer.cancel()
             self._control(self.last_sample)
+        elif self._goal_start_timer.is_canceled():
+            self._goal_start_timer.reset()   # look again in STATE_MATCH_CHECK_S
 
     def _activate_pending(self, time: float) -> None:
         goal_id, start, values, config = self._pending_goal
