@@ -110,3 +110,18 @@ def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namesp
             extra = ["-p", "wait_for_recorder:=true"]
         processes[name] = start(bringup.node_command(target, namespace, params, extra), domain, cwd=cwd)
     return processes
+
+
+def recording_client(domain: int, name: str, timeout: float = 40.0):
+    """``(RosProbe, StageClient)`` on a stage that records: the controller is up, the recorder
+    subscribes to controller/state and the controller reports it matched (so a bag gets the
+    next move's first sample)."""
+    from stage_control import interface
+    from stage_control.client import StageClient
+    probe = RosProbe(domain, name)
+    client = StageClient(probe.node, executor=probe.executor)
+    assert client.wait_for_server(timeout), "the stage did not come up"
+    topic = f"/stage/{interface.CONTROLLER_STATE}"
+    assert probe.spin_until(lambda: probe.node.count_subscribers(topic) >= 1, 30.0)  # the recorder
+    assert client.wait_for_state_subscribers(1, 30.0)   # ... and the controller knows it
+    return probe, client

@@ -7,26 +7,15 @@ import signal
 import numpy as np
 import pytest
 
-from ros_helpers import RosProbe, fresh_domain, start_nodes, stop, wait_until
+from ros_helpers import fresh_domain, recording_client, start_nodes, stop, wait_until
 from stage_control import analysis, interface
 from stage_control.simulation import build_scenario, simulate
-
-
-def _client(domain):
-    from stage_control.client import StageClient
-    probe = RosProbe(domain, "bag_test_client")
-    client = StageClient(probe.node, executor=probe.executor)
-    assert client.wait_for_server(30.0)
-    topic = f"/stage/{interface.CONTROLLER_STATE}"
-    assert probe.spin_until(lambda: probe.node.count_subscribers(topic) >= 1, 30.0)  # the recorder
-    assert client.wait_for_state_subscribers(1, 30.0)   # ... and the controller knows it
-    return probe, client
 
 
 def test_analysis_of_a_recorded_run_equals_the_in_process_simulation(tmp_path):
     domain = fresh_domain()
     nodes = start_nodes(domain, record_dir=tmp_path / "bags")
-    probe, client = _client(domain)
+    probe, client = recording_client(domain, "bag_test_client")
     try:
         scenario = build_scenario("nano_stage", "reset_pid", alpha=1.0)
         answer = client.request_move(scenario.target, **scenario.controller.as_dict(),
@@ -57,7 +46,7 @@ def test_analysis_of_a_recorded_run_equals_the_in_process_simulation(tmp_path):
 def test_killing_the_recorder_and_the_plant_mid_run_leaves_a_readable_bag(tmp_path):
     domain = fresh_domain()
     nodes = start_nodes(domain, record_dir=tmp_path / "bags")
-    probe, client = _client(domain)
+    probe, client = recording_client(domain, "bag_test_client")
     try:
         answer = client.request_move(1.0e-6, strategy="pid", goal_timeout=60.0)
         assert answer.accepted, answer.reason

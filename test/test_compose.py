@@ -15,28 +15,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from ros_helpers import bin_path, fresh_domain, recording_client, start, stop, wait_until
 from stage_control import analysis, bringup, interface
 from stage_control.simulation import build_scenario, simulate
 
 TEST_DIR = str(Path(__file__).resolve().parent)
 
 
-def _client(domain, recorder: bool = True):
-    from stage_control.client import StageClient
-    probe = RosProbe(domain, "compose_test_client")
-    client = StageClient(probe.node, executor=probe.executor)
-    assert client.wait_for_server(40.0), "the composed stage did not come up"
-    if recorder:
-        topic = f"/stage/{interface.CONTROLLER_STATE}"
-        assert probe.spin_until(lambda: probe.node.count_subscribers(topic) >= 1, 30.0)
-    return probe, client
-
-
 def test_composed_lockstep_run_in_a_bag_equals_the_in_process_simulation(tmp_path):
     domain = fresh_domain()
     stage = start([bin_path("stage-bringup"), "--record-dir", str(tmp_path / "bags")], domain)
-    probe, client = _client(domain)
+    probe, client = recording_client(domain, "compose_test_client")
     try:
         scenario = build_scenario("nano_stage", "reset_pid", alpha=1.0)
         answer = client.request_move(scenario.target, **scenario.controller.as_dict(),
