@@ -42,10 +42,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from stage_control import interface
+from stage_control import cdr, interface
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
 from stage_control.controllers.config import (
@@ -173,12 +173,12 @@ class ControllerNode(StageNode):
         self._next_feedback = 0.0
         self._resets_before = self._switches_before = 0
         qos = interface.stream_qos()
-        self._command_message = WrenchStamped()
-        self._command_message.header.frame_id = "motor"
-        self._state_message = Float64MultiArray()
-        self._state_message.layout.dim = [MultiArrayDimension(
-            label=",".join(interface.STATE_FIELDS), size=len(interface.STATE_FIELDS),
-            stride=len(interface.STATE_FIELDS))]
+        # the per-sample messages are written as bytes and the readings read from bytes
+        # (stage_control.cdr): rclpy's message objects cost more than the control law
+        self._command_writer = cdr.wrench_stamped_writer("motor")
+        fields = len(interface.STATE_FIELDS)
+        self._state_writer = cdr.float64_array_writer(
+            [(",".join(interface.STATE_FIELDS), fields, fields)], fields)
         self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
         self.excitation_publisher = self.create_publisher(WrenchStamped, interface.EXCITATION, qos)
         self._excitation_message = WrenchStamped()
@@ -190,9 +190,9 @@ class ControllerNode(StageNode):
         self.goal_publisher = self.create_publisher(String, interface.GOAL, interface.latched_qos())
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.create_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
-            lambda m: self._on_reading("carriage", m), "carriage_reading"), qos)
+            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos, raw=True)
         self.create_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
-            lambda m: self._on_reading("motor", m), "motor_reading"), qos)
+            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos, raw=True)
         self.create_service(Trigger, interface.CANCEL, self.guard(
             self._on_cancel, "cancel", answer=_refuse_trigger))
         self.add_pre_set_parameters_callback(self._take_move_settings)
@@ -456,12 +456,17 @@ class ControllerNode(StageNode):
     _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
-    def _on_reading(self, joint: str, message: JointState) -> None:
+    def _on_reading(self, joint: str, raw: bytes) -> None:
+        try:
+            message = cdr.read_joint_state(raw)
+        except ValueError as error:
+            self.count_drop(f"{joint}_reading", str(error))
+            return
         problem = self._reading_problem(joint, message)
         if problem:
             self.count_drop(f"{joint}_reading", problem)
             return
-        k = sample_index(message.header.stamp, self.sample_time)
+        k = sample_index(message.stamp, self.sample_time)
         if self.mode == "realtime" and joint == "carriage":
             self._note_realtime_reading(message)
         repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
@@ -494,13 +499,13 @@ class ControllerNode(StageNode):
             return  # no move (and no band_watch_time left): let time stand still
         self._control(k)
 
-    def _reading_problem(self, joint: str, message: JointState) -> str:
+    def _reading_problem(self, joint: str, message: cdr.JointStateData) -> str:
         """Why a reading cannot be used, or an empty string (a NaN position is used: it faults)."""
         if len(message.position) != 1:
             return f"{len(message.position)} positions, expected 1"
         if len(message.name) not in (0, 1) or (message.name and message.name[0] != joint):
             return f"joint names {list(message.name)[:3]!r}, expected [{joint!r}]"
-        stamp_msg = message.header.stamp
+        stamp_msg = message.stamp
         if stamp_msg.sec < 0 or stamp_msg.nanosec >= 1_000_000_000:
             return f"stamp {stamp_msg.sec} s {stamp_msg.nanosec} ns is not a valid time"
         k = sample_index(stamp_msg, self.sample_time)
@@ -644,23 +649,21 @@ class ControllerNode(StageNode):
 
     def _publish_command(self, time: float, force: float) -> None:
         self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None
-        message = self._command_message  # reused: publish() serialises it at once
-        message.header.stamp = stamp(time) if self.mode == "lockstep" else self.get_clock().now().to_msg()
-        message.wrench.force.x = float(force)
-        self.command_publisher.publish(message)
+        stamp_fields = (interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
+                        else divmod(self.get_clock().now().nanoseconds, 1_000_000_000))
+        self.command_publisher.publish(self._command_writer.bytes(
+            (force, 0.0, 0.0, 0.0, 0.0, 0.0), stamp=stamp_fields))
 
     def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
         phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None else "idle")
-        message = self._state_message  # reused, layout set once; entries in STATE_FIELDS order
-        message.data = [float(time), float(self.goal.goal_id if self.goal else 0),
-                        float(reference.position), float(reference.velocity), float(carriage),
-                        float(motor), float(carriage - self.hold_position), float(output.force),
-                        float(output.proportional), float(output.integral),
-                        float(output.derivative), float(interface.PHASES.index(phase)),
-                        float(interface.MODES.index(output.mode)), float(resets)]
-        self.state_publisher.publish(message)
+        # entries in STATE_FIELDS order
+        self.state_publisher.publish(self._state_writer.bytes((
+            time, self.goal.goal_id if self.goal else 0, reference.position, reference.velocity,
+            carriage, motor, carriage - self.hold_position, output.force, output.proportional,
+            output.integral, output.derivative, interface.PHASES.index(phase),
+            interface.MODES.index(output.mode), resets)))
 
-    def _note_realtime_reading(self, message: JointState) -> None:
+    def _note_realtime_reading(self, message: cdr.JointStateData) -> None:
         """Loop statistics of a carriage reading: its arrival period, missed samples, lateness.
 
         A gap of n sample periods between the stamps of successive readings (the
@@ -668,7 +671,7 @@ class ControllerNode(StageNode):
         sample period when it arrives is stale.
         """
         self.loop.tick(wall.monotonic())
-        stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        stamp_ns = message.stamp.sec * 1_000_000_000 + message.stamp.nanosec
         if self._last_reading_stamp_ns is not None:
             gap = (stamp_ns - self._last_reading_stamp_ns) * 1e-9
             self.missed_samples += max(0, round(gap / self.sample_time) - 1)

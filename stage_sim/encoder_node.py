@@ -17,7 +17,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 
-from stage_control import interface
+from stage_control import cdr, interface
 from stage_control.node_health import (
     diagnostic_array, finite_problem, stamp_problem)
 from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
@@ -54,11 +54,12 @@ class EncoderNode(StageNode):
         self._last_reading = None
         self._last_published_time = None
         qos = interface.stream_qos()
-        self._message = JointState(name=[joint])
+        self._writer = cdr.joint_state_writer([joint], positions=1)
         self.published = 0
         self.publisher = self.create_publisher(JointState, TOPICS[joint], qos)
+        # raw: the state is read by stage_control.cdr, not built as an rclpy message
         self.create_subscription(JointState, interface.TRUE_STATE,
-                                 self.guard(self._on_state, "true_state"), qos)
+                                 self.guard(self._on_state, "true_state"), qos, raw=True)
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
@@ -67,36 +68,38 @@ class EncoderNode(StageNode):
                                               "noise_std": spec.noise_std, "offset": spec.offset,
                                               "seed": spec.seed}})
 
-    def _state_problem(self, state: JointState) -> str:
+    def _state_problem(self, state: cdr.JointStateData) -> str:
         """Why ``state`` cannot be measured, or an empty string."""
         if len(state.position) <= self.index:
             return (f"true_state has {len(state.position)} positions: needs "
                     f"{self.index + 1} ({self.joint} is entry {self.index})")
         return (finite_problem(f"position[{self.index}]", state.position[self.index], MAX_POSITION_M)
-                or stamp_problem(state.header.stamp))
+                or stamp_problem(state.stamp))
 
-    def _on_state(self, state: JointState) -> None:
+    def _on_state(self, raw: bytes) -> None:
+        try:
+            state = cdr.read_joint_state(raw)
+        except ValueError as error:
+            self.count_drop("true_state", str(error))
+            return
         problem = self._state_problem(state)
         if problem:
             self.count_drop("true_state", problem)
             return
         # a re-sent state (same stamp, same position) gets the same reading; a reset plant
         # re-sends its sample with new positions, which must be measured again
-        key = (state.header.stamp.sec, state.header.stamp.nanosec, state.position[self.index])
+        key = (state.stamp, state.position[self.index])
         if key == self._last_stamp:
             reading = self._last_reading
         else:
-            time = state.header.stamp.sec + state.header.stamp.nanosec * 1e-9
+            time = state.stamp.sec + state.stamp.nanosec * 1e-9
             if self.rate > 0.0 and self._last_published_time is not None and \
                     time - self._last_published_time < 1.0 / self.rate - 1e-12:
                 return
             self._last_published_time = time
             reading = self.encoder.measure(state.position[self.index])
             self._last_stamp, self._last_reading = key, reading
-        message = self._message  # reused: publish() serialises it at once
-        message.header.stamp = state.header.stamp
-        message.position = [reading]
-        self.publisher.publish(message)
+        self.publisher.publish(self._writer.bytes((reading,), stamp=state.stamp))
         self.published += 1
 
     def _publish_diagnostics(self) -> None:

@@ -52,12 +52,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
-from stage_control import interface
+from stage_control import cdr, interface
 from stage_control.loop_stats import LoopStatistics
 from stage_control.node_health import (
     diagnostic_array, finite_problem, stamp_problem)
 from stage_control.ros_common import (
-    StageNode, declare, publish_run_config, sample_index, spin_node, stamp)
+    StageNode, declare, publish_run_config, sample_index, spin_node)
 from stage_sim.friction import FrictionLaw
 from stage_sim.integrator import MoreauStepper
 from stage_sim.move_gate import MoveGate
@@ -148,12 +148,16 @@ class PlantNode(StageNode):
         self._recorder_heard: float | None = None   # wall s of the last recorder/progress
         self._waiting_force: float | None = None
         qos = interface.stream_qos()
-        self._state_message = JointState(name=list(interface.JOINTS))
-        self._clock_message = Clock()
+        # the per-sample messages are written as bytes and the command read from bytes
+        # (stage_control.cdr): rclpy's message objects cost more than the plant's step
+        self._state_writer = cdr.joint_state_writer(interface.JOINTS, positions=2, velocities=2,
+                                                    efforts=2)
+        self._state_stamp = cdr.Stamp(0, 0)    # of the last state published
+        self._clock_writer = cdr.clock_writer()
         self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
         self.create_subscription(WrenchStamped, interface.COMMAND,
-                                 self.guard(self._on_command, "command"), qos)
+                                 self.guard(self._on_command, "command"), qos, raw=True)
         self.create_service(Trigger, interface.PLANT_RESET, self.guard(self._on_reset, "reset"))
         self.create_service(SetBool, interface.PLANT_PAUSE, self.guard(self._on_pause, "pause"))
         if self.wait_for_recorder and self.mode == "lockstep":
@@ -217,19 +221,16 @@ class PlantNode(StageNode):
     def _publish_state(self) -> None:
         time = self.sample * self.sample_time
         state = self.stepper.state
-        header_stamp = stamp(time) if self.mode == "lockstep" else self.get_clock().now().to_msg()
-        message = self._state_message  # reused: publish() serialises it at once
-        message.header.stamp = header_stamp
+        self._state_stamp = cdr.Stamp(*(
+            interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
+            else divmod(self.get_clock().now().nanoseconds, 1_000_000_000)))
         positions, velocities = state.positions, state.velocities
         if self.plant.dof == 1:
             positions, velocities = positions * 2, velocities * 2
-        message.position = [float(x) for x in positions]
-        message.velocity = [float(v) for v in velocities]
-        message.effort = [float(self.force), float(self._total_friction())]
-        self.state_publisher.publish(message)
+        self.state_publisher.publish(self._state_writer.bytes(
+            positions, velocities, (self.force, self._total_friction()), stamp=self._state_stamp))
         if self.mode == "lockstep":
-            self._clock_message.clock = header_stamp
-            self.clock_publisher.publish(self._clock_message)
+            self.clock_publisher.publish(self._clock_writer.bytes(stamp=self._state_stamp))
 
     def _total_friction(self) -> float:
         """Sum of the friction forces of all contacts (N, resisting + motion), viscous included."""
@@ -238,23 +239,27 @@ class PlantNode(StageNode):
                    for j, force in zip(self.stepper.contact_indices, self.stepper.friction_forces))
 
     # -- callbacks -------------------------------------------------------------------------
-    def _command_problem(self, message: WrenchStamped) -> str:
+    def _command_problem(self, message: cdr.WrenchStampedData) -> str:
         """Why a command cannot be applied, or an empty string."""
-        if message.header.frame_id != COMMAND_FRAME:
-            return f"frame_id={message.header.frame_id[:40]!r}: must be {COMMAND_FRAME!r}"
-        return (finite_problem("wrench.force.x", message.wrench.force.x)
-                or stamp_problem(message.header.stamp))
+        if message.frame_id != COMMAND_FRAME:
+            return f"frame_id={message.frame_id[:40]!r}: must be {COMMAND_FRAME!r}"
+        return finite_problem("wrench.force.x", message.force[0]) or stamp_problem(message.stamp)
 
-    def _on_command(self, message: WrenchStamped) -> None:
+    def _on_command(self, raw: bytes) -> None:
+        try:
+            message = cdr.read_wrench_stamped(raw)
+        except ValueError as error:
+            self.count_drop("command", str(error))
+            return
         problem = self._command_problem(message)
         if problem:
             self.count_drop("command", problem)
             return
-        force = float(message.wrench.force.x)
+        force = message.force[0]
         if self.mode == "realtime":
             self._on_realtime_command(message, force)
             return
-        if sample_index(message.header.stamp, self.sample_time) != self.sample:
+        if sample_index(message.stamp, self.sample_time) != self.sample:
             self.stale_commands += 1
             return
         if not self.moves.takes_command(self.sample):
@@ -443,12 +448,12 @@ class PlantNode(StageNode):
             return self._tick_error
         return "" if thread.is_alive() else "tick thread ended"
 
-    def _on_realtime_command(self, message: WrenchStamped, force: float) -> None:
+    def _on_realtime_command(self, message: cdr.WrenchStampedData, force: float) -> None:
         """Latest finite command, held from the next tick on; one older than the last state is stale."""
         if force != force or abs(force) == float("inf"):
             return
-        sent = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
-        state = self._state_message.header.stamp
+        sent = message.stamp.sec * 1_000_000_000 + message.stamp.nanosec
+        state = self._state_stamp
         if sent < state.sec * 1_000_000_000 + state.nanosec:
             self.stale_commands += 1  # computed before the plant's latest sample: it arrived late
         if self._silent_ticks >= self.command_timeout_samples:

@@ -6,6 +6,7 @@ bounded and poll a condition; nothing sleeps to synchronise.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import random
 import signal
@@ -20,9 +21,26 @@ _DOMAINS = list(range(150, 230))
 random.Random(os.getpid() ^ int(time.time())).shuffle(_DOMAINS)
 
 
+#: one lock file per domain, held while this test session lives: test runs of several
+#: worktrees on one machine then never share a domain (their nodes would hear each other)
+_LOCK_DIR = Path(os.environ.get("TMPDIR", "/tmp")) / "stage_control_test_domains"
+_held_locks = []
+
+
 def fresh_domain() -> int:
-    """A domain id not used by any other fixture of this session."""
-    return _DOMAINS.pop()
+    """A domain id not used by any other fixture of this session nor by another test run here."""
+    _LOCK_DIR.mkdir(exist_ok=True)
+    while _DOMAINS:
+        domain = _DOMAINS.pop()
+        lock = open(_LOCK_DIR / f"{domain}.lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()   # another test run on this machine has it
+            continue
+        _held_locks.append(lock)
+        return domain
+    raise RuntimeError("no free test domain left in 150-229")
 
 
 def ros_env(domain: int, **extra) -> dict:
