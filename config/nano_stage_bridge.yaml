@@ -12,6 +12,7 @@
     amplifier_gain: 1.0          # A/V
     torque_constant: 0.0235      # N m/A
     voltage_limit: 10.0          # V
+    realtime_priority: 40        # SCHED_FIFO for the bridge's threads (0 = normal scheduling)
 /**/controller:
   ros__parameters:
     preset: nano_stage
@@ -20,4 +21,5 @@
     strategy: reset_pid
     alpha: 1.0
     stale_samples: 100    # sample periods (100 ms at 1 kHz) of carriage silence before a fault
+    realtime_priority: 40 # SCHED_FIFO (0 = normal scheduling)
     goal_timeout: 120.0   # s

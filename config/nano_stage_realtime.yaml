@@ -8,6 +8,7 @@
     mode: realtime
     tick_source: timer            # steady-clock timer (or thread: absolute deadlines)
     command_timeout_samples: 50   # sample periods without a command before the plant applies 0 N
+    realtime_priority: 40         # SCHED_FIFO for the loop's process (0 = normal scheduling; msg_docs/parameters.md)
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage
@@ -21,4 +22,5 @@
     strategy: reset_pid
     alpha: 1.0
     stale_samples: 100    # sample periods (100 ms at 1 kHz) of carriage-encoder silence before a fault
+    realtime_priority: 40 # the same process as the plant when composed
     goal_timeout: 120.0   # s

@@ -201,6 +201,7 @@ class ControllerNode(StageNode):
         wall_clock = _wall_clock()
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=wall_clock)
         if self.mode == "realtime":
+            self.use_realtime_priority()
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
                               clock=wall_clock)
@@ -705,6 +706,9 @@ class ControllerNode(StageNode):
             values += self.loop.values(self.missed_samples, self.stale_readings,
                                        periods=self.loop.samples + self.missed_samples)
             values.append(("stale_samples", self.stale_samples))
+            values += self.scheduling_values()
+            if self.scheduling_problem and level == DiagnosticStatus.OK:
+                level, message = DiagnosticStatus.WARN, self.scheduling_problem
         values += [("fault", self.faulted), ("faults", self.fault_count)]
         self.diagnostics_publisher.publish(
             diagnostic_array(self, level, message, values, "stage_control"))

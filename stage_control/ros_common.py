@@ -26,6 +26,7 @@ from std_msgs.msg import String
 
 from stage_control import __version__, interface
 from stage_control.node_health import set_discovery_range
+from stage_control.realtime_scheduling import MAX_PRIORITY, policy_description, use_fifo
 
 SPIN_SLICE_S = 0.1
 #: a dropped message or refused request is logged at most once per this many wall seconds per kind
@@ -194,6 +195,25 @@ class StageNode(Node):
                     return answer(request, response, str(error)) if answer else response
                 return None
         return guarded
+
+    def use_realtime_priority(self) -> None:
+        """Declare ``realtime_priority`` and, unless 0, put this process on SCHED_FIFO at it.
+
+        For the realtime loop's nodes; composed, the loop's nodes share the
+        process and its threads.  A refusal is a warning (the loop runs on with
+        normal scheduling), kept in :attr:`scheduling_problem` for ``/diagnostics``.
+        """
+        self.realtime_priority = declare(
+            self, "realtime_priority", 0, "realtime: SCHED_FIFO priority (1-99) of every thread "
+            "of this process, 0 = normal scheduling", low=0, high=MAX_PRIORITY, read_only=True)
+        self.scheduling_problem = use_fifo(self.realtime_priority) if self.realtime_priority else ""
+        if self.scheduling_problem:
+            self.get_logger().warn(self.scheduling_problem)
+
+    def scheduling_values(self) -> list[tuple[str, str]]:
+        """``(key, value)`` of the requested priority and the scheduling this thread has."""
+        return [("realtime_priority", str(self.realtime_priority)),
+                ("scheduling", policy_description())]
 
     def drop_values(self) -> list[tuple[str, int]]:
         """``(key, count)`` of every kind dropped so far, for a diagnostic status."""

@@ -401,6 +401,7 @@ class PlantNode(StageNode):
         self.skipped_periods = 0
         self._silent_ticks = 0
         self._commands_heard = False
+        self.use_realtime_priority()   # before the tick thread starts: it inherits the policy
         tick = self.guard(self._realtime_tick, "realtime_tick")
         self._tick_queued = False
         self._tick_error = ""
@@ -509,7 +510,11 @@ class PlantNode(StageNode):
             values += [("skipped_periods", self.skipped_periods), ("tick_source", self.tick_source),
                        ("command_timeout_samples", self.command_timeout_samples),
                        ("watchdog_trips", self.watchdog_trips), ("watchdog_active", watchdog_active)]
-            level = DiagnosticStatus.WARN if self.end_stop_hits else DiagnosticStatus.OK
+            values += self.scheduling_values()
+            level = DiagnosticStatus.WARN if self.end_stop_hits or self.scheduling_problem \
+                else DiagnosticStatus.OK
+            if self.scheduling_problem:
+                message = self.scheduling_problem
             if watchdog_active:
                 level = DiagnosticStatus.WARN
                 message = f"no command for {self._silent_ticks} sample periods: applying 0 N"

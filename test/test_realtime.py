@@ -12,6 +12,7 @@ import signal
 import pytest
 
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
+from test_realtime_scheduling import fifo_allowed
 from stage_control import interface
 
 NS = "/stage"
@@ -73,6 +74,13 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         assert int(diagnostics[plant][-1]["skipped_periods"]) >= 0
         assert diagnostics[plant][-1]["command_timeout_samples"] == "50"
         assert diagnostics[controller][-1]["stale_samples"] == "100"
+        # the config asks for SCHED_FIFO 40: granted where the machine allows it, else a warning
+        expected = "SCHED_FIFO 40" if fifo_allowed(40) else "SCHED_OTHER"
+        for name in (plant, controller):
+            status = diagnostics[name][-1]
+            assert (status["realtime_priority"], status["scheduling"]) == ("40", expected), status
+            if expected == "SCHED_OTHER":
+                assert "refused" in status["message"], status
         # a NaN carriage reading faults the composed controller to 0 N; nothing dies
         assert probe.spin_until(lambda: fake_carriage.get_subscription_count() >= 1, 10.0)
         reading = JointState(name=["carriage"], position=[math.nan])

@@ -137,6 +137,7 @@ class HardwareBridge(StageNode):
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
                           clock=_wall_clock())
         self._running = True
+        self.use_realtime_priority()   # before the receiver starts: it inherits the policy
         self._receiver = threading.Thread(target=self._receive_loop, name="bridge-receive",
                                           daemon=True)
         self._receiver.start()
@@ -301,10 +302,13 @@ class HardwareBridge(StageNode):
             level, message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
         elif values["target_status"] != "ok":
             level, message = DiagnosticStatus.WARN, f"target: {values['target_status']}"
+        elif self.scheduling_problem:
+            level, message = DiagnosticStatus.WARN, self.scheduling_problem
         else:
             level, message = DiagnosticStatus.OK, "running"
         self.diagnostics_publisher.publish(diagnostic_array(
-            self, level, message, values.items(), f"udp://{self.bound[0]}:{self.bound[1]}"))
+            self, level, message, [*values.items(), *self.scheduling_values()],
+            f"udp://{self.bound[0]}:{self.bound[1]}"))
 
     def destroy_node(self) -> None:
         self._running = False

@@ -1,0 +1,67 @@
+"""Realtime scheduling of the loop's process: SCHED_FIFO for all its threads (no ROS here).
+
+A 1 kHz loop in Python loses deadlines to whatever else the machine runs: on
+this 2-core machine with two busy processes beside it, 1.1 % of the plant's
+ticks found no new command under normal scheduling, 0.14 % with SCHED_FIFO
+(``bench/realtime.py``).  Linux lets a process use SCHED_FIFO up to its
+``RLIMIT_RTPRIO`` (``rtprio`` in ``/etc/security/limits.conf``), or at any
+priority with ``CAP_SYS_NICE``.  The kernel's RT throttling
+(``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) keeps a runaway
+FIFO thread from locking a core for good.
+"""
+from __future__ import annotations
+
+import os
+
+#: highest SCHED_FIFO priority on Linux
+MAX_PRIORITY = 99
+
+
+def use_fifo(priority: int) -> str:
+    """Put every thread of this process on SCHED_FIFO at ``priority`` (1-99).
+
+    Threads started afterwards inherit it.  Returns an empty string, or why it
+    could not be done (then the threads keep the scheduling they had).
+    """
+    if not 1 <= priority <= MAX_PRIORITY:
+        return f"realtime_priority={priority}: allowed range is [1, {MAX_PRIORITY}] (0 = off)"
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_FIFO is not available on this system"
+    fifo = os.sched_param(priority)
+    try:
+        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]                                   # no /proc: this thread only
+    before = {tid: _policy_of(tid) for tid in threads}
+    for tid in threads:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, fifo)
+        except ProcessLookupError:
+            continue                                    # the thread has ended meanwhile
+        except OSError as error:
+            _restore(before)
+            return (f"SCHED_FIFO priority {priority} refused ({error.strerror}); allow it with an "
+                    f"rtprio limit of at least {priority} (/etc/security/limits.conf) or "
+                    "CAP_SYS_NICE; running with normal scheduling")
+    return ""
+
+
+def policy_description(tid: int = 0) -> str:
+    """Scheduling of thread ``tid`` (0: this one), e.g. ``SCHED_FIFO 40`` or ``SCHED_OTHER``."""
+    policy, priority = _policy_of(tid)
+    names = {getattr(os, name): name for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR",
+                                                   "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, name)}
+    name = names.get(policy, f"policy {policy}")
+    return f"{name} {priority}" if priority else name
+
+
+def _policy_of(tid: int) -> tuple[int, int]:
+    return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+
+def _restore(before: dict) -> None:
+    for tid, (policy, priority) in before.items():
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(priority))
+        except OSError:
+            pass                                        # ended, or cannot go back: nothing to undo

@@ -1,0 +1,75 @@
+"""SCHED_FIFO for the realtime loop's process (stage_control/realtime_scheduling.py).
+
+Each case runs in a child process: the scheduling of the test process itself must not change.
+"""
+import json
+import resource
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from stage_control.realtime_scheduling import use_fifo
+
+CHILD = """
+import json, os, threading, time
+from stage_control.realtime_scheduling import use_fifo, policy_description
+stop = threading.Event()
+before = threading.Thread(target=stop.wait); before.start()       # a thread that exists already
+problem = use_fifo({priority})
+after = threading.Thread(target=stop.wait); after.start()         # one started afterwards
+policies = {{tid: policy_description(int(tid)) for tid in os.listdir("/proc/self/task")}}
+stop.set()
+print(json.dumps({{"problem": problem, "policies": policies, "this": policy_description()}}))
+"""
+
+
+def fifo_allowed(priority: int) -> bool:
+    """Whether this machine lets a process of this user use SCHED_FIFO at ``priority``."""
+    code = f"import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param({priority}))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+#: runs a command without CAP_SYS_NICE and with an rtprio limit of 0: SCHED_FIFO is refused
+WITHOUT_RT = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"]
+
+
+def _no_rtprio():
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+
+
+def run_child(priority: int, prefix=()) -> dict:
+    done = subprocess.run([*prefix, sys.executable, "-c", CHILD.format(priority=priority)],
+                          capture_output=True, text=True, timeout=60, preexec_fn=_no_rtprio if prefix
+                          else None)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_every_thread_of_the_process_gets_fifo_or_none_does():
+    outcome = run_child(7)
+    policies = set(outcome["policies"].values())
+    assert len(outcome["policies"]) >= 3          # main thread, the thread before, the one after
+    if fifo_allowed(7):
+        assert outcome["problem"] == ""
+        assert policies == {"SCHED_FIFO 7"}, outcome   # the later thread inherited it
+    else:
+        assert "refused" in outcome["problem"] and "rtprio" in outcome["problem"], outcome
+        assert "SCHED_FIFO 7" not in policies, outcome  # nothing half-done
+
+
+def test_a_refusal_names_how_to_allow_it_and_changes_nothing():
+    if shutil.which("setpriv") is None or subprocess.run(
+            [*WITHOUT_RT, "true"], capture_output=True).returncode != 0:
+        pytest.skip("cannot start a process without CAP_SYS_NICE here (needs setpriv)")
+    outcome = run_child(7, WITHOUT_RT)
+    assert outcome["problem"].startswith("SCHED_FIFO priority 7 refused"), outcome
+    assert "rtprio limit of at least 7" in outcome["problem"] and "CAP_SYS_NICE" in outcome["problem"]
+    assert set(outcome["policies"].values()) == {"SCHED_OTHER"}, outcome
+
+
+@pytest.mark.parametrize("priority", [0, -1, 100])
+def test_a_priority_outside_1_to_99_is_refused_with_the_range(priority):
+    assert use_fifo(priority) == (f"realtime_priority={priority}: allowed range is [1, 99] "
+                                  "(0 = off)")
