@@ -18,6 +18,7 @@ import struct
 import time
 import zlib
 
+import numpy as np
 import pytest
 
 from bridge_helpers import Emulator, free_udp_port
@@ -337,11 +338,16 @@ class TestChain:
         assert int(values["commands_matched"]) >= 0.5 * int(values["commands_sent"]) > 0, values
         print("bridge diagnostics:", {k: values[k] for k in (
             "received", "late", "commands_sent", "commands_matched", "commands_unmatched")})
-        # the command voltage became the controller's force again inside the emulator
-        report = emulator.latest()
-        recent = watcher.commands[-300:]
-        assert any(report["commanded_force_N"] == pytest.approx(f, rel=1e-12, abs=1e-12)
-                   for f in recent), (report["commanded_force_N"], recent[-5:])
+        # the command voltage became the controller's force again inside the emulator: a recent
+        # report's force is one the controller sent (the probe may have missed a few commands
+        # while it did not spin, so not necessarily the newest report's)
+        def reported_force_was_sent() -> bool:
+            sent = np.asarray(watcher.commands)
+            reports = [line for line in emulator.lines if line.get("event") == "report"][-20:]
+            return any(np.min(np.abs(sent - r["commanded_force_N"]))
+                       <= 1e-12 * max(abs(r["commanded_force_N"]), 1.0) for r in reports)
+        assert watcher.probe.spin_until(reported_force_was_sent, 10.0), (
+            emulator.latest().get("commanded_force_N"), watcher.commands[-5:])
 
     def test_a_silent_controller_makes_the_emulator_force_zero_within_its_watchdog(self, chain):
         emulator, controller, watcher = chain["emulator"], chain["controller"], chain["watcher"]
