@@ -9,7 +9,8 @@ from its last ``/diagnostics`` status (counted from the first command on):
 missed = ticks without a new command, stale = commands that arrived after the
 plant had moved on, period = wall time between ticks (its ``skipped_periods``,
 ticks that never happened because one came late, are printed on stderr).  ``--hog`` runs a busy
-loop pinned to the last core meanwhile (the degraded case).
+loop pinned to the last core meanwhile (the degraded case); ``--realtime-priority 0`` runs the
+loop with normal scheduling instead of the config's SCHED_FIFO 40.
 
 Last line: ``missed_fraction=<float> stale_fraction=<float> period_p99_ms=<float>``.
 """
@@ -41,7 +42,8 @@ def _hog() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
 
 
-def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[str, dict[str, str]]:
+def run(duration: float, composed: bool, tick_source: str, hog: bool,
+        realtime_priority: int | None = None) -> dict[str, dict[str, str]]:
     """Last diagnostic values of plant and controller after ``duration`` s of realtime control."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -53,12 +55,14 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool) -> dict[st
     env = ros_env(domain)
     params = bringup.resolve_config("nano_stage_realtime")
     extra = ["-p", f"tick_source:={tick_source}"] if tick_source else []
+    if realtime_priority is not None:
+        extra += ["-p", f"realtime_priority:={realtime_priority}"]
     if composed:
         commands = [bringup.container_command([n for n, _ in bringup.NODES], NS, params, extra,
                                               Path(os.devnull))]
     else:
-        commands = [bringup.node_command(target, NS, params, extra if name == "plant" else [])
-                    for name, target in bringup.NODES]
+        commands = [bringup.node_command(target, NS, params, extra if name in ("plant", "controller")
+                                         else []) for name, target in bringup.NODES]
     processes = [subprocess.Popen(command, env=env, start_new_session=True) for command in commands]
     helpers = []
     os.environ.update(env)
@@ -109,8 +113,11 @@ def main(argv=None) -> None:
     parser.add_argument("--tick-source", choices=("thread", "timer"),
                         help="the plant's tick_source (default: the node's default)")
     parser.add_argument("--hog", action="store_true", help="busy loop on the last core meanwhile")
+    parser.add_argument("--realtime-priority", type=int, metavar="N",
+                        help="SCHED_FIFO priority of the loop, 0 = normal scheduling (default: the "
+                             "config's, 40)")
     args = parser.parse_args(argv)
-    report = run(args.duration, args.compose, args.tick_source, args.hog)
+    report = run(args.duration, args.compose, args.tick_source, args.hog, args.realtime_priority)
     for name, values in report.items():
         print(f"{name}: " + " ".join(f"{k}={v}" for k, v in values.items()), file=sys.stderr)
     plant = report["plant"]

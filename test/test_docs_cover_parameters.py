@@ -45,15 +45,14 @@ def _factories():
             "controller": ControllerNode, "recorder": RecorderNode, "hardware_bridge": HardwareBridge}
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-@pytest.mark.parametrize("node", ["plant", "motor_encoder", "controller", "recorder",
-                                  "hardware_bridge"])
+@pytest.mark.parametrize("node,mode", [
+    ("plant", "lockstep"), ("plant", "realtime"), ("controller", "lockstep"),
+    ("controller", "realtime"), ("motor_encoder", None), ("recorder", None),
+    ("hardware_bridge", None)])
 def test_every_declared_parameter_is_in_msg_docs(node, mode, tmp_path):
     arguments = {"plant": ["-p", f"mode:={mode}"], "controller": ["-p", f"mode:={mode}"],
                  "recorder": ["-p", f"output_dir:={tmp_path}"],
                  "hardware_bridge": ["-p", "bind_port:=0"]}.get(node, [])
-    if mode == "realtime" and node not in ("plant", "controller"):
-        pytest.skip("only the plant and the controller have a mode")
     documented = _documented_names()
     missing = []
     for name in sorted(_declared(_factories()[node], arguments) - ROS_PARAMETERS):
