@@ -454,6 +454,7 @@ class ControllerNode(StageNode):
     _pending_goal = None
     _pending_since = 0.0     # wall s (monotonic) at which the pending goal was accepted
     experiment: experiments.Experiment | None = None
+    _carriage_stamp: tuple[int, int] = (0, 0)   # (sec, nanosec) of the latest carriage reading
     _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
@@ -474,6 +475,7 @@ class ControllerNode(StageNode):
         self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
         if joint == "carriage":
             self.last_carriage_wall = wall.monotonic()
+            self._carriage_stamp = message.stamp
         if not self._ready(k):
             return
         if self.mode == "lockstep" and k <= self.last_sample:
@@ -650,8 +652,10 @@ class ControllerNode(StageNode):
 
     def _publish_command(self, time: float, force: float) -> None:
         self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None
+        # the stamp of the sample it answers: k·Ts in lockstep; in realtime the exact stamp of
+        # the carriage reading (the plant's tick time), so the plant can tell a late answer
         stamp_fields = (interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
-                        else divmod(self.get_clock().now().nanoseconds, 1_000_000_000))
+                        else self._carriage_stamp)
         self.command_publisher.publish(self._command_writer.bytes(
             (force, 0.0, 0.0, 0.0, 0.0, 0.0), stamp=stamp_fields))
 

@@ -450,13 +450,14 @@ class PlantNode(StageNode):
         return "" if thread.is_alive() else "tick thread ended"
 
     def _on_realtime_command(self, message: cdr.WrenchStampedData, force: float) -> None:
-        """Latest finite command, held from the next tick on; one older than the last state is stale."""
+        """Latest finite command, held from the next tick on; one that answers a state older than
+        the last one published is stale (it is applied all the same)."""
         if force != force or abs(force) == float("inf"):
             return
-        sent = message.stamp.sec * 1_000_000_000 + message.stamp.nanosec
+        answered = message.stamp.sec * 1_000_000_000 + message.stamp.nanosec
         state = self._state_stamp
-        if sent < state.sec * 1_000_000_000 + state.nanosec:
-            self.stale_commands += 1  # computed before the plant's latest sample: it arrived late
+        if answered < state.sec * 1_000_000_000 + state.nanosec:
+            self.stale_commands += 1  # the plant ticked again before this answer came: late
         if self._silent_ticks >= self.command_timeout_samples:
             self.get_logger().info(f"commands back after {self._silent_ticks} silent sample periods")
         if not self._commands_heard:  # the loop statistics count from the first command on

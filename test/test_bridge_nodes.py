@@ -144,8 +144,10 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
         assert [stamp for stamp, _ in carriage] == [k * 1_000_000 for k in (*range(10), 12, 13)]
         assert [round(x / 1e-9) for _, x in carriage] == [1000 + k for k in (*range(10), 12, 13)]
         assert watcher.readings["motor"][-1] == (13_000_000, pytest.approx(-13 * 1e-7, rel=1e-12))
-        # a force command goes back as a voltage, echoing session and sequence of sample 13
+        # a force command goes back as a voltage; a stamp that names no sample (5 s) answers
+        # the newest, echoing session and sequence of sample 13
         command = WrenchStamped()
+        command.header.stamp.sec = 5
         for force in (12.5, math.nan, -1e9):
             command.wrench.force.x = force
             publisher.publish(command)
@@ -157,14 +159,16 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
         assert answers[2].value == -10.0        # clamped to the voltage range
         values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "3")
         assert int(values["commands_non_finite"]) == 1 and int(values["commands_clamped"]) == 1
-        # forged controller states (too short, non-finite time) are dropped and counted
-        from std_msgs.msg import Float64MultiArray
-        states = watcher.probe.node.create_publisher(
-            Float64MultiArray, f"{NS}/{interface.CONTROLLER_STATE}", interface.stream_qos())
-        assert watcher.probe.spin_until(lambda: states.get_subscription_count() >= 1, 10.0)
-        states.publish(Float64MultiArray(data=[]))
-        states.publish(Float64MultiArray(data=[math.nan] * len(interface.STATE_FIELDS)))
-        values = watcher.values_after(time.monotonic(), lambda v: v.get("dropped_state") == "2")
+        # a command stamped with a sample's stamp answers that sample; 11 never arrived
+        for sample in (9, 11, 2):
+            command.header.stamp.sec, command.header.stamp.nanosec = 0, sample * 1_000_000
+            command.wrench.force.x = float(sample)
+            publisher.publish(command)
+        answers = [protocol.decode(target.recv(64)) for _ in range(3)]
+        assert [(a.sequence, round(a.value * G_M * K_T / I, 9)) for a in answers] == \
+            [(9, 9.0), (13, 11.0), (2, 2.0)], answers
+        values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "6")
+        assert (int(values["commands_matched"]), int(values["commands_unknown_sample"])) == (2, 4)
         assert bridge.poll() is None
     finally:
         target.close()
@@ -334,10 +338,11 @@ class TestChain:
         # loopback, no loss injected; a starved receiver on a loaded machine may still see the
         # kernel drop a few datagrams from its full socket buffer (counted, never silent)
         assert int(values["lost"]) <= 0.01 * int(values["received"]), values
-        # commands carry the sequence of their own sample, found through controller/state
-        assert int(values["commands_matched"]) >= 0.5 * int(values["commands_sent"]) > 0, values
+        # commands carry the sequence of their own sample: the controller stamps each with the
+        # stamp of the reading it answers
+        assert int(values["commands_matched"]) >= 0.95 * int(values["commands_sent"]) > 0, values
         print("bridge diagnostics:", {k: values[k] for k in (
-            "received", "late", "commands_sent", "commands_matched", "commands_unmatched")})
+            "received", "late", "commands_sent", "commands_matched", "commands_unknown_sample")})
         # the command voltage became the controller's force again inside the emulator: a recent
         # report's force is one the controller sent (the probe may have missed a few commands
         # while it did not spin, so not necessarily the newest report's)

@@ -288,31 +288,19 @@ def test_target_injected_loss_is_seeded_and_counted():
     assert 60 <= sent.count(False) <= 140  # binomial(500, 0.2): mean 100, sd 9
 
 
-def test_commands_are_paired_with_the_sample_their_state_names():
-    from stage_control.bridge.link import CommandMatcher
-    matcher = CommandMatcher(timeout_s=0.001)
+def test_a_command_answers_the_sample_its_stamp_names():
+    from stage_control.bridge.link import SampleDirectory
+    samples = SampleDirectory(window=3)
+    assert samples.newest() is None
     for k in range(100, 105):
-        matcher.add_sample(k, f"ref{k}")
-    # command first, then its state; state first, then its command
-    assert matcher.on_command(1.5, 0.0) == []
-    assert matcher.on_state(101, 1.5, 0.0) == [(1.5, "ref101")]
-    assert matcher.on_state(102, -2.0, 0.0) == []
-    assert matcher.on_command(-2.0, 0.0) == [(-2.0, "ref102")]
-    # equal forces of consecutive samples pair in order
-    assert matcher.on_command(0.0, 0.0) == [] and matcher.on_command(0.0, 0.0) == []
-    assert matcher.on_state(103, 0.0, 0.0) == [(0.0, "ref103")]
-    assert matcher.on_state(104, 0.0, 0.0) == [(0.0, "ref104")]
-    # a command whose state never comes goes out with the newest sample after the timeout
-    assert matcher.on_command(7.0, 1.0) == []
-    assert matcher.expired(1.0005) == []
-    assert matcher.expired(1.0011) == [(7.0, "ref104")]
-    # an orphan state expires too and cannot pair with a later command of the same force
-    assert matcher.on_state(100, 9.0, 2.0) == []
-    assert matcher.expired(2.002) == []
-    assert matcher.on_command(9.0, 2.002) == []
-    assert (matcher.matched, matcher.unmatched) == (4, 1)
-    # a state naming a sample never published answers the newest one
-    assert matcher.on_state(5, 9.0, 2.002) == [(9.0, "ref104")] and matcher.unknown_sample == 1
+        samples.add_sample(k * 1_000_000, f"ref{k}")
+    assert samples.answered(103_000_000) == "ref103"
+    assert samples.answered(104_000_000) == "ref104"
+    assert samples.answered(101_000_000) == "ref104"      # left the window: the newest
+    assert samples.answered(103_500_000) == "ref104"      # names no sample: the newest
+    assert (samples.matched, samples.unknown_sample) == (2, 2)
+    samples.add_sample(103_000_000, "ref103 again")        # a replayed stamp is the newest now
+    assert samples.newest() == "ref103 again"
 
 
 @given(st.binary(max_size=80))

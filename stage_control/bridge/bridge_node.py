@@ -8,8 +8,9 @@ the encoder resolutions and publishes them on ``motor_encoder/position`` and
 ``carriage_encoder/position``, exactly as the encoder nodes do, stamped with the
 target's sample time so both readings of a sample carry the same stamp.  Each
 ``command`` (WrenchStamped, force.x in N) goes back as a COMMAND datagram with
-the amplifier voltage and the sequence of the sample it was computed from, found
-through the controller's ``controller/state`` (:class:`.link.CommandMatcher`).
+the amplifier voltage and the sequence of the sample it was computed from: the
+controller stamps a realtime command with the stamp of the reading it answers
+(:class:`.link.SampleDirectory`).
 Counters and round-trip statistics go to ``/diagnostics`` once a second; no
 datagram and no message can end the node (see msg_docs/bridge.md).
 """
@@ -25,13 +26,12 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 
 from stage_control import interface
 from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import (
-    ACCEPTED, CommandMatcher, LatenessDetector, RollingStats, SequenceTracker)
+    ACCEPTED, LatenessDetector, RollingStats, SampleDirectory, SequenceTracker)
 from stage_control.node_health import diagnostic_array
 from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
 from stage_sim.presets import PRESETS, get_preset
@@ -40,8 +40,6 @@ NODE_NAME = "hardware_bridge"
 DEFAULT_BIND_PORT = 47810
 RECEIVE_POLL_S = 0.1
 RECEIVE_BUFFER_BYTES = 1 << 20
-TIME_FIELD = interface.state_index("time")    # s, k·Ts of the sample the command was computed from
-FORCE_FIELD = interface.state_index("force")  # N, the force of that command
 
 
 class HardwareBridge(StageNode):
@@ -84,10 +82,6 @@ class HardwareBridge(StageNode):
         self.late_threshold = declare(self, "late_threshold", 2.0 * sample_time,
                                       "a sample delayed this much more than the best recent one is "
                                       "late (s)", low=0.0, read_only=True)
-        self.state_wait = declare(self, "state_wait", 0.5 * sample_time,
-                                  "longest wait of a command for its controller/state, then it "
-                                  "answers the newest sample (s)", low=0.0, read_only=True)
-        self.sample_time = sample_time
         self.sample_timeout = declare(self, "sample_timeout", 0.1,
                                       "no sample for this long (wall s): target silent (ERROR)",
                                       low=1e-3, read_only=True)
@@ -100,7 +94,7 @@ class HardwareBridge(StageNode):
         self.lateness = LatenessDetector(self.late_threshold)
         self.rtt = RollingStats()
         self.turnaround = RollingStats()
-        self.matcher = CommandMatcher(self.state_wait)
+        self.samples = SampleDirectory()
         self.counts = {"datagrams": 0, "published": 0, "late": 0, "malformed": 0,
                        "foreign_source": 0, "commands_sent": 0, "commands_clamped": 0,
                        "commands_non_finite": 0, "commands_before_sample": 0, "send_errors": 0,
@@ -117,8 +111,6 @@ class HardwareBridge(StageNode):
             "carriage": self.create_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
         self.create_subscription(WrenchStamped, interface.COMMAND,
                                  self.guard(self._on_command, "command"), qos)
-        self.create_subscription(Float64MultiArray, interface.CONTROLLER_STATE,
-                                 self.guard(self._on_state, "state"), qos)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -160,10 +152,7 @@ class HardwareBridge(StageNode):
         while self._running:
             try:
                 data, source = self.socket.recvfrom(2048)
-            except TimeoutError:  # quiet link: commands still waiting for their state go out now
-                with self._lock:
-                    due = self.matcher.expired(time.monotonic())
-                self._send(due)
+            except TimeoutError:  # quiet link: look at the running flag again
                 continue
             except OSError as error:
                 if not self._running:
@@ -216,68 +205,51 @@ class HardwareBridge(StageNode):
                 self.publishers_by_joint[joint].publish(message)
             self.counts["published"] += 1
             # what a command for this sample needs: session, sequence, address, publish time, answered
-            self.matcher.add_sample(round(packet.target_time_ns * 1e-9 / self.sample_time),
-                                    [packet.session, packet.sequence, reply, time.monotonic(), False])
-            due = self.matcher.expired(time.monotonic())
-        self._send(due)
+            self.samples.add_sample(packet.target_time_ns, [packet.session, packet.sequence, reply,
+                                                            time.monotonic(), False])
 
     # -- ROS -> target ---------------------------------------------------------------------
     def _on_command(self, message: WrenchStamped) -> None:
+        """A force command goes back with the sample its stamp names (the newest if none)."""
         force = float(message.wrench.force.x)
+        stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
         with self._lock:
-            if self.matcher.newest() is None:
+            if self.samples.newest() is None:
                 self.counts["commands_before_sample"] += 1
                 return
-            due = self.matcher.on_command(force, time.monotonic())
-        self._send(due)
+            ref = self.samples.answered(stamp_ns)
+        self._send(force, ref)
 
-    def _on_state(self, message: Float64MultiArray) -> None:
-        """The controller's state names the sample (k·Ts) its last command was computed from."""
-        if len(message.data) <= max(TIME_FIELD, FORCE_FIELD):
-            self.count_drop("state", f"controller/state with {len(message.data)} entries")
-            return
-        time_s, force = float(message.data[TIME_FIELD]), float(message.data[FORCE_FIELD])
-        if not math.isfinite(time_s):
-            self.count_drop("state", f"controller/state time {time_s!r}")
+    def _send(self, force: float, ref) -> None:
+        """Send ``force`` as a COMMAND with its voltage, answering the sample of ``ref``."""
+        session, sequence, reply, published, answered = ref
+        with self._lock:
+            if not math.isfinite(force):
+                self.counts["commands_non_finite"] += 1  # sent as 0 V, the safe output
+            volts, clamped = self.gains.voltage(force)
+            self.counts["commands_clamped"] += clamped and math.isfinite(force)
+        packet = protocol.encode_command(protocol.Command(session, sequence,
+                                                          protocol.MODE_VOLTAGE, volts))
+        try:
+            self.socket.sendto(packet, reply)
+        except OSError as error:
+            with self._lock:
+                self.counts["send_errors"] += 1
+            self.count_drop("send", f"{type(error).__name__}: {error}")
             return
         with self._lock:
-            due = self.matcher.on_state(round(time_s / self.sample_time), force, time.monotonic())
-        self._send(due)
-
-    def _send(self, due) -> None:
-        """Send each ``(force, sample ref)`` as a COMMAND with the voltage for that force."""
-        for force, ref in due:
-            if ref is None:
-                continue
-            session, sequence, reply, published, answered = ref
-            with self._lock:
-                if not math.isfinite(force):
-                    self.counts["commands_non_finite"] += 1  # sent as 0 V, the safe output
-                volts, clamped = self.gains.voltage(force)
-                self.counts["commands_clamped"] += clamped and math.isfinite(force)
-            packet = protocol.encode_command(protocol.Command(session, sequence,
-                                                              protocol.MODE_VOLTAGE, volts))
-            try:
-                self.socket.sendto(packet, reply)
-            except OSError as error:
-                with self._lock:
-                    self.counts["send_errors"] += 1
-                self.count_drop("send", f"{type(error).__name__}: {error}")
-                continue
-            with self._lock:
-                self.counts["commands_sent"] += 1
-                if not answered:
-                    self.turnaround.add((time.monotonic() - published) * 1e6)
-                    ref[4] = True
+            self.counts["commands_sent"] += 1
+            if not answered:
+                self.turnaround.add((time.monotonic() - published) * 1e6)
+                ref[4] = True
 
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostic_values(self) -> dict:
         """Every counter and statistic, as published on /diagnostics."""
         with self._lock:
             tracker = self.tracker
-            values = {"commands_matched": self.matcher.matched,
-                      "commands_unmatched": self.matcher.unmatched,
-                      "commands_unknown_sample": self.matcher.unknown_sample,
+            values = {"commands_matched": self.samples.matched,
+                      "commands_unknown_sample": self.samples.unknown_sample,
                       "received": tracker.accepted, "lost": tracker.lost,
                       "duplicated": tracker.duplicated, "out_of_order": tracker.out_of_order,
                       "target_restarts": tracker.restarts, "resyncs": tracker.resyncs,

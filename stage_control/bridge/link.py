@@ -137,31 +137,27 @@ def percentile(ordered: list[float], percent: float) -> float:
     return ordered[rank - 1]
 
 
-class CommandMatcher:
-    """Finds the sample each force command answers, from the controller's state messages.
+class SampleDirectory:
+    """The samples published lately, by their stamp, so that a command goes back with its own.
 
-    In realtime the controller stamps its command with its own clock, so the command
-    alone does not say which sample it was computed from.  Right after each command the
-    controller publishes ``controller/state`` with the sample time k·Ts and the same force,
-    so a command is paired with the state that carries its force (bit for bit), whichever
-    of the two arrives first.  A command with no such state within ``timeout_s`` (a
-    controller that publishes no state, or the extra 0 N command of a stale fault) goes
-    out with the newest sample instead.  ``ref`` values are whatever the caller needs to
-    send (session, sequence, address); they are kept for the last ``window`` samples.
+    The controller stamps each realtime command with the stamp of the carriage
+    reading it answers, and the bridge stamps the readings of a sample with the
+    target's sample time, so the command's stamp names the sample exactly.  A
+    command whose stamp names no sample of the last ``window`` (one from a
+    controller that stamps otherwise, or older than the window) answers the
+    newest sample instead.  ``ref`` values are whatever the caller needs to send
+    (session, sequence, address).
     """
 
-    def __init__(self, timeout_s: float, window: int = 1000) -> None:
-        self.timeout_s = timeout_s
+    def __init__(self, window: int = 1000) -> None:
         self.window = window
         self._samples: OrderedDict[int, object] = OrderedDict()
-        self._forces: deque[tuple[float, float]] = deque()   # (force, arrival) waiting for a state
-        self._states: deque[tuple[int, float, float]] = deque()  # (k, force, arrival) waiting
-        self.matched = self.unmatched = self.unknown_sample = 0
+        self.matched = self.unknown_sample = 0
 
-    def add_sample(self, index: int, ref) -> None:
-        """Sample ``index`` (round(target time / Ts)) was published; ``ref`` answers it."""
-        self._samples[index] = ref
-        self._samples.move_to_end(index)
+    def add_sample(self, stamp_ns: int, ref) -> None:
+        """The sample stamped ``stamp_ns`` (target time) was published; ``ref`` answers it."""
+        self._samples[stamp_ns] = ref
+        self._samples.move_to_end(stamp_ns)
         while len(self._samples) > self.window:
             self._samples.popitem(last=False)
 
@@ -169,46 +165,11 @@ class CommandMatcher:
         """``ref`` of the newest sample published, or None."""
         return next(reversed(self._samples.values())) if self._samples else None
 
-    def on_command(self, force: float, now_s: float) -> list[tuple[float, object]]:
-        """A command arrived; the ``(force, ref)`` pairs to send now."""
-        for position, (index, state_force, _) in enumerate(self._states):
-            if _same(state_force, force):
-                for _ in range(position + 1):
-                    self._states.popleft()
-                return self._resolved(force, index)
-        self._forces.append((force, now_s))
-        return self.expired(now_s)
-
-    def on_state(self, index: int, force: float, now_s: float) -> list[tuple[float, object]]:
-        """The controller's state for sample ``index`` with ``force`` arrived."""
-        for position, (waiting, _) in enumerate(self._forces):
-            if _same(waiting, force):
-                earlier = [self._forces.popleft() for _ in range(position)]
-                self._forces.popleft()
-                newest = self.newest()
-                self.unmatched += len(earlier)
-                return [(f, newest) for f, _ in earlier] + self._resolved(force, index)
-        self._states.append((index, force, now_s))
-        return self.expired(now_s)
-
-    def expired(self, now_s: float) -> list[tuple[float, object]]:
-        """Commands that waited ``timeout_s`` for their state, to be sent with the newest sample."""
-        while self._states and now_s - self._states[0][2] >= self.timeout_s:
-            self._states.popleft()  # its command went out unmatched already, or never came
-        out = []
-        while self._forces and now_s - self._forces[0][1] >= self.timeout_s:
-            out.append((self._forces.popleft()[0], self.newest()))
-            self.unmatched += 1
-        return out
-
-    def _resolved(self, force: float, index: int) -> list[tuple[float, object]]:
-        ref = self._samples.get(index)
-        if ref is None:  # a sample this side never published: answer the newest instead
+    def answered(self, stamp_ns: int):
+        """``ref`` of the sample a command stamped ``stamp_ns`` answers (the newest if unknown)."""
+        ref = self._samples.get(stamp_ns)
+        if ref is None:
             self.unknown_sample += 1
-            return [(force, self.newest())]
+            return self.newest()
         self.matched += 1
-        return [(force, ref)]
-
-
-def _same(a: float, b: float) -> bool:
-    return a == b or (a != a and b != b)
+        return ref
