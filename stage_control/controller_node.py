@@ -459,14 +459,9 @@ class ControllerNode(StageNode):
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
     def _on_reading(self, joint: str, raw: bytes) -> None:
-        try:
-            message = cdr.read_joint_state(raw)
-        except ValueError as error:
-            self.count_drop(f"{joint}_reading", str(error))
-            return
-        problem = self._reading_problem(joint, message)
-        if problem:
-            self.count_drop(f"{joint}_reading", problem)
+        message = self.take(raw, cdr.read_joint_state,
+                            lambda reading: self._reading_problem(joint, reading), f"{joint}_reading")
+        if message is None:
             return
         k = sample_index(message.stamp, self.sample_time)
         if self.mode == "realtime" and joint == "carriage":

@@ -179,6 +179,20 @@ class StageNode(Node):
             self._last_drop_log[kind] = now
             self.get_logger().warn(f"dropped {kind} ({self.drops[kind]} so far): {reason}")
 
+    def take(self, raw: bytes, read, problem_of, kind: str):
+        """The message ``read(raw)`` decodes, if it decodes and ``problem_of`` finds nothing
+        wrong with it; else None, with a drop of ``kind`` counted and its reason logged."""
+        try:
+            message = read(raw)
+        except ValueError as error:
+            self.count_drop(kind, str(error))
+            return None
+        problem = problem_of(message)
+        if problem:
+            self.count_drop(kind, problem)
+            return None
+        return message
+
     def guard(self, callback, kind: str, answer=None):
         """``callback`` made safe: an exception is counted as a drop of ``kind``, never raised.
 

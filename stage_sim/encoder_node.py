@@ -77,14 +77,8 @@ class EncoderNode(StageNode):
                 or stamp_problem(state.stamp))
 
     def _on_state(self, raw: bytes) -> None:
-        try:
-            state = cdr.read_joint_state(raw)
-        except ValueError as error:
-            self.count_drop("true_state", str(error))
-            return
-        problem = self._state_problem(state)
-        if problem:
-            self.count_drop("true_state", problem)
+        state = self.take(raw, cdr.read_joint_state, self._state_problem, "true_state")
+        if state is None:
             return
         # a re-sent state (same stamp, same position) gets the same reading; a reset plant
         # re-sends its sample with new positions, which must be measured again

@@ -246,14 +246,8 @@ class PlantNode(StageNode):
         return finite_problem("wrench.force.x", message.force[0]) or stamp_problem(message.stamp)
 
     def _on_command(self, raw: bytes) -> None:
-        try:
-            message = cdr.read_wrench_stamped(raw)
-        except ValueError as error:
-            self.count_drop("command", str(error))
-            return
-        problem = self._command_problem(message)
-        if problem:
-            self.count_drop("command", problem)
+        message = self.take(raw, cdr.read_wrench_stamped, self._command_problem, "command")
+        if message is None:
             return
         force = message.force[0]
         if self.mode == "realtime":
