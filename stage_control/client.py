@@ -182,7 +182,10 @@ class StageClient:
         if not self.spin_until(lambda: tag in self.goals, timeout):
             return MoveAnswer(True, None, "accepted, but no move/goal announcement arrived")
         goal_id = self.goals[tag]["goal_id"]
-        return MoveAnswer(True, goal_id, f"accepted goal {goal_id}")
+        said = self.goals[tag].get("warnings")
+        warnings = "".join(f"; warning: {text}" for text in (said if isinstance(said, list) else [])
+                           if isinstance(text, str))
+        return MoveAnswer(True, goal_id, f"accepted goal {goal_id}{warnings}")
 
     def wait_result(self, goal_id: int, timeout: float, on_feedback=None) -> dict | None:
         """The believed result of ``goal_id`` (``None`` on timeout, wall seconds).

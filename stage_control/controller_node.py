@@ -400,9 +400,12 @@ class ControllerNode(StageNode):
         self._resets_before = self.controller.reset_count
         self._switches_before = self.controller.switch_count
         self._next_feedback = time
-        # band_watch_s tells the plant how long after a SUCCEEDED result it still takes commands
+        # band_watch_s tells the plant how long after a SUCCEEDED result it still takes commands;
+        # warnings: settings that are allowed but probably not meant (rclpy drops the reason of
+        # an accepted parameter request, so the announcement is where a caller can see them)
         self.goal_publisher.publish(json_message({**self.goal.description(),
-                                                  "band_watch_s": self.band_watch_time}))
+                                                  "band_watch_s": self.band_watch_time,
+                                                  "warnings": self.config.warnings()}))
 
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None

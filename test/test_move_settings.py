@@ -138,3 +138,19 @@ def test_the_state_at_a_step_goals_first_sample_shows_the_feedback_phase(stage):
     phases = {interface.PHASES[int(s[index["phase"]])] for s in stage["states"]
               if s[index["goal_id"]] == goal["goal_id"]}
     assert phases and phases <= {"settling", "settled"}, phases  # a step goal is never "moving"
+
+
+def test_an_allowed_but_inert_setting_is_accepted_with_a_warning_in_the_answer(stage):
+    """eta2 >= friction_level is allowed, but no reset can then fire: the answer says so."""
+    from stage_control.client import StageClient
+    probe = stage["probe"]
+    client = StageClient(probe.node, executor=probe.executor)
+    (level,) = _stored(probe, "friction_level")
+    answer = client.request_move(2.0e-6, strategy="reset_pid", eta2=level + 1.0, goal_timeout=1.0)
+    assert answer.accepted and answer.goal_id is not None, answer.reason
+    assert answer.reason.startswith(f"accepted goal {answer.goal_id}; warning: eta2="), answer.reason
+    assert "no reset will fire" in answer.reason
+    _wait_result(stage, answer.goal_id)
+    plain = client.request_move(0.0, strategy="pid", goal_timeout=1.0)
+    assert plain.reason == f"accepted goal {plain.goal_id}", plain.reason   # no warning: none said
+    _wait_result(stage, plain.goal_id)
