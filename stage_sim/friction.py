@@ -12,8 +12,11 @@ here extends the thesis form in three ways that the experiments of Ch. 2-3 ask
 for, each off by default:
 
 * asymmetry: separate static and Coulomb levels for the two sliding directions;
-* position dependence: the levels ripple with the spindle turn (App. D),
-  ``level(x) = level . (1 + a sin(2 pi x / p + phase))``;
+* position dependence (App. D): the levels ripple with the spindle turn,
+  ``level(x) = level . (1 + a sin(2 pi x / p + phase) + r(x))``, where ``r`` is an
+  optional seeded roughness profile with nm-to-um structure (:func:`roughness`:
+  the spindle's machining marks and dirt particles of App. D / Sec. 2.5.1), which
+  the spindle orientation shifts together with the ripple;
 * micro-slip (presliding, Fig. 2.11, Sec. 3.5.3): the contact is elastic with
   asperity stiffness ``k_a`` (and damping ``c_a``) until the spring force
   reaches the static level, then it slides.  A controller reset then moves the
@@ -28,6 +31,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from stage_sim.compiled import kernel_piece, python_twin
 
@@ -45,6 +50,14 @@ class FrictionLaw:
     ``asperity_stiffness`` of ``None`` means a rigid Coulomb contact; a value
     in N/m switches on the micro-slip law with damping ``asperity_damping``
     (N s/m).
+
+    Position dependence (App. D): ``ripple_amplitude`` (relative) with period
+    ``ripple_period`` (m; the default 0.5 mm is one spindle turn, App. D.1) and
+    ``ripple_phase`` (rad, the spindle orientation); ``roughness_amplitude``
+    (relative peak) of a profile of ``roughness_harmonics`` sines with
+    wavelengths in ``[roughness_wavelength_min, roughness_wavelength_max]`` (m),
+    drawn from ``roughness_seed`` (see :func:`roughness`).  The two amplitudes
+    together stay below 1, so the levels stay positive.
     """
 
     static_pos: float
@@ -58,8 +71,17 @@ class FrictionLaw:
     ripple_phase: float = 0.0
     asperity_stiffness: float | None = None
     asperity_damping: float = 0.0
+    roughness_amplitude: float = 0.0
+    roughness_wavelength_min: float = 2.0e-8
+    roughness_wavelength_max: float = 2.0e-7
+    roughness_harmonics: int = 8
+    roughness_seed: int = 0
 
     def __post_init__(self) -> None:
+        for name in ("roughness_harmonics", "roughness_seed"):
+            value = getattr(self, name)
+            if isinstance(value, float) and value.is_integer():
+                object.__setattr__(self, name, int(value))   # as given by a (double) ROS parameter
         if self.static_neg is None:
             object.__setattr__(self, "static_neg", self.static_pos)
         if self.coulomb_pos is None:
@@ -86,6 +108,19 @@ class FrictionLaw:
             out.append(f"ripple_amplitude={self.ripple_amplitude!r}: must be in [0, 1)")
         if not (math.isfinite(self.ripple_period) and self.ripple_period > 0.0):
             out.append(f"ripple_period={self.ripple_period!r}: must be > 0 m")
+        if not (0.0 <= self.roughness_amplitude < 1.0 - self.ripple_amplitude):
+            out.append(f"roughness_amplitude={self.roughness_amplitude!r}: must be in [0, 1 - "
+                       f"ripple_amplitude) = [0, {1.0 - self.ripple_amplitude!r}) so the levels stay > 0")
+        low, high = self.roughness_wavelength_min, self.roughness_wavelength_max
+        if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low <= high <= self.ripple_period):
+            out.append(f"roughness_wavelength_min={low!r}, roughness_wavelength_max={high!r}: need "
+                       f"0 < min <= max <= ripple_period ({self.ripple_period!r} m)")
+        if not (isinstance(self.roughness_harmonics, int) and 1 <= self.roughness_harmonics
+                <= ROUGHNESS_MAX_HARMONICS):
+            out.append(f"roughness_harmonics={self.roughness_harmonics!r}: must be an integer in "
+                       f"[1, {ROUGHNESS_MAX_HARMONICS}]")
+        if not (isinstance(self.roughness_seed, int) and 0 <= self.roughness_seed < 2 ** 53):
+            out.append(f"roughness_seed={self.roughness_seed!r}: must be an integer in [0, 2**53)")
         if self.asperity_stiffness is not None and not (
                 math.isfinite(self.asperity_stiffness) and self.asperity_stiffness > 0.0):
             out.append(f"asperity_stiffness={self.asperity_stiffness!r}: must be > 0 N/m or None")
@@ -97,8 +132,16 @@ class FrictionLaw:
         return self.asperity_stiffness is None
 
     def ripple(self, position: float) -> float:
-        """Position-dependent scale of the friction levels (App. D), >= 0."""
-        return _ripple_scale(self.ripple_amplitude, self.ripple_period, self.ripple_phase, position)
+        """Position-dependent scale of the friction levels (App. D), > 0: ripple and roughness."""
+        return _level_scale(self.ripple_amplitude, self.ripple_period, self.ripple_phase,
+                            self.roughness_amplitude, self.roughness_wavelength_min,
+                            self.roughness_wavelength_max, float(self.roughness_harmonics),
+                            float(self.roughness_seed), position)
+
+    @property
+    def is_position_dependent(self) -> bool:
+        """True if the levels vary with position (a ripple or a roughness profile)."""
+        return self.ripple_amplitude != 0.0 or self.roughness_amplitude != 0.0
 
 
 @kernel_piece
@@ -110,6 +153,60 @@ def ripple_scale(amplitude: float, period: float, phase: float, position: float)
     return 1.0 + amplitude * math.sin(angle)
 
 
+#: most sines in a roughness profile
+ROUGHNESS_MAX_HARMONICS = 32
+_GOLDEN = 0x9E3779B97F4A7C15
+
+
+@kernel_piece
+def unit_random(seed: float, index: int) -> float:
+    """A number in [0, 1) that depends only on ``(seed, index)`` (the splitmix64 mixer)."""
+    z = np.uint64(seed) * np.uint64(_GOLDEN) + np.uint64(index + 1) * np.uint64(0xD1B54A32D192ED03)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@kernel_piece
+def roughness(amplitude: float, wavelength_min: float, wavelength_max: float, harmonics: float,
+              seed: float, period: float, phase: float, position: float) -> float:
+    """Seeded roughness of the levels at ``position`` (m), relative, within ``+-amplitude`` (App. D).
+
+    ``r(x) = a sum_k w_k sin(n_k theta + psi_k) / sum_k w_k`` over the spindle
+    angle ``theta = 2 pi x / period + phase``: harmonic ``k`` of ``harmonics``
+    has a wavelength ``period / n_k`` drawn log-uniformly within the ``k``-th of
+    equal slices of ``[wavelength_min, wavelength_max]``, a weight ``w_k`` in
+    [0.5, 1] and a phase ``psi_k``, all from ``seed``.  Being whole harmonics of
+    the turn, the profile repeats every spindle turn and turns with the spindle
+    orientation exactly as the ripple does.
+    """
+    if amplitude == 0.0:
+        return 0.0
+    angle = 2.0 * math.pi * position / period + phase
+    span = math.log(wavelength_max / wavelength_min)
+    total = 0.0
+    weights = 0.0
+    count = int(harmonics)
+    for k in range(count):
+        wavelength = wavelength_min * math.exp(span * (k + unit_random(seed, 3 * k)) / count)
+        turns = max(1.0, float(np.rint(period / wavelength)))
+        weight = 0.5 + 0.5 * unit_random(seed, 3 * k + 1)
+        total += weight * math.sin(turns * angle + 2.0 * math.pi * unit_random(seed, 3 * k + 2))
+        weights += weight
+    return amplitude * total / weights
+
+
+@kernel_piece
+def level_scale(ripple_amplitude: float, ripple_period: float, ripple_phase: float,
+                roughness_amplitude: float, wavelength_min: float, wavelength_max: float,
+                harmonics: float, seed: float, position: float) -> float:
+    """The scale of the static and Coulomb levels at ``position`` (m): ripple plus roughness (App. D)."""
+    return (ripple_scale(ripple_amplitude, ripple_period, ripple_phase, position)
+            + roughness(roughness_amplitude, wavelength_min, wavelength_max, harmonics, seed,
+                        ripple_period, ripple_phase, position))
+
+
 @kernel_piece
 def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> float:
     """Friction level at sliding speed ``speed >= 0`` without the viscous part (3.2-3.3).
@@ -119,7 +216,7 @@ def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> 
     return static - (static - coulomb) * shape * speed / (1.0 + shape * speed)
 
 
-_ripple_scale = python_twin(ripple_scale)
+_level_scale = python_twin(level_scale)
 _sliding_level = python_twin(sliding_level)
 
 

@@ -10,8 +10,8 @@ one step of length ``h``:
   ``S v_free = R v - h K q + h B u``, written with the precomputed rows of
   ``S^-1 R``, ``-h S^-1 K`` and ``h S^-1 B`` (:class:`PlantArrays`);
 * :func:`contact_bounds`: the force interval ``[-lower, upper]`` of one contact
-  over the step, from the Stribeck law (3.2-3.3) and the ripple (App. D) at
-  the start of the step;
+  over the step, from the Stribeck law (3.2-3.3) and the position-dependent
+  scale (ripple and roughness, App. D) at the start of the step;
 * :func:`solve_one_contact` / :func:`solve_two_contacts`: the implicit friction
   impulse at velocity level, ``w = w0 - h G F`` with ``G = W^T S^-1 W``, for
   rigid Coulomb (stick is ``w = 0``) or micro-slip contacts
@@ -32,13 +32,14 @@ import numpy as np
 
 from stage_sim import friction
 from stage_sim.compiled import drop_stale_caches, kernel_piece, python_twin
-from stage_sim.friction import ripple_scale, sliding_level
+from stage_sim.friction import level_scale, sliding_level
 from stage_sim.plant import PlantModel
 
 #: columns of a contact's law, in :attr:`PlantArrays.laws` and in the plant vector
 (STATIC_POS, STATIC_NEG, COULOMB_POS, COULOMB_NEG, STRIBECK_SHAPE, RIPPLE_AMPLITUDE,
- RIPPLE_PERIOD, RIPPLE_PHASE, ASPERITY_STIFFNESS, CONSTANT_BOUNDS) = range(10)
-LAW_COLUMNS = 10
+ RIPPLE_PERIOD, RIPPLE_PHASE, ASPERITY_STIFFNESS, CONSTANT_BOUNDS, ROUGHNESS_AMPLITUDE,
+ ROUGHNESS_WAVELENGTH_MIN, ROUGHNESS_WAVELENGTH_MAX, ROUGHNESS_HARMONICS, ROUGHNESS_SEED) = range(15)
+LAW_COLUMNS = 15
 #: slope of a rigid contact's law in stick
 RIGID = math.inf
 #: stick/slip regime of a contact in the two-contact solve
@@ -103,8 +104,12 @@ class PlantArrays:
                  RIPPLE_PERIOD, RIPPLE_PHASE]] = (
                 law.static_pos, law.static_neg, law.coulomb_pos, law.coulomb_neg, law.stribeck_shape,
                 law.ripple_amplitude, law.ripple_period, law.ripple_phase)
+            row[[ROUGHNESS_AMPLITUDE, ROUGHNESS_WAVELENGTH_MIN, ROUGHNESS_WAVELENGTH_MAX,
+                 ROUGHNESS_HARMONICS, ROUGHNESS_SEED]] = (
+                law.roughness_amplitude, law.roughness_wavelength_min, law.roughness_wavelength_max,
+                law.roughness_harmonics, law.roughness_seed)
             row[ASPERITY_STIFFNESS] = 0.0 if law.is_rigid else law.asperity_stiffness
-            row[CONSTANT_BOUNDS] = float(law.ripple_amplitude == 0.0 and (
+            row[CONSTANT_BOUNDS] = float(not law.is_position_dependent and (
                 law.stribeck_shape == 0.0 or (law.coulomb_pos == law.static_pos
                                               and law.coulomb_neg == law.static_neg)))
         return cls(
@@ -151,8 +156,10 @@ def contact_bounds(plant, contact, position, velocity):
     law = CONTACT_BLOCKS + contact * CONTACT_STRIDE + CONTACT_LAW
     if plant[law + CONSTANT_BOUNDS] != 0.0:
         return plant[law + STATIC_NEG], plant[law + STATIC_POS]
-    scale = ripple_scale(plant[law + RIPPLE_AMPLITUDE], plant[law + RIPPLE_PERIOD],
-                         plant[law + RIPPLE_PHASE], position)
+    scale = level_scale(plant[law + RIPPLE_AMPLITUDE], plant[law + RIPPLE_PERIOD],
+                        plant[law + RIPPLE_PHASE], plant[law + ROUGHNESS_AMPLITUDE],
+                        plant[law + ROUGHNESS_WAVELENGTH_MIN], plant[law + ROUGHNESS_WAVELENGTH_MAX],
+                        plant[law + ROUGHNESS_HARMONICS], plant[law + ROUGHNESS_SEED], position)
     speed = abs(velocity)
     shape = plant[law + STRIBECK_SHAPE]
     upper = sliding_level(plant[law + STATIC_POS], plant[law + COULOMB_POS], shape, speed)

@@ -126,7 +126,7 @@ class ReferenceStepper:
         rigid = slope == _RIGID
         g = self._delassus[0][0]
         k_a = law.asperity_stiffness
-        constant_bounds = law.ripple_amplitude == 0.0 and (
+        constant_bounds = not law.is_position_dependent and (
             law.stribeck_shape == 0.0 or (law.coulomb_pos == law.static_pos
                                           and law.coulomb_neg == law.static_neg))
         lower, upper = law.static_neg, law.static_pos
