@@ -122,7 +122,7 @@ def main(argv=None) -> int:
                              "(1 - F_c/F_s) (repeatable)")
     parser.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
                         help="search over these values of a FrictionLaw field (repeatable)")
-    parser.add_argument("--steps", type=int, default=3, help="steps over 1 um +- 4 %% (default 3)")
+    parser.add_argument("--steps", type=int, default=5, help="steps over 1 um +- 4 %% (default 5)")
     parser.add_argument("--orientations", type=int, default=3,
                         help="spindle orientations over 2 pi / 100 rad (default 3)")
     args = parser.parse_args(argv)
@@ -141,12 +141,19 @@ def main(argv=None) -> int:
     rows = []
     for changes in models:
         started = time.monotonic()
-        outcome = evaluate(friction_variant(get_preset("nano_stage"), changes), steps, orientations)
+        try:
+            variant = friction_variant(get_preset("nano_stage"), changes)
+        except ValueError as error:
+            print(f"{changes}: skipped ({error})", flush=True)
+            continue
+        outcome = evaluate(variant, steps, orientations)
         rows.append((changes, outcome))
         text = " ".join(f"{'inf' if math.isinf(m) else f'{m:.1f}':>6}" for m in outcome["medians"])
         print(f"{changes or 'shipped'}: medians pid/a0/a0.3/a0.8/a1 [s] {text}  R2 {outcome['r2']:.3f}  "
               f"checks {sum(outcome['checks'].values())}/5 {outcome['checks']}  "
               f"({time.monotonic() - started:.0f} s)", flush=True)
+    if not rows:
+        parser.error("no valid model in the grid")
     best_changes, best = max(rows, key=lambda row: row[1]["score"])
     pairs = {"model": ",".join(f"{k}={v}" for k, v in best_changes.items()) or "shipped",
              **{f"median_{s}{'' if a is None else a}": m for (s, a), m in zip(CONTROLLERS, best["medians"])},

@@ -147,8 +147,11 @@ def test_convergence_first_order_or_better_against_a_fine_reference():
     two_mass(FrictionLaw(static_pos=0.5, coulomb_pos=0.4, stribeck_shape=30.0),
              motor_law=FrictionLaw(static_pos=0.4, asperity_stiffness=1.0e5, asperity_damping=5.0)),
     two_mass(FrictionLaw(static_pos=0.2), motor_law=FrictionLaw(static_pos=0.3)),
+    two_mass(FrictionLaw(static_pos=0.5, coulomb_pos=0.45, stribeck_shape=30.0, roughness_amplitude=0.3,
+                         roughness_wavelength_min=2.0e-4, roughness_wavelength_max=5.0e-4,
+                         roughness_harmonics=4, roughness_seed=7, ripple_period=1.0e-3)),
 ], ids=["load", "motor-stribeck", "asym-ripple", "microslip", "1dof-stribeck", "1dof-microslip",
-        "two-contacts-microslip", "two-rigid-contacts"])
+        "two-contacts-microslip", "two-rigid-contacts", "roughness"])
 def test_compiled_step_equals_the_pure_python_stepper(plant):
     h = 1.0e-4
     compiled, reference = MoreauStepper(plant, h), ReferenceStepper(plant, h)

@@ -145,6 +145,21 @@ def test_two_contacts_with_ripple_asymmetry_and_micro_slip_agree():
     assert trace.friction.shape[1] == 2
 
 
+@pytest.mark.parametrize("asperity_stiffness", [None, 3.0e9], ids=["rigid", "micro-slip"])
+def test_nano_stage_with_a_roughness_profile_agrees(asperity_stiffness):
+    """The seeded roughness of the levels (App. D) in the lanes and in the per-sample loop."""
+    base = PRESETS["nano_stage"]
+    law = FrictionLaw(static_pos=60.0, coulomb_pos=59.8, stribeck_shape=1.0e6, ripple_amplitude=0.01,
+                      ripple_phase=0.4, roughness_amplitude=0.02, roughness_wavelength_min=5.0e-9,
+                      roughness_wavelength_max=1.0e-7, roughness_harmonics=6, roughness_seed=11,
+                      asperity_stiffness=asperity_stiffness)
+    preset = dataclasses.replace(base, plant=dataclasses.replace(base.plant, friction=(law, None)))
+    scenario = dataclasses.replace(build_scenario("nano_stage", "reset_pid", duration=2.0), preset=preset)
+    trace = assert_agrees(scenario)
+    # the stage moved over the profile and stuck again: the comparison covered slip and stick
+    assert np.ptp(trace.positions[:, 1]) > 5.0e-7 and abs(trace.velocities[-1, 0]) < 1.0e-6
+
+
 def test_lanes_equal_single_runs_in_any_grouping():
     scenarios = [build_scenario("single_mass", "reset_pid", duration=1.0, kp=kp, alpha=alpha)
                  for kp, alpha in ((18.0, 1.0), (30.0, 0.5), (20.0, 0.0))]
