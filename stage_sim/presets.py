@@ -85,7 +85,7 @@ _FLEXIBLE = {
     "pd": {"kc": 4000.0},                     # Fig. 4.4, third plot: sticks with an error
     "pid": {"kc": 2500.0},                    # below the PID fold at Kc = 2730 (Sec. 4.4)
     "reset_pid": {"kc": 2500.0, "alpha": 0.0},   # Fig. 4.13
-    "damped_reset": {"kc": 2500.0, "alpha": 0.8, "td_motor": 0.02},   # Fig. 4.15
+    "damped_reset": {"kc": 2500.0, "alpha": 0.8, "td_motor": 0.015},  # Fig. 4.15; Td1 from the sweep
     "switched": {"kc": 2500.0, "kc_pd": 5000.0},  # Sec. 4.6.1, Fig. 4.12
 }
 
@@ -138,7 +138,9 @@ PRESETS: dict[str, Preset] = {
                                  "far above the 2.8 N peak of every strategy's default move (and the "
                                  "5 N a 5e-4 m error gives at the largest swept Kc = 1e4 N/m), so the "
                                  "Ch. 4 results do not change",
-                 "td_motor": "Td1 = 0.02 s: Fig. 4.15 gives no value; chosen",
+                 "td_motor": "Td1 = 0.015 s: Fig. 4.15 gives no value; the choice of the Td1 sweep over "
+                             "four step sizes (docs/nano_experiments.md section 6: safe up to alpha = 1, "
+                             "settling falls with alpha; the earlier guess was 0.02 s)",
                  "eta1, eta2": "not given for Ch. 4; eta1 = ki * 1e-6/... chosen small, eta2 = 0.02 N < F_s",
                  "encoders": "ideal 1 nm on both masses: the thesis simulates exact states",
                  "sample_time": "10 kHz: the thesis simulates in continuous time; at 1 kHz the sampling "

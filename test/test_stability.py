@@ -84,12 +84,13 @@ def test_polynomial_and_matrix_agree_with_app_f(kc, integral):
 
 def test_damped_reset_range_checked_by_routh():
     result = preset_gain_range(FLEXIBLE, "damped_reset")
-    assert result.td_motor == pytest.approx(0.02)
+    preset_td1 = FLEXIBLE.gains("damped_reset")["td_motor"]
+    assert result.td_motor == pytest.approx(preset_td1) and result.td_motor > 0.0
     for interval in result.intervals:
         high = interval.kc_max if math.isfinite(interval.kc_max) else 1e7
         for kc, stable in ((interval.kc_min * 0.999, False), (interval.kc_min * 1.001, True),
                            (math.sqrt(interval.kc_min * high), True)):
-            kp, ki, kd, kd_motor = overall_gains(kc, TD, TI, 0.02)
+            kp, ki, kd, kd_motor = overall_gains(kc, TD, TI, preset_td1)
             assert is_hurwitz(characteristic_polynomial(FLEXIBLE.plant, kp, ki, kd, kd_motor)) is stable
 
 
