@@ -82,7 +82,8 @@ COMMAND_FRAME = "motor"
 #: friction fields that can be overridden by parameters ``friction_<motor|carriage>.<field>``
 FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
                    "stribeck_shape", "ripple_amplitude", "ripple_period", "ripple_phase",
-                   "asperity_damping")
+                   "asperity_damping", "roughness_amplitude", "roughness_wavelength_min",
+                   "roughness_wavelength_max", "roughness_harmonics", "roughness_seed")
 
 
 class PlantNode(StageNode):
