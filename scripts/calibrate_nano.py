@@ -4,10 +4,11 @@ For one friction model (the shipped preset, or it with the changes given on the
 command line) it runs PID and reset PID with alpha = 0, 0.3, 0.8 and 1 for
 120 s over the start set of Sec. 3.5.4: steps of 1 um +- 4 % and spindle
 orientations spread over 2 pi / 100 rad.  The spindle orientation enters as the
-phase of the position-dependent friction level (``ripple_*`` of
-:class:`stage_sim.friction.FrictionLaw`): one spindle turn moves the stage by
-the lead, 0.5 mm (App. D.1: a full turn moves the carriage 0.5 mm), so an
-orientation ``theta`` shifts a ripple of period ``P`` by ``2 pi theta lead / (2 pi P)``.
+phase of the position-dependent friction level (``ripple_*`` and the seeded
+``roughness_*`` profile of :class:`stage_sim.friction.FrictionLaw`, App. D):
+one spindle turn moves the stage by the lead, 0.5 mm (App. D.1), so an
+orientation ``theta`` adds ``theta lead / P`` to the phase of a ripple of period
+``P`` and moves the roughness profile by ``theta lead / (2 pi)``.
 
 Per controller it prints the median, min and max settled-for-good time (the
 last entry into the 10 nm band, ``inf`` when not settled within 120 s) and
@@ -15,10 +16,16 @@ checks the claims of Fig. 3.8 on the medians: PID not settled; alpha 0 > 0.3 >
 0.8 > 1; alpha = 1 within 5-20 s; alpha = 0 at least 4 times slower; and the
 R^2 of a straight line through the medians against alpha.  ``--grid`` searches
 the product of the given values and prints one line per model, best first.
+``--sequence STEP,THETA`` prints, for one start, the sticks of every controller
+(error and duration of each stick of 0.1 s or more) and its resets, to check
+that the controllers visit the same sticks, as the thesis' linear times imply.
 
     .venv/bin/python scripts/calibrate_nano.py                       # the shipped preset
-    .venv/bin/python scripts/calibrate_nano.py --set asperity_stiffness=3e9 --set ripple_amplitude=0.1
-    .venv/bin/python scripts/calibrate_nano.py --grid ripple_amplitude=0,0.1,0.2 --grid ripple_period=5e-8,2e-7
+    .venv/bin/python scripts/calibrate_nano.py --set asperity_stiffness=None --set static_pos=100 \
+        --set stribeck_drop=0.002 --set roughness_amplitude=0.005 --set roughness_wavelength_min=5e-9 \
+        --set roughness_wavelength_max=1e-7
+    .venv/bin/python scripts/calibrate_nano.py --grid roughness_amplitude=0.005,0.01 --grid static_pos=60,100
+    .venv/bin/python scripts/calibrate_nano.py --set ... --sequence 0.98e-6,0
 
 Last line: ``key=value`` pairs of the first (or best) model.
 """
@@ -34,7 +41,7 @@ import time
 
 import numpy as np
 
-from stage_control.closed_loop import LoopSetup, controller_rows, run_lanes
+from stage_control.closed_loop import MEASURED_LOAD, RESET_EVENT, LoopSetup, controller_rows, run_lanes
 from stage_control.metrics import settling_time
 from stage_control.simulation import build_scenario
 from stage_sim.presets import get_preset
@@ -60,15 +67,21 @@ def friction_variant(preset, changes: dict):
         changes["coulomb_pos"] = static * (1.0 - drop)
     elif "static_pos" in changes and "coulomb_pos" not in changes:
         changes["coulomb_pos"] = static * laws[index].coulomb_pos / laws[index].static_pos
-    laws[index] = dataclasses.replace(laws[index], static_neg=None, coulomb_neg=None, **changes)
+    laws[index] = dataclasses.replace(laws[index], **{"static_neg": None, "coulomb_neg": None, **changes})
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=tuple(laws)))
 
 
-def settle_times(preset, step: float, orientation: float) -> list[float]:
-    """Settled-for-good time (s, inf if none) of every controller, one lane each."""
-    law = next(law for law in preset.plant.friction if law is not None)
-    shift = 2.0 * math.pi * (orientation / (2.0 * math.pi)) * SPINDLE_LEAD_M / law.ripple_period
-    preset = friction_variant(preset, {"ripple_phase": (law.ripple_phase + shift) % (2.0 * math.pi)})
+def oriented(preset, orientation: float):
+    """``preset`` with its position-dependent friction turned by the spindle ``orientation`` (rad)."""
+    laws = tuple(None if law is None else dataclasses.replace(
+        law, ripple_phase=(law.ripple_phase + orientation * SPINDLE_LEAD_M / law.ripple_period) % (2.0 * math.pi))
+        for law in preset.plant.friction)
+    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
+
+
+def run_start(preset, step: float, orientation: float, record_every: int = RECORD_EVERY):
+    """Every controller from one start, one lane each: the recorded time axis (s) and the lanes' result."""
+    preset = oriented(preset, orientation)
     rows = [controller_rows(build_scenario("nano_stage", strategy, alpha=alpha).controller,
                             preset.sample_time) for strategy, alpha in CONTROLLERS]
     gains, flags = np.array([g for g, _ in rows]), np.array([f for _, f in rows])
@@ -77,13 +90,31 @@ def settle_times(preset, step: float, orientation: float) -> list[float]:
     lanes = len(CONTROLLERS)
     result = run_lanes(setup, gains, flags, np.zeros((lanes, preset.plant.dof)),
                        np.zeros((lanes, preset.plant.dof)), np.zeros(lanes),
-                       record_every=RECORD_EVERY, workers=2)
-    time_axis = np.arange(result.signals.shape[1]) * RECORD_EVERY * preset.sample_time
+                       record_every=record_every, workers=2)
+    return np.arange(result.signals.shape[1]) * record_every * preset.sample_time, result
+
+
+def settle_times(preset, step: float, orientation: float) -> list[float]:
+    """Settled-for-good time (s, inf if none) of every controller."""
+    time_axis, result = run_start(preset, step, orientation)
     out = []
-    for lane in range(lanes):
-        error = result.signals[lane, :, 1] - step
+    for lane in range(len(CONTROLLERS)):
+        error = result.signals[lane, :, MEASURED_LOAD] - step
         settle = settling_time(time_axis, error, 0.0, 1.0e-8, 0.5)
         out.append(math.inf if settle is None else settle)
+    return out
+
+
+def stick_sequence(preset, step: float, orientation: float, shortest: float = 0.1) -> list[dict]:
+    """Per controller: its sticks (start s, duration s, error nm; ``shortest`` s or longer) and reset times (s)."""
+    time_axis, result = run_start(preset, step, orientation, record_every=1)
+    out = []
+    for lane in range(len(CONTROLLERS)):
+        reading = result.signals[lane, :, MEASURED_LOAD]
+        edges = np.concatenate([[0], np.flatnonzero(np.diff(reading) != 0.0) + 1, [reading.size]])
+        sticks = [(float(time_axis[a]), float(time_axis[b - 1] - time_axis[a]), (reading[a] - step) * 1e9)
+                  for a, b in zip(edges[:-1], edges[1:]) if time_axis[b - 1] - time_axis[a] >= shortest]
+        out.append({"sticks": sticks, "resets": time_axis[result.events[lane] == RESET_EVENT].tolist()})
     return out
 
 
@@ -123,6 +154,9 @@ def main(argv=None) -> int:
     parser.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
                         help="search over these values of a FrictionLaw field (repeatable)")
     parser.add_argument("--steps", type=int, default=5, help="steps over 1 um +- 4 %% (default 5)")
+    parser.add_argument("--sequence", metavar="STEP,THETA",
+                        help="print the sticks and resets of every controller for one start (step m, "
+                             "spindle orientation rad) of the first model, instead of the medians")
     parser.add_argument("--orientations", type=int, default=3,
                         help="spindle orientations over 2 pi / 100 rad (default 3)")
     args = parser.parse_args(argv)
@@ -138,6 +172,17 @@ def main(argv=None) -> int:
     orientations = np.linspace(0.0, 2.0 * math.pi / 100.0, args.orientations, endpoint=False)
     names = list(grid)
     models = [dict(base, **dict(zip(names, values))) for values in itertools.product(*grid.values())]
+    if args.sequence:
+        try:
+            step, orientation = (float(v) for v in args.sequence.split(","))
+        except ValueError:
+            parser.error(f"--sequence={args.sequence!r}: expected STEP,THETA (m, rad)")
+        for (strategy, alpha), run in zip(CONTROLLERS, stick_sequence(
+                friction_variant(get_preset("nano_stage"), models[0]), step, orientation)):
+            name = strategy if alpha is None else f"alpha={alpha}"
+            sticks = " ".join(f"{e:+.0f}nm/{d:.2f}s" for _, d, e in run["sticks"])
+            print(f"{name:10s} {len(run['resets'])} resets; sticks (error/duration): {sticks}")
+        return 0
     rows = []
     for changes in models:
         started = time.monotonic()
