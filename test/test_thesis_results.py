@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from stage_control.simulation import build_scenario, simulate
+from stage_sim.friction import FrictionLaw, friction_bounds
 from stage_sim.plant import PlantModel
+from stage_sim.presets import get_preset
 
 
 def run(preset, strategy, **overrides):
@@ -187,3 +189,39 @@ def test_switched_beats_pid_2500_and_switches_inside_a_stick_fig_4_12(switched_r
     assert np.all(before == before[-1])                      # the carriage encoder stood still
     after = switched.measured_load[k:k + still]
     assert np.all(after == after[0])                         # and still does right after the switch
+
+
+# the nano stage's contact as rigid Coulomb friction with a seeded roughness of its level (App. D)
+ROUGH_NANO_LAW = FrictionLaw(static_pos=100.0, coulomb_pos=99.8, stribeck_shape=1.0e6,
+                             roughness_amplitude=0.005, roughness_wavelength_min=5.0e-9,
+                             roughness_wavelength_max=1.0e-7)
+
+
+def test_rigid_rough_contact_gives_fig_3_8s_mechanism_the_same_stick_for_every_alpha():
+    """docs/nano_experiments.md section 3: with a rigid contact every controller visits the same sticks,
+    and the stick after the overshoot lasts (F_s(x) - alpha phi) / (ki |e|), PID being alpha = -1. So the
+    times are linear in alpha, with the level F_s(x) of the law at the stuck position as the intercept."""
+    base = get_preset("nano_stage")
+    preset = replace(base, plant=replace(base.plant, friction=(ROUGH_NANO_LAW, None)))
+    step = 0.98e-6                  # a start of the set of Sec. 3.5.4 whose first overshoot sticks outside the band
+    sticks = {}
+    for name, strategy, alpha in (("pid", "pid", None), ("0", "reset_pid", 0.0), ("0.8", "reset_pid", 0.8)):
+        trace = simulate(build_scenario(preset, strategy, alpha=alpha, target=step, duration=80.0))
+        error = trace.measured_load - step
+        outside = (np.abs(error) > trace.scenario.band) & (trace.velocities[:, 0] == 0.0) & (error > 0.0)
+        k = np.flatnonzero(outside)[0]                         # the first overshoot stick
+        stop = k + np.flatnonzero(trace.velocities[k:, 0] != 0.0)[0]
+        # the carriage reading it holds in the stick (the first sample may still be settling by a count)
+        sticks[name] = (float(np.median(error[k:stop])), (stop - k) * trace.scenario.sample_time,
+                        trace.positions[stop - 1, 0])
+    errors = {e for e, _, _ in sticks.values()}
+    assert len(errors) == 1 and 1.0e-8 < errors.pop() < 5.0e-8     # the same stick, outside the band
+    e, _, motor_position = sticks["0"]
+    level = friction_bounds(ROUGH_NANO_LAW, motor_position, 0.0)[0]
+    ki = preset.gains("reset_pid")["ki"]
+    # alpha = 0 starts the stick's integrator from zero force: F_s(x) / (ki e)
+    assert sticks["0"][1] == pytest.approx(level / (ki * e), rel=0.01)
+    # and the three durations lie on one line in alpha (PID at alpha = -1)
+    slope = (sticks["0"][1] - sticks["0.8"][1]) / 0.8
+    assert sticks["pid"][1] == pytest.approx(sticks["0"][1] + slope, rel=0.01)
+    assert slope == pytest.approx(level / (ki * e), rel=0.05)     # phi at the stick is close to F_s
