@@ -1,0 +1,49 @@
+"""The plant node takes the roughness of the friction level (App. D) as start parameters, and refuses
+a bad one with one line naming it (real processes)."""
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start, stop
+
+NS = "/stage"
+PREFIX = "friction_motor."
+
+
+def test_roughness_start_parameters_are_declared_and_taken():
+    from rcl_interfaces.srv import GetParameters
+    domain = fresh_domain()
+    process = start([bin_path("plant_node"), "--ros-args", "-r", f"__ns:={NS}",
+                     "-p", PREFIX + "roughness_amplitude:=0.01", "-p", PREFIX + "roughness_seed:=5",
+                     "-p", PREFIX + "roughness_wavelength_min:=5e-9"], domain)
+    probe = RosProbe(domain, "roughness_probe")
+    client = probe.node.create_client(GetParameters, f"{NS}/plant/get_parameters")
+    try:
+        assert probe.spin_until(client.service_is_ready, 30.0), "plant parameters not available"
+        names = [PREFIX + field for field in ("roughness_amplitude", "roughness_seed", "roughness_wavelength_min",
+                                              "roughness_wavelength_max", "roughness_harmonics")]
+        future = client.call_async(GetParameters.Request(names=names))
+        assert probe.spin_until(future.done, 20.0)
+        values = [v.double_value for v in future.result().values]
+        # the overrides, and the law's defaults for the rest (stage_sim/friction.py)
+        assert values == [0.01, 5.0, 5.0e-9, 2.0e-7, 8.0]
+        assert process.poll() is None
+    finally:
+        probe.node.destroy_client(client)
+        probe.close()
+        stop(process)
+
+
+@pytest.mark.parametrize("override,named", [
+    (PREFIX + "roughness_amplitude:=1.5", "roughness_amplitude"),
+    (PREFIX + "roughness_harmonics:=2.5", "roughness_harmonics"),
+])
+def test_a_bad_roughness_parameter_is_one_clean_line_and_exit_2(override, named):
+    run = subprocess.run([bin_path("plant_node"), "--ros-args", "-p", override],
+                         env=ros_env(fresh_domain()), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, (run.returncode, run.stderr[-2000:])
+    lines = run.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: start parameters: ") and "Traceback" not in run.stderr, run.stderr
+    assert named in lines[-1]
