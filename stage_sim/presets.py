@@ -10,7 +10,7 @@ depend on the control package.  ``Kc``-style gains (4.3) are given as ``kc``,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from stage_sim.encoder import EncoderSpec
 from stage_sim.friction import FrictionLaw
@@ -224,6 +224,40 @@ PRESETS: dict[str, Preset] = {
                  "travel": "4 cm workspace (App. D.2), centred on the start, so that the stage can move both ways"},
     ),
 }
+
+
+# nano_stage_fig38 friction (see its ``sources``): N, N, relative drop, relative roughness, m, m
+_FIG38_FS_POS, _FIG38_FS_NEG, _FIG38_DROP = 57.5, 65.55, 0.005
+_FIG38_ROUGHNESS, _FIG38_WAVELENGTHS = 0.005, (5.0e-9, 1.0e-7)
+_FIG38_LAW = FrictionLaw(static_pos=_FIG38_FS_POS, static_neg=_FIG38_FS_NEG,
+                         coulomb_pos=_FIG38_FS_POS * (1.0 - _FIG38_DROP), stribeck_shape=_NANO_DELTA,
+                         roughness_amplitude=_FIG38_ROUGHNESS, roughness_wavelength_min=_FIG38_WAVELENGTHS[0],
+                         roughness_wavelength_max=_FIG38_WAVELENGTHS[1])
+_NANO = PRESETS["nano_stage"]
+PRESETS["nano_stage_fig38"] = replace(
+    _NANO, name="nano_stage_fig38",
+    description="nano_stage with a rigid, rough, direction-dependent contact that ranks PID and reset PID "
+                "as Fig. 3.8 over the start set of Sec. 3.5.4",
+    plant=replace(_NANO.plant, friction=(_FIG38_LAW, None), name="nano_stage_fig38"),
+    strategy_gains={**_NANO.strategy_gains,
+                    "common": {**_NANO.strategy_gains["common"], "friction_level": _FIG38_FS_POS}},
+    sources={**_NANO.sources,
+             "friction": "fitted to Fig. 3.8 with scripts/calibrate_nano.py (docs/nano_experiments.md "
+                         "section 3); the thesis gives no friction numbers in the text. One rigid contact "
+                         "on the motor/spindle side (the spindle-nut dominates, Sec. 2.1): static level "
+                         "57.5 N towards +x and 65.55 N towards -x (14 % direction asymmetry: Fig. 2.12 "
+                         "measures both directions, Sec. 3.5.1 names asymmetry as the reason for alpha < 1, "
+                         "and the backlash spring of Sec. 2.1 biases the carriage one way), a slight Stribeck "
+                         "drop of 0.5 % (Fig. 2.12) with delta = 1e6 s/m as nano_stage, and a seeded "
+                         "roughness of the level of 0.5 % over wavelengths of 5-100 nm, whole harmonics of "
+                         "the 0.5 mm spindle turn (App. D: spindle orientation, machining marks and dirt "
+                         "particles at the nut). Rigid: a single asperity spring of 8e8-7e9 N/m (Sec. 3.5.3) "
+                         "would move the stuck carriage by (1 + alpha) |phi| / k_a = 8-140 nm at each reset "
+                         "at this level, in exact proportion to the reset, where Fig. 3.10 shows jumps that "
+                         "depend on position. Over the 15 default starts (1 um +- 4 %, spindle orientation "
+                         "over 2 pi / 100) and over 45 starts: PID not settled in 120 s, alpha 0 > 0.3 > "
+                         "0.8 > 1, alpha = 1 in 5-6 s, alpha = 0 more than 4 times slower, times close to "
+                         "linear in alpha. The 57.5 N level is far below the 188.5 N force limit"})
 
 
 def get_preset(name: str) -> Preset:

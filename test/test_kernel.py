@@ -72,6 +72,8 @@ PRESET_RUNS = [
     ("flexible_benchmark", "switched", 1.0),
     ("nano_stage", "pd", 1.5), ("nano_stage", "pid", 1.5), ("nano_stage", "reset_pid", 1.5),
     ("nano_stage", "damped_reset", 1.5), ("nano_stage", "switched", 1.5),
+    ("nano_stage_fig38", "pd", 1.5), ("nano_stage_fig38", "pid", 1.5), ("nano_stage_fig38", "reset_pid", 2.0),
+    ("nano_stage_fig38", "damped_reset", 1.5), ("nano_stage_fig38", "switched", 1.5),
 ]
 
 

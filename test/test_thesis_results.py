@@ -225,3 +225,47 @@ def test_rigid_rough_contact_gives_fig_3_8s_mechanism_the_same_stick_for_every_a
     slope = (sticks["0"][1] - sticks["0.8"][1]) / 0.8
     assert sticks["pid"][1] == pytest.approx(sticks["0"][1] + slope, rel=0.01)
     assert slope == pytest.approx(level / (ki * e), rel=0.05)     # phi at the stick is close to F_s
+
+
+def _fig_3_8_settling_over_the_start_set(preset_name):
+    """Settled-for-good times (s, inf if not within 120 s) of PID and reset PID (alpha 0, 0.3, 0.8, 1) over
+    the start set of Sec. 3.5.4: steps of 1 um +- 4 % (5) times spindle orientations over 2 pi / 100 (3)."""
+    import math
+    from stage_control.closed_loop import MEASURED_LOAD, LoopSetup, controller_rows, run_lanes
+    from stage_control.metrics import settling_time
+    base = get_preset(preset_name)
+    controllers = (("pid", None), ("reset_pid", 0.0), ("reset_pid", 0.3), ("reset_pid", 0.8), ("reset_pid", 1.0))
+    rows = [controller_rows(build_scenario(base, s, alpha=a).controller, base.sample_time) for s, a in controllers]
+    gains, flags = np.array([g for g, _ in rows]), np.array([f for _, f in rows])
+    samples = int(round(120.0 / base.sample_time)) + 1
+    lead = 5.0e-4                                   # m per spindle turn (App. D.1)
+    times = []
+    for step in np.linspace(0.96e-6, 1.04e-6, 5):
+        for theta in np.linspace(0.0, 2.0 * math.pi / 100.0, 3, endpoint=False):
+            laws = tuple(None if law is None else replace(
+                law, ripple_phase=(law.ripple_phase + theta * lead / law.ripple_period) % (2.0 * math.pi))
+                for law in base.plant.friction)
+            preset = replace(base, plant=replace(base.plant, friction=laws))
+            setup = LoopSetup.from_preset(preset, np.full(samples, step), np.zeros(samples))
+            zeros = np.zeros((len(rows), preset.plant.dof))
+            result = run_lanes(setup, gains, flags, zeros, zeros, np.zeros(len(rows)), record_every=10, workers=2)
+            clock = np.arange(result.signals.shape[1]) * 10 * preset.sample_time
+            settled = [settling_time(clock, result.signals[lane, :, MEASURED_LOAD] - step, 0.0, preset.band,
+                                     preset.dwell) for lane in range(len(rows))]
+            times.append([math.inf if t is None else t for t in settled])
+    return np.array(times)
+
+
+def test_the_fig_3_8_ranking_holds_in_the_median_over_the_start_set_nano_stage_fig38():
+    """Issue 13: PID not settled in 120 s; alpha 0 > 0.3 > 0.8 > 1; alpha = 1 within 5-20 s; alpha = 0 at
+    least 4 times slower; close to linear in alpha -- on the medians over 15 starts, not one lucky run."""
+    times = _fig_3_8_settling_over_the_start_set("nano_stage_fig38")
+    pid, a0, a03, a08, a1 = np.median(times, axis=0)
+    assert np.isinf(pid)
+    assert a0 > a03 > a08 > a1
+    assert 5.0 <= a1 <= 20.0 and a0 >= 4.0 * a1
+    alphas, medians = np.array([0.0, 0.3, 0.8, 1.0]), np.array([a0, a03, a08, a1])
+    residual = medians - np.polyval(np.polyfit(alphas, medians, 1), alphas)
+    assert 1.0 - residual @ residual / np.sum((medians - medians.mean()) ** 2) >= 0.9
+    # a spread, not one start repeated: the starts do not all give the same times
+    assert len({tuple(row) for row in times}) >= 5
