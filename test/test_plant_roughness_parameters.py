@@ -7,28 +7,33 @@ import subprocess
 import pytest
 
 from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start, stop
+from stage_sim.presets import get_preset
 
 NS = "/stage"
 PREFIX = "friction_motor."
 
 
-def test_roughness_start_parameters_are_declared_and_taken():
+def test_the_rough_preset_runs_on_the_plant_node_and_takes_a_roughness_override():
+    """nano_stage_fig38's contact (App. D roughness, asymmetric, rigid) as the node's parameters."""
     from rcl_interfaces.srv import GetParameters
     domain = fresh_domain()
     process = start([bin_path("plant_node"), "--ros-args", "-r", f"__ns:={NS}",
-                     "-p", PREFIX + "roughness_amplitude:=0.01", "-p", PREFIX + "roughness_seed:=5",
-                     "-p", PREFIX + "roughness_wavelength_min:=5e-9"], domain)
+                     "-p", "preset:=nano_stage_fig38", "-p", PREFIX + "roughness_seed:=5"], domain)
     probe = RosProbe(domain, "roughness_probe")
     client = probe.node.create_client(GetParameters, f"{NS}/plant/get_parameters")
     try:
         assert probe.spin_until(client.service_is_ready, 30.0), "plant parameters not available"
         names = [PREFIX + field for field in ("roughness_amplitude", "roughness_seed", "roughness_wavelength_min",
-                                              "roughness_wavelength_max", "roughness_harmonics")]
+                                              "roughness_wavelength_max", "roughness_harmonics", "static_neg",
+                                              "asperity_stiffness")]
         future = client.call_async(GetParameters.Request(names=names))
         assert probe.spin_until(future.done, 20.0)
         values = [v.double_value for v in future.result().values]
-        # the overrides, and the law's defaults for the rest (stage_sim/friction.py)
-        assert values == [0.01, 5.0, 5.0e-9, 2.0e-7, 8.0]
+        # the override, and the preset's values for the rest (stage_sim/presets.py)
+        law = get_preset("nano_stage_fig38").plant.friction[0]
+        assert values == [law.roughness_amplitude, 5.0, law.roughness_wavelength_min,
+                          law.roughness_wavelength_max, float(law.roughness_harmonics), law.static_neg, 0.0]
+        assert values[0] > 0.0
         assert process.poll() is None
     finally:
         probe.node.destroy_client(client)
