@@ -41,6 +41,7 @@ import time
 
 import numpy as np
 
+from stage_control.cli.repeat import oriented
 from stage_control.closed_loop import MEASURED_LOAD, RESET_EVENT, LoopSetup, controller_rows, run_lanes
 from stage_control.metrics import settling_time
 from stage_control.simulation import build_scenario
@@ -48,7 +49,6 @@ from stage_sim.presets import get_preset
 
 CONTROLLERS = (("pid", None), ("reset_pid", 0.0), ("reset_pid", 0.3), ("reset_pid", 0.8),
                ("reset_pid", 1.0))
-SPINDLE_LEAD_M = 5.0e-4          # per turn, App. D.1
 DURATION_S = 120.0               # Fig. 3.8
 RECORD_EVERY = 10                # samples between recorded errors (10 ms at 1 kHz)
 
@@ -69,14 +69,6 @@ def friction_variant(preset, changes: dict):
         changes["coulomb_pos"] = static * laws[index].coulomb_pos / laws[index].static_pos
     laws[index] = dataclasses.replace(laws[index], **{"static_neg": None, "coulomb_neg": None, **changes})
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=tuple(laws)))
-
-
-def oriented(preset, orientation: float):
-    """``preset`` with its position-dependent friction turned by the spindle ``orientation`` (rad)."""
-    laws = tuple(None if law is None else dataclasses.replace(
-        law, ripple_phase=(law.ripple_phase + orientation * SPINDLE_LEAD_M / law.ripple_period) % (2.0 * math.pi))
-        for law in preset.plant.friction)
-    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
 
 
 def run_start(preset, step: float, orientation: float, record_every: int = RECORD_EVERY):

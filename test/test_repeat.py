@@ -53,3 +53,20 @@ def test_bad_arguments_exit_2_naming_them(capsys, argv, words):
         repeat.main(argv)
     assert stop.value.code == 2
     assert words in capsys.readouterr().err
+
+
+def test_the_spindle_orientation_turns_ripple_and_roughness_alike():
+    """A start's orientation moves every position-dependent profile (App. D), a rough one too."""
+    from stage_sim.presets import get_preset
+    rough = get_preset("nano_stage_fig38")
+    law = next(law for law in rough.plant.friction if law is not None)
+    assert law.ripple_amplitude == 0.0 and law.roughness_amplitude > 0.0
+    turned = next(law for law in repeat.oriented(rough, 0.05).plant.friction if law is not None)
+    shift = 0.05 * repeat.SPINDLE_LEAD_M / law.ripple_period
+    assert turned.ripple_phase == pytest.approx((law.ripple_phase + shift) % (2 * math.pi))
+    # the profile moves with the turn: the level of the turned law at x is the old one at x + d
+    d = 0.05 * repeat.SPINDLE_LEAD_M / (2 * math.pi)
+    for x in (0.0, 3.3e-8, 1.0e-6):
+        assert turned.ripple(x) == pytest.approx(law.ripple(x + d), rel=1e-9)
+    flat = get_preset("nano_stage")
+    assert repeat.oriented(flat, 0.05) == flat   # nothing position-dependent: nothing turns

@@ -75,15 +75,14 @@ def draw_starts(seed: int, runs: int) -> list[tuple[float, float]]:
             for _ in range(runs)]
 
 
-def _oriented(preset, orientation: float):
-    """``preset`` with its position-dependent friction turned by the spindle ``orientation`` (rad)."""
-    laws = []
-    for law in preset.plant.friction:
-        if law is not None and law.ripple_amplitude > 0.0:
-            shift = orientation * SPINDLE_LEAD_M / law.ripple_period
-            law = dataclasses.replace(law, ripple_phase=(law.ripple_phase + shift) % (2.0 * math.pi))
-        laws.append(law)
-    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=tuple(laws)))
+def oriented(preset, orientation: float):
+    """``preset`` with its position-dependent friction (ripple and roughness, App. D) turned by
+    the spindle ``orientation`` (rad): one turn moves the carriage by SPINDLE_LEAD_M, so the
+    phase of a profile of period P moves by ``orientation * lead / P``."""
+    laws = tuple(law if law is None or not law.is_position_dependent else dataclasses.replace(
+        law, ripple_phase=(law.ripple_phase + orientation * SPINDLE_LEAD_M / law.ripple_period)
+        % (2.0 * math.pi)) for law in preset.plant.friction)
+    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
 
 
 def run_outcome(lane: int, offset: float, orientation: float, time, measured_load, target: float,
@@ -136,7 +135,7 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
     reset_code = EVENT_KINDS.index("reset")
     runs = []
     for offset, orientation in starts:
-        setup = LoopSetup.from_preset(_oriented(preset, orientation), np.full(samples, offset + step),
+        setup = LoopSetup.from_preset(oriented(preset, orientation), np.full(samples, offset + step),
                                       np.zeros(samples))
         result = run_lanes(setup, gains, flags, np.full((lanes, dof), offset), np.zeros((lanes, dof)),
                            np.zeros(lanes), record_every=1, workers=2)
@@ -281,7 +280,7 @@ def _nodes_problem(args) -> str:
         resolve_config(args.preset)
     except FileNotFoundError as error:
         return f"--nodes: --preset={args.preset!r} has no shipped setup to bring up ({error})"
-    if any(law is not None and law.ripple_amplitude > 0.0 for law in get_preset(args.preset).plant.friction):
+    if any(law is not None and law.is_position_dependent for law in get_preset(args.preset).plant.friction):
         return (f"--nodes: preset {args.preset!r} has position-dependent friction, and the plant node has no "
                 "parameter for the spindle orientation that varies it; use the in-process mode")
     if Path(args.bags).exists():
