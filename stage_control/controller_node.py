@@ -458,6 +458,7 @@ class ControllerNode(StageNode):
     _pending_since = 0.0     # wall s (monotonic) at which the pending goal was accepted
     experiment: experiments.Experiment | None = None
     _carriage_stamp: tuple[int, int] = (0, 0)   # (sec, nanosec) of the latest carriage reading
+    _controlled_stamp: tuple[int, int] | None = None   # realtime: stamp of the last sample controlled
     _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
 
@@ -476,6 +477,10 @@ class ControllerNode(StageNode):
             self._carriage_stamp = message.stamp
         if not self._ready(k):
             return
+        if self.mode == "realtime":
+            if message.stamp == self._controlled_stamp:
+                return  # the other encoder's reading of a sample already controlled: once per sample
+            self._controlled_stamp = message.stamp
         if self.mode == "lockstep" and k <= self.last_sample:
             # only a re-sent reading means the plant is still waiting; the other encoder's
             # first reading of an answered sample does not

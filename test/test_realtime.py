@@ -196,3 +196,39 @@ def test_loop_statistics_percentiles_against_numpy():
     # the window restarts after a report; the run-wide p99 does not
     after = dict(stats.values(missed=7, stale=2))
     assert after["period_p50_ms"] == "nan" and after["run_period_p99_ms"] == values["run_period_p99_ms"]
+
+
+def test_a_realtime_sample_is_controlled_once_whichever_encoder_reading_comes_last():
+    """The probe plays both encoders: per sample the carriage reading, then the motor reading
+    of the same stamp.  The controller answers each sample once, with the sample's stamp (the
+    second reading must not run the control law again: that would integrate the error twice)."""
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+    domain = fresh_domain()
+    controller = start([bin_path("controller_node"), "--ros-args", "-r", f"__ns:={NS}",
+                        "-p", "mode:=realtime", "-p", "stale_samples:=100000"], domain)
+    probe = RosProbe(domain, "realtime_once_probe")
+    qos = interface.stream_qos()
+    readers = {joint: probe.node.create_publisher(JointState, f"{NS}/{topic}", qos)
+               for joint, topic in (("carriage", interface.CARRIAGE_ENCODER),
+                                    ("motor", interface.MOTOR_ENCODER))}
+    commands = []
+    probe.node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}", lambda m: commands.append(
+        (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.wrench.force.x)), qos)
+    try:
+        assert probe.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in readers.values())
+                                and probe.node.count_publishers(f"{NS}/{interface.COMMAND}") >= 1, 30.0)
+        start_ns = probe.node.get_clock().now().nanoseconds
+        stamps = [start_ns + k * 1_000_000 for k in range(20)]
+        for stamp_ns in stamps:
+            for joint in ("carriage", "motor"):
+                reading = JointState(name=[joint], position=[1.0e-6 if joint == "carriage" else 0.0])
+                reading.header.stamp.sec, reading.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+                readers[joint].publish(reading)
+            probe.spin_until(lambda: False, 0.005)
+        assert probe.spin_until(lambda: len(commands) >= len(stamps), 10.0), commands
+        probe.spin_until(lambda: False, 0.5)              # a second command per sample would be here
+        assert [stamp for stamp, _ in commands] == stamps, commands
+    finally:
+        probe.close()
+        stop(controller)
