@@ -13,6 +13,7 @@
     torque_constant: 0.0235      # N m/A
     voltage_limit: 10.0          # V
     realtime_priority: 40        # SCHED_FIFO for the bridge's threads (0 = normal scheduling)
+    cpu_wakeup_latency_us: 0     # keep idle cores awake (PM QoS; -1 = leave the machine's setting)
 /**/controller:
   ros__parameters:
     preset: nano_stage
@@ -22,4 +23,5 @@
     alpha: 1.0
     stale_samples: 100    # sample periods (100 ms at 1 kHz) of carriage silence before a fault
     realtime_priority: 40 # SCHED_FIFO (0 = normal scheduling)
+    cpu_wakeup_latency_us: 0
     goal_timeout: 120.0   # s

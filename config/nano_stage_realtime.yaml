@@ -9,6 +9,7 @@
     tick_source: timer            # steady-clock timer (or thread: absolute deadlines)
     command_timeout_samples: 50   # sample periods without a command before the plant applies 0 N
     realtime_priority: 40         # SCHED_FIFO for the loop's process (0 = normal scheduling; msg_docs/parameters.md)
+    cpu_wakeup_latency_us: 0      # keep idle cores awake while it runs (PM QoS; -1 = leave the machine's setting)
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage
@@ -23,4 +24,5 @@
     alpha: 1.0
     stale_samples: 100    # sample periods (100 ms at 1 kHz) of carriage-encoder silence before a fault
     realtime_priority: 40 # the same process as the plant when composed
+    cpu_wakeup_latency_us: 0
     goal_timeout: 120.0   # s

@@ -15,6 +15,12 @@ import os
 
 #: highest SCHED_FIFO priority on Linux
 MAX_PRIORITY = 99
+#: the PM QoS device: while a process holds it open with a value written, no core sleeps in an
+#: idle state that takes longer than that many microseconds to wake from
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+#: largest wake-up latency (us) accepted as a request
+MAX_CPU_LATENCY_US = 100_000
+_held_latency = []    # the open device: the request lasts as long as the process holds it
 
 
 def use_fifo(priority: int) -> str:
@@ -43,6 +49,27 @@ def use_fifo(priority: int) -> str:
             return (f"SCHED_FIFO priority {priority} refused ({error.strerror}); allow it with an "
                     f"rtprio limit of at least {priority} (/etc/security/limits.conf) or "
                     "CAP_SYS_NICE; running with normal scheduling")
+    return ""
+
+
+def hold_cpu_wakeup_latency(microseconds: int, device: str = CPU_LATENCY_DEVICE) -> str:
+    """Ask Linux to keep every core's wake-up latency at most ``microseconds`` (PM QoS).
+
+    An idle core otherwise sleeps in a state it leaves late: on this machine's
+    virtual cores (cpuidle ``haltpoll``) that made a 1 kHz loop on an idle
+    machine miss more deadlines than on a busy one.  The request holds while
+    this process lives.  Returns an empty string, or why it could not be made.
+    """
+    if not 0 <= microseconds <= MAX_CPU_LATENCY_US:
+        return (f"cpu_wakeup_latency_us={microseconds}: allowed range is [0, {MAX_CPU_LATENCY_US}] "
+                "(-1 = leave the machine's setting)")
+    try:
+        handle = open(device, "wb", buffering=0)
+        handle.write(microseconds.to_bytes(4, "little", signed=True))
+    except OSError as error:
+        return (f"cannot hold a wake-up latency of {microseconds} us ({device}: {error.strerror}); "
+                "it needs write access to the device (root, or a udev rule); running without it")
+    _held_latency.append(handle)
     return ""
 
 

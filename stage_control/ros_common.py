@@ -26,7 +26,8 @@ from std_msgs.msg import String
 
 from stage_control import __version__, interface
 from stage_control.node_health import set_discovery_range
-from stage_control.realtime_scheduling import MAX_PRIORITY, policy_description, use_fifo
+from stage_control.realtime_scheduling import (
+    MAX_CPU_LATENCY_US, MAX_PRIORITY, hold_cpu_wakeup_latency, policy_description, use_fifo)
 
 SPIN_SLICE_S = 0.1
 #: a dropped message or refused request is logged at most once per this many wall seconds per kind
@@ -211,7 +212,8 @@ class StageNode(Node):
         return guarded
 
     def use_realtime_priority(self) -> None:
-        """Declare ``realtime_priority`` and, unless 0, put this process on SCHED_FIFO at it.
+        """Declare ``realtime_priority`` and ``cpu_wakeup_latency_us``; unless 0 (-1), put this
+        process on SCHED_FIFO at that priority (hold that wake-up latency).
 
         For the realtime loop's nodes; composed, the loop's nodes share the
         process and its threads.  A refusal is a warning (the loop runs on with
@@ -220,14 +222,22 @@ class StageNode(Node):
         self.realtime_priority = declare(
             self, "realtime_priority", 0, "realtime: SCHED_FIFO priority (1-99) of every thread "
             "of this process, 0 = normal scheduling", low=0, high=MAX_PRIORITY, read_only=True)
-        self.scheduling_problem = use_fifo(self.realtime_priority) if self.realtime_priority else ""
+        self.cpu_wakeup_latency_us = declare(
+            self, "cpu_wakeup_latency_us", -1, "realtime: hold the cores' wake-up latency at most "
+            "this many us (PM QoS, /dev/cpu_dma_latency) while the node runs; -1 = leave it",
+            low=-1, high=MAX_CPU_LATENCY_US, read_only=True)
+        problems = [use_fifo(self.realtime_priority) if self.realtime_priority else "",
+                    hold_cpu_wakeup_latency(self.cpu_wakeup_latency_us)
+                    if self.cpu_wakeup_latency_us >= 0 else ""]
+        self.scheduling_problem = "; ".join(problem for problem in problems if problem)
         if self.scheduling_problem:
             self.get_logger().warn(self.scheduling_problem)
 
     def scheduling_values(self) -> list[tuple[str, str]]:
         """``(key, value)`` of the requested priority and the scheduling this thread has."""
         return [("realtime_priority", str(self.realtime_priority)),
-                ("scheduling", policy_description())]
+                ("scheduling", policy_description()),
+                ("cpu_wakeup_latency_us", str(self.cpu_wakeup_latency_us))]
 
     def drop_values(self) -> list[tuple[str, int]]:
         """``(key, count)`` of every kind dropped so far, for a diagnostic status."""

@@ -79,6 +79,7 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         for name in (plant, controller):
             status = diagnostics[name][-1]
             assert (status["realtime_priority"], status["scheduling"]) == ("40", expected), status
+            assert status["cpu_wakeup_latency_us"] == "0", status
             if expected == "SCHED_OTHER":
                 assert "refused" in status["message"], status
         # a NaN carriage reading faults the composed controller to 0 N; nothing dies

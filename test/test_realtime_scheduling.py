@@ -3,6 +3,7 @@
 Each case runs in a child process: the scheduling of the test process itself must not change.
 """
 import json
+import os
 import resource
 import shutil
 import subprocess
@@ -10,11 +11,11 @@ import sys
 
 import pytest
 
-from stage_control.realtime_scheduling import use_fifo
+from stage_control.realtime_scheduling import CPU_LATENCY_DEVICE, hold_cpu_wakeup_latency, use_fifo
 
 CHILD = """
 import json, os, threading, time
-from stage_control.realtime_scheduling import use_fifo, policy_description
+from stage_control.realtime_scheduling import CPU_LATENCY_DEVICE, hold_cpu_wakeup_latency, use_fifo, policy_description
 stop = threading.Event()
 before = threading.Thread(target=stop.wait); before.start()       # a thread that exists already
 problem = use_fifo({priority})
@@ -73,3 +74,37 @@ def test_a_refusal_names_how_to_allow_it_and_changes_nothing():
 def test_a_priority_outside_1_to_99_is_refused_with_the_range(priority):
     assert use_fifo(priority) == (f"realtime_priority={priority}: allowed range is [1, 99] "
                                   "(0 = off)")
+
+
+HOLD = """
+import os, sys
+from stage_control.realtime_scheduling import hold_cpu_wakeup_latency, CPU_LATENCY_DEVICE
+problem = hold_cpu_wakeup_latency(0)
+held = int.from_bytes(open(CPU_LATENCY_DEVICE, "rb").read(4), "little", signed=True) if not problem else None
+print(repr((problem, held)))
+"""
+
+
+def test_a_wake_up_latency_is_held_while_the_process_lives_or_the_refusal_names_the_device():
+    done = subprocess.run([sys.executable, "-c", HOLD], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    problem, held = eval(done.stdout)
+    if os.access(CPU_LATENCY_DEVICE, os.W_OK):
+        assert (problem, held) == ("", 0)
+    else:
+        assert CPU_LATENCY_DEVICE in problem and "running without it" in problem, problem
+
+
+def test_a_device_that_cannot_be_written_is_a_refusal_not_an_error(tmp_path):
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    device.chmod(0o400)
+    if os.access(device, os.W_OK):
+        pytest.skip("running as a user who can write a read-only file (root)")
+    assert "cannot hold a wake-up latency of 0 us" in hold_cpu_wakeup_latency(0, str(device))
+
+
+@pytest.mark.parametrize("microseconds", [-2, 100_001])
+def test_a_wake_up_latency_outside_its_range_is_refused(microseconds):
+    assert hold_cpu_wakeup_latency(microseconds).startswith(
+        f"cpu_wakeup_latency_us={microseconds}: allowed range is [0, 100000]")
