@@ -1,9 +1,10 @@
-"""Realtime scheduling of the loop's process: SCHED_FIFO for all its threads (no ROS here).
+"""Realtime settings of the loop's process: SCHED_FIFO for its threads, a held CPU wake-up latency.
 
-A 1 kHz loop in Python loses deadlines to whatever else the machine runs: on
-this 2-core machine with two busy processes beside it, 1.1 % of the plant's
-ticks found no new command under normal scheduling, 0.14 % with SCHED_FIFO
-(``bench/realtime.py``).  Linux lets a process use SCHED_FIFO up to its
+No ROS here.  A 1 kHz loop in Python loses deadlines to whatever else the
+machine runs: on this 2-core machine with two busy processes beside it, 1.05 %
+of the plant's ticks found no new command under normal scheduling, 0.106 % with
+SCHED_FIFO (``bench/realtime.py``); on the idle machine a sleeping core woke too
+late until a PM QoS request (:func:`hold_cpu_wakeup_latency`) kept it awake.  Linux lets a process use SCHED_FIFO up to its
 ``RLIMIT_RTPRIO`` (``rtprio`` in ``/etc/security/limits.conf``), or at any
 priority with ``CAP_SYS_NICE``.  The kernel's RT throttling
 (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) keeps a runaway
