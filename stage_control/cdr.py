@@ -147,14 +147,6 @@ def _is_plain_cdr(raw) -> bool:
     return len(raw) >= 4 and raw[0] == 0 and raw[1] in (0, 1)
 
 
-def _text(raw, span: tuple[int, int]) -> str:
-    """A CDR string from its span (length field .. end, NUL included)."""
-    start, end = span
-    if end > len(raw) or end <= start + 4:
-        raise ValueError(f"string at byte {start} runs past the message ({len(raw)} bytes)")
-    return bytes(raw[start + 4:end - 1]).decode("utf-8")
-
-
 def read_joint_state(raw) -> JointStateData:
     """The fields of a serialised ``sensor_msgs/JointState``; ValueError if the bytes are not one."""
     if not _is_plain_cdr(raw):
@@ -229,10 +221,10 @@ def read_wrench_stamped(raw) -> WrenchStampedData:
                                  (torque.x, torque.y, torque.z))
     try:
         order = _order(raw)
-        end = _string_end(raw, 12)
+        frame_id, end = _text_at(raw, 12, _UINT32[order])
         values = struct.unpack_from(order + "6d", raw, align(end, 8))
-        return WrenchStampedData(Stamp(*struct.unpack_from(order + "iI", raw, 4)),
-                                 _text(raw, (12, end)), values[:3], values[3:])
+        return WrenchStampedData(Stamp(*_STAMP[order].unpack_from(raw, 4)), frame_id, values[:3],
+                                 values[3:])
     except struct.error as error:
         raise ValueError(f"not a WrenchStamped: {error}") from None
 
