@@ -10,7 +10,8 @@ missed = ticks without a new command, stale = commands that arrived after the
 plant had moved on, period = wall time between ticks (its ``skipped_periods``,
 ticks that never happened because one came late, are printed on stderr).  ``--hog`` runs a busy
 loop pinned to the last core meanwhile (the degraded case); ``--realtime-priority 0`` runs the
-loop with normal scheduling instead of the config's SCHED_FIFO 40.
+loop with normal scheduling instead of the config's SCHED_FIFO 40, ``--cpu-wakeup-latency-us -1``
+without the config's PM QoS request.
 
 Last line: ``missed_fraction=<float> stale_fraction=<float> period_p99_ms=<float>``.
 """
@@ -43,7 +44,8 @@ def _hog() -> subprocess.Popen:
 
 
 def run(duration: float, composed: bool, tick_source: str, hog: bool,
-        realtime_priority: int | None = None) -> dict[str, dict[str, str]]:
+        realtime_priority: int | None = None,
+        cpu_wakeup_latency_us: int | None = None) -> dict[str, dict[str, str]]:
     """Last diagnostic values of plant and controller after ``duration`` s of realtime control."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -57,6 +59,8 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool,
     extra = ["-p", f"tick_source:={tick_source}"] if tick_source else []
     if realtime_priority is not None:
         extra += ["-p", f"realtime_priority:={realtime_priority}"]
+    if cpu_wakeup_latency_us is not None:
+        extra += ["-p", f"cpu_wakeup_latency_us:={cpu_wakeup_latency_us}"]
     if composed:
         commands = [bringup.container_command([n for n, _ in bringup.NODES], NS, params, extra,
                                               Path(os.devnull))]
@@ -116,8 +120,12 @@ def main(argv=None) -> None:
     parser.add_argument("--realtime-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority of the loop, 0 = normal scheduling (default: the "
                              "config's, 40)")
+    parser.add_argument("--cpu-wakeup-latency-us", type=int, metavar="US",
+                        help="PM QoS wake-up latency held by the loop, -1 = none (default: the "
+                             "config's, 0)")
     args = parser.parse_args(argv)
-    report = run(args.duration, args.compose, args.tick_source, args.hog, args.realtime_priority)
+    report = run(args.duration, args.compose, args.tick_source, args.hog, args.realtime_priority,
+                 args.cpu_wakeup_latency_us)
     for name, values in report.items():
         print(f"{name}: " + " ".join(f"{k}={v}" for k, v in values.items()), file=sys.stderr)
     plant = report["plant"]
