@@ -201,7 +201,7 @@ class ControllerNode(StageNode):
         wall_clock = _wall_clock()
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=wall_clock)
         if self.mode == "realtime":
-            self.use_realtime_priority()
+            self.use_realtime_settings()
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
                               clock=wall_clock)

@@ -211,7 +211,7 @@ class StageNode(Node):
                 return None
         return guarded
 
-    def use_realtime_priority(self) -> None:
+    def use_realtime_settings(self) -> None:
         """Declare ``realtime_priority`` and ``cpu_wakeup_latency_us``; unless 0 (-1), put this
         process on SCHED_FIFO at that priority (hold that wake-up latency).
 

@@ -396,7 +396,7 @@ class PlantNode(StageNode):
         self.skipped_periods = 0
         self._silent_ticks = 0
         self._commands_heard = False
-        self.use_realtime_priority()   # before the tick thread starts: it inherits the policy
+        self.use_realtime_settings()   # before the tick thread starts: it inherits the policy
         tick = self.guard(self._realtime_tick, "realtime_tick")
         self._tick_queued = False
         self._tick_error = ""

@@ -219,17 +219,27 @@ def test_a_realtime_sample_is_controlled_once_whichever_encoder_reading_comes_la
     try:
         assert probe.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in readers.values())
                                 and probe.node.count_publishers(f"{NS}/{interface.COMMAND}") >= 1, 30.0)
-        start_ns = probe.node.get_clock().now().nanoseconds
-        stamps = [start_ns + k * 1_000_000 for k in range(20)]
-        for stamp_ns in stamps:
+
+        def send(stamp_ns: int) -> None:
             for joint in ("carriage", "motor"):
                 reading = JointState(name=[joint], position=[1.0e-6 if joint == "carriage" else 0.0])
                 reading.header.stamp.sec, reading.header.stamp.nanosec = divmod(stamp_ns, 10**9)
                 readers[joint].publish(reading)
+        # until a command comes back, the controller's command writer may not be matched with
+        # the probe yet: warm up, then count the answers to the samples from start_ns on
+        assert probe.spin_until(lambda: send(probe.node.get_clock().now().nanoseconds) or commands,
+                                20.0)
+        start_ns = probe.node.get_clock().now().nanoseconds
+        stamps = [start_ns + k * 1_000_000 for k in range(20)]
+        for stamp_ns in stamps:
+            send(stamp_ns)
             probe.spin_until(lambda: False, 0.005)
-        assert probe.spin_until(lambda: len(commands) >= len(stamps), 10.0), commands
+
+        def answers() -> list[int]:
+            return [stamp for stamp, _ in commands if stamp >= start_ns]
+        assert probe.spin_until(lambda: len(answers()) >= len(stamps), 10.0), commands
         probe.spin_until(lambda: False, 0.5)              # a second command per sample would be here
-        assert [stamp for stamp, _ in commands] == stamps, commands
+        assert answers() == stamps, commands
     finally:
         probe.close()
         stop(controller)

@@ -129,7 +129,7 @@ class HardwareBridge(StageNode):
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
                           clock=_wall_clock())
         self._running = True
-        self.use_realtime_priority()   # before the receiver starts: it inherits the policy
+        self.use_realtime_settings()   # before the receiver starts: it inherits the policy
         self._receiver = threading.Thread(target=self._receive_loop, name="bridge-receive",
                                           daemon=True)
         self._receiver.start()
