@@ -382,6 +382,10 @@ def test_malformed_readings_are_dropped_counted_and_the_loop_goes_on(stage):
            JointState(name=["carriage"], position=[1e-6])]    # nanoseconds beyond a second
     bad[3].header.stamp = Time(sec=2**31 - 1, nanosec=0)
     bad[4].header.stamp = Time(sec=1, nanosec=2_000_000_000)
+    # and bytes that are no JointState (the controller reads its readings from the raw CDR)
+    from rclpy.serialization import serialize_message
+    whole = serialize_message(JointState(name=["carriage"], position=[1e-6]))
+    bad += [whole[:20], b"\x00\x01\x00\x00", whole[:12] + b"\xff" * 4 + whole[16:]]
     publisher = stage["carriage"]
     assert stage["probe"].spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
     for message in bad:

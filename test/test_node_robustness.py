@@ -120,6 +120,11 @@ def test_encoder_drops_malformed_states_and_keeps_measuring(encoder):
                  _joint_state(1, 0, [0.0, -math.inf]), _joint_state(1, 0, [0.0, 1e300]),
                  _joint_state(-5, 0, [0.0, 1e-6]), _joint_state(1, 1_500_000_000, [0.0, 1e-6])]
     good = _joint_state(2, 500, [0.0, 1.23456e-6])
+    # bytes that are no JointState at all (the encoder reads its input from the raw CDR):
+    # cut short, a string length past the end, and a header alone
+    from rclpy.serialization import serialize_message
+    whole = serialize_message(good)
+    malformed += [whole[:20], whole[:12] + b"\xff\xff\xff\x7f" + whole[16:], b"\x00\x01\x00\x00"]
     drops_before = encoder["diagnostics"].value("carriage_encoder", "dropped_true_state")
     readings = _send_and_collect(encoder, [*malformed, good])
     assert [(sec, nsec) for sec, nsec, _ in readings] == [(2, 500)], readings
@@ -254,6 +259,10 @@ def test_plant_during_a_move_drops_malformed_commands_and_stops_at_the_end_stop(
         _command(sec, nsec, math.nan), _command(sec, nsec, math.inf),
         _command(sec, nsec, -math.inf), _command(sec, nsec, 1.0, "world"),
         _command(sec, nsec, 1.0, ""), _command(-1, nsec, 1.0), _command(sec, 1_500_000_000, 1.0)])
+    # bytes that are no WrenchStamped (the plant reads its command from the raw CDR)
+    from rclpy.serialization import serialize_message
+    whole = serialize_message(_command(sec, nsec, 1.0))
+    _publish_commands(plant, [whole[:24], b"\x00\x01\x00\x00", whole[:12] + b"\xff" * 4])
     assert _current(plant)[0] == k
     # valid commands of +100 kN, one per sample, drive the stage into its upper end-stop
     top = []
