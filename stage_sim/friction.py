@@ -131,7 +131,7 @@ class FrictionLaw:
         """True for a rigid Coulomb contact (no presliding compliance)."""
         return self.asperity_stiffness is None
 
-    def ripple(self, position: float) -> float:
+    def level_scale(self, position: float) -> float:
         """Position-dependent scale of the friction levels (App. D), > 0: ripple and roughness."""
         return _level_scale(self.ripple_amplitude, self.ripple_period, self.ripple_phase,
                             self.roughness_amplitude, self.roughness_wavelength_min,
@@ -228,7 +228,7 @@ def friction_bounds(law: FrictionLaw, position: float, velocity: float) -> tuple
     is then solved implicitly by the integrator.  This keeps stick exact:
     at zero velocity the interval is the full static band ``[-F_s-, F_s+]``.
     """
-    scale = law.ripple(position)
+    scale = law.level_scale(position)
     speed = abs(velocity)
     upper = _sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, speed)
     lower = _sliding_level(law.static_neg, law.coulomb_neg, law.stribeck_shape, speed)
@@ -241,7 +241,7 @@ def friction_force_set(law: FrictionLaw, position: float, velocity: float) -> tu
     A single value (``min == max``) while sliding, the static band in stick.
     Useful to check a simulated friction force against the law.
     """
-    scale = law.ripple(position)
+    scale = law.level_scale(position)
     if velocity > 0.0:
         level = scale * _sliding_level(law.static_pos, law.coulomb_pos, law.stribeck_shape, velocity)
         force = level + law.viscous * velocity

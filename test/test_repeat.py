@@ -67,6 +67,6 @@ def test_the_spindle_orientation_turns_ripple_and_roughness_alike():
     # the profile moves with the turn: the level of the turned law at x is the old one at x + d
     d = 0.05 * repeat.SPINDLE_LEAD_M / (2 * math.pi)
     for x in (0.0, 3.3e-8, 1.0e-6):
-        assert turned.ripple(x) == pytest.approx(law.ripple(x + d), rel=1e-9)
+        assert turned.level_scale(x) == pytest.approx(law.level_scale(x + d), rel=1e-9)
     flat = get_preset("nano_stage")
     assert repeat.oriented(flat, 0.05) == flat   # nothing position-dependent: nothing turns
