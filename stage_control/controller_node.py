@@ -167,7 +167,8 @@ class ControllerNode(StageNode):
         self.faulted = ""
         self.fault_count = 0
         self.last_sample = -1
-        self.latest: dict[str, tuple[int, float]] = {}
+        # per joint: (the sample of its latest reading, position m); see _on_reading for the sample
+        self.latest: dict[str, tuple[object, float]] = {}
         self.last_carriage_wall = None
         self.samples_processed = 0
         self._next_feedback = 0.0
@@ -468,14 +469,17 @@ class ControllerNode(StageNode):
         if message is None:
             return
         k = sample_index(message.stamp, self.sample_time)
+        # the sample a reading belongs to: its index in lockstep, where stamps are k·Ts; in
+        # realtime its exact stamp (the plant's tick time), as two ticks can round to one index
+        sample = k if self.mode == "lockstep" else message.stamp
         if self.mode == "realtime" and joint == "carriage":
             self._note_realtime_reading(message)
-        repeated = self.latest.get(joint, (None,))[0] == k  # this joint's reading of k again
-        self.latest[joint] = (k, float(message.position[0]) if message.position else math.nan)
+        repeated = self.latest.get(joint, (None,))[0] == sample  # this joint's reading of k again
+        self.latest[joint] = (sample, float(message.position[0]) if message.position else math.nan)
         if joint == "carriage":
             self.last_carriage_wall = wall.monotonic()
             self._carriage_stamp = message.stamp
-        if not self._ready(k):
+        if not self._ready(sample):
             return
         if self.mode == "realtime":
             if message.stamp == self._controlled_stamp:
@@ -525,18 +529,18 @@ class ControllerNode(StageNode):
                 return f"stamped {k * self.sample_time - now:.3g} s in the future"
         return ""
 
-    def _ready(self, k: int) -> bool:
-        """All readings the strategy needs for sample ``k`` are in."""
+    def _ready(self, sample) -> bool:
+        """All readings the strategy needs for ``sample`` (see :meth:`_on_reading`) are in."""
         joints = ("carriage", "motor") if self.config.needs_motor_encoder else ("carriage",)
-        return all(self.latest.get(j, (None,))[0] == k for j in joints)
+        return all(self.latest.get(j, (None,))[0] == sample for j in joints)
 
     def _control(self, k: int) -> None:
         time = k * self.sample_time
         if self._pending_goal is not None:
             self._activate_pending(time)
-        carriage = self.latest["carriage"][1]
-        motor_k, motor = self.latest.get("motor", (None, math.nan))
-        motor = motor if motor_k == k else math.nan
+        sample, carriage = self.latest["carriage"]
+        motor_sample, motor = self.latest.get("motor", (None, math.nan))
+        motor = motor if motor_sample == sample else math.nan
         if self.controller is None:
             self.controller = make_controller(self.config, self.sample_time)
         if self.faulted:

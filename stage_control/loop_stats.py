@@ -61,6 +61,36 @@ class LoopStatistics:
                 ("stale", str(stale)), ("stale_fraction", f"{fraction(stale):.6f}")]
 
 
+class TickSchedule:
+    """When the next realtime tick is due (monotonic wall s): every ``period``, on a fixed grid.
+
+    A tick later than ``late_fraction`` of a period restarts the grid from itself.
+    Without the restart the next tick would come early, less than a period after a
+    late one, and the controller's answer to the late sample would land after it
+    (stale), the short sample's answer too (missed).  With it every sample leaves a
+    whole period for its answer, as a hardware sample clock does; the time lost
+    is the lateness, and stage time falls behind wall time by it.
+    """
+
+    def __init__(self, period: float, late_fraction: float) -> None:
+        self.period = period
+        self.late_fraction = late_fraction
+        self.due: float | None = None
+
+    def forget(self) -> None:
+        """No grid until the next tick (after a pause), so that tick does not count as late."""
+        self.due = None
+
+    def on_tick(self, now: float) -> bool:
+        """A tick ran at ``now``; True if it was late and the grid now restarts from it."""
+        late = self.due is not None and now - self.due > self.late_fraction * self.period
+        if self.due is None or late:
+            self.due = now + self.period
+            return late
+        self.due += self.period
+        return False
+
+
 def _percentiles_ms(histogram: np.ndarray) -> tuple[float, float, float]:
     """p50, p99 and the largest period (ms) of a histogram (upper bin edges), nan when empty."""
     total = int(histogram.sum())

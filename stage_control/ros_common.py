@@ -5,6 +5,7 @@ Kept apart from the numerics: nothing here knows about friction or control.
 from __future__ import annotations
 
 import json
+import gc
 import math
 import signal
 import sys
@@ -63,6 +64,8 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
       (a dead worker thread) ends the spin: the failing node is named on stderr and
       to ``on_failure(node_name, reason)``, every node is destroyed and the process
       exits with status 1.  A bad start parameter exits with status 2.
+    * What start-up built is frozen out of the cyclic garbage collector
+      (``gc.freeze``), so that its full passes do not stall a realtime sample.
     """
     set_discovery_range()  # localhost-only unless the user chose otherwise (msg_docs/security.md)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -83,6 +86,10 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
             print(f"error: start parameters: {str(error).removeprefix('start parameters: ')}",
                   file=sys.stderr)
             raise SystemExit(2) from None
+        # what start-up built (modules, compiled kernels, the nodes) stays: keep it out of the
+        # cyclic collector, whose full passes over it stalled a realtime loop for 40-80 ms
+        gc.collect()
+        gc.freeze()
         executor = _executor()
         for node in nodes:
             executor.add_node(node)

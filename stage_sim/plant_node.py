@@ -53,7 +53,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from stage_control import cdr, interface
-from stage_control.loop_stats import LoopStatistics
+from stage_control.loop_stats import LoopStatistics, TickSchedule
 from stage_control.node_health import (
     diagnostic_array, finite_problem, stamp_problem)
 from stage_control.ros_common import (
@@ -68,6 +68,9 @@ from stage_sim.travel import clamp_to_travel
 RESEND_PERIOD_S = 0.2
 #: realtime: a tick thread this many periods late restarts its schedule from now
 TICK_RESYNC_PERIODS = 5
+#: realtime: a tick later than this fraction of a period restarts the tick grid from itself
+#: (TickSchedule), so that the next sample still leaves a whole period for the answer
+LATE_TICK_FRACTION = 0.25
 #: realtime: default watchdog time in sample periods (measured, see msg_docs/parameters.md)
 DEFAULT_COMMAND_TIMEOUT_SAMPLES = 50
 #: realtime: the interpreter's thread switch interval, in sample periods
@@ -392,8 +395,12 @@ class PlantNode(StageNode):
             "realtime watchdog: after this many sample periods without a command the plant applies "
             "0 N until commands come back", low=1, high=100000, read_only=True)
         self.loop = LoopStatistics()
+        self.schedule = TickSchedule(self.sample_time, LATE_TICK_FRACTION)
         self.watchdog_trips = 0
         self.skipped_periods = 0
+        self.late_ticks = 0
+        self._tick_timer = None
+        self._restart_ticks_at: float | None = None   # thread source: a late tick's time
         self._silent_ticks = 0
         self._commands_heard = False
         self.use_realtime_settings()   # before the tick thread starts: it inherits the policy
@@ -405,7 +412,7 @@ class PlantNode(StageNode):
         # a thread waiting for the GIL gets it within a fraction of a period, not the 5 ms default
         sys.setswitchinterval(min(sys.getswitchinterval(), self.sample_time * SWITCH_INTERVAL_PERIODS))
         if self.tick_source == "timer":
-            self.create_timer(self.sample_time, tick, clock=_wall_clock())
+            self._tick_timer = self.create_timer(self.sample_time, tick, clock=_wall_clock())
         else:
             self._tick_thread = threading.Thread(target=self._run_ticks, args=(tick,),
                                                  name="plant_ticks", daemon=True)
@@ -414,19 +421,27 @@ class PlantNode(StageNode):
     def _run_ticks(self, tick) -> None:
         """Tick thread: hands ``tick`` to the node's executor at absolute deadlines k * Ts.
 
-        Deadlines do not drift with the time a tick takes.  A deadline whose previous
-        tick still waits in the executor queues nothing (no burst of late ticks), and
-        after a stall of more than ``TICK_RESYNC_PERIODS`` periods the schedule restarts
-        from now.
+        Deadlines do not drift with the time a tick takes.  A late tick restarts them
+        from itself (``_restart_ticks_at``, see :class:`TickSchedule`), even while this
+        thread sleeps.  A deadline whose previous tick still waits in the executor
+        queues nothing (no burst of late ticks), and after a stall of more than
+        ``TICK_RESYNC_PERIODS`` periods the schedule restarts from now.
         """
         try:
             next_tick = wall_time.monotonic()
             while not self._tick_stop.is_set():
                 next_tick += self.sample_time
-                delay = next_tick - wall_time.monotonic()
-                if delay > 0.0:
+                while True:
+                    restart, self._restart_ticks_at = self._restart_ticks_at, None
+                    if restart is not None:
+                        next_tick = restart + self.sample_time
+                    delay = next_tick - wall_time.monotonic()
+                    if delay <= 0.0:
+                        break
                     wall_time.sleep(delay)
-                elif delay < -TICK_RESYNC_PERIODS * self.sample_time:
+                    if self._restart_ticks_at is None:
+                        break
+                if next_tick < wall_time.monotonic() - TICK_RESYNC_PERIODS * self.sample_time:
                     next_tick = wall_time.monotonic()
                 executor = self.executor
                 if executor is not None and not self._tick_queued and not self._tick_stop.is_set():
@@ -457,7 +472,7 @@ class PlantNode(StageNode):
             self.get_logger().info(f"commands back after {self._silent_ticks} silent sample periods")
         if not self._commands_heard:  # the loop statistics count from the first command on
             self.loop = LoopStatistics()
-            self.missed_commands = self.stale_commands = self.skipped_periods = 0
+            self.missed_commands = self.stale_commands = self.skipped_periods = self.late_ticks = 0
         self.force = force
         self._command_fresh = True
         self._commands_heard = True
@@ -468,10 +483,18 @@ class PlantNode(StageNode):
         self._tick_queued = False
         if self.paused:
             self.loop.restart_period()
+            self.schedule.forget()
             return
-        period = self.loop.tick(wall_time.monotonic())
+        now = wall_time.monotonic()
+        period = self.loop.tick(now)
         if period is not None:  # a tick this late stands for the ticks that did not happen
             self.skipped_periods += max(0, round(period / self.sample_time) - 1)
+        if self.schedule.on_tick(now):  # late: the next tick comes a whole period after this one
+            self.late_ticks += 1
+            if self._tick_timer is not None:
+                self._tick_timer.reset()
+            else:
+                self._restart_ticks_at = now
         if not self._command_fresh and self._commands_heard:
             self.missed_commands += 1
             self._silent_ticks += 1
@@ -503,7 +526,8 @@ class PlantNode(StageNode):
         if self.mode == "realtime":
             watchdog_active = self._silent_ticks >= self.command_timeout_samples
             values += self.loop.values(self.missed_commands, self.stale_commands)
-            values += [("skipped_periods", self.skipped_periods), ("tick_source", self.tick_source),
+            values += [("skipped_periods", self.skipped_periods), ("late_ticks", self.late_ticks),
+                       ("tick_source", self.tick_source),
                        ("command_timeout_samples", self.command_timeout_samples),
                        ("watchdog_trips", self.watchdog_trips), ("watchdog_active", watchdog_active)]
             values += self.scheduling_values()

@@ -72,6 +72,7 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
             _check_loop_values(diagnostics[name][-1])
         assert int(diagnostics[plant][-1]["watchdog_trips"]) >= 0  # a stalled machine may trip it
         assert int(diagnostics[plant][-1]["skipped_periods"]) >= 0
+        assert 0 <= int(diagnostics[plant][-1]["late_ticks"]) <= int(diagnostics[plant][-1]["loop_samples"])
         assert diagnostics[plant][-1]["command_timeout_samples"] == "50"
         assert diagnostics[controller][-1]["stale_samples"] == "100"
         # the config asks for SCHED_FIFO 40: granted where the machine allows it, else a warning
@@ -199,10 +200,30 @@ def test_loop_statistics_percentiles_against_numpy():
     assert after["period_p50_ms"] == "nan" and after["run_period_p99_ms"] == values["run_period_p99_ms"]
 
 
+def test_tick_schedule_keeps_its_grid_and_restarts_it_from_a_late_tick():
+    """On time or a little late (up to a quarter period), the grid stays k·Ts; a tick later than
+    that is the new origin, so the tick after it comes a whole period later, not early."""
+    from stage_control.loop_stats import TickSchedule
+    schedule = TickSchedule(1.0e-3, 0.25)
+    assert not schedule.on_tick(10.0)                  # the first tick sets the grid
+    assert not schedule.on_tick(10.0012)               # 0.2 ms late: the grid holds
+    assert schedule.due == pytest.approx(10.002)
+    assert schedule.on_tick(10.0027)                   # 0.7 ms late: restart from it
+    assert schedule.due == pytest.approx(10.0037)
+    assert not schedule.on_tick(10.0037) and schedule.due == pytest.approx(10.0047)
+    assert schedule.on_tick(10.0147)                   # ten periods late (a stall)
+    assert schedule.due == pytest.approx(10.0157)
+    schedule.forget()                                  # a pause: the next tick is not late
+    assert not schedule.on_tick(20.0) and schedule.due == pytest.approx(20.001)
+
+
 def test_a_realtime_sample_is_controlled_once_whichever_encoder_reading_comes_last():
-    """The probe plays both encoders: per sample the carriage reading, then the motor reading
-    of the same stamp.  The controller answers each sample once, with the sample's stamp (the
-    second reading must not run the control law again: that would integrate the error twice)."""
+    """The probe plays both encoders: per sample both readings of the same stamp, the carriage
+    reading first in one sample and the motor reading first in the next.  The samples come 0.8 ms
+    apart at Ts = 1 ms, so pairs of them round to one sample index.  The controller answers each
+    sample once, with the sample's stamp: the second reading must not run the control law again
+    (that would integrate the error twice), and a motor reading must not be controlled with the
+    carriage reading of the sample before (an answer to the old stamp, stale)."""
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
     domain = fresh_domain()
@@ -220,8 +241,8 @@ def test_a_realtime_sample_is_controlled_once_whichever_encoder_reading_comes_la
         assert probe.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in readers.values())
                                 and probe.node.count_publishers(f"{NS}/{interface.COMMAND}") >= 1, 30.0)
 
-        def send(stamp_ns: int) -> None:
-            for joint in ("carriage", "motor"):
+        def send(stamp_ns: int, order=("carriage", "motor")) -> None:
+            for joint in order:
                 reading = JointState(name=[joint], position=[1.0e-6 if joint == "carriage" else 0.0])
                 reading.header.stamp.sec, reading.header.stamp.nanosec = divmod(stamp_ns, 10**9)
                 readers[joint].publish(reading)
@@ -229,10 +250,10 @@ def test_a_realtime_sample_is_controlled_once_whichever_encoder_reading_comes_la
         # the probe yet: warm up, then count the answers to the samples from start_ns on
         assert probe.spin_until(lambda: send(probe.node.get_clock().now().nanoseconds) or commands,
                                 20.0)
-        start_ns = probe.node.get_clock().now().nanoseconds
-        stamps = [start_ns + k * 1_000_000 for k in range(20)]
-        for stamp_ns in stamps:
-            send(stamp_ns)
+        start_ns = (probe.node.get_clock().now().nanoseconds // 1_000_000 + 1) * 1_000_000
+        stamps = [start_ns + 600_000 + k * 800_000 for k in range(20)]
+        for k, stamp_ns in enumerate(stamps):
+            send(stamp_ns, ("carriage", "motor") if k % 2 == 0 else ("motor", "carriage"))
             probe.spin_until(lambda: False, 0.005)
 
         def answers() -> list[int]:
