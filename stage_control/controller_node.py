@@ -56,7 +56,7 @@ from stage_control.node_health import diagnostic_array
 from stage_control.identification import experiment as experiments
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.ros_common import (
-    StageNode, declare, json_message, publish_run_config, sample_index, spin_node, stamp)
+    StageNode, declare, json_message, publish_run_config, sample_index, spin_node)
 from stage_control.safety import DivergenceMonitor, SafetyLimits
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
@@ -640,7 +640,7 @@ class ControllerNode(StageNode):
             injected = self.experiment.excitation(sample)
             force = output.force + injected
         message = self._excitation_message
-        message.header.stamp = stamp(k * self.sample_time)
+        message.header.stamp.sec, message.header.stamp.nanosec = self._answer_stamp(k * self.sample_time)
         message.wrench.force.x = float(injected)
         self.excitation_publisher.publish(message)
         saturated = abs(force) >= limit
@@ -659,12 +659,15 @@ class ControllerNode(StageNode):
 
     def _publish_command(self, time: float, force: float) -> None:
         self._answered = (round(time / self.sample_time), force) if self.mode == "lockstep" else None
-        # the stamp of the sample it answers: k·Ts in lockstep; in realtime the exact stamp of
-        # the carriage reading (the plant's tick time), so the plant can tell a late answer
-        stamp_fields = (interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
-                        else self._carriage_stamp)
         self.command_publisher.publish(self._command_writer.bytes(
-            (force, 0.0, 0.0, 0.0, 0.0, 0.0), stamp=stamp_fields))
+            (force, 0.0, 0.0, 0.0, 0.0, 0.0), stamp=self._answer_stamp(time)))
+
+    def _answer_stamp(self, time: float) -> tuple[int, int]:
+        """(sec, nanosec) of the sample a command answers: k·Ts (``time``) in lockstep; in
+        realtime the exact stamp of the carriage reading (the plant's tick time), so that the
+        plant can tell a late answer."""
+        return (interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
+                else tuple(self._carriage_stamp))
 
     def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
         phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None else "idle")

@@ -49,6 +49,7 @@ def _check_loop_values(values: dict) -> None:
 
 
 def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
+    from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
     from stage_control.client import StageClient
     domain = fresh_domain()
@@ -83,7 +84,27 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
             assert status["cpu_wakeup_latency_us"] == "0", status
             if expected == "SCHED_OTHER":
                 assert "refused" in status["message"], status
+        # an identification experiment in realtime: its excitation carries the stamp of the
+        # command it is part of (the carriage reading's), not a rounded k·Ts
+        ok, message = client.cancel()
+        assert ok, message
+        assert client.wait_result(answer.goal_id, 10.0) is not None
+        sent = {"command": set(), "excitation": set()}
+        for topic in sent:
+            probe.node.create_subscription(
+                WrenchStamped, f"{NS}/{topic}", lambda m, seen=sent[topic]: seen.add(
+                    (m.header.stamp.sec, m.header.stamp.nanosec)), interface.stream_qos())
+        experiment = client.request_move(1.0e-6 + 5.0e-4, strategy="pd", experiment="noise",
+                                         excitation_rms=1.0, experiment_velocity=1.0e-3)
+        assert experiment.accepted, experiment.reason
+        result = client.wait_result(experiment.goal_id, 30.0)
+        assert result is not None and result["code"] == interface.SUCCEEDED, result
+        assert len(sent["excitation"]) > 300, len(sent["excitation"])
+        assert sent["excitation"] <= sent["command"], sorted(sent["excitation"] - sent["command"])[:5]
         # a NaN carriage reading faults the composed controller to 0 N; nothing dies
+        answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
+                                     goal_timeout=100.0)
+        assert answer.accepted, answer.reason
         assert probe.spin_until(lambda: fake_carriage.get_subscription_count() >= 1, 10.0)
         reading = JointState(name=["carriage"], position=[math.nan])
         reading.header.stamp = probe.node.get_clock().now().to_msg()
