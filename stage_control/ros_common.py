@@ -4,8 +4,8 @@ Kept apart from the numerics: nothing here knows about friction or control.
 """
 from __future__ import annotations
 
-import json
 import gc
+import json
 import math
 import signal
 import sys
