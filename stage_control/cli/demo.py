@@ -1,8 +1,10 @@
 """``stage-demo``: the simulated nano stage settling under PID and reset PID, recorded and analysed.
 
 For each controller (PID, then reset PID for every ``--alphas`` value) it brings
-the simulated ``nano_stage`` up from rest (plant, encoders, controller and
-recorder as separate processes, lockstep), commands the same 1 um move through
+the simulated nano stage with the Fig. 3.8 friction model (preset
+``nano_stage_fig38``, shipped setup ``nano_stage_fig38_demo``) up from rest
+(plant, encoders and controller composed in one process, the recorder beside
+it, lockstep), commands the same 1 um move through
 the setpoint service, waits for the result, keeps the stage holding the setpoint
 until ``--hold`` seconds of stage time have passed since the move started (120 s,
 the span of Fig. 3.8, so that a controller that is in position once but keeps
@@ -11,7 +13,9 @@ hunting shows as such: the controller reports each exit from the band on
 Then it analyses the bags alone and prints both criteria per controller: the
 first in-position (``t_in``, what ``SUCCEEDED`` means) and settled for good
 (``t_s``: never left the band again up to the end of the hold), next to the
-in-process simulation of the same setup, and writes the plots.
+in-process simulation of the same setup (the preset the plant recorded in the
+bag), and writes the plots.  One start is one run: the Fig. 3.8 ranking is a
+claim about the median over varied starts, which ``stage-repeat`` measures.
 """
 from __future__ import annotations
 
@@ -26,8 +30,8 @@ from stage_control.cli.common import finite_float
 from stage_control.cli.session import BringupFailed, local_environment, stage_session
 
 TARGET_M = 1.0e-6
-#: shipped setup: nano_stage with a continuous recorder, so the bag keeps the held samples
-DEMO_SETUP = "nano_stage_demo"
+#: shipped setup: nano_stage_fig38 with a continuous recorder, so the bag keeps the held samples
+DEMO_SETUP = "nano_stage_fig38_demo"
 #: the hold ends at the last controlled sample at or before its end (s)
 HOLD_TOLERANCE_S = 0.01
 
@@ -87,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     bags.mkdir(parents=True)
     env = local_environment()
     runs = [("pid", None)] + [("reset_pid", alpha) for alpha in args.alphas]
-    print(f"stage-demo: nano_stage, {TARGET_M * 1e6:g} um move, band 10 nm, "
+    print(f"stage-demo: {_setup_preset()} ({DEMO_SETUP}), {TARGET_M * 1e6:g} um move, band 10 nm, "
           f"timeout {args.timeout:g} s, held to {args.hold:g} s; "
           f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}", flush=True)
     results = []
@@ -109,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
 def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int:
     """Analyse the bags, compare with the in-process simulation, write the plots."""
     from stage_control import analysis
+    from stage_control.interface import PLANT_NODE
     from stage_control.plotting import require_matplotlib
     from stage_control.simulation import build_scenario, simulate
     runs = analysis.load_runs(sorted(analysis.bag_folders([bags])),
@@ -129,7 +134,7 @@ def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int
         last = run.held if run.held and len(run.held["time"]) else run.state
         end_error = float(last["measured_carriage"][-1]) - summary["target_m"]
         span = float(last["time"][-1]) - float(run.state["time"][0])
-        scenario = build_scenario("nano_stage", strategy, alpha=alpha)
+        scenario = build_scenario(run.node_config(PLANT_NODE)["parameters"]["preset"], strategy, alpha=alpha)
         simulated = simulate(dataclasses.replace(scenario, duration=span)).metrics().settling_time_s
         label = strategy + ("" if alpha is None else f" alpha={alpha:g}")
         print(f"{label:<20} {result['code']:<10} {_seconds(summary['in_position_s']):>9} "
@@ -147,6 +152,15 @@ def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int
         print(f"plots: {len(written)} PNG files in {plots}/")
     print(f"bags:  {bags}/ (analyse again with: stage-analyze {bags} --plot {plots})")
     return 0
+
+
+def _setup_preset() -> str:
+    """The plant's preset in the demo's shipped setup."""
+    import yaml
+    from stage_control.bringup import resolve_config
+    document = yaml.safe_load(resolve_config(DEMO_SETUP).read_text())
+    return next(str(section["ros__parameters"]["preset"]) for key, section in document.items()
+                if str(key).rsplit("/", 1)[-1] == "plant")
 
 
 def _seconds(value) -> str:
