@@ -1,5 +1,8 @@
 """stage-repeat --nodes: the moves through real brought-up stages, one real bag per move, the report
-computed from the bags equal to the in-process report of the same seeded starts."""
+computed from the bags equal to the in-process report of the same seeded starts.
+
+The preset is the rough nano_stage_fig38, whose friction turns with the spindle: each start's
+orientation reaches the plant as its friction phase, and the bags' report reads it back."""
 from __future__ import annotations
 
 import json
@@ -10,9 +13,11 @@ import pytest
 from ros_helpers import fresh_domain, ros_env
 from stage_control import analysis
 from stage_control.cli import repeat
+from stage_sim.presets import get_preset
 
+PRESET = "nano_stage_fig38"
 CONTROLLERS = "pid,0.75"
-RUNS, SEED, DURATION_S = 2, 5, 1.5
+RUNS, SEED, DURATION_S = 2, 2, 1.5
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +27,7 @@ def through_nodes(tmp_path_factory):
     os.environ.update(ros_env(fresh_domain()))
     try:
         outcome = repeat.repeat_through_nodes(
-            "nano_stage", repeat.parse_controllers(CONTROLLERS), repeat.draw_starts(SEED, RUNS), 1.0e-6,
+            PRESET, repeat.parse_controllers(CONTROLLERS), repeat.draw_starts(SEED, RUNS), 1.0e-6,
             DURATION_S, 0.05, bags)
     finally:
         os.environ.clear()
@@ -37,9 +42,14 @@ def test_one_bag_per_move_each_from_its_own_start(through_nodes):
     runs = analysis.load_runs(folders, true_state=True)
     assert len(runs) == RUNS * 2                              # one goal per bag
     starts = repeat.draw_starts(SEED, RUNS)
+    law = get_preset(PRESET).plant.friction[0]
     for number, run in enumerate(runs):
-        offset = starts[number // 2][0]
+        offset, orientation = starts[number // 2]
         assert run.node_config("plant")["parameters"]["initial_position"] == offset
+        # the plant ran with its friction turned by the start's orientation: phase = lead / period x angle
+        phase = run.plant["friction"][0]["ripple_phase"]
+        assert phase == pytest.approx(orientation * repeat.SPINDLE_LEAD_M / law.ripple_period, abs=1e-15)
+        assert run.node_config("plant")["parameters"]["friction_motor.ripple_phase"] == phase
         assert run.goal["setpoint_m"] == pytest.approx(offset + 1.0e-6, abs=1e-15)
         # the plant really started there: its recorded true state at the move's first sample
         assert run.true_state.position[0, 1] == pytest.approx(offset, abs=1e-12)
@@ -47,16 +57,21 @@ def test_one_bag_per_move_each_from_its_own_start(through_nodes):
 
 def test_report_from_the_bags_equals_the_in_process_report(through_nodes):
     _, from_bags = through_nodes
-    in_process = repeat.repeat("nano_stage", repeat.parse_controllers(CONTROLLERS),
-                               repeat.draw_starts(SEED, RUNS), 1.0e-6, DURATION_S, 0.05)
+    starts = repeat.draw_starts(SEED, RUNS)
+    in_process = repeat.repeat(PRESET, repeat.parse_controllers(CONTROLLERS), starts, 1.0e-6, DURATION_S, 0.05)
     assert repeat.differences(from_bags, in_process) == []
     assert from_bags["controllers"] == in_process["controllers"]
-    for mine, theirs in zip(from_bags["runs"], in_process["runs"]):
+    for number, (mine, theirs) in enumerate(zip(from_bags["runs"], in_process["runs"])):
         assert mine["settling_time_s"] == theirs["settling_time_s"]       # to the sample
-    # not a comparison of two empty reports: reset PID settles, with a reset burst, PID does not
-    pid, reset = from_bags["controllers"]
-    assert pid["settled"] == 0 and reset["settled"] == RUNS
-    assert reset["consecutive_reset_episodes"] >= 1
+        assert mine["orientation_rad"] == pytest.approx(starts[number // 2][1], abs=1e-12)
+    # not a comparison of two empty reports: one start settles within the window, the other does not,
+    # and reset PID resets
+    assert [r["settling_time_s"] is None for r in from_bags["runs"]] == [True, True, False, False]
+    assert from_bags["runs"][1]["resets"] >= 1
+    # the orientation decides it: the same offsets with the spindle unturned give another report
+    unturned = repeat.repeat(PRESET, repeat.parse_controllers(CONTROLLERS), [(o, 0.0) for o, _ in starts],
+                             1.0e-6, DURATION_S, 0.05)
+    assert [r["settling_time_s"] for r in unturned["runs"]] != [r["settling_time_s"] for r in from_bags["runs"]]
 
 
 def test_cli_refuses_an_existing_bag_folder(tmp_path, capsys):

@@ -4,7 +4,8 @@ Each of ``--runs`` starts is drawn from a seeded generator as the thesis varies
 them: the carriage (and the motor with it) starts anywhere within 1 um, and the
 spindle orientation anywhere within 2 pi / 100 rad, which shifts the phase of a
 position-dependent friction level by ``orientation x lead / period`` (lead
-0.5 mm per turn, App. D.1; no effect when the preset's friction has no ripple).
+0.5 mm per turn, App. D.1; no effect, and ``null`` in the report, when the
+preset's friction has neither ripple nor roughness).
 Every controller makes the same move (``--step``, default 1 um) from every
 start, in process on the compiled kernel (one lane per controller, one kernel
 call per start), over ``--duration`` (120 s).
@@ -14,10 +15,13 @@ and controller it brings up a fresh stage (``stage-bringup`` of the preset's
 shipped setup, lockstep, the plant starting at the carriage offset, the clock
 running ``--duration`` s past the move's result), makes the move through the
 setpoint service, records it to its own bag under ``--bags`` and shuts the
-stage down.  The report is then computed from the bags alone and compared with
-the in-process run of the same starts (exit status 1 if any number differs).
-The spindle orientation has no plant parameter: it is written beside each bag
-(``start.json``), and presets whose friction depends on it are refused.
+stage down.  The start's spindle orientation reaches the plant as the phase of
+its position-dependent friction (parameter ``friction_<contact>.ripple_phase``,
+which the roughness profile shares with the ripple).  The report is then
+computed from the bags alone (the start from the plant's recorded initial
+position and friction phase) and compared with the in-process run of the same
+starts (exit status 1 if any number differs).  The default preset is
+``nano_stage_fig38``, the friction model that ranks the controllers as Fig. 3.8.
 
 Per controller it reports the settled-for-good time (last entry into the 10 nm
 band, held for the dwell to the end) as min / median / max over the settled
@@ -75,19 +79,37 @@ def draw_starts(seed: int, runs: int) -> list[tuple[float, float]]:
             for _ in range(runs)]
 
 
+def turns_with_spindle(preset) -> bool:
+    """Whether ``preset``'s friction depends on the spindle orientation (a ripple or a roughness)."""
+    return any(law is not None and law.is_position_dependent for law in preset.plant.friction)
+
+
+def oriented_phase(law, orientation: float) -> float:
+    """The phase (rad) of ``law``'s position-dependent levels with the spindle turned by
+    ``orientation`` (rad): one turn moves the carriage by SPINDLE_LEAD_M, so the phase of a
+    profile of period P moves by ``orientation * lead / P``."""
+    return (law.ripple_phase + orientation * SPINDLE_LEAD_M / law.ripple_period) % (2.0 * math.pi)
+
+
+def orientation_from_phase(law, phase: float) -> float:
+    """The orientation (rad) that turns ``law`` to ``phase``: the inverse of :func:`oriented_phase`,
+    within one period of the profile (2 pi P / lead rad, a full turn for a one-turn profile)."""
+    return ((phase - law.ripple_phase) % (2.0 * math.pi)) * law.ripple_period / SPINDLE_LEAD_M
+
+
 def oriented(preset, orientation: float):
     """``preset`` with its position-dependent friction (ripple and roughness, App. D) turned by
-    the spindle ``orientation`` (rad): one turn moves the carriage by SPINDLE_LEAD_M, so the
-    phase of a profile of period P moves by ``orientation * lead / P``."""
+    the spindle ``orientation`` (rad), see :func:`oriented_phase`."""
     laws = tuple(law if law is None or not law.is_position_dependent else dataclasses.replace(
-        law, ripple_phase=(law.ripple_phase + orientation * SPINDLE_LEAD_M / law.ripple_period)
-        % (2.0 * math.pi)) for law in preset.plant.friction)
+        law, ripple_phase=oriented_phase(law, orientation)) for law in preset.plant.friction)
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
 
 
-def run_outcome(lane: int, offset: float, orientation: float, time, measured_load, target: float,
+def run_outcome(lane: int, offset: float, orientation: float | None, time, measured_load, target: float,
                 band: float, dwell: float, reset_times, burst_gap: float) -> dict:
-    """One run's outcome from its samples: stage time (s, 0 at the move's start) and carriage readings (m)."""
+    """One run's outcome from its samples: stage time (s, 0 at the move's start) and carriage readings (m).
+
+    ``orientation`` is ``None`` for a preset whose friction does not turn with the spindle."""
     from stage_control.metrics import settling_time
     return {"controller": lane, "carriage_offset_m": offset, "orientation_rad": orientation,
             "settling_time_s": settling_time(time, np.asarray(measured_load) - target, 0.0, band, dwell),
@@ -133,6 +155,7 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
     time = np.arange(samples) * preset.sample_time
     lanes, dof = len(controllers), preset.plant.dof
     reset_code = EVENT_KINDS.index("reset")
+    turns = turns_with_spindle(preset)
     runs = []
     for offset, orientation in starts:
         setup = LoopSetup.from_preset(oriented(preset, orientation), np.full(samples, offset + step),
@@ -141,7 +164,7 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
                            np.zeros(lanes), record_every=1, workers=2)
         for lane in range(lanes):
             measured = result.signals[lane, :, 1]
-            run = run_outcome(lane, offset, orientation, time, measured, offset + step, base.band,
+            run = run_outcome(lane, offset, orientation if turns else None, time, measured, offset + step, base.band,
                               base.dwell, time[result.events[lane] == reset_code], burst_gap)
             if keep_errors:
                 run["error"] = measured - (offset + step)
@@ -152,14 +175,23 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
 # -- through the nodes, one recorded bag per move ------------------------------------------------
 #: wall seconds a move through the nodes may take per stage second (lockstep on a loaded machine)
 WALL_S_PER_STAGE_S = 20.0
-#: beside each move's bag: the spindle orientation (rad), which no node parameter holds
-START_FILE = "start.json"
+#: the recorded orientation may differ from the drawn one by the rounding of its phase (rad)
+ORIENTATION_TOLERANCE_RAD = 1.0e-12
 
 
-def node_setup(preset_name: str, offset: float, duration: float, path: Path) -> Path:
-    """The shipped setup of ``preset_name`` for one move from ``offset`` (m), written to ``path``.
+def _friction_parameter(dof: int, contact: int, field: str) -> str:
+    """The plant node's parameter of friction ``field`` on contact ``contact`` (msg_docs/parameters.md)."""
+    from stage_control import interface
+    return f"friction_{interface.JOINTS[-dof:][contact]}.{field}"
 
-    The plant starts at ``offset`` at rest; the goal times out after
+
+def node_setup(preset_name: str, offset: float, orientation: float, duration: float, path: Path) -> Path:
+    """The shipped setup of ``preset_name`` for one move from ``offset`` (m) with the spindle
+    turned by ``orientation`` (rad), written to ``path``.
+
+    The plant starts at ``offset`` at rest, each position-dependent contact
+    with its phase turned by the orientation (:func:`oriented_phase`, the
+    plant's ``friction_<contact>.ripple_phase``); the goal times out after
     ``duration`` s and a result in position keeps the lockstep clock running
     ``duration`` s more (``band_watch_time``), so every move covers at least
     ``duration`` s of stage time; the recorder writes one continuous bag.
@@ -167,6 +199,7 @@ def node_setup(preset_name: str, offset: float, duration: float, path: Path) -> 
     import yaml
     from stage_control import interface
     from stage_control.bringup import resolve_config
+    from stage_sim.presets import get_preset
     document = yaml.safe_load(resolve_config(preset_name).read_text()) or {}
     sections = {str(key).split("/")[-1]: key for key in document}
     for node in (interface.PLANT_NODE, interface.CONTROLLER_NODE, interface.RECORDER_NODE):
@@ -174,6 +207,11 @@ def node_setup(preset_name: str, offset: float, duration: float, path: Path) -> 
     parameters = {node: document[sections.get(node, f"/**/{node}")]["ros__parameters"]
                   for node in (interface.PLANT_NODE, interface.CONTROLLER_NODE, interface.RECORDER_NODE)}
     parameters[interface.PLANT_NODE]["initial_position"] = float(offset)
+    plant = get_preset(preset_name).plant
+    for contact, law in enumerate(plant.friction):
+        if law is not None and law.is_position_dependent:
+            parameters[interface.PLANT_NODE][_friction_parameter(plant.dof, contact, "ripple_phase")] = \
+                oriented_phase(law, orientation)
     parameters[interface.CONTROLLER_NODE].update(goal_timeout=float(duration), band_watch_time=float(duration))
     parameters[interface.RECORDER_NODE]["mode"] = "continuous"
     path.write_text(yaml.safe_dump(document, sort_keys=False))
@@ -214,11 +252,10 @@ def repeat_through_nodes(preset_name: str, controllers, starts, step: float, dur
     bags.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
         for index, (offset, orientation) in enumerate(starts):
-            params = node_setup(preset_name, offset, duration, Path(scratch) / f"start{index:03d}.yaml")
+            params = node_setup(preset_name, offset, orientation, duration, Path(scratch) / f"start{index:03d}.yaml")
             for lane, (strategy, alpha) in enumerate(controllers):
                 folder = bags / f"start{index:03d}_controller{lane:02d}"
                 folder.mkdir()
-                (folder / START_FILE).write_text(json.dumps({"orientation_rad": orientation}))
                 problem = move_through_nodes(params, folder, strategy, alpha, offset + step, duration, env)
                 if problem:
                     raise RuntimeError(f"start {index}, {strategy} alpha={alpha}: {problem}")
@@ -230,13 +267,16 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
     """The report of :func:`repeat` from the bags of :func:`repeat_through_nodes` alone.
 
     Per bag (one move): the controller from the goal, the start from the
-    plant's recorded ``initial_position``, the orientation from :data:`START_FILE`
-    beside the bag (0 if absent);
-    the move's samples and the held ones after its result, the first
+    plant's recorded ``initial_position`` and, for a preset whose friction turns
+    with the spindle, the orientation from the phase of the plant's recorded
+    friction (:func:`orientation_from_phase`); the move's samples and the held ones after its result, the first
     ``duration`` s of them; the resets where the recorded reset count grows.
     """
     from stage_control import analysis
     from stage_control.interface import PLANT_NODE
+    from stage_sim.presets import get_preset
+    laws = get_preset(preset_name).plant.friction
+    turning = next((j for j, law in enumerate(laws) if law is not None and law.is_position_dependent), None)
     folders = analysis.bag_folders(sorted(p for p in Path(bags).iterdir() if p.is_dir()))
     runs = []
     for run in analysis.load_runs(folders, true_state=False):
@@ -245,9 +285,13 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
         key = (strategy, None if alpha is None else float(alpha))
         if key not in controllers:
             raise ValueError(f"{run.bag}: controller {key} is not one of {controllers}")
-        start_file = Path(run.bag).parent / START_FILE
-        orientation = (float(json.loads(start_file.read_text())["orientation_rad"]) if start_file.is_file()
-                       else 0.0)
+        orientation = None
+        if turning is not None:
+            recorded = (run.plant.get("friction") or [])
+            if len(recorded) != len(laws) or not recorded[turning]:
+                raise ValueError(f"{run.bag}: the plant's friction is not recorded, or not that of "
+                                 f"preset {preset_name!r}")
+            orientation = orientation_from_phase(laws[turning], float(recorded[turning]["ripple_phase"]))
         offset = float(run.node_config(PLANT_NODE)["parameters"]["initial_position"])
         held = run.held if run.held else {name: np.empty(0) for name in run.state}
         series = {name: np.concatenate((run.state[name], held[name]))
@@ -275,14 +319,10 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
 def _nodes_problem(args) -> str:
     """Why ``--nodes`` cannot run these arguments, or ``""``."""
     from stage_control.bringup import resolve_config
-    from stage_sim.presets import get_preset
     try:
         resolve_config(args.preset)
     except FileNotFoundError as error:
         return f"--nodes: --preset={args.preset!r} has no shipped setup to bring up ({error})"
-    if any(law is not None and law.is_position_dependent for law in get_preset(args.preset).plant.friction):
-        return (f"--nodes: preset {args.preset!r} has position-dependent friction, and the plant node has no "
-                "parameter for the spindle orientation that varies it; use the in-process mode")
     if Path(args.bags).exists():
         return f"--bags={args.bags!r}: exists already; give a new folder"
     return ""
@@ -297,8 +337,11 @@ def differences(outcome: dict, other: dict) -> list[str]:
               "consecutive_reset_episodes")
     for number, (mine, theirs) in enumerate(zip(outcome["runs"], other["runs"])):
         for name in fields:
-            if mine[name] != theirs[name]:
-                out.append(f"run {number}: {name} {mine[name]!r} against {theirs[name]!r}")
+            a, b = mine[name], theirs[name]
+            same = a == b or (name == "orientation_rad" and a is not None and b is not None
+                              and abs(a - b) <= ORIENTATION_TOLERANCE_RAD)
+            if not same:
+                out.append(f"run {number}: {name} {a!r} against {b!r}")
     for mine, theirs in zip(outcome["controllers"], other["controllers"]):
         if mine != theirs:
             out.append(f"{_label(mine)}: summary {mine} against {theirs}")
@@ -353,7 +396,8 @@ def write_plot(outcome: dict, path: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="stage-repeat", description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="nano_stage", help="preset (default nano_stage)")
+    parser.add_argument("--preset", default="nano_stage_fig38",
+                        help="preset (default nano_stage_fig38, the Fig. 3.8 friction model)")
     parser.add_argument("--controllers", type=parse_controllers, default=parse_controllers(DEFAULT_CONTROLLERS),
                         help=f"'pid' and reset alphas, comma-separated (default {DEFAULT_CONTROLLERS})")
     parser.add_argument("--runs", type=int, default=8, help="starts per controller (default 8, Fig. 3.9)")
