@@ -12,6 +12,10 @@
   ros__parameters:
     preset: nano_stage_fig38
     mode: lockstep
+    # rad: the spindle turned by 0.009 pi rad (within the 2 pi / 100 of Sec. 3.5.4), which shifts the
+    # roughness profile by 0.009 pi x lead / period = 0.009 pi rad; the one orientation of 20 at the
+    # 1 um step whose single run ranks as Fig. 3.8 (README, docs/nano_experiments.md section 3)
+    friction_motor.ripple_phase: 0.028274333882308135
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage_fig38

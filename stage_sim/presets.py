@@ -271,9 +271,36 @@ def get_preset(name: str) -> Preset:
 #: plant fields a preset file may set (SI units), and the friction fields of one contact
 PRESET_FILE_PLANT_KEYS = ("masses", "stiffness", "damping", "ground_damping")
 PRESET_FILE_FRICTION_KEYS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
-                             "stribeck_shape", "asperity_stiffness", "asperity_damping")
+                             "stribeck_shape", "asperity_stiffness", "asperity_damping",
+                             "ripple_amplitude", "ripple_period", "ripple_phase",
+                             "roughness_amplitude", "roughness_wavelength_min", "roughness_wavelength_max",
+                             "roughness_harmonics", "roughness_seed")
+#: friction fields of a preset file that may be null (rigid contact) or must be whole numbers
+_NULLABLE_FRICTION_KEYS = ("static_neg", "coulomb_pos", "coulomb_neg", "asperity_stiffness")
+_INTEGER_FRICTION_KEYS = ("roughness_harmonics", "roughness_seed")
 #: controller model fields that follow a preset file's 2-mass plant when the base preset has them
 _MODEL_GAIN_KEYS = ("motor_mass", "coupling_stiffness", "coupling_damping", "plant_mass")
+
+
+def _friction_from_file(fields: dict) -> FrictionLaw:
+    """The friction law of a preset file's ``friction`` object (``ValueError`` naming the field and its range)."""
+    for key, value in fields.items():
+        if value is None and key in _NULLABLE_FRICTION_KEYS:
+            continue
+        if key in _INTEGER_FRICTION_KEYS:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
+                raise ValueError(f"preset file friction: {key}={value!r}: must be a whole number")
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"preset file friction: {key}={value!r}: must be a number (SI units)"
+                             + (" or null" if key in _NULLABLE_FRICTION_KEYS else ""))
+    if "static_pos" not in fields:
+        raise ValueError("preset file friction: static_pos (N) is required")
+    values = {k: (int(v) if k in _INTEGER_FRICTION_KEYS else v if v is None else float(v))
+              for k, v in fields.items()}
+    try:
+        return FrictionLaw(**values)
+    except ValueError as error:
+        raise ValueError(f"preset file friction: {error}") from None
 
 
 def load_preset_file(path) -> Preset:
@@ -282,8 +309,9 @@ def load_preset_file(path) -> Preset:
     The file (as written by ``stage-identify fit``) holds ``base`` (a preset
     name), optionally ``name``, ``plant`` (``masses`` in kg, ``stiffness`` N/m,
     ``damping`` and ``ground_damping`` N s/m), ``friction`` (one contact's
-    :class:`~stage_sim.friction.FrictionLaw` fields, replacing the base's
-    first contact, ``contact`` its mass index) and ``sources``.  The model
+    :class:`~stage_sim.friction.FrictionLaw` fields, the ripple and roughness
+    of App. D included, replacing the base's first contact, ``contact`` its
+    mass index) and ``sources``.  The model
     fields of the base's controller defaults (motor mass, coupling stiffness
     and damping, total mass) follow the new plant.  ``ValueError`` names the
     first bad field; nothing is registered globally.
@@ -313,6 +341,8 @@ def load_preset_file(path) -> Preset:
             plant_fields[key] = tuple(float(v) for v in plant_fields[key])
     friction = list(base.plant.friction)
     if "friction" in data:
+        if not isinstance(data["friction"], dict):
+            raise ValueError("preset file friction: needs an object of FrictionLaw fields")
         law_fields = dict(data["friction"])
         bad = set(law_fields) - set(PRESET_FILE_FRICTION_KEYS)
         if bad:
@@ -323,7 +353,7 @@ def load_preset_file(path) -> Preset:
         if not 0 <= contact < dof:
             raise ValueError(f"preset file contact={contact!r}: allowed range is [0, {dof - 1}]")
         friction = (friction + [None] * dof)[:dof]
-        friction[contact] = FrictionLaw(**law_fields)
+        friction[contact] = _friction_from_file(law_fields)
     try:
         plant = replace(base.plant, friction=tuple(friction), **plant_fields,
                         name=str(data.get("name", base.plant.name)))

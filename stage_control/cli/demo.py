@@ -13,8 +13,8 @@ hunting shows as such: the controller reports each exit from the band on
 Then it analyses the bags alone and prints both criteria per controller: the
 first in-position (``t_in``, what ``SUCCEEDED`` means) and settled for good
 (``t_s``: never left the band again up to the end of the hold), next to the
-in-process simulation of the same setup (the preset the plant recorded in the
-bag), and writes the plots.  One start is one run: the Fig. 3.8 ranking is a
+in-process simulation of the same setup (the preset, friction and start the
+plant recorded in the bag), and writes the plots.  One start is one run: the Fig. 3.8 ranking is a
 claim about the median over varied starts, which ``stage-repeat`` measures.
 """
 from __future__ import annotations
@@ -113,7 +113,6 @@ def main(argv: list[str] | None = None) -> int:
 def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int:
     """Analyse the bags, compare with the in-process simulation, write the plots."""
     from stage_control import analysis
-    from stage_control.interface import PLANT_NODE
     from stage_control.plotting import require_matplotlib
     from stage_control.simulation import build_scenario, simulate
     runs = analysis.load_runs(sorted(analysis.bag_folders([bags])),
@@ -134,7 +133,7 @@ def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int
         last = run.held if run.held and len(run.held["time"]) else run.state
         end_error = float(last["measured_carriage"][-1]) - summary["target_m"]
         span = float(last["time"][-1]) - float(run.state["time"][0])
-        scenario = build_scenario(run.node_config(PLANT_NODE)["parameters"]["preset"], strategy, alpha=alpha)
+        scenario = build_scenario(recorded_preset(run), strategy, alpha=alpha, target=TARGET_M)
         simulated = simulate(dataclasses.replace(scenario, duration=span)).metrics().settling_time_s
         label = strategy + ("" if alpha is None else f" alpha={alpha:g}")
         print(f"{label:<20} {result['code']:<10} {_seconds(summary['in_position_s']):>9} "
@@ -152,6 +151,19 @@ def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int
         print(f"plots: {len(written)} PNG files in {plots}/")
     print(f"bags:  {bags}/ (analyse again with: stage-analyze {bags} --plot {plots})")
     return 0
+
+
+def recorded_preset(run):
+    """The preset the plant of ``run`` ran: its preset with the friction laws and the start
+    position it recorded (the demo's setup turns the spindle by a ``ripple_phase``)."""
+    from stage_control.interface import PLANT_NODE
+    from stage_sim.friction import FrictionLaw
+    from stage_sim.presets import get_preset
+    recorded = run.node_config(PLANT_NODE)
+    preset = get_preset(recorded["parameters"]["preset"])
+    laws = tuple(None if law is None else FrictionLaw(**law) for law in recorded["plant"]["friction"])
+    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws),
+                               start=float(recorded["parameters"]["initial_position"]))
 
 
 def _setup_preset() -> str:
