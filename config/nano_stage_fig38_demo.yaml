@@ -12,10 +12,12 @@
   ros__parameters:
     preset: nano_stage_fig38
     mode: lockstep
-    # rad: the spindle turned by 0.009 pi rad (within the 2 pi / 100 of Sec. 3.5.4), which shifts the
-    # roughness profile by 0.009 pi x lead / period = 0.009 pi rad; the one orientation of 20 at the
-    # 1 um step whose single run ranks as Fig. 3.8 (README, docs/nano_experiments.md section 3)
-    friction_motor.ripple_phase: 0.028274333882308135
+    # rad: the spindle turned by 9/20 of 2 pi / 100 (Sec. 3.5.4), which shifts the roughness profile's
+    # phase by as much (lead = period = 0.5 mm). Of the 20 orientations 0, 1/20, ... 19/20 of 2 pi / 100
+    # at the 1 um step it is the one whose single run ranks as Fig. 3.8 (README, docs/nano_experiments.md
+    # section 3). Written to the last digit: a phase one rounding step away (...135) makes alpha = 1
+    # settle at 19.2 s instead of 5.2 s, so one run proves nothing; stage-repeat gives the medians.
+    friction_motor.ripple_phase: 0.02827433388230814
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage_fig38

@@ -32,6 +32,9 @@ def test_the_same_seed_gives_the_same_numbers_and_other_seeds_spread(capsys):
         assert summary["settled"] == len(mine) and summary["fraction_settled"] == len(mine) / 3
         if mine:
             assert summary["settling_min_s"] == min(mine) and summary["settling_max_s"] == max(mine)
+        # the median over every run counts an unsettled run as longer than any settled one
+        every = sorted(mine) + [math.inf] * (3 - len(mine))
+        assert summary["settling_median_all_s"] == (every[1] if math.isfinite(every[1]) else None)
 
 
 def test_starts_lie_within_the_thesis_spread():

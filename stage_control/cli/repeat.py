@@ -118,17 +118,22 @@ def run_outcome(lane: int, offset: float, orientation: float | None, time, measu
 
 
 def summarise(controllers, runs: list[dict]) -> list[dict]:
-    """Per controller: min / median / max settling over the settled runs, fraction settled, reset bursts."""
+    """Per controller: min / median / max settling over the settled runs, fraction settled, reset bursts,
+    and the median over all runs (an unsettled run counting as longer than any; ``None`` if the median
+    run did not settle): the statistic of the Fig. 3.8 ranking over a start set."""
     summaries = []
     for lane, (strategy, alpha) in enumerate(controllers):
         mine = [r for r in runs if r["controller"] == lane]
         times = [r["settling_time_s"] for r in mine if r["settling_time_s"] is not None]
+        every = statistics.median([math.inf if r["settling_time_s"] is None else r["settling_time_s"]
+                                   for r in mine]) if mine else math.inf
         summaries.append({
             "strategy": strategy, "alpha": alpha, "runs": len(mine), "settled": len(times),
             "fraction_settled": len(times) / len(mine) if mine else 0.0,
             "settling_min_s": min(times) if times else None,
             "settling_median_s": statistics.median(times) if times else None,
             "settling_max_s": max(times) if times else None,
+            "settling_median_all_s": every if math.isfinite(every) else None,
             "consecutive_reset_episodes": sum(r["consecutive_reset_episodes"] for r in mine)})
     return summaries
 
@@ -357,11 +362,14 @@ def table_rows(outcome: dict) -> list[str]:
     def seconds(value):
         return f"{value:9.2f}" if value is not None else f"{'-':>9}"
     rows = [f"{'controller':<20} {'settled':>8} {'min [s]':>9} {'median [s]':>10} {'max [s]':>9} "
-            f"{'reset bursts':>12}"]
+            f"{'median all [s]':>14} {'reset bursts':>12}"]
     for s in outcome["controllers"]:
         rows.append(f"{_label(s):<20} {str(s['settled']) + '/' + str(s['runs']):>8} "
                     f"{seconds(s['settling_min_s'])} {seconds(s['settling_median_s']):>10} "
-                    f"{seconds(s['settling_max_s'])} {s['consecutive_reset_episodes']:12d}")
+                    f"{seconds(s['settling_max_s'])} {seconds(s['settling_median_all_s']):>14} "
+                    f"{s['consecutive_reset_episodes']:12d}")
+    rows.append("min / median / max over the settled runs; median all: over every run, an unsettled one "
+                "counting as longer than any ('-': the median run did not settle)")
     return rows
 
 
