@@ -3,8 +3,12 @@ from __future__ import annotations
 
 import subprocess
 
+import yaml
+
 from ros_helpers import bin_path, fresh_domain, ros_env
 from stage_control import analysis, interface
+from stage_control.bringup import resolve_config
+from stage_control.cli import demo
 
 
 def test_the_demo_runs_each_controller_through_the_stage_and_reports_from_its_bags(tmp_path):
@@ -15,6 +19,11 @@ def test_the_demo_runs_each_controller_through_the_stage_and_reports_from_its_ba
     assert done.returncode == 0, (done.stdout, done.stderr)
     runs = analysis.load_runs([output / "bags"])
     assert [run.goal["strategy"] for run in runs] == ["pid", "reset_pid"]
+    # the Fig. 3.8 model, with the spindle orientation of the demo's setup reaching the plant
+    setup = yaml.safe_load(resolve_config(demo.DEMO_SETUP).read_text())["/**/plant"]["ros__parameters"]
+    for run in runs:
+        assert run.node_config("plant")["parameters"]["preset"] == "nano_stage_fig38"
+        assert run.plant["friction"][0]["ripple_phase"] == setup["friction_motor.ripple_phase"] > 0.0
     table = done.stdout[done.stdout.index("from the bags"):].splitlines()
     rows = {line.split()[0] + (" " + line.split()[1] if line.startswith("reset") else ""): line.split()
             for line in table if line.startswith(("pid ", "reset_pid "))}
