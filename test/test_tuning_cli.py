@@ -1,7 +1,8 @@
 """stage-tune on the nano stage with a seeded friction drift: tuned against fixed alphas on the same moves.
 
-The shipped nano_stage preset is used as it is (the Fig. 3.8 friction model was not found,
-docs/nano_experiments.md).  With the static level ramped from 1.0 to 1.1 times the preset's
+The shipped nano_stage preset is used as it is: on the Fig. 3.8 model (nano_stage_fig38) no alpha
+settles most moves within this 10 s window, so the cost is flat and there is nothing to tune
+(docs/tuning.md measures it).  With the static level ramped from 1.0 to 1.1 times the preset's
 over 240 moves, alpha = 0.3 hunts on the last moves while a plateau around 0.55-0.8 settles in
 about 2 s; the tuner starts at 0.3.  The fixed alphas and the tuned run's own moves are
 recomputed here with ``simulate`` (one scenario per move, its own reference, metrics and
@@ -87,6 +88,7 @@ def test_every_commanded_alpha_stays_in_bounds_and_the_plot_is_written(tmp_path,
     (["--rounds", "0"], "--rounds"),
     (["--level-end", "50"], "allowed range"),
     (["--tune", "ki", "--start", "ki=2e8"], "Assumption 1"),
+    (["--nodes", "--preset", "nano_stage_fig38"], "--config='nano_stage_demo' runs the plant preset"),
 ])
 def test_bad_arguments_exit_2_naming_the_field(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:

@@ -120,7 +120,8 @@ HOLD_TOLERANCE_S = 0.01
 
 
 def _move_parameters(base: dict, schedule, move: int, window: float) -> dict:
-    """The parameter file of one move: the move's start and friction level on the plant, the window on the controller."""
+    """The parameter file of one move: the move's start and friction level on the plant, the window on
+    the controller, the recorder in continuous mode."""
     from stage_control.tuning.uncertainty import varied_friction
     preset = schedule.preset
     start, level = float(schedule.starts()[move]), float(schedule.levels()[move])
@@ -136,6 +137,11 @@ def _move_parameters(base: dict, schedule, move: int, window: float) -> dict:
     controller = next(v for k, v in data.items() if k.rsplit("/", 1)[-1] == "controller")["ros__parameters"]
     controller["band_watch_time"] = float(window)
     controller["goal_timeout"] = float(window)
+    # one bag per bring-up with the held samples after the result, whatever the setup's recorder mode
+    recorder = next((v for k, v in data.items() if k.rsplit("/", 1)[-1] == "recorder"), None)
+    if recorder is None:
+        recorder = data.setdefault("/**/recorder", {"ros__parameters": {"use_sim_time": True}})
+    recorder["ros__parameters"]["mode"] = "continuous"
     return data
 
 
@@ -194,12 +200,19 @@ def _node_move(schedule, config, move: int, base: dict, folder, window: float, b
 
 
 def node_runner(schedule, config_name: str, record_dir: str, window: float, burst_gap: float):
-    """A runner for :func:`~stage_control.tuning.session.tune` that makes each move through the nodes."""
+    """A runner for :func:`~stage_control.tuning.session.tune` that makes each move through the nodes.
+
+    ``ValueError`` if the setup's plant runs another preset than the schedule's (the in-process
+    tuning and the nodes would then move different stages)."""
     import yaml
 
     from stage_control.bringup import resolve_config
     from stage_control.cli.session import local_environment
     base = yaml.safe_load(resolve_config(config_name).read_text())
+    plant = next((v.get("ros__parameters") or {} for k, v in base.items() if k.rsplit("/", 1)[-1] == "plant"), {})
+    if plant.get("preset", "nano_stage") != schedule.preset.name:
+        raise ValueError(f"--config={config_name!r} runs the plant preset {plant.get('preset', 'nano_stage')!r}, "
+                         f"not --preset={schedule.preset.name!r}; give a setup of that preset")
     env = local_environment()
 
     def run(configs, moves):
@@ -354,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
             runner = node_runner(schedule, args.config, args.record_dir, args.window, setup.cost.burst_gap_s)
         except FileNotFoundError as error:
             parser.error(f"--config: {error}")
+        except ValueError as error:
+            parser.error(str(error))
     else:
         runner = schedule_runner(schedule, setup.cost.burst_gap_s)
     result = tune(args.preset, setup, args.window, runner, report)
