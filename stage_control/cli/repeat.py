@@ -169,8 +169,8 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
                            np.zeros(lanes), record_every=1, workers=2)
         for lane in range(lanes):
             measured = result.signals[lane, :, 1]
-            run = run_outcome(lane, offset, orientation if turns else None, time, measured, offset + step, base.band,
-                              base.dwell, time[result.events[lane] == reset_code], burst_gap)
+            run = run_outcome(lane, offset, orientation if turns else None, time, measured, offset + step,
+                              base.band, base.dwell, time[result.events[lane] == reset_code], burst_gap)
             if keep_errors:
                 run["error"] = measured - (offset + step)
             runs.append(run)
@@ -257,7 +257,8 @@ def repeat_through_nodes(preset_name: str, controllers, starts, step: float, dur
     bags.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
         for index, (offset, orientation) in enumerate(starts):
-            params = node_setup(preset_name, offset, orientation, duration, Path(scratch) / f"start{index:03d}.yaml")
+            params = node_setup(preset_name, offset, orientation, duration,
+                                Path(scratch) / f"start{index:03d}.yaml")
             for lane, (strategy, alpha) in enumerate(controllers):
                 folder = bags / f"start{index:03d}_controller{lane:02d}"
                 folder.mkdir()
@@ -274,8 +275,9 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
     Per bag (one move): the controller from the goal, the start from the
     plant's recorded ``initial_position`` and, for a preset whose friction turns
     with the spindle, the orientation from the phase of the plant's recorded
-    friction (:func:`orientation_from_phase`); the move's samples and the held ones after its result, the first
-    ``duration`` s of them; the resets where the recorded reset count grows.
+    friction (:func:`orientation_from_phase`); the move's samples and the held
+    ones after its result, the first ``duration`` s of them; the resets where
+    the recorded reset count grows.
     """
     from stage_control import analysis
     from stage_control.interface import PLANT_NODE
@@ -292,7 +294,7 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
             raise ValueError(f"{run.bag}: controller {key} is not one of {controllers}")
         orientation = None
         if turning is not None:
-            recorded = (run.plant.get("friction") or [])
+            recorded = run.plant.get("friction") or []
             if len(recorded) != len(laws) or not recorded[turning]:
                 raise ValueError(f"{run.bag}: the plant's friction is not recorded, or not that of "
                                  f"preset {preset_name!r}")
