@@ -26,7 +26,7 @@
     eta1: 1.0           # N/s  (= ki * 10 nm)
     eta2: 1.0           # N
     friction_level: 57.5  # N: the preset's static level towards +x (used by the switched strategy)
-    output_limit: 188.49555921538757   # N: 2 A x 0.03 N m/A through a 2 mm spindle (estimate, presets.py)
+    output_limit: 188.49555921538757   # N: 15 mN m of motor torque through the 0.5 mm spindle (estimate, presets.py)
     antiwindup: conditional_integration
     saturation_timeout: 10.0            # s of stage time at the limit before a FAULT
     travel_margin: 1.0e-3               # m beyond [0, 0.04] before a FAULT

@@ -59,12 +59,11 @@ _ANTIWINDUP = "conditional_integration"
 _SINGLE_MASS_FORCE = {"output_limit": 10.0, "antiwindup": _ANTIWINDUP}
 _FLEXIBLE_FORCE = {"output_limit": 100.0, "antiwindup": _ANTIWINDUP}
 
-# nano_stage actuator estimate (Sec. 2.2.1 gives the relations, not the numbers): a small DC
-# motor drives the spindle; the force on the motor side is u = I K_T / i with i = lead / (2 pi).
-_NANO_TORQUE_CONSTANT = 0.03     # N m/A, K_T of a small DC motor (assumed)
-_NANO_PEAK_CURRENT = 2.0         # A, peak current of its amplifier (assumed)
-_NANO_SPINDLE_LEAD = 2.0e-3      # m per revolution (assumed)
-_NANO_FORCE_LIMIT = _NANO_PEAK_CURRENT * _NANO_TORQUE_CONSTANT * 2.0 * math.pi / _NANO_SPINDLE_LEAD
+# nano_stage actuator estimate (Sec. 2.2.1 gives the relations, not the limit): the motor's torque
+# T = I K_T reaches the motor side as the force u = T / i, with i = pitch / (2 pi) (Table A.1).
+_NANO_MOTOR_TORQUE_LIMIT = 0.015  # N m: I_max K_T of the Maxon RE25 and its amplifier (assumed)
+NANO_SPINDLE_PITCH_M = 5.0e-4     # carriage travel per spindle turn (Table A.1, App. D.1)
+_NANO_FORCE_LIMIT = _NANO_MOTOR_TORQUE_LIMIT * 2.0 * math.pi / NANO_SPINDLE_PITCH_M
 
 _SINGLE_MASS_GAINS = {
     # Sec. 3.4.1: kp = 18 N/m, ki = 40 N/(m s), kd = 2.5 N s/m, alpha = 1, eta1 = 1e-8.
@@ -207,14 +206,17 @@ PRESETS: dict[str, Preset] = {
                  "encoders": "motor 100 nm, carriage 1 nm (Sec. 2.1)",
                  "output_limit": "estimate, 188.5 N with conditional integration. Sec. 2.2.1 relates "
                                  "the amplifier command to the force, V_com = (u + d_s) i / (g_m K_T), "
-                                 "u = I K_T / i, without numbers. Assumed: a small DC motor with "
-                                 "K_T = 0.03 N m/A, an amplifier peak current of 2 A and a spindle "
-                                 "lead of 2 mm (i = lead / 2 pi = 3.18e-4 m/rad), so u_max = "
-                                 "2 A x 0.03 N m/A / 3.18e-4 m = 188.5 N. Check: the motor-side mass "
-                                 "m1 = 171 kg of Table 2.3 is then a rotor-plus-spindle inertia of "
-                                 "m1 i^2 = 1.7e-5 kg m^2, that of a small DC motor. The 1 um move "
-                                 "peaks at about 10 N; with d_f1 = 20000 N s/m the saturated stage "
-                                 "moves at most 188.5 / 20000 = 9.4 mm/s",
+                                 "u = I K_T / i, and Table A.1 gives the spindle pitch, 0.5 mm, so "
+                                 "i = 7.96e-5 m/rad; the thesis gives no current limit or torque "
+                                 "constant. Assumed: the Maxon RE25 of Sec. 2.1 with its amplifier "
+                                 "limited to a motor torque I_max K_T = 15 mN m (for example 0.6 A at "
+                                 "a torque constant of about 25 mN m/A, below the motor's continuous "
+                                 "rating), so u_max = 0.015 N m / 7.96e-5 m = 188.5 N. Check: the "
+                                 "motor-side mass m1 = 171 kg of Table 2.3 is a rotor inertia of "
+                                 "m1 i^2 = 1.08e-6 kg m^2, the motor inertia of Table A.1 "
+                                 "(1.05e-6 kg m^2). The 1 um move peaks at about 10 N without "
+                                 "friction; with d_f1 = 20000 N s/m the saturated stage moves at most "
+                                 "188.5 / 20000 = 9.4 mm/s",
                  "gains": "Sec. 3.5.1",
                  "reference": "step: the thesis moves at 1 mm/s (Sec. 3.5), which covers the 1 um of "
                               "Fig. 3.9 in 1 ms, one sample at 1 kHz, so the move is a step at this "

@@ -90,9 +90,9 @@ def test_every_preset_has_a_force_limit_with_anti_windup():
             assert 0.0 < gains["output_limit"] < math.inf, (preset.name, strategy)
             assert gains["antiwindup"] != "none", (preset.name, strategy)
         assert "output_limit" in preset.sources, preset.name
-    # nano: u = I K_T / i with I = 2 A, K_T = 0.03 N m/A, i = 2 mm / (2 pi)
+    # nano: u = I K_T / i with I K_T = 15 mN m and i = 0.5 mm / (2 pi) (Table A.1)
     assert PRESETS["nano_stage"].gains("pid")["output_limit"] == pytest.approx(
-        2.0 * 0.03 / (2.0e-3 / (2.0 * math.pi)))
+        0.015 / (5.0e-4 / (2.0 * math.pi)))
 
 
 def test_the_nano_move_settles_as_without_a_limit():

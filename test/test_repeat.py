@@ -73,3 +73,8 @@ def test_the_spindle_orientation_turns_ripple_and_roughness_alike():
         assert turned.level_scale(x) == pytest.approx(law.level_scale(x + d), rel=1e-9)
     flat = get_preset("nano_stage")
     assert repeat.oriented(flat, 0.05) == flat   # nothing position-dependent: nothing turns
+
+
+def test_the_spindle_lead_is_the_presets_pitch():
+    from stage_sim.presets import NANO_SPINDLE_PITCH_M
+    assert repeat.SPINDLE_LEAD_M == NANO_SPINDLE_PITCH_M

@@ -47,7 +47,9 @@ from stage_control.cli.common import finite_float, json_safe, plotting_refused
 from stage_control.cli.session import BringupFailed, local_environment, stage_session
 from stage_control.metrics import consecutive_reset_episodes
 
-SPINDLE_LEAD_M = 5.0e-4                  # carriage travel per spindle turn (App. D.1)
+#: carriage travel per spindle turn (Table A.1, App. D.1): presets.NANO_SPINDLE_PITCH_M, written
+#: out so that the command line starts without the compiled kernels (a test keeps them equal)
+SPINDLE_LEAD_M = 5.0e-4
 CARRIAGE_SPREAD_M = 1.0e-6               # Sec. 3.5.4
 ORIENTATION_SPREAD_RAD = 2.0 * math.pi / 100.0
 DEFAULT_CONTROLLERS = "pid,0,0.25,0.5,0.75"   # Fig. 3.9
