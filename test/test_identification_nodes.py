@@ -4,19 +4,20 @@ One bring-up with the recorder runs, in this order: three constant-velocity runs
 upwards, a force ramp up and one down (breakaway), three constant-velocity runs
 downwards, a 6 s noise experiment at 0.1 mm/s under PD (Sec. 2.3.1) and a 3 s multisine
 (six periods of 0.5 s).  The
-bags are then analysed by the ``stage-identify`` console script.  Lengths are
-chosen for the ~200 lockstep samples/s of the one-process-per-node stage on the
-shared machine: about 14 s of stage time in all.  (The in-process tests of
-test_identification.py use the full 40 s record of Table 2.2.)
+bags are then analysed by the ``stage-identify`` console script.  The stage runs as
+``stage-bringup`` starts it by default (loop and recorder composed in one process,
+lockstep): about 14 s of stage time in all, kept short for the shared machine.  (The
+in-process tests of test_identification.py use the full 40 s record of Table 2.2.)
 """
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 
 import pytest
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start_nodes, stop
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
 from stage_control import interface
 from stage_sim.presets import get_preset
 
@@ -37,7 +38,7 @@ def bags(tmp_path_factory):
     root = tmp_path_factory.mktemp("identification")
     folders = {name: root / name for name in ("cv", "ramps", "noise", "multisine")}
     domain = fresh_domain()
-    nodes = start_nodes(domain, record_dir=root / "all")
+    stage = start([bin_path("stage-bringup"), "--record-dir", str(root / "all")], domain)
     probe = RosProbe(domain, "identification_test")
     from stage_control.client import StageClient
     client = StageClient(probe.node, executor=probe.executor)
@@ -85,8 +86,9 @@ def bags(tmp_path_factory):
             experiment_velocity=1e-4)
     finally:
         probe.close()
-        outputs = {name: stop(process) for name, process in nodes.items()}
-    assert all(code == 0 for code, _, _ in outputs.values()), outputs
+        code, out, err = stop(stage, signal.SIGTERM, timeout=30.0)  # recorder drained, bags closed
+    assert code == 0, err
+    assert "composed in one process" in out, out
     for name, goal_ids in answers.items():
         folders[name].mkdir()
         for goal_id in goal_ids:
