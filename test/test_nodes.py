@@ -20,28 +20,26 @@ from stage_control.simulation import build_scenario, simulate
 @pytest.fixture(scope="module")
 def stage():
     domain = fresh_domain()
-    # one process per node: the test probe keeps up with that pace and sees (almost) every
-    # state; the composed stage, about three times faster, has its own tests (test_compose.py)
+    # one process per node (the composed stage has its own tests, test_compose.py)
     bringup = start([bin_path("stage-bringup"), "--no-record", "--no-compose"], domain)
     probe = RosProbe(domain)
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
     from stage_control.client import StageClient
     states: dict[int, list[float]] = {}
-    controller_states: list[list[float]] = []
-    qos = interface.stream_qos()
+    # the reader's history holds a whole move (1 ms samples): DDS queues the states while
+    # the test's executor lags behind the lockstep loop on a loaded machine
+    deep = QoSProfile(depth=20000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
     probe.node.create_subscription(
         JointState, f"/stage/{interface.TRUE_STATE}",
         lambda m: states.__setitem__(round((m.header.stamp.sec + m.header.stamp.nanosec * 1e-9) / 1e-3),
-                                     list(m.position)), qos)
-    probe.node.create_subscription(Float64MultiArray, f"/stage/{interface.CONTROLLER_STATE}",
-                                   lambda m: controller_states.append(list(m.data)), qos)
+                                     list(m.position)), deep)
     client = StageClient(probe.node, executor=probe.executor)
     assert client.wait_for_server(30.0), stop(bringup)
     # the plant re-sends its state while idle: the first one received proves the match
     assert probe.spin_until(lambda: states, 30.0)
     assert wait_until(lambda: bringup.poll() is None, 1.0)
-    yield {"client": client, "states": states, "controller_states": controller_states,
+    yield {"client": client, "states": states,
            "probe": probe, "bringup": bringup, "domain": domain}
     probe.close()
     code, out, err = stop(bringup)
@@ -77,14 +75,17 @@ def test_lockstep_run_reproduces_the_in_process_simulation(stage):
 
 def test_every_strategy_runs_through_the_client(stage):
     codes = {}
-    for strategy, extra in (("pd", {}), ("pid", {}), ("switched", {"pd_kp": 1.0e7, "pd_kd": 2.0e3}),
-                            ("damped_reset", {"alpha": 1.0, "kd_motor": 2.0e3}),
-                            ("reset_pid", {"alpha": 1.0})):
-        _, result = _move(stage, 2.0e-6, strategy=strategy, goal_timeout=3.0, **extra)
+    # 2 um steps up and down in turn; goal time-outs in stage seconds: the linear laws hunt on
+    # the nano stage and end in TIMEOUT whatever its length, reset PID (alpha = 1) settles in 2 s
+    for strategy, target, timeout, extra in (
+            ("reset_pid", 2.0e-6, 3.0, {"alpha": 1.0}), ("pd", 0.0, 1.0, {}), ("pid", 2.0e-6, 1.0, {}),
+            ("switched", 0.0, 1.0, {"pd_kp": 1.0e7, "pd_kd": 2.0e3}),
+            ("damped_reset", 2.0e-6, 1.0, {"alpha": 1.0, "kd_motor": 2.0e3})):
+        _, result = _move(stage, target, strategy=strategy, goal_timeout=timeout, **extra)
         assert result["strategy"] == strategy
         assert {"settling_time_s", "final_error_m", "overshoot_m", "resets"} <= set(result), result
         codes[strategy] = result["code"]
-        _move(stage, 0.0, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
+    _move(stage, 0.0, strategy="reset_pid", alpha=1.0, goal_timeout=3.0)
     assert codes["reset_pid"] == interface.SUCCEEDED
     assert set(codes.values()) <= {interface.SUCCEEDED, interface.TIMEOUT}
 
@@ -145,14 +146,16 @@ def test_a_new_goal_preempts_and_cancel_cancels(stage):
 
 
 def test_stage_move_cli_exit_codes(stage):
-    env_domain = stage["domain"]
     from ros_helpers import ros_env
-    run = lambda *args: subprocess.run([bin_path("stage-move"), *args], env=ros_env(env_domain),
-                                       capture_output=True, text=True, timeout=120)
-    done = run("1e-6", "--strategy", "reset_pid", "--alpha", "1", "--wait", "--json")
-    assert done.returncode == 0, done.stderr
-    assert json.loads(done.stdout.strip().splitlines()[-1])["code"] == interface.SUCCEEDED
-    refused = run("1.0")
-    assert refused.returncode == 1 and "setpoint" in refused.stdout
-    bad = run("1e-6", "--alpha", "2")
-    assert bad.returncode == 2 and "--alpha" in bad.stderr and "[0, 1]" in bad.stderr
+    # three users at once: a refused request does not disturb the move that runs
+    processes = [subprocess.Popen([bin_path("stage-move"), *args], env=ros_env(stage["domain"]),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for args in (("1e-6", "--strategy", "reset_pid", "--alpha", "1", "--wait", "--json"),
+                              ("1.0",), ("1e-6", "--alpha", "2"))]
+    outputs = [process.communicate(timeout=120) for process in processes]
+    (done, out, err), (refused, refused_out, _), (bad, _, bad_err) = [
+        (process.returncode, *output) for process, output in zip(processes, outputs)]
+    assert done == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["code"] == interface.SUCCEEDED
+    assert refused == 1 and "setpoint" in refused_out
+    assert bad == 2 and "--alpha" in bad_err and "[0, 1]" in bad_err
