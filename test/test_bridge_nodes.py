@@ -223,17 +223,17 @@ MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
 
 @pytest.fixture(scope="module")
 def simulated_runs():
-    """The same moves on the simulator nodes (plant, two encoders, controller; lockstep).
+    """The same moves on the simulator nodes (plant, two encoders, controller; lockstep),
+    composed in one process as ``stage-bringup`` starts them by default.
 
     Lockstep, not realtime: on this loaded machine the realtime simulator stage stalls for
     seconds at a time while its plant keeps applying the held force, and then diverges (the
     encoder nodes die on an infinite position), so it cannot serve as a reference.  Lockstep
     runs the same nodes with the same physics, deterministically.
     """
-    from ros_helpers import start_nodes
     from stage_control.client import StageClient
     domain = fresh_domain()
-    processes = start_nodes(domain, "nano_stage", namespace=NS)
+    stage = start([bin_path("stage-bringup"), "nano_stage", "--no-record", "--namespace", NS], domain)
     watcher = Watcher(domain, "simulated_probe", readings=False)
     client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     try:
@@ -241,8 +241,8 @@ def simulated_runs():
         return [_moves_one(client, target)[0] for target in MOVES]
     finally:
         watcher.close()
-        for process in processes.values():
-            stop(process)
+        code, _, err = stop(stage)
+        assert code == 0, err
 
 
 def _moves_one(client, target, attempts: int = 3) -> list[dict]:
