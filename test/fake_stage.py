@@ -216,7 +216,7 @@ def main(argv=None) -> int:
     print("published " + json.dumps(counts), flush=True)
     try:
         deadline = time.monotonic() + args.linger
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and rclpy.ok():   # rclpy's SIGTERM handler ends it
             time.sleep(0.05)
     except KeyboardInterrupt:
         pass
