@@ -73,6 +73,15 @@ def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) ->
     return process.returncode, out, err
 
 
+def stop_all(processes: dict, sig=signal.SIGINT, timeout: float = 10.0) -> dict:
+    """:func:`stop` for every process of ``{name: Popen}`` at once: all are signalled first, so
+    their shut-downs overlap; ``{name: (code, stdout, stderr)}``."""
+    for process in processes.values():
+        if process.poll() is None:
+            process.send_signal(sig)
+    return {name: stop(process, sig, timeout) for name, process in processes.items()}
+
+
 def wait_until(predicate, timeout: float, poll: float = 0.05) -> bool:
     """Poll ``predicate`` until it holds or ``timeout`` s pass."""
     deadline = time.monotonic() + timeout
@@ -128,6 +137,22 @@ def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namesp
             extra = ["-p", "wait_for_recorder:=true"]
         processes[name] = start(bringup.node_command(target, namespace, params, extra), domain, cwd=cwd)
     return processes
+
+
+def start_composed(domain: int, config: str = "nano_stage", record_dir=None, namespace="/stage",
+                   extra=()) -> subprocess.Popen:
+    """Start plant, encoders and controller (and with ``record_dir`` the recorder) in one
+    ``stage_container`` process, as the bring-up composes a lockstep stage; ``extra``: more
+    ``--ros-args`` (a ``-p`` reaches every node of the process, each takes what it declares)."""
+    from stage_control import bringup
+    names = [name for name, _ in bringup.NODES]
+    args = list(extra)
+    if record_dir is not None:
+        names.append(bringup.RECORDER[0])
+        args += ["-p", "wait_for_recorder:=true", "-p", f"output_dir:={record_dir}"]
+    return start([bin_path("stage_container"), "--nodes", ",".join(names), "--ros-args", "-r",
+                  f"__ns:={namespace}", "--params-file", str(bringup.resolve_config(config)), *args],
+                 domain)
 
 
 def recording_client(domain: int, name: str, timeout: float = 40.0):

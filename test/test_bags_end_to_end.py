@@ -7,7 +7,7 @@ import signal
 import numpy as np
 import pytest
 
-from ros_helpers import fresh_domain, recording_client, start_nodes, stop, wait_until
+from ros_helpers import fresh_domain, recording_client, start_nodes, stop_all, wait_until
 from stage_control import analysis, interface
 from stage_control.simulation import build_scenario, simulate
 
@@ -25,7 +25,7 @@ def test_analysis_of_a_recorded_run_equals_the_in_process_simulation(tmp_path):
         assert result["code"] == interface.SUCCEEDED
     finally:
         probe.close()
-        outputs = {name: stop(process) for name, process in nodes.items()}
+        outputs = stop_all(nodes)
     assert all(code == 0 for code, _, _ in outputs.values()), outputs
     runs = analysis.load_runs([tmp_path / "bags"])
     assert [run.goal_id for run in runs] == [answer.goal_id]
@@ -60,8 +60,7 @@ def test_killing_the_recorder_and_the_plant_mid_run_leaves_a_readable_bag(tmp_pa
                                       for n in (interface.RECORDER_NODE, interface.PLANT_NODE)), 10.0)
     finally:
         probe.close()
-        for process in nodes.values():
-            stop(process)
+        stop_all(nodes)
     runs = analysis.load_runs([tmp_path / "bags"])
     assert len(runs) == 1 and runs[0].result is None  # the result was never recorded
     time = runs[0].state["time"]

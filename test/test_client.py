@@ -11,7 +11,7 @@ import subprocess
 
 import pytest
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start_nodes, stop
+from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start_nodes, stop, stop_all
 from stage_control import interface
 
 NS = "/stage"
@@ -38,8 +38,7 @@ def stage():
     finally:
         forger.destroy_node()
         probe.close()
-        for process in processes.values():
-            stop(process)
+        stop_all(processes)
 
 
 def _forge(stage, topic: str, qos=None):

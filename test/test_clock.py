@@ -1,7 +1,7 @@
 """Two simulated stages in one domain: each plant warns about the other's /clock, unless remapped."""
 from __future__ import annotations
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop_all
 
 
 def _plants(domain, remap_clock: bool = False):
@@ -34,8 +34,7 @@ def test_a_second_clock_publisher_is_reported_by_both_plants():
     try:
         seen = _statuses(domain, lambda seen: all(_clock_publishers(s) == "2" for s in seen.values()))
     finally:
-        for plant in plants:
-            stop(plant)
+        stop_all(dict(enumerate(plants)))
     assert set(seen) == {"/stageA/plant", "/stageB/plant"}
     for status in seen.values():
         assert "2 publishers on /clock" in status.message, status.message
@@ -48,8 +47,7 @@ def test_a_clock_remapped_per_stage_is_not_reported():
         # both plants have seen each other's (remapped) clock topic once the other is discovered
         seen = _statuses(domain, lambda seen: all(s.values for s in seen.values()), seconds=30.0)
     finally:
-        for plant in plants:
-            stop(plant)
+        stop_all(dict(enumerate(plants)))
     assert set(seen) == {"/stageA/plant", "/stageB/plant"}
     for status in seen.values():
         assert _clock_publishers(status) == "1" and "publishers" not in status.message, status

@@ -3,7 +3,7 @@
 The first part checks the pure core (config ranges, the finite-command rule of
 pid.py, stage_control/safety.py, the presets' force limits) against numbers
 worked out here.  The second part drives a live lockstep nano stage (plant, two
-encoders and the controller, one process each, on their own domain) the way a
+encoders and the controller composed in one process, on their own domain) the way a
 user or a hostile publisher would, and watches the topics.
 """
 from __future__ import annotations
@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from ros_helpers import RosProbe, fresh_domain, start, stop
+from ros_helpers import RosProbe, fresh_domain, start_composed, stop
 from stage_control import interface
 from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample, make_controller
 from stage_control.controllers.config import RANGES
@@ -127,15 +127,9 @@ def stage():
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
     from std_srvs.srv import SetBool
-    from stage_control import bringup
     from stage_control.client import StageClient
     domain = fresh_domain()
-    params = bringup.resolve_config("nano_stage")
-    processes = {}
-    for name, target in bringup.NODES:
-        extra = (["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"]
-                 if name == interface.CONTROLLER_NODE else [])
-        processes[name] = start(bringup.node_command(target, NS, params, extra), domain)
+    container = start_composed(domain, extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
     probe = RosProbe(domain, "safety_probe")
     node, qos = probe.node, interface.stream_qos()
     seen = {"commands": [], "states": [], "diagnostics": [], "goals": []}
@@ -155,7 +149,7 @@ def stage():
     node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, on_diagnostics, 10)
     controller = f"{NS}/{interface.CONTROLLER_NODE}"
     stage = {
-        "probe": probe, "processes": processes, "seen": seen,
+        "probe": probe, "container": container, "seen": seen,
         "client": StageClient(node, executor=probe.executor),
         "get": node.create_client(GetParameters, f"{controller}/get_parameters"),
         "set": node.create_client(SetParametersAtomically, f"{controller}/set_parameters_atomically"),
@@ -169,8 +163,7 @@ def stage():
         yield stage
     finally:
         probe.close()
-        for process in processes.values():
-            stop(process)
+        stop(container)
 
 
 def _call(stage, client, request, timeout=10.0):
@@ -195,7 +188,7 @@ def _set(stage, **values):
 
 
 def _controller_alive(stage) -> bool:
-    return stage["processes"][interface.CONTROLLER_NODE].poll() is None
+    return stage["container"].poll() is None
 
 
 def _diagnostic_value(status, key):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from ros_helpers import RosProbe, fresh_domain, start_nodes, stop
+from ros_helpers import RosProbe, fresh_domain, start_composed, stop
 from stage_control import interface
 
 NS = "/stage"
@@ -21,7 +21,7 @@ def stage():
     from std_msgs.msg import Float64MultiArray, String
     from stage_control.ros_common import parse_json
     domain = fresh_domain()
-    processes = start_nodes(domain)
+    stage = start_composed(domain)
     probe = RosProbe(domain, "move_settings_probe")
     goals, results, states = [], [], []
     probe.node.create_subscription(String, f"{NS}/{interface.GOAL}",
@@ -34,8 +34,7 @@ def stage():
         yield {"probe": probe, "goals": goals, "results": results, "states": states}
     finally:
         probe.close()
-        for process in processes.values():
-            stop(process)
+        stop(stage)
 
 
 def _service(probe, service_type, suffix):

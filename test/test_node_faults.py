@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, stop_all, wait_until
 from stage_control import interface
 
 NS = "/stage"
@@ -76,10 +76,10 @@ def realtime():
         yield stage
     finally:
         probe.close()
-        for name, process in processes.items():
+        for process in processes.values():
             if process.poll() is None:
                 os.kill(process.pid, signal.SIGCONT)  # in case a test left it stopped
-            stop(process)
+        stop_all(processes)
 
 
 def _restart_carriage_encoder(stage) -> None:

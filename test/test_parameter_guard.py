@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, stop_all
 
 NS = "/stage"
 NODES = {"plant": "plant_node", "motor_encoder": "motor_encoder_node",
@@ -30,8 +30,7 @@ def stage(tmp_path_factory):
         yield processes, probe
     finally:
         probe.close()
-        for process in processes.values():
-            stop(process)
+        stop_all(processes)
 
 
 def _call(probe, service_type, name, request, timeout=20.0):
