@@ -7,14 +7,15 @@ import signal
 import numpy as np
 import pytest
 
-from ros_helpers import fresh_domain, recording_client, start_nodes, stop_all, wait_until
+from ros_helpers import (fresh_domain, recording_client, start_composed, start_nodes, stop,
+                         stop_all, wait_until)
 from stage_control import analysis, interface
 from stage_control.simulation import build_scenario, simulate
 
 
 def test_analysis_of_a_recorded_run_equals_the_in_process_simulation(tmp_path):
     domain = fresh_domain()
-    nodes = start_nodes(domain, record_dir=tmp_path / "bags")
+    stage = start_composed(domain, record_dir=tmp_path / "bags")
     probe, client = recording_client(domain, "bag_test_client")
     try:
         scenario = build_scenario("nano_stage", "reset_pid", alpha=1.0)
@@ -25,8 +26,8 @@ def test_analysis_of_a_recorded_run_equals_the_in_process_simulation(tmp_path):
         assert result["code"] == interface.SUCCEEDED
     finally:
         probe.close()
-        outputs = stop_all(nodes)
-    assert all(code == 0 for code, _, _ in outputs.values()), outputs
+        code, _, err = stop(stage)
+    assert code == 0, err
     runs = analysis.load_runs([tmp_path / "bags"])
     assert [run.goal_id for run in runs] == [answer.goal_id]
     run = runs[0]
