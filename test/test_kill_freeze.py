@@ -27,7 +27,7 @@ from stage_control import bringup as bringup_module, interface
 NS = "/stage"
 STALL_TIMEOUT = 1.0        # s, plant parameter in these tests
 RECORDER_TIMEOUT = 4.0     # s, plant parameter in these tests (> stall_timeout + a starved recorder)
-HEARTBEAT = 5.0            # s, the bring-up's default --heartbeat-timeout
+HEARTBEAT = 2.5            # s, the bring-up's --heartbeat-timeout in these tests (default 5 s)
 SLACK = 8.0                # s a loaded 2-core machine may add to any reaction
 
 
@@ -50,7 +50,7 @@ class Stage:
         from stage_control.client import StageClient
         # one process per node: each is frozen and killed on its own
         self.process = start([bin_path("stage-bringup"), str(config), "--no-compose", "--record-dir",
-                              str(record_dir)], domain)
+                              str(record_dir), "--heartbeat-timeout", str(HEARTBEAT)], domain)
         self.err: list[tuple[float, str]] = []
         self.out: list[str] = []
         threading.Thread(target=self._read_err, daemon=True).start()
