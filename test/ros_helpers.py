@@ -21,26 +21,41 @@ _DOMAINS = list(range(150, 230))
 random.Random(os.getpid() ^ int(time.time())).shuffle(_DOMAINS)
 
 
-#: one lock file per domain, held while this test session lives: test runs of several
-#: worktrees on one machine then never share a domain (their nodes would hear each other)
+#: one lock file per domain, held while the test module that took it runs: test runs of
+#: several worktrees on one machine then never share a domain (their nodes would hear each other)
 _LOCK_DIR = Path(os.environ.get("TMPDIR", "/tmp")) / "stage_control_test_domains"
-_held_locks = []
+_held_locks: list[tuple[int, object]] = []    # (domain, locked file), in the order taken
 
 
 def fresh_domain() -> int:
     """A domain id not used by any other fixture of this session nor by another test run here."""
     _LOCK_DIR.mkdir(exist_ok=True)
-    while _DOMAINS:
+    for _ in range(len(_DOMAINS)):
         domain = _DOMAINS.pop()
         lock = open(_LOCK_DIR / f"{domain}.lock", "w")
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            lock.close()   # another test run on this machine has it
+            lock.close()   # another test run on this machine has it: try it again last
+            _DOMAINS.insert(0, domain)
             continue
-        _held_locks.append(lock)
+        _held_locks.append((domain, lock))
         return domain
     raise RuntimeError("no free test domain left in 150-229")
+
+
+def domains_held() -> int:
+    """How many domains this session holds (a mark for :func:`release_domains`)."""
+    return len(_held_locks)
+
+
+def release_domains(mark: int) -> None:
+    """Unlock the domains taken since ``domains_held()`` returned ``mark`` (their processes
+    have ended); they are taken again only after every other free domain."""
+    while len(_held_locks) > mark:
+        domain, lock = _held_locks.pop()
+        lock.close()
+        _DOMAINS.insert(0, domain)
 
 
 def ros_env(domain: int, **extra) -> dict:
