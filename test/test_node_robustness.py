@@ -216,9 +216,9 @@ def _wait_accounted(plant, count: int) -> None:
 
 def _publish_commands(plant, messages) -> None:
     """In groups below the plant's subscription depth (100), each counted before the next."""
-    for first in range(0, len(messages), 50):
+    for first in range(0, len(messages), 90):
         before = _accounted(plant)
-        group = messages[first:first + 50]
+        group = messages[first:first + 90]
         for message in group:
             plant["command"].publish(message)
         _wait_accounted(plant, before + len(group))
