@@ -17,6 +17,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+#: Fast DDS profile of every test process: a short participant announcement period
+DISCOVERY_PROFILE = Path(__file__).with_name("fastdds_discovery.xml")
 _DOMAINS = list(range(150, 230))
 random.Random(os.getpid() ^ int(time.time())).shuffle(_DOMAINS)
 
@@ -62,10 +64,14 @@ def ros_env(domain: int, **extra) -> dict:
     """Environment of a node process on an isolated, localhost-only domain.
 
     Fast DDS is limited to UDP on loopback: the tests SIGKILL nodes on purpose, and a killed
-    process leaves its shared-memory segments and port locks behind in /dev/shm.
+    process leaves its shared-memory segments and port locks behind in /dev/shm.  Its
+    participants announce themselves every 0.3 s instead of 3 s (``DISCOVERY_PROFILE``):
+    processes started together, as a bring-up starts its nodes, are otherwise often seen
+    only at the next announcement.
     """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1", **extra)
+               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", FASTRTPS_DEFAULT_PROFILES_FILE=str(DISCOVERY_PROFILE),
+               PYTHONUNBUFFERED="1", **extra)
     env.pop("ROS_LOCALHOST_ONLY", None)
     return env
 
