@@ -102,16 +102,18 @@ def test_noise_experiment_gives_resonance_stiffness_and_damping(bags, tmp_path):
     truth = fit.linear_plant(fit.parameter_values(NANO.plant))
     # start far from the truth: k 1.5x, d 0.5x
     start = f"stiffness={1.5 * truth.stiffness},damping={0.5 * truth.damping}"
-    summary = _identify("frf", str(bags["noise"]), "--start", start, "--plot", str(tmp_path / "plots"))
+    # ``fit`` is ``frf`` (the same summary and plots) that also writes the fitted preset;
+    # ``frf`` alone runs on the multisine below
+    preset_file = tmp_path / "fitted.json"
+    summary = _identify("fit", str(bags["noise"]), "--start", start, "--plot", str(tmp_path / "plots"),
+                        "--output", str(preset_file))
     assert summary["method"] == "three_point"
     assert abs(summary["resonance_hz"] / fit.resonance_hz(truth) - 1.0) < 0.03
     assert abs(summary["k_fit"] / truth.stiffness - 1.0) < 0.10
     assert abs(summary["d_fit"] / truth.damping - 1.0) < 0.30
     assert summary["coherence_min_near_resonance"] > 0.9
     assert (tmp_path / "plots" / "frf_bode.png").stat().st_size > 0
-    preset_file = tmp_path / "fitted.json"
-    written = _identify("fit", str(bags["noise"]), "--start", start, "--output", str(preset_file))
-    assert written["preset_file"] == str(preset_file)
+    assert summary["preset_file"] == str(preset_file)
     simulated = subprocess.run([bin_path("stage-simulate"), "--preset-file", str(preset_file),
                                 "--duration", "1", "--json"], capture_output=True, text=True, timeout=120)
     assert simulated.returncode == 0, simulated.stderr
