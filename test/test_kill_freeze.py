@@ -27,7 +27,8 @@ from stage_control import bringup as bringup_module, interface
 NS = "/stage"
 STALL_TIMEOUT = 1.0        # s, plant parameter in these tests
 RECORDER_TIMEOUT = 4.0     # s, plant parameter in these tests (> stall_timeout + a starved recorder)
-HEARTBEAT = 2.5            # s, the bring-up's --heartbeat-timeout in these tests (default 5 s)
+HEARTBEAT = 2.5            # s, the bring-up's --heartbeat-timeout in these tests (default 5 s;
+                           # bench/fault_reactions.py measures with the default)
 SLACK = 8.0                # s a loaded 2-core machine may add to any reaction
 
 
@@ -45,12 +46,14 @@ def _config(tmp_path: Path, name: str, plant: dict) -> Path:
 class Stage:
     """A bring-up process, its node pids, a probe with a client and the /diagnostics it saw."""
 
-    def __init__(self, domain: int, config: Path, record_dir: Path) -> None:
+    def __init__(self, domain: int, config: Path, record_dir: Path,
+                 heartbeat: float = bringup_module.HEARTBEAT_TIMEOUT_S) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from stage_control.client import StageClient
+        self.heartbeat = heartbeat   # s, the bring-up's --heartbeat-timeout
         # one process per node: each is frozen and killed on its own
         self.process = start([bin_path("stage-bringup"), str(config), "--no-compose", "--record-dir",
-                              str(record_dir), "--heartbeat-timeout", str(HEARTBEAT)], domain)
+                              str(record_dir), "--heartbeat-timeout", str(heartbeat)], domain)
         self.err: list[tuple[float, str]] = []
         self.out: list[str] = []
         threading.Thread(target=self._read_err, daemon=True).start()
@@ -107,7 +110,7 @@ class Stage:
         """The bring-up names ``node`` silent: a report after ``frozen_at``, or one from the
         heartbeat before it (a starved node) that no "reports again" has taken back."""
         def silent() -> bool:
-            lines = [line for t, line in self.err if t >= frozen_at - HEARTBEAT
+            lines = [line for t, line in self.err if t >= frozen_at - self.heartbeat
                      and (f"/{node} silent on" in line or f"/{node} reports again" in line)]
             return bool(lines) and "silent on" in lines[-1]
         return self.probe.spin_until(silent, timeout)
@@ -167,7 +170,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
     record_dir = tmp_path / "bags"
     config = _config(tmp_path, "nano_stage", {"stall_timeout": STALL_TIMEOUT,
                                              "recorder_timeout": RECORDER_TIMEOUT})
-    stage = Stage(fresh_domain(), config, record_dir)
+    stage = Stage(fresh_domain(), config, record_dir, HEARTBEAT)
     try:
         assert stage.up(), "the stage did not come up"
         goal_id = _long_move(stage)
@@ -269,7 +272,8 @@ def _realtime_move(stage: Stage):
 
 def test_realtime_freeze_and_kill(tmp_path):
     record_dir = tmp_path / "bags"
-    stage = Stage(fresh_domain(), bringup_module.resolve_config("nano_stage_realtime"), record_dir)
+    stage = Stage(fresh_domain(), bringup_module.resolve_config("nano_stage_realtime"), record_dir,
+                  HEARTBEAT)
     try:
         assert stage.up(), "the stage did not come up"
         answer = _realtime_move(stage)
