@@ -365,17 +365,17 @@ def _bags(folder: Path) -> list[str]:
 
 
 def _publish_counted(recorder, by_topic: dict, node: str = "recorder") -> None:
-    """Publish ``{topic: texts}`` in rounds of at most 8 per topic, so the recorder's latched
+    """Publish ``{topic: texts}`` in rounds of at most 9 per topic, so the recorder's latched
     subscriptions (depth 10) cannot overflow; a round is complete once the recorder's
     ``received`` count on /diagnostics says so."""
     from std_msgs.msg import String
     d = recorder["diagnostics"]
     rounds = max(len(texts) for texts in by_topic.values())
-    for first in range(0, rounds, 8):
+    for first in range(0, rounds, 9):
         received = d.value(node, "received")
         sent = 0
         for topic, texts in by_topic.items():
-            for text in texts[first:first + 8]:
+            for text in texts[first:first + 9]:
                 recorder["publishers"][topic].publish(String(data=text))
                 sent += 1
         assert recorder["probe"].spin_until(
