@@ -377,16 +377,22 @@ class TestChain:
             os.kill(controller.pid, signal.SIGCONT)
 
 
-@pytest.mark.parametrize("arguments, named", [
-    (["--loss-rate", "2"], "--loss-rate"),
-    (["--watchdog-periods", "0"], "--watchdog-periods"),
-    (["--port", "70000"], "--port"),
-    (["--bind", "10.1.2.3"], "--allow-non-loopback"),
-    (["--torque-constant", "nan"], "--torque-constant"),
-])
-def test_emulator_refuses_bad_options_naming_them(arguments, named):
+def test_emulator_refuses_bad_options_naming_them():
     import subprocess
-    done = subprocess.run([bin_path("stage-target-emulator"), *arguments], capture_output=True,
-                          text=True, timeout=60)
-    assert done.returncode == 2, done
-    assert named in done.stderr, done.stderr
+    refusals = {"--loss-rate": ["--loss-rate", "2"], "--watchdog-periods": ["--watchdog-periods", "0"],
+                "--port": ["--port", "70000"], "--allow-non-loopback": ["--bind", "10.1.2.3"],
+                "--torque-constant": ["--torque-constant", "nan"]}
+    # started together, each its own process
+    runs = {named: subprocess.Popen([bin_path("stage-target-emulator"), *arguments],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for named, arguments in refusals.items()}
+    try:
+        for named, run in runs.items():
+            _, err = run.communicate(timeout=60)
+            assert run.returncode == 2, (named, run.returncode, err)
+            assert named in err, (named, err)
+    finally:
+        for run in runs.values():
+            if run.poll() is None:   # it took the bad option and runs: end it
+                run.kill()
+                run.communicate()
