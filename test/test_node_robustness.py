@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, stop_all, wait_until
 from stage_control import interface
 from stage_sim.presets import PRESETS
 
@@ -60,12 +60,26 @@ def _node(executable: str, domain: int, *params: str, cwd=None):
     return start(args, domain, cwd=cwd)
 
 
+@pytest.fixture(scope="module")
+def started(tmp_path_factory):
+    """The processes of the encoder, plant and recorder fixtures, started together so that
+    their start-ups overlap, each on its own domain: ``{name: (domain, process)}``."""
+    cwd = tmp_path_factory.mktemp("recorder")
+    domains = {name: fresh_domain() for name in ("encoder", "plant", "recorder")}
+    processes = {"encoder": _node("carriage_encoder_node", domains["encoder"], "noise_std:=0.0"),
+                 "plant": _node("plant_node", domains["plant"], "preset:=nano_stage", "mode:=lockstep"),
+                 "recorder": _recorder(domains["recorder"], cwd)}
+    try:
+        yield {name: (domains[name], process) for name, process in processes.items()} | {"cwd": cwd}
+    finally:   # each fixture stops its own; what is left of an unused one
+        stop_all({name: process for name, process in processes.items() if process.poll() is None})
+
+
 # -- encoder ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def encoder():
+def encoder(started):
     from sensor_msgs.msg import JointState
-    domain = fresh_domain()
-    process = _node("carriage_encoder_node", domain, "noise_std:=0.0")
+    domain, process = started["encoder"]
     probe = RosProbe(domain, "encoder_probe")
     diagnostics = Diagnostics(probe)
     readings: list[tuple[int, int, float]] = []
@@ -152,12 +166,11 @@ def test_encoder_measures_exactly_the_valid_states(encoder, drawn):
 
 # -- plant (lockstep) ---------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def plant():
+def plant(started):
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
-    domain = fresh_domain()
-    process = _node("plant_node", domain, "preset:=nano_stage", "mode:=lockstep")
+    domain, process = started["plant"]
     probe = RosProbe(domain, "plant_probe")
     diagnostics = Diagnostics(probe)
     states: list = []
@@ -338,11 +351,10 @@ LATCHED_TOPICS = (interface.GOAL, interface.RESULT, interface.RUN_CONFIG)
 
 
 @pytest.fixture(scope="module")
-def recorder(tmp_path_factory):
+def recorder(started):
     from std_msgs.msg import String
-    domain = fresh_domain()
-    cwd = tmp_path_factory.mktemp("recorder")
-    process = _recorder(domain, cwd)
+    domain, process = started["recorder"]
+    cwd = started["cwd"]
     probe = RosProbe(domain, "recorder_probe")
     diagnostics = Diagnostics(probe)
     publishers = {topic: probe.node.create_publisher(
@@ -487,7 +499,8 @@ def test_bringup_starts_its_nodes_localhost_only_by_default():
         def find_children() -> bool:
             children[:] = [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
                            and _parent(p) == bringup.pid]
-            return len(children) == 4
+            # a child shows the bring-up's command line and environment until it has exec'd
+            return len(children) == 4 and all(b"--ros-args" in _cmdline(pid) for pid in children)
         assert wait_until(find_children, 30.0), children
         for pid in children:
             environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
@@ -495,6 +508,13 @@ def test_bringup_starts_its_nodes_localhost_only_by_default():
     finally:
         os.killpg(bringup.pid, signals.SIGINT)
         stop(bringup, timeout=20.0)
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def _parent(proc: Path) -> int:
