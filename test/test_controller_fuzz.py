@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ros_helpers import RosProbe, fresh_domain, start, stop
+from ros_helpers import RosProbe, fresh_domain, start, stop, wait_until
 from stage_control import interface
 
 NS = "/stage"
@@ -55,8 +55,17 @@ def controller():
     try:
         assert probe.spin_until(lambda: all(handles[k].service_is_ready()
                                             for k in ("get", "list", "set", "atomic", "cancel")), 30.0)
-        names = _call(handles, "list", ListParameters.Request()).result.names
-        handles["names"] = sorted(names)
+        # "ready" means the controller's request reader is matched; its answer reaches us only
+        # once it has matched our reply reader too: ask until the first answer comes
+        answered = []
+
+        def ask() -> bool:
+            future = handles["list"].call_async(ListParameters.Request())
+            probe.spin_until(future.done, 2.0)
+            answered[:] = [future.result()] if future.done() else []
+            return bool(answered)
+        assert wait_until(ask, 30.0, poll=0.0), f"list: no answer, node alive: {process.poll() is None}"
+        handles["names"] = sorted(answered[0].result.names)
         yield handles
     finally:
         probe.close()
