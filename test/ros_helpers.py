@@ -17,40 +17,61 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+#: Fast DDS profile of every test process: a short participant announcement period
+DISCOVERY_PROFILE = Path(__file__).with_name("fastdds_discovery.xml")
 _DOMAINS = list(range(150, 230))
 random.Random(os.getpid() ^ int(time.time())).shuffle(_DOMAINS)
 
 
-#: one lock file per domain, held while this test session lives: test runs of several
-#: worktrees on one machine then never share a domain (their nodes would hear each other)
+#: one lock file per domain, held while the test module that took it runs: test runs of
+#: several worktrees on one machine then never share a domain (their nodes would hear each other)
 _LOCK_DIR = Path(os.environ.get("TMPDIR", "/tmp")) / "stage_control_test_domains"
-_held_locks = []
+_held_locks: list[tuple[int, object]] = []    # (domain, locked file), in the order taken
 
 
 def fresh_domain() -> int:
     """A domain id not used by any other fixture of this session nor by another test run here."""
     _LOCK_DIR.mkdir(exist_ok=True)
-    while _DOMAINS:
+    for _ in range(len(_DOMAINS)):
         domain = _DOMAINS.pop()
         lock = open(_LOCK_DIR / f"{domain}.lock", "w")
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            lock.close()   # another test run on this machine has it
+            lock.close()   # another test run on this machine has it: try it again last
+            _DOMAINS.insert(0, domain)
             continue
-        _held_locks.append(lock)
+        _held_locks.append((domain, lock))
         return domain
     raise RuntimeError("no free test domain left in 150-229")
+
+
+def domains_held() -> int:
+    """How many domains this session holds (a mark for :func:`release_domains`)."""
+    return len(_held_locks)
+
+
+def release_domains(mark: int) -> None:
+    """Unlock the domains taken since ``domains_held()`` returned ``mark`` (their processes
+    have ended); they are taken again only after every other free domain."""
+    while len(_held_locks) > mark:
+        domain, lock = _held_locks.pop()
+        lock.close()
+        _DOMAINS.insert(0, domain)
 
 
 def ros_env(domain: int, **extra) -> dict:
     """Environment of a node process on an isolated, localhost-only domain.
 
     Fast DDS is limited to UDP on loopback: the tests SIGKILL nodes on purpose, and a killed
-    process leaves its shared-memory segments and port locks behind in /dev/shm.
+    process leaves its shared-memory segments and port locks behind in /dev/shm.  Its
+    participants announce themselves every 0.3 s instead of 3 s (``DISCOVERY_PROFILE``):
+    processes started together, as a bring-up starts its nodes, are otherwise often seen
+    only at the next announcement.
     """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1", **extra)
+               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", FASTRTPS_DEFAULT_PROFILES_FILE=str(DISCOVERY_PROFILE),
+               PYTHONUNBUFFERED="1", **extra)
     env.pop("ROS_LOCALHOST_ONLY", None)
     return env
 
@@ -71,6 +92,15 @@ def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) ->
         os.killpg(process.pid, signal.SIGKILL)
         out, err = process.communicate()
     return process.returncode, out, err
+
+
+def stop_all(processes: dict, sig=signal.SIGINT, timeout: float = 10.0) -> dict:
+    """:func:`stop` for every process of ``{name: Popen}`` at once: all are signalled first, so
+    their shut-downs overlap; ``{name: (code, stdout, stderr)}``."""
+    for process in processes.values():
+        if process.poll() is None:
+            process.send_signal(sig)
+    return {name: stop(process, sig, timeout) for name, process in processes.items()}
 
 
 def wait_until(predicate, timeout: float, poll: float = 0.05) -> bool:
@@ -128,6 +158,22 @@ def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namesp
             extra = ["-p", "wait_for_recorder:=true"]
         processes[name] = start(bringup.node_command(target, namespace, params, extra), domain, cwd=cwd)
     return processes
+
+
+def start_composed(domain: int, config: str = "nano_stage", record_dir=None, namespace="/stage",
+                   extra=()) -> subprocess.Popen:
+    """Start plant, encoders and controller (and with ``record_dir`` the recorder) in one
+    ``stage_container`` process, as the bring-up composes a lockstep stage; ``extra``: more
+    ``--ros-args`` (a ``-p`` reaches every node of the process, each takes what it declares)."""
+    from stage_control import bringup
+    names = [name for name, _ in bringup.NODES]
+    args = list(extra)
+    if record_dir is not None:
+        names.append(bringup.RECORDER[0])
+        args += ["-p", "wait_for_recorder:=true", "-p", f"output_dir:={record_dir}"]
+    return start([bin_path("stage_container"), "--nodes", ",".join(names), "--ros-args", "-r",
+                  f"__ns:={namespace}", "--params-file", str(bringup.resolve_config(config)), *args],
+                 domain)
 
 
 def recording_client(domain: int, name: str, timeout: float = 40.0):

@@ -223,17 +223,17 @@ MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
 
 @pytest.fixture(scope="module")
 def simulated_runs():
-    """The same moves on the simulator nodes (plant, two encoders, controller; lockstep).
+    """The same moves on the simulator nodes (plant, two encoders, controller; lockstep),
+    composed in one process as ``stage-bringup`` starts them by default.
 
     Lockstep, not realtime: on this loaded machine the realtime simulator stage stalls for
     seconds at a time while its plant keeps applying the held force, and then diverges (the
     encoder nodes die on an infinite position), so it cannot serve as a reference.  Lockstep
     runs the same nodes with the same physics, deterministically.
     """
-    from ros_helpers import start_nodes
     from stage_control.client import StageClient
     domain = fresh_domain()
-    processes = start_nodes(domain, "nano_stage", namespace=NS)
+    stage = start([bin_path("stage-bringup"), "nano_stage", "--no-record", "--namespace", NS], domain)
     watcher = Watcher(domain, "simulated_probe", readings=False)
     client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     try:
@@ -241,8 +241,8 @@ def simulated_runs():
         return [_moves_one(client, target)[0] for target in MOVES]
     finally:
         watcher.close()
-        for process in processes.values():
-            stop(process)
+        code, _, err = stop(stage)
+        assert code == 0, err
 
 
 def _moves_one(client, target, attempts: int = 3) -> list[dict]:
@@ -377,16 +377,22 @@ class TestChain:
             os.kill(controller.pid, signal.SIGCONT)
 
 
-@pytest.mark.parametrize("arguments, named", [
-    (["--loss-rate", "2"], "--loss-rate"),
-    (["--watchdog-periods", "0"], "--watchdog-periods"),
-    (["--port", "70000"], "--port"),
-    (["--bind", "10.1.2.3"], "--allow-non-loopback"),
-    (["--torque-constant", "nan"], "--torque-constant"),
-])
-def test_emulator_refuses_bad_options_naming_them(arguments, named):
+def test_emulator_refuses_bad_options_naming_them():
     import subprocess
-    done = subprocess.run([bin_path("stage-target-emulator"), *arguments], capture_output=True,
-                          text=True, timeout=60)
-    assert done.returncode == 2, done
-    assert named in done.stderr, done.stderr
+    refusals = {"--loss-rate": ["--loss-rate", "2"], "--watchdog-periods": ["--watchdog-periods", "0"],
+                "--port": ["--port", "70000"], "--allow-non-loopback": ["--bind", "10.1.2.3"],
+                "--torque-constant": ["--torque-constant", "nan"]}
+    # started together, each its own process
+    runs = {named: subprocess.Popen([bin_path("stage-target-emulator"), *arguments],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for named, arguments in refusals.items()}
+    try:
+        for named, run in runs.items():
+            _, err = run.communicate(timeout=60)
+            assert run.returncode == 2, (named, run.returncode, err)
+            assert named in err, (named, err)
+    finally:
+        for run in runs.values():
+            if run.poll() is None:   # it took the bad option and runs: end it
+                run.kill()
+                run.communicate()
