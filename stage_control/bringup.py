@@ -90,15 +90,24 @@ def node_command(target: str, namespace: str, params_file: Path, extra: list[str
             "--params-file", str(params_file), *extra]
 
 
+def node_parameters(document: dict, node: str) -> dict | None:
+    """The ``ros__parameters`` of ``node`` in a parameter file's ``document``, from its section
+    under any namespace (``/**/plant``, ``/stage/plant``, ...); created empty when the section
+    has none, so that a caller can write to it; ``None`` when there is no section."""
+    for key, section in document.items():
+        if str(key).rsplit("/", 1)[-1] == node and isinstance(section, dict):
+            if not isinstance(section.get("ros__parameters"), dict):
+                section["ros__parameters"] = {}
+            return section["ros__parameters"]
+    return None
+
+
 def plant_mode(params_file: Path) -> str:
     """The plant's ``mode`` in a parameter file (``lockstep`` when the file does not set it)."""
     import yaml
     with open(params_file, encoding="utf-8") as stream:
         document = yaml.safe_load(stream) or {}
-    for key, section in document.items():
-        if str(key).split("/")[-1] == interface.PLANT_NODE and isinstance(section, dict):
-            return str((section.get("ros__parameters") or {}).get("mode", "lockstep"))
-    return "lockstep"
+    return str((node_parameters(document, interface.PLANT_NODE) or {}).get("mode", "lockstep"))
 
 
 def container_command(names, namespace: str, params_file: Path, extra: list[str],

@@ -667,7 +667,7 @@ class ControllerNode(StageNode):
         realtime the exact stamp of the carriage reading (the plant's tick time), so that the
         plant can tell a late answer."""
         return (interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
-                else tuple(self._carriage_stamp))
+                else self._carriage_stamp)
 
     def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
         phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None else "idle")

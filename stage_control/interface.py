@@ -43,6 +43,12 @@ RECORDER_NODE = "recorder"
 #: joint names of TRUE_STATE; effort = [applied force on the motor, total friction force of all contacts]
 JOINTS = ("motor", "carriage")
 
+
+def friction_parameter(joint: str, field: str) -> str:
+    """The plant node's parameter of friction ``field`` on the contact at ``joint`` (one of
+    ``JOINTS[-dof:]``; msg_docs/parameters.md), e.g. ``friction_motor.ripple_phase``."""
+    return f"friction_{joint}.{field}"
+
 #: entries of CONTROLLER_STATE, in order (units in msg_docs/topics.md)
 STATE_FIELDS = (
     "time",                 # s, sample time

@@ -211,12 +211,12 @@ class PlantNode(StageNode):
         """The friction law of the contact on ``name`` with parameter overrides ``friction_<name>.*``."""
         if law is None:
             return None
-        prefix = f"friction_{name}."
-        values = {field: declare(self, prefix + field, float(getattr(law, field)),
+        values = {field: declare(self, interface.friction_parameter(name, field), float(getattr(law, field)),
                                  f"{name} friction {field} (SI, see stage_sim/friction.py)",
                                  low=None if field == "ripple_phase" else 0.0, read_only=True)
                   for field in FRICTION_FIELDS}
-        asperity = declare(self, prefix + "asperity_stiffness", float(law.asperity_stiffness or 0.0),
+        asperity = declare(self, interface.friction_parameter(name, "asperity_stiffness"),
+                           float(law.asperity_stiffness or 0.0),
                            f"{name} micro-slip asperity stiffness (N/m), 0 = rigid contact", low=0.0,
                            read_only=True)
         return FrictionLaw(asperity_stiffness=asperity or None, **values)

@@ -169,10 +169,9 @@ def recorded_preset(run):
 def _setup_preset() -> str:
     """The plant's preset in the demo's shipped setup."""
     import yaml
-    from stage_control.bringup import resolve_config
-    document = yaml.safe_load(resolve_config(DEMO_SETUP).read_text())
-    return next(str(section["ros__parameters"]["preset"]) for key, section in document.items()
-                if str(key).rsplit("/", 1)[-1] == "plant")
+    from stage_control.bringup import node_parameters, resolve_config
+    from stage_control.interface import PLANT_NODE
+    return str(node_parameters(yaml.safe_load(resolve_config(DEMO_SETUP).read_text()), PLANT_NODE)["preset"])
 
 
 def _seconds(value) -> str:

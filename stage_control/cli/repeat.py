@@ -186,12 +186,6 @@ WALL_S_PER_STAGE_S = 20.0
 ORIENTATION_TOLERANCE_RAD = 1.0e-12
 
 
-def _friction_parameter(dof: int, contact: int, field: str) -> str:
-    """The plant node's parameter of friction ``field`` on contact ``contact`` (msg_docs/parameters.md)."""
-    from stage_control import interface
-    return f"friction_{interface.JOINTS[-dof:][contact]}.{field}"
-
-
 def node_setup(preset_name: str, offset: float, orientation: float, duration: float, path: Path) -> Path:
     """The shipped setup of ``preset_name`` for one move from ``offset`` (m) with the spindle
     turned by ``orientation`` (rad), written to ``path``.
@@ -205,19 +199,20 @@ def node_setup(preset_name: str, offset: float, orientation: float, duration: fl
     """
     import yaml
     from stage_control import interface
-    from stage_control.bringup import resolve_config
+    from stage_control.bringup import node_parameters, resolve_config
     from stage_sim.presets import get_preset
     document = yaml.safe_load(resolve_config(preset_name).read_text()) or {}
-    sections = {str(key).split("/")[-1]: key for key in document}
+    parameters = {}
     for node in (interface.PLANT_NODE, interface.CONTROLLER_NODE, interface.RECORDER_NODE):
-        document.setdefault(sections.get(node, f"/**/{node}"), {}).setdefault("ros__parameters", {})
-    parameters = {node: document[sections.get(node, f"/**/{node}")]["ros__parameters"]
-                  for node in (interface.PLANT_NODE, interface.CONTROLLER_NODE, interface.RECORDER_NODE)}
+        found = node_parameters(document, node)
+        parameters[node] = found if found is not None else \
+            document.setdefault(f"/**/{node}", {}).setdefault("ros__parameters", {})
     parameters[interface.PLANT_NODE]["initial_position"] = float(offset)
     plant = get_preset(preset_name).plant
     for contact, law in enumerate(plant.friction):
         if law is not None and law.is_position_dependent:
-            parameters[interface.PLANT_NODE][_friction_parameter(plant.dof, contact, "ripple_phase")] = \
+            joint = interface.JOINTS[-plant.dof:][contact]
+            parameters[interface.PLANT_NODE][interface.friction_parameter(joint, "ripple_phase")] = \
                 oriented_phase(law, orientation)
     parameters[interface.CONTROLLER_NODE].update(goal_timeout=float(duration), band_watch_time=float(duration))
     parameters[interface.RECORDER_NODE]["mode"] = "continuous"

@@ -113,7 +113,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: the plant's friction parameters of the contact on each mass (msg_docs/parameters.md)
-_FRICTION_PREFIX = {(2, 0): "friction_motor", (2, 1): "friction_carriage", (1, 0): "friction_carriage"}
 _FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg")
 _TUNED_FIELDS = ("alpha", "eta1", "eta2", "kp", "ki", "kd", "kd_motor")
 HOLD_TOLERANCE_S = 0.01
@@ -122,26 +121,28 @@ HOLD_TOLERANCE_S = 0.01
 def _move_parameters(base: dict, schedule, move: int, window: float) -> dict:
     """The parameter file of one move: the move's start and friction level on the plant, the window on
     the controller, the recorder in continuous mode."""
+    from stage_control.bringup import node_parameters
+    from stage_control.interface import CONTROLLER_NODE, JOINTS, PLANT_NODE, RECORDER_NODE, friction_parameter
     from stage_control.tuning.uncertainty import varied_friction
     preset = schedule.preset
     start, level = float(schedule.starts()[move]), float(schedule.levels()[move])
     varied = varied_friction(preset, level=level)
     data = {key: {"ros__parameters": dict(value.get("ros__parameters", {}))} for key, value in base.items()}
-    plant = next(v for k, v in data.items() if k.rsplit("/", 1)[-1] == "plant")["ros__parameters"]
+    plant = node_parameters(data, PLANT_NODE)
     plant["initial_position"] = start
-    for index, law in enumerate(varied.plant.friction):
+    for joint, law in zip(JOINTS[-preset.plant.dof:], varied.plant.friction):
         if law is not None:
-            prefix = _FRICTION_PREFIX[(preset.plant.dof, index)]
             for name in _FRICTION_FIELDS:
-                plant[f"{prefix}.{name}"] = float(getattr(law, name))
-    controller = next(v for k, v in data.items() if k.rsplit("/", 1)[-1] == "controller")["ros__parameters"]
+                plant[friction_parameter(joint, name)] = float(getattr(law, name))
+    controller = node_parameters(data, CONTROLLER_NODE)
     controller["band_watch_time"] = float(window)
     controller["goal_timeout"] = float(window)
     # one bag per bring-up with the held samples after the result, whatever the setup's recorder mode
-    recorder = next((v for k, v in data.items() if k.rsplit("/", 1)[-1] == "recorder"), None)
+    recorder = node_parameters(data, RECORDER_NODE)
     if recorder is None:
-        recorder = data.setdefault("/**/recorder", {"ros__parameters": {"use_sim_time": True}})
-    recorder["ros__parameters"]["mode"] = "continuous"
+        recorder = data.setdefault(f"/**/{RECORDER_NODE}", {"ros__parameters": {"use_sim_time": True}})[
+            "ros__parameters"]
+    recorder["mode"] = "continuous"
     return data
 
 
@@ -206,12 +207,13 @@ def node_runner(schedule, config_name: str, record_dir: str, window: float, burs
     tuning and the nodes would then move different stages)."""
     import yaml
 
-    from stage_control.bringup import resolve_config
+    from stage_control.bringup import node_parameters, resolve_config
     from stage_control.cli.session import local_environment
+    from stage_control.interface import PLANT_NODE
     base = yaml.safe_load(resolve_config(config_name).read_text())
-    plant = next((v.get("ros__parameters") or {} for k, v in base.items() if k.rsplit("/", 1)[-1] == "plant"), {})
-    if plant.get("preset", "nano_stage") != schedule.preset.name:
-        raise ValueError(f"--config={config_name!r} runs the plant preset {plant.get('preset', 'nano_stage')!r}, "
+    plant_preset = (node_parameters(base, PLANT_NODE) or {}).get("preset", "nano_stage")
+    if plant_preset != schedule.preset.name:
+        raise ValueError(f"--config={config_name!r} runs the plant preset {plant_preset!r}, "
                          f"not --preset={schedule.preset.name!r}; give a setup of that preset")
     env = local_environment()
 
