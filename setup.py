@@ -1,15 +1,15 @@
 """ament_python package ``stage_control`` (also installable with pip)."""
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 PACKAGE = "stage_control"
 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=["stage_control", "stage_control.controllers", "stage_control.cli", "stage_control.design", "stage_control.identification", "stage_sim",
-              "stage_control.bridge"],
+    # every folder with an __init__.py (the layers: stage_control/__init__.py lists them)
+    packages=find_packages(include=["stage_control", "stage_control.*", "stage_sim", "stage_sim.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
@@ -31,13 +31,13 @@ setup(
             "stage-stability = stage_control.cli.stability:main",
             "stage-move = stage_control.cli.move:main",
             "stage-demo = stage_control.cli.demo:main",
-            "stage-bringup = stage_control.bringup:main",
-            "stage_container = stage_control.container:main",
-            "plant_node = stage_sim.plant_node:main",
-            "motor_encoder_node = stage_sim.encoder_node:motor_main",
-            "carriage_encoder_node = stage_sim.encoder_node:carriage_main",
-            "controller_node = stage_control.controller_node:main",
-            "recorder_node = stage_control.recorder_node:main",
+            "stage-bringup = stage_control.nodes.bringup:main",
+            "stage_container = stage_control.nodes.container:main",
+            "plant_node = stage_control.nodes.plant_node:main",
+            "motor_encoder_node = stage_control.nodes.encoder_node:motor_main",
+            "carriage_encoder_node = stage_control.nodes.encoder_node:carriage_main",
+            "controller_node = stage_control.nodes.controller_node:main",
+            "recorder_node = stage_control.nodes.recorder_node:main",
             "stage-analyze = stage_control.cli.analyze:main",
             "stage-identify = stage_control.cli.identify:main",
             "stage-repeat = stage_control.cli.repeat:main",

@@ -25,7 +25,7 @@ DURATION_S = 120.0
 def main() -> int:
     import fake_stage
 
-    from stage_control import analysis
+    from stage_control.bags import analysis
     from stage_control.cli import analyze
 
     samples = int(DURATION_S / fake_stage.SAMPLE_TIME)

@@ -23,7 +23,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "test")]
 
 import test_kill_freeze as scenarios  # noqa: E402
 from ros_helpers import fresh_domain, wait_until  # noqa: E402
-from stage_control import bringup  # noqa: E402
+from stage_control.nodes import bringup  # noqa: E402
 
 
 def _since(t0: float, when) -> float:

@@ -106,7 +106,7 @@ def _run_source(samples: int, others=()) -> None:
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
-    from stage_control.ros_common import stamp
+    from stage_control.nodes.base import stamp
     node = rclpy.create_node("pp_source")
     qos = interface.stream_qos()
     publisher = node.create_publisher(JointState, "pp/state", qos)
@@ -206,8 +206,8 @@ def run_lockstep(domain: int, duration: float, strategy: str, profile: Path | No
                  composed: bool = False) -> float:
     import rclpy
     from rclpy.context import Context
-    from stage_control import bringup
-    from stage_control.client import StageClient
+    from stage_control.nodes import bringup
+    from stage_control.nodes.client import StageClient
     env = ros_env(domain)
     params = bringup.resolve_config("nano_stage")
     if composed:

@@ -51,8 +51,8 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool,
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
-    from stage_control import bringup
-    from stage_control.client import StageClient
+    from stage_control.nodes import bringup
+    from stage_control.nodes.client import StageClient
     domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 150)  # tests draw 150-229
     env = ros_env(domain)
     params = bringup.resolve_config("nano_stage_realtime")

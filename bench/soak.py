@@ -53,7 +53,7 @@ def _recorder_pid(bringup_pid: int) -> int | None:
             command = (entry / "cmdline").read_bytes().decode(errors="replace")
         except OSError:
             continue
-        if parent == bringup_pid and ("recorder_node" in command or "stage_control.container" in command):
+        if parent == bringup_pid and ("recorder_node" in command or "stage_control.nodes.container" in command):
             return int(entry.name)
     return None
 
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), "nano_stage",
                                 "--record-dir", args.record_dir], env=env, start_new_session=True)
     import rclpy
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     rclpy.init(args=["--ros-args"])
     node = rclpy.create_node("soak_client")
     client = StageClient(node)

@@ -20,7 +20,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from stage_control import interface
-from stage_control.bringup import plant_mode, resolve_config
+from stage_control.nodes.bringup import plant_mode, resolve_config
 
 #: (node name, executable) of the stage, in start order
 EXECUTABLES = (

@@ -11,6 +11,7 @@ default of the bring-up) gets ``/stage/true_state`` and so on; ``/clock`` and
 from __future__ import annotations
 
 import json
+import math
 
 # -- topics -------------------------------------------------------------------------------
 TRUE_STATE = "true_state"                 # sensor_msgs/JointState, plant -> encoders, recorder
@@ -79,9 +80,19 @@ def state_index(name: str) -> int:
     return STATE_FIELDS.index(name)
 
 
+def json_safe(value):
+    """``value`` with non-finite floats replaced by ``None`` (strict JSON has no inf/NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def encode_json(payload: dict) -> str:
     """Compact JSON for the String topics (non-finite floats become null)."""
-    from stage_control.cli.common import json_safe
     return json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False)
 
 

@@ -131,9 +131,9 @@ def write_bag(path, goals: int, samples: int, strategies=STRATEGIES, alpha: floa
     from rosbags.typesys import Stores, get_typestore
     from std_msgs.msg import String
 
-    from stage_control import cdr
+    from stage_control.bags import cdr
     from stage_control import interface as api
-    from stage_control.recording import RECORDED_TOPICS, qos_to_rosbags
+    from stage_control.bags.recording import RECORDED_TOPICS, qos_to_rosbags
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
@@ -181,7 +181,7 @@ def main(argv=None) -> int:
     from std_msgs.msg import String
 
     from stage_control import interface as api
-    from stage_control.recording import BEST_EFFORT, LATCHED, RECORDED_TOPICS
+    from stage_control.bags.recording import BEST_EFFORT, LATCHED, RECORDED_TOPICS
 
     rclpy.init()
     node = Node("fake_stage", namespace=NAMESPACE)

@@ -4,8 +4,8 @@ Each is a factory a user could pass as ``--component faulty_components:<name>``.
 """
 from __future__ import annotations
 
-from stage_control.ros_common import StageNode
-from stage_sim.plant_node import PlantNode
+from stage_control.nodes.base import StageNode
+from stage_control.nodes.plant_node import PlantNode
 
 #: wall seconds after which the faulty behaviour starts
 FAIL_AFTER_S = 1.0

@@ -130,7 +130,7 @@ class RosProbe:
 
     def spin_until(self, predicate, timeout: float) -> bool:
         """Process callbacks until ``predicate()`` or ``timeout`` s."""
-        from stage_control.ros_common import spin_until
+        from stage_control.nodes.base import spin_until
         return spin_until(self.executor, predicate, timeout)
 
     def close(self) -> None:
@@ -146,7 +146,7 @@ def bin_path(name: str) -> str:
 def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namespace="/stage",
                 cwd=None) -> dict:
     """Start the stage's nodes one process each (as the bring-up does); name -> Popen."""
-    from stage_control import bringup
+    from stage_control.nodes import bringup
     params = bringup.resolve_config(config)
     nodes = list(bringup.NODES) + ([bringup.RECORDER] if record_dir is not None else [])
     processes = {}
@@ -165,7 +165,7 @@ def start_composed(domain: int, config: str = "nano_stage", record_dir=None, nam
     """Start plant, encoders and controller (and with ``record_dir`` the recorder) in one
     ``stage_container`` process, as the bring-up composes a lockstep stage; ``extra``: more
     ``--ros-args`` (a ``-p`` reaches every node of the process, each takes what it declares)."""
-    from stage_control import bringup
+    from stage_control.nodes import bringup
     names = [name for name, _ in bringup.NODES]
     args = list(extra)
     if record_dir is not None:
@@ -181,7 +181,7 @@ def recording_client(domain: int, name: str, timeout: float = 40.0):
     subscribes to controller/state and the controller reports it matched (so a bag gets the
     next move's first sample)."""
     from stage_control import interface
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     probe = RosProbe(domain, name)
     client = StageClient(probe.node, executor=probe.executor)
     assert client.wait_for_server(timeout), "the stage did not come up"

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import fake_stage
-from stage_control import analysis, interface
+from stage_control import interface
+from stage_control.bags import analysis
 from stage_control.cli import analyze
 from stage_control.metrics import compute_metrics
 

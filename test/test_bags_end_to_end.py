@@ -9,7 +9,8 @@ import pytest
 
 from ros_helpers import (fresh_domain, recording_client, start_composed, start_nodes, stop,
                          stop_all, wait_until)
-from stage_control import analysis, interface
+from stage_control import interface
+from stage_control.bags import analysis
 from stage_control.simulation import build_scenario, simulate
 
 

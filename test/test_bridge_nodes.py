@@ -231,7 +231,7 @@ def simulated_runs():
     encoder nodes die on an infinite position), so it cannot serve as a reference.  Lockstep
     runs the same nodes with the same physics, deterministically.
     """
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     domain = fresh_domain()
     stage = start([bin_path("stage-bringup"), "nano_stage", "--no-record", "--namespace", NS], domain)
     watcher = Watcher(domain, "simulated_probe", readings=False)
@@ -274,7 +274,7 @@ def _moves_one(client, target, attempts: int = 3) -> list[dict]:
 @pytest.fixture(scope="module")
 def chain():
     """Emulator + bridge + the real controller node in realtime mode, one set for the tests below."""
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     domain, port = fresh_domain(), free_udp_port()
     bridge = _bridge(domain, port)
     controller = _node("controller_node", domain, "-p", "mode:=realtime",

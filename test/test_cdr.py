@@ -1,4 +1,4 @@
-"""The loop's byte-level readers and writers (stage_control/cdr.py) against rclpy's serialiser."""
+"""The loop's byte-level readers and writers (stage_control/bags/cdr.py) against rclpy's serialiser."""
 import struct
 
 import pytest
@@ -10,7 +10,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from stage_control import cdr
+from stage_control.bags import cdr
 
 names = st.lists(st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=9),
                  max_size=3)

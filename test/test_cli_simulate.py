@@ -73,7 +73,7 @@ def test_plot_writes_a_png(tmp_path):
 def test_plot_without_matplotlib_exits_2_naming_the_option(module, argv, monkeypatch, capsys, tmp_path):
     import importlib
 
-    from stage_control import plotting
+    from stage_control.bags import plotting
     monkeypatch.setattr(plotting, "require_matplotlib", lambda: "matplotlib is not installed")
     monkeypatch.chdir(tmp_path)
     main = importlib.import_module(f"stage_control.cli.{module}").main

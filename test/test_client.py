@@ -21,7 +21,7 @@ NS = "/stage"
 def stage():
     import rclpy
     from std_msgs.msg import String
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     domain = fresh_domain()
     processes = start_nodes(domain)
     probe = RosProbe(domain, "client_probe")
@@ -181,7 +181,7 @@ def test_a_forged_result_naming_the_next_goal_id_does_not_stop_that_goal(stage):
 def test_a_restarted_controller_counts_goals_from_one_and_its_moves_run(stage):
     """A controller restarted under a running plant starts its goal ids at 1 again: the plant
     and a client that lived through the restart take them as new goals."""
-    from stage_control import bringup
+    from stage_control.nodes import bringup
     from ros_helpers import start
     client, processes = stage["client"], stage["processes"]
     assert 1 in client.results   # goal 1 of the first controller ended earlier in this module

@@ -100,11 +100,22 @@ def test_an_installed_executable_runs_from_the_install(workspace):
     assert where.returncode == 0, where.stderr
     assert all(line.startswith(str(site)) for line in where.stdout.split()), where.stdout
     # and the bring-up finds its shipped configs through the ament index
-    config = subprocess.run([sys.executable, "-c", "from stage_control.bringup import config_directory;"
+    config = subprocess.run([sys.executable, "-c", "from stage_control.nodes.bringup import config_directory;"
                              " print(config_directory())"],
                             env=env, capture_output=True, text=True, timeout=60, cwd=install)
     assert config.returncode == 0, config.stderr
     assert config.stdout.strip() == str(install / "share" / PACKAGE / "config")
+
+
+def test_every_package_folder_is_installed(workspace):
+    # a sub-package that setup.py does not list is missing from the install, and so is every
+    # console script that imports it (stage-tune once was: stage_control.tuning)
+    site = next((workspace["install"] / "lib").glob("python3*/site-packages"))
+    folders = [init.parent.relative_to(ROOT) for top in ("stage_control", "stage_sim")
+               for init in (ROOT / top).rglob("__init__.py")]
+    assert len(folders) >= 10
+    missing = [str(folder) for folder in folders if not (site / folder / "__init__.py").is_file()]
+    assert not missing, f"not installed: {missing}"
 
 
 def test_launch_file_is_installed(workspace):
@@ -141,7 +152,7 @@ def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_pat
         stderr=subprocess.PIPE, text=True, start_new_session=True)
     probe = RosProbe(domain, "launch_probe")
     try:
-        from stage_control.client import StageClient
+        from stage_control.nodes.client import StageClient
         client = StageClient(probe.node, namespace="/lt", executor=probe.executor)
         assert client.wait_for_server(60.0), "controller of the launched stage not reachable"
         answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0)

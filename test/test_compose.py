@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from ros_helpers import bin_path, fresh_domain, recording_client, start, stop, wait_until
-from stage_control import analysis, bringup, interface
+from stage_control import interface
+from stage_control.bags import analysis
+from stage_control.nodes import bringup
 from stage_control.simulation import build_scenario, simulate
 
 TEST_DIR = str(Path(__file__).resolve().parent)
@@ -106,7 +108,7 @@ def test_the_container_ends_when_the_bringup_is_killed():
     try:
         # a child shows the bring-up's command line until it has exec'd: wait for the container's
         assert wait_until(lambda: children.update(_children(stage.pid)) or any(
-            "stage_control.container" in cmdline for cmdline in children.values()), 30.0), children
+            "stage_control.nodes.container" in cmdline for cmdline in children.values()), 30.0), children
         os.kill(stage.pid, signal.SIGKILL)
         assert wait_until(lambda: not any(_alive(pid) for pid in children), 15.0), \
             "the container outlived its bring-up"
@@ -129,7 +131,7 @@ def test_the_bringup_stops_its_nodes_when_its_parent_dies_without_forwarding_a_s
     children = {}
     try:
         assert wait_until(lambda: children.update(_children(bringup_pid)) or any(
-            "stage_control.container" in cmdline for cmdline in children.values()), 30.0), children
+            "stage_control.nodes.container" in cmdline for cmdline in children.values()), 30.0), children
         os.kill(parent.pid, signal.SIGKILL)   # no signal reaches the bring-up
         assert wait_until(lambda: not _alive(bringup_pid), 25.0), "the bring-up outlived its parent"
         assert wait_until(lambda: not any(_alive(pid) for pid in children), 15.0), \

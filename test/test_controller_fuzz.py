@@ -36,7 +36,7 @@ def controller():
     from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters, SetParametersAtomically
     from sensor_msgs.msg import JointState
     from std_srvs.srv import Trigger
-    from stage_control import bringup
+    from stage_control.nodes import bringup
     domain = fresh_domain()
     target = dict(bringup.NODES)[interface.CONTROLLER_NODE]
     process = start(bringup.node_command(target, NS, bringup.resolve_config("nano_stage"), []), domain)

@@ -127,7 +127,7 @@ def stage():
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
     from std_srvs.srv import SetBool
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     domain = fresh_domain()
     container = start_composed(domain, extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
     probe = RosProbe(domain, "safety_probe")
@@ -344,7 +344,7 @@ def test_a_reading_outside_the_travel_is_a_fault_with_zero_newton(stage):
     assert stage["probe"].spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
     _pause(stage, True)
     try:
-        from stage_control.ros_common import stamp
+        from stage_control.nodes.base import stamp
         time_index = interface.state_index("time")
         assert stage["probe"].spin_until(lambda: seen["states"], 5.0)
         _quiet(stage)  # take what is still queued

@@ -6,9 +6,10 @@ import subprocess
 import yaml
 
 from ros_helpers import bin_path, fresh_domain, ros_env
-from stage_control import analysis, interface
-from stage_control.bringup import resolve_config
+from stage_control import interface
+from stage_control.bags import analysis
 from stage_control.cli import demo
+from stage_control.nodes.bringup import resolve_config
 
 
 def test_the_demo_runs_each_controller_through_the_stage_and_reports_from_its_bags(tmp_path):

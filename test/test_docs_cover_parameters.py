@@ -37,10 +37,10 @@ def _declared(factory, arguments: list[str]) -> set[str]:
 
 def _factories():
     from stage_control.bridge.bridge_node import HardwareBridge
-    from stage_control.controller_node import ControllerNode
-    from stage_control.recorder_node import RecorderNode
-    from stage_sim.encoder_node import EncoderNode
-    from stage_sim.plant_node import PlantNode
+    from stage_control.nodes.controller_node import ControllerNode
+    from stage_control.nodes.recorder_node import RecorderNode
+    from stage_control.nodes.encoder_node import EncoderNode
+    from stage_control.nodes.plant_node import PlantNode
     return {"plant": PlantNode, "motor_encoder": lambda: EncoderNode("motor"),
             "controller": ControllerNode, "recorder": RecorderNode, "hardware_bridge": HardwareBridge}
 

@@ -6,7 +6,7 @@ import re
 
 from ros_helpers import ROOT
 from stage_control import interface
-from stage_control.recording import RECORDED_TOPICS
+from stage_control.bags.recording import RECORDED_TOPICS
 
 LAYOUT = ROOT / "docs" / "foxglove" / "stage_layout.json"
 #: first words of a series label -> the CONTROLLER_STATE entry it must read

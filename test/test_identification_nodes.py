@@ -40,7 +40,7 @@ def bags(tmp_path_factory):
     domain = fresh_domain()
     stage = start([bin_path("stage-bringup"), "--record-dir", str(root / "all")], domain)
     probe = RosProbe(domain, "identification_test")
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     client = StageClient(probe.node, executor=probe.executor)
     answers = {}
     position = NANO.start

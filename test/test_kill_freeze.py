@@ -22,7 +22,8 @@ from pathlib import Path
 
 
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
-from stage_control import bringup as bringup_module, interface
+from stage_control import interface
+from stage_control.nodes import bringup as bringup_module
 
 NS = "/stage"
 STALL_TIMEOUT = 1.0        # s, plant parameter in these tests
@@ -49,7 +50,7 @@ class Stage:
     def __init__(self, domain: int, config: Path, record_dir: Path,
                  heartbeat: float = bringup_module.HEARTBEAT_TIMEOUT_S) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
-        from stage_control.client import StageClient
+        from stage_control.nodes.client import StageClient
         self.heartbeat = heartbeat   # s, the bring-up's --heartbeat-timeout
         # one process per node: each is frozen and killed on its own
         self.process = start([bin_path("stage-bringup"), str(config), "--no-compose", "--record-dir",
@@ -230,7 +231,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
                           10.0)
         bag = _bag_of(record_dir, goal_id)
         from ruamel.yaml import YAML
-        from stage_control.recording import LOST_KEY
+        from stage_control.bags.recording import LOST_KEY
 
         def lost_in_bag():
             info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())
@@ -252,7 +253,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
         listed = [k for first, last in report["gaps"] for k in range(first, last + 1)]
         assert missing == listed
         assert report["count"] == len(listed)
-        from stage_control import analysis       # stage-analyze --json reports it too
+        from stage_control.bags import analysis       # stage-analyze --json reports it too
         (run,) = analysis.load_runs([bag], true_state=False)
         assert run.summary()["lost_samples"] == report["count"]
     finally:

@@ -5,7 +5,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 import fake_stage
-from stage_control import mcap_scan
+from stage_control.bags import mcap_scan
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,9 @@
-"""The lockstep plant's move bookkeeping (stage_sim.move_gate): which samples take commands."""
+"""The lockstep plant's move bookkeeping (stage_control.nodes.move_gate): which samples take commands."""
 from __future__ import annotations
 
 from hypothesis import given, settings, strategies as st
 
-from stage_sim.move_gate import EARLY_RESULTS_KEPT, MoveGate
+from stage_control.nodes.move_gate import EARLY_RESULTS_KEPT, MoveGate
 
 TS = 1e-3
 

@@ -19,7 +19,7 @@ NS = "/stage"
 @pytest.fixture(scope="module")
 def stage():
     from std_msgs.msg import Float64MultiArray, String
-    from stage_control.ros_common import parse_json
+    from stage_control.nodes.base import parse_json
     domain = fresh_domain()
     stage = start_composed(domain)
     probe = RosProbe(domain, "move_settings_probe")
@@ -141,7 +141,7 @@ def test_the_state_at_a_step_goals_first_sample_shows_the_feedback_phase(stage):
 
 def test_an_allowed_but_inert_setting_is_accepted_with_a_warning_in_the_answer(stage):
     """eta2 >= friction_level is allowed, but no reset can then fire: the answer says so."""
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     probe = stage["probe"]
     client = StageClient(probe.node, executor=probe.executor)
     (level,) = _stored(probe, "friction_level")

@@ -37,7 +37,7 @@ def realtime():
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     domain = fresh_domain()
     processes = {
         "plant": _node("plant_node", domain, "-p", "mode:=realtime"),
@@ -218,7 +218,7 @@ def _bringup(domain: int):
     """A lockstep bring-up without recorder, with its four node processes."""
     bringup = start([bin_path("stage-bringup"), "--no-record", "--no-compose"], domain)
     probe = RosProbe(domain, "bringup_probe")
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     client = StageClient(probe.node, executor=probe.executor)
     ok = client.wait_for_server(40.0)
     nodes = {}
@@ -255,7 +255,7 @@ def test_bringup_exits_non_zero_naming_a_dead_node_and_leaves_nothing_behind():
     try:
         assert ok, "the bring-up did not come up"
         assert len(nodes) == 4, nodes
-        plant = [pid for pid, cmdline in nodes.items() if "stage_sim.plant_node" in cmdline]
+        plant = [pid for pid, cmdline in nodes.items() if "stage_control.nodes.plant_node" in cmdline]
         assert len(plant) == 1, nodes
         os.kill(plant[0], signal.SIGKILL)
         assert wait_until(lambda: bringup.poll() is not None, 20.0), "bring-up did not notice"

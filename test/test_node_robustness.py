@@ -472,7 +472,7 @@ def test_bringup_refuses_an_unusable_record_dir_in_one_line(tmp_path):
 
 
 def test_discovery_is_localhost_unless_the_user_chose(monkeypatch):
-    from stage_control.node_health import set_discovery_range
+    from stage_control.nodes.node_health import set_discovery_range
     monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE", raising=False)
     monkeypatch.delenv("ROS_LOCALHOST_ONLY", raising=False)
     assert set_discovery_range() == "LOCALHOST"

@@ -25,7 +25,7 @@ def stage():
     probe = RosProbe(domain)
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     states: dict[int, list[float]] = {}
     # the reader's history holds a whole move (1 ms samples): DDS queues the states while
     # the test's executor lags behind the lockstep loop on a loaded machine

@@ -51,7 +51,7 @@ def _check_loop_values(values: dict) -> None:
 def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     domain = fresh_domain()
     stage = start([bin_path("stage-bringup"), "nano_stage_realtime", "--no-record"], domain)
     probe = RosProbe(domain, "realtime_probe")
@@ -198,7 +198,7 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
 
 
 def test_stale_fault_names_age_periods_and_limit():
-    from stage_control.loop_stats import silence_fault
+    from stage_control.nodes.loop_stats import silence_fault
     text = silence_fault("carriage encoder", 0.0573, 1e-3, 100)
     assert text == ("carriage encoder silent for 57.3 ms = 57.3 sample periods "
                     "(limit stale_samples=100, 100.0 ms at Ts=1 ms)")
@@ -206,7 +206,7 @@ def test_stale_fault_names_age_periods_and_limit():
 
 def test_loop_statistics_percentiles_against_numpy():
     import numpy as np
-    from stage_control.loop_stats import BIN_S, LoopStatistics
+    from stage_control.nodes.loop_stats import BIN_S, LoopStatistics
     periods = np.random.default_rng(3).uniform(0.8e-3, 3e-3, 5000)
     stats = LoopStatistics()
     now = 10.0
@@ -228,7 +228,7 @@ def test_loop_statistics_percentiles_against_numpy():
 def test_tick_schedule_keeps_its_grid_and_restarts_it_from_a_late_tick():
     """On time or a little late (up to a quarter period), the grid stays k·Ts; a tick later than
     that is the new origin, so the tick after it comes a whole period later, not early."""
-    from stage_control.loop_stats import TickSchedule
+    from stage_control.nodes.loop_stats import TickSchedule
     schedule = TickSchedule(1.0e-3, 0.25)
     assert not schedule.on_tick(10.0)                  # the first tick sets the grid
     assert not schedule.on_tick(10.0012)               # 0.2 ms late: the grid holds

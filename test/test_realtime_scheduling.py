@@ -1,4 +1,4 @@
-"""SCHED_FIFO for the realtime loop's process (stage_control/realtime_scheduling.py).
+"""SCHED_FIFO for the realtime loop's process (stage_control/nodes/realtime_scheduling.py).
 
 Each case runs in a child process: the scheduling of the test process itself must not change.
 """
@@ -11,11 +11,11 @@ import sys
 
 import pytest
 
-from stage_control.realtime_scheduling import CPU_LATENCY_DEVICE, hold_cpu_wakeup_latency, use_fifo
+from stage_control.nodes.realtime_scheduling import CPU_LATENCY_DEVICE, hold_cpu_wakeup_latency, use_fifo
 
 CHILD = """
 import json, os, threading, time
-from stage_control.realtime_scheduling import CPU_LATENCY_DEVICE, hold_cpu_wakeup_latency, use_fifo, policy_description
+from stage_control.nodes.realtime_scheduling import CPU_LATENCY_DEVICE, hold_cpu_wakeup_latency, use_fifo, policy_description
 stop = threading.Event()
 before = threading.Thread(target=stop.wait); before.start()       # a thread that exists already
 problem = use_fifo({priority})
@@ -78,7 +78,7 @@ def test_a_priority_outside_1_to_99_is_refused_with_the_range(priority):
 
 HOLD = """
 import os, sys
-from stage_control.realtime_scheduling import hold_cpu_wakeup_latency, CPU_LATENCY_DEVICE
+from stage_control.nodes.realtime_scheduling import hold_cpu_wakeup_latency, CPU_LATENCY_DEVICE
 problem = hold_cpu_wakeup_latency(0)
 held = int.from_bytes(open(CPU_LATENCY_DEVICE, "rb").read(4), "little", signed=True) if not problem else None
 print(repr((problem, held)))

@@ -33,7 +33,7 @@ def start(args, domain, cwd):
 
 
 def start_recorder(domain, cwd, *params):
-    args = ["-m", "stage_control.recorder_node", "--ros-args", "-r", "__ns:=/stage",
+    args = ["-m", "stage_control.nodes.recorder_node", "--ros-args", "-r", "__ns:=/stage",
             "-p", "use_sim_time:=true", "-p", "segment_s:=0.3"]
     for param in params:
         args += ["-p", param]
@@ -72,7 +72,7 @@ def read_rosbags(bag: Path):
     """{topic: [(bag stamp, rclpy message)]} through rosbags AnyReader + rclpy decoding."""
     from rosbags.highlevel import AnyReader
 
-    from stage_control.analysis import decode
+    from stage_control.bags.analysis import decode
     out = {}
     with AnyReader([bag]) as reader:
         qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
@@ -179,7 +179,7 @@ def test_metadata_version_storage_qos_and_run_config(recorded):
 
     from ruamel.yaml import YAML
 
-    from stage_control.recording import GOALS_KEY, RUN_CONFIG_KEY
+    from stage_control.bags.recording import GOALS_KEY, RUN_CONFIG_KEY
     bags, _, _ = recorded
     for bag in bags.iterdir():
         info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
@@ -195,7 +195,7 @@ def test_metadata_version_storage_qos_and_run_config(recorded):
 
 
 def test_sigkill_leaves_a_readable_bag_up_to_the_last_closed_segment(tmp_path):
-    from stage_control import analysis
+    from stage_control.bags import analysis
     samples, rate = 3000, 300
     domain = fresh_domain()
     recorder = start_recorder(domain, tmp_path, "storage:=mcap")
@@ -239,7 +239,7 @@ def test_sqlite3_storage(tmp_path):
 
 # -- samples missing from true_state (no ROS graph: the Recorder fed CDR bytes) -------------------
 def _in_process_recorder(folder):
-    from stage_control.recording import RECORDED_TOPICS, Recorder, RecorderConfig
+    from stage_control.bags.recording import RECORDED_TOPICS, Recorder, RecorderConfig
     topics = {f"/stage/{name}" if not name.startswith("/") else name: name
               for name, *_ in RECORDED_TOPICS}
     return Recorder(RecorderConfig(output_dir=str(folder)), topics, now_ns=lambda: 0,
@@ -251,8 +251,9 @@ def _feed(recorder, plant_mode: str, samples, sample_time=1e-3):
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
-    from stage_control import cdr, interface
-    from stage_control.ros_common import stamp
+    from stage_control import interface
+    from stage_control.bags import cdr
+    from stage_control.nodes.base import stamp
 
     def send(topic, message):
         raw = serialize_message(message)
@@ -274,7 +275,7 @@ def _feed(recorder, plant_mode: str, samples, sample_time=1e-3):
 def test_samples_missing_from_true_state_are_counted_in_the_bag_metadata(tmp_path):
     import json
     from ruamel.yaml import YAML
-    from stage_control.recording import LOST_KEY
+    from stage_control.bags.recording import LOST_KEY
     # 0-9, then 15-20 (10-14 lost), 20 again (a re-send, not a gap), then 23 (21-22 lost)
     recorder = _in_process_recorder(tmp_path / "bags")
     _feed(recorder, "lockstep", [*range(10), *range(15, 21), 20, 23])

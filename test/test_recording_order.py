@@ -6,8 +6,9 @@ from pathlib import Path
 from rclpy.serialization import serialize_message
 
 import fake_stage
-from stage_control import analysis, cdr, interface
-from stage_control.recording import RECORDED_TOPICS, Recorder, RecorderConfig
+from stage_control import interface
+from stage_control.bags import analysis, cdr
+from stage_control.bags.recording import RECORDED_TOPICS, Recorder, RecorderConfig
 
 
 def _recorder(folder):

@@ -11,7 +11,7 @@ import os
 import pytest
 
 from ros_helpers import fresh_domain, ros_env
-from stage_control import analysis
+from stage_control.bags import analysis
 from stage_control.cli import repeat
 from stage_sim.presets import get_preset
 

@@ -94,7 +94,7 @@ def test_the_controller_node_publishes_left_band_after_a_succeeded_move():
     probe = RosProbe(domain)
     try:
         from std_msgs.msg import String
-        from stage_control.client import StageClient
+        from stage_control.nodes.client import StageClient
         events = []
         probe.node.create_subscription(String, f"/stage/{interface.CONTROLLER_EVENTS}",
                                        lambda m: events.append(json.loads(m.data)), 1000)

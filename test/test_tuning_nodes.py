@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import subprocess
 
-from stage_control import analysis
+from stage_control.bags import analysis
 from stage_control.cli import tune as tune_cli
 from stage_control.tuning.moves import MoveSchedule
 from stage_sim.presets import get_preset

@@ -1,5 +1,7 @@
 """Hardware bridge: the stage's ROS topics served by a real-time target over UDP.
 
+May import nodes (the node base and health checks) and every layer below; only bridge_node imports ROS.
+
 Layers, from the wire up (only the last one imports ROS):
 
 * :mod:`.protocol`: the packet layouts of ``msg_docs/bridge_protocol.md``, encode and

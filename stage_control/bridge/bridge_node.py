@@ -32,8 +32,8 @@ from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import (
     ACCEPTED, LatenessDetector, RollingStats, SampleDirectory, SequenceTracker)
-from stage_control.node_health import diagnostic_array
-from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
+from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
+from stage_control.nodes.node_health import diagnostic_array
 from stage_sim.presets import PRESETS, get_preset
 
 NODE_NAME = "hardware_bridge"

@@ -1,1 +1,4 @@
-"""Command-line entry points (console scripts of the package)."""
+"""Console scripts of the package: each parses its arguments, calls the layers below and prints.
+
+The top layer: may import every other layer; nothing imports it.
+"""

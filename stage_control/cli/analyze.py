@@ -10,7 +10,8 @@ import argparse
 import json
 import sys
 
-from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.common import finite_float, plotting_refused
+from stage_control.interface import json_safe
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from stage_control import analysis
+    from stage_control.bags import analysis
     if args.plot and plotting_refused("stage-analyze"):
         return 2
     try:

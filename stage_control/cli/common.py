@@ -41,21 +41,10 @@ TABLE_HEADER = (f"{'run':<28} {'settled':>7} {'t_s [s]':>9} {'e_final[nm]':>12} 
                 f"{'overshoot[nm]':>12} {'resets':>6} {'cycle':>5}")
 
 
-def json_safe(value):
-    """``value`` with non-finite floats replaced by ``None`` (strict JSON has no inf/NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
-
-
 def plotting_refused(prog: str) -> bool:
     """True (after saying why on stderr) when ``--plot`` was asked for without matplotlib:
     the command then exits with status 2 before doing any work."""
-    from stage_control.plotting import require_matplotlib
+    from stage_control.bags.plotting import require_matplotlib
     problem = require_matplotlib()
     if problem:
         print(f"{prog}: --plot: {problem}", file=sys.stderr)

@@ -112,8 +112,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def report(results, bags: Path, plots: Path, timeout: float, hold: float) -> int:
     """Analyse the bags, compare with the in-process simulation, write the plots."""
-    from stage_control import analysis
-    from stage_control.plotting import require_matplotlib
+    from stage_control.bags import analysis
+    from stage_control.bags.plotting import require_matplotlib
     from stage_control.simulation import build_scenario, simulate
     runs = analysis.load_runs(sorted(analysis.bag_folders([bags])),
                               true_state=not require_matplotlib())
@@ -169,7 +169,7 @@ def recorded_preset(run):
 def _setup_preset() -> str:
     """The plant's preset in the demo's shipped setup."""
     import yaml
-    from stage_control.bringup import node_parameters, resolve_config
+    from stage_control.nodes.bringup import node_parameters, resolve_config
     from stage_control.interface import PLANT_NODE
     return str(node_parameters(yaml.safe_load(resolve_config(DEMO_SETUP).read_text()), PLANT_NODE)["preset"])
 

@@ -29,9 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from stage_control import interface
-from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.common import finite_float, plotting_refused
 from stage_control.identification import excitation, fit, frf, friction as friction_id
 from stage_control.identification.bags import load_records
+from stage_control.interface import json_safe
 from stage_sim.presets import PRESETS, get_preset
 
 #: a record needs at least this many samples for one Welch frame of 16 and two multisine periods
@@ -222,7 +223,7 @@ def run_experiments(args, folder: Path) -> None:
                                 "--record-dir", str(folder)], env=dict(os.environ),
                                stdout=sys.stderr.fileno())   # stdout stays one JSON object
     import rclpy
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     rclpy.init()
     node = rclpy.create_node("stage_identify")
     try:

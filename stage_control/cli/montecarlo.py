@@ -22,7 +22,8 @@ import sys
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.common import finite_float, plotting_refused
+from stage_control.interface import json_safe
 
 
 def parse_values(text: str) -> tuple[float, ...]:
@@ -142,7 +143,7 @@ def _text(value: float) -> str:
 
 def write_plot(path: str, spec, rows: list[dict], times: np.ndarray) -> None:
     """Quantiles and fraction settled against alpha (one line per eta2), and the spread per alpha."""
-    from stage_control.plotting import _pyplot
+    from stage_control.bags.plotting import _pyplot
     plt = _pyplot()
     figure, (top, middle, bottom) = plt.subplots(3, 1, sharex=True, figsize=(8, 8.5))
     ceiling = spec.window

@@ -3,7 +3,7 @@
 Prints the immediate answer (accepted with its goal id, or refused with the
 reason).  With ``--wait`` it then prints feedback and the result; the exit
 status is 0 only when the move SUCCEEDED, by a result the client believes (see
-:mod:`stage_control.client`: a result that looks forged is ignored and reported
+:mod:`stage_control.nodes.client`: a result that looks forged is ignored and reported
 on stderr).  Without ``--wait`` it is 0 when the
 move was accepted.  A refused move exits with 1, a bad argument with 2.
 """
@@ -17,8 +17,8 @@ import rclpy
 
 from stage_control import interface
 from stage_control.cli.common import finite_float
-from stage_control.client import StageClient
 from stage_control.controllers import STRATEGIES
+from stage_control.nodes.client import StageClient
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,8 +43,9 @@ from pathlib import Path
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.common import finite_float, plotting_refused
 from stage_control.cli.session import BringupFailed, local_environment, stage_session
+from stage_control.interface import json_safe
 from stage_control.metrics import consecutive_reset_episodes
 
 #: carriage travel per spindle turn (Table A.1, App. D.1): presets.NANO_SPINDLE_PITCH_M, written
@@ -199,7 +200,7 @@ def node_setup(preset_name: str, offset: float, orientation: float, duration: fl
     """
     import yaml
     from stage_control import interface
-    from stage_control.bringup import node_parameters, resolve_config
+    from stage_control.nodes.bringup import node_parameters, resolve_config
     from stage_sim.presets import get_preset
     document = yaml.safe_load(resolve_config(preset_name).read_text()) or {}
     parameters = {}
@@ -276,7 +277,7 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
     ones after its result, the first ``duration`` s of them; the resets where
     the recorded reset count grows.
     """
-    from stage_control import analysis
+    from stage_control.bags import analysis
     from stage_control.interface import PLANT_NODE
     from stage_sim.presets import get_preset
     laws = get_preset(preset_name).plant.friction
@@ -322,7 +323,7 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
 
 def _nodes_problem(args) -> str:
     """Why ``--nodes`` cannot run these arguments, or ``""``."""
-    from stage_control.bringup import resolve_config
+    from stage_control.nodes.bringup import resolve_config
     try:
         resolve_config(args.preset)
     except FileNotFoundError as error:
@@ -374,7 +375,7 @@ def table_rows(outcome: dict) -> list[str]:
 
 def write_plot(outcome: dict, path: str) -> None:
     """Fig. 3.9: the error of every run per controller (grey), the fastest settled one in red."""
-    from stage_control.plotting import _pyplot
+    from stage_control.bags.plotting import _pyplot
     plt = _pyplot()
     summaries = outcome["controllers"]
     figure, axes = plt.subplots(len(summaries), 1, sharex=True, figsize=(8, 2.2 * len(summaries)))

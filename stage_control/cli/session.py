@@ -50,7 +50,7 @@ def stage_session(setup: str | Path, record_dir: Path, env: dict, node_name: str
     import rclpy
     from rclpy.context import Context
     from std_msgs.msg import Float64MultiArray
-    from stage_control.client import StageClient
+    from stage_control.nodes.client import StageClient
     bringup = subprocess.Popen(
         [str(Path(sys.executable).parent / "stage-bringup"), str(setup), "--record-dir", str(record_dir)],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)

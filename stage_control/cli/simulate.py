@@ -10,8 +10,9 @@ import argparse
 import json
 import sys
 
-from stage_control.cli.common import TABLE_HEADER, finite_float, format_metrics_row, json_safe, plotting_refused
+from stage_control.cli.common import TABLE_HEADER, finite_float, format_metrics_row, plotting_refused
 from stage_control.controllers import STRATEGIES
+from stage_control.interface import json_safe
 from stage_control.simulation import build_scenario, simulate
 from stage_sim.presets import PRESETS, load_preset_file
 
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot:
         if plotting_refused("stage-simulate"):
             return 2
-        from stage_control.plotting import plot_trace
+        from stage_control.bags.plotting import plot_trace
         plot_trace(trace, args.plot)
         result["plot"] = args.plot
     if args.json:

@@ -12,10 +12,11 @@ import json
 import math
 import sys
 
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float
 from stage_control.design.stability import (
     INTEGRATING_STRATEGIES, assumption_one, characteristic_polynomial, is_hurwitz, overall_gains,
     preset_gain_range)
+from stage_control.interface import json_safe
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset, load_preset_file
 

@@ -23,13 +23,14 @@ import time
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.common import finite_float, plotting_refused
 from stage_control.controllers import STRATEGIES
 from stage_control.design.batch import RESET_STRATEGIES
-from stage_control.design.stability import preset_gain_range
 from stage_control.design.reset_sweep import FIG_4_14_TARGET_M, ResetSweepSpec, sweep_reset_alpha
+from stage_control.design.stability import preset_gain_range
 from stage_control.design.sweep import (
     SweepSpec, linear_strategy, parse_initial_conditions, phase_plane, run_sweep)
+from stage_control.interface import json_safe
 from stage_sim.presets import PRESETS, get_preset
 
 MAX_KC_STEPS = 10000
@@ -293,7 +294,7 @@ def _curve_label(curve) -> str:
 
 def plot_td1_sweep(result, path: str) -> None:
     """Settling time against alpha, one line per curve; a cross at the top where a run does not settle."""
-    from stage_control.plotting import _pyplot
+    from stage_control.bags.plotting import _pyplot
     plt = _pyplot()
     figure, ax = plt.subplots(figsize=(8, 4.5))
     ceiling = result.duration
@@ -322,7 +323,7 @@ def plot_td1_sweep(result, path: str) -> None:
 def _plots(args, result, spec, output: dict) -> str:
     if not (args.plot or args.phase_plane is not None):
         return ""
-    from stage_control.plotting import plot_phase_plane, require_matplotlib
+    from stage_control.bags.plotting import plot_phase_plane, require_matplotlib
     problem = require_matplotlib()
     if problem:
         return problem

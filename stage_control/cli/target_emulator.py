@@ -20,7 +20,8 @@ from stage_control.bridge.amplifier import (
     DEFAULT_AMPLIFIER_GAIN, DEFAULT_SPINDLE_RATIO, DEFAULT_TORQUE_CONSTANT, DEFAULT_VOLTAGE_LIMIT,
     AmplifierGains)
 from stage_control.bridge.target import DEFAULT_WATCHDOG_PERIODS, EmulatedTarget, run_realtime
-from stage_control.cli.common import finite_float, json_safe
+from stage_control.cli.common import finite_float
+from stage_control.interface import json_safe
 from stage_sim.presets import PRESETS
 
 DEFAULT_TARGET_PORT = 47811

@@ -34,7 +34,8 @@ import sys
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, json_safe, plotting_refused
+from stage_control.cli.common import finite_float, plotting_refused
+from stage_control.interface import json_safe
 
 SAFE_ADVICE_ALPHA = 0.3      # the thesis' "use a low alpha" (Sec. 5.2), as a fixed reference
 
@@ -121,7 +122,7 @@ HOLD_TOLERANCE_S = 0.01
 def _move_parameters(base: dict, schedule, move: int, window: float) -> dict:
     """The parameter file of one move: the move's start and friction level on the plant, the window on
     the controller, the recorder in continuous mode."""
-    from stage_control.bringup import node_parameters
+    from stage_control.nodes.bringup import node_parameters
     from stage_control.interface import CONTROLLER_NODE, JOINTS, PLANT_NODE, RECORDER_NODE, friction_parameter
     from stage_control.tuning.uncertainty import varied_friction
     preset = schedule.preset
@@ -155,7 +156,7 @@ def _node_move(schedule, config, move: int, base: dict, folder, window: float, b
 
     import yaml
 
-    from stage_control import analysis
+    from stage_control.bags import analysis
     from stage_control.cli.session import BringupFailed, stage_session
     from stage_control.metrics import consecutive_reset_episodes, settling_time
     from stage_control.tuning.moves import MoveOutcome
@@ -207,7 +208,7 @@ def node_runner(schedule, config_name: str, record_dir: str, window: float, burs
     tuning and the nodes would then move different stages)."""
     import yaml
 
-    from stage_control.bringup import node_parameters, resolve_config
+    from stage_control.nodes.bringup import node_parameters, resolve_config
     from stage_control.cli.session import local_environment
     from stage_control.interface import PLANT_NODE
     base = yaml.safe_load(resolve_config(config_name).read_text())
@@ -318,7 +319,7 @@ def write_csv(path: str, result) -> None:
 
 def write_plot(path: str, result, comparison: dict | None) -> None:
     """Cost per round, each tuned parameter (commanded and estimate) and the friction level, over moves."""
-    from stage_control.plotting import _pyplot
+    from stage_control.bags.plotting import _pyplot
     plt = _pyplot()
     names = list(result.records[0].commanded)
     figure, axes = plt.subplots(len(names) + 2, 1, sharex=True, figsize=(8, 2.0 * (len(names) + 2)))

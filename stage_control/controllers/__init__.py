@@ -1,7 +1,9 @@
 """Setpoint controllers for stages with friction: PD, PID, reset PID, PD-to-PID, damped reset.
 
-No ROS here: every controller is a plain object fed one quantised measurement
-per sample (:meth:`PidController.update`).
+May import stage_sim only (its compiled helpers); no ROS.
+
+Every controller is a plain object fed one quantised measurement per sample
+(:meth:`PidController.update`).
 """
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
 """Design tools for P(I)D gains on stages with friction (thesis Ch. 4, App. E and F).
 
+May import the core, controllers and stage_sim; no ROS.
+
 * :mod:`stage_control.design.stability`: the gains ``Kc`` for which the
   friction-free closed loop is asymptotically stable (4.12-4.13), the
   Routh-Hurwitz test (App. F), Assumption 1 (Sec. 3.3.2) and the analytic
@@ -10,6 +12,4 @@
   of Sec. 4.4 (equilibrium or limit cycle per gain and initial condition).
 * :mod:`stage_control.design.reset_sweep`: Td1 of damped reset (4.21) chosen by
   a sweep over Td1 and alpha against plain reset PID (Sec. 4.6.2, Figs 4.13-4.15).
-
-Pure numerics: no ROS imports here.
 """

@@ -1,4 +1,6 @@
-"""Identification of a stage from recorded experiments (thesis Ch. 2), pure numerics (no ROS).
+"""Identification of a stage from recorded experiments (thesis Ch. 2), pure numerics.
+
+May import bags (to read the experiments), the core, controllers and stage_sim; no rclpy.
 
 * :mod:`~stage_control.identification.excitation`: noise and multisine excitation signals;
 * :mod:`~stage_control.identification.experiment`: the experiments the controller node runs;

@@ -1,6 +1,6 @@
 """Identification records from recorded bags: per goal, the samples of ``d_s``, ``u`` and the encoders.
 
-A goal of a bag (see :func:`stage_control.analysis.load_runs`) gives the
+A goal of a bag (see :func:`stage_control.bags.analysis.load_runs`) gives the
 controller's samples: ``time``, the carriage and motor readings and the
 command ``force`` (the plant input ``u``, which includes ``d_s`` during an
 experiment).  The injected ``d_s`` comes from the ``excitation`` topic
@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stage_control import analysis, interface, mcap_scan
+from stage_control import interface
+from stage_control.bags import analysis, mcap_scan
 
 
 @dataclass

@@ -1,5 +1,7 @@
 """Self-tuning of the reset controllers on repeated moves, and Monte Carlo design charts (Sec. 5.2).
 
+May import design, the core, controllers and stage_sim; no ROS.
+
 * :mod:`~stage_control.tuning.safe_set`: the parameters that may be tuned, their
   bounds, and the safety test every commanded set passes (box bounds, the
   linear stability range of App. F, Assumption 1).
@@ -13,6 +15,4 @@
   chosen in hindsight on the same moves.
 * :mod:`~stage_control.tuning.montecarlo`: settling-time distributions over
   friction uncertainty and starts, per alpha/eta, in deterministic chunks.
-
-Pure numerics: no ROS imports here.
 """

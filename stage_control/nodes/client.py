@@ -39,7 +39,7 @@ from std_srvs.srv import Trigger
 
 from stage_control import interface
 from stage_control.controllers import ControllerConfig
-from stage_control.ros_common import spin_until
+from stage_control.nodes.base import spin_until
 
 _FLOAT_FIELDS = {name for name in ControllerConfig.field_names()
                  if isinstance(getattr(ControllerConfig(), name), float)} | {

@@ -26,8 +26,8 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from stage_control import __version__, interface
-from stage_control.node_health import set_discovery_range
-from stage_control.realtime_scheduling import (
+from stage_control.nodes.node_health import set_discovery_range
+from stage_control.nodes.realtime_scheduling import (
     MAX_CPU_LATENCY_US, MAX_PRIORITY, hold_cpu_wakeup_latency, policy_description, use_fifo)
 
 SPIN_SLICE_S = 0.1
@@ -48,7 +48,7 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
     """Init, spin every node on one executor, clean shutdown on Ctrl-C (SIGINT) or SIGTERM.
 
     Used for one node per process (:func:`spin_node`) and for the composed stage
-    (:mod:`stage_control.container`), so both share what follows.
+    (:mod:`stage_control.nodes.container`), so both share what follows.
 
     * The events executor does not notice rclpy's own signal handling, so Python
       handlers complete a stop future that ends the spin (within ``SPIN_SLICE_S``).

@@ -4,7 +4,7 @@ rclpy's ``deserialize_message`` is the reference decoder of the package; the
 functions here read fields at known offsets so that the recorder can take a
 time stamp or a goal id without building a message, and so that the analysis
 can decode tens of thousands of identically shaped messages at once with numpy
-(:mod:`stage_control.analysis` checks them against rclpy).
+(:mod:`stage_control.bags.analysis` checks them against rclpy).
 
 Offsets count the 4-byte encapsulation header; alignment is relative to the end
 of it, as in Fast-CDR.

@@ -36,19 +36,19 @@ import rclpy
 from rclpy.signals import SignalHandlerOptions
 
 from stage_control import interface
-from stage_control.node_health import DISCOVERY_RANGES, set_discovery_range
+from stage_control.nodes.node_health import DISCOVERY_RANGES, set_discovery_range
 
 #: (node name, "module:function") of every process, in start order
 NODES = (
-    (interface.PLANT_NODE, "stage_sim.plant_node:main"),
-    (interface.MOTOR_ENCODER_NODE, "stage_sim.encoder_node:motor_main"),
-    (interface.CARRIAGE_ENCODER_NODE, "stage_sim.encoder_node:carriage_main"),
-    (interface.CONTROLLER_NODE, "stage_control.controller_node:main"),
+    (interface.PLANT_NODE, "stage_control.nodes.plant_node:main"),
+    (interface.MOTOR_ENCODER_NODE, "stage_control.nodes.encoder_node:motor_main"),
+    (interface.CARRIAGE_ENCODER_NODE, "stage_control.nodes.encoder_node:carriage_main"),
+    (interface.CONTROLLER_NODE, "stage_control.nodes.controller_node:main"),
 )
-RECORDER = (interface.RECORDER_NODE, "stage_control.recorder_node:main")
+RECORDER = (interface.RECORDER_NODE, "stage_control.nodes.recorder_node:main")
 #: the process holding the composed nodes, as the supervisor names it
 CONTAINER = "stage_container"
-#: wall seconds a node may take to stop before it is killed: more than its drain (ros_common)
+#: wall seconds a node may take to stop before it is killed: more than its drain (nodes.base)
 STOP_GRACE_S = 15.0
 #: prctl option: signal sent to this process when its parent dies (linux/prctl.h)
 PR_SET_PDEATHSIG = 1
@@ -65,7 +65,8 @@ def config_directory() -> Path:
             return shared
     except Exception:  # noqa: BLE001 - not installed through colcon
         pass
-    return Path(__file__).resolve().parents[1] / "config"
+    import stage_control
+    return Path(stage_control.__file__).resolve().parents[1] / "config"
 
 
 def resolve_config(config: str | None) -> Path:
@@ -113,7 +114,7 @@ def plant_mode(params_file: Path) -> str:
 def container_command(names, namespace: str, params_file: Path, extra: list[str],
                       failure_report: Path, components=()) -> list[str]:
     """Command line of one ``stage_container`` process running the nodes ``names`` (and ``components``)."""
-    code = "import sys; from stage_control.container import main; sys.exit(main(sys.argv))"
+    code = "import sys; from stage_control.nodes.container import main; sys.exit(main(sys.argv))"
     loaded = [arg for component in components for arg in ("--component", component)]
     return [sys.executable, "-c", code, "--nodes", ",".join(names), *loaded,
             "--failure-report", str(failure_report), "--ros-args", "-r", f"__ns:={namespace}",

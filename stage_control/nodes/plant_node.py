@@ -8,7 +8,7 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   comes (no move active) simulated time stands still.  The state is re-sent
   every 0.2 s of wall time while waiting, so late joiners catch up.
   Only commands for a running move are applied: the plant follows ``move/goal``
-  and ``move/result`` (:mod:`stage_sim.move_gate`: a move is its goal id and start
+  and ``move/result`` (:mod:`stage_control.nodes.move_gate`: a move is its goal id and start
   time), and a command that arrives while no move runs (after the last sample of
   the last result, and its band watch) is counted as ``idle_commands`` and ignored.
   Commands with a non-finite force, a corrupt stamp or another frame than
@@ -52,15 +52,16 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
-from stage_control import cdr, interface
-from stage_control.loop_stats import LoopStatistics, TickSchedule
-from stage_control.node_health import (
-    diagnostic_array, finite_problem, stamp_problem)
-from stage_control.ros_common import (
+from stage_control import interface
+from stage_control.bags import cdr
+from stage_control.nodes.base import (
     StageNode, declare, publish_run_config, sample_index, spin_node)
+from stage_control.nodes.loop_stats import LoopStatistics, TickSchedule
+from stage_control.nodes.move_gate import MoveGate
+from stage_control.nodes.node_health import (
+    diagnostic_array, finite_problem, stamp_problem)
 from stage_sim.friction import FrictionLaw
 from stage_sim.integrator import MoreauStepper
-from stage_sim.move_gate import MoveGate
 from stage_sim.plant import PlantModel
 from stage_sim.presets import PRESETS, get_preset
 from stage_sim.travel import clamp_to_travel
@@ -153,7 +154,7 @@ class PlantNode(StageNode):
         self._waiting_force: float | None = None
         qos = interface.stream_qos()
         # the per-sample messages are written as bytes and the command read from bytes
-        # (stage_control.cdr): rclpy's message objects cost more than the plant's step
+        # (stage_control.bags.cdr): rclpy's message objects cost more than the plant's step
         self._state_writer = cdr.joint_state_writer(interface.JOINTS, positions=2, velocities=2,
                                                     efforts=2)
         self._state_stamp = cdr.Stamp(0, 0)    # of the last state published

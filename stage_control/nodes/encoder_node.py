@@ -17,10 +17,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 
-from stage_control import cdr, interface
-from stage_control.node_health import (
+from stage_control import interface
+from stage_control.bags import cdr
+from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
+from stage_control.nodes.node_health import (
     diagnostic_array, finite_problem, stamp_problem)
-from stage_control.ros_common import StageNode, declare, publish_run_config, spin_node
 from stage_sim.encoder import Encoder, EncoderSpec
 from stage_sim.presets import PRESETS, get_preset
 
@@ -57,7 +58,7 @@ class EncoderNode(StageNode):
         self._writer = cdr.joint_state_writer([joint], positions=1)
         self.published = 0
         self.publisher = self.create_publisher(JointState, TOPICS[joint], qos)
-        # raw: the state is read by stage_control.cdr, not built as an rclpy message
+        # raw: the state is read by stage_control.bags.cdr, not built as an rclpy message
         self.create_subscription(JointState, interface.TRUE_STATE,
                                  self.guard(self._on_state, "true_state"), qos, raw=True)
         self.diagnostics_publisher = self.create_publisher(

@@ -1,8 +1,8 @@
 """Recorder node: writes the stage's topics into rosbag2 bags (wiring only).
 
-Subscribes to every topic of :data:`stage_control.recording.RECORDED_TOPICS`
+Subscribes to every topic of :data:`stage_control.bags.recording.RECORDED_TOPICS`
 with ``raw=True`` and hands the CDR bytes to a
-:class:`stage_control.recording.Recorder`, which splits and writes the bags.
+:class:`stage_control.bags.recording.Recorder`, which splits and writes the bags.
 Parameters, QoS, bag layout and crash safety: ``msg_docs/recorder.md``.
 Messages that cannot be recorded (forged or malformed goal, result or
 configuration messages, unreadable bytes) are dropped and counted; the counts,
@@ -20,12 +20,12 @@ from rosgraph_msgs.msg import Clock
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from stage_control import interface
-from stage_control.cdr import header_stamp_ns
-from stage_control.node_health import diagnostic_array
-from stage_control.recording import (
+from stage_control.bags.cdr import header_stamp_ns
+from stage_control.bags.recording import (
     BEST_EFFORT, LATCHED, MODES, RECORDED_TOPICS, STORAGES, Recorder, RecorderConfig,
     qos_to_rosbags)
-from stage_control.ros_common import StageNode, spin_node
+from stage_control.nodes.base import StageNode, spin_node
+from stage_control.nodes.node_health import diagnostic_array
 
 #: housekeeping period (wall s): segment rotation and expiry of superseded goals
 TICK_S = 0.1

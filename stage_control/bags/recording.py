@@ -1,6 +1,6 @@
 """What the recorder node does, without ROS: which topics, how bags are split and written.
 
-The node (:mod:`stage_control.recorder_node`) only subscribes and hands every
+The node (:mod:`stage_control.nodes.recorder_node`) only subscribes and hands every
 message to a :class:`Recorder` as the CDR bytes it arrived in, together with
 the topic's fully qualified name.  Everything else lives here:
 
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Callable
 
 from stage_control import interface
-from stage_control.cdr import float64_array, header_stamp_ns, string_data
+from stage_control.bags.cdr import float64_array, header_stamp_ns, string_data
 
 MODES = ("per_goal", "continuous")
 STORAGES = ("mcap", "sqlite3")

@@ -11,7 +11,7 @@ every node and (optionally) the plant's ``true_state``.  Metrics are those of
 Decoding: every JSON message (goal, result, events, run_config) is decoded
 with ``rclpy.serialization.deserialize_message``.  The per-sample topics
 (``controller/state``, ``true_state``: one message per sample, 10^5 per run)
-are decoded in bulk with numpy from their CDR layout (:mod:`stage_control.cdr`);
+are decoded in bulk with numpy from their CDR layout (:mod:`stage_control.bags.cdr`);
 every group of identically shaped messages is checked against rclpy on its
 first and last message, and a message whose shape differs is decoded by rclpy.
 """
@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stage_control import cdr, interface, mcap_scan
+from stage_control import interface
+from stage_control.bags import cdr, mcap_scan
 from stage_control.metrics import SettlingMetrics, compute_metrics
 
 STRING = "std_msgs/msg/String"
@@ -261,8 +262,8 @@ class Run:
         }
 
     def signals(self, band: float | None = None):
-        """:class:`stage_control.plotting.RunSignals` of the run (2-DOF parts from true_state)."""
-        from stage_control.plotting import RunSignals
+        """:class:`stage_control.bags.plotting.RunSignals` of the run (2-DOF parts from true_state)."""
+        from stage_control.bags.plotting import RunSignals
         time = self.state["time"]
         target = float(self.goal["setpoint_m"])
         signals = RunSignals(
@@ -404,7 +405,7 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
 def _lost_samples(path: Path) -> dict | None:
     """The recorder's count of samples missing from the bag (metadata custom_data), if any."""
     from ruamel.yaml import YAML
-    from stage_control.recording import LOST_KEY
+    from stage_control.bags.recording import LOST_KEY
     try:
         info = YAML(typ="safe").load((Path(path) / "metadata.yaml").read_text())
         text = (info["rosbag2_bagfile_information"].get("custom_data") or {}).get(LOST_KEY)
@@ -521,7 +522,7 @@ def repeatability_rows(groups: list[dict]) -> list[str]:
 
 def write_plots(runs: list[Run], folder, band: float | None = None) -> list[str]:
     """PNG per run (error/force, 2-DOF positions and internal force) and 2-DOF phase planes."""
-    from stage_control.plotting import plot_phase_plane, plot_run
+    from stage_control.bags.plotting import plot_phase_plane, plot_run
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = []

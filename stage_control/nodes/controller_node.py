@@ -45,18 +45,19 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from stage_control import cdr, interface
+from stage_control import interface
+from stage_control.bags import cdr
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
 from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.goal import MoveGoal
-from stage_control.loop_stats import LoopStatistics, silence_fault
-from stage_control.node_health import diagnostic_array
 from stage_control.identification import experiment as experiments
-from stage_control.reference import MotionLimits, make_reference
-from stage_control.ros_common import (
+from stage_control.nodes.base import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node)
+from stage_control.nodes.loop_stats import LoopStatistics, silence_fault
+from stage_control.nodes.node_health import diagnostic_array
+from stage_control.reference import MotionLimits, make_reference
 from stage_control.safety import DivergenceMonitor, SafetyLimits
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
@@ -175,7 +176,7 @@ class ControllerNode(StageNode):
         self._resets_before = self._switches_before = 0
         qos = interface.stream_qos()
         # the per-sample messages are written as bytes and the readings read from bytes
-        # (stage_control.cdr): rclpy's message objects cost more than the control law
+        # (stage_control.bags.cdr): rclpy's message objects cost more than the control law
         self._command_writer = cdr.wrench_stamped_writer("motor")
         fields = len(interface.STATE_FIELDS)
         self._state_writer = cdr.float64_array_writer(

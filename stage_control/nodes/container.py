@@ -13,7 +13,7 @@ any other node factory (a callable returning an rclpy ``Node``), as ``ros2
 component load`` would.  ROS arguments after ``--ros-args`` (namespace remap,
 ``--params-file``, ``-p``) apply to every node; a parameter file addresses each
 node by its name.  Supervision and shutdown are those of a single node
-(:func:`stage_control.ros_common.spin_nodes`): a node that fails is named on
+(:func:`stage_control.nodes.base.spin_nodes`): a node that fails is named on
 stderr and in the ``--failure-report`` file (JSON ``{"node", "reason"}``, read by
 ``stage-bringup --compose``), and the process exits 1.
 """
@@ -30,11 +30,11 @@ from stage_control import interface
 
 #: shipped nodes: name -> ("module:class", constructor arguments)
 SHIPPED = {
-    interface.PLANT_NODE: ("stage_sim.plant_node:PlantNode", ()),
-    interface.MOTOR_ENCODER_NODE: ("stage_sim.encoder_node:EncoderNode", ("motor",)),
-    interface.CARRIAGE_ENCODER_NODE: ("stage_sim.encoder_node:EncoderNode", ("carriage",)),
-    interface.CONTROLLER_NODE: ("stage_control.controller_node:ControllerNode", ()),
-    interface.RECORDER_NODE: ("stage_control.recorder_node:RecorderNode", ()),
+    interface.PLANT_NODE: ("stage_control.nodes.plant_node:PlantNode", ()),
+    interface.MOTOR_ENCODER_NODE: ("stage_control.nodes.encoder_node:EncoderNode", ("motor",)),
+    interface.CARRIAGE_ENCODER_NODE: ("stage_control.nodes.encoder_node:EncoderNode", ("carriage",)),
+    interface.CONTROLLER_NODE: ("stage_control.nodes.controller_node:ControllerNode", ()),
+    interface.RECORDER_NODE: ("stage_control.nodes.recorder_node:RecorderNode", ()),
 }
 #: the closed loop, in start order
 STAGE_NODES = (interface.PLANT_NODE, interface.MOTOR_ENCODER_NODE, interface.CARRIAGE_ENCODER_NODE,
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.failure_report is not None:
             args.failure_report.write_text(json.dumps({"node": node_name, "reason": reason}))
 
-    from stage_control.ros_common import spin_nodes
+    from stage_control.nodes.base import spin_nodes
     spin_nodes(node_factories, argv, on_failure=report)
     return 0
 
