@@ -72,9 +72,6 @@ def goal_messages(goal_id: int, samples: int, strategies=STRATEGIES, alpha: floa
     goal = goal_info(goal_id, samples, strategies, alpha)
     target, t0 = goal["setpoint_m"], goal["start_time_s"]
     yield api.GOAL, String(data=api.encode_json(goal))
-    diagnostics = DiagnosticArray(status=[DiagnosticStatus(name="fake", message="ok")])
-    diagnostics.header.stamp.sec, diagnostics.header.stamp.nanosec = api.seconds_to_stamp_fields(t0)
-    yield api.DIAGNOSTICS, diagnostics
     resets = 0
     for k in range(samples):
         t = t0 + k * SAMPLE_TIME
@@ -114,6 +111,10 @@ def goal_messages(goal_id: int, samples: int, strategies=STRATEGIES, alpha: floa
         clock = Clock()
         clock.clock.sec, clock.clock.nanosec = sec, nanosec
         yield api.CLOCK, clock
+        if k == samples // 2:   # a status goes to the goal running when it arrives
+            diagnostics = DiagnosticArray(status=[DiagnosticStatus(name="fake", message="ok")])
+            diagnostics.header.stamp.sec, diagnostics.header.stamp.nanosec = sec, nanosec
+            yield api.DIAGNOSTICS, diagnostics
     end = t0 + (samples - 1) * SAMPLE_TIME
     result = {"goal_id": goal_id, "code": api.SUCCEEDED, "message": "in position",
               "settling_time_s": None, "final_error_m": carriage_reading(end, goal) - target,
@@ -133,18 +134,18 @@ def write_bag(path, goals: int, samples: int, strategies=STRATEGIES, alpha: floa
 
     from stage_control.bags import cdr
     from stage_control import interface as api
-    from stage_control.bags.recording import RECORDED_TOPICS, qos_to_rosbags
+    from stage_control.bags.recording import OWN_STAMP, RECORDED_TOPICS, qos_to_rosbags
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    kinds = {name: (msgtype, kind, header) for name, msgtype, kind, header in RECORDED_TOPICS}
+    kinds = {name: (msgtype, kind, time_base == OWN_STAMP) for name, msgtype, kind, time_base in RECORDED_TOPICS}
     count = 0
     with Writer(path, version=9, storage_plugin=plugin) as writer:
         connections = {}
 
         def write(topic: str, message, stamp: int) -> None:
             nonlocal count
-            msgtype, kind, header = kinds[topic]
+            msgtype, kind, own_stamp = kinds[topic]
             if topic not in connections:
                 qos: Qos = qos_to_rosbags(api.latched_qos() if kind == "latched" else api.stream_qos())
                 name = topic if topic.startswith("/") else f"{NAMESPACE}/{topic}"
@@ -153,7 +154,7 @@ def write_bag(path, goals: int, samples: int, strategies=STRATEGIES, alpha: floa
             raw = serialize_message(message)
             if msgtype in ("sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray"):
                 raw = raw[:cdr.message_length(raw, msgtype)]
-            writer.write(connections[topic], cdr.header_stamp_ns(raw) if header else stamp, raw)
+            writer.write(connections[topic], cdr.header_stamp_ns(raw) if own_stamp else stamp, raw)
             count += 1
 
         for payload in run_configs():

@@ -148,6 +148,36 @@ def test_breakaway_and_friction_curve_from_the_recorded_runs(bags):
         assert abs(direction["viscous_ns_per_m"] / viscous - 1.0) < 0.10, direction
 
 
+def test_every_bag_has_one_time_base_and_its_metadata_says_how_long_the_move_took(bags):
+    # /diagnostics is stamped in wall time; the loop's topics in stage time.  A bag that
+    # indexed both said it lasted 57 years (ros2 bag info, rosbags, Foxglove alike).
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from ruamel.yaml import YAML
+    from stage_control.bags import analysis
+    paths = sorted(bag for folder in bags.values() for bag in folder.iterdir())
+    assert len(paths) >= 10
+    diagnostics = 0
+    for path in paths:
+        (run,) = analysis.load_runs([path], true_state=False)
+        move_s = run.result["end_time_s"] - run.goal["start_time_s"]
+        with AnyReader([path]) as reader:
+            start, end = reader.start_time, reader.end_time - 1   # rosbags' end is exclusive
+            diagnostics += sum(c.msgcount for c in reader.connections if c.topic == "/diagnostics")
+        assert abs((end - start) * 1e-9 - move_s) <= 1.0, (path.name, (end - start) * 1e-9, move_s)
+        info = YAML(typ="safe").load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        assert info["duration"]["nanoseconds"] == end - start
+        assert info["starting_time"]["nanoseconds_since_epoch"] == start
+        spans = []
+        for storage in path.glob("*.mcap"):
+            with storage.open("rb") as stream:
+                statistics = make_reader(stream).get_summary().statistics
+            if statistics.message_count:
+                spans.append((statistics.message_start_time, statistics.message_end_time))
+        assert (min(s for s, _ in spans), max(e for _, e in spans)) == (start, end)
+    assert diagnostics > 0, "no /diagnostics recorded: the check above proves nothing"
+
+
 def test_bags_without_what_the_analysis_needs_are_refused_and_nothing_is_written(bags, tmp_path):
     output = tmp_path / "never.json"
     done = subprocess.run([bin_path("stage-identify"), "fit", str(bags["cv"]), "--output", str(output)],

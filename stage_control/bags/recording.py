@@ -44,21 +44,34 @@ STORAGES = ("mcap", "sqlite3")
 #: QoS kinds of the recorded topics (how the recorder subscribes, see msg_docs/recorder.md)
 STREAM, LATCHED, BEST_EFFORT = "stream", "latched", "best_effort"
 
-#: (name as in the contract, ROS type, QoS kind, has a std_msgs/Header first)
+#: How a recorded message gets its bag time and its goal.  A bag holds one time base, the
+#: loop's: stage time in lockstep, wall time in realtime.
+#:
+#: * OWN_STAMP: the message starts with a stamp of the loop (a std_msgs/Header, or the time of
+#:   a Clock); bag time and goal follow that stamp.
+#: * ARRIVAL: the recorder's clock when it arrives (it follows /clock in lockstep); the goal is
+#:   the one the message names (state, events, feedback) or the message is a goal, result
+#:   or configuration.
+#: * STATUS: the recorder's clock when it arrives; the goal is the newest one still running.
+#:   /diagnostics is stamped in wall time by every node (node_health.diagnostic_array), so its
+#:   own stamp would put a second time base into a lockstep bag.
+OWN_STAMP, ARRIVAL, STATUS = "own_stamp", "arrival", "status"
+
+#: (name as in the contract, ROS type, QoS kind, time base)
 RECORDED_TOPICS = (
-    (interface.TRUE_STATE, "sensor_msgs/msg/JointState", STREAM, True),
-    (interface.MOTOR_ENCODER, "sensor_msgs/msg/JointState", STREAM, True),
-    (interface.CARRIAGE_ENCODER, "sensor_msgs/msg/JointState", STREAM, True),
-    (interface.COMMAND, "geometry_msgs/msg/WrenchStamped", STREAM, True),
-    (interface.EXCITATION, "geometry_msgs/msg/WrenchStamped", STREAM, True),
-    (interface.CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray", STREAM, False),
-    (interface.CONTROLLER_EVENTS, "std_msgs/msg/String", STREAM, False),
-    (interface.FEEDBACK, "std_msgs/msg/String", STREAM, False),
-    (interface.RESULT, "std_msgs/msg/String", LATCHED, False),
-    (interface.GOAL, "std_msgs/msg/String", LATCHED, False),
-    (interface.RUN_CONFIG, "std_msgs/msg/String", LATCHED, False),
-    (interface.CLOCK, "rosgraph_msgs/msg/Clock", BEST_EFFORT, False),
-    (interface.DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", BEST_EFFORT, True),
+    (interface.TRUE_STATE, "sensor_msgs/msg/JointState", STREAM, OWN_STAMP),
+    (interface.MOTOR_ENCODER, "sensor_msgs/msg/JointState", STREAM, OWN_STAMP),
+    (interface.CARRIAGE_ENCODER, "sensor_msgs/msg/JointState", STREAM, OWN_STAMP),
+    (interface.COMMAND, "geometry_msgs/msg/WrenchStamped", STREAM, OWN_STAMP),
+    (interface.EXCITATION, "geometry_msgs/msg/WrenchStamped", STREAM, OWN_STAMP),
+    (interface.CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray", STREAM, ARRIVAL),
+    (interface.CONTROLLER_EVENTS, "std_msgs/msg/String", STREAM, ARRIVAL),
+    (interface.FEEDBACK, "std_msgs/msg/String", STREAM, ARRIVAL),
+    (interface.RESULT, "std_msgs/msg/String", LATCHED, ARRIVAL),
+    (interface.GOAL, "std_msgs/msg/String", LATCHED, ARRIVAL),
+    (interface.RUN_CONFIG, "std_msgs/msg/String", LATCHED, ARRIVAL),
+    (interface.CLOCK, "rosgraph_msgs/msg/Clock", BEST_EFFORT, OWN_STAMP),
+    (interface.DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", BEST_EFFORT, STATUS),
 )
 
 #: custom_data key of the bag metadata with the configuration of the run (JSON)
@@ -388,7 +401,8 @@ class Recorder:
     not by arrival order (subscriptions are served in no fixed order when the
     recorder lags): ``controller/state``, events and feedback carry a goal id;
     stamped messages and ``/clock`` belong to the latest goal whose stage-time
-    interval ``[start_time_s, end_time_s]`` holds their stamp.  Messages that
+    interval ``[start_time_s, end_time_s]`` holds their stamp; ``/diagnostics`` to the
+    newest goal still running when it arrives (see :data:`STATUS`).  Messages that
     arrive before their goal's message are kept in a pre-roll of the last
     :data:`PREROLL` messages.  A goal's bag is closed once its result is written
     and nothing was routed to it for :data:`RESULT_TAIL_S`; a superseded goal
@@ -412,7 +426,7 @@ class Recorder:
     def __post_init__(self) -> None:
         from rosbags.typesys import Stores, get_typestore
         self._typestore = get_typestore(Stores.ROS2_JAZZY)
-        contract = {name: (msgtype, header) for name, msgtype, _, header in RECORDED_TOPICS}
+        contract = {name: (msgtype, time_base) for name, msgtype, _, time_base in RECORDED_TOPICS}
         self._types = {full: contract[role] for full, role in self.topics.items()}
         self._by_role = {role: full for full, role in self.topics.items()}
         self._root = Path(self.config.output_dir)
@@ -440,8 +454,8 @@ class Recorder:
             self.count_drop(self.topics.get(topic, topic), f"{type(error).__name__}: {error}")
 
     def _on_message(self, topic: str, raw) -> None:
-        msgtype, has_header = self._types[topic]
-        stamp = header_stamp_ns(raw) if has_header else self.now_ns()
+        msgtype, time_base = self._types[topic]
+        stamp = header_stamp_ns(raw) if time_base == OWN_STAMP else self.now_ns()
         role = self.topics[topic]
         if role == interface.GOAL:
             self._on_goal(topic, raw, stamp)
@@ -454,6 +468,10 @@ class Recorder:
         elif role == interface.RUN_CONFIG:
             self._remember_run_config(raw)
             for entry in self._goals:
+                self._write(entry, topic, stamp, raw)
+        elif time_base == STATUS:
+            entry = next((e for e in reversed(self._goals) if e.end_ns is None), None)
+            if entry is not None:
                 self._write(entry, topic, stamp, raw)
         else:
             self._preroll.append((topic, role, stamp, raw))
