@@ -8,18 +8,27 @@ Arguments (``name:=value``):
 * ``record`` (default ``true``): start the recorder; a lockstep plant then waits for a
   lagging recorder (``wait_for_recorder``), as ``stage-bringup`` does;
 * ``record_dir`` (default ``bags``): folder of the bags, relative to the working directory;
+  created if missing, and a folder that cannot hold bags stops the launch before any node
+  starts;
 * ``compose`` (default ``true``): plant, encoders and controller in one ``stage_container``
   process, with the recorder in it too when the plant runs in lockstep (as ``stage-bringup``
   composes them); ``false`` starts one process per node.
 
+``record`` and ``compose`` take ``true`` or ``false``; any other value stops the launch with
+the argument named.  A stage process that exits with a non-zero status (a bad parameter in
+the config, a node that failed) ends the launch with status 1.
+
 The same set-up as ``stage-bringup [CONFIG]`` (which stays for installs without ``launch``).
 """
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler
+from launch.event_handlers import OnProcessExit
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from stage_control import interface
+from stage_control.bags.recording import folder_problem
+from stage_control.nodes.base import STOP_WITH_PARENT_ENV
 from stage_control.nodes.bringup import plant_mode, resolve_config
 
 #: (node name, executable) of the stage, in start order
@@ -29,11 +38,25 @@ EXECUTABLES = (
     (interface.CARRIAGE_ENCODER_NODE, "carriage_encoder_node"),
     (interface.CONTROLLER_NODE, "controller_node"),
 )
-TRUE_WORDS = ("true", "1", "yes", "on")
+BOOLEANS = {"true": True, "false": False}
 
 
 def _flag(context, name: str) -> bool:
-    return LaunchConfiguration(name).perform(context).strip().lower() in TRUE_WORDS
+    text = LaunchConfiguration(name).perform(context)
+    if text.strip().lower() not in BOOLEANS:
+        raise ValueError(f"{name}:={text!r}: allowed values are true, false")
+    return BOOLEANS[text.strip().lower()]
+
+
+def _stage_process_exited(event, context) -> None:
+    """A stage process that failed fails the launch (status 1), which then stops the rest."""
+    if event.returncode:
+        raise RuntimeError(f"{event.action.name} exited with status {event.returncode}")
+
+
+def _node(**arguments) -> Node:
+    """A stage node that prints to the screen and stops when launch ends, however it ends."""
+    return Node(**arguments, output="screen", additional_env={STOP_WITH_PARENT_ENV: "1"})
 
 
 def _stage_nodes(context):
@@ -41,21 +64,34 @@ def _stage_nodes(context):
     params_path = resolve_config(LaunchConfiguration("config").perform(context))
     params_file = str(params_path)
     record = _flag(context, "record")
+    compose = _flag(context, "compose")
     record_dir = LaunchConfiguration("record_dir").perform(context)
-    if _flag(context, "compose"):
-        return _composed(namespace, params_file, record, record_dir,
-                         recorder_inside=record and plant_mode(params_path) == "lockstep")
+    problem = folder_problem(record_dir) if record else ""
+    if problem:
+        raise ValueError(f"record_dir:={record_dir!r}: {problem}")
+    if compose:
+        actions = _composed(namespace, params_file, record, record_dir,
+                            recorder_inside=record and plant_mode(params_path) == "lockstep")
+    else:
+        actions = _separate(namespace, params_file, record, record_dir)
+    watches = [RegisterEventHandler(OnProcessExit(target_action=action, on_exit=_stage_process_exited))
+               for action in actions]
+    return watches + actions
+
+
+def _separate(namespace, params_file, record, record_dir):
+    """One process per node."""
     nodes = []
     for name, executable in EXECUTABLES:
         parameters = [params_file]
         if record and name == interface.PLANT_NODE:
             parameters.append({"wait_for_recorder": True})
-        nodes.append(Node(package="stage_control", executable=executable, name=name,
-                          namespace=namespace, parameters=parameters, output="screen"))
+        nodes.append(_node(package="stage_control", executable=executable, name=name,
+                          namespace=namespace, parameters=parameters))
     if record:
-        nodes.append(Node(package="stage_control", executable="recorder_node",
+        nodes.append(_node(package="stage_control", executable="recorder_node",
                           name=interface.RECORDER_NODE, namespace=namespace,
-                          parameters=[params_file, {"output_dir": record_dir}], output="screen"))
+                          parameters=[params_file, {"output_dir": record_dir}]))
     return nodes
 
 
@@ -65,13 +101,13 @@ def _composed(namespace, params_file, record, record_dir, recorder_inside):
     # a parameter without a node name applies to every node of the container; only the plant
     # declares wait_for_recorder and only the recorder output_dir
     overrides = {"wait_for_recorder": True, "output_dir": record_dir} if record else {}
-    actions = [Node(package="stage_control", executable="stage_container", namespace=namespace,
+    actions = [_node(package="stage_control", executable="stage_container", namespace=namespace,
                     arguments=["--nodes", ",".join(names)],
-                    parameters=[params_file] + ([overrides] if overrides else []), output="screen")]
+                    parameters=[params_file] + ([overrides] if overrides else []))]
     if record and not recorder_inside:
-        actions.append(Node(package="stage_control", executable="recorder_node",
+        actions.append(_node(package="stage_control", executable="recorder_node",
                             name=interface.RECORDER_NODE, namespace=namespace,
-                            parameters=[params_file, {"output_dir": record_dir}], output="screen"))
+                            parameters=[params_file, {"output_dir": record_dir}]))
     return actions
 
 

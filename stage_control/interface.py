@@ -69,6 +69,8 @@ STATE_FIELDS = (
 )
 PHASES = ("idle", "moving", "settling", "settled", "faulted")
 MODES = ("pd", "pid", "reset_pid", "damped_reset")
+#: how the plant and the controller run: message-driven on stage time, or on the wall clock
+LOOP_MODES = ("lockstep", "realtime")
 
 #: result codes, as an action's terminal states
 SUCCEEDED, TIMEOUT, PREEMPTED, CANCELED, FAULT = "SUCCEEDED", "TIMEOUT", "PREEMPTED", "CANCELED", "FAULT"

@@ -164,3 +164,26 @@ def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_pat
         code, out, err = stop(process, timeout=20.0)
     assert code == 0, err[-3000:]
     assert len(list(bags.glob("*_goal0001_*"))) == 1, list(bags.iterdir())
+
+
+@pytest.mark.parametrize("arguments, words", [
+    (["compose:=maybe"], "compose:='maybe': allowed values are true, false"),
+    (["record_dir:=/proc/nope"], "record_dir:='/proc/nope': cannot create it"),
+    (["config:={bad}"], "stage_container-1 exited with status 2"),
+], ids=["compose", "record_dir", "failing_stage"])
+def test_launch_refuses_bad_arguments_and_fails_when_the_stage_fails(workspace, tmp_path, arguments, words):
+    """Where launch_ros is installed: one error line, non-zero exit, nothing left running."""
+    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
+    from ros_helpers import fresh_domain, ros_env
+    install = workspace["install"]
+    site = next((install / "lib").glob("python3*/site-packages"))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("/**/controller:\n  ros__parameters:\n    alpha: 7.0\n")
+    env = ros_env(fresh_domain(), PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
+    launch_file = install / "share" / PACKAGE / "launch" / "stage.launch.py"
+    run = subprocess.run([sys.executable, "-c", LAUNCH_RUNNER, str(launch_file), "namespace:=/lt",
+                          f"record_dir:={tmp_path / 'bags'}",
+                          *[a.format(bad=bad) for a in arguments]],
+                         env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0, run.stderr[-3000:]
+    assert words in run.stderr + run.stdout, (run.stderr + run.stdout)[-3000:]

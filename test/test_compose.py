@@ -9,6 +9,7 @@ ends the bring-up non-zero, SIGTERM shuts down cleanly with readable bags.
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
 import sys
 from pathlib import Path
@@ -140,4 +141,50 @@ def test_the_bringup_stops_its_nodes_when_its_parent_dies_without_forwarding_a_s
         stop(parent, signal.SIGKILL)
         for pid in [bringup_pid, *children]:
             if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+#: a parent that starts the command after ``--`` and prints its pid (then is killed by the test)
+PARENT = """
+import subprocess, sys, time
+print(subprocess.Popen(sys.argv[1:]).pid, flush=True)
+time.sleep(300)
+"""
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def test_a_container_started_by_launch_stops_when_launch_dies_of_a_sigterm():
+    # `ros2 launch` ends at once on SIGTERM and leaves what it started running; the launch file
+    # therefore starts every node with STOP_WITH_PARENT set.  Without it (the control case) the
+    # container outlives its parent.
+    import subprocess
+    from ros_helpers import RosProbe, ros_env
+    from stage_control.nodes.base import STOP_WITH_PARENT_ENV
+    domain = fresh_domain()
+    probe = RosProbe(domain, "ownership_probe")
+    children = {}
+    try:
+        for owned, namespace in ((True, "/owned"), (False, "/orphan")):
+            env = ros_env(domain, **({STOP_WITH_PARENT_ENV: "1"} if owned else {}))
+            parent = subprocess.Popen([sys.executable, "-c", PARENT, bin_path("stage_container"),
+                                       "--nodes", "plant", "--ros-args", "-r", f"__ns:={namespace}"],
+                                      env=env, stdout=subprocess.PIPE, text=True)
+            children[owned] = int(parent.stdout.readline())
+            assert probe.spin_until(lambda: ("plant", namespace) in
+                                    probe.node.get_node_names_and_namespaces(), 30.0)
+            parent.kill()
+            parent.wait(10.0)
+        assert wait_until(lambda: not _running(children[True]), 15.0), "the owned container runs on"
+        assert _running(children[False]), "the control case should outlive its parent"
+    finally:
+        probe.close()
+        for pid in children.values():
+            if _running(pid):
                 os.kill(pid, signal.SIGKILL)

@@ -148,17 +148,38 @@ def test_a_dumped_parameter_file_loads_back_and_starts_no_move(stage, tmp_path):
 
 @pytest.mark.parametrize("executable,override", [
     ("controller_node", "kp:=abc"), ("controller_node", "alpha:=3.0"),
+    ("controller_node", "mode:=bogus"), ("plant_node", "mode:=bogus"),
     ("plant_node", "substeps:=0"), ("carriage_encoder_node", "resolution:=fine"),
-    ("recorder_node", "segment_s:=0.0")])
+    ("recorder_node", "segment_s:=0.0"), ("recorder_node", "output_dir:=/proc/nope"),
+    ("stage_container", "output_dir:=/proc/nope")])
 def test_a_bad_start_parameter_is_one_clean_line_and_exit_2(executable, override):
     import subprocess
     from ros_helpers import ros_env
-    run = subprocess.run([bin_path(executable), "--ros-args", "-p", override],
+    arguments = ["--nodes", "recorder"] if executable == "stage_container" else []
+    run = subprocess.run([bin_path(executable), *arguments, "--ros-args", "-p", override],
                          env=ros_env(fresh_domain()), capture_output=True, text=True, timeout=60)
     assert run.returncode == 2, (run.returncode, run.stderr[-2000:])
     lines = run.stderr.strip().splitlines()
     assert lines[-1].startswith("error: start parameters: ") and "Traceback" not in run.stderr, run.stderr
     assert override.split(":=")[0] in lines[-1]
+    if "mode" in override:
+        assert "allowed values are lockstep, realtime" in lines[-1]
+
+
+@pytest.mark.parametrize("executable", ["controller_node", "plant_node", "stage_container"])
+@pytest.mark.parametrize("contents", [None, "a: [\n"], ids=["missing", "broken"])
+def test_a_missing_or_broken_params_file_is_one_line_and_exit_2(executable, contents, tmp_path):
+    import subprocess
+    from ros_helpers import ros_env
+    params = tmp_path / "params.yaml"
+    if contents is not None:
+        params.write_text(contents)
+    run = subprocess.run([bin_path(executable), "--ros-args", "--params-file", str(params)],
+                         env=ros_env(fresh_domain()), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, (run.returncode, run.stderr[-2000:])
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) <= 3 and "Traceback" not in run.stderr, run.stderr
+    assert lines[-1].startswith("error: ROS arguments: ") and str(params) in lines[-1], lines
 
 
 def test_an_integer_start_value_of_a_double_parameter_is_taken(tmp_path):

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import struct
@@ -120,6 +121,20 @@ class RecorderConfig:
         if not (math.isfinite(self.segment_s) and 0.05 <= self.segment_s <= 3600.0):
             out.append(f"segment_s={self.segment_s!r} is outside the allowed range [0.05, 3600] s")
         return out
+
+
+def folder_problem(path: str) -> str:
+    """Why the bags cannot go into ``path`` (created if missing), or an empty string."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        return f"cannot create it: {error.strerror or error}"
+    if not folder.is_dir():
+        return "not a folder"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return "not writable"
+    return ""
 
 
 def qos_to_rosbags(profile):

@@ -4,8 +4,10 @@ Kept apart from the numerics: nothing here knows about friction or control.
 """
 from __future__ import annotations
 
+import ctypes
 import gc
 import json
+import os
 import math
 import signal
 import sys
@@ -18,6 +20,7 @@ from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_service import ParameterService
@@ -31,6 +34,11 @@ from stage_control.nodes.realtime_scheduling import (
     MAX_CPU_LATENCY_US, MAX_PRIORITY, hold_cpu_wakeup_latency, policy_description, use_fifo)
 
 SPIN_SLICE_S = 0.1
+#: environment variable: "1" makes a node process stop (as on Ctrl-C) when the process that
+#: started it ends, however it ends; the launch file sets it, since ``ros2 launch`` dies of a
+#: SIGTERM without stopping what it started
+STOP_WITH_PARENT_ENV = "STAGE_CONTROL_STOP_WITH_PARENT"
+_PR_SET_PDEATHSIG = 1   # prctl option (linux/prctl.h)
 #: a dropped message or refused request is logged at most once per this many wall seconds per kind
 DROP_LOG_PERIOD_S = 5.0
 #: longest parameter name the parameter services accept
@@ -68,7 +76,13 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
       (``gc.freeze``), so that its full passes do not stall a realtime sample.
     """
     set_discovery_range()  # localhost-only unless the user chose otherwise (msg_docs/security.md)
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    if os.environ.get(STOP_WITH_PARENT_ENV) == "1":
+        stop_with_parent()
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as error:  # e.g. a missing or broken --params-file: one line, exit 2
+        print(f"error: ROS arguments: {rcl_reason(error)}", file=sys.stderr)
+        raise SystemExit(2) from None
     stop_requested = Future()
 
     def on_signal(*_):
@@ -125,6 +139,26 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
         for node in reversed(nodes):
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def stop_with_parent() -> None:
+    """Ask the kernel for a SIGINT to this process when its parent ends (PR_SET_PDEATHSIG);
+    if the parent has ended already, stop now."""
+    parent = os.getppid()
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGINT), 0, 0, 0) != 0:
+        print(f"warning: {STOP_WITH_PARENT_ENV}: prctl failed: {os.strerror(ctypes.get_errno())}",
+              file=sys.stderr)
+    elif os.getppid() != parent:
+        raise SystemExit(0)
+
+
+def rcl_reason(error: Exception) -> str:
+    """The reason of an rcl error without its prefix and the C source locations it lists."""
+    text = " ".join(str(error).split())
+    for prefix in ("failed to initialize rcl: ", "Failed to parse ROS arguments: "):
+        text = text.removeprefix(prefix)
+    return text.split(", at /")[0].strip()
 
 
 class NodeFailure(Exception):
@@ -406,15 +440,20 @@ def _executor():
 
 
 def declare(node, name: str, default, description: str, *, low: float | None = None,
-            high: float | None = None, read_only: bool = False, constraints: str = ""):
+            high: float | None = None, read_only: bool = False, constraints: str = "",
+            choices: tuple[str, ...] = ()):
     """Declare a parameter with a descriptor (range for numbers) and return its value.
 
     ``constraints`` is what ``ros2 param describe`` shows as the additional constraints
-    (e.g. the allowed values of a string).
+    (e.g. the allowed values of a string).  A string with a fixed set of values names them
+    in ``choices``: they become its constraints, and any other start value is a ValueError
+    naming the parameter and the values (the node then exits with status 2).
 
     A start-up override of a double written as an integer or a numeric string
     (``-p kp:=20000000``) is taken as the double, as the parameter services do.
     """
+    if choices:
+        constraints = constraints or "one of " + ", ".join(choices)
     descriptor = ParameterDescriptor(description=description, read_only=read_only,
                                      additional_constraints=constraints)
     override = node._parameter_overrides.get(name)  # rclpy keeps the --ros-args -p values here
@@ -430,7 +469,10 @@ def declare(node, name: str, default, description: str, *, low: float | None = N
         descriptor.floating_point_range = [FloatingPointRange(
             from_value=float(low if low is not None else -math.inf),
             to_value=float(high if high is not None else math.inf), step=0.0)]
-    return node.declare_parameter(name, default, descriptor).value
+    value = node.declare_parameter(name, default, descriptor).value
+    if choices and value not in choices:
+        raise ValueError(f"{name}={value!r}: allowed values are {', '.join(choices)}")
+    return value
 
 
 def stamp(seconds: float) -> Time:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import signal
 import subprocess
@@ -36,6 +35,7 @@ import rclpy
 from rclpy.signals import SignalHandlerOptions
 
 from stage_control import interface
+from stage_control.bags.recording import folder_problem
 from stage_control.nodes.node_health import DISCOVERY_RANGES, set_discovery_range
 
 #: (node name, "module:function") of every process, in start order
@@ -203,20 +203,6 @@ def wait_discovered(namespace: str, names, timeout: float, supervisor: Superviso
         node.destroy_node()
 
 
-def record_dir_problem(path: str) -> str:
-    """Why the bags cannot go into ``path`` (created if missing), or an empty string."""
-    folder = Path(path)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        return f"cannot create it: {error.strerror or error}"
-    if not folder.is_dir():
-        return "not a folder"
-    if not os.access(folder, os.W_OK | os.X_OK):
-        return "not writable"
-    return ""
-
-
 class HealthWatch:
     """Reports on stderr what ``/diagnostics`` says about the stage's nodes.
 
@@ -308,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as error:
         parser.error(str(error))
     if args.record_dir is not None and not args.no_record:
-        problem = record_dir_problem(args.record_dir)
+        problem = folder_problem(args.record_dir)
         if problem:
             print(f"stage-bringup: --record-dir {args.record_dir}: {problem}", file=sys.stderr)
             return 2

@@ -64,6 +64,8 @@ def factories(names: list[str], components: list[str]) -> list:
 def main(argv: list[str] | None = None) -> int:
     """Console script ``stage_container``."""
     from rclpy.utilities import remove_ros_args
+
+    from stage_control.nodes.base import rcl_reason, spin_nodes
     argv = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(prog="stage_container", description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", default=",".join(STAGE_NODES),
@@ -73,7 +75,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="one more node factory to load (repeatable)")
     parser.add_argument("--failure-report", type=Path, metavar="FILE",
                         help="write the name of a failed node and the reason here (JSON)")
-    args = parser.parse_args(remove_ros_args(argv)[1:])
+    try:
+        own_args = remove_ros_args(argv)[1:]
+    except Exception as error:  # noqa: BLE001 - rclpy's RCLInvalidROSArgsError is not exported
+        print(f"error: ROS arguments: {rcl_reason(error)}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(own_args)
     names = [name for name in args.nodes.split(",") if name]
     try:
         node_factories = factories(names, args.component)
@@ -84,7 +91,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.failure_report is not None:
             args.failure_report.write_text(json.dumps({"node": node_name, "reason": reason}))
 
-    from stage_control.nodes.base import spin_nodes
     spin_nodes(node_factories, argv, on_failure=report)
     return 0
 

@@ -118,7 +118,8 @@ class ControllerNode(StageNode):
         super().__init__(interface.CONTROLLER_NODE)
         preset = get_preset(declare(self, "preset", "nano_stage",
                                     "preset for the defaults: " + ", ".join(PRESETS), read_only=True))
-        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True)
+        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True,
+                            choices=interface.LOOP_MODES)
         self.sample_time = declare(self, "sample_time", preset.sample_time, "sample time Ts (s)",
                                    low=1e-6, high=0.1, read_only=True)
         low, high = preset.travel

@@ -98,9 +98,8 @@ class PlantNode(StageNode):
         preset_name = declare(self, "preset", "nano_stage", "preset plant: " + ", ".join(PRESETS),
                               read_only=True)
         preset = get_preset(preset_name)
-        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True)
-        if self.mode not in ("lockstep", "realtime"):
-            raise ValueError(f"mode={self.mode!r}: allowed values are lockstep, realtime")
+        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True,
+                            choices=interface.LOOP_MODES)
         self.sample_time = declare(self, "sample_time", preset.sample_time,
                                    "controller sample time Ts (s)", low=1e-6, high=0.1, read_only=True)
         substeps = declare(self, "substeps", preset.substeps, "integration steps per sample",
@@ -388,9 +387,8 @@ class PlantNode(StageNode):
         self.tick_source = declare(
             self, "tick_source", "timer",
             "realtime tick source: timer (an rclpy steady-clock timer) or thread (absolute "
-            "monotonic deadlines, the tick runs on the executor)", read_only=True)
-        if self.tick_source not in ("thread", "timer"):
-            raise ValueError(f"tick_source={self.tick_source!r}: allowed values are thread, timer")
+            "monotonic deadlines, the tick runs on the executor)", read_only=True,
+            choices=("timer", "thread"))
         self.command_timeout_samples = declare(
             self, "command_timeout_samples", DEFAULT_COMMAND_TIMEOUT_SAMPLES,
             "realtime watchdog: after this many sample periods without a command the plant applies "

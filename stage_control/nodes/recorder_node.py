@@ -23,7 +23,7 @@ from stage_control import interface
 from stage_control.bags.cdr import header_stamp_ns
 from stage_control.bags.recording import (
     BEST_EFFORT, LATCHED, MODES, RECORDED_TOPICS, STORAGES, Recorder, RecorderConfig,
-    qos_to_rosbags)
+    folder_problem, qos_to_rosbags)
 from stage_control.nodes.base import StageNode, spin_node
 from stage_control.nodes.node_health import diagnostic_array
 
@@ -86,6 +86,10 @@ class RecorderNode(StageNode):
         config = RecorderConfig(**{name: self.get_parameter(name).value
                                    for name in ("mode", "storage", "output_dir", "segment_s")})
         problems = config.problems()
+        # an unusable folder stops the recorder at start (one line, exit 2), before any move
+        folder = folder_problem(config.output_dir) if not problems else ""
+        if folder:
+            problems.append(f"output_dir={config.output_dir!r}: {folder}")
         if problems:
             raise ValueError("; ".join(problems))
         self._subscriptions_by_topic = {}
