@@ -25,9 +25,19 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-ruamel.yaml</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- the one compiled closed-loop kernel -->
+  <exec_depend>python3-numba</exec_depend>
+  <!-- the plots of stage-demo, stage-analyze plot and the design tools -->
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- the launch file (share/stage_control/launch/stage.launch.py) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <!-- dask and distributed (stage-montecarlo on a cluster, optional) have no rosdep key:
+       pip install dask distributed (versions in requirements.txt) -->
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-matplotlib</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

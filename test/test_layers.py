@@ -165,3 +165,38 @@ def test_the_lower_layers_import_with_rclpy_unimportable(layer):
     assert not [name for name in loaded if name.split(".")[0] in ROS_PACKAGES]
     if layer == "stage_sim":
         assert not [name for name in loaded if name.split(".")[0] == "stage_control"]
+
+
+#: the package.xml key of every third-party package the code imports (rosdep keys of ros/rosdistro)
+ROSDEP_KEYS = {
+    "numpy": "python3-numpy", "scipy": "python3-scipy", "numba": "python3-numba",
+    "matplotlib": "python3-matplotlib", "rosbags": "python3-rosbags-pip",
+    "zstandard": "python3-rosbags-pip", "lz4": "python3-rosbags-pip",   # rosbags' own dependencies
+    "ruamel": "python3-ruamel.yaml", "yaml": "python3-yaml", "launch": "launch",
+    "launch_ros": "launch_ros", "ament_index_python": "ament_index_python", "rclpy": "rclpy",
+    "builtin_interfaces": "builtin_interfaces", "diagnostic_msgs": "diagnostic_msgs",
+    "geometry_msgs": "geometry_msgs", "rcl_interfaces": "rcl_interfaces",
+    "rosgraph_msgs": "rosgraph_msgs", "sensor_msgs": "sensor_msgs", "std_msgs": "std_msgs",
+    "std_srvs": "std_srvs",
+}
+#: imported, without a rosdep key: named in a package.xml comment with how to install them
+PIP_ONLY = {"dask", "distributed"}
+
+
+def test_package_xml_declares_every_third_party_package_the_code_imports():
+    import xml.etree.ElementTree as ElementTree
+    declared = {e.text for e in ElementTree.parse(ROOT / "package.xml").getroot()
+                if e.tag in ("exec_depend", "depend")}
+    comments = (ROOT / "package.xml").read_text()
+    imported = set()
+    for path in [*source_files(), ROOT / "launch" / "stage.launch.py"]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([alias.name for alias in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            imported.update(name.split(".")[0] for name in names)
+    third_party = imported - set(sys.stdlib_module_names) - {"stage_control", "stage_sim"}
+    unknown = third_party - set(ROSDEP_KEYS) - PIP_ONLY
+    assert not unknown, f"imported but neither in ROSDEP_KEYS nor PIP_ONLY: {sorted(unknown)}"
+    missing = {ROSDEP_KEYS[name] for name in third_party - PIP_ONLY} - declared
+    assert not missing, f"package.xml lacks <exec_depend> for {sorted(missing)}"
+    assert all(name in comments for name in PIP_ONLY & third_party)

@@ -161,6 +161,10 @@ def command_breakaway(args) -> dict:
     for direction, key in ((1, "static_friction_pos_n"), (-1, "static_friction_neg_n")):
         values = [r.global_slip_n for r in ramps if r.direction == direction and math.isfinite(r.global_slip_n)]
         summary[key] = float(np.mean(values)) if values else math.nan
+    # a ramp that never slid says nothing about the static friction but that it is higher
+    summary["not_broken_away"] = [
+        {"direction": ramp.direction, "highest_force_n": float(np.max(np.abs(record.force)))}
+        for record, ramp in zip(records, ramps) if not math.isfinite(ramp.global_slip_n)]
     if args.plot:
         from stage_control.identification.plots import plot_breakaway
         summary["plots"] = plot_breakaway(records, ramps, args.plot)
@@ -198,8 +202,10 @@ def _experiment_requests(args, start: float) -> list[dict]:
                  "excitation_band_low": args.excitation_band[0],
                  "excitation_band_high": args.excitation_band[1]}]
     if args.command == "breakaway":
+        preset = get_preset(args.config)
+        force_max = args.ramp_force_max or preset.gains(preset.default_strategy)["output_limit"]
         return [{"target": start + direction * args.ramp_distance, **pd, "experiment": "force_ramp",
-                 "ramp_rate": args.ramp_rate, "ramp_force_max": args.ramp_force_max}
+                 "ramp_rate": args.ramp_rate, "ramp_force_max": force_max}
                 for direction in (1.0, -1.0)]
     requests, position = [], start
     for sign in (1.0, -1.0):
@@ -308,7 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
                          help="--run: force ramp rate (N/s)")
     command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
-                         default=50.0, help="--run: highest ramp force (N)")
+                         help="--run: highest ramp force (N); default: the stage's force limit "
+                              "(the controller's output_limit of --config)")
     command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
                          default=2e-6, help="--run: the ramp ends after this travel (m)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")
@@ -351,7 +358,11 @@ def main(argv: list[str] | None = None) -> int:
         for key, value in summary.items():
             if not isinstance(value, (list, dict)):
                 print(f"{key}: {value}")
-    return 0
+    for ramp in summary.get("not_broken_away", []):
+        print(f"stage-identify breakaway: the ramp in {'+' if ramp['direction'] > 0 else '-'}x never "
+              f"broke away (up to {ramp['highest_force_n']:.4g} N): the static friction is higher; "
+              "ramp further with --ramp-force-max (at most the stage's force limit)", file=sys.stderr)
+    return 1 if summary.get("not_broken_away") else 0
 
 
 if __name__ == "__main__":
