@@ -10,6 +10,10 @@ Arguments (``name:=value``):
 * ``record_dir`` (default ``bags``): folder of the bags, relative to the working directory;
   created if missing, and a folder that cannot hold bags stops the launch before any node
   starts;
+* ``clock`` (default ``auto``): the topic of the stage's clock (the plant publishes it, the
+  recorder follows it): ``/clock`` for the default namespace ``/stage``, ``<namespace>/clock``
+  for any other, so that two stages in one domain never mix their clocks; a topic name
+  chooses it;
 * ``compose`` (default ``true``): plant, encoders and controller in one ``stage_container``
   process, with the recorder in it too when the plant runs in lockstep (as ``stage-bringup``
   composes them); ``false`` starts one process per node.
@@ -20,6 +24,8 @@ the config, a node that failed) ends the launch with status 1.
 
 The same set-up as ``stage-bringup [CONFIG]`` (which stays for installs without ``launch``).
 """
+import functools
+
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler
 from launch.event_handlers import OnProcessExit
@@ -39,6 +45,7 @@ EXECUTABLES = (
     (interface.CONTROLLER_NODE, "controller_node"),
 )
 BOOLEANS = {"true": True, "false": False}
+DEFAULT_NAMESPACE = "/stage"
 
 
 def _flag(context, name: str) -> bool:
@@ -54,13 +61,25 @@ def _stage_process_exited(event, context) -> None:
         raise RuntimeError(f"{event.action.name} exited with status {event.returncode}")
 
 
-def _node(**arguments) -> Node:
-    """A stage node that prints to the screen and stops when launch ends, however it ends."""
-    return Node(**arguments, output="screen", additional_env={STOP_WITH_PARENT_ENV: "1"})
+def _clock_topic(context, namespace: str) -> str:
+    """The clock of this stage: the ``clock`` argument, or by the namespace for ``auto``."""
+    clock = LaunchConfiguration("clock").perform(context).strip()
+    if clock != "auto":
+        return clock
+    return interface.CLOCK if namespace.rstrip("/") == DEFAULT_NAMESPACE else \
+        f"{namespace.rstrip('/')}{interface.CLOCK}"
+
+
+def _node(clock: str, **arguments) -> Node:
+    """A stage node on the stage's clock that prints to the screen and stops when launch ends,
+    however it ends."""
+    return Node(**arguments, output="screen", remappings=[(interface.CLOCK, clock)],
+                additional_env={STOP_WITH_PARENT_ENV: "1"})
 
 
 def _stage_nodes(context):
     namespace = LaunchConfiguration("namespace").perform(context)
+    node = functools.partial(_node, _clock_topic(context, namespace))
     params_path = resolve_config(LaunchConfiguration("config").perform(context))
     params_file = str(params_path)
     record = _flag(context, "record")
@@ -70,42 +89,42 @@ def _stage_nodes(context):
     if problem:
         raise ValueError(f"record_dir:={record_dir!r}: {problem}")
     if compose:
-        actions = _composed(namespace, params_file, record, record_dir,
+        actions = _composed(node, namespace, params_file, record, record_dir,
                             recorder_inside=record and plant_mode(params_path) == "lockstep")
     else:
-        actions = _separate(namespace, params_file, record, record_dir)
+        actions = _separate(node, namespace, params_file, record, record_dir)
     watches = [RegisterEventHandler(OnProcessExit(target_action=action, on_exit=_stage_process_exited))
                for action in actions]
     return watches + actions
 
 
-def _separate(namespace, params_file, record, record_dir):
+def _separate(node, namespace, params_file, record, record_dir):
     """One process per node."""
     nodes = []
     for name, executable in EXECUTABLES:
         parameters = [params_file]
         if record and name == interface.PLANT_NODE:
             parameters.append({"wait_for_recorder": True})
-        nodes.append(_node(package="stage_control", executable=executable, name=name,
+        nodes.append(node(package="stage_control", executable=executable, name=name,
                           namespace=namespace, parameters=parameters))
     if record:
-        nodes.append(_node(package="stage_control", executable="recorder_node",
+        nodes.append(node(package="stage_control", executable="recorder_node",
                           name=interface.RECORDER_NODE, namespace=namespace,
                           parameters=[params_file, {"output_dir": record_dir}]))
     return nodes
 
 
-def _composed(namespace, params_file, record, record_dir, recorder_inside):
+def _composed(node, namespace, params_file, record, record_dir, recorder_inside):
     """One stage_container for the loop (and the lockstep recorder); a realtime recorder beside it."""
     names = [name for name, _ in EXECUTABLES] + ([interface.RECORDER_NODE] if recorder_inside else [])
     # a parameter without a node name applies to every node of the container; only the plant
     # declares wait_for_recorder and only the recorder output_dir
     overrides = {"wait_for_recorder": True, "output_dir": record_dir} if record else {}
-    actions = [_node(package="stage_control", executable="stage_container", namespace=namespace,
+    actions = [node(package="stage_control", executable="stage_container", namespace=namespace,
                     arguments=["--nodes", ",".join(names)],
                     parameters=[params_file] + ([overrides] if overrides else []))]
     if record and not recorder_inside:
-        actions.append(_node(package="stage_control", executable="recorder_node",
+        actions.append(node(package="stage_control", executable="recorder_node",
                             name=interface.RECORDER_NODE, namespace=namespace,
                             parameters=[params_file, {"output_dir": record_dir}]))
     return actions
@@ -113,11 +132,13 @@ def _composed(namespace, params_file, record, record_dir, recorder_inside):
 
 def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
-        DeclareLaunchArgument("namespace", default_value="/stage", description="namespace of the nodes"),
+        DeclareLaunchArgument("namespace", default_value=DEFAULT_NAMESPACE, description="namespace of the nodes"),
         DeclareLaunchArgument("config", default_value="nano_stage",
                               description="parameter file: a path or a shipped setup name"),
         DeclareLaunchArgument("record", default_value="true", description="start the recorder"),
         DeclareLaunchArgument("record_dir", default_value="bags", description="folder of the bags"),
+        DeclareLaunchArgument("clock", default_value="auto",
+                              description="clock topic: auto = /clock in /stage, <namespace>/clock elsewhere"),
         DeclareLaunchArgument("compose", default_value="true",
                               description="the loop's nodes in one stage_container process"),
         OpaqueFunction(function=_stage_nodes),

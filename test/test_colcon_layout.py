@@ -187,3 +187,45 @@ def test_launch_refuses_bad_arguments_and_fails_when_the_stage_fails(workspace, 
                          env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert run.returncode != 0, run.stderr[-3000:]
     assert words in run.stderr + run.stdout, (run.stderr + run.stdout)[-3000:]
+
+
+def test_two_namespaced_launches_in_one_domain_keep_one_clock_each(workspace, tmp_path):
+    """Where launch_ros is installed: each stage's bag holds its own clock, never the other's."""
+    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
+    from rosbags.highlevel import AnyReader
+    from ros_helpers import RosProbe, fresh_domain, ros_env, stop
+    install = workspace["install"]
+    site = next((install / "lib").glob("python3*/site-packages"))
+    domain = fresh_domain()
+    env = ros_env(domain, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
+    launch_file = install / "share" / PACKAGE / "launch" / "stage.launch.py"
+    stages = {}
+    for name in ("stageA", "stageB"):
+        stages[name] = subprocess.Popen(
+            [sys.executable, "-c", LAUNCH_RUNNER, str(launch_file), f"namespace:=/{name}",
+             f"record_dir:={tmp_path / name}"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    probe = RosProbe(domain, "two_clocks_probe")
+    try:
+        from stage_control.nodes.client import StageClient
+        clients = {name: StageClient(probe.node, namespace=f"/{name}", executor=probe.executor)
+                   for name in stages}
+        answers = {}
+        for name, client in clients.items():
+            assert client.wait_for_server(60.0), name
+            answers[name] = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0)
+            assert answers[name].accepted, answers[name].reason
+        for name, client in clients.items():
+            result = client.wait_result(answers[name].goal_id, 120.0)
+            assert result is not None and result["code"] == "SUCCEEDED", result
+    finally:
+        probe.close()
+        outcomes = {name: stop(process, timeout=20.0) for name, process in stages.items()}
+    for name, (code, _, err) in outcomes.items():
+        assert code == 0, err[-3000:]
+        (bag,) = (tmp_path / name).glob("*_goal0001_*")
+        with AnyReader([bag]) as reader:
+            clocks = [c for c in reader.connections if c.msgtype == "rosgraph_msgs/msg/Clock"]
+            assert [c.topic for c in clocks] == [f"/{name}/clock"], [c.topic for c in clocks]
+            stamps = [t for _, t, _ in reader.messages(connections=clocks)]
+        assert stamps and stamps == sorted(stamps), "the clock in the bag ran backwards"
