@@ -242,6 +242,8 @@ class StageNode(Node):
         request whose callback failed (default: the response as it stands).
         """
         def guarded(*args):
+            if self._destroying:
+                return None  # an event queued before destroy_node: its handles are gone
             try:
                 return callback(*args)
             except Exception as error:  # noqa: BLE001 - the whole point: nothing escapes
@@ -251,6 +253,14 @@ class StageNode(Node):
                     return answer(request, response, str(error)) if answer else response
                 return None
         return guarded
+
+    _destroying = False
+
+    def destroy_node(self) -> None:
+        """Destroy the node; an event still queued for it in the executor (a composed stage
+        drains the recorder after the other nodes are gone) is then skipped, not counted."""
+        self._destroying = True
+        super().destroy_node()
 
     def use_realtime_settings(self) -> None:
         """Declare ``realtime_priority`` and ``cpu_wakeup_latency_us``; unless 0 (-1), put this
