@@ -43,7 +43,7 @@ from stage_control.controllers.laws import (
     stick_hold_samples)
 from stage_control.controllers.reset_pid import HybridState, flow_map, in_flow_set, in_jump_set, jump_map
 from stage_control.controllers.switched import (
-    internal_force_from_acceleration, internal_force_from_model, switching_condition)
+    internal_force_from_acceleration, internal_force_from_model, missing_switch_condition, plateau_update)
 from stage_sim import friction, kernel as stage_kernel
 from stage_sim.encoder import noise_sequence
 from stage_sim.compiled import drop_stale_caches, entry_point, kernel_piece
@@ -70,11 +70,12 @@ EVENT_VALUES = 4
 
 #: columns of a lane's float settings (SI units of :class:`ControllerConfig`)
 (KP, KI, KD, KD_MOTOR, ALPHA, ETA1, ETA2, PD_KP, PD_KD, FRICTION_LEVEL, MOTOR_MASS,
- COUPLING_STIFFNESS, COUPLING_DAMPING, OUTPUT_LIMIT, INTEGRAL_LIMIT, TRACKING_TIME, FILTER_GAIN) = range(17)
-GAIN_COLUMNS = 17
+ COUPLING_STIFFNESS, COUPLING_DAMPING, OUTPUT_LIMIT, INTEGRAL_LIMIT, TRACKING_TIME, FILTER_GAIN,
+ SWITCH_FORCE_TOLERANCE) = range(18)
+GAIN_COLUMNS = 18
 #: columns of a lane's integer settings
-STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD = range(5)
-FLAG_COLUMNS = 5
+STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD, SWITCH_HOLD = range(6)
+FLAG_COLUMNS = 6
 FORCE_FROM_ACCELERATION, FORCE_FROM_MODEL = range(len(INTERNAL_FORCE_SOURCES))
 #: columns of the recorded signals
 (MEASURED_MOTOR, MEASURED_LOAD, FORCE, PROPORTIONAL, INTEGRAL, DERIVATIVE) = range(6)
@@ -92,7 +93,7 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
                          (FRICTION_LEVEL, "friction_level"), (MOTOR_MASS, "motor_mass"),
                          (COUPLING_STIFFNESS, "coupling_stiffness"), (COUPLING_DAMPING, "coupling_damping"),
                          (OUTPUT_LIMIT, "output_limit"), (INTEGRAL_LIMIT, "integral_limit"),
-                         (TRACKING_TIME, "tracking_time")):
+                         (TRACKING_TIME, "tracking_time"), (SWITCH_FORCE_TOLERANCE, "switch_force_tolerance")):
         gains[column] = float(getattr(config, name))
     # the gain of the derivative filter, as stage_control.controllers.signals.FirstOrderLowPass
     gains[FILTER_GAIN] = sample_time / (config.derivative_filter_time + sample_time)
@@ -102,6 +103,7 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
     flags[VELOCITY_WINDOW] = config.velocity_window
     flags[INTERNAL_FORCE_SOURCE] = INTERNAL_FORCE_SOURCES.index(config.internal_force_source)
     flags[STICK_HOLD] = stick_hold_samples.py_func(config.stick_time, sample_time)
+    flags[SWITCH_HOLD] = stick_hold_samples.py_func(config.switch_hold_time, sample_time)
     return gains, flags
 
 
@@ -142,10 +144,12 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     antiwindup = flags[lane, ANTIWINDUP_STRATEGY]
     window = flags[lane, VELOCITY_WINDOW]
     stick_hold = flags[lane, STICK_HOLD]
+    switch_hold = flags[lane, SWITCH_HOLD]
     from_model = flags[lane, INTERNAL_FORCE_SOURCE] == FORCE_FROM_MODEL
     kp, ki, kd, kd_motor, alpha, eta1, eta2 = g[KP], g[KI], g[KD], g[KD_MOTOR], g[ALPHA], g[ETA1], g[ETA2]
     pd_kp, pd_kd, friction_level, motor_mass = g[PD_KP], g[PD_KD], g[FRICTION_LEVEL], g[MOTOR_MASS]
     coupling_stiffness, coupling_damping = g[COUPLING_STIFFNESS], g[COUPLING_DAMPING]
+    switch_tolerance = g[SWITCH_FORCE_TOLERANCE]
     output_limit, integral_limit, tracking_time, filter_gain = (
         g[OUTPUT_LIMIT], g[INTEGRAL_LIMIT], g[TRACKING_TIME], g[FILTER_GAIN])
     resets = strategy == RESET_PID or strategy == DAMPED_RESET
@@ -173,6 +177,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     motor_position_count = 0
     internal_forces = np.zeros(3)    # the last three |F_int| (4.20b)
     internal_force_count = 0
+    plateau_samples, plateau_force, plateau_command = 0, 0.0, 0.0   # the plateau of (4.20a-b)
     states = 2 * dof + 1
     for k in range(samples):
         # -- the state at the start of the sample ---------------------------------------------
@@ -272,9 +277,13 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
                                               sample_time))
                 if known:
                     internal_force_count = _push(internal_forces, internal_force_count, abs(internal_force))
-                    if internal_force_count == 3 and switching_condition(
+                    plateau_samples, plateau_force, plateau_command = plateau_update(
+                        plateau_samples, plateau_force, plateau_command, abs(internal_force),
+                        forces[force_count - 1] if force_count > 0 else 0.0, switch_tolerance)
+                    if internal_force_count == 3 and missing_switch_condition(
                             armed, still_samples, internal_forces[0], internal_forces[1], internal_forces[2],
-                            friction_level):
+                            friction_level, plateau_samples, switch_hold,
+                            load_velocity - relative_velocity == 0.0) == 0:
                         # bumpless: the integral term takes the PD force the stuck carriage feels
                         held = -pd_kp * error - pd_kd * relative_velocity
                         switched = True

@@ -39,12 +39,23 @@ class Preset:
     motion_limits: dict = field(default_factory=dict)
     travel: tuple[float, float] = (-1.0, 1.0)
     sources: dict = field(default_factory=dict)
+    #: why a strategy is not offered on this stage, by strategy name
+    unsupported: dict = field(default_factory=dict)
+
+    def strategy_problem(self, strategy: str) -> str:
+        """Why ``strategy`` cannot run on this preset, or an empty string if it is offered."""
+        if strategy in self.strategy_gains and strategy != "common":
+            return ""
+        offered = ", ".join(sorted(k for k in self.strategy_gains if k != "common"))
+        reason = self.unsupported.get(strategy, "")
+        return (f"strategy={strategy!r} is not offered on preset {self.name!r}"
+                + (f" ({reason})" if reason else "") + f"; it offers {offered}")
 
     def gains(self, strategy: str) -> dict:
         """Default controller fields for ``strategy`` (shared ones merged in)."""
-        if strategy not in self.strategy_gains:
-            raise ValueError(f"strategy={strategy!r}: preset {self.name!r} has defaults for "
-                             + ", ".join(sorted(k for k in self.strategy_gains if k != "common")))
+        problem = self.strategy_problem(strategy)
+        if problem:
+            raise ValueError(problem)
         merged = dict(self.strategy_gains.get("common", {}))
         merged.update(self.strategy_gains[strategy])
         return merged
@@ -64,6 +75,13 @@ _FLEXIBLE_FORCE = {"output_limit": 100.0, "antiwindup": _ANTIWINDUP}
 _NANO_MOTOR_TORQUE_LIMIT = 0.015  # N m: I_max K_T of the Maxon RE25 and its amplifier (assumed)
 NANO_SPINDLE_PITCH_M = 5.0e-4     # carriage travel per spindle turn (Table A.1, App. D.1)
 _NANO_FORCE_LIMIT = _NANO_MOTOR_TORQUE_LIMIT * 2.0 * math.pi / NANO_SPINDLE_PITCH_M
+
+#: the strategies a single mass cannot run, and why
+_SINGLE_MASS_UNSUPPORTED = {
+    "switched": "the switch of (4.20) reads the internal force between two masses (4.19); "
+                "this stage has one",
+    "damped_reset": "(4.21) damps the motor side of a two-mass stage; this stage has one mass",
+}
 
 _SINGLE_MASS_GAINS = {
     # Sec. 3.4.1: kp = 18 N/m, ki = 40 N/(m s), kd = 2.5 N s/m, alpha = 1, eta1 = 1e-8.
@@ -90,6 +108,9 @@ _FLEXIBLE = {
 
 # nano_stage friction estimates (see its ``sources``): N, N, s/m, N/m
 _NANO_FS, _NANO_FC, _NANO_DELTA, _NANO_KA = 10.0, 9.7, 1.0e6, 1.0e9
+#: the switched strategy on both nano presets (see the ``switched`` entry of nano_stage's sources):
+#: PD gains (N/m, N s/m), plateau tolerance (N) and plateau time (s) of (4.20b)
+_NANO_SWITCHED = {"pd_kp": 2.5e7, "pd_kd": 2.0e3, "switch_force_tolerance": 0.05, "switch_hold_time": 0.02}
 
 PRESETS: dict[str, Preset] = {
     "single_mass": Preset(
@@ -100,6 +121,7 @@ PRESETS: dict[str, Preset] = {
         motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
         sample_time=1.0e-3, substeps=10, reference="step", target=0.2, duration=60.0,
         band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
+        unsupported=_SINGLE_MASS_UNSUPPORTED,
         sources={"masses": "m = 1 kg, Sec. 3.4.1", "friction": "F_s = 1 N, F_v = 0.5 N s/m, Sec. 3.4.1",
                  "target": "r = 0.2 m, Figs 3.3-3.5", "gains": "Sec. 3.4.1",
                  "band": "0.1 mm: not given in the thesis; chosen for this scale",
@@ -117,6 +139,7 @@ PRESETS: dict[str, Preset] = {
         motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
         sample_time=1.0e-3, substeps=10, reference="step", target=0.2, duration=60.0,
         band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
+        unsupported=_SINGLE_MASS_UNSUPPORTED,
         sources={"friction": "F_s = 1 N with F_c = 0.5 N and delta = 20 s/m: the thesis gives no "
                              "numbers; chosen so that PID (kp = 18, kd = 2.5, ki = 40) hunts as in Fig. 3.4",
                  "gains": "Figs 3.3-3.4",
@@ -173,7 +196,7 @@ PRESETS: dict[str, Preset] = {
             "pid": {},
             "reset_pid": {},
             "damped_reset": {"kd_motor": 2.0e3},
-            "switched": {"pd_kp": 1.0e7, "pd_kd": 2.0e3},
+            "switched": _NANO_SWITCHED,
         },
         default_strategy="reset_pid",
         motion_limits={"velocity": 1.0e-3, "acceleration": 1.0e-2, "jerk": 1.0, "snap": 100.0},
@@ -218,6 +241,26 @@ PRESETS: dict[str, Preset] = {
                                  "friction; with d_f1 = 20000 N s/m the saturated stage moves at most "
                                  "188.5 / 20000 = 9.4 mm/s",
                  "gains": "Sec. 3.5.1",
+                 "switched": "not in the thesis, which switches only on the benchmark of Sec. 4.6 "
+                             "(friction on the carriage, a ringing motor, so |F_int| peaks in stick). "
+                             "Here the friction is on the heavily damped motor side "
+                             "(m1 / d_f1 = 8.6 ms): once the motor sticks under PD, the command and "
+                             "F_int = u - m1 x1'' stand still with no peak, so (4.20b) is met by a "
+                             "plateau: |F_int| and the command within 0.05 N (two carriage counts at "
+                             "pd_kp, 1 nm x 2.5e7 N/m = 0.025 N, far below the 17 N one motor count "
+                             "makes of m1 x1'' at 100 nm and 1 kHz) for 0.02 s (3.4 decay times "
+                             "2 m2 / d = 5.8 ms of the carriage ringing on its spindle, after the "
+                             "1 ms stick test). pd_kp = 2.5e7 N/m: a 1 um step gives 25 N, 2.5 F_s, so "
+                             "PD breaks the motor loose (at the Sec. 3.5.1 kp = 1e7 it gives exactly "
+                             "F_s and sticks at -915 nm); PD settles at 2e7 and 2.5e7, limit-cycles "
+                             "at 5e7 (measured, stage-simulate --strategy pd); among 2e7-3e7 x "
+                             "1e3-8e3 N s/m, 2.5e7 with the PID's kd = 2e3 settled the most of a "
+                             "1 um step on both presets, 0.5-10 um steps and 1-10 mm fourth-order "
+                             "moves (1-10 mm in 0.32-0.35 s after the reference ends, PID "
+                             "0.57-0.61 s). On nano_stage_fig38 the 57.5 N level needs 5.75e7 N/m "
+                             "for a 1 um step, above the PD limit: PD does not move the stage, the "
+                             "plateau holds from the start and PID takes over after 0.02 s, with "
+                             "the integral term holding the PD force (bumpless)",
                  "reference": "step: the thesis moves at 1 mm/s (Sec. 3.5), which covers the 1 um of "
                               "Fig. 3.9 in 1 ms, one sample at 1 kHz, so the move is a step at this "
                               "sample time; motion_limits stay for longer moves with "

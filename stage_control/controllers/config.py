@@ -72,6 +72,8 @@ RANGES = {
     "pd_kp": FieldRange(0.0, 1.0e12, "N/m"),
     "pd_kd": FieldRange(0.0, 1.0e9, "N s/m"),
     "friction_level": FieldRange(0.0, 1.0e9, "N"),
+    "switch_hold_time": FieldRange(0.0, 10.0, "s", open_low=True),
+    "switch_force_tolerance": FieldRange(0.0, 1.0e9, "N"),
     "motor_mass": FieldRange(0.0, 1.0e6, "kg"),
     "coupling_stiffness": FieldRange(0.0, 1.0e12, "N/m"),
     "coupling_damping": FieldRange(0.0, 1.0e9, "N s/m"),
@@ -98,7 +100,9 @@ class ControllerConfig:
     Switched (4.20): the PD phase uses pd_kp, pd_kd; the switch needs
       friction_level (N, the ``F_s`` of 4.20c) and the internal force from the
       motor acceleration (``u - m1 x1''``, needs motor_mass) or from the
-      coupling model (``k (x2 - x1) + d (x2' - x1')``).
+      coupling model (``k (x2 - x1) + d (x2' - x1')``); d/dt F_int = 0 (4.20b) also
+      holds on a plateau, |F_int| within switch_force_tolerance (N) for
+      switch_hold_time (s) in stick with the reference at rest.
     Output: output_limit (N) with an anti-windup strategy; integral_limit (N)
       clamps the integral term separately; tracking_time (s) for back-calculation.
     Signals: velocity_window (samples) of the encoder difference; the D term
@@ -119,6 +123,8 @@ class ControllerConfig:
     pd_kp: float = 0.0
     pd_kd: float = 0.0
     friction_level: float = 0.0
+    switch_hold_time: float = 0.02
+    switch_force_tolerance: float = 1.0e-3
     internal_force_source: str = "acceleration"
     motor_mass: float = 0.0
     coupling_stiffness: float = 0.0
