@@ -49,6 +49,7 @@ from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
+from stage_control.controllers.switched import SwitchedController
 from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.goal import MoveGoal
@@ -118,6 +119,7 @@ class ControllerNode(StageNode):
         super().__init__(interface.CONTROLLER_NODE)
         preset = get_preset(declare(self, "preset", "nano_stage",
                                     "preset for the defaults: " + ", ".join(PRESETS), read_only=True))
+        self.preset = preset
         self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True)
         self.sample_time = declare(self, "sample_time", preset.sample_time, "sample time Ts (s)",
                                    low=1e-6, high=0.1, read_only=True)
@@ -220,7 +222,7 @@ class ControllerNode(StageNode):
         for strategy in ("switched", "damped_reset"):
             if strategy in preset.strategy_gains:
                 extra = resolve_gains(preset.gains(strategy))
-                for name in ("pd_kp", "pd_kd", "kd_motor"):
+                for name in ("pd_kp", "pd_kd", "switch_force_tolerance", "switch_hold_time", "kd_motor"):
                     if name in extra:
                         defaults.setdefault(name, extra[name])
         base = ControllerConfig(strategy=preset.default_strategy)
@@ -307,6 +309,8 @@ class ControllerNode(StageNode):
         except TypeError as error:
             return f"refused: {error}"
         problems = config.problems()
+        if config.strategy in STRATEGIES and self.preset.strategy_problem(config.strategy):
+            problems.append(self.preset.strategy_problem(config.strategy))
         if not OUTPUT_LIMIT.contains(config.output_limit):
             problems.append(f"output_limit={config.output_limit!r} is outside the allowed range: "
                             f"{OUTPUT_LIMIT.text()}")
@@ -463,6 +467,7 @@ class ControllerNode(StageNode):
     _controlled_stamp: tuple[int, int] | None = None   # realtime: stamp of the last sample controlled
     _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
+    _switch_wait: dict | None = None   # switched: what the PD phase waited for at the last feedback
 
     def _on_reading(self, joint: str, raw: bytes) -> None:
         message = self.take(raw, cdr.read_joint_state,
@@ -591,9 +596,11 @@ class ControllerNode(StageNode):
             code = None  # an experiment ends by its own rule, not by the in-position test
         if time >= self._next_feedback or code is not None:
             self._next_feedback = time + self.feedback_period
+            self._switch_wait = (self.controller.switch_wait(time)
+                                 if isinstance(self.controller, SwitchedController) else None)
             self.feedback_publisher.publish(json_message(
                 {"goal_id": goal_id, "time_s": time, "error_m": self.goal.error(),
-                 "phase": self.goal.phase, "resets": resets}))
+                 "phase": self.goal.phase, "resets": resets, **(self._switch_wait or {})}))
         if code == interface.SUCCEEDED:
             self._finish(code, f"in position: within {self.goal.band:g} m for {self.goal.dwell:g} s")
         elif code == interface.TIMEOUT:
@@ -714,6 +721,10 @@ class ControllerNode(StageNode):
             level, message = DiagnosticStatus.OK, f"goal {self.goal.goal_id}: {self.goal.phase}"
         else:
             level, message = DiagnosticStatus.OK, "idle"
+        waiting = self._switch_wait if self.goal is not None else None
+        if waiting and not self.faulted:
+            message += (f"; switched waits in PD for {waiting['switch_wait_s']:.3g} s, missing "
+                        f"{waiting['switch_missing']}")
         values = [("strategy", self.config.strategy), ("goals", self.goal_count),
                   ("samples", self.samples_processed), ("last_sample", self.last_sample),
                   ("state_subscribers", self.state_publisher.get_subscription_count())]
@@ -725,6 +736,7 @@ class ControllerNode(StageNode):
             if self.scheduling_problem and level == DiagnosticStatus.OK:
                 level, message = DiagnosticStatus.WARN, self.scheduling_problem
         values += [("fault", self.faulted), ("faults", self.fault_count)]
+        values += list((waiting or {}).items())
         self.diagnostics_publisher.publish(
             diagnostic_array(self, level, message, values, "stage_control"))
 
