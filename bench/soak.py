@@ -10,6 +10,12 @@ reader; a bag is readable when it opens, holds its goal message and at least
 one ``true_state``.  The recorder's resident memory (VmRSS) is sampled after
 each move: ``rss_growth_mb`` is the growth from the first to the last move.
 
+With ``--mix`` the moves are long ones of every strategy that integrates, as a
+user mixes them: a random step of 1-10 mm up or down inside the travel, on the
+fourth-order reference of the preset's motion limits (1 mm/s), with PID, reset
+PID, damped reset or switched in random order, each with the preset's gains and
+``goal_timeout`` 120 s of stage time (the preset's run length).
+
 Last line: ``moves= succeeded= bags_readable= rss_growth_mb=`` (plus the RSS
 after the first move and the wall time, for the record).
 """
@@ -34,6 +40,31 @@ from processes import stop_all  # noqa: E402
 
 #: targets keep this far from either end of the travel (m)
 END_MARGIN_M = 5.0e-6
+#: --mix: the strategies drawn from, the range of the step (m) and the goal timeout (s of stage time)
+MIX_STRATEGIES = ("pid", "reset_pid", "damped_reset", "switched")
+MIX_STEP_M = (1.0e-3, 1.0e-2)
+MIX_TIMEOUT_S = 120.0
+
+
+def mix_moves(seed: int, count: int, start: float, travel: tuple[float, float]) -> list[tuple[str, float]]:
+    """The ``(strategy, target m)`` of the ``--mix`` soak's moves, in order, from ``start``."""
+    rng = random.Random(seed)
+    low, high = travel
+    moves, position = [], start
+    for _ in range(count):
+        strategy = rng.choice(MIX_STRATEGIES)
+        step = rng.choice((-1, 1)) * rng.uniform(*MIX_STEP_M)
+        if not low + END_MARGIN_M <= position + step <= high - END_MARGIN_M:
+            step = -step   # turn back from the end of the travel
+        position += step
+        moves.append((strategy, position))
+    return moves
+
+
+def _preset_gains(strategy: str) -> dict:
+    """The controller fields of ``strategy`` on nano_stage, as the in-process runs take them."""
+    from stage_control.simulation import build_scenario
+    return build_scenario("nano_stage", strategy).controller.as_dict()
 
 
 def _rss_mb(pid: int) -> float:
@@ -74,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--record-dir", default="soak_bags", help="folder for the bags")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: random)")
+    parser.add_argument("--mix", action="store_true",
+                        help="1-10 mm moves of pid, reset_pid, damped_reset and switched (see above)")
     args = parser.parse_args(argv)
     if args.moves < 1:
         parser.error(f"--moves {args.moves}: must be >= 1")
@@ -94,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     succeeded, rss = 0, []
     low, high = PRESETS["nano_stage"].travel
     position = PRESETS["nano_stage"].start
+    mixed = mix_moves(args.seed, args.moves, position, (low, high)) if args.mix else []
     try:
         if not client.wait_for_server(60.0):
             print("error: the stage did not come up within 60 s", file=sys.stderr)
@@ -101,19 +135,25 @@ def main(argv: list[str] | None = None) -> int:
         for move in range(args.moves):
             # away from the end-stops (the nano stage starts on its lower one): a move that
             # overshoots into a stop is a different experiment
-            step = rng.choice((-1, 1)) * rng.uniform(0.5e-6, 3e-6)
-            target = min(max(position + step, low + END_MARGIN_M), high - END_MARGIN_M)
-            answer = client.request_move(target, strategy="reset_pid",
-                                         alpha=rng.uniform(0.8, 1.0), goal_timeout=10.0)
-            result = client.wait_result(answer.goal_id, 120.0) if answer.goal_id else None
+            if args.mix:
+                strategy, target = mixed[move]
+                answer = client.request_move(target, **_preset_gains(strategy),
+                                             reference="fourth_order", goal_timeout=MIX_TIMEOUT_S)
+            else:
+                strategy = "reset_pid"
+                step = rng.choice((-1, 1)) * rng.uniform(0.5e-6, 3e-6)
+                target = min(max(position + step, low + END_MARGIN_M), high - END_MARGIN_M)
+                answer = client.request_move(target, strategy=strategy,
+                                             alpha=rng.uniform(0.8, 1.0), goal_timeout=10.0)
+            result = client.wait_result(answer.goal_id, 600.0 if args.mix else 120.0) if answer.goal_id else None
             code = result["code"] if result else (
                 "NO RESULT" if answer.accepted else f"REFUSED ({answer.reason})")
             succeeded += code == interface.SUCCEEDED
             position = target
             recorder = _recorder_pid(bringup.pid)
             rss.append(_rss_mb(recorder) if recorder else float("nan"))
-            print(f"move {move + 1}: target {target:.9f} m -> {code}; recorder RSS {rss[-1]:.1f} MB",
-                  flush=True)
+            print(f"move {move + 1}: {strategy} target {target:.9f} m -> {code}; "
+                  f"recorder RSS {rss[-1]:.1f} MB", flush=True)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -46,3 +46,19 @@ def test_three_random_moves_all_succeed_with_readable_bags(tmp_path):
     bags = sorted(p for p in (tmp_path / "123").iterdir() if not p.name.startswith("."))
     assert len(bags) == 3 and all(_mcap_messages(bag) > 0 for bag in bags)
     assert "Traceback" not in run.stderr
+
+
+def test_a_mixed_soak_of_long_moves_ends_with_every_move_succeeded(tmp_path):
+    """``--mix``: its first three moves (seed 1: reset_pid, then switched twice, steps of 1.8-5.3 mm);
+    the 20-move run is in docs/reliability.md, each of its moves in process in
+    test_switched_nano.py."""
+    domain = fresh_domain()
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "soak.py"), "--mix", "--moves", "3",
+                          "--record-dir", "bags", "--domain", str(domain)],
+                         cwd=tmp_path, env=ros_env(domain), capture_output=True, text=True,
+                         timeout=400)
+    assert run.returncode == 0, run.stderr[-3000:]
+    moves = [line for line in run.stdout.splitlines() if "-> " in line]
+    assert len(moves) == 3 and all("-> SUCCEEDED;" in line for line in moves), run.stdout
+    assert {line.split()[2] for line in moves} == {"reset_pid", "switched"}, run.stdout
+    assert _last_line_fields(run.stdout)["succeeded"] == "3"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+from pathlib import Path
 
 import pytest
 
@@ -21,6 +22,7 @@ from stage_control.controllers import ControllerConfig, Measurement, ReferenceSa
 from stage_control.simulation import build_scenario, simulate
 from stage_sim.presets import PRESETS
 
+ROOT = Path(__file__).resolve().parents[1]
 NANO = ("nano_stage", "nano_stage_fig38")
 #: the strategies with an integrator; PD leaves an error by design, and PID on nano_stage hunts
 #: past 120 s on its 1 um step (test_thesis_results), so PID is held to it on fig38 only
@@ -198,3 +200,21 @@ def test_a_strategy_the_preset_does_not_offer_is_refused_with_the_reason():
             node.destroy_node()
     finally:
         rclpy.shutdown()
+
+
+def test_the_mixed_soaks_moves_each_settle_in_process():
+    """bench/soak.py --mix: its first 20 moves (seed 1), each as a step of the same length from
+    rest with the same strategy and reference (the soak itself runs them one after the other)."""
+    import sys
+    sys.path.insert(0, str(ROOT / "bench"))
+    from soak import MIX_TIMEOUT_S, mix_moves
+    start = PRESETS["nano_stage"].start
+    moves = mix_moves(1, 20, start, PRESETS["nano_stage"].travel)
+    previous = start
+    for strategy, target in moves:
+        scenario = build_scenario("nano_stage", strategy, target=start + target - previous,
+                                  duration=MIX_TIMEOUT_S)
+        scenario = dataclasses.replace(scenario, reference_kind="fourth_order")
+        metrics = simulate(scenario).metrics()
+        assert metrics.settled, (strategy, target - previous)
+        previous = target
