@@ -308,9 +308,9 @@ class ControllerNode(StageNode):
             config = self._config_from(candidate)
         except TypeError as error:
             return f"refused: {error}"
-        problems = config.problems()
-        if config.strategy in STRATEGIES and self.preset.strategy_problem(config.strategy):
-            problems.append(self.preset.strategy_problem(config.strategy))
+        # a strategy the stage cannot run is the reason, before the fields it would need
+        unsupported = self.preset.strategy_problem(config.strategy) if config.strategy in STRATEGIES else ""
+        problems = ([unsupported] if unsupported else []) + config.problems()
         if not OUTPUT_LIMIT.contains(config.output_limit):
             problems.append(f"output_limit={config.output_limit!r} is outside the allowed range: "
                             f"{OUTPUT_LIMIT.text()}")
