@@ -212,9 +212,10 @@ def test_the_mixed_soaks_moves_each_settle_in_process():
     moves = mix_moves(1, 20, start, PRESETS["nano_stage"].travel)
     previous = start
     for strategy, target in moves:
-        scenario = build_scenario("nano_stage", strategy, target=start + target - previous,
-                                  duration=MIX_TIMEOUT_S)
-        scenario = dataclasses.replace(scenario, reference_kind="fourth_order")
-        metrics = simulate(scenario).metrics()
+        scenario = dataclasses.replace(build_scenario("nano_stage", strategy, target=start + target - previous),
+                                       reference_kind="fourth_order")
+        # within 15 s of the reference's end, well inside the soak's goal timeout
+        duration = min(scenario.reference().end_time + 15.0, MIX_TIMEOUT_S)
+        metrics = simulate(dataclasses.replace(scenario, duration=duration)).metrics()
         assert metrics.settled, (strategy, target - previous)
         previous = target
