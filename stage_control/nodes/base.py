@@ -7,10 +7,11 @@ from __future__ import annotations
 import ctypes
 import gc
 import json
-import os
 import math
+import os
 import signal
 import sys
+import threading
 import time
 import traceback
 
@@ -58,9 +59,8 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
     Used for one node per process (:func:`spin_node`) and for the composed stage
     (:mod:`stage_control.nodes.container`), so both share what follows.
 
-    * The events executor does not notice rclpy's own signal handling, so Python
-      handlers mark a stop that ends the spin at the end of its slice (within
-      ``SPIN_SLICE_S``).
+    * The events executor does not notice rclpy's own signal handling, so a Python
+      handler has a thread complete a stop future that ends the spin.
     * A node with a ``housekeeping()`` method gets it called after every slice
       (at least every ``SPIN_SLICE_S`` of wall time), independent of sim time.
     * On a stop request the nodes with an ``activity()`` counter are drained: the
@@ -84,14 +84,20 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
     except _rclpy.RCLError as error:  # e.g. a missing or broken --params-file: one line, exit 2
         print(f"error: ROS arguments: {rcl_reason(error)}", file=sys.stderr)
         raise SystemExit(2) from None
-    # a signal only marks the stop: a handler runs between two bytecodes of the main thread,
-    # and one that completed a Future could wait for ever on the lock the interrupted thread
-    # holds (the executor registers a done callback on every slice); the spin looks each slice
-    stop_requested: list[int] = []
-    never_done = Future()
+    stop_requested = Future()
+    wake_read, wake_write = os.pipe()
 
-    def on_signal(signum, _frame):
-        stop_requested.append(signum)
+    def on_signal(*_):
+        # only a write: a handler runs between two bytecodes of the main thread, and one that
+        # completed the Future itself could wait for ever on the Future's lock, held by the
+        # code it interrupted; a thread completes it instead (and wakes the executor)
+        os.write(wake_write, b"\0")
+
+    def complete_on_signal():
+        if os.read(wake_read, 1) and not stop_requested.done():
+            stop_requested.set_result(True)
+
+    threading.Thread(target=complete_on_signal, name="stop-on-signal", daemon=True).start()
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
@@ -114,9 +120,9 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
         housekeeping = [h for h in (getattr(n, "housekeeping", None) for n in nodes) if h]
         supervised = [n for n in nodes if hasattr(n, "worker_failure")]
         try:
-            while not stop_requested and rclpy.ok():
+            while not stop_requested.done() and rclpy.ok():
                 # events are dispatched inside the executor for a whole slice (no Python loop per event)
-                executor.spin_until_future_complete(never_done, timeout_sec=SPIN_SLICE_S)
+                executor.spin_until_future_complete(stop_requested, timeout_sec=SPIN_SLICE_S)
                 for run in housekeeping:
                     run()
                 for node in supervised:
