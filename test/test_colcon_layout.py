@@ -135,16 +135,23 @@ sys.exit(service.run())
 """
 
 
+def _launch_setup(workspace, domain: int):
+    """(environment, launch file) to run the installed launch file on ``domain``; skips the
+    test where launch_ros is not installed (no full ROS 2 install)."""
+    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
+    from ros_helpers import ros_env
+    install = workspace["install"]
+    site = next((install / "lib").glob("python3*/site-packages"))
+    env = ros_env(domain, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
+    return env, install / "share" / PACKAGE / "launch" / "stage.launch.py"
+
+
 @pytest.mark.parametrize("compose", ["true", "false"])
 def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_path, compose):
     """Where launch_ros is installed (a full ROS 2 install): the launch file as ros2 launch runs it."""
-    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
-    from ros_helpers import RosProbe, fresh_domain, ros_env, stop
-    install = workspace["install"]
-    site = next((install / "lib").glob("python3*/site-packages"))
+    from ros_helpers import RosProbe, fresh_domain, stop
     domain = fresh_domain()
-    env = ros_env(domain, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
-    launch_file = install / "share" / PACKAGE / "launch" / "stage.launch.py"
+    env, launch_file = _launch_setup(workspace, domain)
     bags = tmp_path / "bags"
     process = subprocess.Popen(
         [sys.executable, "-c", LAUNCH_RUNNER, str(launch_file), "namespace:=/lt",
@@ -173,14 +180,10 @@ def test_launch_file_brings_up_a_stage_that_moves_and_records(workspace, tmp_pat
 ], ids=["compose", "record_dir", "failing_stage"])
 def test_launch_refuses_bad_arguments_and_fails_when_the_stage_fails(workspace, tmp_path, arguments, words):
     """Where launch_ros is installed: one error line, non-zero exit, nothing left running."""
-    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
-    from ros_helpers import fresh_domain, ros_env
-    install = workspace["install"]
-    site = next((install / "lib").glob("python3*/site-packages"))
+    from ros_helpers import fresh_domain
+    env, launch_file = _launch_setup(workspace, fresh_domain())
     bad = tmp_path / "bad.yaml"
     bad.write_text("/**/controller:\n  ros__parameters:\n    alpha: 7.0\n")
-    env = ros_env(fresh_domain(), PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
-    launch_file = install / "share" / PACKAGE / "launch" / "stage.launch.py"
     run = subprocess.run([sys.executable, "-c", LAUNCH_RUNNER, str(launch_file), "namespace:=/lt",
                           f"record_dir:={tmp_path / 'bags'}",
                           *[a.format(bad=bad) for a in arguments]],
@@ -191,14 +194,10 @@ def test_launch_refuses_bad_arguments_and_fails_when_the_stage_fails(workspace, 
 
 def test_two_namespaced_launches_in_one_domain_keep_one_clock_each(workspace, tmp_path):
     """Where launch_ros is installed: each stage's bag holds its own clock, never the other's."""
-    pytest.importorskip("launch_ros", reason="launch_ros is not installed (no full ROS 2 install)")
     from rosbags.highlevel import AnyReader
-    from ros_helpers import RosProbe, fresh_domain, ros_env, stop
-    install = workspace["install"]
-    site = next((install / "lib").glob("python3*/site-packages"))
+    from ros_helpers import RosProbe, fresh_domain, stop
     domain = fresh_domain()
-    env = ros_env(domain, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(install))
-    launch_file = install / "share" / PACKAGE / "launch" / "stage.launch.py"
+    env, launch_file = _launch_setup(workspace, domain)
     stages = {}
     for name in ("stageA", "stageB"):
         stages[name] = subprocess.Popen(
