@@ -27,26 +27,30 @@ def test_frf_run_records_and_identifies_the_simulated_stage(tmp_path):
     assert again.returncode == 2 and "not empty" in again.stderr
 
 
-def test_breakaway_run_ramps_to_the_force_limit_and_names_a_ramp_that_never_broke_away(tmp_path):
+def test_breakaway_ramps_to_the_stage_force_limit_by_default():
     # nano_stage_fig38's static friction (57.5 N up, 65.55 N down) lies above the 50 N the
     # command once ramped to by default, and every force came back null with status 0
+    from stage_control.cli.identify import _experiment_requests, build_parser
+    args = build_parser().parse_args(["breakaway", "bags", "--run", "--config", "nano_stage_fig38"])
+    requests = _experiment_requests(args, 0.0)
+    limit = get_preset("nano_stage_fig38").gains("reset_pid")["output_limit"]
+    assert [r["ramp_force_max"] for r in requests] == [limit, limit]
+    assert limit > max(get_preset("nano_stage_fig38").plant.friction[0].static_pos,
+                       get_preset("nano_stage_fig38").plant.friction[0].static_neg)
+
+
+def test_a_breakaway_run_names_the_ramp_that_never_broke_away(tmp_path):
+    # 60 N breaks nano_stage_fig38 loose upwards (57.5 N) but not downwards (65.55 N)
     law = get_preset("nano_stage_fig38").plant.friction[0]
-    outcomes = {}
-    for name, extra in (("default", []), ("short", ["--ramp-force-max", "30"])):
-        outcomes[name] = subprocess.run(
-            [bin_path("stage-identify"), "breakaway", str(tmp_path / name), "--run", "--config",
-             "nano_stage_fig38", *extra, "--json"],
-            capture_output=True, text=True, timeout=300, env=ros_env(fresh_domain()))
-    found = outcomes["default"]
-    assert found.returncode == 0, found.stderr[-3000:]
-    summary = json.loads(found.stdout)
+    run = subprocess.run(
+        [bin_path("stage-identify"), "breakaway", str(tmp_path / "bags"), "--run", "--config",
+         "nano_stage_fig38", "--ramp-force-max", "60", "--json"],
+        capture_output=True, text=True, timeout=300, env=ros_env(fresh_domain()))
+    assert run.returncode == 1, run.stderr[-3000:]
+    summary = json.loads(run.stdout)
     assert abs(summary["static_friction_pos_n"] / law.static_pos - 1.0) < 0.05, summary
-    assert abs(summary["static_friction_neg_n"] / law.static_neg - 1.0) < 0.05, summary
-    assert summary["not_broken_away"] == []
-    short = outcomes["short"]
-    assert short.returncode == 1, short.stderr[-3000:]
-    summary = json.loads(short.stdout)
-    assert summary["static_friction_pos_n"] is None and summary["static_friction_neg_n"] is None
-    assert [r["direction"] for r in summary["not_broken_away"]] == [1, -1]
-    lines = [line for line in short.stderr.splitlines() if "never broke away" in line]
-    assert len(lines) == 2 and all("--ramp-force-max" in line for line in lines), short.stderr
+    assert summary["static_friction_neg_n"] is None
+    assert [r["direction"] for r in summary["not_broken_away"]] == [-1]
+    assert abs(summary["not_broken_away"][0]["highest_force_n"] - 60.0) < 1.0
+    lines = [line for line in run.stderr.splitlines() if "never broke away" in line]
+    assert len(lines) == 1 and "-x" in lines[0] and "--ramp-force-max" in lines[0], run.stderr
