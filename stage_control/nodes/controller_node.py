@@ -49,9 +49,9 @@ from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
-from stage_control.controllers.switched import SwitchedController
 from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
+from stage_control.controllers.switched import SwitchedController
 from stage_control.goal import MoveGoal
 from stage_control.identification import experiment as experiments
 from stage_control.nodes.base import (
