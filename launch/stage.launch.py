@@ -50,9 +50,10 @@ DEFAULT_NAMESPACE = "/stage"
 
 def _flag(context, name: str) -> bool:
     text = LaunchConfiguration(name).perform(context)
-    if text.strip().lower() not in BOOLEANS:
+    value = BOOLEANS.get(text.strip().lower())
+    if value is None:
         raise ValueError(f"{name}:={text!r}: allowed values are true, false")
-    return BOOLEANS[text.strip().lower()]
+    return value
 
 
 def _stage_process_exited(event, context) -> None:

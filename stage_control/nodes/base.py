@@ -81,9 +81,8 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
         stop_with_parent()
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except _rclpy.RCLError as error:  # e.g. a missing or broken --params-file: one line, exit 2
-        print(f"error: ROS arguments: {rcl_reason(error)}", file=sys.stderr)
-        raise SystemExit(2) from None
+    except _rclpy.RCLError as error:  # e.g. a missing or broken --params-file
+        refuse_ros_arguments(error)
     stop_requested = Future()
     wake_read, wake_write = os.pipe()
 
@@ -163,12 +162,14 @@ def stop_with_parent() -> None:
         raise SystemExit(0)
 
 
-def rcl_reason(error: Exception) -> str:
-    """The reason of an rcl error without its prefix and the C source locations it lists."""
+def refuse_ros_arguments(error: Exception) -> None:
+    """Unusable ROS arguments (rcl's ``error``): one line without rcl's prefix and the C source
+    locations it lists, and exit status 2."""
     text = " ".join(str(error).split())
     for prefix in ("failed to initialize rcl: ", "Failed to parse ROS arguments: "):
         text = text.removeprefix(prefix)
-    return text.split(", at /")[0].strip()
+    print(f"error: ROS arguments: {text.split(', at /')[0].strip()}", file=sys.stderr)
+    raise SystemExit(2) from None
 
 
 class NodeFailure(Exception):

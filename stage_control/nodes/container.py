@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     """Console script ``stage_container``."""
     from rclpy.utilities import remove_ros_args
 
-    from stage_control.nodes.base import rcl_reason, spin_nodes
+    from stage_control.nodes.base import refuse_ros_arguments, spin_nodes
     argv = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(prog="stage_container", description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", default=",".join(STAGE_NODES),
@@ -78,8 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         own_args = remove_ros_args(argv)[1:]
     except Exception as error:  # noqa: BLE001 - rclpy's RCLInvalidROSArgsError is not exported
-        print(f"error: ROS arguments: {rcl_reason(error)}", file=sys.stderr)
-        return 2
+        refuse_ros_arguments(error)
     args = parser.parse_args(own_args)
     names = [name for name in args.nodes.split(",") if name]
     try:
