@@ -1,19 +1,23 @@
-"""Round trip of the hardware bridge at 1 kHz on loopback, against a bare UDP echo.
+"""Round trip of the hardware bridge at 1 kHz on loopback: composed, two processes, bare UDP echo.
 
-Both run in this one invocation, one after the other; this script is the target:
+All three run in this one invocation, one after the other; this script is the target:
 
-* **bridge**: ``hardware_bridge`` and ``controller_node`` (nano_stage, realtime mode), each
-  in its own process on a private ``ROS_DOMAIN_ID``.  Every millisecond (absolute
-  deadlines) the script sends a SAMPLE; the bridge publishes the readings, the controller
-  computes its force, the bridge sends it back as a COMMAND echoing the sequence.  The round
-  trip of a sample is the time from sending it to receiving the first COMMAND that echoes it.
+* **composed** (the shipped setup, ``stage-bringup nano_stage_bridge``): ``hardware_bridge``
+  and ``controller`` (nano_stage, realtime mode) in one ``stage_container`` process, on a
+  private ``ROS_DOMAIN_ID``.  Every millisecond (absolute deadlines) the script sends a
+  SAMPLE; the bridge's receive thread hands the readings to the controller in process
+  (``stage_control/nodes/in_process.py``), which computes the force, and the bridge sends
+  it back as a COMMAND echoing the sequence.  The round trip of a sample is the time from
+  sending it to receiving the first COMMAND that echoes it.
+* **two processes**: the same two nodes one process each (``--no-compose``): readings and
+  command cross DDS.
 * **echo**: a bare Python process that answers each SAMPLE at once with a COMMAND: the same
   packets over the same loopback, without ROS, the transport floor.
 
-A sample without an answer within ``--timeout`` counts as lost.  Jitter is p99 - median.
-Penultimate line: ``echo_rtt_median_us=<float> echo_rtt_p99_us=<float> ratio=<float>``
-(ratio = bridge median / echo median).  Last line:
-``rtt_median_us=<float> rtt_p99_us=<float> lost=<int>`` (the bridge).
+A sample without an answer within ``--timeout`` counts as lost.  ``--hog`` runs a busy loop
+per core beside each run.  Lines before the last: the two-process and the echo figures and
+the ratios to the echo's median; last line (the shipped, composed setup):
+``rtt_median_us=<float> rtt_p99_us=<float> lost=<int> samples=<int>``.
 """
 from __future__ import annotations
 
@@ -39,8 +43,20 @@ from processes import stop_all  # noqa: E402
 PERIOD_S = 1.0e-3
 
 
-def _echo(port: int) -> None:
+def _fifo(priority: int) -> str:
+    """Put this process on SCHED_FIFO at ``priority`` (0: leave it); what it got, in words."""
+    if priority <= 0:
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as error:
+        return f"normal scheduling (SCHED_FIFO refused: {error})"
+    return f"SCHED_FIFO {priority}"
+
+
+def _echo(port: int, priority: int) -> None:
     """The echo role (``bridge.py --echo PORT``): answer every SAMPLE with a COMMAND."""
+    _fifo(priority)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", port))
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
@@ -115,45 +131,85 @@ def _start(command, env):
                             start_new_session=True)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0, help="measured time of each run (s)")
-    parser.add_argument("--timeout", type=float, default=0.1, help="an answer later than this is lost (s)")
-    parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.echo is not None:
-        _echo(args.echo)
-        return
+def _hogs() -> list[subprocess.Popen]:
+    """A busy loop on every core."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+            for _ in range(os.cpu_count() or 1)]
+
+
+def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, priority: int):
+    """Bridge and controller (composed or one process each) against this script as target."""
     bin_dir = Path(sys.executable).parent
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(150, 229)),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
     env.pop("ROS_LOCALHOST_ONLY", None)
     common = ["--ros-args", "-r", "__ns:=/bench", "-p", "use_sim_time:=false"]
     port = _free_port()
-    processes = [
-        _start([str(bin_dir / "hardware_bridge"), *common, "-p", f"bind_port:={port}"], env),
-        _start([str(bin_dir / "controller_node"), *common, "-p", "mode:=realtime",
-                "-p", "stale_timeout:=5.0"], env)]
+    scheduling = ["-p", f"realtime_priority:={priority}", "-p", "cpu_wakeup_latency_us:=0"] \
+        if priority > 0 else []
+    bridge = ["-p", f"bind_port:={port}", *scheduling]
+    controller = ["-p", "mode:=realtime", "-p", "stale_samples:=5000", *scheduling]
+    if composed:
+        processes = [_start([str(bin_dir / "stage_container"), "--nodes", "controller", "--component",
+                             "stage_control.bridge.bridge_node:HardwareBridge", *common, *bridge,
+                             *controller], env)]
+    else:
+        processes = [_start([str(bin_dir / "hardware_bridge"), *common, *bridge], env),
+                     _start([str(bin_dir / "controller_node"), *common, *controller], env)]
+    hogs = _hogs() if hog else []
     try:
-        bridge, bridge_sent, bridge_answered = _run_target(port, args.seconds, args.timeout, 3.0)
+        return _run_target(port, seconds, timeout, 3.0)
     finally:
-        for process in processes:
-            stop_all([process])
+        stop_all(processes + hogs)
+
+
+def _load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="measured time of each run (s)")
+    parser.add_argument("--timeout", type=float, default=0.1, help="an answer later than this is lost (s)")
+    parser.add_argument("--hog", action="store_true", help="a busy loop per core beside each run")
+    parser.add_argument("--priority", type=int, default=40,
+                        help="SCHED_FIFO priority of the nodes (realtime_priority, as the shipped "
+                             "nano_stage_bridge.yaml) and, 5 above, of this target and the echo; 0: "
+                             "normal scheduling")
+    parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.echo is not None:
+        _echo(args.echo, args.priority + 5 if args.priority > 0 else 0)
+        return
+    target = _fifo(args.priority + 5 if args.priority > 0 else 0)
+    print(f"load average before: {_load()}; target: {target}", flush=True)
+    results = {}
+    for name, composed in (("composed", True), ("two_processes", False)):
+        results[name] = _bridge_run(composed, args.seconds, args.timeout, args.hog, args.priority)
+        print(f"{name} done (load average {_load()})", flush=True)
     echo_port = _free_port()
-    echo_process = _start([sys.executable, __file__, "--echo", str(echo_port)], env)
+    echo_process = _start([sys.executable, __file__, "--echo", str(echo_port),
+                           "--priority", str(args.priority)], os.environ)
+    hogs = _hogs() if args.hog else []
     try:
         echo, _, _ = _run_target(echo_port, args.seconds, args.timeout, 0.5)
     finally:
-        echo_process.terminate()
-        echo_process.wait(10.0)
-    median, p99 = percentile(bridge, 50.0), percentile(bridge, 99.0)
+        stop_all([echo_process] + hogs)
     echo_median, echo_p99 = percentile(echo, 50.0), percentile(echo, 99.0)
-    print(f"bridge: {bridge_sent} samples at 1 kHz, {bridge_answered} answered; "
-          f"max {bridge[-1]:.1f} us, jitter (p99 - median) {p99 - median:.1f} us")
-    print(f"echo: {len(echo)} answered; jitter {echo_p99 - echo_median:.1f} us")
-    print(f"echo_rtt_median_us={echo_median:.1f} echo_rtt_p99_us={echo_p99:.1f} "
-          f"ratio={median / echo_median:.3f}")
-    print(f"rtt_median_us={median:.1f} rtt_p99_us={p99:.1f} lost={bridge_sent - bridge_answered}")
+    print(f"echo: {len(echo)} answered; rtt_median_us={echo_median:.1f} rtt_p99_us={echo_p99:.1f} "
+          f"(load average {_load()})")
+    for name in ("two_processes", "composed"):
+        trips, sent, answered = results[name]
+        median, p99 = percentile(trips, 50.0), percentile(trips, 99.0)
+        line = (f"rtt_median_us={median:.1f} rtt_p99_us={p99:.1f} lost={sent - answered} "
+                f"samples={sent}")
+        if name == "two_processes":
+            print(f"two_processes: {line} max_us={trips[-1]:.1f} "
+                  f"median_ratio_to_echo={median / echo_median:.2f}")
+        else:
+            print(f"composed: max_us={trips[-1]:.1f} median_ratio_to_echo={median / echo_median:.2f} "
+                  f"p99_ratio_to_two_processes={p99 / percentile(results['two_processes'][0], 99.0):.3f}")
+            print(line)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 # The nano stage behind a real-time target: hardware_bridge instead of the plant and the two
-# encoder nodes, the controller in realtime mode. Start the target (or stage-target-emulator)
-# and the two nodes with this file (msg_docs/bridge.md); the bring-up does not start a bridge.
+# encoder nodes, the controller in realtime mode, both in one process (the bridge's receive
+# thread runs the controller: msg_docs/bridge.md). Start the target (or stage-target-emulator),
+# then `stage-bringup nano_stage_bridge` or `ros2 launch stage_control stage.launch.py
+# config:=nano_stage_bridge`.
 /**/hardware_bridge:
   ros__parameters:
     preset: nano_stage

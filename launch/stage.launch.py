@@ -1,4 +1,4 @@
-"""``ros2 launch stage_control stage.launch.py``: the simulated stage, one process per node.
+"""``ros2 launch stage_control stage.launch.py``: the stage's nodes, composed or one process each.
 
 Arguments (``name:=value``):
 
@@ -18,6 +18,10 @@ Arguments (``name:=value``):
   process, with the recorder in it too when the plant runs in lockstep (as ``stage-bringup``
   composes them); ``false`` starts one process per node.
 
+A setup with a ``hardware_bridge`` section (``config:=nano_stage_bridge``) drives a real stage
+(or ``stage-target-emulator``): the bridge takes the place of plant and encoders, composed with
+the controller, the recorder beside them.
+
 ``record`` and ``compose`` take ``true`` or ``false``; any other value stops the launch with
 the argument named.  A stage process that exits with a non-zero status (a bad parameter in
 the config, a node that failed) ends the launch with status 1.
@@ -35,13 +39,18 @@ from launch_ros.actions import Node
 from stage_control import interface
 from stage_control.bags.recording import folder_problem
 from stage_control.nodes.base import STOP_WITH_PARENT_ENV
-from stage_control.nodes.bringup import plant_mode, resolve_config
+from stage_control.nodes.bringup import BRIDGE_COMPONENT, plant_mode, resolve_config, uses_bridge
 
 #: (node name, executable) of the stage, in start order
 EXECUTABLES = (
     (interface.PLANT_NODE, "plant_node"),
     (interface.MOTOR_ENCODER_NODE, "motor_encoder_node"),
     (interface.CARRIAGE_ENCODER_NODE, "carriage_encoder_node"),
+    (interface.CONTROLLER_NODE, "controller_node"),
+)
+#: a setup with a hardware_bridge section: the bridge in place of plant and encoders
+BRIDGE_EXECUTABLES = (
+    (interface.BRIDGE_NODE, "hardware_bridge"),
     (interface.CONTROLLER_NODE, "controller_node"),
 )
 BOOLEANS = {"true": True, "false": False}
@@ -89,20 +98,21 @@ def _stage_nodes(context):
     problem = folder_problem(record_dir) if record else ""
     if problem:
         raise ValueError(f"record_dir:={record_dir!r}: {problem}")
+    executables = BRIDGE_EXECUTABLES if uses_bridge(params_path) else EXECUTABLES
     if compose:
-        actions = _composed(node, namespace, params_file, record, record_dir,
+        actions = _composed(node, namespace, params_file, record, record_dir, executables,
                             recorder_inside=record and plant_mode(params_path) == "lockstep")
     else:
-        actions = _separate(node, namespace, params_file, record, record_dir)
+        actions = _separate(node, namespace, params_file, record, record_dir, executables)
     watches = [RegisterEventHandler(OnProcessExit(target_action=action, on_exit=_stage_process_exited))
                for action in actions]
     return watches + actions
 
 
-def _separate(node, namespace, params_file, record, record_dir):
+def _separate(node, namespace, params_file, record, record_dir, executables):
     """One process per node."""
     nodes = []
-    for name, executable in EXECUTABLES:
+    for name, executable in executables:
         parameters = [params_file]
         if record and name == interface.PLANT_NODE:
             parameters.append({"wait_for_recorder": True})
@@ -115,14 +125,17 @@ def _separate(node, namespace, params_file, record, record_dir):
     return nodes
 
 
-def _composed(node, namespace, params_file, record, record_dir, recorder_inside):
-    """One stage_container for the loop (and the lockstep recorder); a realtime recorder beside it."""
-    names = [name for name, _ in EXECUTABLES] + ([interface.RECORDER_NODE] if recorder_inside else [])
+def _composed(node, namespace, params_file, record, record_dir, executables, recorder_inside):
+    """One stage_container for the loop (and the lockstep recorder); a realtime recorder beside it.
+    A hardware bridge is loaded into it as a component."""
+    names = [name for name, _ in executables if name != interface.BRIDGE_NODE] + (
+        [interface.RECORDER_NODE] if recorder_inside else [])
+    components = ["--component", BRIDGE_COMPONENT] if executables is BRIDGE_EXECUTABLES else []
     # a parameter without a node name applies to every node of the container; only the plant
     # declares wait_for_recorder and only the recorder output_dir
     overrides = {"wait_for_recorder": True, "output_dir": record_dir} if record else {}
     actions = [node(package="stage_control", executable="stage_container", namespace=namespace,
-                    arguments=["--nodes", ",".join(names)],
+                    arguments=["--nodes", ",".join(names), *components],
                     parameters=[params_file] + ([overrides] if overrides else []))]
     if record and not recorder_inside:
         actions.append(node(package="stage_control", executable="recorder_node",

@@ -40,6 +40,7 @@ MOTOR_ENCODER_NODE = "motor_encoder"
 CARRIAGE_ENCODER_NODE = "carriage_encoder"
 CONTROLLER_NODE = "controller"
 RECORDER_NODE = "recorder"
+BRIDGE_NODE = "hardware_bridge"
 
 #: joint names of TRUE_STATE; effort = [applied force on the motor, total friction force of all contacts]
 JOINTS = ("motor", "carriage")

@@ -19,24 +19,26 @@ from __future__ import annotations
 import ipaddress
 import math
 import socket
+import sys
 import threading
 import time
 
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 
 from stage_control import interface
+from stage_control.bags import cdr
 from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import (
     ACCEPTED, LatenessDetector, RollingStats, SampleDirectory, SequenceTracker)
+from stage_control.nodes import in_process
 from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
 from stage_control.nodes.node_health import diagnostic_array
 from stage_sim.presets import PRESETS, get_preset
 
-NODE_NAME = "hardware_bridge"
+NODE_NAME = interface.BRIDGE_NODE
 DEFAULT_BIND_PORT = 47810
 RECEIVE_POLL_S = 0.1
 RECEIVE_BUFFER_BYTES = 1 << 20
@@ -105,12 +107,14 @@ class HardwareBridge(StageNode):
         self._last_rtt_ns = 0
         self._last_sample_wall: float | None = None
         qos = interface.stream_qos()
-        self._messages = {joint: JointState(name=[joint]) for joint in ("motor", "carriage")}
+        # bytes (stage_control.bags.cdr), delivered in process first (nodes/in_process.py)
+        self._writers = {joint: cdr.joint_state_writer([joint], positions=1)
+                         for joint in ("motor", "carriage")}
         self.publishers_by_joint = {
-            "motor": self.create_publisher(JointState, interface.MOTOR_ENCODER, qos),
-            "carriage": self.create_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
-        self.create_subscription(WrenchStamped, interface.COMMAND,
-                                 self.guard(self._on_command, "command"), qos)
+            "motor": self.loop_publisher(JointState, interface.MOTOR_ENCODER, qos),
+            "carriage": self.loop_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
+        self.loop_subscription(WrenchStamped, interface.COMMAND,
+                               self.guard(self._on_command, "command"), qos)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -128,7 +132,13 @@ class HardwareBridge(StageNode):
                               "protocol_version": protocol.VERSION}})
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
                           clock=_wall_clock())
+        # what the receive thread publishes (readings; a composed controller's command and
+        # state) goes out through DDS from the executor (see nodes/in_process.py)
+        self.create_timer(in_process.FLUSH_PERIOD_S, in_process.flush,
+                          clock=_wall_clock())
         self._running = True
+        # the receive thread waiting for the GIL gets it within a tenth of a sample period
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.1 * sample_time))
         self.use_realtime_settings()   # before the receiver starts: it inherits the policy
         self._receiver = threading.Thread(target=self._receive_loop, name="bridge-receive",
                                           daemon=True)
@@ -165,54 +175,70 @@ class HardwareBridge(StageNode):
                 self.count_drop("receive", f"{type(error).__name__}: {error}")
 
     def on_datagram(self, data: bytes, source, arrival: float) -> None:
-        """One datagram from the network: validate, account, publish."""
+        """One datagram from the network: validate and account, then publish the readings.
+
+        Composed with the controller, publishing runs the controller in this thread
+        (:mod:`stage_control.nodes.in_process`) and its command goes out through
+        :meth:`_on_command` before the readings are published through DDS.
+        """
         with self._lock:
-            self.counts["datagrams"] += 1
-            if self.fixed_target is not None and source[0] != self.fixed_target[0]:
-                self.counts["foreign_source"] += 1
+            packet, reply = self._accept(data, source, arrival)
+            if packet is None:
                 return
-            packet = protocol.decode(data)
-            if not isinstance(packet, protocol.Sample):
-                kind = packet.kind if isinstance(packet, protocol.DecodeError) else "type"
-                self.counts["malformed"] += 1
-                self.malformed_kinds[kind] = self.malformed_kinds.get(kind, 0) + 1
-                return
-            restarts = self.tracker.restarts + self.tracker.resyncs
-            if self.tracker.classify(packet.session, packet.sequence) != ACCEPTED:
-                return
-            if self.tracker.restarts + self.tracker.resyncs != restarts:
-                self.lateness.restart()
-            if self.lateness.is_late(arrival, packet.target_time_ns * 1e-9):
-                self.counts["late"] += 1
-            if packet.rtt_ns and packet.rtt_ns != self._last_rtt_ns:
-                self.rtt.add(packet.rtt_ns * 1e-3)
-            self._last_rtt_ns = packet.rtt_ns
-            if packet.status & protocol.STATUS_WATCHDOG and not \
-                    self._target_status & protocol.STATUS_WATCHDOG:
-                self.counts["target_watchdog_trips"] += 1
-            self._target_status = packet.status
-            self._last_sample_wall = arrival
-            reply = source
-            if self.fixed_target is not None:
-                reply = (self.fixed_target[0], self.fixed_target[1] or source[1])
             faulted = bool(packet.status & protocol.STATUS_ENCODER_FAULT)
-            stamp = Time(sec=packet.target_time_ns // 1_000_000_000,
-                         nanosec=packet.target_time_ns % 1_000_000_000)
-            for joint, counts in (("motor", packet.motor_counts), ("carriage", packet.carriage_counts)):
-                message = self._messages[joint]
-                message.header.stamp = stamp
-                message.position = [math.nan if faulted else counts * self.resolution[joint]]
-                self.publishers_by_joint[joint].publish(message)
-            self.counts["published"] += 1
+            stamp = divmod(packet.target_time_ns, 1_000_000_000)
+            readings = [self._writers[joint].bytes(
+                (math.nan if faulted else counts * self.resolution[joint],), stamp=stamp)
+                for joint, counts in (("carriage", packet.carriage_counts),
+                                      ("motor", packet.motor_counts))]
             # what a command for this sample needs: session, sequence, address, publish time, answered
             self.samples.add_sample(packet.target_time_ns, [packet.session, packet.sequence, reply,
                                                             time.monotonic(), False])
+            self.counts["published"] += 1
+        # the motor reading first: a strategy that needs it finds it when the carriage's comes
+        self.publishers_by_joint["motor"].publish(readings[1])
+        self.publishers_by_joint["carriage"].publish(readings[0])
+
+    def _accept(self, data: bytes, source, arrival: float):
+        """``(sample, reply address)`` of a datagram to publish, or ``(None, None)``; counts."""
+        self.counts["datagrams"] += 1
+        if self.fixed_target is not None and source[0] != self.fixed_target[0]:
+            self.counts["foreign_source"] += 1
+            return None, None
+        packet = protocol.decode(data)
+        if not isinstance(packet, protocol.Sample):
+            kind = packet.kind if isinstance(packet, protocol.DecodeError) else "type"
+            self.counts["malformed"] += 1
+            self.malformed_kinds[kind] = self.malformed_kinds.get(kind, 0) + 1
+            return None, None
+        restarts = self.tracker.restarts + self.tracker.resyncs
+        if self.tracker.classify(packet.session, packet.sequence) != ACCEPTED:
+            return None, None
+        if self.tracker.restarts + self.tracker.resyncs != restarts:
+            self.lateness.restart()
+        if self.lateness.is_late(arrival, packet.target_time_ns * 1e-9):
+            self.counts["late"] += 1
+        if packet.rtt_ns and packet.rtt_ns != self._last_rtt_ns:
+            self.rtt.add(packet.rtt_ns * 1e-3)
+        self._last_rtt_ns = packet.rtt_ns
+        if packet.status & protocol.STATUS_WATCHDOG and not \
+                self._target_status & protocol.STATUS_WATCHDOG:
+            self.counts["target_watchdog_trips"] += 1
+        self._target_status = packet.status
+        self._last_sample_wall = arrival
+        reply = source
+        if self.fixed_target is not None:
+            reply = (self.fixed_target[0], self.fixed_target[1] or source[1])
+        return packet, reply
 
     # -- ROS -> target ---------------------------------------------------------------------
-    def _on_command(self, message: WrenchStamped) -> None:
+    def _on_command(self, raw: bytes) -> None:
         """A force command goes back with the sample its stamp names (the newest if none)."""
-        force = float(message.wrench.force.x)
-        stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        message = self.take(raw, cdr.read_wrench_stamped, lambda _: "", "command")
+        if message is None:
+            return
+        force = float(message.force[0])
+        stamp_ns = message.stamp.sec * 1_000_000_000 + message.stamp.nanosec
         with self._lock:
             if self.samples.newest() is None:
                 self.counts["commands_before_sample"] += 1

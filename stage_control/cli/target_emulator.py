@@ -22,6 +22,7 @@ from stage_control.bridge.amplifier import (
 from stage_control.bridge.target import DEFAULT_WATCHDOG_PERIODS, EmulatedTarget, run_realtime
 from stage_control.cli.common import finite_float
 from stage_control.interface import json_safe
+from stage_control.nodes.realtime_scheduling import MAX_PRIORITY, use_fifo
 from stage_sim.presets import PRESETS
 
 DEFAULT_TARGET_PORT = 47811
@@ -89,7 +90,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="session value of the samples (default random)")
     run.add_argument("--report-period", type=finite_float(0.01, 3600.0, unit="s"), default=1.0,
                      help="seconds between report lines")
+    run.add_argument("--realtime-priority", type=_priority, default=0,
+                     help=f"SCHED_FIFO priority 1-{MAX_PRIORITY} of the emulator, as a real target "
+                          "runs; 0 = normal scheduling (default). Refused: a warning, and it runs on")
     return parser
+
+
+def _priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: an integer in [0, {MAX_PRIORITY}]") from None
+    if not 0 <= value <= MAX_PRIORITY:
+        raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [0, {MAX_PRIORITY}]")
+    return value
 
 
 def _print(payload: dict) -> None:
@@ -109,6 +123,10 @@ def main(argv=None) -> int:
                            args.voltage_limit)
     target = EmulatedTarget(args.preset, gains, args.watchdog_periods, args.loss_rate, args.seed,
                             args.session)
+    if args.realtime_priority:
+        problem = use_fifo(args.realtime_priority)
+        if problem:
+            print(f"warning: --realtime-priority {args.realtime_priority}: {problem}", file=sys.stderr)
     stop = []
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.append(True))

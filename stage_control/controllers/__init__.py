@@ -32,8 +32,26 @@ def make_controller(config: ControllerConfig, sample_time: float) -> PidControll
     return _CLASSES[config.strategy](config, sample_time)
 
 
+def warm_up(sample_time: float) -> None:
+    """Run each strategy's law for a few samples of a made-up move and throw the result away.
+
+    The compiled pieces load from numba's cache on their first call, about half a second
+    in all; a realtime loop calls this at start-up so that its first sample does not wait
+    for them (and its silence watchdog does not fire).
+    """
+    for strategy in STRATEGIES:
+        try:
+            controller = make_controller(ControllerConfig(strategy=strategy), sample_time)
+        except ValueError:   # a strategy whose defaults need more settings: loaded on first use
+            continue
+        for k in range(8):
+            position = 1.0e-9 * (k % 3)
+            controller.update(Measurement(k * sample_time, position, position),
+                              ReferenceSample(1.0e-6, 0.0))
+
+
 __all__ = [
     "ANTIWINDUP", "STRATEGIES", "ControlOutput", "ControllerConfig", "ControllerEvent",
     "DampedResetController", "Measurement", "PidController", "ReferenceSample",
-    "ResetPidController", "SwitchedController", "gains_from_overall", "make_controller",
+    "ResetPidController", "SwitchedController", "gains_from_overall", "make_controller", "warm_up",
 ]

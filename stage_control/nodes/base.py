@@ -30,6 +30,8 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from stage_control import __version__, interface
+from stage_control.nodes import in_process
+from stage_control.nodes.in_process import LoopPublisher, LoopSubscription, ThreadSafePublisher
 from stage_control.nodes.node_health import set_discovery_range
 from stage_control.nodes.realtime_scheduling import (
     MAX_CPU_LATENCY_US, MAX_PRIORITY, hold_cpu_wakeup_latency, policy_description, use_fifo)
@@ -116,6 +118,7 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
         executor = _executor()
         for node in nodes:
             executor.add_node(node)
+        in_process.bind_executor()
         housekeeping = [h for h in (getattr(n, "housekeeping", None) for n in nodes) if h]
         supervised = [n for n in nodes if hasattr(n, "worker_failure")]
         try:
@@ -211,6 +214,10 @@ class StageNode(Node):
       is caught, logged (throttled) and counted under a kind in :attr:`drops`, and
       the node keeps running.  The counts go on ``/diagnostics`` via
       :meth:`drop_values`.
+    * Every guarded callback and every parameter request holds :attr:`callback_lock`:
+      a node whose loop runs in another thread of a composed process (the
+      controller, run by the hardware bridge's receive thread through
+      :mod:`~stage_control.nodes.in_process`) never sees a request half applied.
     """
 
     #: parameters whose setting starts an action (the controller's ``setpoint``): a
@@ -222,7 +229,27 @@ class StageNode(Node):
         super().__init__(name, start_parameter_services=False, **kwargs)
         self.drops: dict[str, int] = {}
         self._last_drop_log: dict[str, float] = {}
+        self.callback_lock = threading.RLock()
+        self._loop_endpoints: list[LoopPublisher | LoopSubscription] = []
         self._parameter_service = GuardedParameterService(self)
+
+    def create_publisher(self, *args, **kwargs) -> ThreadSafePublisher:
+        """rclpy's publisher, safe to publish from a thread other than the executor's."""
+        return ThreadSafePublisher(super().create_publisher(*args, **kwargs))
+
+    def loop_publisher(self, message_type, topic: str, qos) -> LoopPublisher:
+        """A per-sample publisher of CDR bytes that delivers in this process too (see
+        :mod:`~stage_control.nodes.in_process`)."""
+        publisher = LoopPublisher(self, message_type, topic, qos)
+        self._loop_endpoints.append(publisher)
+        return publisher
+
+    def loop_subscription(self, message_type, topic: str, callback, qos) -> LoopSubscription:
+        """A per-sample subscription of CDR bytes, in process when this process publishes the
+        topic (:mod:`~stage_control.nodes.in_process`); ``callback`` should be guarded."""
+        subscription = LoopSubscription(self, message_type, topic, callback, qos)
+        self._loop_endpoints.append(subscription)
+        return subscription
 
     def count_drop(self, kind: str, reason: str) -> None:
         """Count one dropped message or refused request of ``kind`` and log why (throttled)."""
@@ -255,14 +282,15 @@ class StageNode(Node):
         def guarded(*args):
             if self._destroying:
                 return None  # an event queued before destroy_node: its handles are gone
-            try:
-                return callback(*args)
-            except Exception as error:  # noqa: BLE001 - the whole point: nothing escapes
-                self.count_drop(kind, f"{type(error).__name__}: {error}")
-                if len(args) == 2:  # a service: (request, response)
-                    request, response = args
-                    return answer(request, response, str(error)) if answer else response
-                return None
+            with self.callback_lock:
+                try:
+                    return callback(*args)
+                except Exception as error:  # noqa: BLE001 - the whole point: nothing escapes
+                    self.count_drop(kind, f"{type(error).__name__}: {error}")
+                    if len(args) == 2:  # a service: (request, response)
+                        request, response = args
+                        return answer(request, response, str(error)) if answer else response
+                    return None
         return guarded
 
     _destroying = False
@@ -271,6 +299,8 @@ class StageNode(Node):
         """Destroy the node; an event still queued for it in the executor (a composed stage
         drains the recorder after the other nodes are gone) is then skipped, not counted."""
         self._destroying = True
+        for endpoint in self._loop_endpoints:
+            endpoint.close()
         super().destroy_node()
 
     def use_realtime_settings(self) -> None:
@@ -367,6 +397,11 @@ class GuardedParameterService(ParameterService):
 
     @staticmethod
     def _apply(node, messages, kind: str) -> SetParametersResult:
+        with node.callback_lock:
+            return GuardedParameterService._apply_locked(node, messages, kind)
+
+    @staticmethod
+    def _apply_locked(node, messages, kind: str) -> SetParametersResult:
         for message in messages:
             problem = parameter_message_problem(message)
             if problem:

@@ -3,10 +3,12 @@
 Starts plant, both encoders, the controller and (unless ``--no-record``) the
 recorder in the namespace (default ``/stage``) with the parameter file
 ``CONFIG`` (a path, or the name of a shipped setup such as ``nano_stage``;
-default: the simulated nano stage in lockstep).  By default (``--compose``) the
-four nodes of the loop run together in one ``stage_container`` process, with
-the recorder in lockstep and beside it in realtime; ``--no-compose`` starts
-every node in its own process.
+default: the simulated nano stage in lockstep).  A setup with a
+``hardware_bridge`` section (``nano_stage_bridge``) drives a real stage: the
+bridge takes the place of plant and encoders.  By default (``--compose``) the
+nodes of the loop run together in one ``stage_container`` process, with the
+recorder in lockstep and beside it in realtime; ``--no-compose`` starts every
+node in its own process.
 It waits until every node is discovered, then supervises: SIGINT/SIGTERM are
 forwarded to all processes, and if a node exits or fails the others are stopped
 and the command exits non-zero naming it.  This stands in for ``ros2 launch``
@@ -46,6 +48,10 @@ NODES = (
     (interface.CONTROLLER_NODE, "stage_control.nodes.controller_node:main"),
 )
 RECORDER = (interface.RECORDER_NODE, "stage_control.nodes.recorder_node:main")
+#: a setup with a ``hardware_bridge`` section drives a real stage: the bridge (loaded by name, it
+#: lives a layer above the nodes) takes the place of the plant and both encoders
+BRIDGE = (interface.BRIDGE_NODE, "stage_control.bridge.bridge_node:main")
+BRIDGE_COMPONENT = "stage_control.bridge.bridge_node:HardwareBridge"
 #: the process holding the composed nodes, as the supervisor names it
 CONTAINER = "stage_container"
 #: wall seconds a node may take to stop before it is killed: more than its drain (nodes.base)
@@ -103,12 +109,31 @@ def node_parameters(document: dict, node: str) -> dict | None:
     return None
 
 
-def plant_mode(params_file: Path) -> str:
-    """The plant's ``mode`` in a parameter file (``lockstep`` when the file does not set it)."""
+def _document(params_file: Path) -> dict:
     import yaml
     with open(params_file, encoding="utf-8") as stream:
-        document = yaml.safe_load(stream) or {}
+        return yaml.safe_load(stream) or {}
+
+
+def plant_mode(params_file: Path) -> str:
+    """The loop's mode in a parameter file: the plant's ``mode`` (``lockstep`` when the file does
+    not set it); ``realtime`` for a setup with a hardware bridge."""
+    document = _document(params_file)
+    if node_parameters(document, interface.BRIDGE_NODE) is not None:
+        return "realtime"
     return str((node_parameters(document, interface.PLANT_NODE) or {}).get("mode", "lockstep"))
+
+
+def uses_bridge(params_file: Path) -> bool:
+    """Whether the setup drives a real stage through ``hardware_bridge`` (it has a section for it)."""
+    return node_parameters(_document(params_file), interface.BRIDGE_NODE) is not None
+
+
+def loop_nodes(params_file: Path) -> list[tuple[str, str]]:
+    """(name, "module:function") of the loop's processes for this setup, in start order."""
+    if uses_bridge(params_file):
+        return [BRIDGE, (interface.CONTROLLER_NODE, "stage_control.nodes.controller_node:main")]
+    return list(NODES)
 
 
 def container_command(names, namespace: str, params_file: Path, extra: list[str],
@@ -148,8 +173,12 @@ class Supervisor:
         self.failure_report = Path(self._report_dir.name) / "failure.json"
         if composed:
             container_extra = [arg for name in composed for arg in extra.get(name, [])]
+            # the bridge is loaded as a component (by name: it is not a shipped node of the container)
+            shipped = [name for name in composed if name != interface.BRIDGE_NODE]
+            if interface.BRIDGE_NODE in composed:
+                components = [BRIDGE_COMPONENT, *components]
             self.processes[CONTAINER] = subprocess.Popen(
-                container_command(composed, namespace, params_file, container_extra,
+                container_command(shipped, namespace, params_file, container_extra,
                                   self.failure_report, components),
                 start_new_session=True, preexec_fn=_end_with_parent)
         for name, target in nodes:
@@ -277,8 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--record-dir", metavar="DIR", help="folder for the bags (recorder output_dir)")
     parser.add_argument("--timeout", type=float, default=30.0, help="discovery time-out (s)")
     parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
-                        help="run plant, encoders and controller in one stage_container process "
-                             "(default; --no-compose: one process per node)")
+                        help="run the loop's nodes (plant, encoders and controller, or the hardware "
+                             "bridge and controller) in one stage_container process (default; "
+                             "--no-compose: one process per node)")
     parser.add_argument("--component", action="append", default=[], metavar="MODULE:CALLABLE",
                         help="with --compose: load one more node factory into the stage container")
     parser.add_argument("--discovery", choices=DISCOVERY_RANGES,
@@ -303,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     set_discovery_range(args.discovery)     # inherited by every node process
-    nodes = list(NODES) + ([] if args.no_record else [RECORDER])
+    loop = loop_nodes(params_file)
+    nodes = loop + ([] if args.no_record else [RECORDER])
     stop_requested = []
 
     def on_signal(signum, _frame):
@@ -323,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
             # absolute and JSON-quoted: a name like 123 or true stays a string in the YAML value
             folder = json.dumps(str(Path(args.record_dir).resolve()))
             extra[interface.RECORDER_NODE] = ["-p", f"output_dir:={folder}"]
-    composed = [name for name, _ in NODES] if args.compose else []
+    composed = [name for name, _ in loop] if args.compose else []
     if composed and not args.no_record and plant_mode(params_file) == "lockstep":
         # on the loop's own executor the recorder cannot fall silent while the plant runs, so
         # wait_for_recorder keeps every sample; in realtime it keeps its own process, where a

@@ -48,7 +48,7 @@ from std_srvs.srv import Trigger
 from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.controllers import (
-    ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
+    ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller, warm_up)
 from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.controllers.switched import SwitchedController
@@ -184,7 +184,9 @@ class ControllerNode(StageNode):
         fields = len(interface.STATE_FIELDS)
         self._state_writer = cdr.float64_array_writer(
             [(",".join(interface.STATE_FIELDS), fields, fields)], fields)
-        self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
+        # the loop's topics are delivered in process first (nodes/in_process.py): composed with a
+        # hardware bridge, the bridge's receive thread runs this loop and sends the command
+        self.command_publisher = self.loop_publisher(WrenchStamped, interface.COMMAND, qos)
         self.excitation_publisher = self.create_publisher(WrenchStamped, interface.EXCITATION, qos)
         self._excitation_message = WrenchStamped()
         self._excitation_message.header.frame_id = "motor"
@@ -194,10 +196,10 @@ class ControllerNode(StageNode):
         self.result_publisher = self.create_publisher(String, interface.RESULT, interface.latched_qos())
         self.goal_publisher = self.create_publisher(String, interface.GOAL, interface.latched_qos())
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
-        self.create_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
-            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos, raw=True)
-        self.create_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
-            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos, raw=True)
+        self.loop_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
+            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos)
+        self.loop_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
+            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos)
         self.create_service(Trigger, interface.CANCEL, self.guard(
             self._on_cancel, "cancel", answer=_refuse_trigger))
         self.add_pre_set_parameters_callback(self._take_move_settings)
@@ -206,6 +208,8 @@ class ControllerNode(StageNode):
         wall_clock = _wall_clock()
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=wall_clock)
         if self.mode == "realtime":
+            # the compiled laws loaded now, not by the first sample (which would then be late)
+            warm_up(self.sample_time)
             self.use_realtime_settings()
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),

@@ -57,10 +57,11 @@ class EncoderNode(StageNode):
         qos = interface.stream_qos()
         self._writer = cdr.joint_state_writer([joint], positions=1)
         self.published = 0
-        self.publisher = self.create_publisher(JointState, TOPICS[joint], qos)
-        # raw: the state is read by stage_control.bags.cdr, not built as an rclpy message
-        self.create_subscription(JointState, interface.TRUE_STATE,
-                                 self.guard(self._on_state, "true_state"), qos, raw=True)
+        # bytes, read and written by stage_control.bags.cdr, not rclpy message objects; delivered
+        # in process first when composed (nodes/in_process.py)
+        self.publisher = self.loop_publisher(JointState, TOPICS[joint], qos)
+        self.loop_subscription(JointState, interface.TRUE_STATE,
+                               self.guard(self._on_state, "true_state"), qos)
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),

@@ -158,10 +158,16 @@ class PlantNode(StageNode):
                                                     efforts=2)
         self._state_stamp = cdr.Stamp(0, 0)    # of the last state published
         self._clock_writer = cdr.clock_writer()
-        self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
+        self.state_publisher = self.loop_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
-        self.create_subscription(WrenchStamped, interface.COMMAND,
-                                 self.guard(self._on_command, "command"), qos, raw=True)
+        # realtime: a composed controller's command comes in process, within the tick that
+        # published the state; lockstep answers a command with the next state, so its command
+        # must come back through the executor (a same-thread delivery would recurse)
+        command = self.guard(self._on_command, "command")
+        if self.mode == "realtime":
+            self.loop_subscription(WrenchStamped, interface.COMMAND, command, qos)
+        else:
+            self.create_subscription(WrenchStamped, interface.COMMAND, command, qos, raw=True)
         self.create_service(Trigger, interface.PLANT_RESET, self.guard(self._on_reset, "reset"))
         self.create_service(SetBool, interface.PLANT_PAUSE, self.guard(self._on_pause, "pause"))
         if self.wait_for_recorder and self.mode == "lockstep":

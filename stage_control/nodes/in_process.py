@@ -1,0 +1,187 @@
+"""Same-process delivery of the loop's per-sample topics, and publishing from other threads.
+
+rclpy has no intra-process communication: between two nodes of one process a
+message still goes through the middleware, a wake-up of the executor and a
+Python callback, 50-100 us per hop on this machine, and a realtime loop has
+three or four hops per sample (state, readings, command).  So a
+:class:`LoopPublisher` hands its serialized bytes straight to every
+:class:`LoopSubscription` of the same resolved topic in this process, in the
+publishing thread, and publishes them through DDS for everyone else (the
+recorder, ``ros2 topic echo``, nodes of other processes).
+
+**A topic published in this process is taken only from this process.**  A loop
+subscription whose topic has a loop publisher in the same process has no DDS
+subscription: its messages come in process, once each, and a publisher in another
+process (a second controller, a forged command) is not heard.  Without a local
+publisher (one node per process) it is an ordinary DDS subscription of raw bytes.
+The nodes create their publishers and subscriptions before the executor spins,
+so the choice is made at start-up, whatever the order the nodes are created in.
+
+A subscription runs in whichever thread published: the hardware bridge's receive
+thread runs the controller and sends its command in one go.  The nodes'
+callbacks are serialised by :attr:`StageNode.callback_lock`
+(:meth:`~stage_control.nodes.base.StageNode.guard`).
+
+**Only the executor's thread publishes through DDS** (:func:`publish`): rclpy's
+events executor deadlocks when another thread publishes (or wakes it with
+``create_task``) while it spins: the other thread holds the GIL inside Fast DDS and
+waits for the executor's lock, which the executor's thread holds while it waits
+for the GIL (seen within seconds at 1 kHz).  What another thread publishes waits in
+a queue that the node owning that thread flushes from a timer every
+:data:`FLUSH_PERIOD_S`; same-process deliveries are not delayed.
+
+The lockstep plant takes its commands through DDS: it answers a command with its
+next state, so a same-thread delivery would recurse instead of loop.
+"""
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+#: a node whose own thread publishes (the hardware bridge's receive thread) flushes the queue
+#: of those messages this often (wall s), on the executor
+FLUSH_PERIOD_S = 1.0e-3
+
+_executor_thread: int | None = None     # the thread that spins the executor of spin_nodes
+_queued: deque = deque()
+
+
+def bind_executor() -> None:
+    """From now on the calling thread, which spins the executor, is the one that publishes."""
+    global _executor_thread
+    _executor_thread = threading.get_ident()
+
+
+def publish(publisher, message) -> None:
+    """``publisher.publish(message)`` in the executor's thread: now if this is it, else queued
+    for :func:`flush`."""
+    if _executor_thread is None or threading.get_ident() == _executor_thread:
+        publisher.publish(message)
+    else:
+        _queued.append((publisher, message))
+
+
+def flush() -> int:
+    """Publish what other threads queued, in order (on the executor); returns how many."""
+    count = 0
+    while _queued:
+        publisher, message = _queued.popleft()
+        count += 1
+        try:
+            publisher.publish(message)
+        except Exception:  # noqa: BLE001 - a publisher destroyed meanwhile (shutdown): dropped
+            pass
+    return count
+
+
+class ThreadSafePublisher:
+    """An rclpy publisher whose :meth:`publish` may be called from any thread (see :func:`publish`)."""
+
+    def __init__(self, publisher) -> None:
+        self.publisher = publisher
+
+    def publish(self, message) -> None:
+        publish(self.publisher, message)
+
+    def __getattr__(self, name):
+        return getattr(self.publisher, name)
+
+
+class LoopSubscription:
+    """Raw (bytes) messages of a loop topic: from this process if it publishes the topic, else
+    through DDS (see the module docstring); ``callback(data)``."""
+
+    def __init__(self, node, message_type, topic: str, callback, qos) -> None:
+        self._node, self._message_type, self._qos = node, message_type, qos
+        self.callback = callback
+        self.topic_name = node.resolve_topic_name(topic)
+        self.subscription = None
+        self.local_deliveries = 0
+        _REGISTRY.add_subscription(self)
+
+    def take_from_dds(self, wanted: bool) -> None:
+        """Create (or destroy) the DDS subscription; called by the registry."""
+        if wanted and self.subscription is None:
+            self.subscription = self._node.create_subscription(
+                self._message_type, self.topic_name, self.callback, self._qos, raw=True)
+        elif not wanted and self.subscription is not None:
+            self._node.destroy_subscription(self.subscription)
+            self.subscription = None
+
+    def deliver(self, data: bytes) -> None:
+        """A message published in this process."""
+        self.local_deliveries += 1
+        self.callback(data)
+
+    def close(self) -> None:
+        """No more same-process deliveries (before the node is destroyed)."""
+        _REGISTRY.remove_subscription(self)
+
+
+class LoopPublisher:
+    """A publisher of serialized messages that delivers to this process's subscribers first."""
+
+    def __init__(self, node, message_type, topic: str, qos) -> None:
+        self.publisher = node.create_publisher(message_type, topic, qos)
+        if isinstance(self.publisher, ThreadSafePublisher):
+            self.publisher = self.publisher.publisher
+        self.topic_name = self.publisher.topic_name
+        _REGISTRY.add_publisher(self)
+
+    def publish(self, data: bytes) -> None:
+        """Deliver ``data`` (CDR bytes) in this thread to the local subscribers, then to DDS."""
+        for subscription in _REGISTRY.subscribers(self.topic_name):
+            subscription.deliver(data)
+        publish(self.publisher, data)
+
+    def get_subscription_count(self) -> int:
+        """Subscribers matched through DDS (those of other processes)."""
+        return self.publisher.get_subscription_count()
+
+    def close(self) -> None:
+        """No more same-process deliveries from this publisher (before its node is destroyed)."""
+        _REGISTRY.remove_publisher(self)
+
+
+class _Registry:
+    """The process's loop publishers and subscriptions by resolved topic name."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subscriptions: dict[str, tuple[LoopSubscription, ...]] = {}
+        self._publishers: dict[str, int] = {}
+
+    def add_subscription(self, subscription: LoopSubscription) -> None:
+        with self._lock:
+            topic = subscription.topic_name
+            self._subscriptions[topic] = self._subscriptions.get(topic, ()) + (subscription,)
+            subscription.take_from_dds(not self._publishers.get(topic))
+
+    def remove_subscription(self, subscription: LoopSubscription) -> None:
+        with self._lock:
+            topic = subscription.topic_name
+            rest = tuple(s for s in self._subscriptions.get(topic, ()) if s is not subscription)
+            if rest:
+                self._subscriptions[topic] = rest
+            else:
+                self._subscriptions.pop(topic, None)
+
+    def add_publisher(self, publisher: LoopPublisher) -> None:
+        with self._lock:
+            topic = publisher.topic_name
+            self._publishers[topic] = self._publishers.get(topic, 0) + 1
+            for subscription in self._subscriptions.get(topic, ()):
+                subscription.take_from_dds(False)
+
+    def remove_publisher(self, publisher: LoopPublisher) -> None:
+        with self._lock:
+            topic = publisher.topic_name
+            self._publishers[topic] = self._publishers.get(topic, 1) - 1
+            if not self._publishers[topic]:
+                del self._publishers[topic]
+
+    def subscribers(self, topic: str) -> tuple[LoopSubscription, ...]:
+        return self._subscriptions.get(topic, ())   # a tuple replaced whole: no lock to read it
+
+
+_REGISTRY = _Registry()

@@ -1,0 +1,85 @@
+"""The shipped hardware setup end to end, as a user runs it, against the lockstep simulation.
+
+``stage-target-emulator`` (the nano stage in real time behind UDP, at 1 kHz) and
+``stage-bringup nano_stage_bridge``: the bridge and the controller composed in one process, the
+recorder beside them.  A 1 um reset-PID move is commanded through the setpoint service; the
+bag it leaves is analysed as ``stage-analyze`` does, and its settling time, resets and
+overshoot are those of the in-process lockstep simulation of the same preset (within one
+sample period and 1 nm): the loop answered every sample before the target's next one.
+
+The emulator and the nodes run at SCHED_FIFO, as a real target and the shipped config do; a
+machine that refuses SCHED_FIFO cannot hold a 1 kHz loop for sure, and the test says so.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+
+import pytest
+
+from bridge_helpers import Emulator, free_udp_port
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
+from stage_control import interface
+from stage_control.nodes.bringup import resolve_config
+from test_realtime_scheduling import fifo_allowed
+
+NS = f"/bridge_loop_{os.getpid()}"
+TARGET_M = 1.0e-6
+SAMPLE_TIME_S = 1.0e-3
+
+
+@pytest.fixture(scope="module")
+def bridged_move(tmp_path_factory):
+    """One move through the shipped setup: its result, the bag folder and the emulator's report."""
+    if not fifo_allowed(45):
+        pytest.skip("SCHED_FIFO is refused here: a 1 kHz loop cannot be held on this machine")
+    from stage_control.nodes.client import StageClient
+    folder = tmp_path_factory.mktemp("bridge_loop")
+    port = free_udp_port()
+    config = folder / "bridge.yaml"
+    config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}",
+                             resolve_config("nano_stage_bridge").read_text()))
+    domain = fresh_domain()
+    emulator = Emulator(domain, port, "--realtime-priority", "45", "--watchdog-periods", "200")
+    stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,
+                   "--record-dir", str(folder / "bags")], domain)
+    probe = RosProbe(domain, "bridge_loop_probe")
+    client = StageClient(probe.node, namespace=NS, executor=probe.executor)
+    try:
+        assert client.wait_for_server(60.0), "the bridged stage did not come up"
+        assert emulator.wait_for(lambda r: r["commands_applied"] > 100, 30.0), emulator.lines[-1:]
+        before = emulator.latest()
+        answer = client.request_move(TARGET_M, timeout=30.0)
+        assert answer.accepted, answer.reason
+        result = client.wait_result(answer.goal_id, 60.0)
+        after = emulator.latest()
+    finally:
+        probe.close()
+        code, _, err = stop(stage, timeout=30.0)
+        emulator.stop()
+    assert code == 0, err
+    return {"result": result, "bags": folder / "bags", "before": before, "after": after}
+
+
+def test_a_bridged_move_settles_as_the_lockstep_simulation_of_its_preset(bridged_move):
+    from stage_control.bags import analysis
+    from stage_control.simulation import build_scenario, simulate
+    from stage_sim.presets import get_preset
+    result = bridged_move["result"]
+    assert result is not None and result["code"] == interface.SUCCEEDED, result
+    before, after = bridged_move["before"], bridged_move["after"]
+    # every sample of the move was answered before the target's next one
+    assert after["commands_stale"] == before["commands_stale"], (before, after)
+    assert after["commands_applied"] - before["commands_applied"] >= 0.99 * (
+        after["samples_sent"] - before["samples_sent"]), (before, after)
+    runs = analysis.load_runs(sorted(analysis.bag_folders([bridged_move["bags"]])), true_state=False)
+    assert len(runs) == 1, [run.bag for run in runs]
+    summary = runs[0].summary()
+    scenario = build_scenario(get_preset("nano_stage"), "reset_pid", alpha=1.0, target=TARGET_M)
+    simulated = simulate(dataclasses.replace(scenario, duration=5.0)).metrics()
+    assert summary["resets"] == simulated.resets, (summary, simulated)
+    assert summary["in_position_s"] == pytest.approx(simulated.in_position_s, abs=SAMPLE_TIME_S), (
+        summary, simulated)
+    assert summary["overshoot_m"] == pytest.approx(simulated.overshoot_m, abs=1.0e-9), (
+        summary, simulated)
