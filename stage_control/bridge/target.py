@@ -76,7 +76,8 @@ class EmulatedTarget:
         self.rtt_ns = 0
         self._send_times: OrderedDict[int, float] = OrderedDict()
         self.counters = {"samples_taken": 0, "samples_sent": 0, "samples_dropped": 0,
-                         "commands_applied": 0, "commands_clamped": 0, "commands_stale": 0,
+                         "commands_applied": 0, "commands_late": 0, "commands_clamped": 0,
+                         "commands_stale": 0,
                          "commands_future": 0, "commands_other_session": 0,
                          "commands_mode_unsupported": 0, "commands_malformed": 0}
         self.malformed: dict[str, int] = {}
@@ -134,6 +135,8 @@ class EmulatedTarget:
         self._commanded_force, self.clamped = self.gains.force(packet.value)
         self.counters["commands_clamped"] += self.clamped
         self.counters["commands_applied"] += 1
+        # the next sample was taken before this answer came: it acts one period (or more) late
+        self.counters["commands_late"] += packet.sequence < self.sequence
         self.last_applied_sequence = packet.sequence
         self.last_command_period = self.sequence
         self.periods_without_command = 0

@@ -362,7 +362,11 @@ class ControllerNode(StageNode):
             self._finish(interface.PREEMPTED, "preempted by a new goal")
         elif self._pending_goal is not None:
             self._drop_pending(interface.PREEMPTED, "preempted by a new goal before it started")
-        if self.controller is None or self.controller.config != self.config:
+        # a new controller when the settings change, and in realtime for every move: the samples
+        # held between moves are no part of the next one, whose velocity estimates and stick test
+        # start afresh as in lockstep (where time stands still between moves); the integral term
+        # carries over, so the force does not jump
+        if self.controller is None or self.controller.config != self.config or self.mode == "realtime":
             previous = self.controller
             self.controller = make_controller(self.config, self.sample_time)
             if previous is not None and self.config.has_integrator:
