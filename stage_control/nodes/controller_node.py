@@ -539,7 +539,7 @@ class ControllerNode(StageNode):
                 return (f"sample {k} is more than {MAX_SAMPLE_JUMP} samples past the last one "
                         f"({self.last_sample})")
         else:
-            now = self.get_clock().now().nanoseconds * 1e-9
+            now = self._now_ns() * 1e-9
             if k * self.sample_time > now + MAX_FUTURE_STAMP_S:
                 return f"stamped {k * self.sample_time - now:.3g} s in the future"
         return ""
@@ -695,6 +695,13 @@ class ControllerNode(StageNode):
             output.integral, output.derivative, interface.PHASES.index(phase),
             interface.MODES.index(output.mode), resets)))
 
+    def _now_ns(self) -> int:
+        """The node's clock (ns): the system clock read directly unless sim time is in use (rclpy's
+        Clock.now builds objects the realtime loop has no time for)."""
+        if self.get_clock().ros_time_is_active:
+            return self.get_clock().now().nanoseconds
+        return wall.time_ns()
+
     def _note_realtime_reading(self, message: cdr.JointStateData) -> None:
         """Loop statistics of a carriage reading: its arrival period, missed samples, lateness.
 
@@ -708,7 +715,7 @@ class ControllerNode(StageNode):
             gap = (stamp_ns - self._last_reading_stamp_ns) * 1e-9
             self.missed_samples += max(0, round(gap / self.sample_time) - 1)
         self._last_reading_stamp_ns = stamp_ns
-        if self.get_clock().now().nanoseconds - stamp_ns > self.sample_time * 1e9:
+        if self._now_ns() - stamp_ns > self.sample_time * 1e9:
             self.stale_readings += 1
 
     def _check_stale(self) -> None:
