@@ -161,12 +161,13 @@ def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namesp
 
 
 def start_composed(domain: int, config: str = "nano_stage", record_dir=None, namespace="/stage",
-                   extra=()) -> subprocess.Popen:
-    """Start plant, encoders and controller (and with ``record_dir`` the recorder) in one
-    ``stage_container`` process, as the bring-up composes a lockstep stage; ``extra``: more
-    ``--ros-args`` (a ``-p`` reaches every node of the process, each takes what it declares)."""
+                   extra=(), names=None) -> subprocess.Popen:
+    """Start plant, encoders and controller (``names``: those nodes only; and with ``record_dir``
+    the recorder) in one ``stage_container`` process, as the bring-up composes a lockstep stage;
+    ``extra``: more ``--ros-args`` (a ``-p`` reaches every node of the process, each takes what
+    it declares)."""
     from stage_control.nodes import bringup
-    names = [name for name, _ in bringup.NODES]
+    names = [name for name, _ in bringup.NODES] if names is None else list(names)
     args = list(extra)
     if record_dir is not None:
         names.append(bringup.RECORDER[0])

@@ -2,9 +2,10 @@
 
 The first part checks the pure core (config ranges, the finite-command rule of
 pid.py, stage_control/safety.py, the presets' force limits) against numbers
-worked out here.  The second part drives a live lockstep nano stage (plant, two
-encoders and the controller composed in one process, on their own domain) the way a
-user or a hostile publisher would, and watches the topics.
+worked out here.  The second part drives a live lockstep nano stage (plant and two
+encoders composed in one process, the controller in its own, so that the test's readings
+reach it; on their own domain) the way a user or a hostile publisher would, and watches the
+topics.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from ros_helpers import RosProbe, fresh_domain, start_composed, stop
+from ros_helpers import RosProbe, fresh_domain, start, start_composed, stop
 from stage_control import interface
 from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample, make_controller
 from stage_control.controllers.config import RANGES
@@ -128,8 +129,16 @@ def stage():
     from std_msgs.msg import Float64MultiArray, String
     from std_srvs.srv import SetBool
     from stage_control.nodes.client import StageClient
+    from stage_control.nodes import bringup
     domain = fresh_domain()
-    container = start_composed(domain, extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
+    # the controller in a process of its own: the tests feed it readings of their own, and a
+    # controller composed with its encoders takes readings only from them (nodes/in_process.py)
+    extra = ["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"]
+    container = start_composed(domain, extra=extra, names=[
+        interface.PLANT_NODE, interface.MOTOR_ENCODER_NODE, interface.CARRIAGE_ENCODER_NODE])
+    controller_process = start(bringup.node_command(
+        dict(bringup.NODES)[interface.CONTROLLER_NODE], NS, bringup.resolve_config("nano_stage"),
+        extra), domain)
     probe = RosProbe(domain, "safety_probe")
     node, qos = probe.node, interface.stream_qos()
     seen = {"commands": [], "states": [], "diagnostics": [], "goals": []}
@@ -149,7 +158,7 @@ def stage():
     node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, on_diagnostics, 10)
     controller = f"{NS}/{interface.CONTROLLER_NODE}"
     stage = {
-        "probe": probe, "container": container, "seen": seen,
+        "probe": probe, "container": container, "controller": controller_process, "seen": seen,
         "client": StageClient(node, executor=probe.executor),
         "get": node.create_client(GetParameters, f"{controller}/get_parameters"),
         "set": node.create_client(SetParametersAtomically, f"{controller}/set_parameters_atomically"),
@@ -163,6 +172,7 @@ def stage():
         yield stage
     finally:
         probe.close()
+        stop(controller_process)
         stop(container)
 
 
@@ -188,7 +198,7 @@ def _set(stage, **values):
 
 
 def _controller_alive(stage) -> bool:
-    return stage["container"].poll() is None
+    return stage["controller"].poll() is None and stage["container"].poll() is None
 
 
 def _diagnostic_value(status, key):
