@@ -36,6 +36,8 @@
   <exec_depend>launch_ros</exec_depend>
   <!-- dask and distributed (stage-montecarlo on a cluster, optional) have no rosdep key:
        pip install dask distributed (versions in requirements.txt) -->
+  <!-- cvxpy (as cvxpy-base) and clarabel (the LMI conditions of stage-stability) have no rosdep key either:
+       pip install cvxpy-base clarabel (versions in requirements.txt) -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -180,7 +180,7 @@ ROSDEP_KEYS = {
     "std_srvs": "std_srvs",
 }
 #: imported, without a rosdep key: named in a package.xml comment with how to install them
-PIP_ONLY = {"dask", "distributed"}
+PIP_ONLY = {"dask", "distributed", "cvxpy"}
 
 
 def test_package_xml_declares_every_third_party_package_the_code_imports():

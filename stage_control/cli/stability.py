@@ -3,6 +3,8 @@
 Eigenvalue scan with exact refinement of every bound (:mod:`stage_control.design.stability`),
 cross-checked by the Routh-Hurwitz criterion at the middle of each interval.
 For 1-DOF presets also checks Assumption 1 (Sec. 3.3.2) for the preset's own gains.
+``--lmi circle|synthesis|bendixson`` runs one LMI condition of Sec. 4.5 / App. G instead
+(:mod:`stage_control.design.lmi`): feasible, infeasible or borderline, with the solver's status and margin.
 Bad values exit with status 2 and a message naming the argument and its range.
 """
 from __future__ import annotations
@@ -16,6 +18,7 @@ from stage_control.cli.common import finite_float
 from stage_control.design.stability import (
     INTEGRATING_STRATEGIES, assumption_one, characteristic_polynomial, is_hurwitz, overall_gains,
     preset_gain_range)
+from stage_control.design.lmi import LMI_KINDS, preset_lmi
 from stage_control.interface import json_safe
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset, load_preset_file
@@ -35,8 +38,45 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--td-motor", type=finite_float(0.0, unit="s"),
                         help="motor derivative time Td1 of (4.21), kd_motor = Kc Td1 "
                              "(default: preset's for damped_reset, else 0)")
+    parser.add_argument("--lmi", choices=LMI_KINDS,
+                        help="an LMI condition instead of the range: circle criterion / KYP (G.1) and "
+                             "Bendixson-like (4.14) at --kc, or KYP synthesis of K_full (G.2)")
+    parser.add_argument("--kc", type=finite_float(0.0, 1.0e12, strict_low=True, unit="N/m"),
+                        help="overall gain for --lmi circle|bendixson (default: preset's)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
+
+
+def _lmi_main(parser, args, preset) -> int:
+    """``--lmi``: one condition of Sec. 4.5; a condition that cannot be posed exits with status 2."""
+    if args.lmi == "synthesis":
+        for name in ("kc", "td", "ti", "td_motor"):
+            if getattr(args, name) is not None:
+                parser.error(f"argument --{name.replace('_', '-')}: not used with --lmi synthesis "
+                             "(it designs the full-state K of Sec. 4.5.1)")
+    try:
+        result = preset_lmi(preset, args.lmi, args.strategy, args.kc, args.td, args.ti, args.td_motor)
+    except ValueError as error:
+        parser.error(f"argument --lmi: {error}")
+    output = dict(result.as_dict(), preset=preset.name,
+                  strategy=None if args.lmi == "synthesis" else args.strategy)
+    if args.json:
+        print(json.dumps(json_safe(output), allow_nan=False))
+        return 0
+    margin = "-" if result.margin is None else f"{result.margin:.3g}"
+    where = "" if args.lmi == "synthesis" else f" / {args.strategy}, Kc = {output['kc']:g} N/m"
+    print(f"{preset.name}{where}: {args.lmi}: {result.verdict.upper()} (solver {result.solver}, status "
+          f"{result.status}, margin {margin}, tolerance {result.tolerance:g})")
+    print(f"  {result.reason}")
+    if "positive_real" in output:
+        check = output["positive_real"]
+        zero = '-' if check['g_at_zero'] is None else f"{check['g_at_zero']:.3g}"
+        print(f"  Re G(j0) = {zero}, min Re G(jw) = {check['min_re_g']:.3g} "
+              f"at w = {check['at_omega_rad_s']:.3g} rad/s")
+    if "k_full" in output:
+        print("  K_full = [" + ", ".join(f"{k:.6g}" for k in output["k_full"]) + "] on "
+              + ", ".join(output["states"]))
+    return 0
 
 
 def routh_check(plant, strategy: str, stability) -> list[dict]:
@@ -60,6 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         preset = load_preset_file(args.preset_file) if args.preset_file else get_preset(args.preset)
     except (OSError, ValueError) as error:
         parser.error(f"argument --preset-file: {error}")
+    if args.lmi:
+        return _lmi_main(parser, args, preset)
+    if args.kc is not None:
+        parser.error("argument --kc: only with --lmi circle|bendixson (the range scans every Kc)")
     try:
         stability = preset_gain_range(preset, args.strategy, args.td, args.ti, args.td_motor)
     except ValueError as error:

@@ -6,6 +6,8 @@ May import the core, controllers and stage_sim; no ROS.
   friction-free closed loop is asymptotically stable (4.12-4.13), the
   Routh-Hurwitz test (App. F), Assumption 1 (Sec. 3.3.2) and the analytic
   equilibrium sets with friction (4.10-4.11, App. E).
+* :mod:`stage_control.design.lmi`: the LMI conditions of Sec. 4.5 and App. G (circle
+  criterion, KYP synthesis, Bendixson-like criterion) with cvxpy and Clarabel.
 * :mod:`stage_control.design.batch`: many closed-loop runs at once, lanes of
   the compiled kernel that :func:`stage_control.simulation.simulate` runs too.
 * :mod:`stage_control.design.sweep`: the simulation-based bifurcation analysis
