@@ -11,7 +11,8 @@ timing of :mod:`stage_control.simulation`: at sample ``k`` (``t_k = k Ts``)
    :mod:`stage_control.controllers` do and with the same compiled functions:
    windowed difference velocities, the stick test's count-interval velocity, the jump map / jump set / flow set / flow
    map of the reset strategies (3.13, :mod:`~stage_control.controllers.reset_pid`),
-   the switching conditions (4.20, :mod:`~stage_control.controllers.switched`),
+   the switching conditions (4.20, :mod:`~stage_control.controllers.switched`), the basin
+   switch of the IC-aware PID (:mod:`~stage_control.controllers.ic_pid`),
    derivative filter, saturation and the integral flow with anti-windup
    (:mod:`~stage_control.controllers.laws`);
 3. the plant takes ``substeps`` Moreau steps with the force held
@@ -36,11 +37,12 @@ from typing import Callable
 
 import numpy as np
 
-from stage_control.controllers import laws as controllers_laws, reset_pid, switched
+from stage_control.controllers import ic_pid, laws as controllers_laws, reset_pid, switched
 from stage_control.controllers.config import ANTIWINDUP, INTERNAL_FORCE_SOURCES, STRATEGIES, ControllerConfig
 from stage_control.controllers.laws import (
     count_interval_velocity, difference_velocity, integral_flow, low_pass, saturate, second_difference,
     stick_hold_samples)
+from stage_control.controllers.ic_pid import bumpless_integral, in_basin
 from stage_control.controllers.reset_pid import HybridState, flow_map, in_flow_set, in_jump_set, jump_map
 from stage_control.controllers.switched import (
     internal_force_from_acceleration, internal_force_from_model, missing_switch_condition, plateau_update)
@@ -53,10 +55,11 @@ from stage_sim.presets import Preset
 
 # the lane loop inlines the compiled pieces of these files: recompile when one changes
 drop_stale_caches(__file__, [__file__, controllers_laws.__file__, reset_pid.__file__, switched.__file__,
+                             ic_pid.__file__,
                              stage_kernel.__file__, friction.__file__])
 
 #: strategies by number, in the order of :data:`STRATEGIES`
-PD, PID, RESET_PID, SWITCHED, DAMPED_RESET = range(len(STRATEGIES))
+PD, PID, RESET_PID, SWITCHED, DAMPED_RESET, IC_PID = range(len(STRATEGIES))
 #: the controller's mode (``ControlOutput.mode``) by number
 MODES = ("pd", "pid", "reset_pid", "damped_reset")
 MODE_PD, MODE_PID, MODE_RESET_PID, MODE_DAMPED_RESET = range(len(MODES))
@@ -66,13 +69,15 @@ NO_EVENT, RESET_EVENT, SWITCH_EVENT = range(len(EVENT_KINDS))
 #: names of the event values, per kind, in the order of the kernel's event-value columns
 EVENT_VALUE_NAMES = {"reset": ("zeta", "phi_before", "phi_after", "velocity"),
                      "switch": ("internal_force", "friction_level")}
+#: the switch of the IC-aware PID carries other values than that of (4.20)
+IC_PID_SWITCH_VALUE_NAMES = ("basin_error", "basin_gain")
 EVENT_VALUES = 4
 
 #: columns of a lane's float settings (SI units of :class:`ControllerConfig`)
 (KP, KI, KD, KD_MOTOR, ALPHA, ETA1, ETA2, PD_KP, PD_KD, FRICTION_LEVEL, MOTOR_MASS,
  COUPLING_STIFFNESS, COUPLING_DAMPING, OUTPUT_LIMIT, INTEGRAL_LIMIT, TRACKING_TIME, FILTER_GAIN,
- SWITCH_FORCE_TOLERANCE) = range(18)
-GAIN_COLUMNS = 18
+ SWITCH_FORCE_TOLERANCE, BASIN_ERROR, BASIN_GAIN) = range(20)
+GAIN_COLUMNS = 20
 #: columns of a lane's integer settings
 STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD, SWITCH_HOLD = range(6)
 FLAG_COLUMNS = 6
@@ -93,7 +98,8 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
                          (FRICTION_LEVEL, "friction_level"), (MOTOR_MASS, "motor_mass"),
                          (COUPLING_STIFFNESS, "coupling_stiffness"), (COUPLING_DAMPING, "coupling_damping"),
                          (OUTPUT_LIMIT, "output_limit"), (INTEGRAL_LIMIT, "integral_limit"),
-                         (TRACKING_TIME, "tracking_time"), (SWITCH_FORCE_TOLERANCE, "switch_force_tolerance")):
+                         (TRACKING_TIME, "tracking_time"), (SWITCH_FORCE_TOLERANCE, "switch_force_tolerance"),
+                         (BASIN_ERROR, "basin_error"), (BASIN_GAIN, "basin_gain")):
         gains[column] = float(getattr(config, name))
     # the gain of the derivative filter, as stage_control.controllers.signals.FirstOrderLowPass
     gains[FILTER_GAIN] = sample_time / (config.derivative_filter_time + sample_time)
@@ -150,6 +156,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     pd_kp, pd_kd, friction_level, motor_mass = g[PD_KP], g[PD_KD], g[FRICTION_LEVEL], g[MOTOR_MASS]
     coupling_stiffness, coupling_damping = g[COUPLING_STIFFNESS], g[COUPLING_DAMPING]
     switch_tolerance = g[SWITCH_FORCE_TOLERANCE]
+    basin_error, basin_gain = g[BASIN_ERROR], g[BASIN_GAIN]
     output_limit, integral_limit, tracking_time, filter_gain = (
         g[OUTPUT_LIMIT], g[INTEGRAL_LIMIT], g[TRACKING_TIME], g[FILTER_GAIN])
     resets = strategy == RESET_PID or strategy == DAMPED_RESET
@@ -212,7 +219,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
         # -- controller (stage_control.controllers) --------------------------------------------
         event = NO_EVENT
         values = (0.0, 0.0, 0.0, 0.0)
-        if switched or strategy == PID:
+        if switched or strategy == PID or strategy == IC_PID:
             mode = MODE_PID
         elif strategy == RESET_PID:
             mode = MODE_RESET_PID
@@ -256,6 +263,15 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
                 flowing = in_flow_set(q, eta1, eta2)
                 rate = flow_map(q)
             else:
+                rate = -ki * error
+            if strategy == IC_PID and not switched and in_basin(
+                    error, stick_velocity, load_velocity - relative_velocity, basin_error):
+                switched = True
+                integral = saturate(bumpless_integral(integral, error, relative_velocity, kp, kd, basin_gain),
+                                    integral_limit)
+                kp, ki, kd = basin_gain * kp, basin_gain * ki, basin_gain * kd
+                event = SWITCH_EVENT
+                values = (basin_error, basin_gain, 0.0, 0.0)
                 rate = -ki * error
             if strategy == SWITCHED and not switched:
                 armed = armed or load_velocity != 0.0

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stage_control.closed_loop import (
-    EVENT_KINDS, EVENT_VALUE_NAMES, MODES, SIGNALS, LoopSetup, controller_rows, run_lanes)
+    EVENT_KINDS, EVENT_VALUE_NAMES, IC_PID_SWITCH_VALUE_NAMES, MODES, SIGNALS, LoopSetup, controller_rows,
+    run_lanes)
 from stage_control.controllers import ControllerConfig, ControllerEvent, gains_from_overall
 from stage_control.metrics import SettlingMetrics, compute_metrics
 from stage_control.reference import MotionLimits, make_reference
@@ -200,7 +201,9 @@ def simulate(scenario: Scenario) -> Trace:
     events = []
     for k in np.flatnonzero(result.events[0]):
         kind = EVENT_KINDS[result.events[0, k]]
-        values = {name: float(v) for name, v in zip(EVENT_VALUE_NAMES[kind], result.event_values[0, k])}
+        names = (IC_PID_SWITCH_VALUE_NAMES if kind == "switch" and scenario.controller.strategy == "ic_pid"
+                 else EVENT_VALUE_NAMES[kind])
+        values = {name: float(v) for name, v in zip(names, result.event_values[0, k])}
         events.append(ControllerEvent(kind, float(time[k]),
                                       float(signals["measured_load"][k] - reference_position[k]), values))
     return Trace(time=time, positions=result.positions[0], velocities=result.velocities[0],

@@ -76,11 +76,16 @@ _NANO_MOTOR_TORQUE_LIMIT = 0.015  # N m: I_max K_T of the Maxon RE25 and its amp
 NANO_SPINDLE_PITCH_M = 5.0e-4     # carriage travel per spindle turn (Table A.1, App. D.1)
 _NANO_FORCE_LIMIT = _NANO_MOTOR_TORQUE_LIMIT * 2.0 * math.pi / NANO_SPINDLE_PITCH_M
 
+#: why the IC-aware PID (Sec. 5.2) is offered on the flexible benchmark alone
+_IC_PID_ONLY_BENCHMARK = ("its switching surface comes from a basin sweep of the high gain, which has been "
+                          "run for flexible_benchmark only (stage-sweep --basin)")
+
 #: the strategies a single mass cannot run, and why
 _SINGLE_MASS_UNSUPPORTED = {
     "switched": "the switch of (4.20) reads the internal force between two masses (4.19); "
                 "this stage has one",
     "damped_reset": "(4.21) damps the motor side of a two-mass stage; this stage has one mass",
+    "ic_pid": _IC_PID_ONLY_BENCHMARK,
 }
 
 _SINGLE_MASS_GAINS = {
@@ -104,6 +109,9 @@ _FLEXIBLE = {
     "reset_pid": {"kc": 2500.0, "alpha": 0.0},   # Fig. 4.13
     "damped_reset": {"kc": 2500.0, "alpha": 0.8, "td_motor": 0.015},  # Fig. 4.15; Td1 from the sweep
     "switched": {"kc": 2500.0, "kc_pd": 5000.0},  # Sec. 4.6.1, Fig. 4.12
+    # Sec. 5.2: Kc = 2500 outside the basin, 3.2 x 2500 = 8000 inside; basin_error from
+    # stage-sweep --basin 8000 --target 0.01 (docs/design_tools.md)
+    "ic_pid": {"kc": 2500.0, "basin_gain": 3.2, "basin_error": 3.1622776601683795e-05},
 }
 
 # nano_stage friction estimates (see its ``sources``): N, N, s/m, N/m
@@ -168,6 +176,11 @@ PRESETS: dict[str, Preset] = {
                  "sample_time": "10 kHz: the thesis simulates in continuous time; at 1 kHz the sampling "
                                 "delay already destabilises the friction-free PD loop at Kc = 8000, "
                                 "which the thesis finds stable up to Kc = 10084",
+                 "ic_pid": "not in the thesis (a recommendation of Sec. 5.2): Kc = 2500 (below the PID "
+                           "fold at 2730) outside the basin, 8000 inside (basin_gain 3.2); basin_error "
+                           "3.16e-5 m is the basin sweep's radius at Kc = 8000 (stage-sweep --basin "
+                           "8000 --target 0.01: every start from rest at +-1e-6 .. 3.16e-5 m settles, "
+                           "5.6e-5 m does not); docs/design_tools.md has what it does",
                  "internal_force_source": "model (k, d known): the motor-acceleration estimate from a "
                                           "1 nm encoder at 10 kHz is too coarse (0.1 N per count) "
                                           "to find the peak of F_int"},
@@ -198,7 +211,7 @@ PRESETS: dict[str, Preset] = {
             "damped_reset": {"kd_motor": 2.0e3},
             "switched": _NANO_SWITCHED,
         },
-        default_strategy="reset_pid",
+        default_strategy="reset_pid", unsupported={"ic_pid": _IC_PID_ONLY_BENCHMARK},
         motion_limits={"velocity": 1.0e-3, "acceleration": 1.0e-2, "jerk": 1.0, "snap": 100.0},
         travel=(-0.02, 0.02),
         sources={"plant": "Table 2.3: m1 = 171 kg, m2 = 1.6 kg, k = 1.7e6 N/m, d = 550 N s/m, "

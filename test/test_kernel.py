@@ -69,7 +69,7 @@ PRESET_RUNS = [
     ("single_mass_stribeck", "reset_pid", 6.0),
     ("flexible_benchmark", "pd", 0.6), ("flexible_benchmark", "pid", 0.6),
     ("flexible_benchmark", "reset_pid", 1.0), ("flexible_benchmark", "damped_reset", 0.6),
-    ("flexible_benchmark", "switched", 1.0),
+    ("flexible_benchmark", "switched", 1.0), ("flexible_benchmark", "ic_pid", 1.0),
     ("nano_stage", "pd", 1.5), ("nano_stage", "pid", 1.5), ("nano_stage", "reset_pid", 1.5),
     ("nano_stage", "damped_reset", 1.5), ("nano_stage", "switched", 1.5),
     ("nano_stage_fig38", "pd", 1.5), ("nano_stage_fig38", "pid", 1.5), ("nano_stage_fig38", "reset_pid", 2.0),
@@ -96,6 +96,8 @@ def test_the_comparison_sees_resets_and_switches():
         build_scenario("flexible_benchmark", "switched", duration=1.0, target=0.01)).events)
     assert any(e.kind == "reset" for e in simulate(
         build_scenario("single_mass", "reset_pid", duration=3.0)).events)
+    # ic_pid switches into the basin within its 1 s run above
+    assert [e.kind for e in simulate(build_scenario("flexible_benchmark", "ic_pid", duration=1.0)).events] == ["switch"]
 
 
 FEATURES = {

@@ -6,6 +6,11 @@ compiled closed-loop kernel and classified as equilibrium, limit cycle, undeterm
 ``--json``; ``--plot`` draws the bifurcation diagram (Figs 4.5/4.6) and
 ``--phase-plane KC`` the x1-x2 trajectories at one gain (Figs 4.7/4.8).
 
+``--basin KC`` is a third mode: the basin sweep of Sec. 5.2 for the IC-aware PID
+(:func:`stage_control.design.sweep.basin_sweep`): PID at gain KC from rest at errors
+``+-e`` (``--basin-errors``, default a log grid from the band to the step), the class of each,
+and the basin's radius ``basin_error_m`` that ``ic_pid`` switches on.
+
 ``--damped-reset-td1 T1,T2,..`` is the other mode: the Td1 sweep of damped reset
 (4.21) against plain reset PID on the step of Figs 4.13-4.15
 (:mod:`stage_control.design.reset_sweep`): settling time against alpha per Td1,
@@ -29,7 +34,7 @@ from stage_control.design.batch import RESET_STRATEGIES
 from stage_control.design.reset_sweep import FIG_4_14_TARGET_M, ResetSweepSpec, sweep_reset_alpha
 from stage_control.design.stability import preset_gain_range
 from stage_control.design.sweep import (
-    SweepSpec, linear_strategy, parse_initial_conditions, phase_plane, run_sweep)
+    SweepSpec, basin_sweep, linear_strategy, parse_initial_conditions, phase_plane, run_sweep)
 from stage_control.interface import json_safe
 from stage_sim.presets import PRESETS, get_preset
 
@@ -76,6 +81,15 @@ def scale_list(text: str) -> tuple[float, ...]:
     return values
 
 
+def error_list(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated initial errors, each in (0, 1] m."""
+    parse_one = finite_float(0.0, 1.0, strict_low=True, unit="m")
+    values = tuple(parse_one(part) for part in text.split(",") if part.strip())
+    if not values:
+        raise argparse.ArgumentTypeError("needs at least one error in (0, 1] m")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-sweep", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="flexible_benchmark")
@@ -84,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Td1 sweep mode (s): damped reset at each Td1 and plain reset PID, each over "
                              "--alpha-sweep (default 0, 0.1, .., 1), step --target (default 5e-5 m), "
                              "Kc from --kc-min = --kc-max (default: the preset's)")
+    parser.add_argument("--basin", type=finite_float(0.0, 1.0e12, strict_low=True, unit="N/m"), metavar="KC",
+                        help="basin sweep mode (Sec. 5.2): PID at this Kc from rest at +-each error of "
+                             "--basin-errors; prints the basin radius basin_error_m for ic_pid")
+    parser.add_argument("--basin-errors", type=error_list, metavar="E1,E2,..",
+                        help="with --basin: initial errors (m, each in (0, 1]); default: 4 per decade "
+                             "from the preset's band to the step")
     parser.add_argument("--step-scales", type=scale_list, metavar="S1,S2,..",
                         help="with --damped-reset-td1: step sizes as multiples of the step, each in (0, 100]; "
                              "a point is safe only if it settles at every size (default 1)")
@@ -162,6 +182,10 @@ class ProgressBar:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.basin is not None:
+        return _basin_main(parser, args)
+    if args.basin_errors is not None:
+        parser.error("argument --basin-errors: only with --basin")
     if args.damped_reset_td1 is not None:
         return _td1_main(parser, args)
     if args.step_scales is not None:
@@ -213,6 +237,42 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(json_safe(output), allow_nan=False))
     else:
         _print_table(result, output)
+    return 0
+
+
+#: arguments of the gain sweep that the basin sweep does not take
+_NOT_IN_BASIN_MODE = ("kc_min", "kc_max", "kc_steps", "alpha_sweep", "eta1", "eta2", "initial_conditions",
+                      "window", "cycle_threshold", "tolerance", "phase_plane", "plot", "damped_reset_td1",
+                      "step_scales")
+
+
+def _basin_main(parser, args) -> int:
+    """``--basin KC``: the basin sweep of the high-gain PID (Sec. 5.2)."""
+    defaults = build_parser().parse_args(["--basin", "1"])
+    for name in _NOT_IN_BASIN_MODE:
+        if getattr(args, name) != getattr(defaults, name):
+            parser.error(f"argument --{name.replace('_', '-')}: not used with --basin "
+                         "(it sweeps the initial error at one gain)")
+    if args.strategy not in (None, "pid"):
+        parser.error("argument --strategy: --basin sweeps pid (the law ic_pid runs inside the basin)")
+    overrides = {name: value for name, value in (("td", args.td), ("ti", args.ti)) if value is not None}
+    try:
+        result = basin_sweep(args.preset, args.basin, errors=args.basin_errors, target=args.target,
+                             duration=args.duration, workers=args.workers, overrides=overrides)
+    except ValueError as error:
+        parser.error(str(error))
+    output = result.as_dict()
+    if args.json:
+        print(json.dumps(json_safe(output), allow_nan=False))
+        return 0
+    print(f"{args.preset} / pid at Kc = {args.basin:g} N/m: starts from rest at +-e, {result.sweep.duration:g} s "
+          f"runs; settled = within the band {get_preset(args.preset).band:g} m at the end")
+    print(f"{'e [m]':>12} {'+e':>13} {'-e':>13}")
+    for error, (positive, negative) in zip(result.errors, result.classes):
+        print(f"{error:12.3e} {positive:>13} {negative:>13}")
+    basin = "none (the smallest start does not settle)" if result.basin_error is None else f"{result.basin_error:g} m"
+    print(f"basin_error: {basin}; first start outside: "
+          + ("none swept" if result.first_outside is None else f"{result.first_outside:g} m"))
     return 0
 
 

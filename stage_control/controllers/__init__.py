@@ -1,4 +1,4 @@
-"""Setpoint controllers for stages with friction: PD, PID, reset PID, PD-to-PID, damped reset.
+"""Setpoint controllers for stages with friction: PD, PID, reset PID, PD-to-PID, damped reset, IC-aware PID.
 
 May import stage_sim only (its compiled helpers); no ROS.
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 from stage_control.controllers.config import (
     ANTIWINDUP, STRATEGIES, ControllerConfig, gains_from_overall)
 from stage_control.controllers.damped_reset import DampedResetController
+from stage_control.controllers.ic_pid import IcPidController
 from stage_control.controllers.pid import (
     ControlOutput, ControllerEvent, Measurement, PidController, ReferenceSample)
 from stage_control.controllers.reset_pid import ResetPidController
@@ -21,6 +22,7 @@ _CLASSES = {
     "reset_pid": ResetPidController,
     "switched": SwitchedController,
     "damped_reset": DampedResetController,
+    "ic_pid": IcPidController,
 }
 
 
@@ -34,6 +36,6 @@ def make_controller(config: ControllerConfig, sample_time: float) -> PidControll
 
 __all__ = [
     "ANTIWINDUP", "STRATEGIES", "ControlOutput", "ControllerConfig", "ControllerEvent",
-    "DampedResetController", "Measurement", "PidController", "ReferenceSample",
+    "DampedResetController", "IcPidController", "Measurement", "PidController", "ReferenceSample",
     "ResetPidController", "SwitchedController", "gains_from_overall", "make_controller",
 ]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
-STRATEGIES = ("pd", "pid", "reset_pid", "switched", "damped_reset")
+STRATEGIES = ("pd", "pid", "reset_pid", "switched", "damped_reset", "ic_pid")
 ANTIWINDUP = ("none", "clamping", "back_calculation", "conditional_integration")
 INTERNAL_FORCE_SOURCES = ("acceleration", "model")
 
@@ -72,6 +72,8 @@ RANGES = {
     "pd_kp": FieldRange(0.0, 1.0e12, "N/m"),
     "pd_kd": FieldRange(0.0, 1.0e9, "N s/m"),
     "friction_level": FieldRange(0.0, 1.0e9, "N"),
+    "basin_error": FieldRange(0.0, 1.0e3, "m"),
+    "basin_gain": FieldRange(1.0, 1.0e3, ""),
     "switch_hold_time": FieldRange(0.0, 10.0, "s", open_low=True),
     "switch_force_tolerance": FieldRange(0.0, 1.0e9, "N"),
     "motor_mass": FieldRange(0.0, 1.0e6, "kg"),
@@ -103,6 +105,9 @@ class ControllerConfig:
       coupling model (``k (x2 - x1) + d (x2' - x1')``); d/dt F_int = 0 (4.20b) also
       holds on a plateau, |F_int| within switch_force_tolerance (N) for
       switch_hold_time (s) in stick with the reference at rest.
+    Initial-condition-aware PID (ic_pid, Sec. 5.2): PID with kp, ki, kd until the
+      carriage is stuck with |e| <= basin_error (m, the switching surface from a basin
+      sweep of the high gain), then basin_gain times kp, ki, kd.
     Output: output_limit (N) with an anti-windup strategy; integral_limit (N)
       clamps the integral term separately; tracking_time (s) for back-calculation.
     Signals: velocity_window (samples) of the encoder difference; the D term
@@ -123,6 +128,8 @@ class ControllerConfig:
     pd_kp: float = 0.0
     pd_kd: float = 0.0
     friction_level: float = 0.0
+    basin_error: float = 0.0
+    basin_gain: float = 1.0
     switch_hold_time: float = 0.02
     switch_force_tolerance: float = 1.0e-3
     internal_force_source: str = "acceleration"
@@ -178,7 +185,7 @@ class ControllerConfig:
             check(name, field_range.contains(value), field_range.text())
         if out:
             return out  # the rules below compare fields that must be in range first
-        if self.strategy in ("pid", "reset_pid", "switched", "damped_reset"):
+        if self.strategy != "pd":
             check("ki", self.ki > 0.0, f"> 0 N/(m s) for strategy {self.strategy}")
         if self.strategy == "switched":
             check("pd_kp", self.pd_kp > 0.0, "> 0 N/m for strategy switched")
@@ -190,7 +197,11 @@ class ControllerConfig:
             else:
                 check("coupling_stiffness", self.coupling_stiffness > 0.0,
                       "> 0 N/m when internal_force_source is model")
+        if self.strategy == "ic_pid":
+            check("basin_error", self.basin_error > 0.0,
+                  "> 0 m for strategy ic_pid (the switching surface |e| <= basin_error)")
         if not out and self.plant_mass > 0.0 and self.has_integrator:
+            # scaling kp, ki, kd by basin_gain (ic_pid) scales kp kd / m by its square: the low gain decides
             bound = self.kp * self.kd / self.plant_mass
             if not bound > self.ki:
                 out.append(

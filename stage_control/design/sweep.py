@@ -322,8 +322,8 @@ def _classify(plan: _Plan, batch: BatchResult) -> SweepResult:
 
 
 def linear_strategy(strategy: str) -> str:
-    """The strategy whose linear analysis (App. E/F) applies: the switched one ends as PID."""
-    return "pid" if strategy == "switched" else strategy
+    """The strategy whose linear analysis (App. E/F) applies: the switched one and the IC-aware PID end as PID."""
+    return "pid" if strategy in ("switched", "ic_pid") else strategy
 
 
 def _xi(batch: BatchResult, plan: _Plan) -> np.ndarray:
@@ -402,3 +402,97 @@ def phase_plane(spec: SweepSpec, kc: float, record_every: int = 10) -> tuple[lis
     eq_set = equilibrium_set(preset.plant, linear_strategy(spec.strategy), config.kp, config.ki,
                              position=plan.target)
     return trajectories, eq_set.intervals()["x2"]
+
+
+#: default basin sweep: initial errors per decade, from the preset's band (at least this many
+#: load-encoder counts) up to the step
+BASIN_POINTS_PER_DECADE = 4
+BASIN_SMALLEST_COUNTS = 10
+
+
+@dataclass(frozen=True)
+class BasinResult:
+    """A basin sweep (Sec. 5.2): the class of each start from rest at error ``+-e``, and the basin's radius.
+
+    ``basin_error`` (m) is the largest swept ``e`` such that every start with
+    ``|e'| <= e`` of either sign is ``settled``: the carriage ends within the
+    preset's band of the target and stays within it over the final window
+    (cycle threshold and tolerance of the sweep are the band too); ``None`` if the
+    smallest does not.  ``first_outside`` is the smallest swept error that does
+    not (``None``: every swept start converges): the unstable branch lies between.
+    """
+
+    sweep: SweepResult
+    kc: float
+    errors: tuple[float, ...]
+    classes: tuple[tuple[str, str], ...]    # (start at +e, start at -e) per error: settled or the sweep's class
+    basin_error: float | None
+    first_outside: float | None
+
+    def as_dict(self) -> dict:
+        return {"preset": self.sweep.preset, "strategy": self.sweep.strategy, "kc": self.kc,
+                "target_m": self.sweep.target, "duration_s": self.sweep.duration,
+                "errors_m": list(self.errors),
+                "classes": [{"error_m": e, "positive": pos, "negative": neg}
+                            for e, (pos, neg) in zip(self.errors, self.classes)],
+                "basin_error_m": self.basin_error, "first_outside_m": self.first_outside}
+
+
+def _basin_class(point: SweepPoint, load: str, band: float) -> str:
+    """``settled`` when the carriage ends within ``band`` of the target and stands within it over
+    the final window (also while the integrator still creeps the motor towards the set, which the
+    sweep calls undetermined); else the sweep's class."""
+    if point.classification in ("limit_cycle", "diverged"):
+        return point.classification
+    final, spread = point.final[load], point.window_range[load]
+    if final is not None and spread is not None and abs(final) <= band and spread <= band:
+        return "settled"
+    return point.classification
+
+
+def default_basin_errors(preset_name: str, target: float | None = None) -> tuple[float, ...]:
+    """Errors (m) on a log grid, :data:`BASIN_POINTS_PER_DECADE` per decade, from the
+    preset's band (at least :data:`BASIN_SMALLEST_COUNTS` load counts) up to the step."""
+    preset = get_preset(preset_name)
+    step = abs((preset.target if target is None else target) - preset.start)
+    low = max(preset.band, BASIN_SMALLEST_COUNTS * preset.load_encoder.resolution)
+    if not step > low:
+        raise ValueError(f"target: the step ({step:g} m) must exceed the band or {BASIN_SMALLEST_COUNTS} "
+                         f"load counts ({low:g} m) for a basin sweep")
+    decades = math.log10(step / low)
+    points = max(2, int(math.ceil(decades * BASIN_POINTS_PER_DECADE)) + 1)
+    return tuple(float(e) for e in np.logspace(math.log10(low), math.log10(step), points))
+
+
+def basin_sweep(preset: str, kc: float, strategy: str = "pid", errors: tuple[float, ...] | None = None,
+                target: float | None = None, duration: float | None = None, workers: int = 2,
+                overrides: dict | None = None) -> BasinResult:
+    """Starts from rest with motor and carriage at ``+-e`` from the target, at gain ``kc``; the basin's radius.
+
+    The sweep machinery of :func:`run_sweep` classifies each start (equilibrium,
+    limit cycle, ...).  This is the switching surface of the IC-aware PID
+    (:mod:`stage_control.controllers.ic_pid`): a cut through the unstable branch
+    of the bifurcation diagram along the error at rest.
+    """
+    dof = get_preset(preset).plant.dof
+    errors = tuple(sorted(float(e) for e in (errors or default_basin_errors(preset, target))))
+    if not errors or not all(math.isfinite(e) and e > 0.0 for e in errors):
+        raise ValueError(f"errors={errors!r}: every basin error must be a finite number > 0 m")
+    the_preset = get_preset(preset)
+    # what a move needs: at rest within the band of the set, and no oscillation wider than the band
+    band = max(the_preset.band, TOLERANCE_COUNTS * the_preset.load_encoder.resolution)
+    starts = tuple(InitialCondition(f"{sign * e:+g}", (sign * e,) * dof, (0.0,) * dof)
+                   for e in errors for sign in (1.0, -1.0))
+    result = run_sweep(SweepSpec(preset, strategy, (float(kc),), starts, target=target, duration=duration,
+                                 cycle_threshold=band, tolerance=band, overrides=dict(overrides or {})),
+                       workers=workers)
+    load = "x2" if dof == 2 else "x1"
+    labels = {p.initial_condition: _basin_class(p, load, band) for p in result.points}
+    classes = tuple((labels[2 * i], labels[2 * i + 1]) for i in range(len(errors)))
+    basin, outside = None, None
+    for error, pair in zip(errors, classes):
+        if pair != ("settled", "settled"):
+            outside = error
+            break
+        basin = error
+    return BasinResult(result, float(kc), errors, classes, basin, outside)

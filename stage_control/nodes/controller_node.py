@@ -220,10 +220,11 @@ class ControllerNode(StageNode):
     # -- parameters ------------------------------------------------------------------------
     def _declare_fields(self, preset) -> dict:
         defaults = resolve_gains(preset.gains(preset.default_strategy))
-        for strategy in ("switched", "damped_reset"):
+        for strategy in ("switched", "damped_reset", "ic_pid"):
             if strategy in preset.strategy_gains:
                 extra = resolve_gains(preset.gains(strategy))
-                for name in ("pd_kp", "pd_kd", "switch_force_tolerance", "switch_hold_time", "kd_motor"):
+                for name in ("pd_kp", "pd_kd", "switch_force_tolerance", "switch_hold_time", "kd_motor",
+                             "basin_error", "basin_gain"):
                     if name in extra:
                         defaults.setdefault(name, extra[name])
         base = ControllerConfig(strategy=preset.default_strategy)
