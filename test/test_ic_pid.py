@@ -164,3 +164,11 @@ def test_an_ic_pid_move_through_the_nodes_settles_as_in_process():
     trace = simulate(dataclasses.replace(scenario, duration=result["end_time_s"]))
     assert result["settling_time_s"] == pytest.approx(trace.metrics().settling_time_s, abs=1e-9)
     assert [e.kind for e in trace.events] == ["switch"] and 0.0 < trace.events[0].time < result["settling_time_s"]
+
+
+def test_both_gains_lie_in_the_linear_stability_range():
+    """(4.13): the friction-free loop is stable at the low gain and at basin_gain times it."""
+    from stage_control.design.stability import preset_gain_range
+    config = _config()
+    linear = preset_gain_range(BENCHMARK, "pid")
+    assert linear.contains(config.kp) and linear.contains(config.basin_gain * config.kp)

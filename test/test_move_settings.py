@@ -118,7 +118,7 @@ def test_describe_shows_the_travel_of_setpoint_and_the_allowed_strategies(stage)
     low, high = PRESETS["nano_stage"].travel
     assert [(r.from_value, r.to_value) for r in setpoint.floating_point_range] == [(low, high)]
     assert all(name in strategy.additional_constraints
-               for name in ("pd", "pid", "reset_pid", "switched", "damped_reset"))
+               for name in ("pd", "pid", "reset_pid", "switched", "damped_reset", "ic_pid"))
 
 
 def test_the_state_at_a_step_goals_first_sample_shows_the_feedback_phase(stage):

@@ -36,6 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
                          help="gain of the PD phase of the switched strategy (4.20)")
     overall.add_argument("--td-motor", type=finite_float(0.0, unit="s"),
                          help="Td1 of damped reset (4.21): motor damping Td1 Kc")
+    basin = parser.add_argument_group("ic_pid (Sec. 5.2)")
+    basin.add_argument("--basin-gain", type=finite_float(1.0, 1.0e3),
+                       help="Kc inside the basin over Kc outside it (default: preset's)")
+    basin.add_argument("--basin-error", type=finite_float(0.0, 1.0e3, strict_low=True, unit="m"),
+                       help="the switching surface |e| <= basin_error, from stage-sweep --basin (default: preset's)")
     reset = parser.add_argument_group("reset (3.10e, 3.13b)")
     reset.add_argument("--alpha", type=finite_float(0.0, 1.0))
     reset.add_argument("--eta1", type=finite_float(0.0, unit="N/s"))
@@ -60,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             preset, args.strategy, target=args.target, duration=args.duration,
             sample_time=args.dt, band=args.band, kp=args.kp, ki=args.ki, kd=args.kd, kc=args.kc,
             td=args.td, ti=args.ti, kc_pd=args.kc_pd, td_motor=args.td_motor, alpha=args.alpha,
-            eta1=args.eta1, eta2=args.eta2)
+            eta1=args.eta1, eta2=args.eta2, basin_gain=args.basin_gain, basin_error=args.basin_error)
     except ValueError as error:
         parser.error(str(error))
     for warning in scenario.controller.warnings():

@@ -414,10 +414,11 @@ BASIN_SMALLEST_COUNTS = 10
 class BasinResult:
     """A basin sweep (Sec. 5.2): the class of each start from rest at error ``+-e``, and the basin's radius.
 
-    ``basin_error`` (m) is the largest swept ``e`` such that every start with
-    ``|e'| <= e`` of either sign is ``settled``: the carriage ends within the
-    preset's band of the target and stays within it over the final window
-    (cycle threshold and tolerance of the sweep are the band too); ``None`` if the
+    ``basin_error`` (m) is the largest swept ``e`` such that no start with
+    ``|e'| <= e`` of either sign ends in a limit cycle (an oscillation of the
+    carriage wider than the preset's band) or diverges; each start is also
+    labelled ``settled`` when the carriage ends within the band and stays there
+    over the final window (cycle threshold and tolerance of the sweep are the band); ``None`` if the
     smallest does not.  ``first_outside`` is the smallest swept error that does
     not (``None``: every swept start converges): the unstable branch lies between.
     """
@@ -491,7 +492,7 @@ def basin_sweep(preset: str, kc: float, strategy: str = "pid", errors: tuple[flo
     classes = tuple((labels[2 * i], labels[2 * i + 1]) for i in range(len(errors)))
     basin, outside = None, None
     for error, pair in zip(errors, classes):
-        if pair != ("settled", "settled"):
+        if any(label in ("limit_cycle", "diverged") for label in pair):
             outside = error
             break
         basin = error
