@@ -329,7 +329,7 @@ def kyp_synthesis(system: LureSystem, tolerance: float = TOLERANCE) -> LmiResult
     return LmiResult("synthesis", verdict, status, margin, tolerance, reason=reason, details=details)
 
 
-def _bendixson_at(norm: LureSystem, mu: float, tolerance: float) -> tuple[str, float | None, float | None]:
+def _bendixson_at(norm: LureSystem, mu: float) -> tuple[str, float | None, float | None]:
     import cvxpy as cp
     n = norm.n
     p = cp.Variable((n, n), symmetric=True)
@@ -361,7 +361,7 @@ def bendixson(system: LureSystem, tolerance: float = TOLERANCE, mu_points: int =
     low, high = mu_interval(norm)      # on the normalised data; mu in 1/s is rate times these
     interval = {"mu_low": low * rate, "mu_high": high * rate, "trace": float(np.trace(system.a))}
     if not low < high:
-        status, margin, _ = _bendixson_at(norm, high, tolerance)
+        status, margin, _ = _bendixson_at(norm, high)
         reason = (f"no mu exists: P > 0 with (4.14) needs mu <= min Re lambda = {high * rate:.6g} 1/s, "
                   f"and tr(A) - (n-2) mu < 0 needs mu > tr(A)/(n-2) = {low * rate:.6g} 1/s")
         return LmiResult("bendixson", "infeasible", status, margin, tolerance, mu=None, reason=reason,
@@ -370,7 +370,7 @@ def bendixson(system: LureSystem, tolerance: float = TOLERANCE, mu_points: int =
     grid = np.linspace(low, high, mu_points + 1)[1:]
     tried, best = [], None
     for mu in grid:
-        status, margin, kappa = _bendixson_at(norm, float(mu), tolerance)
+        status, margin, kappa = _bendixson_at(norm, float(mu))
         tried.append({"mu": float(mu) * rate, "status": status, "margin": margin})
         verdict = _verdict(status, margin, tolerance)
         rank = {"feasible": 2, "borderline": 1, "infeasible": 0}[verdict]
