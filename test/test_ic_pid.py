@@ -87,11 +87,13 @@ def test_the_presets_surface_is_the_basin_sweeps_radius_at_the_high_gain():
 
 def test_no_start_of_the_sweeps_set_ends_in_a_limit_cycle():
     """The sweep's starts at the Fig. 4.12 step (1, 3, 0.5, 0.2 times it from rest) plus both signs of
-    errors around the surface, classified by the sweep machinery."""
+    errors around the surface, classified by the sweep machinery with the band as cycle threshold."""
     extra = ";".join(f"{s * e},{s * e}" for e in (1.0e-5, 3.0e-5, 1.0e-4) for s in (1, -1))
     starts = default_initial_conditions(2, 0.01) + parse_initial_conditions(extra, 2)
+    # an oscillation wider than the band counts (the sweep's default, 1 % of the step, would pass 100 um)
     result = run_sweep(SweepSpec("flexible_benchmark", "ic_pid", (BENCHMARK.gains("ic_pid")["kc"],), starts,
-                                 target=0.01, duration=10.0))
+                                 target=0.01, duration=10.0, cycle_threshold=BENCHMARK.band,
+                                 tolerance=BENCHMARK.band))
     assert [p.classification for p in result.points if p.classification in ("limit_cycle", "diverged")] == []
 
 
