@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -472,24 +473,57 @@ def test_bringup_refuses_an_unusable_record_dir_in_one_line(tmp_path):
 
 
 def test_discovery_is_localhost_unless_the_user_chose(monkeypatch):
-    from stage_control.nodes.node_health import set_discovery_range
-    monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE", raising=False)
-    monkeypatch.delenv("ROS_LOCALHOST_ONLY", raising=False)
-    assert set_discovery_range() == "LOCALHOST"
+    from stage_control.nodes.node_health import LOCALHOST_PROFILE, set_discovery_range
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY", "RMW_IMPLEMENTATION",
+                 "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        monkeypatch.delenv(name, raising=False)
+    # no setting and no profile: the shipped loopback profile, the range left to Fast DDS
+    assert set_discovery_range() == "SYSTEM_DEFAULT"
+    assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(LOCALHOST_PROFILE)
+    assert LOCALHOST_PROFILE.is_file()
+    assert set_discovery_range() == "SYSTEM_DEFAULT"    # what a node started by the bring-up sees
+    assert set_discovery_range("subnet") == "SUBNET"    # an explicit choice wins, without the profile
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
     assert set_discovery_range() == "SUBNET"            # the user's setting is kept
-    assert set_discovery_range("localhost") == "LOCALHOST"   # an explicit choice wins
-    assert set_discovery_range("subnet") == "SUBNET"
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", "/their/profile.xml")
+    assert set_discovery_range("localhost") == "LOCALHOST"   # their own profile: rmw's LOCALHOST
+    assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/their/profile.xml"
+
+
+def _udp_addresses(pid: int) -> set[str]:
+    """Local addresses (``a.b.c.d:port``) of the UDP sockets process ``pid`` holds (/proc/net/udp)."""
+    import socket as sockets
+    import struct
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = set()
+    for line in Path(f"/proc/{pid}/net/udp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if fields[9] in inodes:
+            address, port = fields[1].split(":")
+            found.add(f"{sockets.inet_ntoa(struct.pack('<I', int(address, 16)))}:{int(port, 16)}")
+    return found
 
 
 def test_bringup_starts_its_nodes_localhost_only_by_default():
-    """With no discovery setting in the environment, every node process gets LOCALHOST."""
-    import os
+    """With no discovery setting in the environment, every node process gets the loopback
+    profile, and every UDP socket it binds is on 127.0.0.1 (or a multicast group joined there)."""
+    import ipaddress
     import signal as signals
     import subprocess
     from ros_helpers import ros_env
+    from stage_control.nodes.node_health import LOCALHOST_PROFILE
     env = ros_env(fresh_domain())
-    env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE",
+                 "FASTDDS_BUILTIN_TRANSPORTS"):
+        env.pop(name)
     bringup = subprocess.Popen([bin_path("stage-bringup"), "--no-record", "--no-compose"], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
@@ -504,7 +538,15 @@ def test_bringup_starts_its_nodes_localhost_only_by_default():
         assert wait_until(find_children, 30.0), children
         for pid in children:
             environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-            assert b"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in environ
+            assert b"ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT" in environ
+            assert f"FASTRTPS_DEFAULT_PROFILES_FILE={LOCALHOST_PROFILE}".encode() in environ
+        # the participant binds its sockets in rclpy.init, which comes after the imports
+        assert wait_until(lambda: all(len(_udp_addresses(pid)) >= 4 for pid in children), 60.0), \
+            {pid: _udp_addresses(pid) for pid in children}
+        for pid in children:
+            for address in _udp_addresses(pid):
+                host = ipaddress.IPv4Address(address.split(":")[0])
+                assert host.is_loopback or host.is_multicast, (pid, sorted(_udp_addresses(pid)))
     finally:
         os.killpg(bringup.pid, signals.SIGINT)
         stop(bringup, timeout=20.0)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 
 #: latest stamp a message may carry (s); beyond it a stamp is taken as corrupt (year ~2100)
 MAX_STAMP_S = 4.1e9
@@ -50,17 +51,35 @@ def diagnostic_array(node, level: int, message: str, values, hardware_id: str):
 
 #: values of ``--discovery`` and the ROS_AUTOMATIC_DISCOVERY_RANGE each one sets
 DISCOVERY_RANGES = {"localhost": "LOCALHOST", "subnet": "SUBNET", "off": "OFF"}
+#: Fast DDS profile that keeps every socket on 127.0.0.1 (msg_docs/security.md)
+LOCALHOST_PROFILE = Path(__file__).with_name("fastdds_localhost.xml")
+#: environment variables through which Fast DDS reads a profile file
+PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 
 
 def set_discovery_range(choice: str | None = None) -> str:
-    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE`` for this process (and its children); returns it.
+    """Set the discovery range for this process (and its children); returns the
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE`` it leaves.
 
     ``choice`` (a key of :data:`DISCOVERY_RANGES`) wins; without it a range the
     user set (or the deprecated ``ROS_LOCALHOST_ONLY``) is kept, else it is
-    LOCALHOST.  Must run before ``rclpy.init``: the middleware reads it there.
+    localhost.  Localhost with Fast DDS and no profile of the user's is
+    :data:`LOCALHOST_PROFILE` with the range left to the middleware
+    (``SYSTEM_DEFAULT``): rmw_fastrtps' own ``LOCALHOST`` adds a UDP transport
+    with sockets on every interface.  Must run before ``rclpy.init``: the
+    middleware reads both there.
     """
-    if choice is not None:
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = DISCOVERY_RANGES[choice]
-    elif "ROS_AUTOMATIC_DISCOVERY_RANGE" not in os.environ and "ROS_LOCALHOST_ONLY" not in os.environ:
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    return os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    if choice is None and ("ROS_AUTOMATIC_DISCOVERY_RANGE" in os.environ
+                           or "ROS_LOCALHOST_ONLY" in os.environ):
+        return os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    wanted = DISCOVERY_RANGES[choice or "localhost"]
+    fast_dds = os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") == "rmw_fastrtps_cpp"
+    own_profile = any(os.environ.get(name) for name in PROFILE_VARIABLES)
+    if wanted == "LOCALHOST" and fast_dds and (
+            not own_profile or os.environ.get(PROFILE_VARIABLES[0]) == str(LOCALHOST_PROFILE)):
+        os.environ[PROFILE_VARIABLES[0]] = str(LOCALHOST_PROFILE)
+        wanted = "SYSTEM_DEFAULT"
+    elif os.environ.get(PROFILE_VARIABLES[0]) == str(LOCALHOST_PROFILE):
+        del os.environ[PROFILE_VARIABLES[0]]   # a wider range than the profile allows
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = wanted
+    return wanted
