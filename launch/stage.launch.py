@@ -6,7 +6,8 @@ Arguments (``name:=value``):
 * ``config`` (default ``nano_stage``): a parameter file, as a path or as the name of a
   shipped setup (``share/stage_control/config/<name>.yaml``);
 * ``record`` (default ``true``): start the recorder; a lockstep plant then waits for a
-  lagging recorder (``wait_for_recorder``), as ``stage-bringup`` does;
+  lagging recorder (``wait_for_recorder``) and the controller refuses moves while the
+  recorder cannot write (``require_recording``), as ``stage-bringup`` does;
 * ``record_dir`` (default ``bags``): folder of the bags, relative to the working directory;
   created if missing, and a folder that cannot hold bags stops the launch before any node
   starts;
@@ -106,6 +107,8 @@ def _separate(node, namespace, params_file, record, record_dir):
         parameters = [params_file]
         if record and name == interface.PLANT_NODE:
             parameters.append({"wait_for_recorder": True})
+        if record and name == interface.CONTROLLER_NODE:
+            parameters.append({"require_recording": True})
         nodes.append(node(package="stage_control", executable=executable, name=name,
                           namespace=namespace, parameters=parameters))
     if record:
@@ -119,8 +122,9 @@ def _composed(node, namespace, params_file, record, record_dir, recorder_inside)
     """One stage_container for the loop (and the lockstep recorder); a realtime recorder beside it."""
     names = [name for name, _ in EXECUTABLES] + ([interface.RECORDER_NODE] if recorder_inside else [])
     # a parameter without a node name applies to every node of the container; only the plant
-    # declares wait_for_recorder and only the recorder output_dir
-    overrides = {"wait_for_recorder": True, "output_dir": record_dir} if record else {}
+    # declares wait_for_recorder, only the controller require_recording, only the recorder output_dir
+    overrides = {"wait_for_recorder": True, "require_recording": True,
+                 "output_dir": record_dir} if record else {}
     actions = [node(package="stage_control", executable="stage_container", namespace=namespace,
                     arguments=["--nodes", ",".join(names)],
                     parameters=[params_file] + ([overrides] if overrides else []))]

@@ -156,6 +156,8 @@ def start_nodes(domain: int, config: str = "nano_stage", record_dir=None, namesp
             extra = ["-p", f"output_dir:={record_dir}"]
         elif record_dir is not None and name == "plant":
             extra = ["-p", "wait_for_recorder:=true"]
+        elif record_dir is not None and name == "controller":
+            extra = ["-p", "require_recording:=true"]
         processes[name] = start(bringup.node_command(target, namespace, params, extra), domain, cwd=cwd)
     return processes
 
@@ -170,7 +172,8 @@ def start_composed(domain: int, config: str = "nano_stage", record_dir=None, nam
     args = list(extra)
     if record_dir is not None:
         names.append(bringup.RECORDER[0])
-        args += ["-p", "wait_for_recorder:=true", "-p", f"output_dir:={record_dir}"]
+        args += ["-p", "wait_for_recorder:=true", "-p", "require_recording:=true",
+                 "-p", f"output_dir:={record_dir}"]
     return start([bin_path("stage_container"), "--nodes", ",".join(names), "--ros-args", "-r",
                   f"__ns:={namespace}", "--params-file", str(bringup.resolve_config(config)), *args],
                  domain)

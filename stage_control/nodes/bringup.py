@@ -319,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_record:
         # lockstep plants wait for a lagging recorder instead of losing samples from the bag
         extra[interface.PLANT_NODE] = ["-p", "wait_for_recorder:=true"]
+        # ... and no move starts while the recorder cannot write
+        extra[interface.CONTROLLER_NODE] = ["-p", "require_recording:=true"]
         if args.record_dir:
             # absolute and JSON-quoted: a name like 123 or true stays a string in the YAML value
             folder = json.dumps(str(Path(args.record_dir).resolve()))

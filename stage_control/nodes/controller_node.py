@@ -58,6 +58,7 @@ from stage_control.nodes.base import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node)
 from stage_control.nodes.loop_stats import LoopStatistics, silence_fault
 from stage_control.nodes.node_health import diagnostic_array
+from stage_control.nodes.stage_graph import StageWatch
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.safety import DivergenceMonitor, SafetyLimits
 from stage_control.simulation import resolve_gains
@@ -140,6 +141,10 @@ class ControllerNode(StageNode):
             self, "stale_samples", DEFAULT_STALE_SAMPLES,
             "realtime: fault when the carriage encoder has been silent for more than this many "
             "sample periods Ts", low=2, high=1_000_000, read_only=True)
+        # moves refused while a stage name is doubled or the recorder cannot write (stage_graph)
+        self.stage_watch = StageWatch(self, declare(
+            self, "require_recording", False, "refuse moves while the recorder reports that it "
+            "cannot write (the bring-up sets it when it records)", read_only=True))
         self.loop = LoopStatistics()
         self.missed_samples = self.stale_readings = 0
         self._last_reading_stamp_ns = None
@@ -334,6 +339,9 @@ class ControllerNode(StageNode):
                     "(travel limits)")
         if starts_move and self.faulted:
             return f"refused: controller is faulted ({self.faulted}); call move/cancel to clear"
+        outside = self.stage_watch.refusal() if starts_move else ""
+        if outside:
+            return f"refused: {outside}"
         waiting = self.goal if self.goal is not None else self._pending_goal
         if not starts_move and waiting is not None:
             changed = [n for n in candidate if candidate[n] != self.values[n] and n != "goal_tag"]
@@ -736,7 +744,10 @@ class ControllerNode(StageNode):
             values += self.scheduling_values()
             if self.scheduling_problem and level == DiagnosticStatus.OK:
                 level, message = DiagnosticStatus.WARN, self.scheduling_problem
-        values += [("fault", self.faulted), ("faults", self.fault_count)]
+        outside = self.stage_watch.refusal()
+        if outside and not self.faulted:
+            level, message = DiagnosticStatus.ERROR, outside
+        values += [("fault", self.faulted), ("faults", self.fault_count), ("moves_refused", outside)]
         values += list((waiting or {}).items())
         self.diagnostics_publisher.publish(
             diagnostic_array(self, level, message, values, "stage_control"))

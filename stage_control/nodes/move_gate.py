@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 #: ended moves remembered whose announcement has not arrived (oldest forgotten first)
 EARLY_RESULTS_KEPT = 256
+#: a goal must start within this many samples of the plant's current one
+GOAL_START_WINDOW = 100
 #: longest band watch a goal message may ask for (s)
 MAX_BAND_WATCH_S = 3600.0
 
@@ -76,11 +78,18 @@ class MoveGate:
     def _key(self, payload: dict) -> tuple[int, int]:
         return payload["goal_id"], round(_number(payload["start_time_s"]) / self.sample_time)
 
-    def announced(self, payload: dict) -> str:
-        """Take a ``move/goal`` payload; returns why it is dropped, or an empty string."""
+    def announced(self, payload: dict, current_sample: int) -> str:
+        """Take a ``move/goal`` payload while the plant is at ``current_sample``; returns why it
+        is dropped, or an empty string.  A goal starts at the sample the plant waits at when it
+        is announced; while a move it preempts runs, the loop may go on for a few samples before
+        the announcement arrives, hence the window of ``GOAL_START_WINDOW`` samples."""
         problem = _goal_id_problem(payload) or _time_problem(payload, "start_time_s")
         if problem:
             return problem
+        start_sample = round(_number(payload["start_time_s"]) / self.sample_time)
+        if abs(start_sample - current_sample) > GOAL_START_WINDOW:
+            return (f"start_time_s={payload['start_time_s']!r}: sample {start_sample} is more than "
+                    f"{GOAL_START_WINDOW} samples from the plant's sample {current_sample}")
         watch = _number(payload.get("band_watch_s", 0.0))
         if not (math.isfinite(watch) and 0.0 <= watch <= MAX_BAND_WATCH_S):
             return f"band_watch_s={str(payload.get('band_watch_s'))[:40]}: must be in [0, {MAX_BAND_WATCH_S:g}] s"

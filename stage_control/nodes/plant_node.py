@@ -58,6 +58,7 @@ from stage_control.nodes.base import (
     StageNode, declare, publish_run_config, sample_index, spin_node)
 from stage_control.nodes.loop_stats import LoopStatistics, TickSchedule
 from stage_control.nodes.move_gate import MoveGate
+from stage_control.nodes.stage_graph import TrustedSources
 from stage_control.nodes.node_health import (
     diagnostic_array, finite_problem, stamp_problem)
 from stage_sim.friction import FrictionLaw
@@ -160,8 +161,12 @@ class PlantNode(StageNode):
         self._clock_writer = cdr.clock_writer()
         self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
+        # move inputs only from the stage's controller (stage_control.nodes.stage_graph)
+        self.sources = TrustedSources(self, {interface.COMMAND: "command"} | (
+            {interface.GOAL: "goal", interface.RESULT: "result"} if self.mode == "lockstep" else {}))
         self.create_subscription(WrenchStamped, interface.COMMAND,
-                                 self.guard(self._on_command, "command"), qos, raw=True)
+                                 self.guard(self._on_command, "command"), qos, raw=True,
+                                 event_callbacks=self.sources.event_callbacks(interface.COMMAND))
         self.create_service(Trigger, interface.PLANT_RESET, self.guard(self._on_reset, "reset"))
         self.create_service(SetBool, interface.PLANT_PAUSE, self.guard(self._on_pause, "pause"))
         if self.wait_for_recorder and self.mode == "lockstep":
@@ -169,9 +174,11 @@ class PlantNode(StageNode):
                                      self.guard(self._on_recorder_progress, "recorder_progress"), 10)
         if self.mode == "lockstep":
             latched = interface.latched_qos()
-            self.create_subscription(String, interface.GOAL, self.guard(self._on_goal, "goal"), latched)
-            self.create_subscription(String, interface.RESULT, self.guard(self._on_result, "result"),
-                                     latched)
+            for topic, callback in ((interface.GOAL, self._on_goal), (interface.RESULT, self._on_result)):
+                self.create_subscription(
+                    String, topic, self.guard(lambda m, t=topic, c=callback: self.sources.take_or_hold(
+                        t, lambda: c(m)), topic), latched,
+                    event_callbacks=self.sources.event_callbacks(topic))
         self._config_publisher = publish_run_config(self, {"plant": _plant_description(self.plant)})
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=_wall_clock())
@@ -250,6 +257,8 @@ class PlantNode(StageNode):
         return finite_problem("wrench.force.x", message.force[0]) or stamp_problem(message.stamp)
 
     def _on_command(self, raw: bytes) -> None:
+        if not self.sources.take(interface.COMMAND):
+            return   # counted as untrusted_command: a node other than the controller publishes
         message = self.take(raw, cdr.read_wrench_stamped, self._command_problem, "command")
         if message is None:
             return
@@ -305,7 +314,7 @@ class PlantNode(StageNode):
     def _on_goal(self, message: String) -> None:
         """A move starts: commands for it are applied from now on."""
         payload = _move_message(message)
-        problem = payload if isinstance(payload, str) else self.moves.announced(payload)
+        problem = payload if isinstance(payload, str) else self.moves.announced(payload, self.sample)
         if problem:
             self.count_drop("goal", problem)
             return
@@ -546,6 +555,10 @@ class PlantNode(StageNode):
             values.append(("clock_publishers", clocks))
             if clocks > 1:
                 level, message = DiagnosticStatus.WARN, self._second_clock_warning(clocks)
+        values += self.sources.values()
+        if self.sources.problem():
+            level, message = DiagnosticStatus.ERROR, (
+                f"dropping move inputs not from the stage's controller: {self.sources.problem()}")
         if self._recorder_given_up:
             level, message = DiagnosticStatus.ERROR, (
                 f"recorder silent for more than {self.recorder_timeout:g} s: running on without it")
