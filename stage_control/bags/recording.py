@@ -83,6 +83,14 @@ GOALS_KEY = "stage_control/goals"
 #: custom_data key with the samples of true_state missing from the bag (JSON, see SampleGaps)
 LOST_KEY = "stage_control/lost_samples"
 
+#: custom_data key with the goals whose bag could not be written (JSON list, see Recorder)
+UNRECORDED_KEY = "stage_control/unrecorded_goals"
+#: goals named as unrecorded that wait for a bag to carry them (oldest forgotten first)
+MAX_UNRECORDED = 100
+#: while the recorder cannot write, it tries a file of this many bytes every PROBE_PERIOD_S
+PROBE_BYTES = 256 * 1024
+PROBE_PERIOD_S = 1.0
+
 #: goal ids the recorder accepts (the controller counts from 1)
 MAX_GOAL_ID = 2**31 - 1
 #: a strategy name that may become part of a bag name
@@ -269,8 +277,14 @@ class SegmentedBag:
         path = Path(path)
         if path.exists():
             raise FileExistsError(f"{path} exists already")
-        path.mkdir(parents=True)
         self.path = path
+        self.broken = ""          # the write error that stopped this bag (nothing written after it)
+        self.unwritten = []       # [first, last, count] of the true_state messages it lost so
+        self.carries: list = []   # the unrecorded goals its metadata names
+        try:
+            path.mkdir(parents=True)
+        except OSError as error:
+            self.broken = _error_text(error)
         self.storage = storage
         self._plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         self._typestore = typestore
@@ -302,6 +316,25 @@ class SegmentedBag:
                 offered_qos_profiles=self._qos[topic])
             self._connections[topic] = connection
         self._writer.write(connection, stamp_ns, data)
+
+    def fail(self, error: BaseException) -> None:
+        """A write error: the bag takes nothing more; its open segment is given up."""
+        self.broken = self.broken or _error_text(error)
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            try:
+                writer.abort()     # closes its file: the space of the removed segment comes back
+            except Exception:  # noqa: BLE001 - the segment is given up whatever its writer says
+                pass
+            shutil.rmtree(writer.path, ignore_errors=True)
+            self._segment += 1     # a later segment never meets the remains of this one
+
+    def note_unwritten(self, sample: int) -> None:
+        """One ``true_state`` message (sample index, or message count in realtime) not written."""
+        if not self.unwritten:
+            self.unwritten = [sample, sample, 0]
+        self.unwritten[1] = sample
+        self.unwritten[2] += 1
 
     def note_sample(self, sample: int) -> int:
         """Record a ``true_state`` sample index written; returns the samples newly found lost."""
@@ -336,7 +369,8 @@ class SegmentedBag:
 
     def close(self) -> None:
         """Close the last segment; a bag without any message is removed."""
-        self.rotate()
+        if not self.broken:
+            self.rotate()
         if not self._files:
             shutil.rmtree(self.path, ignore_errors=True)
 
@@ -456,6 +490,10 @@ class Recorder:
         self._sample_time_ns: int | None = None   # lockstep plant's Ts; None: no gap accounting
         self.lost_samples = 0
         self.last_gap: list[int] | None = None
+        self.write_error = ""        # why the recorder cannot write now (empty: it can)
+        self.unrecorded: list[dict] = []   # goals whose bag failed, until a bag names them
+        self.unrecorded_count = 0
+        self._next_probe = 0.0
 
     # -- input ---------------------------------------------------------------------------------
     def on_message(self, topic: str, raw) -> None:
@@ -503,7 +541,50 @@ class Recorder:
                 self._close_goal(entry)
         for bag in self._all_bags():
             if bag.segment_age(now) >= self.config.segment_s:
-                bag.rotate()
+                self._rotate(bag)
+        if self.write_error and now >= self._next_probe:
+            self._next_probe = now + PROBE_PERIOD_S
+            self._probe()
+
+    def _rotate(self, bag: SegmentedBag) -> None:
+        """Make the open segment durable; a write error breaks the bag instead of raising."""
+        if bag.broken:
+            return
+        try:
+            bag.rotate()
+        except _write_errors() as error:
+            self._failed(bag, error)
+            return
+        if bag.carries and bag.custom_data.get(UNRECORDED_KEY):   # on disk now: named
+            self.unrecorded = [goal for goal in self.unrecorded if goal not in bag.carries]
+            bag.carries = []
+
+    def _failed(self, bag: SegmentedBag, error: BaseException) -> None:
+        bag.fail(error)
+        if not self.write_error:
+            self.log(f"cannot write {bag.path.name}: {bag.broken}; its goal's samples are lost")
+        self.write_error = bag.broken
+        self._next_probe = time.monotonic() + PROBE_PERIOD_S
+
+    def _probe(self) -> None:
+        """While the recorder cannot write: a file of PROBE_BYTES in the record folder, written,
+        flushed to disk and removed; once that works, new bags are tried again."""
+        probe = self._root / ".write_probe"
+        try:
+            with open(probe, "wb") as stream:
+                stream.write(b"\0" * PROBE_BYTES)
+                stream.flush()
+                os.fsync(stream.fileno())
+        except OSError as error:
+            self.write_error = _error_text(error)
+        else:
+            self.log(f"the record folder takes writes again (was: {self.write_error})")
+            self.write_error = ""
+        finally:
+            try:
+                probe.unlink()
+            except OSError:
+                pass
 
     def close(self) -> None:
         """Finish every open bag (on shutdown)."""
@@ -536,7 +617,17 @@ class Recorder:
         entry.last_write = time.monotonic()
 
     def _write_bag(self, bag: SegmentedBag, topic: str, stamp: int, raw) -> None:
-        bag.write(topic, self._types[topic][0], stamp, raw)
+        if not bag.broken:
+            try:
+                bag.write(topic, self._types[topic][0], stamp, raw)
+            except _write_errors() as error:
+                self._failed(bag, error)
+        if bag.broken:
+            if self.topics[topic] == interface.TRUE_STATE:   # a sample of the goal, lost
+                self.lost_samples += 1
+                bag.note_unwritten(round(stamp / self._sample_time_ns) if self._sample_time_ns
+                                   else bag.unwritten[2] + 1 if bag.unwritten else 1)
+            return
         if self._sample_time_ns and self.topics[topic] == interface.TRUE_STATE:
             sample = round(stamp / self._sample_time_ns)
             lost = bag.note_sample(sample)
@@ -547,6 +638,9 @@ class Recorder:
                          f"in {bag.path.name}")
 
     def _continuous_bag(self) -> SegmentedBag:
+        if self._continuous is not None and self._continuous.broken and not self.write_error:
+            self._finish(self._continuous)     # the folder takes writes again: a new bag
+            self._continuous = None
         if self._continuous is None:
             self._continuous = self._new_bag(bag_name(time.time()))
             self._update_run_config()
@@ -605,7 +699,7 @@ class Recorder:
         for old_topic, role, old_stamp, old_raw in self._preroll:
             if self._route(role, old_raw) is entry:
                 self._write(entry, old_topic, old_stamp, old_raw)
-        bag.rotate()                    # the configuration is on disk before the move goes on
+        self._rotate(bag)               # the configuration is on disk before the move goes on
         if key in self._early_results:
             self._on_result(*self._early_results.pop(key))
 
@@ -646,18 +740,49 @@ class Recorder:
         self._finish(entry.bag)
 
     def _finish(self, bag: SegmentedBag) -> None:
-        bag.close()
+        if not bag.broken:
+            try:
+                bag.close()
+            except _write_errors() as error:
+                self._failed(bag, error)
+        if bag.broken:
+            self._unrecorded(bag)
+            return
         if bag.path.exists():
             self.bags_written.append(bag.path)
             self.log(f"bag written: {bag.path} ({bag.message_count} messages)")
 
     def _new_bag(self, name: str) -> SegmentedBag:
+        """A new bag; it names the goals not recorded before it (UNRECORDED_KEY).  While the
+        recorder cannot write (until its probe succeeds) the bag is broken from the start."""
         path = self._root / name
         suffix = 1
         while path.exists():
             suffix += 1
             path = self._root / f"{name}-{suffix}"
-        return SegmentedBag(path, self.config.storage, self._typestore, self.offered_qos)
+        bag = SegmentedBag(path, self.config.storage, self._typestore, self.offered_qos)
+        if self.write_error and not bag.broken:
+            bag.fail(OSError(f"not tried: {self.write_error}"))
+            shutil.rmtree(bag.path, ignore_errors=True)
+        elif bag.broken:
+            self._failed(bag, OSError(bag.broken))
+        if self.unrecorded and not bag.broken:
+            bag.carries = list(self.unrecorded)
+            bag.custom_data[UNRECORDED_KEY] = json.dumps(bag.carries)
+        return bag
+
+    def _unrecorded(self, bag: SegmentedBag) -> None:
+        """A broken bag is done: its goal is named in the next bag that can be written."""
+        goals = json.loads(bag.custom_data.get(GOALS_KEY, "[]"))
+        first, last, count = bag.unwritten or [None, None, 0]
+        entry = {"bag": bag.path.name, "error": bag.broken, "lost_true_state": count,
+                 "first_lost": first, "last_lost": last,
+                 "goals": [{"goal_id": g.get("goal_id"), "start_time_s": g.get("start_time_s")}
+                           for g in goals if isinstance(g, dict)]}
+        self.unrecorded = (self.unrecorded + [entry])[-MAX_UNRECORDED:]
+        self.unrecorded_count += 1
+        self.log(f"not recorded: {bag.path.name} ({bag.broken}); {count} true_state messages "
+                 "lost; named in the next bag")
 
     def _update_run_config(self) -> None:
         text = json.dumps({node: payload for node, (_, payload) in self._run_configs.items()},
@@ -667,6 +792,16 @@ class Recorder:
 
     def _continuous_markers(self) -> None:
         self._continuous_bag().custom_data[GOALS_KEY] = json.dumps(self._goal_markers)
+
+
+def _write_errors() -> tuple:
+    """What a full or failing disk raises while a bag is written."""
+    from rosbags.rosbag2 import WriterError
+    return OSError, WriterError
+
+
+def _error_text(error: BaseException) -> str:
+    return f"{type(error).__name__}: {error}"
 
 
 def _marker_key(goal: dict) -> tuple[int, int]:

@@ -135,15 +135,28 @@ class RecorderNode(StageNode):
     def _publish_diagnostics(self) -> None:
         """Received, bags written, samples lost; ERROR once samples are lost, WARN on drops."""
         recorder = self.recorder
-        if recorder.lost_samples:
+        if recorder.write_error:
             level = DiagnosticStatus.ERROR
-            message = (f"{recorder.lost_samples} samples missing from the bags "
-                       f"(last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})")
+            message = (f"cannot write bags: {recorder.write_error}; {recorder.lost_samples} "
+                       "samples missing from the bags")
+        elif recorder.lost_samples:
+            level = DiagnosticStatus.ERROR
+            message = f"{recorder.lost_samples} samples missing from the bags"
+            if recorder.last_gap is not None:
+                message += f" (last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})"
         else:
             level = DiagnosticStatus.WARN if self.drops else DiagnosticStatus.OK
             message = "recording"
         values = [("received", self._received), ("bags_written", len(recorder.bags_written)),
-                  ("lost_samples", recorder.lost_samples)]
+                  ("lost_samples", recorder.lost_samples),
+                  # what the controller's require_recording reads (stage_control.nodes.stage_graph)
+                  ("write_error", recorder.write_error),
+                  ("unrecorded_bags", recorder.unrecorded_count)]
+        if recorder.unrecorded:
+            last = recorder.unrecorded[-1]
+            message += (f"; not recorded: {last['bag']} (goals "
+                        f"{', '.join(str(g['goal_id']) for g in last['goals']) or 'none'}, "
+                        f"{last['lost_true_state']} samples)")
         if recorder.last_gap is not None:
             values += [("last_gap_first_sample", recorder.last_gap[0]),
                        ("last_gap_last_sample", recorder.last_gap[1])]
