@@ -13,9 +13,13 @@
 /**/motor_encoder:
   ros__parameters:
     preset: nano_stage
+    realtime_priority: 40 # a link of the loop: with one process per node it needs the loop's scheduling
+    cpu_wakeup_latency_us: 0
 /**/carriage_encoder:
   ros__parameters:
     preset: nano_stage
+    realtime_priority: 40
+    cpu_wakeup_latency_us: 0
 /**/controller:
   ros__parameters:
     preset: nano_stage

@@ -116,14 +116,17 @@ def wait_until(predicate, timeout: float, poll: float = 0.05) -> bool:
 class RosProbe:
     """An rclpy node in the test process on ``domain`` (its own context)."""
 
-    def __init__(self, domain: int, name: str = "test_probe") -> None:
+    def __init__(self, domain: int, name: str = "test_probe", namespace: str = "/") -> None:
+        """``name`` and ``namespace`` of the probe's node: a probe that stands in for the stage's
+        controller (``controller`` in the stage's namespace) is the one source whose move
+        inputs the plant and the bridge take (stage_control/nodes/stage_graph.py)."""
         os.environ.update(ros_env(domain))
         import rclpy
         from rclpy.context import Context
         self.rclpy = rclpy
         self.context = Context()
         rclpy.init(context=self.context, args=["--ros-args"])
-        self.node = rclpy.create_node(name, context=self.context)
+        self.node = rclpy.create_node(name, namespace=namespace, context=self.context)
         from rclpy.executors import SingleThreadedExecutor
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

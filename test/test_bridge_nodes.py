@@ -45,11 +45,11 @@ def _bridge(domain: int, port: int, *params: str):
 class Watcher:
     """Probe node: the bridge's /diagnostics values, encoder readings and commands."""
 
-    def __init__(self, domain: int, name: str, readings: bool = True) -> None:
+    def __init__(self, domain: int, name: str, readings: bool = True, namespace: str = "/") -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import WrenchStamped
         from sensor_msgs.msg import JointState
-        self.probe = RosProbe(domain, name)
+        self.probe = RosProbe(domain, name, namespace)
         self.diagnostics: list[tuple[float, dict, int]] = []  # (wall time, values, level)
         self.readings = {"motor": [], "carriage": []}        # (stamp ns, position m)
         self.commands: list[float] = []
@@ -101,7 +101,7 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
     from stage_control.bridge import protocol
     domain, port = fresh_domain(), free_udp_port()
     bridge = _bridge(domain, port)
-    watcher = Watcher(domain, "bridge_packet_probe")
+    watcher = Watcher(domain, interface.CONTROLLER_NODE, namespace=NS)  # its commands stand in for the controller's
     target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     target.bind(("127.0.0.1", 0))
     target.settimeout(5.0)
@@ -109,6 +109,8 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
         watcher.values_after(0.0, timeout=30.0)  # the bridge is up
         publisher = watcher.command_publisher
         assert watcher.probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+        # the bridge takes commands once it knows the probe's writer as the controller's
+        watcher.values_after(time.monotonic(), lambda v: v["source_command"] == "controller")
         send = lambda data: target.sendto(data, ("127.0.0.1", port))  # noqa: E731
         for k in range(10):
             send(_sample(k, carriage=1000 + k, motor=-k))
@@ -169,6 +171,22 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
             [(9, 9.0), (13, 11.0), (2, 2.0)], answers
         values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "6")
         assert (int(values["commands_matched"]), int(values["commands_unknown_sample"])) == (2, 4)
+        # another node's commands (issue 22): dropped and counted, nothing goes to the target
+        import rclpy
+        forger = rclpy.create_node("forger", context=watcher.probe.context)
+        watcher.probe.executor.add_node(forger)
+        forged = forger.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}",
+                                         interface.stream_qos())
+        assert watcher.probe.spin_until(lambda: forged.get_subscription_count() >= 1, 10.0)
+        watcher.values_after(time.monotonic(), lambda v: v["source_command"] != "controller")
+        command.wrench.force.x = 5000.0
+        for _ in range(5):
+            forged.publish(command)
+        values = watcher.values_after(time.monotonic(), lambda v: int(v["untrusted_command"]) >= 5)
+        assert values["commands_sent"] == "6", values
+        target.settimeout(0.5)
+        with pytest.raises(TimeoutError):
+            target.recv(64)
         assert bridge.poll() is None
     finally:
         target.close()

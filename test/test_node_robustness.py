@@ -172,7 +172,9 @@ def plant(started):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
     domain, process = started["plant"]
-    probe = RosProbe(domain, "plant_probe")
+    # the probe stands in for the stage's controller: the one node whose move inputs the plant
+    # takes (a stranger's are dropped before these checks, see test_intruders.py)
+    probe = RosProbe(domain, interface.CONTROLLER_NODE, NS)
     diagnostics = Diagnostics(probe)
     states: list = []
     probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}",
@@ -181,9 +183,12 @@ def plant(started):
     goal = probe.node.create_publisher(String, f"{NS}/{interface.GOAL}", interface.latched_qos())
     result = probe.node.create_publisher(String, f"{NS}/{interface.RESULT}", interface.latched_qos())
     try:
+        trusted = lambda: all(diagnostics.latest[f"{NS}/plant"][2].get(f"source_{key}") == "controller"  # noqa: E731
+                              for key in ("command", "goal", "result"))
         assert probe.spin_until(lambda: states and command.get_subscription_count() > 0
                                 and goal.get_subscription_count() > 0
-                                and f"{NS}/plant" in diagnostics.latest, 30.0), "plant not up"
+                                and f"{NS}/plant" in diagnostics.latest and trusted(), 30.0), \
+            ("plant not up", diagnostics.latest)
         yield {"process": process, "probe": probe, "diagnostics": diagnostics, "states": states,
                "command": command, "goal": goal, "result": result}
     finally:

@@ -139,7 +139,7 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
     plant = start([bin_path("plant_node"), "--ros-args", "-r", f"__ns:={NS}", "-p", "mode:=realtime",
                    "-p", "sample_time:=0.01", "-p", f"command_timeout_samples:={timeout_samples}"],
                   domain)
-    probe = RosProbe(domain, "watchdog_probe")
+    probe = RosProbe(domain, interface.CONTROLLER_NODE, NS)   # the plant takes only its commands
     diagnostics = _collect_diagnostics(probe)
     commands = probe.node.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}",
                                            interface.stream_qos())
@@ -161,7 +161,9 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
     probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}", on_state, deep)
     name = f"{NS}/{interface.PLANT_NODE}"
     try:
-        assert probe.spin_until(lambda: commands.get_subscription_count() >= 1 and applied, 30.0)
+        assert probe.spin_until(lambda: commands.get_subscription_count() >= 1 and applied
+                                and diagnostics.get(name)
+                                and diagnostics[name][-1]["source_command"] == "controller", 30.0)
         answer["force"] = 1.0
         assert probe.spin_until(lambda: answer["sent"] >= 100, 30.0)
         answer["force"] = None  # silence

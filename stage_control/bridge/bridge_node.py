@@ -34,6 +34,7 @@ from stage_control.bridge.link import (
     ACCEPTED, LatenessDetector, RollingStats, SampleDirectory, SequenceTracker)
 from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
 from stage_control.nodes.node_health import diagnostic_array
+from stage_control.nodes.stage_graph import TrustedSources
 from stage_sim.presets import PRESETS, get_preset
 
 NODE_NAME = "hardware_bridge"
@@ -109,8 +110,11 @@ class HardwareBridge(StageNode):
         self.publishers_by_joint = {
             "motor": self.create_publisher(JointState, interface.MOTOR_ENCODER, qos),
             "carriage": self.create_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
+        # commands only from the stage's controller (stage_control.nodes.stage_graph)
+        self.sources = TrustedSources(self, {interface.COMMAND: "command"})
         self.create_subscription(WrenchStamped, interface.COMMAND,
-                                 self.guard(self._on_command, "command"), qos)
+                                 self.guard(self._on_command, "command"), qos,
+                                 event_callbacks=self.sources.event_callbacks(interface.COMMAND))
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -211,6 +215,8 @@ class HardwareBridge(StageNode):
     # -- ROS -> target ---------------------------------------------------------------------
     def _on_command(self, message: WrenchStamped) -> None:
         """A force command goes back with the sample its stamp names (the newest if none)."""
+        if not self.sources.take(interface.COMMAND):
+            return   # counted as untrusted_command: a node other than the controller publishes
         force = float(message.wrench.force.x)
         stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
         with self._lock:
@@ -263,6 +269,7 @@ class HardwareBridge(StageNode):
             silent = (time.monotonic() - self._last_sample_wall
                       if self._last_sample_wall is not None else math.inf)
         values["last_sample_age_s"] = round(silent, 3) if math.isfinite(silent) else "never"
+        values.update(self.sources.values())
         return values
 
     def _publish_diagnostics(self) -> None:
@@ -272,6 +279,9 @@ class HardwareBridge(StageNode):
             level, message = DiagnosticStatus.WARN, "waiting for the target"
         elif age > self.sample_timeout:
             level, message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
+        elif self.sources.problem():
+            level, message = DiagnosticStatus.ERROR, (
+                f"dropping commands not from the stage's controller: {self.sources.problem()}")
         elif values["target_status"] != "ok":
             level, message = DiagnosticStatus.WARN, f"target: {values['target_status']}"
         elif self.scheduling_problem:

@@ -48,6 +48,9 @@ class EncoderNode(StageNode):
         self.rate = declare(self, "rate", 0.0,
                             "publish rate in Hz of stage time; 0 = every plant sample (required in "
                             "lockstep: the controller waits for every sample)", low=0.0, read_only=True)
+        # in realtime the encoders are links of the loop: in a process of their own they need the
+        # loop's scheduling too, else a busy machine starves them and the controller faults stale
+        self.use_realtime_settings()
         self.encoder = Encoder(spec)
         self.joint = joint
         self.index = interface.JOINTS.index(joint)
@@ -99,9 +102,11 @@ class EncoderNode(StageNode):
 
     def _publish_diagnostics(self) -> None:
         """Readings published and states dropped; WARN once a state was dropped."""
-        level = DiagnosticStatus.WARN if self.drops else DiagnosticStatus.OK
+        level = DiagnosticStatus.WARN if self.drops or self.scheduling_problem else DiagnosticStatus.OK
+        message = self.scheduling_problem or f"{self.joint} encoder"
         self.diagnostics_publisher.publish(diagnostic_array(
-            self, level, f"{self.joint} encoder", [("published", self.published)], "stage_sim"))
+            self, level, message, [("published", self.published), *self.scheduling_values()],
+            "stage_sim"))
 
 
 def motor_main(args=None) -> None:

@@ -166,8 +166,10 @@ class TrustedSources:
 
     def values(self) -> list[tuple[str, object]]:
         """``(key, value)`` per topic for ``/diagnostics``: messages dropped as not the controller's."""
-        return [(f"untrusted_{self.keys[topic]}", source.dropped)
-                for topic, source in self.sources.items()]
+        states = {TAKE: "controller", WAIT: "not identified yet", DROP: "not only the controller"}
+        return [item for topic, source in self.sources.items() for item in (
+            (f"untrusted_{self.keys[topic]}", source.dropped),
+            (f"source_{self.keys[topic]}", states[source.verdict()]))]
 
     def problem(self) -> str:
         """Why messages are dropped now (another node writes a topic), or an empty string."""
