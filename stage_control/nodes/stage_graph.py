@@ -64,8 +64,10 @@ class _Source:
     trusted: frozenset = frozenset()         # GIDs of the controller's writers
     unknown: frozenset = frozenset()         # GIDs whose node is not known yet
     foreign: tuple = ()                      # full names of the other nodes' writers
+    listed: int = 0                          # writers the graph lists
     dropped: int = 0
-    held: list = field(default_factory=list)  # (arrival wall s, unknown GIDs, matched, callback)
+    # (arrival wall s, unknown GIDs, matched writers the graph did not list, matched, callback)
+    held: list = field(default_factory=list)
 
     def verdict(self) -> str:
         if self.foreign or len(self.trusted) > 1:
@@ -116,6 +118,7 @@ class TrustedSources:
                 foreign.add(full_name(endpoint.node_namespace, endpoint.node_name))
         source.trusted, source.unknown, source.foreign = frozenset(trusted), frozenset(unknown), \
             tuple(sorted(foreign))
+        source.listed = len(trusted) + len(unknown) + len(foreign)
 
     def take(self, topic: str) -> bool:
         """A message of ``topic`` (commands: no waiting) may be used now; else it is counted."""
@@ -136,7 +139,8 @@ class TrustedSources:
         elif verdict == TAKE and not source.held:
             callback()
         else:
-            source.held.append((time.monotonic(), source.unknown, source.matched, callback))
+            source.held.append((time.monotonic(), source.unknown,
+                                max(0, source.matched - source.listed), source.matched, callback))
             self._release(source, time.monotonic())
 
     def _tick(self) -> None:
@@ -151,10 +155,12 @@ class TrustedSources:
 
     def _release(self, source: _Source, now: float) -> None:
         """Held messages in arrival order: taken once each writer unknown at their arrival is
-        the controller's; dropped if one turned out another node's, left, or after HOLD_S."""
+        the controller's; dropped if one turned out another node's or left unnamed (a writer
+        the graph did not list yet counts as left when the matched count fell), or after HOLD_S."""
         while source.held:
-            arrival, unknown, matched, callback = source.held[0]
-            if source.verdict() == DROP or source.matched < matched or now - arrival > HOLD_S \
+            arrival, unknown, unlisted, matched, callback = source.held[0]
+            if source.verdict() == DROP or (unlisted and source.matched < matched) \
+                    or now - arrival > HOLD_S \
                     or any(gid not in source.trusted and gid not in source.unknown for gid in unknown):
                 source.held.pop(0)
                 source.dropped += 1
