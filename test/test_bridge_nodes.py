@@ -64,7 +64,10 @@ class Watcher:
                                           m.position[0])), qos)
         node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}",
                                  lambda m: self.commands.append(m.wrench.force.x), qos)
-        self.command_publisher = node.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}", qos)
+        # only a watcher that stands in for the controller publishes commands: the bridge takes
+        # none while another node has a publisher on the topic
+        self.command_publisher = node.create_publisher(
+            WrenchStamped, f"{NS}/{interface.COMMAND}", qos) if name == interface.CONTROLLER_NODE else None
 
     def _on_diagnostics(self, message) -> None:
         for status in message.status:
