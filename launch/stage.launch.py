@@ -19,7 +19,11 @@ Arguments (``name:=value``):
   process, with the recorder in it too when the plant runs in lockstep (as ``stage-bringup``
   composes them); ``false`` starts one process per node.
 
-``record`` and ``compose`` take ``true`` or ``false``; any other value stops the launch with
+* ``allow_separate_realtime`` (default ``false``): a realtime config with ``compose:=false``
+  stops the launch with the reason (its loop faults stale on a busy machine) unless this is
+  ``true``, as ``stage-bringup --allow-separate-realtime``.
+
+``record``, ``compose`` and ``allow_separate_realtime`` take ``true`` or ``false``; any other value stops the launch with
 the argument named.  A stage process that exits with a non-zero status (a bad parameter in
 the config, a node that failed) ends the launch with status 1.
 
@@ -36,7 +40,7 @@ from launch_ros.actions import Node
 from stage_control import interface
 from stage_control.bags.recording import folder_problem
 from stage_control.nodes.base import STOP_WITH_PARENT_ENV
-from stage_control.nodes.bringup import plant_mode, resolve_config
+from stage_control.nodes.bringup import plant_mode, resolve_config, separate_realtime_problem
 
 #: (node name, executable) of the stage, in start order
 EXECUTABLES = (
@@ -87,6 +91,10 @@ def _stage_nodes(context):
     record = _flag(context, "record")
     compose = _flag(context, "compose")
     record_dir = LaunchConfiguration("record_dir").perform(context)
+    separate = separate_realtime_problem(params_path, compose, _flag(context, "allow_separate_realtime"))
+    if separate:
+        raise ValueError(f"compose:=false with {params_path.name}: {separate} "
+                         "(allow_separate_realtime:=true)")
     problem = folder_problem(record_dir) if record else ""
     if problem:
         raise ValueError(f"record_dir:={record_dir!r}: {problem}")
@@ -146,5 +154,7 @@ def generate_launch_description() -> LaunchDescription:
                               description="clock topic: auto = /clock in /stage, <namespace>/clock elsewhere"),
         DeclareLaunchArgument("compose", default_value="true",
                               description="the loop's nodes in one stage_container process"),
+        DeclareLaunchArgument("allow_separate_realtime", default_value="false",
+                              description="compose:=false with a realtime config all the same"),
         OpaqueFunction(function=_stage_nodes),
     ])

@@ -53,7 +53,8 @@ class Stage:
         from stage_control.nodes.client import StageClient
         self.heartbeat = heartbeat   # s, the bring-up's --heartbeat-timeout
         # one process per node: each is frozen and killed on its own
-        self.process = start([bin_path("stage-bringup"), str(config), "--no-compose", "--record-dir",
+        self.process = start([bin_path("stage-bringup"), str(config), "--no-compose",
+                              "--allow-separate-realtime", "--record-dir",
                               str(record_dir), "--heartbeat-timeout", str(heartbeat)], domain)
         self.err: list[tuple[float, str]] = []
         self.out: list[str] = []
@@ -277,6 +278,14 @@ def test_realtime_freeze_and_kill(tmp_path):
                   HEARTBEAT)
     try:
         assert stage.up(), "the stage did not come up"
+        # in processes of their own the encoders run on the loop's scheduling too (issue 22:
+        # at normal scheduling a busy machine starved them into stale faults)
+        from test_realtime_scheduling import fifo_allowed
+        expected = "SCHED_FIFO 40" if fifo_allowed(40) else "SCHED_OTHER"
+        for encoder in ("motor_encoder", "carriage_encoder"):
+            assert stage.probe.spin_until(lambda: encoder in stage.status, 20.0), stage.status.keys()
+            values = stage.latest(encoder)[3]
+            assert (values["realtime_priority"], values["scheduling"]) == ("40", expected), values
         answer = _realtime_move(stage)
         assert answer.accepted, answer.reason
         # a frozen plant: the controller faults (0 N), the bring-up names the silent plant

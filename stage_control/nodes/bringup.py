@@ -111,6 +111,19 @@ def plant_mode(params_file: Path) -> str:
     return str((node_parameters(document, interface.PLANT_NODE) or {}).get("mode", "lockstep"))
 
 
+def separate_realtime_problem(params_file: Path, compose: bool, allowed: bool) -> str:
+    """Why a realtime stage with one process per node is not started, or an empty string.
+
+    Measured on the shared 2-core machine (issue 22, load 14-24): idle bring-ups of
+    ``nano_stage_realtime --no-compose`` faulted stale in 5 of 8 (before the encoders ran
+    on the loop's scheduling: every one); composed, the loop holds."""
+    if compose or allowed or plant_mode(params_file) != "realtime":
+        return ""
+    return ("a realtime stage with one process per node misses its deadlines on a busy machine "
+            "(idle bring-ups faulted 'carriage encoder silent' in 5 of 8, every node on SCHED_FIFO "
+            "40); run the loop composed (the default), or allow it explicitly")
+
+
 def container_command(names, namespace: str, params_file: Path, extra: list[str],
                       failure_report: Path, components=()) -> list[str]:
     """Command line of one ``stage_container`` process running the nodes ``names`` (and ``components``)."""
@@ -279,6 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
                         help="run plant, encoders and controller in one stage_container process "
                              "(default; --no-compose: one process per node)")
+    parser.add_argument("--allow-separate-realtime", action="store_true",
+                        help="start a realtime stage with --no-compose all the same (it faults "
+                             "stale on a busy machine)")
     parser.add_argument("--component", action="append", default=[], metavar="MODULE:CALLABLE",
                         help="with --compose: load one more node factory into the stage container")
     parser.add_argument("--discovery", choices=DISCOVERY_RANGES,
@@ -293,6 +309,11 @@ def main(argv: list[str] | None = None) -> int:
         params_file = resolve_config(args.config)
     except FileNotFoundError as error:
         parser.error(str(error))
+    separate = separate_realtime_problem(params_file, args.compose, args.allow_separate_realtime)
+    if separate:
+        print(f"stage-bringup: --no-compose with {params_file.name}: {separate} "
+              "(--allow-separate-realtime)", file=sys.stderr)
+        return 2
     if args.record_dir is not None and not args.no_record:
         problem = folder_problem(args.record_dir)
         if problem:
