@@ -105,6 +105,13 @@ def test_an_installed_executable_runs_from_the_install(workspace):
                             env=env, capture_output=True, text=True, timeout=60, cwd=install)
     assert config.returncode == 0, config.stderr
     assert config.stdout.strip() == str(install / "share" / PACKAGE / "config")
+    # and the nodes find their loopback Fast DDS profile in the installed package (issue 22)
+    profile = subprocess.run([sys.executable, "-c", "from stage_control.nodes.node_health import "
+                              "LOCALHOST_PROFILE as p; print(p, p.is_file())"],
+                             env=env, capture_output=True, text=True, timeout=60, cwd=install)
+    assert profile.returncode == 0, profile.stderr
+    path, found = profile.stdout.split()
+    assert path.startswith(str(site)) and found == "True", profile.stdout
 
 
 def test_every_package_folder_is_installed(workspace):

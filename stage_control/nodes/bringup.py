@@ -115,12 +115,12 @@ def separate_realtime_problem(params_file: Path, compose: bool, allowed: bool) -
     """Why a realtime stage with one process per node is not started, or an empty string.
 
     Measured on the shared 2-core machine (issue 22, load 14-24): idle bring-ups of
-    ``nano_stage_realtime --no-compose`` faulted stale in 5 of 8 (before the encoders ran
-    on the loop's scheduling: every one); composed, the loop holds."""
+    ``nano_stage_realtime --no-compose`` faulted stale in 7 of 10, with the encoders on the
+    loop's SCHED_FIFO as without (msg_docs/ros2_cli.md)."""
     if compose or allowed or plant_mode(params_file) != "realtime":
         return ""
     return ("a realtime stage with one process per node misses its deadlines on a busy machine "
-            "(idle bring-ups faulted 'carriage encoder silent' in 5 of 8, every node on SCHED_FIFO "
+            "(idle bring-ups faulted 'carriage encoder silent' in 7 of 10, every node on SCHED_FIFO "
             "40); run the loop composed (the default), or allow it explicitly")
 
 
