@@ -97,21 +97,23 @@ def test_a_strangers_goal_and_commands_do_not_move_the_idle_plant(stage):
                                 and command.get_subscription_count() >= 1, 10.0)
         before = states[-1]
         k = _sample(before)
-        for start in (1.0e6, k * 1e-3):
+        plant = lambda: statuses.of("plant")[2]  # noqa: E731
+        for start in (1.0e6, k * 1e-3):   # one at a time: the latched topic keeps the last one
+            counted = int(plant().get("untrusted_goal", 0))
             goal.publish(String(data=json.dumps({"goal_id": 900, "strategy": "pid",
                                                  "start_time_s": start})))
+            assert probe.spin_until(lambda: int(plant().get("untrusted_goal", 0)) > counted,
+                                    15.0), plant()
         message = WrenchStamped()
         message.header.frame_id = "motor"
         message.header.stamp.sec, message.header.stamp.nanosec = interface.seconds_to_stamp_fields(k * 1e-3)
         message.wrench.force.x = 5000.0
-        plant = lambda: statuses.of("plant")[2]  # noqa: E731
         for group in (90, 90, 20):   # below the plant's subscription depth (100), each counted
             counted = int(plant().get("untrusted_command", 0))
             for _ in range(group):
                 command.publish(message)
             assert probe.spin_until(lambda: int(plant().get("untrusted_command", 0))
                                     >= counted + group, 15.0), plant()
-        assert probe.spin_until(lambda: int(plant().get("untrusted_goal", 0)) >= 2, 15.0), plant()
         level, text, _ = statuses.of("plant")
         assert level == 2 and "/forger" in text, text
         assert _sample(states[-1]) == k and tuple(states[-1].position) == tuple(before.position)
