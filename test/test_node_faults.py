@@ -89,6 +89,11 @@ def _restart_carriage_encoder(stage) -> None:
     stage["processes"]["carriage_encoder"] = _node("carriage_encoder_node", stage["domain"])
     count = len(stage["carriage"])
     assert stage["probe"].spin_until(lambda: len(stage["carriage"]) > count + 10, 30.0)
+    # the killed encoder's name stays in the graph until its participant's lease runs out
+    # (Fast DDS: 20 s); until then the controller refuses moves, naming two carriage encoders
+    node = stage["probe"].node
+    assert stage["probe"].spin_until(lambda: node.get_node_names_and_namespaces().count(
+        ("carriage_encoder", NS)) == 1, 40.0), node.get_node_names_and_namespaces()
 
 
 def _running_move(stage, **settings) -> int:
