@@ -48,7 +48,7 @@ from std_srvs.srv import Trigger
 from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.controllers import (
-    ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
+    ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller, warm_up)
 from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.controllers.switched import SwitchedController
@@ -189,7 +189,9 @@ class ControllerNode(StageNode):
         fields = len(interface.STATE_FIELDS)
         self._state_writer = cdr.float64_array_writer(
             [(",".join(interface.STATE_FIELDS), fields, fields)], fields)
-        self.command_publisher = self.create_publisher(WrenchStamped, interface.COMMAND, qos)
+        # the loop's topics are delivered in process first (nodes/in_process.py): composed with a
+        # hardware bridge, the bridge's receive thread runs this loop and sends the command
+        self.command_publisher = self.loop_publisher(WrenchStamped, interface.COMMAND, qos)
         self.excitation_publisher = self.create_publisher(WrenchStamped, interface.EXCITATION, qos)
         self._excitation_message = WrenchStamped()
         self._excitation_message.header.frame_id = "motor"
@@ -199,10 +201,10 @@ class ControllerNode(StageNode):
         self.result_publisher = self.create_publisher(String, interface.RESULT, interface.latched_qos())
         self.goal_publisher = self.create_publisher(String, interface.GOAL, interface.latched_qos())
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
-        self.create_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
-            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos, raw=True)
-        self.create_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
-            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos, raw=True)
+        self.loop_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
+            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos)
+        self.loop_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
+            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos)
         self.create_service(Trigger, interface.CANCEL, self.guard(
             self._on_cancel, "cancel", answer=_refuse_trigger))
         self.add_pre_set_parameters_callback(self._take_move_settings)
@@ -211,6 +213,8 @@ class ControllerNode(StageNode):
         wall_clock = _wall_clock()
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"), clock=wall_clock)
         if self.mode == "realtime":
+            # the compiled laws loaded now, not by the first sample (which would then be late)
+            warm_up(self.sample_time)
             self.use_realtime_settings()
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
@@ -366,7 +370,11 @@ class ControllerNode(StageNode):
             self._finish(interface.PREEMPTED, "preempted by a new goal")
         elif self._pending_goal is not None:
             self._drop_pending(interface.PREEMPTED, "preempted by a new goal before it started")
-        if self.controller is None or self.controller.config != self.config:
+        # a new controller when the settings change, and in realtime for every move: the samples
+        # held between moves are no part of the next one, whose velocity estimates and stick test
+        # start afresh as in lockstep (where time stands still between moves); the integral term
+        # carries over, so the force does not jump
+        if self.controller is None or self.controller.config != self.config or self.mode == "realtime":
             previous = self.controller
             self.controller = make_controller(self.config, self.sample_time)
             if previous is not None and self.config.has_integrator:
@@ -539,7 +547,7 @@ class ControllerNode(StageNode):
                 return (f"sample {k} is more than {MAX_SAMPLE_JUMP} samples past the last one "
                         f"({self.last_sample})")
         else:
-            now = self.get_clock().now().nanoseconds * 1e-9
+            now = self._now_ns() * 1e-9
             if k * self.sample_time > now + MAX_FUTURE_STAMP_S:
                 return f"stamped {k * self.sample_time - now:.3g} s in the future"
         return ""
@@ -695,6 +703,13 @@ class ControllerNode(StageNode):
             output.integral, output.derivative, interface.PHASES.index(phase),
             interface.MODES.index(output.mode), resets)))
 
+    def _now_ns(self) -> int:
+        """The node's clock (ns): the system clock read directly unless sim time is in use (rclpy's
+        Clock.now builds objects the realtime loop has no time for)."""
+        if self.get_clock().ros_time_is_active:
+            return self.get_clock().now().nanoseconds
+        return wall.time_ns()
+
     def _note_realtime_reading(self, message: cdr.JointStateData) -> None:
         """Loop statistics of a carriage reading: its arrival period, missed samples, lateness.
 
@@ -708,7 +723,7 @@ class ControllerNode(StageNode):
             gap = (stamp_ns - self._last_reading_stamp_ns) * 1e-9
             self.missed_samples += max(0, round(gap / self.sample_time) - 1)
         self._last_reading_stamp_ns = stamp_ns
-        if self.get_clock().now().nanoseconds - stamp_ns > self.sample_time * 1e9:
+        if self._now_ns() - stamp_ns > self.sample_time * 1e9:
             self.stale_readings += 1
 
     def _check_stale(self) -> None:

@@ -159,14 +159,26 @@ class PlantNode(StageNode):
                                                     efforts=2)
         self._state_stamp = cdr.Stamp(0, 0)    # of the last state published
         self._clock_writer = cdr.clock_writer()
-        self.state_publisher = self.create_publisher(JointState, interface.TRUE_STATE, qos)
+        self.state_publisher = self.loop_publisher(JointState, interface.TRUE_STATE, qos)
         self.clock_publisher = self.create_publisher(Clock, interface.CLOCK, qos)
-        # move inputs only from the stage's controller (stage_control.nodes.stage_graph)
+        # move inputs only from the stage's controller (stage_control.nodes.stage_graph); a
+        # command that comes in process is the composed controller's
         self.sources = TrustedSources(self, {interface.COMMAND: "command"} | (
             {interface.GOAL: "goal", interface.RESULT: "result"} if self.mode == "lockstep" else {}))
-        self.create_subscription(WrenchStamped, interface.COMMAND,
-                                 self.guard(self._on_command, "command"), qos, raw=True,
-                                 event_callbacks=self.sources.event_callbacks(interface.COMMAND))
+        from_dds = {"admit": lambda: self.sources.take(interface.COMMAND),
+                    "event_callbacks": self.sources.event_callbacks(interface.COMMAND)}
+        # realtime: a composed controller's command comes in process, within the tick that
+        # published the state; lockstep answers a command with the next state, so its command
+        # must come back through the executor (a same-thread delivery would recurse)
+        command = self.guard(self._on_command, "command")
+        if self.mode == "realtime":
+            subscription = self.loop_subscription(WrenchStamped, interface.COMMAND, command, qos,
+                                                  **from_dds)
+            self.sources.local[interface.COMMAND] = lambda: subscription.subscription is None
+        else:
+            self.create_subscription(
+                WrenchStamped, interface.COMMAND, lambda raw: from_dds["admit"]() and command(raw),
+                qos, raw=True, event_callbacks=from_dds["event_callbacks"])
         self.create_service(Trigger, interface.PLANT_RESET, self.guard(self._on_reset, "reset"))
         self.create_service(SetBool, interface.PLANT_PAUSE, self.guard(self._on_pause, "pause"))
         if self.wait_for_recorder and self.mode == "lockstep":
@@ -257,8 +269,6 @@ class PlantNode(StageNode):
         return finite_problem("wrench.force.x", message.force[0]) or stamp_problem(message.stamp)
 
     def _on_command(self, raw: bytes) -> None:
-        if not self.sources.take(interface.COMMAND):
-            return   # counted as untrusted_command: a node other than the controller publishes
         message = self.take(raw, cdr.read_wrench_stamped, self._command_problem, "command")
         if message is None:
             return

@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 
 from stage_control import interface
 
-#: node names of one stage (in its namespace); the bridge's is bridge_node.NODE_NAME
+#: node names of one stage (in its namespace)
 STAGE_NODE_NAMES = (interface.PLANT_NODE, interface.MOTOR_ENCODER_NODE,
                     interface.CARRIAGE_ENCODER_NODE, interface.CONTROLLER_NODE,
-                    interface.RECORDER_NODE, "hardware_bridge")
+                    interface.RECORDER_NODE, interface.BRIDGE_NODE)
 #: wall s a goal or result waits for its possible writers to be identified
 HOLD_S = 2.0
 #: wall s between graph checks while a writer is not identified (else once a second)
@@ -93,6 +93,9 @@ class TrustedSources:
         self.controller = full_name(node.get_namespace(), interface.CONTROLLER_NODE)
         self.keys = dict(topics)
         self.sources = {topic: _Source(node.resolve_topic_name(topic)) for topic in topics}
+        #: topic -> predicate: true while the topic comes in process only (its DDS
+        #: subscription is gone, nodes/in_process.py): nothing from outside reaches it then
+        self.local: dict[str, object] = {}
         self._next_check = 0.0
         self._timer = node.create_timer(UNRESOLVED_CHECK_S, node.guard(self._tick, "trusted_sources"),
                                         clock=_wall_clock())
@@ -175,11 +178,16 @@ class TrustedSources:
         states = {TAKE: "controller", WAIT: "not identified yet", DROP: "not only the controller"}
         return [item for topic, source in self.sources.items() for item in (
             (f"untrusted_{self.keys[topic]}", source.dropped),
-            (f"source_{self.keys[topic]}", states[source.verdict()]))]
+            (f"source_{self.keys[topic]}",
+             "in process" if self._local(topic) else states[source.verdict()]))]
+
+    def _local(self, topic: str) -> bool:
+        return topic in self.local and self.local[topic]()
 
     def problem(self) -> str:
         """Why messages are dropped now (another node writes a topic), or an empty string."""
-        return "; ".join(p for p in (s.problem() for s in self.sources.values()) if p)
+        return "; ".join(p for p in (s.problem() for topic, s in self.sources.items()
+                                     if not self._local(topic)) if p)
 
 
 class StageWatch:
