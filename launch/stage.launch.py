@@ -6,7 +6,8 @@ Arguments (``name:=value``):
 * ``config`` (default ``nano_stage``): a parameter file, as a path or as the name of a
   shipped setup (``share/stage_control/config/<name>.yaml``);
 * ``record`` (default ``true``): start the recorder; a lockstep plant then waits for a
-  lagging recorder (``wait_for_recorder``), as ``stage-bringup`` does;
+  lagging recorder (``wait_for_recorder``) and the controller refuses moves while the
+  recorder cannot write (``require_recording``), as ``stage-bringup`` does;
 * ``record_dir`` (default ``bags``): folder of the bags, relative to the working directory;
   created if missing, and a folder that cannot hold bags stops the launch before any node
   starts;
@@ -16,13 +17,16 @@ Arguments (``name:=value``):
   chooses it;
 * ``compose`` (default ``true``): plant, encoders and controller in one ``stage_container``
   process, with the recorder in it too when the plant runs in lockstep (as ``stage-bringup``
-  composes them); ``false`` starts one process per node.
+  composes them); ``false`` starts one process per node;
+* ``allow_separate_realtime`` (default ``false``): a realtime config with ``compose:=false``
+  stops the launch with the reason (its loop faults stale on a busy machine) unless this is
+  ``true``, as ``stage-bringup --allow-separate-realtime``.
 
 A setup with a ``hardware_bridge`` section (``config:=nano_stage_bridge``) drives a real stage
 (or ``stage-target-emulator``): the bridge takes the place of plant and encoders, composed with
 the controller, the recorder beside them.
 
-``record`` and ``compose`` take ``true`` or ``false``; any other value stops the launch with
+``record``, ``compose`` and ``allow_separate_realtime`` take ``true`` or ``false``; any other value stops the launch with
 the argument named.  A stage process that exits with a non-zero status (a bad parameter in
 the config, a node that failed) ends the launch with status 1.
 
@@ -39,7 +43,8 @@ from launch_ros.actions import Node
 from stage_control import interface
 from stage_control.bags.recording import folder_problem
 from stage_control.nodes.base import STOP_WITH_PARENT_ENV
-from stage_control.nodes.bringup import BRIDGE_COMPONENT, plant_mode, resolve_config, uses_bridge
+from stage_control.nodes.bringup import (
+    BRIDGE_COMPONENT, plant_mode, resolve_config, separate_realtime_problem, uses_bridge)
 
 #: (node name, executable) of the stage, in start order
 EXECUTABLES = (
@@ -95,6 +100,10 @@ def _stage_nodes(context):
     record = _flag(context, "record")
     compose = _flag(context, "compose")
     record_dir = LaunchConfiguration("record_dir").perform(context)
+    separate = separate_realtime_problem(params_path, compose, _flag(context, "allow_separate_realtime"))
+    if separate:
+        raise ValueError(f"compose:=false with {params_path.name}: {separate} "
+                         "(allow_separate_realtime:=true)")
     problem = folder_problem(record_dir) if record else ""
     if problem:
         raise ValueError(f"record_dir:={record_dir!r}: {problem}")
@@ -116,6 +125,8 @@ def _separate(node, namespace, params_file, record, record_dir, executables):
         parameters = [params_file]
         if record and name == interface.PLANT_NODE:
             parameters.append({"wait_for_recorder": True})
+        if record and name == interface.CONTROLLER_NODE:
+            parameters.append({"require_recording": True})
         nodes.append(node(package="stage_control", executable=executable, name=name,
                           namespace=namespace, parameters=parameters))
     if record:
@@ -132,8 +143,9 @@ def _composed(node, namespace, params_file, record, record_dir, executables, rec
         [interface.RECORDER_NODE] if recorder_inside else [])
     components = ["--component", BRIDGE_COMPONENT] if executables is BRIDGE_EXECUTABLES else []
     # a parameter without a node name applies to every node of the container; only the plant
-    # declares wait_for_recorder and only the recorder output_dir
-    overrides = {"wait_for_recorder": True, "output_dir": record_dir} if record else {}
+    # declares wait_for_recorder, only the controller require_recording, only the recorder output_dir
+    overrides = {"wait_for_recorder": True, "require_recording": True,
+                 "output_dir": record_dir} if record else {}
     actions = [node(package="stage_control", executable="stage_container", namespace=namespace,
                     arguments=["--nodes", ",".join(names), *components],
                     parameters=[params_file] + ([overrides] if overrides else []))]
@@ -155,5 +167,7 @@ def generate_launch_description() -> LaunchDescription:
                               description="clock topic: auto = /clock in /stage, <namespace>/clock elsewhere"),
         DeclareLaunchArgument("compose", default_value="true",
                               description="the loop's nodes in one stage_container process"),
+        DeclareLaunchArgument("allow_separate_realtime", default_value="false",
+                              description="compose:=false with a realtime config all the same"),
         OpaqueFunction(function=_stage_nodes),
     ])

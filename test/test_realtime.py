@@ -128,6 +128,22 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
     assert code == 0, err
 
 
+def test_a_realtime_stage_with_one_process_per_node_is_refused_with_the_reason():
+    """Issue 22: idle realtime bring-ups with --no-compose faulted stale on the busy test
+    machine (see bringup.separate_realtime_problem); the bring-up says so and starts nothing."""
+    import subprocess
+    from ros_helpers import ros_env
+    run = subprocess.run([bin_path("stage-bringup"), "nano_stage_realtime", "--no-record",
+                          "--no-compose"], env=ros_env(fresh_domain()), capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 2, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("stage-bringup: --no-compose with "
+                                                   "nano_stage_realtime.yaml: "), run.stderr
+    assert "faulted" in lines[0] and "--allow-separate-realtime" in lines[0], lines
+    assert "up in" not in run.stdout
+
+
 def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resumes():
     """The test probe is the controller: it answers every state, falls silent, then answers again.
 
@@ -142,7 +158,7 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
     plant = start([bin_path("plant_node"), "--ros-args", "-r", f"__ns:={NS}", "-p", "mode:=realtime",
                    "-p", "sample_time:=0.01", "-p", f"command_timeout_samples:={timeout_samples}"],
                   domain)
-    probe = RosProbe(domain, "watchdog_probe")
+    probe = RosProbe(domain, interface.CONTROLLER_NODE, NS)   # the plant takes only its commands
     diagnostics = _collect_diagnostics(probe)
     commands = probe.node.create_publisher(WrenchStamped, f"{NS}/{interface.COMMAND}",
                                            interface.stream_qos())
@@ -164,7 +180,9 @@ def test_plant_watchdog_applies_zero_force_after_its_timeout_in_samples_and_resu
     probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}", on_state, deep)
     name = f"{NS}/{interface.PLANT_NODE}"
     try:
-        assert probe.spin_until(lambda: commands.get_subscription_count() >= 1 and applied, 30.0)
+        assert probe.spin_until(lambda: commands.get_subscription_count() >= 1 and applied
+                                and diagnostics.get(name)
+                                and diagnostics[name][-1]["source_command"] == "controller", 30.0)
         answer["force"] = 1.0
         assert probe.spin_until(lambda: answer["sent"] >= 100, 30.0)
         answer["force"] = None  # silence

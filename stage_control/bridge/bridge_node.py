@@ -36,6 +36,7 @@ from stage_control.bridge.link import (
 from stage_control.nodes import in_process
 from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
 from stage_control.nodes.node_health import diagnostic_array
+from stage_control.nodes.stage_graph import TrustedSources
 from stage_sim.presets import PRESETS, get_preset
 
 NODE_NAME = interface.BRIDGE_NODE
@@ -113,8 +114,14 @@ class HardwareBridge(StageNode):
         self.publishers_by_joint = {
             "motor": self.loop_publisher(JointState, interface.MOTOR_ENCODER, qos),
             "carriage": self.loop_publisher(JointState, interface.CARRIAGE_ENCODER, qos)}
-        self.loop_subscription(WrenchStamped, interface.COMMAND,
-                               self.guard(self._on_command, "command"), qos)
+        # commands through DDS only from the stage's controller (stage_control.nodes.stage_graph);
+        # in process they are the composed controller's
+        self.sources = TrustedSources(self, {interface.COMMAND: "command"})
+        subscription = self.loop_subscription(
+            WrenchStamped, interface.COMMAND, self.guard(self._on_command, "command"), qos,
+            admit=lambda: self.sources.take(interface.COMMAND),
+            event_callbacks=self.sources.event_callbacks(interface.COMMAND))
+        self.sources.local[interface.COMMAND] = lambda: subscription.subscription is None
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -289,6 +296,7 @@ class HardwareBridge(StageNode):
             silent = (time.monotonic() - self._last_sample_wall
                       if self._last_sample_wall is not None else math.inf)
         values["last_sample_age_s"] = round(silent, 3) if math.isfinite(silent) else "never"
+        values.update(self.sources.values())
         return values
 
     def _publish_diagnostics(self) -> None:
@@ -298,6 +306,9 @@ class HardwareBridge(StageNode):
             level, message = DiagnosticStatus.WARN, "waiting for the target"
         elif age > self.sample_timeout:
             level, message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
+        elif self.sources.problem():
+            level, message = DiagnosticStatus.ERROR, (
+                f"dropping commands not from the stage's controller: {self.sources.problem()}")
         elif values["target_status"] != "ok":
             level, message = DiagnosticStatus.WARN, f"target: {values['target_status']}"
         elif self.scheduling_problem:

@@ -244,10 +244,11 @@ class StageNode(Node):
         self._loop_endpoints.append(publisher)
         return publisher
 
-    def loop_subscription(self, message_type, topic: str, callback, qos) -> LoopSubscription:
+    def loop_subscription(self, message_type, topic: str, callback, qos, **dds) -> LoopSubscription:
         """A per-sample subscription of CDR bytes, in process when this process publishes the
-        topic (:mod:`~stage_control.nodes.in_process`); ``callback`` should be guarded."""
-        subscription = LoopSubscription(self, message_type, topic, callback, qos)
+        topic (:mod:`~stage_control.nodes.in_process`); ``callback`` should be guarded; ``dds``:
+        ``admit`` and ``event_callbacks`` of the DDS path (:class:`LoopSubscription`)."""
+        subscription = LoopSubscription(self, message_type, topic, callback, qos, **dds)
         self._loop_endpoints.append(subscription)
         return subscription
 

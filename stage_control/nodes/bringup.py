@@ -136,6 +136,19 @@ def loop_nodes(params_file: Path) -> list[tuple[str, str]]:
     return list(NODES)
 
 
+def separate_realtime_problem(params_file: Path, compose: bool, allowed: bool) -> str:
+    """Why a realtime stage with one process per node is not started, or an empty string.
+
+    Measured on the shared 2-core machine (issue 22, load 14-24): idle bring-ups of
+    ``nano_stage_realtime --no-compose`` faulted stale in 7 of 10, with the encoders on the
+    loop's SCHED_FIFO as without (msg_docs/ros2_cli.md)."""
+    if compose or allowed or plant_mode(params_file) != "realtime":
+        return ""
+    return ("a realtime stage with one process per node misses its deadlines on a busy machine "
+            "(idle bring-ups faulted 'carriage encoder silent' in 7 of 10, every node on SCHED_FIFO "
+            "40); run the loop composed (the default), or allow it explicitly")
+
+
 def container_command(names, namespace: str, params_file: Path, extra: list[str],
                       failure_report: Path, components=()) -> list[str]:
     """Command line of one ``stage_container`` process running the nodes ``names`` (and ``components``)."""
@@ -309,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="run the loop's nodes (plant, encoders and controller, or the hardware "
                              "bridge and controller) in one stage_container process (default; "
                              "--no-compose: one process per node)")
+    parser.add_argument("--allow-separate-realtime", action="store_true",
+                        help="start a realtime stage with --no-compose all the same (it faults "
+                             "stale on a busy machine)")
     parser.add_argument("--component", action="append", default=[], metavar="MODULE:CALLABLE",
                         help="with --compose: load one more node factory into the stage container")
     parser.add_argument("--discovery", choices=DISCOVERY_RANGES,
@@ -323,6 +339,11 @@ def main(argv: list[str] | None = None) -> int:
         params_file = resolve_config(args.config)
     except FileNotFoundError as error:
         parser.error(str(error))
+    separate = separate_realtime_problem(params_file, args.compose, args.allow_separate_realtime)
+    if separate:
+        print(f"stage-bringup: --no-compose with {params_file.name}: {separate} "
+              "(--allow-separate-realtime)", file=sys.stderr)
+        return 2
     if args.record_dir is not None and not args.no_record:
         problem = folder_problem(args.record_dir)
         if problem:
@@ -350,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_record:
         # lockstep plants wait for a lagging recorder instead of losing samples from the bag
         extra[interface.PLANT_NODE] = ["-p", "wait_for_recorder:=true"]
+        # ... and no move starts while the recorder cannot write
+        extra[interface.CONTROLLER_NODE] = ["-p", "require_recording:=true"]
         if args.record_dir:
             # absolute and JSON-quoted: a name like 123 or true stays a string in the YAML value
             folder = json.dumps(str(Path(args.record_dir).resolve()))

@@ -91,9 +91,14 @@ class LoopSubscription:
     """Raw (bytes) messages of a loop topic: from this process if it publishes the topic, else
     through DDS (see the module docstring); ``callback(data)``."""
 
-    def __init__(self, node, message_type, topic: str, callback, qos) -> None:
+    def __init__(self, node, message_type, topic: str, callback, qos, admit=None,
+                 event_callbacks=None) -> None:
+        """``admit()`` (if given) decides whether a message that came through DDS is taken (a
+        stranger may publish there, stage_control.nodes.stage_graph); ``event_callbacks`` go to
+        the DDS subscription."""
         self._node, self._message_type, self._qos = node, message_type, qos
         self.callback = callback
+        self._admit, self._event_callbacks = admit, event_callbacks
         self.topic_name = node.resolve_topic_name(topic)
         self.subscription = None
         self.local_deliveries = 0
@@ -102,8 +107,11 @@ class LoopSubscription:
     def take_from_dds(self, wanted: bool) -> None:
         """Create (or destroy) the DDS subscription; called by the registry."""
         if wanted and self.subscription is None:
+            callback = self.callback if self._admit is None else (
+                lambda data: self._admit() and self.callback(data))
             self.subscription = self._node.create_subscription(
-                self._message_type, self.topic_name, self.callback, self._qos, raw=True)
+                self._message_type, self.topic_name, callback, self._qos, raw=True,
+                event_callbacks=self._event_callbacks)
         elif not wanted and self.subscription is not None:
             self._node.destroy_subscription(self.subscription)
             self.subscription = None
