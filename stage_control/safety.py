@@ -13,11 +13,20 @@ comes to rest) and ends the running goal with ``FAULT``.  Three classes:
 * **saturated too long**: the command has sat at the output limit for more than
   ``saturation_timeout`` s of stage time without a break (the stage is stuck or
   pushing against something, and the integrator would wind on).
+
+:class:`GuardedController` is the strategy's controller as the node runs it,
+behind the monitor: a fault resets every state the controller holds, so no
+value of a faulted sample (a non-finite integral term above all) reaches a
+later move, whatever strategy that move runs.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+
+from stage_control.controllers import (
+    ControlOutput, ControllerConfig, Measurement, PidController, ReferenceSample, make_controller)
 
 
 @dataclass(frozen=True)
@@ -89,3 +98,73 @@ class DivergenceMonitor:
             return (f"command saturated at {force:g} N for {duration:g} s (> saturation_timeout "
                     f"{limits.saturation_timeout:g} s): command set to 0 N")
         return ""
+
+
+class GuardedController:
+    """One strategy's controller behind a :class:`DivergenceMonitor` (no ROS).
+
+    * :meth:`prepare` gives the controller of the next move: the same one if the
+      settings did not change (its state carries over), else a new one that takes
+      over the integral term (bumpless across moves), clipped to what the new
+      output and integral limits allow;
+    * :meth:`step` runs one sample; a fault (the law's own, or the monitor's)
+      gives 0 N, is kept in :attr:`fault` and resets the controller (integral term,
+      filters, velocity windows, event counts) and the monitor;
+    * :meth:`trip` faults for a reason found elsewhere (a silent encoder), with the
+      same reset; :meth:`clear` ends the fault (``move/cancel``).
+
+    While :attr:`fault` is set, :meth:`step` gives 0 N without running the law.
+    """
+
+    def __init__(self, config: ControllerConfig, sample_time: float, limits: SafetyLimits) -> None:
+        self.monitor = DivergenceMonitor(limits)
+        self.config = config
+        self.sample_time = sample_time
+        self.controller: PidController = make_controller(config, sample_time)
+        self.fault = ""
+        self.fault_count = 0
+
+    def prepare(self, config: ControllerConfig) -> PidController:
+        """The controller of a move with ``config``."""
+        if config != self.config:
+            previous = self.controller
+            self.config = config
+            self.controller = make_controller(config, self.sample_time)
+            if config.has_integrator:
+                # bumpless across moves, but never a holding force the new settings could not
+                # command (a move of other settings may have wound the integral term far up)
+                limit = min(config.output_limit, config.integral_limit)
+                self.controller.integral = min(max(previous.integral, -limit), limit)
+        else:
+            self.controller.start_move()
+        return self.controller
+
+    def step(self, measurement: Measurement, reference: ReferenceSample,
+             shape=None) -> ControlOutput:
+        """One sample; ``shape(output)`` may change the law's output before the monitor
+        sees it (an identification experiment adds its excitation)."""
+        if self.fault:
+            return ControlOutput(0.0, math.nan, 0.0, self.controller.integral, 0.0,
+                                 self.controller.mode, fault=self.fault)
+        output = self.controller.update(measurement, reference)
+        if shape is not None:
+            output = shape(output)
+        fault = output.fault or self.monitor.check(
+            measurement.time, measurement.load_position, measurement.motor_position,
+            output.force, output.saturated)
+        if fault:
+            self.trip(fault)
+            output = dataclasses.replace(output, force=0.0, fault=fault)
+        return output
+
+    def trip(self, reason: str) -> None:
+        """Fault for ``reason``: 0 N from now on, every state of the controller reset."""
+        self.fault = reason
+        self.fault_count += 1
+        self.controller.reset()
+        self.monitor.reset()
+
+    def clear(self) -> str:
+        """End the fault (the next move starts from a reset controller); returns it."""
+        fault, self.fault = self.fault, ""
+        return fault

@@ -35,12 +35,21 @@ def integral_flow(integral, rate, proportional, derivative, force, unsaturated, 
     integration stops while saturated and the rate drives further into
     saturation; clamping keeps ``p + i + d`` within the output limit.  The
     integral limit clamps the result in every strategy.
+
+    Back-calculation moves the unsaturated output towards the limit by the
+    fraction ``Ts / T_t`` of the excess per sample; a tracking time shorter than
+    one sample would overshoot the limit (by more than the excess once
+    ``T_t < Ts / 2``, so the integral term would grow from sample to sample, to
+    infinity for a ``T_t`` near 0).  The fraction is therefore capped at 1: a
+    ``T_t`` below ``Ts`` acts as ``T_t = Ts``, which brings the output to the limit
+    in one sample.
     """
+    correction = 0.0
     if antiwindup == BACK_CALCULATION:
-        rate += (force - unsaturated) / tracking_time
+        correction = min(sample_time / tracking_time, 1.0) * (force - unsaturated)
     elif antiwindup == CONDITIONAL_INTEGRATION and force != unsaturated and rate * unsaturated > 0.0:
         rate = 0.0
-    value = integral + sample_time * rate
+    value = integral + sample_time * rate + correction
     if antiwindup == CLAMPING:
         rest = proportional + derivative
         value = min(max(value, -output_limit - rest), output_limit - rest)
