@@ -41,6 +41,9 @@ class Preset:
     sources: dict = field(default_factory=dict)
     #: why a strategy is not offered on this stage, by strategy name
     unsupported: dict = field(default_factory=dict)
+    #: the actuator's force ceiling (N; its source in ``sources["force_limit"]``): the most a
+    #: controller may command on this stage, and the default of its ``output_limit``
+    force_limit: float = math.inf
 
     def strategy_problem(self, strategy: str) -> str:
         """Why ``strategy`` cannot run on this preset, or an empty string if it is offered."""
@@ -67,8 +70,9 @@ _IDEAL_ENCODER = EncoderSpec(resolution=1.0e-9)
 #: Conditional integration holds the integral term while the command is saturated, so a long
 #: saturated move neither winds it up nor (as clamping would against a large P term) down.
 _ANTIWINDUP = "conditional_integration"
-_SINGLE_MASS_FORCE = {"output_limit": 10.0, "antiwindup": _ANTIWINDUP}
-_FLEXIBLE_FORCE = {"output_limit": 100.0, "antiwindup": _ANTIWINDUP}
+_SINGLE_MASS_FORCE_LIMIT, _FLEXIBLE_FORCE_LIMIT = 10.0, 100.0
+_SINGLE_MASS_FORCE = {"output_limit": _SINGLE_MASS_FORCE_LIMIT, "antiwindup": _ANTIWINDUP}
+_FLEXIBLE_FORCE = {"output_limit": _FLEXIBLE_FORCE_LIMIT, "antiwindup": _ANTIWINDUP}
 
 # nano_stage actuator estimate (Sec. 2.2.1 gives the relations, not the limit): the motor's torque
 # T = I K_T reaches the motor side as the force u = T / i, with i = pitch / (2 pi) (Table A.1).
@@ -121,11 +125,11 @@ PRESETS: dict[str, Preset] = {
         motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
         sample_time=1.0e-3, substeps=10, reference="step", target=0.2, duration=60.0,
         band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
-        unsupported=_SINGLE_MASS_UNSUPPORTED,
+        unsupported=_SINGLE_MASS_UNSUPPORTED, force_limit=_SINGLE_MASS_FORCE_LIMIT,
         sources={"masses": "m = 1 kg, Sec. 3.4.1", "friction": "F_s = 1 N, F_v = 0.5 N s/m, Sec. 3.4.1",
                  "target": "r = 0.2 m, Figs 3.3-3.5", "gains": "Sec. 3.4.1",
                  "band": "0.1 mm: not given in the thesis; chosen for this scale",
-                 "output_limit": "10 N with conditional integration: not in the thesis (which has no "
+                 "force_limit": "10 N with conditional integration: not in the thesis (which has no "
                                  "saturation); chosen well above the 3.6 N the 0.2 m step needs",
                  "sample_time": "1 kHz with 10 integration steps: a choice, the thesis simulates in continuous time"},
     ),
@@ -139,11 +143,11 @@ PRESETS: dict[str, Preset] = {
         motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
         sample_time=1.0e-3, substeps=10, reference="step", target=0.2, duration=60.0,
         band=1.0e-4, dwell=1.0, strategy_gains=_SINGLE_MASS_GAINS, default_strategy="pid",
-        unsupported=_SINGLE_MASS_UNSUPPORTED,
+        unsupported=_SINGLE_MASS_UNSUPPORTED, force_limit=_SINGLE_MASS_FORCE_LIMIT,
         sources={"friction": "F_s = 1 N with F_c = 0.5 N and delta = 20 s/m: the thesis gives no "
                              "numbers; chosen so that PID (kp = 18, kd = 2.5, ki = 40) hunts as in Fig. 3.4",
                  "gains": "Figs 3.3-3.4",
-                 "output_limit": "10 N with conditional integration, as single_mass"},
+                 "force_limit": "10 N with conditional integration, as single_mass"},
     ),
     "flexible_benchmark": Preset(
         name="flexible_benchmark",
@@ -153,10 +157,11 @@ PRESETS: dict[str, Preset] = {
         motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
         sample_time=1.0e-4, substeps=2, reference="step", target=5.0e-4, duration=20.0,
         band=1.0e-6, dwell=0.5, strategy_gains=_FLEXIBLE, default_strategy="pid",
+        force_limit=_FLEXIBLE_FORCE_LIMIT,
         sources={"plant": "Table 4.1: m1 = 1 kg, m2 = 0.1 kg, k = 1000 N/m, d = 10 N s/m, F_s = 0.5 N",
                  "gains": "Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc from Figs 4.4, 4.12-4.15",
                  "target": "5e-4 m, Fig. 4.4",
-                 "output_limit": "100 N with conditional integration: Ch. 4 has no saturation; chosen "
+                 "force_limit": "100 N with conditional integration: Ch. 4 has no saturation; chosen "
                                  "far above the 2.8 N peak of every strategy's default move (and the "
                                  "5 N a 5e-4 m error gives at the largest swept Kc = 1e4 N/m), so the "
                                  "Ch. 4 results do not change",
@@ -198,7 +203,7 @@ PRESETS: dict[str, Preset] = {
             "damped_reset": {"kd_motor": 2.0e3},
             "switched": _NANO_SWITCHED,
         },
-        default_strategy="reset_pid",
+        default_strategy="reset_pid", force_limit=_NANO_FORCE_LIMIT,
         motion_limits={"velocity": 1.0e-3, "acceleration": 1.0e-2, "jerk": 1.0, "snap": 100.0},
         travel=(-0.02, 0.02),
         sources={"plant": "Table 2.3: m1 = 171 kg, m2 = 1.6 kg, k = 1.7e6 N/m, d = 550 N s/m, "
@@ -227,7 +232,7 @@ PRESETS: dict[str, Preset] = {
                              "in from below without overshoot (ki/kp = 10/s against a 240 rad/s loop) "
                              "and settle in 0.3 s with no reset.",
                  "encoders": "motor 100 nm, carriage 1 nm (Sec. 2.1)",
-                 "output_limit": "estimate, 188.5 N with conditional integration. Sec. 2.2.1 relates "
+                 "force_limit": "estimate, 188.5 N with conditional integration. Sec. 2.2.1 relates "
                                  "the amplifier command to the force, V_com = (u + d_s) i / (g_m K_T), "
                                  "u = I K_T / i, and Table A.1 gives the spindle pitch, 0.5 mm, so "
                                  "i = 7.96e-5 m/rad; the thesis gives no current limit or torque "

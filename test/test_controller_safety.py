@@ -89,7 +89,7 @@ def test_every_preset_has_a_force_limit_with_anti_windup():
             gains = preset.gains(strategy)
             assert 0.0 < gains["output_limit"] < math.inf, (preset.name, strategy)
             assert gains["antiwindup"] != "none", (preset.name, strategy)
-        assert "output_limit" in preset.sources, preset.name
+        assert "force_limit" in preset.sources, preset.name
     # nano: u = I K_T / i with I K_T = 15 mN m and i = 0.5 mm / (2 pi) (Table A.1)
     assert PRESETS["nano_stage"].gains("pid")["output_limit"] == pytest.approx(
         0.015 / (5.0e-4 / (2.0 * math.pi)))
@@ -237,7 +237,7 @@ MOVE_NAMES = ("setpoint", "band", "dwell", "goal_timeout", "kp", "ki", "output_l
     ("goal_timeout", math.inf, 1e-3, 3600.0),
     ("goal_timeout", 1.0e9, 1e-3, 3600.0),
     ("kp", 1.0e308, 0.0, 1e12),
-    ("output_limit", math.inf, 0.0, 1e9),
+    ("output_limit", math.inf, 0.0, PRESETS["nano_stage"].force_limit),   # the ceiling
     ("velocity_limit", 1.0e-300, 1e-9, 10.0),
 ])
 def test_move_settings_outside_their_range_are_refused_and_change_nothing(stage, name, value, low,

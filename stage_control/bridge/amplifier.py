@@ -18,7 +18,11 @@ defaults are documented in ``msg_docs/bridge.md``:
 * ``g_m = 1 A/V``: a chosen current amplifier gain;
 * ``voltage_limit = 10 V``: the usual +-10 V range of an analogue command input.
 
-With these, 1 V is about 295 N and the +-10 V range about +-2950 N.
+With these, 1 V is about 295 N and the +-10 V range about +-2950 N: far more
+than the nano stage's actuator is rated for (its ``force_limit``, 188.5 N: a motor
+torque of 15 mN m through the spindle, ``stage_sim/presets.py``).  So the bridge
+clamps the command to ``force_limit`` before it converts (0.64 V with these
+defaults): the voltage range only narrows the ceiling further, never widens it.
 """
 from __future__ import annotations
 
@@ -34,12 +38,13 @@ DEFAULT_VOLTAGE_LIMIT = 10.0                       # V
 @dataclass(frozen=True)
 class AmplifierGains:
     """Spindle ratio ``i`` (m/rad), amplifier gain ``g_m`` (A/V), motor gain ``K_T`` (N m/A),
-    command range ``+-voltage_limit`` (V)."""
+    command range ``+-voltage_limit`` (V), the stage's force ceiling ``+-force_limit`` (N)."""
 
     spindle_ratio: float = DEFAULT_SPINDLE_RATIO
     amplifier_gain: float = DEFAULT_AMPLIFIER_GAIN
     torque_constant: float = DEFAULT_TORQUE_CONSTANT
     voltage_limit: float = DEFAULT_VOLTAGE_LIMIT
+    force_limit: float = math.inf
 
     def __post_init__(self) -> None:
         problems = self.problems()
@@ -47,13 +52,20 @@ class AmplifierGains:
             raise ValueError("; ".join(problems))
 
     def problems(self) -> list[str]:
-        """Every field outside its allowed range (finite, > 0)."""
+        """Every field outside its allowed range (finite, > 0; force_limit may be inf)."""
         units = {"spindle_ratio": "m/rad", "amplifier_gain": "A/V", "torque_constant": "N m/A",
-                 "voltage_limit": "V"}
+                 "voltage_limit": "V", "force_limit": "N"}
         return [f"{name}={getattr(self, name)!r}: must be finite and > 0 {unit}"
                 for name, unit in units.items()
                 if not (isinstance(getattr(self, name), (int, float))
-                        and math.isfinite(getattr(self, name)) and getattr(self, name) > 0.0)]
+                        and (math.isfinite(getattr(self, name))
+                             or (name == "force_limit" and getattr(self, name) == math.inf))
+                        and getattr(self, name) > 0.0)]
+
+    @property
+    def command_limit(self) -> float:
+        """The largest command voltage sent (V): the range, narrowed to the force ceiling."""
+        return min(self.voltage_limit, self.force_limit / self.newtons_per_volt)
 
     @property
     def newtons_per_volt(self) -> float:
@@ -61,14 +73,15 @@ class AmplifierGains:
         return self.amplifier_gain * self.torque_constant / self.spindle_ratio
 
     def voltage(self, force: float) -> tuple[float, bool]:
-        """Command voltage for ``force`` (N), clamped to the range: ``(V, clamped)``.
+        """Command voltage for ``force`` (N), clamped to :attr:`command_limit`: ``(V, clamped)``.
 
         A non-finite force gives 0 V (the safe output) and counts as clamped.
         """
         if not math.isfinite(force):
             return 0.0, True
         volts = force / self.newtons_per_volt
-        limited = min(max(volts, -self.voltage_limit), self.voltage_limit)
+        limit = self.command_limit
+        limited = min(max(volts, -limit), limit)
         return limited, limited != volts
 
     def force(self, volts: float) -> tuple[float, bool]:

@@ -75,7 +75,11 @@ class HardwareBridge(StageNode):
             declare(self, "torque_constant", AmplifierGains.torque_constant,
                     "K_T: motor torque per ampere (N m/A)", low=1e-12, read_only=True),
             declare(self, "voltage_limit", AmplifierGains.voltage_limit,
-                    "command voltage clamp +- (V)", low=1e-6, read_only=True))
+                    "command voltage clamp +- (V)", low=1e-6, read_only=True),
+            declare(self, "force_limit", float(preset.force_limit),
+                    "the stage's force ceiling (N), from the preset (stage_sim/presets.py): a "
+                    "command is clamped to it before it becomes a voltage", low=1e-9, high=1e9,
+                    read_only=True))
         sample_time = declare(self, "sample_time", preset.sample_time,
                               "sample period of the target (s), for the defaults below", low=1e-6,
                               high=0.1, read_only=True)
@@ -125,6 +129,7 @@ class HardwareBridge(StageNode):
         self._config_publisher = publish_run_config(
             self, {"bridge": {"listening": f"{self.bound[0]}:{self.bound[1]}",
                               "newtons_per_volt": self.gains.newtons_per_volt,
+                              "command_limit_v": self.gains.command_limit,
                               "protocol_version": protocol.VERSION}})
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
                           clock=_wall_clock())
@@ -135,7 +140,8 @@ class HardwareBridge(StageNode):
         self._receiver.start()
         self.get_logger().info(
             f"listening on udp {self.bound[0]}:{self.bound[1]}; {self.gains.newtons_per_volt:.4g} N/V, "
-            f"clamp +-{self.gains.voltage_limit:g} V")
+            f"clamp +-{self.gains.command_limit:.4g} V (voltage_limit {self.gains.voltage_limit:g} V, "
+            f"force_limit {self.gains.force_limit:g} N)")
 
     @staticmethod
     def _check_address(name: str, text: str, allow_network: bool) -> None:
