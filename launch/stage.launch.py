@@ -19,7 +19,9 @@ Arguments (``name:=value``):
   composes them); ``false`` starts one process per node.
 
 ``record`` and ``compose`` take ``true`` or ``false``; any other value stops the launch with
-the argument named.  A stage process that exits with a non-zero status (a bad parameter in
+the argument named.  A config whose plant, encoders and controller disagree on preset, mode or
+sample time stops it before any node starts, with one line naming both values
+(:mod:`stage_control.nodes.setup_check`).  A stage process that exits with a non-zero status (a bad parameter in
 the config, a node that failed) ends the launch with status 1.
 
 The same set-up as ``stage-bringup [CONFIG]`` (which stays for installs without ``launch``).
@@ -36,6 +38,7 @@ from stage_control import interface
 from stage_control.bags.recording import folder_problem
 from stage_control.nodes.base import STOP_WITH_PARENT_ENV
 from stage_control.nodes.bringup import plant_mode, resolve_config
+from stage_control.nodes.setup_check import params_file_problem
 
 #: (node name, executable) of the stage, in start order
 EXECUTABLES = (
@@ -83,6 +86,9 @@ def _stage_nodes(context):
     node = functools.partial(_node, _clock_topic(context, namespace))
     params_path = resolve_config(LaunchConfiguration("config").perform(context))
     params_file = str(params_path)
+    mismatch = params_file_problem(params_path)
+    if mismatch:
+        raise ValueError(f"config:={params_file}: {mismatch}")
     record = _flag(context, "record")
     compose = _flag(context, "compose")
     record_dir = LaunchConfiguration("record_dir").perform(context)

@@ -7,7 +7,10 @@ default: the simulated nano stage in lockstep).  By default (``--compose``) the
 four nodes of the loop run together in one ``stage_container`` process, with
 the recorder in lockstep and beside it in realtime; ``--no-compose`` starts
 every node in its own process.
-It waits until every node is discovered, then supervises: SIGINT/SIGTERM are
+Before it starts anything it checks that the file's plant, encoders and
+controller agree on preset, mode and sample time
+(:mod:`stage_control.nodes.setup_check`): a mismatch is one line naming both
+values, exit 2.  It waits until every node is discovered, then supervises: SIGINT/SIGTERM are
 forwarded to all processes, and if a node exits or fails the others are stopped
 and the command exits non-zero naming it.  This stands in for ``ros2 launch``
 where that is missing.
@@ -37,6 +40,7 @@ from rclpy.signals import SignalHandlerOptions
 from stage_control import interface
 from stage_control.bags.recording import folder_problem
 from stage_control.nodes.node_health import DISCOVERY_RANGES, set_discovery_range
+from stage_control.nodes.setup_check import params_file_problem
 
 #: (node name, "module:function") of every process, in start order
 NODES = (
@@ -293,6 +297,10 @@ def main(argv: list[str] | None = None) -> int:
         params_file = resolve_config(args.config)
     except FileNotFoundError as error:
         parser.error(str(error))
+    mismatch = params_file_problem(params_file)
+    if mismatch:
+        print(f"stage-bringup: {params_file}: {mismatch}", file=sys.stderr)
+        return 2
     if args.record_dir is not None and not args.no_record:
         problem = folder_problem(args.record_dir)
         if problem:
