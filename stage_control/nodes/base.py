@@ -211,6 +211,10 @@ class StageNode(Node):
       is caught, logged (throttled) and counted under a kind in :attr:`drops`, and
       the node keeps running.  The counts go on ``/diagnostics`` via
       :meth:`drop_values`.
+    * Every request a service answers is counted by service (``answered_<service>`` on
+      ``/diagnostics``): a caller that sent n requests and got fewer answers can tell
+      whether the node answered them (the answers were then lost in the caller's own
+      response queue) or never got them (msg_docs/services.md, "Bursts").
     """
 
     #: parameters whose setting starts an action (the controller's ``setpoint``): a
@@ -221,6 +225,7 @@ class StageNode(Node):
     def __init__(self, name: str, **kwargs) -> None:
         super().__init__(name, start_parameter_services=False, **kwargs)
         self.drops: dict[str, int] = {}
+        self.answered: dict[str, int] = {}
         self._last_drop_log: dict[str, float] = {}
         self._parameter_service = GuardedParameterService(self)
 
@@ -301,9 +306,15 @@ class StageNode(Node):
                 ("scheduling", policy_description()),
                 ("cpu_wakeup_latency_us", str(self.cpu_wakeup_latency_us))]
 
+    def count_answer(self, service: str) -> None:
+        """Count one request of ``service`` answered (accepted or refused)."""
+        self.answered[service] = self.answered.get(service, 0) + 1
+
     def drop_values(self) -> list[tuple[str, int]]:
-        """``(key, count)`` of every kind dropped so far, for a diagnostic status."""
-        return [(f"dropped_{kind}", count) for kind, count in sorted(self.drops.items())]
+        """``(key, count)`` of every kind dropped and every service's requests answered so far,
+        for a diagnostic status."""
+        return ([(f"dropped_{kind}", count) for kind, count in sorted(self.drops.items())]
+                + [(f"answered_{service}", count) for service, count in sorted(self.answered.items())])
 
 
 def parameter_message_problem(message) -> str:
@@ -335,11 +346,13 @@ class GuardedParameterService(ParameterService):
                     "atomic request")))
                 continue
             response.results.append(self._apply(node, [message], "set_parameters"))
+        node.count_answer("set_parameters")
         return response
 
     def _set_parameters_atomically_callback(self, request, response):
-        response.result = self._apply(self._get_node(), list(request.parameters),
-                                      "set_parameters_atomically")
+        node = self._get_node()
+        response.result = self._apply(node, list(request.parameters), "set_parameters_atomically")
+        node.count_answer("set_parameters_atomically")
         return response
 
     def _describe_parameters_callback(self, request, response):
