@@ -35,12 +35,14 @@ readings) go on ``/diagnostics``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time as wall
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.qos import qos_profile_parameters
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -48,7 +50,7 @@ from std_srvs.srv import Trigger
 from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.controllers import (
-    ControlOutput, ControllerConfig, Measurement, ReferenceSample, make_controller)
+    ControlOutput, ControllerConfig, Measurement, ReferenceSample)
 from stage_control.controllers.config import (
     ANTIWINDUP, INTERNAL_FORCE_SOURCES, RANGES, STRATEGIES, FieldRange)
 from stage_control.controllers.switched import SwitchedController
@@ -57,9 +59,10 @@ from stage_control.identification import experiment as experiments
 from stage_control.nodes.base import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node)
 from stage_control.nodes.loop_stats import LoopStatistics, silence_fault
+from stage_control.nodes import setup_check
 from stage_control.nodes.node_health import diagnostic_array
 from stage_control.reference import MotionLimits, make_reference
-from stage_control.safety import DivergenceMonitor, SafetyLimits
+from stage_control.safety import GuardedController, SafetyLimits
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
 
@@ -83,8 +86,8 @@ assert interface.STATE_FIELDS == (
 TEXT_FIELDS = ("strategy", "antiwindup", "internal_force_source")
 ALLOWED_TEXT = {"strategy": STRATEGIES, "antiwindup": ANTIWINDUP,
                 "internal_force_source": INTERNAL_FORCE_SOURCES}
-#: the node needs a finite command limit (the config also allows inf, for offline studies)
-OUTPUT_LIMIT = dataclasses.replace(RANGES["output_limit"], unlimited=False)
+#: the stage's force ceiling: finite, within the range of the config's output_limit
+FORCE_LIMIT = dataclasses.replace(RANGES["output_limit"], unlimited=False)
 #: allowed ranges of the move settings
 MOVE_RANGES = {
     "band": FieldRange(1.0e-12, 1.0e-3, "m"),
@@ -117,8 +120,9 @@ class ControllerNode(StageNode):
 
     def __init__(self) -> None:
         super().__init__(interface.CONTROLLER_NODE)
-        preset = get_preset(declare(self, "preset", "nano_stage",
-                                    "preset for the defaults: " + ", ".join(PRESETS), read_only=True))
+        self.preset_name = declare(self, "preset", "nano_stage",
+                                   "preset for the defaults: " + ", ".join(PRESETS), read_only=True)
+        preset = get_preset(self.preset_name)
         self.preset = preset
         self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", read_only=True,
                             choices=interface.LOOP_MODES)
@@ -143,6 +147,16 @@ class ControllerNode(StageNode):
         self.loop = LoopStatistics()
         self.missed_samples = self.stale_readings = 0
         self._last_reading_stamp_ns = None
+        self.force_limit = declare(
+            self, "force_limit", float(preset.force_limit), "the stage's force ceiling (N): the "
+            "actuator's limit, from the preset (stage_sim/presets.py, sources['force_limit']); "
+            "output_limit can only lower it", low=FORCE_LIMIT.low, high=FORCE_LIMIT.high,
+            read_only=True)
+        if not FORCE_LIMIT.contains(self.force_limit):
+            raise ValueError(f"force_limit={self.force_limit!r} is outside the allowed range: "
+                             f"{FORCE_LIMIT.text()}")
+        #: output_limit may lower the ceiling, never raise it
+        self.output_range = dataclasses.replace(FORCE_LIMIT, high=self.force_limit)
         self.values = self._declare_fields(preset)
         self.values["setpoint"] = declare(self, "setpoint", float(preset.start),
                                           "target of the carriage (m); setting it starts a move",
@@ -157,19 +171,16 @@ class ControllerNode(StageNode):
         if problems:
             raise ValueError(f"start parameters: {problems.removeprefix('refused: ')}")
         self.config = self._config_from(self.values)
-        self.safety = DivergenceMonitor(SafetyLimits(
+        self.guarded = GuardedController(self.config, self.sample_time, SafetyLimits(
             self.travel[0], self.travel[1],
             margin=declare(self, "travel_margin", 1.0e-3, "fault when a reading is this far "
                            "outside the travel (m)", low=0.0, high=1.0, read_only=True),
             saturation_timeout=declare(self, "saturation_timeout", 10.0, "fault when the command "
                                        "stays saturated longer (s of stage time)", low=1e-3,
                                        high=3600.0, read_only=True)))
-        self.controller = None
         self.goal: MoveGoal | None = None
         self.goal_count = 0
         self.hold_position = float(preset.start)
-        self.faulted = ""
-        self.fault_count = 0
         self.last_sample = -1
         # per joint: (the sample of its latest reading, position m); see _on_reading for the sample
         self.latest: dict[str, tuple[object, float]] = {}
@@ -198,8 +209,13 @@ class ControllerNode(StageNode):
             lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos, raw=True)
         self.create_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
             lambda raw: self._on_reading("motor", raw), "motor_reading"), qos, raw=True)
+        # as deep a request queue as the parameter services (1000, rclpy's qos_profile_parameters)
         self.create_service(Trigger, interface.CANCEL, self.guard(
-            self._on_cancel, "cancel", answer=_refuse_trigger))
+            self._on_cancel, "cancel", answer=_refuse_trigger), qos_profile=qos_profile_parameters)
+        #: why this controller and the plant it finds disagree (setup_check), or an empty string
+        self.setup_mismatch = ""
+        self.create_subscription(String, interface.RUN_CONFIG, self.guard(
+            self._on_run_config, "run_config"), interface.latched_qos())
         self.add_pre_set_parameters_callback(self._take_move_settings)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._config_publisher = publish_run_config(self)
@@ -235,9 +251,11 @@ class ControllerNode(StageNode):
                                        "see stage_control/controllers/config.py",
                                        constraints="one of " + ", ".join(ALLOWED_TEXT[name]))
                 continue
-            field_range = OUTPUT_LIMIT if name == "output_limit" else RANGES[name]
+            field_range = self.output_range if name == "output_limit" else RANGES[name]
             if isinstance(getattr(base, name), float):
                 value = float(value)
+            if name == "output_limit":
+                value = min(value, self.force_limit)
             high = math.inf if field_range.unlimited else field_range.high
             values[name] = declare(self, name, value, f"controller field {name}: "
                                    f"{field_range.text()}, see stage_control/controllers/config.py",
@@ -311,10 +329,10 @@ class ControllerNode(StageNode):
             return f"refused: {error}"
         # a strategy the stage cannot run is the reason, before the fields it would need
         unsupported = self.preset.strategy_problem(config.strategy) if config.strategy in STRATEGIES else ""
-        problems = ([unsupported] if unsupported else []) + config.problems()
-        if not OUTPUT_LIMIT.contains(config.output_limit):
-            problems.append(f"output_limit={config.output_limit!r} is outside the allowed range: "
-                            f"{OUTPUT_LIMIT.text()}")
+        ceiling = [] if self.output_range.contains(config.output_limit) else [
+            f"output_limit={config.output_limit!r} is outside the allowed range: "
+            f"{self.output_range.text()} (force_limit, the stage's ceiling, is the most it can be)"]
+        problems = ([unsupported] if unsupported else []) + ceiling + config.problems()
         for name, field_range in MOVE_RANGES.items():
             if not field_range.contains(candidate[name]):
                 problems.append(f"{name}={candidate[name]!r} is outside the allowed range: "
@@ -332,6 +350,8 @@ class ControllerNode(StageNode):
         if not (isinstance(setpoint, float) and math.isfinite(setpoint) and low <= setpoint <= high):
             return (f"refused: setpoint={setpoint!r} is outside the allowed range [{low:g}, {high:g}] m "
                     "(travel limits)")
+        if starts_move and self.setup_mismatch:
+            return f"refused: {self.setup_mismatch}; start plant and controller with one setup"
         if starts_move and self.faulted:
             return f"refused: controller is faulted ({self.faulted}); call move/cancel to clear"
         waiting = self.goal if self.goal is not None else self._pending_goal
@@ -358,13 +378,7 @@ class ControllerNode(StageNode):
             self._finish(interface.PREEMPTED, "preempted by a new goal")
         elif self._pending_goal is not None:
             self._drop_pending(interface.PREEMPTED, "preempted by a new goal before it started")
-        if self.controller is None or self.controller.config != self.config:
-            previous = self.controller
-            self.controller = make_controller(self.config, self.sample_time)
-            if previous is not None and self.config.has_integrator:
-                self.controller.integral = previous.integral  # bumpless across moves
-        else:
-            self.controller.start_move()
+        self.guarded.prepare(self.config)
         self.goal_count += 1
         self._pending_goal = (self.goal_count, start, dict(values), self.config)
         self._pending_since = wall.monotonic()
@@ -439,6 +453,7 @@ class ControllerNode(StageNode):
         return goal_id
 
     def _on_cancel(self, request, response):
+        self.count_answer("cancel")
         if self.goal is not None:
             self.hold_position = self._reference_now()
             goal_id = self.goal.goal_id
@@ -448,19 +463,26 @@ class ControllerNode(StageNode):
             goal_id = self._drop_pending(interface.CANCELED, "canceled before it started")
             response.success, response.message = True, f"goal {goal_id} canceled before it started"
         elif self.faulted:
-            response.success, response.message = True, f"fault cleared ({self.faulted})"
-            self.faulted = ""
-            self.safety.reset()
+            # the controller was reset with the fault: the next move starts from rest
+            response.success, response.message = True, f"fault cleared ({self.guarded.clear()})"
         else:
             response.success, response.message = False, "no move to cancel"
         return response
 
     # -- the loop --------------------------------------------------------------------------
+    @property
+    def controller(self):
+        """The running strategy's controller (stage_control.controllers)."""
+        return self.guarded.controller
+
+    @property
+    def faulted(self) -> str:
+        """The fault that holds the command at 0 N until move/cancel, or an empty string."""
+        return self.guarded.fault
+
     goal: MoveGoal | None = None
     _band_watch = None   # after SUCCEEDED: the band test until the next move (goal.BandWatch)
     _clock_runs_until = -math.inf   # lockstep: stage time to which the clock runs without a goal
-    faulted = ""
-    fault_count = 0
     _pending_goal = None
     _pending_since = 0.0     # wall s (monotonic) at which the pending goal was accepted
     experiment: experiments.Experiment | None = None
@@ -548,28 +570,27 @@ class ControllerNode(StageNode):
         sample, carriage = self.latest["carriage"]
         motor_sample, motor = self.latest.get("motor", (None, math.nan))
         motor = motor if motor_sample == sample else math.nan
-        if self.controller is None:
-            self.controller = make_controller(self.config, self.sample_time)
-        if self.faulted:
+        if self.faulted:   # since an earlier sample: 0 N until move/cancel
             self._publish_command(time, 0.0)
             self._publish_state(time, ReferenceSample(self.hold_position, 0.0), carriage, motor,
                                 ControlOutput(0.0, math.nan, 0.0, self.controller.integral, 0.0,
                                               self.controller.mode, fault=self.faulted), 0)
+            if self.goal is not None:   # accepted before the fault, started after it
+                self._finish(interface.FAULT, self.faulted, end_time=time)
             return
         reference = (self.goal.reference.sample(time) if self.goal is not None
                      else ReferenceSample(self.hold_position, 0.0))
-        output = self.controller.update(Measurement(time, carriage, motor), reference)
-        if self.experiment is not None and self.goal is not None:
-            output = self._experiment_output(k, output)
-        fault = output.fault or self.safety.check(time, carriage, motor, output.force, output.saturated)
-        if fault:
-            output = dataclasses.replace(output, force=0.0, fault=fault)
-            self.faulted = fault
-            self.fault_count += 1
-            self.get_logger().error(f"fault: {fault}")
+        shape = ((lambda output: self._experiment_output(k, output))
+                 if self.experiment is not None and self.goal is not None else None)
+        output = self.guarded.step(Measurement(time, carriage, motor), reference, shape)
+        if output.fault:   # the controller's state has been reset with it
+            self.get_logger().error(f"fault: {output.fault}")
         self._publish_command(time, output.force)
         self.samples_processed += 1
-        resets = self.controller.reset_count - self._resets_before
+        if output.fault:
+            resets = self.goal.resets if self.goal is not None else 0
+        else:
+            resets = self.controller.reset_count - self._resets_before
         switches = self.controller.switch_count - self._switches_before
         code = None
         if self.goal is not None and not output.fault:
@@ -661,7 +682,7 @@ class ControllerNode(StageNode):
         kind, summary = self.experiment.kind, self.experiment.summary or {}
         if kind == "force_ramp":
             # the open-loop ramp left the controller's integral meaningless: start afresh
-            self.controller = make_controller(self.config, self.sample_time)
+            self.controller.reset()
         self.hold_position = carriage
         details = ", ".join(f"{key}={value:.6g}" for key, value in summary.items())
         self._finish(interface.SUCCEEDED, f"experiment {kind} done ({details})")
@@ -709,14 +730,29 @@ class ControllerNode(StageNode):
             return
         age = wall.monotonic() - self.last_carriage_wall
         if age > self.stale_samples * self.sample_time:
-            self.faulted = silence_fault("carriage encoder", age, self.sample_time, self.stale_samples)
+            self.guarded.trip(silence_fault("carriage encoder", age, self.sample_time,
+                                            self.stale_samples))
             self._publish_command(self.last_sample * self.sample_time, 0.0)
             self.get_logger().error(self.faulted + ": commanding 0 N")
             if self.goal is not None:
                 self._finish(interface.FAULT, self.faulted)
 
+    def _on_run_config(self, message: String) -> None:
+        """The plant's run_config: does it run with this controller's preset, mode, sample time?"""
+        payload = json.loads(message.data)
+        plant = f"{self.get_namespace().rstrip('/')}/{interface.PLANT_NODE}"
+        if not isinstance(payload, dict) or payload.get("node") != plant:
+            return
+        problem = setup_check.run_config_problem(payload, {
+            "preset": self.preset_name, "mode": self.mode, "sample_time": self.sample_time})
+        if problem and problem != self.setup_mismatch:
+            self.get_logger().error(f"{problem}: moves are refused until they agree")
+        self.setup_mismatch = problem
+
     def _publish_diagnostics(self) -> None:
-        if self.faulted:
+        if self.setup_mismatch:
+            level, message = DiagnosticStatus.ERROR, self.setup_mismatch
+        elif self.faulted:
             level, message = DiagnosticStatus.ERROR, self.faulted
         elif self.goal is not None:
             level, message = DiagnosticStatus.OK, f"goal {self.goal.goal_id}: {self.goal.phase}"
@@ -736,7 +772,7 @@ class ControllerNode(StageNode):
             values += self.scheduling_values()
             if self.scheduling_problem and level == DiagnosticStatus.OK:
                 level, message = DiagnosticStatus.WARN, self.scheduling_problem
-        values += [("fault", self.faulted), ("faults", self.fault_count)]
+        values += [("fault", self.faulted), ("faults", self.guarded.fault_count)]
         values += list((waiting or {}).items())
         self.diagnostics_publisher.publish(
             diagnostic_array(self, level, message, values, "stage_control"))

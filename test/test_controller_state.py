@@ -1,0 +1,310 @@
+"""No setting leaves a trace in the controller's state, and no request lifts the force ceiling.
+
+In process (issue 22.1): :class:`stage_control.safety.GuardedController`, the
+object the controller node runs every sample through, on the nano stage's plant
+(Moreau stepper and encoders, as the plant and encoder nodes run them).  A
+property test draws any sequence of move requests with settings anywhere in
+their ranges (extremes included; a request the gate refuses changes nothing, as
+in the node), runs each for a while, then cancels and asks for a move with the
+preset's settings: it must SUCCEED.
+
+Through real nodes (one composed lockstep stage for the module): the issue's
+commands (back-calculation with ``tracking_time=5e-324``), then the force
+ceiling (``output_limit`` above ``force_limit`` refused, ``force_limit`` read-only,
+extreme gains never command more than the ceiling).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start_composed, stop
+from stage_control import interface
+from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample
+from stage_control.controllers.config import ANTIWINDUP, RANGES
+from stage_control.goal import MoveGoal
+from stage_control.reference import make_reference
+from stage_control.safety import GuardedController, SafetyLimits
+from stage_control.simulation import build_scenario
+from stage_sim.encoder import Encoder
+from stage_sim.integrator import MoreauStepper
+from stage_sim.presets import get_preset
+
+PRESET = get_preset("nano_stage")
+NS = "/stage"
+#: the default move of the property: the preset's settings, 1 um, settled within this (s)
+DEFAULT_MOVE_LIMIT_S = 15.0
+#: stage time (s) a faulted or saturated stage may take to fault in the live stage
+SATURATION_TIMEOUT = 0.2
+
+
+class InProcessStage:
+    """The nano stage's plant and encoders with the node's controller rules, sample by sample."""
+
+    def __init__(self) -> None:
+        self.ts = PRESET.sample_time
+        self.stepper = MoreauStepper(PRESET.plant, self.ts / PRESET.substeps)
+        self.stepper.reset([PRESET.start] * PRESET.plant.dof)
+        self.encoders = (Encoder(PRESET.motor_encoder), Encoder(PRESET.load_encoder))
+        self.default = build_scenario("nano_stage").controller.with_changes(
+            output_limit=PRESET.force_limit)
+        self.guarded = GuardedController(self.default, self.ts, SafetyLimits(
+            *PRESET.travel, saturation_timeout=SATURATION_TIMEOUT))
+        self.k = 0
+        self.goal: MoveGoal | None = None
+
+    def readings(self) -> tuple[float, float]:
+        motor, carriage = (encoder.measure(x) for encoder, x in
+                           zip(self.encoders, self.stepper.state.positions))
+        return carriage, motor
+
+    def move(self, config: ControllerConfig, target: float) -> None:
+        """A move request the gate accepted: preempts the running goal."""
+        carriage, _ = self.readings()
+        self.guarded.prepare(config)
+        time = self.k * self.ts
+        self.goal = MoveGoal(1, target, carriage, config.strategy,
+                             make_reference("step", carriage, target, start_time=time), time,
+                             PRESET.band, PRESET.dwell, 120.0, self.ts)
+
+    def cancel(self) -> None:
+        self.goal = None
+        self.guarded.clear()
+
+    def run(self, samples: int) -> str | None:
+        """Up to ``samples`` samples; the goal's code when it ends."""
+        for _ in range(samples):
+            carriage, motor = self.readings()
+            time = self.k * self.ts
+            reference = (self.goal.reference.sample(time) if self.goal is not None
+                         else ReferenceSample(carriage))
+            output = self.guarded.step(Measurement(time, carriage, motor), reference)
+            assert math.isfinite(output.force) and abs(output.force) <= PRESET.force_limit
+            self.stepper.advance(output.force, PRESET.substeps)
+            self.k += 1
+            if self.goal is None:
+                continue
+            if output.fault:
+                self.goal = None
+                return interface.FAULT
+            code = self.goal.update(time, carriage, output.force, 0, 0)
+            if code is not None:
+                self.goal = None
+                return code
+        return None
+
+
+def _field(name: str):
+    """Any allowed value of a controller field, its bounds and the smallest floats included."""
+    field_range = RANGES[name]
+    if field_range.integer:
+        return st.integers(int(field_range.low), int(field_range.high))
+    low = field_range.low
+    edges = [field_range.high, 5e-324 if field_range.open_low else low, math.nextafter(low, math.inf)]
+    return st.one_of(st.sampled_from(edges), st.floats(low, field_range.high, exclude_min=field_range.open_low))
+
+
+NUMERIC = ("kp", "ki", "kd", "kd_motor", "alpha", "eta1", "eta2", "pd_kp", "pd_kd",
+           "integral_limit", "tracking_time", "velocity_window", "stick_time",
+           "derivative_filter_time", "switch_hold_time", "switch_force_tolerance")
+REQUEST = st.fixed_dictionaries({}, optional={
+    **{name: _field(name) for name in NUMERIC},
+    "output_limit": st.one_of(st.just(PRESET.force_limit), st.just(5e-324),
+                              st.floats(1e-12, PRESET.force_limit)),
+    "strategy": st.sampled_from([s for s in PRESET.strategy_gains if s != "common"]),
+    "antiwindup": st.sampled_from(ANTIWINDUP)})
+ACTIONS = st.lists(st.tuples(REQUEST, st.floats(-1e-3, 1e-3), st.integers(0, 300), st.booleans()),
+                   max_size=4)
+
+
+def _accepted(base: ControllerConfig, request: dict) -> ControllerConfig | None:
+    """The config a request leads to, or None when the node's gate refuses it."""
+    try:
+        config = base.with_changes(**request)
+    except TypeError:
+        return None
+    if config.problems() or not 0.0 < config.output_limit <= PRESET.force_limit:
+        return None
+    return config
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ACTIONS)
+def test_any_accepted_settings_then_cancel_then_a_default_move_succeeds(actions):
+    stage = InProcessStage()
+    config = stage.default
+    for request, step, samples, cancel in actions:
+        accepted = _accepted(config, request)
+        if accepted is None:
+            continue     # refused: changes nothing
+        config = accepted
+        low, high = PRESET.travel
+        stage.move(config, min(max(stage.readings()[0] + step, low), high))
+        stage.run(samples)
+        if cancel:
+            stage.cancel()
+    stage.cancel()
+    assert stage.guarded.fault == ""
+    carriage = stage.readings()[0]
+    stage.move(stage.default, carriage + (1e-6 if carriage < 0.0 else -1e-6))
+    code = stage.run(round(DEFAULT_MOVE_LIMIT_S / stage.ts))
+    assert code == interface.SUCCEEDED, (code, stage.guarded.fault)
+
+
+def test_back_calculation_with_the_smallest_tracking_time_stays_finite():
+    """Issue 22.1: T_t = 5e-324 s made (u - u_unsat) / T_t infinite; it now acts as T_t = Ts."""
+    config = ControllerConfig(strategy="pid", kp=1e7, ki=1e8, kd=2e3, output_limit=1.0,
+                              antiwindup="back_calculation", tracking_time=5e-324)
+    guarded = GuardedController(config, 1e-3, SafetyLimits(*PRESET.travel))
+    for k in range(50):
+        output = guarded.step(Measurement(k * 1e-3, 0.0), ReferenceSample(1e-6))
+        assert not output.fault and output.force == 1.0
+        # the unsaturated output sits on the limit: p = 10 N, so i = 1 - 10 N
+        # back-calculation puts p + i on the limit (p = kp 1 um = 10 N), then i flows by Ts ki 1 um
+        assert guarded.controller.integral == pytest.approx(1.0 - 10.0 + 1e-3 * 1e8 * 1e-6)
+
+
+def test_a_fault_resets_the_controller_and_cancel_leaves_no_trace():
+    config = ControllerConfig(strategy="pid", kp=1e12, ki=1e3, kd=0.0, output_limit=100.0)
+    guarded = GuardedController(config, 1e-3, SafetyLimits(*PRESET.travel))
+    guarded.step(Measurement(0.0, 0.0), ReferenceSample(1e-3))
+    assert guarded.controller.integral != 0.0
+    output = guarded.step(Measurement(1e-3, 1.0e300), ReferenceSample(0.0))  # p overflows
+    assert output.force == 0.0 and "non-finite command" in output.fault
+    assert guarded.controller.integral == 0.0 and guarded.controller.events == []
+    assert guarded.step(Measurement(2e-3, 0.0), ReferenceSample(0.0)).force == 0.0  # held
+    assert "non-finite" in guarded.clear() and guarded.fault == ""
+    other = guarded.prepare(config.with_changes(strategy="reset_pid"))
+    assert other.integral == 0.0
+
+
+def test_an_integral_carried_into_new_settings_is_clipped_to_their_limits():
+    wound = ControllerConfig(strategy="pid", kp=1.0, ki=1e15, kd=0.0, output_limit=100.0)
+    guarded = GuardedController(wound, 1e-3, SafetyLimits(*PRESET.travel))
+    guarded.step(Measurement(0.0, -1e-3), ReferenceSample(0.0))   # i = 1e-3 s * 1e15 * 1e-3 m
+    assert guarded.controller.integral == pytest.approx(1e9)
+    assert guarded.prepare(wound.with_changes(output_limit=50.0)).integral == 50.0
+    assert guarded.prepare(wound.with_changes(output_limit=50.0, integral_limit=20.0,
+                                              ki=1.0)).integral == 20.0
+
+
+def test_every_preset_names_its_force_ceiling_and_defaults_to_it():
+    for preset in (get_preset(name) for name in ("single_mass", "flexible_benchmark", "nano_stage",
+                                                 "nano_stage_fig38")):
+        assert 0.0 < preset.force_limit < math.inf and "force_limit" in preset.sources
+        for strategy in preset.strategy_gains:
+            if strategy != "common":
+                assert preset.gains(strategy)["output_limit"] == preset.force_limit
+    # nano: 15 mN m of motor torque through the 0.5 mm spindle, u = T 2 pi / pitch (Table A.1)
+    assert PRESET.force_limit == pytest.approx(0.015 * 2.0 * math.pi / 5.0e-4)
+
+
+def test_the_bridge_clamps_to_the_force_ceiling_before_the_voltage_range():
+    from stage_control.bridge.amplifier import AmplifierGains
+    gains = AmplifierGains(force_limit=PRESET.force_limit)
+    assert gains.voltage_limit * gains.newtons_per_volt > 2900.0   # the +-10 V range: 2950 N
+    volts, clamped = gains.voltage(5000.0)
+    assert clamped and volts * gains.newtons_per_volt == pytest.approx(PRESET.force_limit)
+    assert gains.voltage(-1e9)[0] * gains.newtons_per_volt == pytest.approx(-PRESET.force_limit)
+    assert gains.voltage(100.0) == (pytest.approx(100.0 / gains.newtons_per_volt), False)
+    with pytest.raises(ValueError, match="force_limit"):
+        AmplifierGains(force_limit=-1.0)
+
+
+# -- through real nodes -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def stage():
+    from geometry_msgs.msg import WrenchStamped
+    from rcl_interfaces.srv import SetParameters
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    domain = fresh_domain()
+    container = start_composed(domain, extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
+    probe = RosProbe(domain, "state_probe")
+    node, qos = probe.node, interface.stream_qos()
+    seen = {"commands": [], "states": [], "applied": []}
+    node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}",
+                             lambda m: seen["commands"].append(m.wrench.force.x), qos)
+    node.create_subscription(Float64MultiArray, f"{NS}/{interface.CONTROLLER_STATE}",
+                             lambda m: seen["states"].append(list(m.data)), qos)
+    node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}",
+                             lambda m: seen["applied"].append(m.effort[0]), qos)
+    from stage_control.nodes.client import StageClient
+    client = StageClient(node, executor=probe.executor)
+    handles = {"probe": probe, "client": client, "seen": seen, "domain": domain,
+               "set": node.create_client(SetParameters, f"{NS}/controller/set_parameters")}
+    try:
+        assert client.wait_for_server(30.0), "controller not up"
+        yield handles
+    finally:
+        probe.close()
+        stop(container)
+
+
+def _stage_move(stage, *arguments) -> subprocess.CompletedProcess:
+    """``stage-move ... --wait`` while the probe takes the topics in."""
+    command = [bin_path("stage-move"), *arguments, "--wait", "--timeout", "60"]
+    move = subprocess.Popen(command, env=ros_env(stage["domain"]), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        stage["probe"].spin_until(lambda: move.poll() is not None, 90.0)
+        out, err = move.communicate(timeout=10)
+    finally:
+        if move.poll() is None:
+            move.kill()
+    return subprocess.CompletedProcess(command, move.returncode, out, err)
+
+
+def test_the_issues_commands_end_with_a_clean_controller_and_the_next_move_succeeds(stage):
+    seen = stage["seen"]
+    # 1 N cannot break the 10 N friction loose: saturated until saturation_timeout, then FAULT;
+    # never the non-finite integral of issue 22.1
+    first = _stage_move(stage, "1e-6", "--set", "antiwindup=back_calculation",
+                        "--set", "tracking_time=5e-324", "--set", "output_limit=1")
+    assert first.returncode == 1 and "FAULT" in first.stdout, (first.stdout, first.stderr)
+    assert "saturated" in first.stdout and "non-finite" not in first.stdout, first.stdout
+    ok, message = stage["client"].cancel()
+    assert ok and "fault cleared" in message, message
+    since = len(seen["states"])
+    second = _stage_move(stage, "2e-6", "--set", "antiwindup=conditional_integration",
+                         "--set", "tracking_time=0.1", "--set", f"output_limit={PRESET.force_limit!r}")
+    assert second.returncode == 0 and "SUCCEEDED" in second.stdout, (second.stdout, second.stderr)
+    integral = interface.STATE_FIELDS.index("integral")
+    goal_id = interface.STATE_FIELDS.index("goal_id")
+    first_sample = next(s for s in seen["states"][since:] if s[goal_id] > 0)
+    assert abs(first_sample[integral]) < 1.0, first_sample   # reset with the fault (was -9 N)
+
+
+def test_output_limit_cannot_lift_the_force_ceiling_and_force_limit_is_read_only(stage):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    client = stage["client"]
+    answer = client.request_move(1e-6, output_limit=1e9)
+    # rclpy's range check of the descriptor answers before the node's gate: both name the ceiling
+    assert not answer.accepted and "output_limit" in answer.reason, answer.reason
+    assert repr(PRESET.force_limit) in answer.reason, answer.reason
+    value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1e9)
+    future = stage["set"].call_async(SetParameters.Request(
+        parameters=[Parameter(name="force_limit", value=value)]))
+    assert stage["probe"].spin_until(future.done, 10.0)
+    result = future.result().results[0]
+    assert not result.successful and "read-only" in result.reason, result.reason
+
+
+def test_extreme_gains_never_command_more_than_the_ceiling(stage):
+    seen, client = stage["seen"], stage["client"]
+    commands, applied = len(seen["commands"]), len(seen["applied"])
+    answer = client.request_move(1e-6, kp=1e12, kd=1e9, ki=1e15, goal_timeout=0.5)
+    assert answer.accepted and answer.goal_id is not None, answer.reason
+    result = client.wait_result(answer.goal_id, 60.0)
+    assert result is not None, "no result"
+    assert stage["probe"].spin_until(lambda: len(seen["applied"]) > applied + 10, 10.0)
+    limit = PRESET.force_limit * (1 + 1e-12)
+    assert seen["commands"][commands:] and max(map(abs, seen["commands"][commands:])) <= limit
+    assert max(map(abs, seen["applied"][applied:])) <= limit
+    client.cancel()
