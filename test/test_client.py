@@ -178,6 +178,43 @@ def test_a_forged_result_naming_the_next_goal_id_does_not_stop_that_goal(stage):
     assert result is not None and result["code"] in (interface.SUCCEEDED, interface.TIMEOUT), result
 
 
+#: stage-move's wait for the controller's answer in the test below (s); the plant is held
+#: still for longer, so the goal cannot be announced within it
+ANSWER_WINDOW_S = 1.0
+
+
+def test_stage_move_waits_for_a_goal_that_a_paused_plant_starts_late(stage):
+    """Issue 22.6: a goal is announced with its first sample; a plant frozen (SIGSTOP) while a
+    move runs holds the preempting goal back for longer than the answer window, and the goal
+    still SUCCEEDS: stage-move waits for the announcement within --timeout and says so."""
+    import os
+    import signal
+    client = stage["client"]
+    running = _long_move(client, 2.0e-6)
+    plant = stage["processes"][interface.PLANT_NODE]
+    os.kill(plant.pid, signal.SIGSTOP)
+    try:
+        move = subprocess.Popen([bin_path("stage-move"), "1e-6", "--set", "dwell=0.2",
+                                 "--answer-timeout", str(ANSWER_WINDOW_S), "--wait", "--timeout", "60"],
+                                env=ros_env(stage["domain"]), stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        # accepted: the running move is preempted at once, the new goal waits for a sample
+        assert client.spin_until(lambda: running in client.results, 30.0)
+        assert client.results[running]["code"] == interface.PREEMPTED, client.results[running]
+        assert not client.spin_until(lambda: move.poll() is not None, ANSWER_WINDOW_S + 2.0)
+        announced = [g for g in client.goals.values() if g["goal_id"] > running]
+        assert announced == [], announced   # the plant still stands: no first sample yet
+    finally:
+        os.kill(plant.pid, signal.SIGCONT)
+    try:
+        out, err = move.communicate(timeout=60)
+    finally:
+        if move.poll() is None:
+            move.kill()
+    assert move.returncode == 0, (out, err)
+    assert out.startswith("accepted goal") and "SUCCEEDED" in out, (out, err)
+
+
 def test_a_restarted_controller_counts_goals_from_one_and_its_moves_run(stage):
     """A controller restarted under a running plant starts its goal ids at 1 again: the plant
     and a client that lived through the restart take them as new goals."""

@@ -6,12 +6,20 @@ status is 0 only when the move SUCCEEDED, by a result the client believes (see
 :mod:`stage_control.nodes.client`: a result that looks forged is ignored and reported
 on stderr).  Without ``--wait`` it is 0 when the
 move was accepted.  A refused move exits with 1, a bad argument with 2.
+
+Two waits, each with its own time-out: ``--answer-timeout`` for the controller's
+answer (accepted or refused), and ``--timeout`` from the request to the result.  An accepted goal
+is announced (and gets its id) with its first sample, which a paused or starved
+plant can hold back for as long as it stands still; with ``--wait`` the
+announcement is waited for within ``--timeout``, so a goal that starts late but
+ends SUCCEEDED is reported as such.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 
 import rclpy
 
@@ -30,7 +38,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="any other controller parameter for this move (repeatable)")
     parser.add_argument("--wait", action="store_true", help="wait for the result")
     parser.add_argument("--timeout", type=finite_float(0.0, strict_low=True, unit="s"), default=300.0,
-                        help="wall seconds to wait for the result")
+                        help="with --wait: wall seconds from the request to the result")
+    parser.add_argument("--answer-timeout", type=finite_float(0.0, strict_low=True, unit="s"),
+                        default=10.0, help="wall seconds to wait for the controller's answer (and "
+                        "without --wait for the announcement)")
     parser.add_argument("--namespace", default="/stage")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
@@ -52,7 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     node = rclpy.create_node("stage_move")
     try:
         client = StageClient(node, args.namespace)
-        answer = client.request_move(args.target, **settings)
+        started = time.monotonic()
+        answer = client.request_move(
+            args.target, timeout=args.answer_timeout,
+            announcement_timeout=args.timeout if args.wait else args.answer_timeout, **settings)
         print(answer.reason, flush=True)
         if not answer.accepted:
             return 1
@@ -60,15 +74,18 @@ def main(argv: list[str] | None = None) -> int:
             return 0
 
         def show(feedback):
-            if feedback["goal_id"] == answer.goal_id:
+            if feedback["goal_id"] == client.goal_of(answer.tag):
                 print(f"  t={feedback['time_s']:9.3f} s  error={_nm(feedback['error_m'])} nm  "
                       f"{feedback['phase']:<9} resets={feedback['resets']}", flush=True)
 
-        result = client.wait_result(answer.goal_id, args.timeout, None if args.json else show)
+        remaining = max(0.0, args.timeout - (time.monotonic() - started))
+        result = client.wait_result(answer.goal_id, remaining, None if args.json else show,
+                                    tag=answer.tag)
         for topic, reason, _ in client.rejected:
             print(f"warning: ignored a {topic} message: {reason}", file=sys.stderr)
-        if answer.goal_id in client.conflicts:
-            print(f"goal {answer.goal_id}: two different results arrived; someone else publishes "
+        goal_id = client.goal_of(answer.tag)
+        if goal_id in client.conflicts:
+            print(f"goal {goal_id}: two different results arrived; someone else publishes "
                   "move/result, trust neither", file=sys.stderr)
             return 1
         if result is None:

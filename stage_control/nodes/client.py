@@ -14,7 +14,13 @@ it on ``move/goal`` with the goal id, and again on the goal's ``move/result``.
 
 Before it sends, the client waits until its ``move/goal`` and ``move/result``
 subscriptions are matched with the controller's publishers, so the latched
-announcement of its goal cannot be missed.  What arrives is checked before it
+announcement of its goal cannot be missed.  The announcement comes with the
+goal's first sample, which a paused or starved plant can delay for as long as it
+stands still; the goal can start until then, so :meth:`StageClient.request_move`
+waits for it up to its own ``announcement_timeout`` (and stops early on a result
+for the request's tag: the goal ended before it started).  An announcement that
+comes later still arrives on the latched topic: :meth:`StageClient.wait_result`
+with the request's ``tag`` follows it.  What arrives is checked before it
 is believed: a message that is not a JSON object of the expected shape is
 dropped and listed in :attr:`StageClient.rejected`, and so is an announcement
 or result sent while anyone but the controller publishes on its topic, or a
@@ -59,6 +65,8 @@ class MoveAnswer:
     accepted: bool
     goal_id: int | None
     reason: str
+    #: the request's goal_tag (the goal's name until its announcement gives the id)
+    tag: str = ""
 
 
 def _number(value) -> bool:
@@ -158,8 +166,15 @@ class StageClient:
         finally:
             self.node.destroy_subscription(subscription)
 
-    def request_move(self, target: float, timeout: float = 10.0, **settings) -> MoveAnswer:
-        """Ask for a move to ``target`` (m) with optional settings (strategy, alpha, gains...)."""
+    def request_move(self, target: float, timeout: float = 10.0,
+                     announcement_timeout: float | None = None, **settings) -> MoveAnswer:
+        """Ask for a move to ``target`` (m) with optional settings (strategy, alpha, gains...).
+
+        ``timeout`` (wall s) bounds reaching the controller and its answer;
+        ``announcement_timeout`` (wall s, default ``timeout``) the wait for the accepted
+        goal's announcement, which comes with its first sample.  An answer without a goal
+        id (no announcement in time) keeps the ``tag``: :meth:`wait_result` still follows
+        the goal by it."""
         tag = f"{self.node.get_name()}-{uuid.uuid4().hex[:12]}"
         values = {"setpoint": target, "goal_tag": tag, **settings}
         for name, value in values.items():
@@ -178,25 +193,43 @@ class StageClient:
             return MoveAnswer(False, None, f"no answer within {timeout:g} s")
         result = future.result().result
         if not result.successful:
-            return MoveAnswer(False, None, result.reason)
-        if not self.spin_until(lambda: tag in self.goals, timeout):
-            return MoveAnswer(True, None, "accepted, but no move/goal announcement arrived")
+            return MoveAnswer(False, None, result.reason, tag)
+        wait = timeout if announcement_timeout is None else announcement_timeout
+        if not self.spin_until(lambda: self.goal_of(tag) is not None, wait):
+            return MoveAnswer(True, None, f"accepted, but no move/goal announcement within {wait:g} s "
+                              "(a goal is announced with its first sample)", tag)
+        if tag not in self.goals:
+            ended = self.results[self.goal_of(tag)]
+            return MoveAnswer(True, ended["goal_id"], f"accepted goal {ended['goal_id']}, which ended "
+                              f"before it started: {ended['code']} ({ended['message']})", tag)
         goal_id = self.goals[tag]["goal_id"]
         said = self.goals[tag].get("warnings")
         warnings = "".join(f"; warning: {text}" for text in (said if isinstance(said, list) else [])
                            if isinstance(text, str))
-        return MoveAnswer(True, goal_id, f"accepted goal {goal_id}{warnings}")
+        return MoveAnswer(True, goal_id, f"accepted goal {goal_id}{warnings}", tag)
 
-    def wait_result(self, goal_id: int, timeout: float, on_feedback=None) -> dict | None:
-        """The believed result of ``goal_id`` (``None`` on timeout, wall seconds).
+    def goal_of(self, tag: str) -> int | None:
+        """The goal id of the request tagged ``tag``: from its announcement, or from a result
+        carrying the tag (a goal that ended before it started is never announced)."""
+        if tag in self.goals:
+            return self.goals[tag]["goal_id"]
+        return next((goal_id for goal_id, result in self.results.items() if result["tag"] == tag),
+                    None)
+
+    def wait_result(self, goal_id: int | None, timeout: float, on_feedback=None,
+                    tag: str = "") -> dict | None:
+        """The believed result of ``goal_id`` (``None`` on timeout, wall seconds); with
+        ``goal_id`` None, of the goal of ``tag`` (whose announcement may still come).
 
         A goal in :attr:`conflicts` got two different results: trust neither."""
+        def goal() -> int | None:
+            return goal_id if goal_id is not None else self.goal_of(tag) if tag else None
         self._feedback_callback = on_feedback
         try:
-            self.spin_until(lambda: goal_id in self.results, timeout)
+            self.spin_until(lambda: goal() in self.results, timeout)
         finally:
             self._feedback_callback = None
-        return self.results.get(goal_id)
+        return self.results.get(goal())
 
     def cancel(self, timeout: float = 10.0) -> tuple[bool, str]:
         """Cancel the running move (or clear a fault)."""
