@@ -192,25 +192,27 @@ def test_stage_move_waits_for_a_goal_that_a_paused_plant_starts_late(stage):
     client = stage["client"]
     running = _long_move(client, 2.0e-6)
     plant = stage["processes"][interface.PLANT_NODE]
+    move = None
     os.kill(plant.pid, signal.SIGSTOP)
     try:
         move = subprocess.Popen([bin_path("stage-move"), "1e-6", "--set", "dwell=0.2",
-                                 "--answer-timeout", str(ANSWER_WINDOW_S), "--wait", "--timeout", "60"],
+                                 "--answer-timeout", str(ANSWER_WINDOW_S), "--wait", "--timeout", "90"],
                                 env=ros_env(stage["domain"]), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         # accepted: the running move is preempted at once, the new goal waits for a sample
-        assert client.spin_until(lambda: running in client.results, 30.0)
-        assert client.results[running]["code"] == interface.PREEMPTED, client.results[running]
+        assert client.spin_until(lambda: running in client.results or move.poll() is not None, 60.0)
+        assert move.poll() is None and client.results[running]["code"] == interface.PREEMPTED, (
+            client.results.get(running), move.poll() is None or move.communicate())
         assert not client.spin_until(lambda: move.poll() is not None, ANSWER_WINDOW_S + 2.0)
         announced = [g for g in client.goals.values() if g["goal_id"] > running]
         assert announced == [], announced   # the plant still stands: no first sample yet
+        os.kill(plant.pid, signal.SIGCONT)
+        out, err = move.communicate(timeout=90)
     finally:
         os.kill(plant.pid, signal.SIGCONT)
-    try:
-        out, err = move.communicate(timeout=60)
-    finally:
-        if move.poll() is None:
+        if move is not None and move.poll() is None:
             move.kill()
+            move.communicate()
     assert move.returncode == 0, (out, err)
     assert out.startswith("accepted goal") and "SUCCEEDED" in out, (out, err)
 

@@ -15,8 +15,6 @@ extreme gains never command more than the ceiling).
 """
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import subprocess
 
@@ -308,3 +306,70 @@ def test_extreme_gains_never_command_more_than_the_ceiling(stage):
     assert seen["commands"][commands:] and max(map(abs, seen["commands"][commands:])) <= limit
     assert max(map(abs, seen["applied"][applied:])) <= limit
     client.cancel()
+
+
+# -- setup cross-checks (issue 22.8) ---------------------------------------------------------------
+def _document(plant: dict, controller: dict, encoder: dict | None = None) -> dict:
+    document = {"/**/plant": {"ros__parameters": plant},
+                "/**/controller": {"ros__parameters": controller}}
+    if encoder is not None:
+        document["/**/carriage_encoder"] = {"ros__parameters": encoder}
+    return document
+
+
+def test_a_setup_whose_plant_and_controller_disagree_is_named_with_both_values():
+    from stage_control.nodes.setup_check import file_problem
+    assert file_problem(_document({"preset": "nano_stage"}, {"preset": "nano_stage"})) == ""
+    # the preset's sample time is the default of both
+    assert file_problem(_document({}, {"sample_time": 1e-3})) == ""
+    assert file_problem(_document({"sample_time": 2e-3}, {})) == (
+        "controller sample_time 0.001 s does not match plant sample_time 0.002 s")
+    assert file_problem(_document({"mode": "lockstep"}, {"mode": "realtime"})) == (
+        "controller mode 'realtime' does not match plant mode 'lockstep'")
+    assert file_problem(_document({"preset": "nano_stage_fig38"}, {"preset": "nano_stage_fig38"},
+                                  {"preset": "nano_stage"})) == (
+        "carriage_encoder preset 'nano_stage' does not match plant preset 'nano_stage_fig38'")
+    # a /** section applies to every node, a node's own section overrides it
+    shared = {"/**": {"ros__parameters": {"sample_time": 2e-3}},
+              **_document({}, {"sample_time": 1e-3})}
+    assert "controller sample_time 0.001" in file_problem(shared)
+    assert file_problem({"/**/controller": {"ros__parameters": {"mode": "realtime"}}}) == ""  # bridge
+
+
+def test_stage_bringup_refuses_a_mismatched_setup_before_it_starts_anything(tmp_path):
+    setup = tmp_path / "mismatch.yaml"
+    setup.write_text("/**/plant:\n  ros__parameters:\n    sample_time: 0.002\n"
+                     "/**/controller:\n  ros__parameters:\n    mode: lockstep\n")
+    run = subprocess.run([bin_path("stage-bringup"), str(setup), "--no-record"],
+                         env=ros_env(fresh_domain()), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, (run.stdout, run.stderr)
+    lines = run.stderr.strip().splitlines()
+    assert lines == [f"stage-bringup: {setup}: controller sample_time 0.001 s does not match plant "
+                     "sample_time 0.002 s"], run.stderr
+    assert "up in" not in run.stdout
+
+
+def test_a_controller_started_by_hand_refuses_moves_on_a_plant_of_another_setup(stage):
+    from stage_control.nodes import bringup
+    from stage_control.nodes.client import StageClient
+    from ros_helpers import start
+    params = bringup.resolve_config("nano_stage")
+    targets = dict(bringup.NODES)
+    processes = [start(bringup.node_command(targets[name], "/mismatch", params, extra), stage["domain"])
+                 for name, extra in ((interface.PLANT_NODE, ["-p", "sample_time:=0.002"]),
+                                     (interface.CONTROLLER_NODE, []))]
+    try:
+        client = StageClient(stage["probe"].node, namespace="/mismatch", executor=stage["probe"].executor)
+        assert client.wait_for_server(60.0), "the hand-started controller did not come up"
+        reason = ""
+        for _ in range(20):   # until the plant's latched run_config has reached the controller
+            reason = client.request_move(1e-6).reason
+            if "does not match" in reason:
+                break
+            client.cancel()
+            stage["probe"].spin_until(lambda: False, 0.5)
+        assert reason == ("refused: controller sample_time 0.001 s does not match plant sample_time "
+                          "0.002 s; start plant and controller with one setup"), reason
+    finally:
+        for process in processes:
+            stop(process)

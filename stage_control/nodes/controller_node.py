@@ -42,7 +42,8 @@ import time as wall
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.qos import qos_profile_parameters
+from rclpy.qos import (
+    DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_parameters)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -107,6 +108,10 @@ MOVE_SETTINGS = tuple(MOVE_RANGES) + ("reference",) + tuple(
 REQUEST_ONLY = ("goal_tag", "experiment")
 #: longest goal_tag (characters)
 MAX_TAG_LENGTH = 256
+#: the run_config reader: latched, deep enough for one message of every node of the stage
+RUN_CONFIG_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: a lockstep reading this many samples past the last one is taken as forged and dropped
 MAX_SAMPLE_JUMP = 1000
 #: a realtime reading stamped this far past the node's clock is dropped (s)
@@ -214,8 +219,10 @@ class ControllerNode(StageNode):
             self._on_cancel, "cancel", answer=_refuse_trigger), qos_profile=qos_profile_parameters)
         #: why this controller and the plant it finds disagree (setup_check), or an empty string
         self.setup_mismatch = ""
+        # every node latches its run_config on the one topic: a reader of depth 1 (the
+        # latched QoS) keeps only the last of them, often its own, so this one keeps 10
         self.create_subscription(String, interface.RUN_CONFIG, self.guard(
-            self._on_run_config, "run_config"), interface.latched_qos())
+            self._on_run_config, "run_config"), RUN_CONFIG_QOS, raw=True)
         self.add_pre_set_parameters_callback(self._take_move_settings)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._config_publisher = publish_run_config(self)
@@ -737,9 +744,9 @@ class ControllerNode(StageNode):
             if self.goal is not None:
                 self._finish(interface.FAULT, self.faulted)
 
-    def _on_run_config(self, message: String) -> None:
+    def _on_run_config(self, raw: bytes) -> None:
         """The plant's run_config: does it run with this controller's preset, mode, sample time?"""
-        payload = json.loads(message.data)
+        payload = json.loads(cdr.string_data(raw))
         plant = f"{self.get_namespace().rstrip('/')}/{interface.PLANT_NODE}"
         if not isinstance(payload, dict) or payload.get("node") != plant:
             return
