@@ -7,8 +7,12 @@ random moves one after the other through ``StageClient`` (random step of
 [0.8, 1], ``goal_timeout`` 10 s of stage time) and waits for each result.  At
 the end the stage is stopped (SIGINT) and every bag is opened with the rosbags
 reader; a bag is readable when it opens, holds its goal message and at least
-one ``true_state``.  The recorder's resident memory (VmRSS) is sampled after
-each move: ``rss_growth_mb`` is the growth from the first to the last move.
+one ``true_state``.  The resident memory (VmRSS) of every process of the
+bring-up is sampled after each move, by node (``--no-compose``: one process per
+node; composed, the loop's nodes share ``stage_container``): the report gives each
+one's RSS after the first and the last move and its growth over the second half
+of the moves, after the warm-up.  ``rss_growth_mb`` is the recorder's growth from
+the first to the last move.
 
 With ``--mix`` the moves are long ones of every strategy that integrates, as a
 user mixes them: a random step of 1-10 mm up or down inside the travel, on the
@@ -17,7 +21,8 @@ PID, damped reset or switched in random order, each with the preset's gains and
 ``goal_timeout`` 120 s of stage time (the preset's run length).
 
 Last line: ``moves= succeeded= bags_readable= rss_growth_mb=`` (plus the RSS
-after the first move and the wall time, for the record).
+after the first move and the wall time, for the record); before it one line per
+process: ``rss <node>: first= last= last_half_growth= MB``.
 """
 from __future__ import annotations
 
@@ -68,14 +73,26 @@ def _preset_gains(strategy: str) -> dict:
 
 
 def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:   # the process has just ended
+        return float("nan")
+    for line in status.splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
 
 
-def _recorder_pid(bringup_pid: int) -> int | None:
-    """The process the recorder runs in: its own, or the stage container it is composed into."""
+#: what names a bring-up's child process: a piece of its command line -> the node(s) in it
+PROCESS_NAMES = (("stage_control.nodes.container", "stage_container"),
+                 ("recorder_node", "recorder"), ("controller_node", "controller"),
+                 ("plant_node", "plant"), ("motor_main", "motor_encoder"),
+                 ("carriage_main", "carriage_encoder"))
+
+
+def _node_pids(bringup_pid: int) -> dict[str, int]:
+    """The bring-up's child processes by the node (or container) each runs."""
+    found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -84,9 +101,17 @@ def _recorder_pid(bringup_pid: int) -> int | None:
             command = (entry / "cmdline").read_bytes().decode(errors="replace")
         except OSError:
             continue
-        if parent == bringup_pid and ("recorder_node" in command or "stage_control.nodes.container" in command):
-            return int(entry.name)
-    return None
+        if parent == bringup_pid:
+            name = next((node for piece, node in PROCESS_NAMES if piece in command), None)
+            if name is not None:
+                found[name] = int(entry.name)
+    return found
+
+
+def _recorder_pid(bringup_pid: int) -> int | None:
+    """The process the recorder runs in: its own, or the stage container it is composed into."""
+    pids = _node_pids(bringup_pid)
+    return pids.get("recorder", pids.get("stage_container"))
 
 
 def _bag_readable(bag: Path) -> bool:
@@ -107,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: random)")
     parser.add_argument("--mix", action="store_true",
                         help="1-10 mm moves of pid, reset_pid, damped_reset and switched (see above)")
+    parser.add_argument("--no-compose", action="store_true", help="one process per node")
     args = parser.parse_args(argv)
     if args.moves < 1:
         parser.error(f"--moves {args.moves}: must be >= 1")
@@ -117,14 +143,16 @@ def main(argv: list[str] | None = None) -> int:
     env.pop("ROS_LOCALHOST_ONLY", None)
     os.environ.update(env)
     bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), "nano_stage",
-                                "--record-dir", args.record_dir], env=env, start_new_session=True)
+                                "--record-dir", args.record_dir]
+                               + (["--no-compose"] if args.no_compose else []),
+                               env=env, start_new_session=True)
     import rclpy
     from stage_control.nodes.client import StageClient
     rclpy.init(args=["--ros-args"])
     node = rclpy.create_node("soak_client")
     client = StageClient(node)
     started = time.monotonic()
-    succeeded, rss = 0, []
+    succeeded, rss, per_node = 0, [], []
     low, high = PRESETS["nano_stage"].travel
     position = PRESETS["nano_stage"].start
     mixed = mix_moves(args.seed, args.moves, position, (low, high)) if args.mix else []
@@ -152,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             position = target
             recorder = _recorder_pid(bringup.pid)
             rss.append(_rss_mb(recorder) if recorder else float("nan"))
+            per_node.append({name: _rss_mb(pid) for name, pid in _node_pids(bringup.pid).items()})
             print(f"move {move + 1}: {strategy} target {target:.9f} m -> {code}; "
                   f"recorder RSS {rss[-1]:.1f} MB", flush=True)
     finally:
@@ -161,6 +190,11 @@ def main(argv: list[str] | None = None) -> int:
     bags = sorted(p for p in Path(args.record_dir).iterdir() if not p.name.startswith("."))
     readable = sum(_bag_readable(bag) for bag in bags)
     print(f"bags: {len(bags)} in {args.record_dir}/, wall time {time.monotonic() - started:.1f} s")
+    half = per_node[len(per_node) // 2] if per_node else {}
+    for name in sorted(per_node[-1] if per_node else {}):
+        first, last = per_node[0].get(name, float("nan")), per_node[-1][name]
+        print(f"rss {name}: first={first:.1f} last={last:.1f} "
+              f"last_half_growth={last - half.get(name, float('nan')):.1f} MB")
     print(f"moves={args.moves} succeeded={succeeded} bags_readable={readable} "
           f"rss_growth_mb={rss[-1] - rss[0]:.1f} rss_first_mb={rss[0]:.1f} bags={len(bags)}")
     return 0

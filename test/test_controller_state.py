@@ -373,3 +373,39 @@ def test_a_controller_started_by_hand_refuses_moves_on_a_plant_of_another_setup(
     finally:
         for process in processes:
             stop(process)
+
+
+def test_a_burst_of_parameter_requests_is_answered_and_counted(stage):
+    """Issue 22.10: every request of a burst is answered, and /diagnostics counts them, so a
+    caller can tell answers lost in its own queue (depth 10 by default) from requests lost."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.qos import qos_profile_parameters
+    probe, burst = stage["probe"], 300
+    counted = {}
+
+    def on_diagnostics(message):
+        for status in message.status:
+            if status.name == f"{NS}/{interface.CONTROLLER_NODE}":
+                counted.update({kv.key: int(kv.value) for kv in status.values
+                                if kv.key.startswith("answered_")})
+
+    subscription = probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS,
+                                                  on_diagnostics, 10)
+    client = probe.node.create_client(SetParameters, f"{NS}/controller/set_parameters",
+                                      qos_profile=qos_profile_parameters)
+    try:
+        assert probe.spin_until(lambda: client.service_is_ready() and counted, 30.0)
+        before = counted.get("answered_set_parameters", 0)
+        value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=PRESET.dwell)
+        request = SetParameters.Request(parameters=[Parameter(name="dwell", value=value)])
+        futures = [client.call_async(request) for _ in range(burst)]
+        assert probe.spin_until(lambda: all(f.done() for f in futures), 60.0), \
+            sum(f.done() for f in futures)
+        assert all(f.result().results[0].successful for f in futures)
+        assert probe.spin_until(lambda: counted["answered_set_parameters"] >= before + burst, 10.0)
+        assert counted["answered_set_parameters"] == before + burst, (before, counted)
+    finally:
+        probe.node.destroy_client(client)
+        probe.node.destroy_subscription(subscription)
