@@ -173,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                 target = min(max(position + step, low + END_MARGIN_M), high - END_MARGIN_M)
                 answer = client.request_move(target, strategy=strategy,
                                              alpha=rng.uniform(0.8, 1.0), goal_timeout=10.0)
-            result = client.wait_result(answer.goal_id, 600.0 if args.mix else 120.0) if answer.goal_id else None
+            result = (client.wait_result(answer.goal_id, 600.0 if args.mix else 120.0, tag=answer.tag)
+                      if answer.accepted else None)
             code = result["code"] if result else (
                 "NO RESULT" if answer.accepted else f"REFUSED ({answer.reason})")
             succeeded += code == interface.SUCCEEDED

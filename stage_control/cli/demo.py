@@ -60,7 +60,7 @@ def run_one(strategy: str, alpha: float | None, bags: Path, timeout: float, hold
                 print(f"  refused: {answer.reason}")
                 return None
             started = time.monotonic()
-            result = session.client.wait_result(answer.goal_id, timeout * 20.0 + 60.0)
+            result = session.client.wait_result(answer.goal_id, timeout * 20.0 + 60.0, tag=answer.tag)
             if result is not None:
                 # the controller watches the band, and a lockstep clock runs, to the goal's timeout
                 session.run_to(result["start_time_s"] + min(hold, timeout) - HOLD_TOLERANCE_S,

@@ -244,7 +244,7 @@ def run_experiments(args, folder: Path) -> None:
             answer = client.request_move(request.pop("target"), **request)
             if not answer.accepted:
                 raise AnalysisError(f"--run: experiment refused: {answer.reason}")
-            result = client.wait_result(answer.goal_id, args.run_timeout)
+            result = client.wait_result(answer.goal_id, args.run_timeout, tag=answer.tag)
             if result is None or result.get("code") != interface.SUCCEEDED:
                 raise AnalysisError(f"--run: experiment goal {answer.goal_id} ended with {result}")
     finally:
