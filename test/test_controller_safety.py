@@ -132,9 +132,13 @@ def stage():
     container = start_composed(domain, extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
     probe = RosProbe(domain, "safety_probe")
     node, qos = probe.node, interface.stream_qos()
-    seen = {"commands": [], "states": [], "diagnostics": [], "goals": []}
-    node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}",
-                             lambda m: seen["commands"].append(m.wrench.force.x), qos)
+    seen = {"commands": [], "command_times": [], "states": [], "diagnostics": [], "goals": []}
+
+    def on_command(message):
+        seen["commands"].append(message.wrench.force.x)
+        seen["command_times"].append(message.header.stamp.sec + message.header.stamp.nanosec * 1e-9)
+
+    node.create_subscription(WrenchStamped, f"{NS}/{interface.COMMAND}", on_command, qos)
     node.create_subscription(Float64MultiArray, f"{NS}/{interface.CONTROLLER_STATE}",
                              lambda m: seen["states"].append(list(m.data)), qos)
     node.create_subscription(String, f"{NS}/{interface.GOAL}",
@@ -260,7 +264,8 @@ def test_describe_shows_the_ranges(stage):
     ranges = {d.name: (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value)
               for d in answer.descriptors}
     assert ranges == {"kp": (0.0, 1e12), "band": (1e-12, 1e-3), "goal_timeout": (1e-3, 3600.0),
-                      "output_limit": (0.0, 1e9), "saturation_timeout": (1e-3, 3600.0)}
+                      "output_limit": (0.0, PRESETS["nano_stage"].force_limit),   # the ceiling
+                      "saturation_timeout": (1e-3, 3600.0)}
 
 
 def test_a_pending_goal_keeps_its_settings_and_move_goal_announces_what_runs(stage):
@@ -326,7 +331,9 @@ def test_saturation_longer_than_the_timeout_is_a_fault_with_zero_newton(stage):
     duration = result["end_time_s"] - result["start_time_s"]
     assert SATURATION_TIMEOUT < duration <= SATURATION_TIMEOUT + 2.5e-3  # + the sample it is seen
     _faulted_state_and_zero_force(stage, states, commands)
-    forces = seen["commands"][commands:]
+    # the goal's own commands: the last ones of the move before may arrive after the snapshot
+    forces = [f for f, t in zip(seen["commands"][commands:], seen["command_times"][commands:])
+              if t >= result["start_time_s"] - 1e-9]
     assert max(abs(f) for f in forces) == 5.0 and all(math.isfinite(f) for f in forces)
     _diagnostics_error(stage, "saturated")
     _clear_fault(stage, "saturated")
