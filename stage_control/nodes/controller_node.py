@@ -20,10 +20,15 @@ Every request crosses one gate, :meth:`ControllerNode._refusal`: controller
 fields against their ranges (``controllers/config.py``), move settings against
 :data:`MOVE_RANGES`, the setpoint against the travel.  Every incoming reading is
 checked (shape, stamp) before use; a malformed one is dropped and counted on
-``/diagnostics``.  After the control law, :mod:`stage_control.safety` decides
-whether the loop diverged (non-finite state, outside the travel, saturated too
-long); a divergence or a non-finite command is a fault: 0 N from that sample
-on, the goal ends ``FAULT``, ``controller/state`` shows the phase ``faulted``.
+``/diagnostics``.  The strategy runs behind
+:class:`stage_control.safety.GuardedController`, which decides whether the loop
+diverged (non-finite state, outside the travel, saturated too long); a divergence
+or a non-finite command is a fault: 0 N from that sample on, every state of the
+controller reset, the goal ends ``FAULT``, ``controller/state`` shows the phase
+``faulted``.  ``force_limit`` (read-only, the preset's actuator ceiling) bounds
+``output_limit``, so no request can command more.  The plant's latched
+``run_config`` is checked against this node's preset, mode and sample time
+(:mod:`stage_control.nodes.setup_check`); while they disagree, moves are refused.
 
 In lockstep the node answers the plant only while a move runs, so simulated
 time stands still between moves.  In realtime it controls on every sample and
