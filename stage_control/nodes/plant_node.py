@@ -27,9 +27,6 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   because it knows of no running move.
 * Travel: hard end-stops at ``travel_min``/``travel_max`` (:mod:`stage_sim.travel`),
   in both modes; every hit is counted and reported.
-* Force: the actuator saturates at ``force_limit`` (the preset's ceiling): a
-  command beyond it is applied at the ceiling, and every sample that needed it is
-  counted (``force_limited_samples``); the controller never commands more.
 * ``realtime``: a tick every Ts of wall time (``tick_source``: a thread with
   absolute monotonic deadlines that hands the tick to the executor, or an rclpy
   timer) advances one sample with the latest command held (zero-order hold).
@@ -130,10 +127,6 @@ class PlantNode(StageNode):
         if not self.travel[0] < self.travel[1] or not self.travel[0] <= initial <= self.travel[1]:
             raise ValueError(f"travel_min={self.travel[0]!r}, travel_max={self.travel[1]!r}: need "
                              f"travel_min < travel_max with initial_position={initial!r} between")
-        self.force_limit = declare(
-            self, "force_limit", float(preset.force_limit), "the actuator's force ceiling (N), "
-            "from the preset (stage_sim/presets.py, sources['force_limit'])", low=1e-9, high=1e9,
-            read_only=True)
         self.plant = self._plant_from_parameters(preset.plant)
         self.stepper = MoreauStepper(self.plant, self.sample_time / substeps)
         self.substeps = substeps
@@ -147,7 +140,6 @@ class PlantNode(StageNode):
         self.stale_commands = 0
         self.idle_commands = 0
         self.end_stop_hits = 0
-        self.force_limited_samples = 0
         self.recorder_timeouts = 0
         self.moves = MoveGate(self.sample_time)  # lockstep: which samples take commands
         self._idle_refusals: tuple[int, float, float] | None = None  # (sample, first, last wall s)
@@ -373,10 +365,8 @@ class PlantNode(StageNode):
             self._publish_state()
 
     def _advance(self, force: float) -> None:
-        limited = min(max(force, -self.force_limit), self.force_limit)
-        self.force_limited_samples += limited != force
-        self.force = limited
-        self.stepper.advance(limited, self.substeps)
+        self.force = force
+        self.stepper.advance(force, self.substeps)
         self._stop_at_travel_ends()
         self.sample += 1
         self._progress_wall = wall_time.monotonic()
@@ -531,7 +521,6 @@ class PlantNode(StageNode):
             level = DiagnosticStatus.WARN
         values = [("sample", self.sample), ("missed_commands", self.missed_commands),
                   ("stale_commands", self.stale_commands), ("idle_commands", self.idle_commands),
-                  ("force_limited_samples", self.force_limited_samples),
                   ("end_stop_hits", self.end_stop_hits), ("recorder_timeouts", self.recorder_timeouts)]
         if self.mode == "realtime":
             watchdog_active = self._silent_ticks >= self.command_timeout_samples
