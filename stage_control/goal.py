@@ -21,6 +21,7 @@ announced.
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass, field
 
 from stage_control import interface
@@ -43,9 +44,11 @@ class MoveGoal:
     sample_time: float
     controller: dict = field(default_factory=dict)
     tag: str = ""
-    times: list = field(default_factory=list)
-    measured: list = field(default_factory=list)
-    forces: list = field(default_factory=list)
+    # the goal's samples (s, m, N) as packed doubles: 24 B per sample, where lists of floats
+    # take 96 B that the allocator keeps after the goal (a 120 s goal at 1 kHz: 2.9 MB, not 11.5)
+    times: array = field(default_factory=lambda: array("d"))
+    measured: array = field(default_factory=lambda: array("d"))
+    forces: array = field(default_factory=lambda: array("d"))
     resets: int = 0
     switches: int = 0
     phase: str = "moving"

@@ -24,6 +24,7 @@ import pytest
 from bridge_helpers import Emulator, free_udp_port
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import interface
+from stage_sim.presets import PRESETS
 
 # a namespace of this run only: the ROS domains of this machine's parallel test runs can
 # coincide, and a move request must reach this test's controller and no other
@@ -32,6 +33,7 @@ BRIDGE = f"{NS}/hardware_bridge"
 STALE_TIMEOUT = 3.0  # s; generous: at load averages above 10 the nodes here stall for over 1 s
 COMMON = ["-p", "preset:=nano_stage", "-p", "use_sim_time:=false"]
 I, G_M, K_T = 0.5e-3 / (2 * math.pi), 1.0, 0.0235  # the documented defaults (msg_docs/bridge.md)
+FORCE_LIMIT = PRESETS["nano_stage"].force_limit   # N, the bridge's default ceiling
 
 
 def _node(executable: str, domain: int, *params: str):
@@ -156,7 +158,8 @@ def test_bad_datagrams_are_counted_by_kind_and_dropped_and_commands_answer_the_n
         assert [(a.session, a.sequence, a.mode) for a in answers] == [(77, 13, 1)] * 3
         assert answers[0].value == pytest.approx(12.5 * I / (G_M * K_T), rel=1e-12)
         assert answers[1].value == 0.0          # non-finite force: the safe 0 V
-        assert answers[2].value == -10.0        # clamped to the voltage range
+        # clamped to the stage's force ceiling (188.5 N = 0.64 V), inside the +-10 V range
+        assert answers[2].value == pytest.approx(-FORCE_LIMIT * I / (G_M * K_T), rel=1e-12)
         values = watcher.values_after(time.monotonic(), lambda v: v["commands_sent"] == "3")
         assert int(values["commands_non_finite"]) == 1 and int(values["commands_clamped"]) == 1
         # a command stamped with a sample's stamp answers that sample; 11 never arrived
