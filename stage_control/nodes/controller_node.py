@@ -62,10 +62,10 @@ from stage_control.controllers.config import (
 from stage_control.controllers.switched import SwitchedController
 from stage_control.goal import MoveGoal
 from stage_control.identification import experiment as experiments
+from stage_control.nodes import setup_check
 from stage_control.nodes.base import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node)
 from stage_control.nodes.loop_stats import LoopStatistics, silence_fault
-from stage_control.nodes import setup_check
 from stage_control.nodes.node_health import diagnostic_array
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.safety import GuardedController, SafetyLimits
