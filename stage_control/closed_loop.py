@@ -48,7 +48,7 @@ from stage_sim import friction, kernel as stage_kernel
 from stage_sim.encoder import noise_sequence
 from stage_sim.compiled import drop_stale_caches, entry_point, kernel_piece
 from stage_sim.kernel import (
-    CONTACTS, FRICTION, INTERIOR, POSITION, VELOCITY, PlantArrays, advance_plant, encoder_count)
+    CONTACTS, FRICTION, POSITION, VELOCITY, PlantArrays, advance_plant, encoder_count, initial_plant_state)
 from stage_sim.presets import Preset
 
 # the lane loop inlines the compiled pieces of these files: recompile when one changes
@@ -158,9 +158,8 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     load_row = lane if load_noise.shape[0] > 1 else lane - lane     # one row per lane or one shared
     motor_row = lane if motor_noise.shape[0] > 1 else lane - lane
 
-    state = (initial_positions[lane, 0], initial_positions[lane, dof - 1] if dof == 2 else 0.0,
-             initial_velocities[lane, 0], initial_velocities[lane, dof - 1] if dof == 2 else 0.0,
-             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(INTERIOR), float(INTERIOR))
+    state = initial_plant_state(initial_positions[lane, 0], initial_positions[lane, dof - 1] if dof == 2 else 0.0,
+                                initial_velocities[lane, 0], initial_velocities[lane, dof - 1] if dof == 2 else 0.0)
     integral = initial_integral[lane]
     load_history = np.empty(window + 1)
     motor_history = np.empty(window + 1)

@@ -21,6 +21,17 @@ for, each off by default:
   asperity stiffness ``k_a`` (and damping ``c_a``) until the spring force
   reaches the static level, then it slides.  A controller reset then moves the
   stuck mass by about ``delta_u / k_a``: the elastic jump of Fig. 3.10.
+* Maxwell-slip presliding (``presliding_elements = N >= 1``, Fig. 2.11 with
+  many asperities): ``N`` elasto-plastic elements in parallel, each a spring
+  ``k_a / N`` (damper ``c_a / N``) in series with a Coulomb slider.  Element
+  ``i = 1..N`` breaks at ``i`` times the deflection of the first, so its share
+  of the level is ``f_i = 2 i / (N (N + 1))`` (a uniform distribution of break
+  displacements, whose virgin curve is the parabola of an Iwan model; the
+  sum of the shares is the level).  The stiffness falls as elements break, so a
+  reversal of the force by ``delta_u`` moves the contact by ``2 x(delta_u / 2)``
+  (Masing's rule): more than in proportion to the reset.  ``presliding_scatter``
+  lets the shares vary with the position of the junction (:func:`element_shares`),
+  while their sum, the macroscopic level, does not.
 
 The viscous term ``gamma . v`` is linear; the integrator folds it into the
 plant's damping matrix.  The set-valued part and the Stribeck drop are handled
@@ -51,6 +62,12 @@ class FrictionLaw:
     in N/m switches on the micro-slip law with damping ``asperity_damping``
     (N s/m).
 
+    ``presliding_elements`` of ``N >= 1`` (with ``asperity_stiffness`` set)
+    splits the contact into ``N`` Maxwell-slip elements of total stiffness
+    ``asperity_stiffness`` and total damping ``asperity_damping``;
+    ``presliding_scatter`` (relative, in [0, 1)) is how much each element's
+    share of the level varies with the junction's position (0: fixed shares).
+
     Position dependence (App. D): ``ripple_amplitude`` (relative) with period
     ``ripple_period`` (m; the default 0.5 mm is one spindle turn, App. D.1) and
     ``ripple_phase`` (rad, the spindle orientation); ``roughness_amplitude``
@@ -76,9 +93,11 @@ class FrictionLaw:
     roughness_wavelength_max: float = 2.0e-7
     roughness_harmonics: int = 8
     roughness_seed: int = 0
+    presliding_elements: int = 0
+    presliding_scatter: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("roughness_harmonics", "roughness_seed"):
+        for name in ("roughness_harmonics", "roughness_seed", "presliding_elements"):
             value = getattr(self, name)
             if isinstance(value, float) and value.is_integer():
                 object.__setattr__(self, name, int(value))   # as given by a (double) ROS parameter
@@ -121,6 +140,15 @@ class FrictionLaw:
                        f"[1, {ROUGHNESS_MAX_HARMONICS}]")
         if not (isinstance(self.roughness_seed, int) and 0 <= self.roughness_seed < 2 ** 53):
             out.append(f"roughness_seed={self.roughness_seed!r}: must be an integer in [0, 2**53)")
+        if not (isinstance(self.presliding_elements, int) and 0 <= self.presliding_elements
+                <= PRESLIDING_MAX_ELEMENTS):
+            out.append(f"presliding_elements={self.presliding_elements!r}: must be an integer in "
+                       f"[0, {PRESLIDING_MAX_ELEMENTS}] (0: no Maxwell-slip elements)")
+        elif self.presliding_elements > 0 and self.asperity_stiffness is None:
+            out.append(f"presliding_elements={self.presliding_elements!r}: needs asperity_stiffness "
+                       "(the elements' total stiffness, N/m)")
+        if not (math.isfinite(self.presliding_scatter) and 0.0 <= self.presliding_scatter < 1.0):
+            out.append(f"presliding_scatter={self.presliding_scatter!r}: must be in [0, 1)")
         if self.asperity_stiffness is not None and not (
                 math.isfinite(self.asperity_stiffness) and self.asperity_stiffness > 0.0):
             out.append(f"asperity_stiffness={self.asperity_stiffness!r}: must be > 0 N/m or None")
@@ -139,6 +167,11 @@ class FrictionLaw:
                             float(self.roughness_seed), position)
 
     @property
+    def is_presliding(self) -> bool:
+        """True for a Maxwell-slip contact (``presliding_elements >= 1``)."""
+        return self.presliding_elements > 0
+
+    @property
     def is_position_dependent(self) -> bool:
         """True if the levels vary with position (a ripple or a roughness profile)."""
         return self.ripple_amplitude != 0.0 or self.roughness_amplitude != 0.0
@@ -155,6 +188,8 @@ def ripple_scale(amplitude: float, period: float, phase: float, position: float)
 
 #: most sines in a roughness profile
 ROUGHNESS_MAX_HARMONICS = 32
+#: most Maxwell-slip elements of one contact
+PRESLIDING_MAX_ELEMENTS = 8
 _GOLDEN = 0x9E3779B97F4A7C15
 
 
@@ -208,6 +243,41 @@ def level_scale(ripple_amplitude: float, ripple_period: float, ripple_phase: flo
 
 
 @kernel_piece
+def element_share(elements: float, scatter: float, wavelength_min: float, wavelength_max: float,
+                  harmonics: float, seed: float, period: float, phase: float, junction: float,
+                  element: int) -> float:
+    """Unnormalised share of element ``element`` (0-based) of ``elements`` in the contact's level.
+
+    ``f_i (1 + s r_i(junction))`` with ``f_i = 2 i / (N (N + 1))`` (``i = element + 1``)
+    and ``r_i`` the roughness profile of :func:`roughness` at amplitude 1 with
+    seed ``seed + 1 + element``: each asperity population has its own profile, so
+    how the level divides among the elements depends on where the junction
+    ``junction`` (m) sits.  :func:`element_shares` normalises them.
+    """
+    index = element + 1.0
+    base = 2.0 * index / (elements * (elements + 1.0))
+    if scatter == 0.0:
+        return base
+    return base * (1.0 + scatter * roughness(1.0, wavelength_min, wavelength_max, harmonics,
+                                             seed + 1.0 + element, period, phase, junction))
+
+
+def element_shares(law: FrictionLaw, junction: float) -> np.ndarray:
+    """The shares (summing to 1) of the law's level carried by its Maxwell-slip elements at ``junction`` (m)."""
+    if not law.is_presliding:
+        raise ValueError("element_shares: the law has no Maxwell-slip elements (presliding_elements = 0)")
+    raw = np.array([_element_share(float(law.presliding_elements), law.presliding_scatter,
+                                   law.roughness_wavelength_min, law.roughness_wavelength_max,
+                                   float(law.roughness_harmonics), float(law.roughness_seed),
+                                   law.ripple_period, law.ripple_phase, junction, i)
+                    for i in range(law.presliding_elements)])
+    total = 0.0
+    for value in raw:          # in the kernel's order, so that both give the same shares to the last bit
+        total += value
+    return raw / total
+
+
+@kernel_piece
 def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> float:
     """Friction level at sliding speed ``speed >= 0`` without the viscous part (3.2-3.3).
 
@@ -217,6 +287,7 @@ def sliding_level(static: float, coulomb: float, shape: float, speed: float) -> 
 
 
 _level_scale = python_twin(level_scale)
+_element_share = python_twin(element_share)
 _sliding_level = python_twin(sliding_level)
 
 

@@ -30,8 +30,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stage_sim.kernel import (
-    DEFLECTION, FRICTION, INTERIOR, POSITION, REGIME, STATE_SIZE, STUCK, VELOCITY, PlantArrays,
-    advance_plant_from_python)
+    DEFLECTION, FRICTION, INTERIOR, LEVEL_SCALE, POSITION, REGIME, STATE_SIZE, STUCK, VELOCITY,
+    PlantArrays, advance_plant_from_python, initial_plant_state_from_python)
 from stage_sim.plant import PlantModel
 
 
@@ -76,6 +76,8 @@ class MoreauStepper:
             raise ValueError(f"positions and velocities need {dof} entries")
         self.state = state
         self._regimes = [float(INTERIOR)] * 2
+        # the rest of the kernel's state (level scales, Maxwell-slip elements), kept between calls
+        self._rest = list(initial_plant_state_from_python(0.0, 0.0, 0.0, 0.0)[LEVEL_SCALE:])
         self.friction_forces = [0.0] * contacts
         self.stuck = [False] * contacts
 
@@ -92,6 +94,7 @@ class MoreauStepper:
         packed[FRICTION:FRICTION + contacts] = self.friction_forces
         packed[STUCK:STUCK + contacts] = [1.0 if s else 0.0 for s in self.stuck]
         packed[REGIME:REGIME + 2] = self._regimes
+        packed[LEVEL_SCALE:] = self._rest
         new = advance_plant_from_python(tuple(packed), float(force), int(steps), self._plant_vector)
         state.positions = list(new[POSITION:POSITION + dof])
         state.velocities = list(new[VELOCITY:VELOCITY + dof])
@@ -99,3 +102,4 @@ class MoreauStepper:
         self.friction_forces = list(new[FRICTION:FRICTION + contacts])
         self.stuck = [s != 0.0 for s in new[STUCK:STUCK + contacts]]
         self._regimes = list(new[REGIME:REGIME + 2])
+        self._rest = list(new[LEVEL_SCALE:])

@@ -9,9 +9,12 @@ one step of length ``h``:
 * :func:`free_velocity`: the trapezoidal rule for the linear part,
   ``S v_free = R v - h K q + h B u``, written with the precomputed rows of
   ``S^-1 R``, ``-h S^-1 K`` and ``h S^-1 B`` (:class:`PlantArrays`);
-* :func:`contact_bounds`: the force interval ``[-lower, upper]`` of one contact
-  over the step, from the Stribeck law (3.2-3.3) and the position-dependent
-  scale (ripple and roughness, App. D) at the start of the step;
+* :func:`contact_scale` and :func:`contact_bounds`: the force interval
+  ``[-lower, upper]`` of one contact over the step, from the Stribeck law
+  (3.2-3.3) and the position-dependent scale (ripple and roughness, App. D) at
+  the start of the step; the scale is kept in the state with the position it
+  belongs to and recomputed only when the contact has moved, so a stuck
+  contact (the most of a settling run) costs no more than a smooth one;
 * :func:`solve_one_contact` / :func:`solve_two_contacts`: the implicit friction
   impulse at velocity level, ``w = w0 - h G F`` with ``G = W^T S^-1 W``, for
   rigid Coulomb (stick is ``w = 0``) or micro-slip contacts
@@ -32,14 +35,15 @@ import numpy as np
 
 from stage_sim import friction
 from stage_sim.compiled import drop_stale_caches, kernel_piece, python_twin
-from stage_sim.friction import level_scale, sliding_level
+from stage_sim.friction import PRESLIDING_MAX_ELEMENTS, element_share, level_scale, sliding_level
 from stage_sim.plant import PlantModel
 
 #: columns of a contact's law, in :attr:`PlantArrays.laws` and in the plant vector
 (STATIC_POS, STATIC_NEG, COULOMB_POS, COULOMB_NEG, STRIBECK_SHAPE, RIPPLE_AMPLITUDE,
  RIPPLE_PERIOD, RIPPLE_PHASE, ASPERITY_STIFFNESS, CONSTANT_BOUNDS, ROUGHNESS_AMPLITUDE,
- ROUGHNESS_WAVELENGTH_MIN, ROUGHNESS_WAVELENGTH_MAX, ROUGHNESS_HARMONICS, ROUGHNESS_SEED) = range(15)
-LAW_COLUMNS = 15
+ ROUGHNESS_WAVELENGTH_MIN, ROUGHNESS_WAVELENGTH_MAX, ROUGHNESS_HARMONICS, ROUGHNESS_SEED,
+ ASPERITY_DAMPING, PRESLIDING_ELEMENTS, PRESLIDING_SCATTER) = range(18)
+LAW_COLUMNS = 18
 #: slope of a rigid contact's law in stick
 RIGID = math.inf
 #: stick/slip regime of a contact in the two-contact solve
@@ -58,9 +62,18 @@ CONTACT_MASS, CONTACT_SLOPE, CONTACT_IMPULSE, CONTACT_LAW = 0, 1, 2, 4
 CONTACT_STRIDE = CONTACT_LAW + LAW_COLUMNS
 PLANT_VECTOR_SIZE = CONTACT_BLOCKS + 2 * CONTACT_STRIDE
 #: layout of a plant state (a tuple of floats): positions (m), velocities (m/s),
-#: asperity deflections (m), friction forces (N), stuck flags and regimes, two slots each
-POSITION, VELOCITY, DEFLECTION, FRICTION, STUCK, REGIME = 0, 2, 4, 6, 8, 10
-STATE_SIZE = 12
+#: asperity deflections (m), friction forces (N), stuck flags and regimes, two slots each;
+#: then, per contact, the position-dependent scale of its levels (App. D) and the position (m)
+#: it was computed at (NaN: not yet), so that a contact that has not moved does not recompute it
+POSITION, VELOCITY, DEFLECTION, FRICTION, STUCK, REGIME, LEVEL_SCALE, LEVEL_SCALE_AT = 0, 2, 4, 6, 8, 10, 12, 14
+#: then the Maxwell-slip elements of a presliding contact (the first contact; a plant with one is
+#: allowed only one contact): deflections (m), their shares of the level, the junction (m: the
+#: slider position of the strongest element, NaN: the contact's position) and the junction the
+#: shares were computed at (NaN: not yet)
+ELEMENT_DEFLECTION, ELEMENT_SHARE, JUNCTION, SHARES_AT = 16, 16 + PRESLIDING_MAX_ELEMENTS, \
+    16 + 2 * PRESLIDING_MAX_ELEMENTS, 17 + 2 * PRESLIDING_MAX_ELEMENTS
+STATE_SIZE = 18 + 2 * PRESLIDING_MAX_ELEMENTS
+assert PRESLIDING_MAX_ELEMENTS == 8, "presliding_step and initial_plant_state spell out eight elements"
 
 
 @dataclass(frozen=True)
@@ -109,6 +122,8 @@ class PlantArrays:
                 law.roughness_amplitude, law.roughness_wavelength_min, law.roughness_wavelength_max,
                 law.roughness_harmonics, law.roughness_seed)
             row[ASPERITY_STIFFNESS] = 0.0 if law.is_rigid else law.asperity_stiffness
+            row[[ASPERITY_DAMPING, PRESLIDING_ELEMENTS, PRESLIDING_SCATTER]] = (
+                law.asperity_damping, law.presliding_elements, law.presliding_scatter)
             row[CONSTANT_BOUNDS] = float(not law.is_position_dependent and (
                 law.stribeck_shape == 0.0 or (law.coulomb_pos == law.static_pos
                                               and law.coulomb_neg == law.static_neg)))
@@ -147,19 +162,33 @@ class PlantArrays:
 
 
 @kernel_piece
-def contact_bounds(plant, contact, position, velocity):
+def contact_scale(plant, contact, position, cached_scale, cached_at):
+    """The position-dependent scale of contact ``contact``'s levels at ``position`` (m) (App. D).
+
+    ``cached_scale`` is the scale at ``cached_at`` (m); it is returned as it is when the
+    contact has not moved since (a stuck contact keeps its position exactly), so the
+    ripple and the roughness profile are evaluated only while it slides.
+    """
+    law = CONTACT_BLOCKS + contact * CONTACT_STRIDE + CONTACT_LAW
+    if position == cached_at:
+        return cached_scale
+    return level_scale(plant[law + RIPPLE_AMPLITUDE], plant[law + RIPPLE_PERIOD],
+                       plant[law + RIPPLE_PHASE], plant[law + ROUGHNESS_AMPLITUDE],
+                       plant[law + ROUGHNESS_WAVELENGTH_MIN], plant[law + ROUGHNESS_WAVELENGTH_MAX],
+                       plant[law + ROUGHNESS_HARMONICS], plant[law + ROUGHNESS_SEED], position)
+
+
+@kernel_piece
+def contact_bounds(plant, contact, scale, velocity):
     """``(lower, upper)`` of the friction force of contact ``contact`` over a step, N (3.2-3.3, App. D).
 
-    The levels are taken at the state at the start of the step; in stick the
-    interval is the full static band.
+    ``scale`` is :func:`contact_scale` at the start of the step; the levels are
+    taken at the state at the start of the step; in stick the interval is the
+    full static band.
     """
     law = CONTACT_BLOCKS + contact * CONTACT_STRIDE + CONTACT_LAW
     if plant[law + CONSTANT_BOUNDS] != 0.0:
         return plant[law + STATIC_NEG], plant[law + STATIC_POS]
-    scale = level_scale(plant[law + RIPPLE_AMPLITUDE], plant[law + RIPPLE_PERIOD],
-                        plant[law + RIPPLE_PHASE], plant[law + ROUGHNESS_AMPLITUDE],
-                        plant[law + ROUGHNESS_WAVELENGTH_MIN], plant[law + ROUGHNESS_WAVELENGTH_MAX],
-                        plant[law + ROUGHNESS_HARMONICS], plant[law + ROUGHNESS_SEED], position)
     speed = abs(velocity)
     shape = plant[law + STRIBECK_SHAPE]
     upper = sliding_level(plant[law + STATIC_POS], plant[law + COULOMB_POS], shape, speed)
@@ -197,6 +226,55 @@ def solve_one_contact(w0, anchor, delassus, slope, lower, upper):
     if demand < -lower:
         return -lower, False
     return demand, rigid
+
+
+@kernel_piece
+def _element_range(share, lower, upper, stiffness, damping, step, deflection):
+    """Contact velocities (m/s) between which a Maxwell-slip element is elastic over the step."""
+    slope = stiffness * step + damping
+    return (-share * lower - stiffness * deflection) / slope, (share * upper - stiffness * deflection) / slope
+
+
+@kernel_piece
+def _elements_force(w, elements, shares, deflections, lower, upper, stiffness, damping, step):
+    """The sum (N) of the Maxwell-slip elements' clipped forces at contact velocity ``w`` (m/s)."""
+    force = 0.0
+    for i in range(elements):
+        demand = stiffness * (deflections[i] + step * w) + damping * w
+        force += min(max(demand, -shares[i] * lower), shares[i] * upper)
+    return force
+
+
+@kernel_piece
+def solve_maxwell_slip(w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step):
+    """Contact velocity (m/s) and friction force (N) of a Maxwell-slip contact over one step.
+
+    Each of the ``elements`` elements (stiffness and damping per element) gives
+    ``clip(k (delta_i + h w) + c w, -share_i lower, share_i upper)``; their sum
+    ``F(w)`` is monotone and piecewise linear, so ``w = w0 - G F(w)`` has one
+    root.  It lies between the largest element breakpoint with a negative
+    residual and the smallest with a non-negative one, where the residual is
+    linear: the root is exact, without iteration.  Below (above) every
+    breakpoint all elements slide and the residual has slope one.
+    """
+    below, below_value = -math.inf, 0.0
+    above, above_value = math.inf, 0.0
+    for i in range(2 * elements):
+        low, high = _element_range(shares[i // 2], lower, upper, stiffness, damping, step, deflections[i // 2])
+        point = low if i % 2 == 0 else high
+        value = point - w0 + delassus * _elements_force(point, elements, shares, deflections, lower, upper,
+                                                        stiffness, damping, step)
+        if value < 0.0 and point > below:
+            below, below_value = point, value
+        elif value >= 0.0 and point < above:
+            above, above_value = point, value
+    if below == -math.inf:
+        w = above - above_value
+    elif above == math.inf:
+        w = below - below_value
+    else:
+        w = below - below_value * (above - below) / (above_value - below_value)
+    return w, _elements_force(w, elements, shares, deflections, lower, upper, stiffness, damping, step)
 
 
 @kernel_piece
@@ -267,10 +345,100 @@ def solve_two_contacts(w0_first, w0_second, anchors, lowers, uppers, delassus, s
 
 
 @kernel_piece
+def _raw_share(plant, law, elements, junction, element):
+    """:func:`~stage_sim.friction.element_share` of element ``element`` of the law at ``law``, 0 past the last."""
+    if element >= elements:
+        return 0.0
+    return element_share(float(elements), plant[law + PRESLIDING_SCATTER], plant[law + ROUGHNESS_WAVELENGTH_MIN],
+                         plant[law + ROUGHNESS_WAVELENGTH_MAX], plant[law + ROUGHNESS_HARMONICS],
+                         plant[law + ROUGHNESS_SEED], plant[law + RIPPLE_PERIOD], plant[law + RIPPLE_PHASE],
+                         junction, element)
+
+
+@kernel_piece
+def _element_deflection(deflections, shares, element, elements, w, step, lower, upper, stiffness):
+    """Deflection (m) of a Maxwell-slip element after a step at contact velocity ``w``, within its elastic range."""
+    if element >= elements:
+        return 0.0
+    return min(max(deflections[element] + step * w, -shares[element] * lower / stiffness),
+               shares[element] * upper / stiffness)
+
+
+@kernel_piece
+def presliding_step(state, force, plant):
+    """One Moreau step of a plant whose one contact is Maxwell-slip (Fig. 2.11): the next plant state.
+
+    The elements' shares of the level and the level's position-dependent scale
+    (App. D) are taken at the junction, the slider position of the strongest
+    element, which moves only in gross slip; in presliding they are not
+    recomputed.  The contact never sticks rigidly: its velocity is that of the
+    elements' springs and dampers until each slides.
+    """
+    dof = int(plant[DOF])
+    step = plant[STEP]
+    positions = (state[POSITION], state[POSITION + 1])
+    velocities = (state[VELOCITY], state[VELOCITY + 1])
+    first = CONTACT_BLOCKS
+    law = first + CONTACT_LAW
+    j0 = int(plant[first + CONTACT_MASS])
+    elements = int(plant[law + PRESLIDING_ELEMENTS])
+    stiffness = plant[law + ASPERITY_STIFFNESS] / elements
+    damping = plant[law + ASPERITY_DAMPING] / elements
+    deflections = (state[ELEMENT_DEFLECTION + 0], state[ELEMENT_DEFLECTION + 1], state[ELEMENT_DEFLECTION + 2], state[ELEMENT_DEFLECTION + 3], state[ELEMENT_DEFLECTION + 4], state[ELEMENT_DEFLECTION + 5], state[ELEMENT_DEFLECTION + 6], state[ELEMENT_DEFLECTION + 7])
+    shares = (state[ELEMENT_SHARE + 0], state[ELEMENT_SHARE + 1], state[ELEMENT_SHARE + 2], state[ELEMENT_SHARE + 3], state[ELEMENT_SHARE + 4], state[ELEMENT_SHARE + 5], state[ELEMENT_SHARE + 6], state[ELEMENT_SHARE + 7])
+    junction = state[JUNCTION]
+    if junction != junction:           # NaN: the elements are relaxed where the contact starts
+        junction = positions[j0]
+    shares_at = state[SHARES_AT]
+    if junction != shares_at:
+        raw = (_raw_share(plant, law, elements, junction, 0),
+            _raw_share(plant, law, elements, junction, 1),
+            _raw_share(plant, law, elements, junction, 2),
+            _raw_share(plant, law, elements, junction, 3),
+            _raw_share(plant, law, elements, junction, 4),
+            _raw_share(plant, law, elements, junction, 5),
+            _raw_share(plant, law, elements, junction, 6),
+            _raw_share(plant, law, elements, junction, 7))
+        total = 0.0
+        for value in raw:
+            total += value
+        shares = (raw[0] / total, raw[1] / total, raw[2] / total, raw[3] / total, raw[4] / total, raw[5] / total, raw[6] / total, raw[7] / total)
+        shares_at = junction
+    scale = contact_scale(plant, 0, junction, state[LEVEL_SCALE], state[LEVEL_SCALE_AT])
+    lower, upper = contact_bounds(plant, 0, scale, velocities[j0])
+    new_0 = free_velocity(plant, positions, velocities, force, 0)
+    new_1 = free_velocity(plant, positions, velocities, force, 1) if dof == 2 else 0.0
+    w, friction = solve_maxwell_slip(new_1 if j0 == 1 else new_0, plant[DELASSUS], elements, shares,
+                                     deflections, lower, upper, stiffness, damping, step)
+    new_0 -= plant[first + CONTACT_IMPULSE] * friction
+    if dof == 2:
+        new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction
+    w = new_1 if j0 == 1 else new_0
+    updated = (_element_deflection(deflections, shares, 0, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 1, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 2, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 3, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 4, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 5, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 6, elements, w, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 7, elements, w, step, lower, upper, stiffness))
+    x0 = positions[0] + 0.5 * step * (velocities[0] + new_0)
+    x1 = positions[1] + 0.5 * step * (velocities[1] + new_1) if dof == 2 else 0.0
+    scale_at = junction
+    strongest = elements - 1
+    if updated[strongest] != deflections[strongest] + step * w:      # the strongest element slid
+        junction = (x1 if j0 == 1 else x0) - updated[strongest]
+    return ((x0, x1, new_0, new_1, 0.0, 0.0, friction, 0.0, 0.0, 0.0, float(INTERIOR), float(INTERIOR),
+             scale, 1.0, scale_at, math.nan) + updated + shares + (junction, shares_at))
+
+
+@kernel_piece
 def moreau_step(state, force, plant):
     """One Moreau step with actuator force ``force`` (N): the next plant state (layout :data:`POSITION` ...)."""
     dof = int(plant[DOF])
     contacts = int(plant[CONTACTS])
+    if contacts == 1 and plant[CONTACT_BLOCKS + CONTACT_LAW + PRESLIDING_ELEMENTS] > 0.0:
+        return presliding_step(state, force, plant)
     step = plant[STEP]
     positions = (state[POSITION], state[POSITION + 1])
     velocities = (state[VELOCITY], state[VELOCITY + 1])
@@ -278,22 +446,29 @@ def moreau_step(state, force, plant):
     friction_0, friction_1 = state[FRICTION], state[FRICTION + 1]
     stuck_0, stuck_1 = state[STUCK] != 0.0, state[STUCK + 1] != 0.0
     regime_0, regime_1 = int(state[REGIME]), int(state[REGIME + 1])
+    scale_0, scale_1 = state[LEVEL_SCALE], state[LEVEL_SCALE + 1]
+    scale_at_0, scale_at_1 = state[LEVEL_SCALE_AT], state[LEVEL_SCALE_AT + 1]
     new_0 = free_velocity(plant, positions, velocities, force, 0)
     new_1 = free_velocity(plant, positions, velocities, force, 1) if dof == 2 else 0.0
     first, second = CONTACT_BLOCKS, CONTACT_BLOCKS + CONTACT_STRIDE
     j0, j1 = int(plant[first + CONTACT_MASS]), int(plant[second + CONTACT_MASS])
     k_a0, k_a1 = plant[first + CONTACT_LAW + ASPERITY_STIFFNESS], plant[second + CONTACT_LAW + ASPERITY_STIFFNESS]
     lower_0 = upper_0 = lower_1 = upper_1 = 0.0
+    if contacts >= 1:
+        scale_0 = contact_scale(plant, 0, positions[j0], scale_0, scale_at_0)
+        scale_at_0 = positions[j0]
+        lower_0, upper_0 = contact_bounds(plant, 0, scale_0, velocities[j0])
+    if contacts == 2:
+        scale_1 = contact_scale(plant, 1, positions[j1], scale_1, scale_at_1)
+        scale_at_1 = positions[j1]
+        lower_1, upper_1 = contact_bounds(plant, 1, scale_1, velocities[j1])
     if contacts == 1:
-        lower_0, upper_0 = contact_bounds(plant, 0, positions[j0], velocities[j0])
         friction_0, stuck_0 = solve_one_contact(new_1 if j0 == 1 else new_0, k_a0 * deflection_0,
                                                 plant[DELASSUS], plant[first + CONTACT_SLOPE], lower_0, upper_0)
         new_0 -= plant[first + CONTACT_IMPULSE] * friction_0
         if dof == 2:
             new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction_0
     elif contacts == 2:
-        lower_0, upper_0 = contact_bounds(plant, 0, positions[j0], velocities[j0])
-        lower_1, upper_1 = contact_bounds(plant, 1, positions[j1], velocities[j1])
         slopes = (plant[first + CONTACT_SLOPE], plant[second + CONTACT_SLOPE])
         friction_0, friction_1, (regime_0, regime_1) = solve_two_contacts(
             new_1 if j0 == 1 else new_0, new_1 if j1 == 1 else new_0,
@@ -331,7 +506,18 @@ def moreau_step(state, force, plant):
     x0 = positions[0] + 0.5 * step * (velocities[0] + new_0)
     x1 = positions[1] + 0.5 * step * (velocities[1] + new_1) if dof == 2 else 0.0
     return (x0, x1, new_0, new_1, deflection_0, deflection_1, friction_0, friction_1,
-            1.0 if stuck_0 else 0.0, 1.0 if stuck_1 else 0.0, float(regime_0), float(regime_1))
+            1.0 if stuck_0 else 0.0, 1.0 if stuck_1 else 0.0, float(regime_0), float(regime_1),
+            scale_0, scale_1, scale_at_0, scale_at_1) + state[ELEMENT_DEFLECTION:STATE_SIZE]
+
+
+@kernel_piece
+def initial_plant_state(motor_position, load_position, motor_velocity, load_velocity):
+    """A plant state (layout :data:`POSITION` ...) at the given positions (m) and velocities (m/s):
+    asperities relaxed, no friction force, regimes interior, no level scale computed yet."""
+    return ((motor_position, load_position, motor_velocity, load_velocity, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+             float(INTERIOR), float(INTERIOR), 1.0, 1.0, math.nan, math.nan)
+            + (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) + (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            + (math.nan, math.nan))
 
 
 @kernel_piece
@@ -356,4 +542,5 @@ drop_stale_caches(__file__, [__file__, friction.__file__])
 
 #: the plant step and the quantiser as cached entry points for the per-sample classes
 advance_plant_from_python = python_twin(advance_plant)
+initial_plant_state_from_python = python_twin(initial_plant_state)
 encoder_count_from_python = python_twin(encoder_count)

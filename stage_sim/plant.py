@@ -65,6 +65,10 @@ class PlantModel:
             out.append("stiffness: must be > 0 N/m for the 2-mass stage")
         if len(self.ground_damping) != dof or len(self.friction) != dof:
             out.append("ground_damping and friction need one entry per mass")
+        presliding = [j for j, law in enumerate(self.friction) if law is not None and law.is_presliding]
+        if presliding and len([law for law in self.friction if law is not None]) != 1:
+            out.append(f"friction[{presliding[0]}]: a Maxwell-slip contact (presliding_elements >= 1) "
+                       "must be the plant's only friction contact")
         for index, value in enumerate(self.ground_damping):
             if not (math.isfinite(value) and value >= 0.0):
                 out.append(f"ground_damping[{index}]={value!r}: must be >= 0 N s/m")

@@ -305,6 +305,41 @@ PRESETS["nano_stage_fig38"] = replace(
                          "linear in alpha. The 57.5 N level is far below the 188.5 N force limit"})
 
 
+# nano_stage_presliding: the contact of nano_stage_fig38 split into Maxwell-slip elements (see its sources)
+_PRESLIDING_ELEMENTS = 6
+_PRESLIDING_STIFFNESS = 7.0e9      # N/m, the upper end of the 8e8-7e9 N/m of Sec. 3.5.3
+_PRESLIDING_DAMPING_RATIO = 0.5    # of the motor-side mass on that stiffness (Canudas de Wit et al. 1995)
+_PRESLIDING_SCATTER = 0.5
+_PRESLIDING_LAW = replace(
+    _FIG38_LAW, asperity_stiffness=_PRESLIDING_STIFFNESS,
+    asperity_damping=2.0 * _PRESLIDING_DAMPING_RATIO * math.sqrt(_PRESLIDING_STIFFNESS * _NANO.plant.masses[0]),
+    presliding_elements=_PRESLIDING_ELEMENTS, presliding_scatter=_PRESLIDING_SCATTER)
+_FIG38 = PRESETS["nano_stage_fig38"]
+PRESETS["nano_stage_presliding"] = replace(
+    _FIG38, name="nano_stage_presliding",
+    description="nano_stage_fig38 with a Maxwell-slip presliding contact (Fig. 2.11): elastic jumps upon reset "
+                "that grow faster than the reset and depend on position (Figs 3.9, 3.10)",
+    plant=replace(_FIG38.plant, friction=(_PRESLIDING_LAW, None), name="nano_stage_presliding"),
+    sources={**_FIG38.sources,
+             "friction": "the levels, Stribeck drop and roughness of nano_stage_fig38 (fitted to Fig. 3.8), the "
+                         "contact made of 6 Maxwell-slip elements (Fig. 2.11: springs in stick that snap in slip; "
+                         "Al-Bender, Lampaert and Swevers, 'The generalized Maxwell-slip model', IEEE TAC 50(11), "
+                         "2005) with break displacements spread uniformly (the "
+                         "Iwan distribution: a parabolic virgin curve, Masing's rule on reversal). Total initial "
+                         "stiffness 7e9 N/m, the largest of the 8e8-7e9 N/m Sec. 3.5.3 measures by dividing the "
+                         "change of force by the jump: a small change of force sees every element; larger ones "
+                         "break the weak elements, so the secant stiffness of a reversal by (1 + alpha) |phi| "
+                         "falls to about 4e9 N/m at alpha = 1 (all elements at their break point: a jump of "
+                         "2 x 14 nm at 57.5 N). Damping 1.09e6 N s/m, a damping ratio of 0.5 for the 171 kg "
+                         "motor side on that stiffness, the ratio of the LuGre parameters of Canudas de Wit, "
+                         "Olsson, Astrom and Lischinsky (IEEE TAC 40(3), 1995: sigma_1 = sqrt(sigma_0 m)). "
+                         "Scatter 0.5: each element's share of the level varies by up to 50 % with the junction's "
+                         "position (its own seeded profile over the 5-100 nm band of the roughness), so the jump "
+                         "of a given reset depends on where the stage sticks (Fig. 3.10) while the macroscopic "
+                         "level keeps the 0.5 % roughness that Fig. 2.12's small spread allows. "
+                         "docs/nano_experiments.md section 7 has what it reproduces and what it does not"})
+
+
 def get_preset(name: str) -> Preset:
     """The preset called ``name`` (``ValueError`` listing the names otherwise)."""
     try:
@@ -319,10 +354,11 @@ PRESET_FILE_FRICTION_KEYS = ("static_pos", "static_neg", "coulomb_pos", "coulomb
                              "stribeck_shape", "asperity_stiffness", "asperity_damping",
                              "ripple_amplitude", "ripple_period", "ripple_phase",
                              "roughness_amplitude", "roughness_wavelength_min", "roughness_wavelength_max",
-                             "roughness_harmonics", "roughness_seed")
+                             "roughness_harmonics", "roughness_seed", "presliding_elements",
+                             "presliding_scatter")
 #: friction fields of a preset file that may be null (rigid contact) or must be whole numbers
 _NULLABLE_FRICTION_KEYS = ("static_neg", "coulomb_pos", "coulomb_neg", "asperity_stiffness")
-_INTEGER_FRICTION_KEYS = ("roughness_harmonics", "roughness_seed")
+_INTEGER_FRICTION_KEYS = ("roughness_harmonics", "roughness_seed", "presliding_elements")
 #: controller model fields that follow a preset file's 2-mass plant when the base preset has them
 _MODEL_GAIN_KEYS = ("motor_mass", "coupling_stiffness", "coupling_damping", "plant_mass")
 

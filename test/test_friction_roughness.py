@@ -105,6 +105,12 @@ def test_the_kernel_bounds_equal_the_python_bounds():
     plant = PlantModel(masses=(171.0, 1.6), stiffness=1.7e6, damping=550.0, friction=(law, None))
     vector = kernel.PlantArrays.from_plant(plant, 1.0e-4).vector()
     rng = np.random.default_rng(0)
+    cached_scale, cached_at = 1.0, math.nan
     for position, velocity in zip(rng.uniform(-1e-5, 1e-5, 200), rng.normal(0.0, 1e-6, 200)):
-        assert kernel.contact_bounds(vector, 0, position, velocity) == pytest.approx(
+        scale = kernel.contact_scale(vector, 0, position, cached_scale, cached_at)
+        assert kernel.contact_bounds(vector, 0, scale, velocity) == pytest.approx(
             friction_bounds(law, position, velocity), rel=1e-13)
+        # a stuck contact keeps its scale: the cached one is returned at the same position only
+        assert kernel.contact_scale(vector, 0, position, scale, position) == scale
+        assert kernel.contact_scale(vector, 0, position, 2.0, position) == 2.0
+        cached_scale, cached_at = scale, position

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from presliding_reference import PreslidingReference
 from reference_stepper import ReferenceStepper
 from stage_control.closed_loop import LoopSetup, controller_rows, run_lanes
 from stage_control.controllers import Measurement, make_controller
@@ -26,7 +27,9 @@ TOLERANCE = 1.0e-12   # m
 def reference_run(scenario):
     """The per-sample loop: positions (samples, dof), forces, integral terms, modes, controller events."""
     preset = scenario.preset
-    stepper = ReferenceStepper(preset.plant, scenario.sample_time / preset.substeps)
+    presliding = any(law is not None and law.is_presliding for law in preset.plant.friction)
+    stepper = (PreslidingReference if presliding else ReferenceStepper)(preset.plant,
+                                                                       scenario.sample_time / preset.substeps)
     stepper.reset([scenario.start] * preset.plant.dof)
     motor_encoder, load_encoder = Encoder(preset.motor_encoder), Encoder(preset.load_encoder)
     controller = make_controller(scenario.controller, scenario.sample_time)
@@ -74,6 +77,9 @@ PRESET_RUNS = [
     ("nano_stage", "damped_reset", 1.5), ("nano_stage", "switched", 1.5),
     ("nano_stage_fig38", "pd", 1.5), ("nano_stage_fig38", "pid", 1.5), ("nano_stage_fig38", "reset_pid", 2.0),
     ("nano_stage_fig38", "damped_reset", 1.5), ("nano_stage_fig38", "switched", 1.5),
+    ("nano_stage_presliding", "pd", 1.0), ("nano_stage_presliding", "pid", 1.0),
+    ("nano_stage_presliding", "reset_pid", 1.5), ("nano_stage_presliding", "damped_reset", 1.0),
+    ("nano_stage_presliding", "switched", 1.0),
 ]
 
 

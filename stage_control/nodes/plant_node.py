@@ -87,7 +87,8 @@ COMMAND_FRAME = "motor"
 FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",
                    "stribeck_shape", "ripple_amplitude", "ripple_period", "ripple_phase",
                    "asperity_damping", "roughness_amplitude", "roughness_wavelength_min",
-                   "roughness_wavelength_max", "roughness_harmonics", "roughness_seed")
+                   "roughness_wavelength_max", "roughness_harmonics", "roughness_seed",
+                   "presliding_elements", "presliding_scatter")
 
 
 class PlantNode(StageNode):

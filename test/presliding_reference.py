@@ -1,0 +1,98 @@
+"""A plain-Python Moreau stepper for a plant whose one contact is Maxwell-slip (tests only).
+
+The same scheme as :func:`stage_sim.kernel.presliding_step`, written apart from
+it: the contact velocity of a step is found by sorting the elements'
+breakpoints and walking them (the kernel brackets the root without sorting),
+the levels come from :func:`stage_sim.friction.friction_bounds` and the shares
+from :func:`stage_sim.friction.element_shares`, both at the junction (the slider
+position of the strongest element).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from stage_sim.friction import element_shares, friction_bounds
+from stage_sim.plant import PlantModel
+
+
+class PreslidingState:
+    """Positions (m) and velocities (m/s) of the masses."""
+
+    def __init__(self, positions, velocities):
+        self.positions, self.velocities = list(positions), list(velocities)
+
+
+class PreslidingReference:
+    """Advances ``plant`` (one Maxwell-slip contact) by steps of ``step`` seconds."""
+
+    def __init__(self, plant: PlantModel, step: float) -> None:
+        (self.mass_index, self.law), = plant.contacts()
+        h = self.step = step
+        mass, stiff, damp = plant.mass_matrix(), plant.stiffness_matrix(), plant.damping_matrix()
+        s_inv = np.linalg.inv(mass + 0.5 * h * damp + 0.25 * h * h * stiff)
+        self.free_velocity = s_inv @ (mass - 0.5 * h * damp - 0.25 * h * h * stiff)
+        self.free_position = -h * s_inv @ stiff
+        self.free_force = h * s_inv[:, 0]
+        self.impulse = h * s_inv[:, self.mass_index]
+        self.delassus = self.impulse[self.mass_index]
+        count = self.law.presliding_elements
+        self.k = self.law.asperity_stiffness / count
+        self.c = self.law.asperity_damping / count
+        self.reset([0.0] * plant.dof)
+
+    def reset(self, positions=None, velocities=None) -> None:
+        dof = len(self.free_force)
+        self.state = PreslidingState(positions if positions is not None else [0.0] * dof,
+                                     velocities if velocities is not None else [0.0] * dof)
+        self.deflections = np.zeros(self.law.presliding_elements)
+        self.junction = self.state.positions[self.mass_index]
+        self.friction = 0.0
+
+    def _force(self, w, shares, lower, upper):
+        demand = self.k * (self.deflections + self.step * w) + self.c * w
+        total = 0.0
+        for value in np.minimum(np.maximum(demand, -shares * lower), shares * upper):
+            total += value      # element by element, as the kernel adds them
+        return total
+
+    def _contact_velocity(self, w0, shares, lower, upper):
+        slope = self.k * self.step + self.c
+        points = np.sort(np.concatenate(((-shares * lower - self.k * self.deflections) / slope,
+                                         (shares * upper - self.k * self.deflections) / slope)))
+        residual = [p - w0 + self.delassus * self._force(p, shares, lower, upper) for p in points]
+        if residual[0] >= 0.0:
+            return points[0] - residual[0]
+        if residual[-1] < 0.0:
+            return points[-1] - residual[-1]
+        i = next(i for i, r in enumerate(residual) if r >= 0.0)
+        a, b, ra, rb = points[i - 1], points[i], residual[i - 1], residual[i]
+        return a - ra * (b - a) / (rb - ra)
+
+    def _free(self, x, v, force):
+        """Velocities (m/s) after the step without friction, summed term by term as the kernel does."""
+        out = []
+        for row in range(len(x)):
+            value = 0.0
+            for column in range(len(x)):
+                value += self.free_velocity[row, column] * v[column]
+            for column in range(len(x)):
+                value += self.free_position[row, column] * x[column]
+            out.append(value + self.free_force[row] * force)
+        return np.array(out)
+
+    def advance(self, force: float, steps: int = 1) -> None:
+        for _ in range(steps):
+            x, v = np.array(self.state.positions), np.array(self.state.velocities)
+            j, h = self.mass_index, self.step
+            shares = element_shares(self.law, self.junction)
+            lower, upper = friction_bounds(self.law, self.junction, v[j])
+            free = self._free(x, v, force)
+            w = self._contact_velocity(free[j], shares, lower, upper)
+            self.friction = self._force(w, shares, lower, upper)
+            new = free - self.impulse * self.friction
+            moved = self.deflections + h * new[j]
+            self.deflections = np.minimum(np.maximum(moved, -shares * lower / self.k), shares * upper / self.k)
+            x = x + 0.5 * h * (v + new)
+            if self.deflections[-1] != moved[-1]:
+                self.junction = x[j] - self.deflections[-1]
+            self.state = PreslidingState(x.tolist(), new.tolist())

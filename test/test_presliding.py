@@ -1,0 +1,148 @@
+"""The Maxwell-slip presliding contact (Fig. 2.11): its elements, virgin curve, reversals and shares.
+
+Each check is against a closed form of the model stated in
+:mod:`stage_sim.friction` (an Iwan distribution of break displacements,
+Masing's rule) or against the single micro-slip law it generalises, computed
+here independently of the kernel's contact solve.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from stage_sim.friction import FrictionLaw, element_shares, friction_bounds
+from stage_sim.integrator import MoreauStepper
+from stage_sim.plant import PlantModel
+from stage_sim.presets import get_preset
+
+MASS, STIFFNESS, LEVEL = 1.0, 1.0e6, 1.0        # kg, N/m, N
+STEP = 1.0e-4                                  # s
+
+
+def single_mass(**fields):
+    values = dict(static_pos=LEVEL, asperity_stiffness=STIFFNESS,
+                  asperity_damping=2.0 * math.sqrt(STIFFNESS * MASS))      # critically damped presliding
+    values.update(fields)
+    return PlantModel(masses=(MASS,), ground_damping=(50.0,), friction=(FrictionLaw(**values),))
+
+
+def hold(stepper, force, seconds=0.05):
+    """Ramp the force from the last one to ``force`` (N) over 0.3 s (quasi-static), hold it; the position (m)."""
+    last = getattr(stepper, "last_force", 0.0)
+    for value in np.linspace(last, force, 1001)[1:]:
+        stepper.advance(float(value), 3)
+    stepper.advance(force, int(round(seconds / STEP)))
+    stepper.last_force = force
+    return stepper.state.positions[0]
+
+
+def virgin_displacement(force, elements):
+    """x at which sum_i min(k x, W_i) = force, with k = K / N and W_i = 2 i F_s / (N (N + 1))."""
+    k = STIFFNESS / elements
+    breaks = sorted(2.0 * i * LEVEL / (elements * (elements + 1)) for i in range(1, elements + 1))
+    for count in range(elements + 1):         # ``count`` weakest elements broken
+        carried = sum(breaks[:count])
+        x = (force - carried) / (k * (elements - count))
+        if count == elements - 1 or x <= breaks[count] / k:
+            return x
+    raise AssertionError("force above the level")
+
+
+def test_one_element_is_the_micro_slip_law():
+    """N = 1 is the elasto-plastic law of the rigid-band solve, through another code path."""
+    micro, maxwell = MoreauStepper(single_mass(), STEP), MoreauStepper(single_mass(presliding_elements=1), STEP)
+    visited = []
+    for force in np.concatenate((np.linspace(0.0, 1.3, 40), np.linspace(1.3, -1.4, 60), np.linspace(-1.4, 0.2, 30))):
+        micro.advance(float(force), 20)
+        maxwell.advance(float(force), 20)
+        assert maxwell.state.positions[0] == pytest.approx(micro.state.positions[0], rel=1e-9, abs=1e-15)
+        assert maxwell.friction_forces[0] == pytest.approx(micro.friction_forces[0], rel=1e-9, abs=1e-12)
+        visited.append(micro.state.positions[0])
+    # it slid both ways, far beyond the presliding range F_s / k_a = 1 um
+    assert max(visited) > 1e-5 and min(visited) < max(visited) - 2e-5
+
+
+@pytest.mark.parametrize("elements", [3, 6])
+def test_the_virgin_curve_is_the_iwan_parabola_of_the_elements(elements):
+    stepper = MoreauStepper(single_mass(presliding_elements=elements), STEP)
+    for fraction in (0.1, 0.3, 0.5, 0.7, 0.9, 0.97):
+        x = hold(stepper, fraction * LEVEL)
+        assert x == pytest.approx(virgin_displacement(fraction * LEVEL, elements), rel=1e-3)   # the ramp is not quite static
+    # the secant stiffness falls as the weak elements break: from K towards K / 2 at the level
+    assert 0.97 * LEVEL / x < 0.75 * STIFFNESS
+
+
+def test_a_reversal_moves_the_contact_by_twice_the_virgin_curve_at_half_the_change():
+    """Masing's rule: after loading to F, a change of the force by -du moves the contact by 2 x(du / 2)."""
+    elements, loaded = 6, 0.95 * LEVEL
+    jumps = []
+    for change in (0.2, 0.6, 1.0, 1.6):
+        stepper = MoreauStepper(single_mass(presliding_elements=elements), STEP)
+        start = hold(stepper, loaded)
+        jump = start - hold(stepper, loaded - change * LEVEL)
+        assert jump == pytest.approx(2.0 * virgin_displacement(0.5 * change * LEVEL, elements), rel=1e-3)
+        jumps.append(jump / change)
+    # the jump grows faster than the reset: no linear relation (Sec. 3.5.4)
+    assert np.all(np.diff(jumps) > 0.0)
+    # and with one element it is linear, du / k_a
+    stepper = MoreauStepper(single_mass(presliding_elements=1), STEP)
+    start = hold(stepper, loaded)
+    assert start - hold(stepper, loaded - 0.6 * LEVEL) == pytest.approx(0.6 * LEVEL / STIFFNESS, rel=1e-6)
+
+
+def test_the_contact_breaks_away_at_the_law_s_level_whatever_the_shares():
+    """Gross slip needs the macroscopic level: the sum of the shares, at any scatter."""
+    for scatter in (0.0, 0.6):
+        plant = single_mass(presliding_elements=5, presliding_scatter=scatter, roughness_wavelength_min=2e-8,
+                            roughness_wavelength_max=2e-7, roughness_seed=4)
+        stepper = MoreauStepper(plant, STEP)
+        crept = hold(stepper, 0.995 * LEVEL, 0.2)
+        assert hold(stepper, 0.995 * LEVEL, 0.2) == pytest.approx(crept, abs=1e-12)   # presliding: at rest
+        assert crept < 2.0 * LEVEL / STIFFNESS
+        assert hold(stepper, 1.005 * LEVEL, 0.2) - crept > 1e-5   # gross slip (0.005 N on 50 N s/m)
+
+
+def test_shares_sum_to_one_scale_with_the_junction_and_leave_the_level():
+    law = FrictionLaw(static_pos=57.5, asperity_stiffness=7e9, presliding_elements=6, presliding_scatter=0.5,
+                      roughness_amplitude=0.005, roughness_wavelength_min=5e-9, roughness_wavelength_max=1e-7)
+    plain = element_shares(FrictionLaw(static_pos=57.5, asperity_stiffness=7e9, presliding_elements=6), 0.0)
+    np.testing.assert_allclose(plain, 2.0 * np.arange(1, 7) / 42.0, rtol=1e-14)
+    shares = [element_shares(law, x) for x in np.linspace(0.0, 2e-7, 21)]
+    for value in shares:
+        assert value.sum() == pytest.approx(1.0, rel=1e-14) and np.all(value > 0.0)
+    spread = np.ptp(np.array(shares), axis=0) / plain
+    assert np.max(spread) > 0.3                        # the division of the level moves with the junction
+    # while the macroscopic level is that of the law (the roughness of the level alone)
+    assert friction_bounds(law, 1e-7, 0.0) == friction_bounds(
+        FrictionLaw(static_pos=57.5, roughness_amplitude=0.005, roughness_wavelength_min=5e-9,
+                    roughness_wavelength_max=1e-7), 1e-7, 0.0)
+
+
+@pytest.mark.parametrize("fields,named", [
+    (dict(presliding_elements=9, asperity_stiffness=1e9), "presliding_elements"),
+    (dict(presliding_elements=-1, asperity_stiffness=1e9), "presliding_elements"),
+    (dict(presliding_elements=2.5, asperity_stiffness=1e9), "presliding_elements"),
+    (dict(presliding_elements=3), "asperity_stiffness"),
+    (dict(presliding_elements=3, asperity_stiffness=1e9, presliding_scatter=1.0), "presliding_scatter"),
+    (dict(presliding_scatter=-0.1), "presliding_scatter"),
+])
+def test_bad_presliding_fields_are_refused_by_name(fields, named):
+    with pytest.raises(ValueError, match=named):
+        FrictionLaw(static_pos=1.0, **fields)
+
+
+def test_a_maxwell_slip_contact_must_be_the_only_contact():
+    law = FrictionLaw(static_pos=1.0, asperity_stiffness=1e6, presliding_elements=3)
+    with pytest.raises(ValueError, match="only friction contact"):
+        PlantModel(masses=(1.0, 0.1), stiffness=1e3, friction=(law, FrictionLaw(static_pos=0.5)))
+
+
+def test_the_presliding_preset_keeps_fig38_s_levels():
+    fig38, presliding = get_preset("nano_stage_fig38"), get_preset("nano_stage_presliding")
+    old, new = fig38.plant.friction[0], presliding.plant.friction[0]
+    assert (new.static_pos, new.static_neg, new.coulomb_pos, new.roughness_amplitude) == (
+        old.static_pos, old.static_neg, old.coulomb_pos, old.roughness_amplitude)
+    assert new.is_presliding and 8e8 <= new.asperity_stiffness <= 7e9      # Sec. 3.5.3
+    # damping ratio 0.5 of the motor side on the presliding stiffness
+    ratio = new.asperity_damping / (2.0 * math.sqrt(new.asperity_stiffness * presliding.plant.masses[0]))
+    assert ratio == pytest.approx(0.5)
