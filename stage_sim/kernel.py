@@ -246,34 +246,65 @@ def _elements_force(w, elements, shares, deflections, lower, upper, stiffness, d
 
 
 @kernel_piece
-def solve_maxwell_slip(w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step):
+def _piece_root(w, w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step):
+    """Root (m/s) of ``w' - w0 + G F(w')`` on the linear piece of ``F`` that holds at ``w``.
+
+    On that piece every element keeps its regime at ``w``: sliding ones give
+    their bound, elastic ones ``k delta_i + (k h + c) w'``.
+    """
+    fixed = 0.0
+    elastic = 0
+    for i in range(elements):
+        demand = stiffness * (deflections[i] + step * w) + damping * w
+        if demand >= shares[i] * upper:
+            fixed += shares[i] * upper
+        elif demand <= -shares[i] * lower:
+            fixed -= shares[i] * lower
+        else:
+            fixed += stiffness * deflections[i]
+            elastic += 1
+    return (w0 - delassus * fixed) / (1.0 + delassus * elastic * (stiffness * step + damping))
+
+
+@kernel_piece
+def solve_maxwell_slip(w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step,
+                       guess):
     """Contact velocity (m/s) and friction force (N) of a Maxwell-slip contact over one step.
 
     Each of the ``elements`` elements (stiffness and damping per element) gives
     ``clip(k (delta_i + h w) + c w, -share_i lower, share_i upper)``; their sum
     ``F(w)`` is monotone and piecewise linear, so ``w = w0 - G F(w)`` has one
-    root.  It lies between the largest element breakpoint with a negative
-    residual and the smallest with a non-negative one, where the residual is
-    linear: the root is exact, without iteration.  Below (above) every
-    breakpoint all elements slide and the residual has slope one.
+    root.  From ``guess`` (the contact's last velocity) the root of the linear
+    piece at the current point is taken until the piece no longer changes,
+    which is exact and, with the elements' regimes mostly those of the last
+    step, takes one or two rounds.  Should that cycle on a piece boundary, the
+    root is bracketed instead: it lies between the largest element breakpoint
+    with a negative residual and the smallest with a non-negative one, on the
+    piece between them.
     """
-    below, below_value = -math.inf, 0.0
-    above, above_value = math.inf, 0.0
+    w = guess
+    for _ in range(2 * elements + 2):
+        new = _piece_root(w, w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step)
+        if new == w:
+            return w, _elements_force(w, elements, shares, deflections, lower, upper, stiffness, damping, step)
+        w = new
+    below, above = -math.inf, math.inf
     for i in range(2 * elements):
         low, high = _element_range(shares[i // 2], lower, upper, stiffness, damping, step, deflections[i // 2])
         point = low if i % 2 == 0 else high
         value = point - w0 + delassus * _elements_force(point, elements, shares, deflections, lower, upper,
                                                         stiffness, damping, step)
         if value < 0.0 and point > below:
-            below, below_value = point, value
+            below = point
         elif value >= 0.0 and point < above:
-            above, above_value = point, value
+            above = point
     if below == -math.inf:
-        w = above - above_value
+        inside = above - 1.0
     elif above == math.inf:
-        w = below - below_value
+        inside = below + 1.0
     else:
-        w = below - below_value * (above - below) / (above_value - below_value)
+        inside = 0.5 * (below + above)
+    w = _piece_root(inside, w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step)
     return w, _elements_force(w, elements, shares, deflections, lower, upper, stiffness, damping, step)
 
 
@@ -409,7 +440,7 @@ def presliding_step(state, force, plant):
     new_0 = free_velocity(plant, positions, velocities, force, 0)
     new_1 = free_velocity(plant, positions, velocities, force, 1) if dof == 2 else 0.0
     w, friction = solve_maxwell_slip(new_1 if j0 == 1 else new_0, plant[DELASSUS], elements, shares,
-                                     deflections, lower, upper, stiffness, damping, step)
+                                     deflections, lower, upper, stiffness, damping, step, velocities[j0])
     new_0 -= plant[first + CONTACT_IMPULSE] * friction
     if dof == 2:
         new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction

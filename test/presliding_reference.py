@@ -61,12 +61,24 @@ class PreslidingReference:
                                          (shares * upper - self.k * self.deflections) / slope)))
         residual = [p - w0 + self.delassus * self._force(p, shares, lower, upper) for p in points]
         if residual[0] >= 0.0:
-            return points[0] - residual[0]
-        if residual[-1] < 0.0:
-            return points[-1] - residual[-1]
-        i = next(i for i, r in enumerate(residual) if r >= 0.0)
-        a, b, ra, rb = points[i - 1], points[i], residual[i - 1], residual[i]
-        return a - ra * (b - a) / (rb - ra)
+            inside = points[0] - 1.0
+        elif residual[-1] < 0.0:
+            inside = points[-1] + 1.0
+        else:
+            i = next(i for i, r in enumerate(residual) if r >= 0.0)
+            inside = 0.5 * (points[i - 1] + points[i])
+        # the residual is linear between those breakpoints: solve it with the elements' regimes there
+        fixed, elastic = 0.0, 0
+        for share, deflection in zip(shares, self.deflections):
+            demand = self.k * (deflection + self.step * inside) + self.c * inside
+            if demand >= share * upper:
+                fixed += share * upper
+            elif demand <= -share * lower:
+                fixed -= share * lower
+            else:
+                fixed += self.k * deflection
+                elastic += 1
+        return (w0 - self.delassus * fixed) / (1.0 + self.delassus * elastic * (self.k * self.step + self.c))
 
     def _free(self, x, v, force):
         """Velocities (m/s) after the step without friction, summed term by term as the kernel does."""

@@ -146,3 +146,36 @@ def test_the_presliding_preset_keeps_fig38_s_levels():
     # damping ratio 0.5 of the motor side on the presliding stiffness
     ratio = new.asperity_damping / (2.0 * math.sqrt(new.asperity_stiffness * presliding.plant.masses[0]))
     assert ratio == pytest.approx(0.5)
+
+
+def reset_jumps(preset, start, held, alphas):
+    """Carriage jumps (m) when the force ``held`` (N) on the stuck stage at ``start`` (m) resets to -alpha held."""
+    jumps = []
+    for alpha in alphas:
+        stepper = MoreauStepper(preset.plant, preset.sample_time / preset.substeps)
+        stepper.reset([start, start])
+        for value in np.linspace(0.0, held, 201)[1:]:            # the integrator's build-up, 1 s
+            stepper.advance(float(value), 50)
+        stepper.advance(held, 2000)
+        before = stepper.state.positions[1]
+        stepper.advance(-alpha * held, 2000)                     # the reset, then 0.2 s
+        jumps.append(before - stepper.state.positions[1])
+    return np.array(jumps)
+
+
+def test_fig_3_10_the_elastic_jump_upon_reset_grows_with_the_reset_and_depends_on_position():
+    """nano_stage_presliding: a reset of the held force by (1 + alpha) |phi| moves the stuck carriage back by a
+    jump that grows faster than the reset, by a secant stiffness inside Sec. 3.5.3's 8e8-7e9 N/m, and that differs
+    from one stick position to another for the same reset."""
+    preset = get_preset("nano_stage_presliding")
+    alphas, held = np.array([0.0, 0.25, 0.75]), 50.0
+    by_position = np.array([reset_jumps(preset, start, held, alphas) for start in (0.0, 3.1e-8, 7.7e-8, 1.5e-7)])
+    resets = (1.0 + alphas) * held
+    assert np.all(np.diff(by_position, axis=1) > 0.0)                       # larger reset, larger jump
+    assert np.all(np.diff(by_position / resets, axis=1) > 0.0)              # and not in proportion
+    secant = resets / by_position
+    assert np.all((secant > 8e8) & (secant < 7e9))
+    # position-dependent, but weakly (docs/nano_experiments.md section 7): the same reset gives jumps that differ
+    # between stick positions, by 2 % for the small resets and 5 % for the largest
+    spread = np.ptp(by_position, axis=0) / by_position.mean(axis=0)
+    assert np.all(spread > 0.01) and spread[-1] > 0.03
