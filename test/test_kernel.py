@@ -77,9 +77,11 @@ PRESET_RUNS = [
     ("nano_stage", "damped_reset", 1.5), ("nano_stage", "switched", 1.5),
     ("nano_stage_fig38", "pd", 1.5), ("nano_stage_fig38", "pid", 1.5), ("nano_stage_fig38", "reset_pid", 2.0),
     ("nano_stage_fig38", "damped_reset", 1.5), ("nano_stage_fig38", "switched", 1.5),
-    ("nano_stage_presliding", "pd", 1.0), ("nano_stage_presliding", "pid", 1.0),
-    ("nano_stage_presliding", "reset_pid", 1.5), ("nano_stage_presliding", "damped_reset", 1.0),
-    ("nano_stage_presliding", "switched", 1.0),
+    # the presliding reference is plain Python per step (presliding_reference.py): short runs, the
+    # reset run long enough for its first resets
+    ("nano_stage_presliding", "pd", 0.4), ("nano_stage_presliding", "pid", 0.5),
+    ("nano_stage_presliding", "reset_pid", 1.2), ("nano_stage_presliding", "damped_reset", 0.4),
+    ("nano_stage_presliding", "switched", 0.4),
 ]
 
 
