@@ -240,7 +240,7 @@ def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
 
 
 # -- the whole chain: controller (realtime) -> bridge -> UDP -> emulator -------------------
-MOVES = (1.0e-6, 0.0, 1.0e-6)   # m: three 1 um moves, there and back
+MOVES = (1.0e-6,)   # m: one 1 um move (the shipped, composed setup: test_bridge_loop.py)
 BAND = 1.0e-8                   # m, the nano_stage band
 MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
 
@@ -401,22 +401,17 @@ class TestChain:
             os.kill(controller.pid, signal.SIGCONT)
 
 
-def test_emulator_refuses_bad_options_naming_them():
-    import subprocess
+def test_emulator_refuses_bad_options_naming_them(capsys):
+    """The console script's own main, in process (its refusals come from argparse, before any
+    socket or plant exists)."""
+    from stage_control.cli.target_emulator import main
     refusals = {"--loss-rate": ["--loss-rate", "2"], "--watchdog-periods": ["--watchdog-periods", "0"],
                 "--port": ["--port", "70000"], "--allow-non-loopback": ["--bind", "10.1.2.3"],
-                "--torque-constant": ["--torque-constant", "nan"]}
-    # started together, each its own process
-    runs = {named: subprocess.Popen([bin_path("stage-target-emulator"), *arguments],
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            for named, arguments in refusals.items()}
-    try:
-        for named, run in runs.items():
-            _, err = run.communicate(timeout=60)
-            assert run.returncode == 2, (named, run.returncode, err)
-            assert named in err, (named, err)
-    finally:
-        for run in runs.values():
-            if run.poll() is None:   # it took the bad option and runs: end it
-                run.kill()
-                run.communicate()
+                "--torque-constant": ["--torque-constant", "nan"],
+                "--realtime-priority": ["--realtime-priority", "100"]}
+    for named, arguments in refusals.items():
+        with pytest.raises(SystemExit) as exit_status:
+            main(arguments)
+        err = capsys.readouterr().err
+        assert exit_status.value.code == 2, (named, err)
+        assert named in err, (named, err)

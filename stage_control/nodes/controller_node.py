@@ -159,6 +159,7 @@ class ControllerNode(StageNode):
         self.stage_watch = StageWatch(self, declare(
             self, "require_recording", False, "refuse moves while the recorder reports that it "
             "cannot write (the bring-up sets it when it records)", read_only=True))
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self.loop = LoopStatistics()
         self.missed_samples = self.stale_readings = 0
         self._last_reading_stamp_ns = None
@@ -736,9 +737,11 @@ class ControllerNode(StageNode):
             interface.MODES.index(output.mode), resets)))
 
     def _now_ns(self) -> int:
-        """The node's clock (ns): the system clock read directly unless sim time is in use (rclpy's
-        Clock.now builds objects the realtime loop has no time for)."""
-        if self.get_clock().ros_time_is_active:
+        """The node's clock (ns): the system clock read directly unless the node started on sim
+        time.  The realtime loop may run in the hardware bridge's receive thread, which must not
+        call into rclpy (its clock takes locks the events executor holds while it waits for the
+        interpreter); rclpy's Clock.now also builds objects the loop has no time for."""
+        if self._sim_time:
             return self.get_clock().now().nanoseconds
         return wall.time_ns()
 
