@@ -101,7 +101,6 @@ class LoopSubscription:
         self._admit, self._event_callbacks = admit, event_callbacks
         self.topic_name = node.resolve_topic_name(topic)
         self.subscription = None
-        self.local_deliveries = 0
         _REGISTRY.add_subscription(self)
 
     def take_from_dds(self, wanted: bool) -> None:
@@ -118,7 +117,6 @@ class LoopSubscription:
 
     def deliver(self, data: bytes) -> None:
         """A message published in this process."""
-        self.local_deliveries += 1
         self.callback(data)
 
     def close(self) -> None:
