@@ -66,7 +66,7 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
     * A node with a ``housekeeping()`` method gets it called after every slice
       (at least every ``SPIN_SLICE_S`` of wall time), independent of sim time.
     * On a stop request the nodes with an ``activity()`` counter are drained: the
-      other nodes are destroyed first (a composed plant would keep re-sending its
+      other nodes' timers stop first (a composed plant would keep re-sending its
       state), then the executor spins on until every counter has stood still for
       ``DRAIN_QUIET_S`` (at most ``DRAIN_MAX_S``), so messages already received are
       not lost.
@@ -133,10 +133,13 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
                         raise NodeFailure(node.get_name(), reason)
             draining = [n for n in nodes if hasattr(n, "activity")]
             if draining and rclpy.ok():
-                # the others go first, so that nothing new arrives while the rest is drained
+                # the others fall silent first (their timers stop), so that nothing new arrives
+                # while the rest is drained; they are destroyed after it, with the rest: the events
+                # executor can crash on a subscription with event callbacks destroyed while it
+                # spins (ros2/rclpy#1644)
                 for node in [n for n in nodes if n not in draining]:
-                    nodes.remove(node)
-                    node.destroy_node()
+                    for timer in node.timers:
+                        timer.cancel()
                 _drain(executor, lambda: tuple(node.activity() for node in draining))
         except NodeFailure as failure:
             _report_failure(failure.node_name, failure.reason, on_failure)
