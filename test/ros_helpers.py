@@ -141,6 +141,22 @@ class RosProbe:
         self.rclpy.try_shutdown(context=self.context)
 
 
+class LatestStatuses:
+    """The latest /diagnostics status of every node, as {name: (level, message, {key: value})}."""
+
+    def __init__(self, probe: "RosProbe") -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.latest: dict[str, tuple[int, str, dict]] = {}
+        from stage_control import interface
+        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on, 50)
+
+    def _on(self, array) -> None:
+        for status in array.status:
+            level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
+            self.latest[status.name] = (level, status.message,
+                                        {kv.key: kv.value for kv in status.values})
+
+
 def bin_path(name: str) -> str:
     """A console script of this environment."""
     return str(BIN / name)

@@ -17,26 +17,15 @@ import subprocess
 
 import pytest
 
-from ros_helpers import RosProbe, fresh_domain, recording_client, start_composed, stop, wait_until
+from ros_helpers import LatestStatuses, RosProbe, fresh_domain, recording_client, start_composed, stop, wait_until
 from stage_control import interface
 from stage_control.bags.recording import PROBE_BYTES, UNRECORDED_KEY
 
 NS = "/stage"
 
 
-class Statuses:
-    """The latest /diagnostics status per node: {name: (level, message, {key: value})}."""
-
-    def __init__(self, probe: RosProbe) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        self.latest: dict[str, tuple[int, str, dict]] = {}
-        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on, 50)
-
-    def _on(self, array) -> None:
-        for status in array.status:
-            level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
-            self.latest[status.name] = (level, status.message,
-                                        {kv.key: kv.value for kv in status.values})
+class Statuses(LatestStatuses):
+    """ros_helpers.LatestStatuses: the latest /diagnostics status per node: {name: (level, message, {key: value})}."""
 
     def of(self, node: str) -> tuple[int, str, dict]:
         return self.latest.get(f"{NS}/{node}", (-1, "", {}))

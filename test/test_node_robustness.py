@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, stop_all, wait_until
+from ros_helpers import LatestStatuses, RosProbe, bin_path, fresh_domain, start, stop, stop_all, wait_until
 from stage_control import interface
 from stage_sim.presets import PRESETS
 
@@ -29,19 +29,8 @@ CARRIAGE_RESOLUTION = PRESETS["nano_stage"].load_encoder.resolution
 TRAVEL = PRESETS["nano_stage"].travel
 
 
-class Diagnostics:
-    """The latest /diagnostics status of every node, as {name: (level, message, {key: value})}."""
-
-    def __init__(self, probe: RosProbe) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        self.latest: dict[str, tuple[int, str, dict]] = {}
-        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, self._on, 50)
-
-    def _on(self, array) -> None:
-        for status in array.status:
-            level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
-            self.latest[status.name] = (level, status.message,
-                                        {kv.key: kv.value for kv in status.values})
+class Diagnostics(LatestStatuses):
+    """ros_helpers.LatestStatuses: the latest /diagnostics status of every node, as {name: (level, message, {key: value})}."""
 
     def value(self, node: str, key: str, default: int = 0) -> int:
         return int(self.latest.get(f"{NS}/{node}", (0, "", {}))[2].get(key, default))
