@@ -53,7 +53,7 @@ from stage_sim.kernel import (
     CONTACTS, FRICTION, POSITION, VELOCITY, PlantArrays, advance_plant, encoder_count, initial_plant_state)
 from stage_sim.presets import Preset
 
-# the lane loop inlines the compiled pieces of these files: recompile when one changes
+# the lane loop is built from the compiled pieces of these files: recompile when one changes
 drop_stale_caches(__file__, [__file__, controllers_laws.__file__, reset_pid.__file__, switched.__file__,
                              ic_pid.__file__,
                              stage_kernel.__file__, friction.__file__])

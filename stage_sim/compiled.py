@@ -1,10 +1,17 @@
-"""How the numba kernels are compiled: small inlined pieces, cached entry points, cached Python twins.
+"""How the numba kernels are compiled: pieces, inlined pieces, cached entry points, cached Python twins.
 
-* :func:`kernel_piece`: a small function of the equations (a friction level, the
-  contact solve, a controller's jump set...), compiled *inline* into every
-  compiled caller.  Not cached on its own: numba cannot inline a function that
-  was loaded from its cache, and a call that is not inlined costs more than
-  the arithmetic.
+* :func:`kernel_piece`: a small function of the equations (a friction level, a
+  controller's jump set...).  Compiled on its own and linked into every compiled
+  caller, where LLVM inlines it (the call and its tuple copies vanish).  Not
+  cached on its own: a piece loaded from numba's cache arrives as object code,
+  which no caller can inline.
+* :func:`inlined_piece`: a piece too large for LLVM to inline by itself that the
+  plant runs at every integration substep (a contact solve, the Moreau step).
+  numba inlines it into the caller's own IR, so the plant's state and data tuples
+  are not copied into a call at every substep.  This costs compile time at every
+  call site (numba types the inlined body again there), so it is kept to those
+  few pieces: inlining every piece this way made the lane loop's cold compile
+  five times slower (``bench/compile.py``).
 * :func:`entry_point`: a compiled function called from Python (the lane loop,
   the plant step of the per-sample stepper), cached on disk so that a new
   process loads it instead of compiling.
@@ -24,7 +31,12 @@ from numba import njit
 
 
 def kernel_piece(function):
-    """Compile ``function`` to be inlined into compiled callers (releases the GIL)."""
+    """Compile ``function`` as a piece that compiled callers link and LLVM inlines (releases the GIL)."""
+    return njit(nogil=True)(function)
+
+
+def inlined_piece(function):
+    """Compile ``function`` to be inlined into compiled callers' IR by numba (releases the GIL)."""
     return njit(nogil=True, inline="always")(function)
 
 

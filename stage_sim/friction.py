@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stage_sim.compiled import kernel_piece, python_twin
+from stage_sim.compiled import inlined_piece, kernel_piece, python_twin
 
 
 @dataclass(frozen=True)
@@ -203,7 +203,7 @@ def unit_random(seed: float, index: int) -> float:
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@kernel_piece
+@inlined_piece
 def roughness(amplitude: float, wavelength_min: float, wavelength_max: float, harmonics: float,
               seed: float, period: float, phase: float, position: float) -> float:
     """Seeded roughness of the levels at ``position`` (m), relative, within ``+-amplitude`` (App. D).

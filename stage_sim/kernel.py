@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stage_sim import friction
-from stage_sim.compiled import drop_stale_caches, kernel_piece, python_twin
+from stage_sim.compiled import drop_stale_caches, inlined_piece, kernel_piece, python_twin
 from stage_sim.friction import PRESLIDING_MAX_ELEMENTS, element_share, level_scale, sliding_level
 from stage_sim.plant import PlantModel
 
@@ -245,7 +245,7 @@ def _elements_force(w, elements, shares, deflections, lower, upper, stiffness, d
     return force
 
 
-@kernel_piece
+@inlined_piece
 def _piece_root(w, w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step):
     """Root (m/s) of ``w' - w0 + G F(w')`` on the linear piece of ``F`` that holds at ``w``.
 
@@ -266,7 +266,7 @@ def _piece_root(w, w0, delassus, elements, shares, deflections, lower, upper, st
     return (w0 - delassus * fixed) / (1.0 + delassus * elastic * (stiffness * step + damping))
 
 
-@kernel_piece
+@inlined_piece
 def solve_maxwell_slip(w0, delassus, elements, shares, deflections, lower, upper, stiffness, damping, step,
                        guess):
     """Contact velocity (m/s) and friction force (N) of a Maxwell-slip contact over one step.
@@ -335,7 +335,7 @@ def _law_violation(regime, force, w, anchor, lower, upper, g_own, slope):
     return (upper - demand) if regime == UPPER else (demand + lower)
 
 
-@kernel_piece
+@inlined_piece
 def solve_two_contacts(w0_first, w0_second, anchors, lowers, uppers, delassus, slopes, regimes):
     """Forces (N) of two coupled contacts: the unique consistent stick/slip combination.
 
@@ -395,7 +395,7 @@ def _element_deflection(deflections, shares, element, elements, w, step, lower, 
                shares[element] * upper / stiffness)
 
 
-@kernel_piece
+@inlined_piece
 def presliding_step(state, force, plant):
     """One Moreau step of a plant whose one contact is Maxwell-slip (Fig. 2.11): the next plant state.
 
@@ -463,7 +463,7 @@ def presliding_step(state, force, plant):
              scale, 1.0, scale_at, math.nan) + updated + shares + (junction, shares_at))
 
 
-@kernel_piece
+@inlined_piece
 def moreau_step(state, force, plant):
     """One Moreau step with actuator force ``force`` (N): the next plant state (layout :data:`POSITION` ...)."""
     dof = int(plant[DOF])
@@ -568,7 +568,7 @@ def encoder_count(position, offset, noise, resolution):
     return np.rint((position + offset + noise) / resolution)
 
 
-# the cached twins below inline the friction levels of stage_sim.friction
+# the cached twins below are built from the friction levels of stage_sim.friction too
 drop_stale_caches(__file__, [__file__, friction.__file__])
 
 #: the plant step and the quantiser as cached entry points for the per-sample classes

@@ -1,0 +1,93 @@
+"""Cold compile of the numba kernels, and what the inlining policy of ``stage_sim.compiled`` saves.
+
+Each variant runs ``scripts/compile_kernels.py`` (what ``scripts/bootstrap.sh``
+runs after an install) in a fresh process with an empty ``NUMBA_CACHE_DIR``,
+one after the other:
+
+* ``shipped``: the pieces as shipped (only the per-substep contact solves are
+  inlined by numba; LLVM inlines the rest after linking);
+* ``all_inlined``: every kernel piece inlined by numba, the policy before this
+  benchmark existed (skip it with ``--shipped-only``; it takes minutes).
+
+Then the lane loop's run time of both (best of 5 ``simulate`` calls of four
+preset/strategy pairs, process CPU time), so that a cheaper compile is not
+bought with a slower kernel.  The load average is printed with every figure.
+
+Last line: ``shipped_s=<float> all_inlined_s=<float> compile_ratio=<float>
+run_ratio=<float> loadavg=<1 min before>/<1 min after>`` (ratios: all_inlined / shipped;
+``nan`` for a variant that was skipped).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: run in the child before anything imports the kernel: every piece inlined by numba
+ALL_INLINED = ("import stage_sim.compiled as c; c.kernel_piece = c.inlined_piece; ")
+
+#: the lane loop on four presets/strategies, best of 5, CPU s each
+RUN_TIMES = """
+import time
+from stage_control.simulation import build_scenario, simulate
+cases = [("nano_stage_fig38", "reset_pid", 40.0), ("flexible_benchmark", "pid", 4.0),
+         ("nano_stage_presliding", "switched", 10.0), ("nano_stage", "damped_reset", 10.0)]
+total = 0.0
+for name, strategy, duration in cases:
+    scenario = build_scenario(name, strategy, duration=duration)
+    simulate(scenario)
+    best = float("inf")
+    for _ in range(5):
+        begin = time.process_time()
+        simulate(scenario)
+        best = min(best, time.process_time() - begin)
+    total += best
+print(total)
+"""
+
+
+def run_variant(prefix: str, cache: str) -> tuple[float, float]:
+    """Cold compile wall s, then the lane loop's run CPU s, of one variant in fresh processes."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
+    compile_script = (prefix + "import runpy, sys; sys.argv = ['compile_kernels.py']; "
+                      f"runpy.run_path({str(ROOT / 'scripts' / 'compile_kernels.py')!r}, "
+                      "run_name='__main__')")
+    begin = time.perf_counter()
+    subprocess.run([sys.executable, "-c", compile_script], env=env, check=True,
+                   stdout=subprocess.DEVNULL)
+    compiled_s = time.perf_counter() - begin
+    out = subprocess.run([sys.executable, "-c", prefix + RUN_TIMES], env=env, check=True,
+                         capture_output=True, text=True).stdout
+    return compiled_s, float(out.split()[-1])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shipped-only", action="store_true", help="skip the all-inlined variant")
+    args = parser.parse_args()
+    before = os.getloadavg()[0]
+    results = {}
+    for name, prefix in (("shipped", ""), ("all_inlined", ALL_INLINED)):
+        if name == "all_inlined" and args.shipped_only:
+            results[name] = (float("nan"), float("nan"))
+            continue
+        with tempfile.TemporaryDirectory(prefix="numba_cold_") as cache:
+            results[name] = run_variant(prefix, cache)
+        print(f"{name}: cold compile {results[name][0]:.1f} s, lane loop {results[name][1] * 1e3:.1f} ms "
+              f"CPU (load {os.getloadavg()[0]:.2f})", flush=True)
+    after = os.getloadavg()[0]
+    (shipped_s, shipped_run), (inlined_s, inlined_run) = results["shipped"], results["all_inlined"]
+    print(f"shipped_s={shipped_s:.1f} all_inlined_s={inlined_s:.1f} "
+          f"compile_ratio={inlined_s / shipped_s:.2f} run_ratio={inlined_run / shipped_run:.2f} "
+          f"loadavg={before:.2f}/{after:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
