@@ -8,7 +8,9 @@ on stderr).  Without ``--wait`` it is 0 when the
 move was accepted.  A refused move exits with 1, a bad argument with 2.
 
 Two waits, each with its own time-out: ``--answer-timeout`` for the controller's
-answer (accepted or refused), and ``--timeout`` from the request to the result.  An accepted goal
+answer (accepted or refused) once the request is sent, and ``--timeout`` from the
+start to the result.  Finding the controller's service (discovery) counts against
+``--timeout`` with ``--wait``, against ``--answer-timeout`` without.  An accepted goal
 is announced (and gets its id) with its first sample, which a paused or starved
 plant can hold back for as long as it stands still; with ``--wait`` the
 announcement is waited for within ``--timeout``, so a goal that starts late but
@@ -40,8 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=finite_float(0.0, strict_low=True, unit="s"), default=300.0,
                         help="with --wait: wall seconds from the request to the result")
     parser.add_argument("--answer-timeout", type=finite_float(0.0, strict_low=True, unit="s"),
-                        default=10.0, help="wall seconds to wait for the controller's answer (and "
-                        "without --wait for the announcement)")
+                        default=10.0, help="wall seconds to wait for the controller's answer once the "
+                        "request is sent (and without --wait for finding the controller and for "
+                        "the announcement)")
     parser.add_argument("--namespace", default="/stage")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
@@ -66,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         started = time.monotonic()
         answer = client.request_move(
             args.target, timeout=args.answer_timeout,
-            announcement_timeout=args.timeout if args.wait else args.answer_timeout, **settings)
+            announcement_timeout=args.timeout if args.wait else args.answer_timeout,
+            reach_timeout=args.timeout if args.wait else args.answer_timeout, **settings)
         print(answer.reason, flush=True)
         if not answer.accepted:
             return 1

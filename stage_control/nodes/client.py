@@ -167,10 +167,13 @@ class StageClient:
             self.node.destroy_subscription(subscription)
 
     def request_move(self, target: float, timeout: float = 10.0,
-                     announcement_timeout: float | None = None, **settings) -> MoveAnswer:
+                     announcement_timeout: float | None = None, reach_timeout: float | None = None,
+                     **settings) -> MoveAnswer:
         """Ask for a move to ``target`` (m) with optional settings (strategy, alpha, gains...).
 
-        ``timeout`` (wall s) bounds reaching the controller and its answer;
+        ``reach_timeout`` (wall s, default ``timeout``) bounds discovering the controller's
+        service (a process that just started may need seconds on a busy machine);
+        ``timeout`` (wall s) the controller's answer once the request is sent;
         ``announcement_timeout`` (wall s, default ``timeout``) the wait for the accepted
         goal's announcement, which comes with its first sample.  An answer without a goal
         id (no announcement in time) keeps the ``tag``: :meth:`wait_result` still follows
@@ -186,8 +189,10 @@ class StageClient:
                                     else v).to_parameter_msg() for name, v in values.items()]
         except (TypeError, ValueError) as error:
             return MoveAnswer(False, None, f"refused: {error}; not sent")
-        if not self.wait_for_server(timeout):
-            return MoveAnswer(False, None, "controller not reachable (is the stage brought up?)")
+        reach = timeout if reach_timeout is None else reach_timeout
+        if not self.wait_for_server(reach):
+            return MoveAnswer(False, None, f"controller not reachable within {reach:g} s "
+                              "(is the stage brought up?)")
         future = self._parameters.call_async(SetParametersAtomically.Request(parameters=parameters))
         if not self.spin_until(future.done, timeout):
             return MoveAnswer(False, None, f"no answer within {timeout:g} s")
