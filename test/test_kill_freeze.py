@@ -31,6 +31,7 @@ RECORDER_TIMEOUT = 4.0     # s, plant parameter in these tests (> stall_timeout 
 HEARTBEAT = 2.5            # s, the bring-up's --heartbeat-timeout in these tests (default 5 s;
                            # bench/fault_reactions.py measures with the default)
 SLACK = 8.0                # s a loaded 2-core machine may add to any reaction
+THAW_REPAIR_S = 30.0       # s for a thawed recorder's reliable reader to be repaired past its hole
 
 
 def _config(tmp_path: Path, name: str, plant: dict) -> Path:
@@ -220,8 +221,11 @@ def test_lockstep_freeze_and_kill(tmp_path):
         going_on = _sample(stage)
         assert stage.probe.spin_until(lambda: _sample(stage) > going_on + 500, 20.0)
         os.kill(recorder, signal.SIGCONT)
+        # the thawed reader delivers no true_state past the hole until the plant's writer has
+        # answered its acknack with a gap (driven by the writer's heartbeats, seconds apart, and
+        # a datagram lost to the full socket buffer costs a round): the other topics flow meanwhile
         lost = stage.wait_status("recorder", lambda level, _, values:
-                                 int(values.get("lost_samples", 0)) > 0, 10.0, frozen_at)
+                                 int(values.get("lost_samples", 0)) > 0, THAW_REPAIR_S, frozen_at)
         assert lost is not None and lost[1] == 2, stage.latest("recorder")
 
         # the move ends; the bag says what it lacks, and the rest adds up
