@@ -2,7 +2,7 @@
 
 * bad datagrams sent by the test are counted by kind and dropped; the bridge lives on;
 * loss injected by the emulator shows on /diagnostics with the emulator's own count;
-* controller (realtime) -> bridge -> UDP -> emulator settles a move as the simulator nodes do;
+* controller (realtime) -> bridge -> UDP -> emulator settles a move in the band;
 * a controller that falls silent makes the emulator's watchdog force 0 N.
 
 Every set-up has its own ROS domain and its own UDP ports on loopback.
@@ -245,30 +245,6 @@ BAND = 1.0e-8                   # m, the nano_stage band
 MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
 
 
-@pytest.fixture(scope="module")
-def simulated_runs():
-    """The same moves on the simulator nodes (plant, two encoders, controller; lockstep),
-    composed in one process as ``stage-bringup`` starts them by default.
-
-    Lockstep, not realtime: on this loaded machine the realtime simulator stage stalls for
-    seconds at a time while its plant keeps applying the held force, and then diverges (the
-    encoder nodes die on an infinite position), so it cannot serve as a reference.  Lockstep
-    runs the same nodes with the same physics, deterministically.
-    """
-    from stage_control.nodes.client import StageClient
-    domain = fresh_domain()
-    stage = start([bin_path("stage-bringup"), "nano_stage", "--no-record", "--namespace", NS], domain)
-    watcher = Watcher(domain, "simulated_probe", readings=False)
-    client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
-    try:
-        assert client.wait_for_server(30.0)
-        return [_moves_one(client, target)[0] for target in MOVES]
-    finally:
-        watcher.close()
-        code, _, err = stop(stage)
-        assert code == 0, err
-
-
 def _moves_one(client, target, attempts: int = 3) -> list[dict]:
     """One move's result.  A machine stall long enough to fault the controller on a silent
     encoder (seen at load averages above 10 on this 2-core machine) is not the move's doing:
@@ -328,24 +304,16 @@ def chain():
 class TestChain:
     """Order matters: the move first, then the controller is silenced."""
 
-    def test_a_move_through_bridge_and_emulator_settles_like_the_simulator_nodes(
-            self, simulated_runs, chain):
+    def test_a_move_through_bridge_and_emulator_settles(self, chain):
+        """Bridge and controller as two processes (the shipped setup composes them; its bag is
+        compared with the lockstep simulation in test_bridge_loop.py).  A realtime move's
+        settling time here depends on the delays of the machine (0.6 s to 47 s measured for the
+        simulator nodes under load), so only that it settles in the band is asserted."""
         client, emulator, watcher = chain["client"], chain["emulator"], chain["watcher"]
         bridged = [_moves_one(client, target)[0] for target in MOVES]
-        for runs in (bridged, simulated_runs):
-            for result in runs:
-                assert result["code"] == interface.SUCCEEDED, result
-                assert abs(result["final_error_m"]) <= BAND, result
-        bridge_times = [r["settling_time_s"] for r in bridged]
-        simulated_times = [r["settling_time_s"] for r in simulated_runs]
-        # realtime runs scatter widely (0.6 s to 47 s measured here for the simulator nodes:
-        # when a reset fires, and whether the stage hunts first, depends on the delays of the
-        # loaded machine); the deterministic simulator runs must lie within the spread of the
-        # bridged realtime runs, widened by that spread (at least 5 s) on either side
-        low, high = min(bridge_times), max(bridge_times)
-        margin = max(high - low, 5.0)
-        assert all(low - margin <= t <= high + margin for t in simulated_times), \
-            (bridge_times, simulated_times)
+        for result in bridged:
+            assert result["code"] == interface.SUCCEEDED, result
+            assert abs(result["final_error_m"]) <= BAND, result
         # the readings on the topic are the emulator's true positions quantised to 1 nm
         checked = 0
         for report in [line for line in emulator.lines if line.get("event") == "report"][-20:]:
@@ -355,8 +323,8 @@ class TestChain:
                 assert abs(readings[0] - report["carriage_position_m"]) <= 0.5e-9 + 1e-15
                 checked += 1
         assert checked >= 5, checked
-        print(f"settling times: bridge {bridge_times}, simulator {simulated_times}; resets: bridge "
-              f"{[r['resets'] for r in bridged]}, simulator {[r['resets'] for r in simulated_runs]}")
+        print(f"settling times: {[r['settling_time_s'] for r in bridged]}; resets: "
+              f"{[r['resets'] for r in bridged]}")
         values = watcher.values_after(time.monotonic())
         assert int(values["malformed"]) == int(values["duplicated"]) == 0, values
         # loopback, no loss injected; a starved receiver on a loaded machine may still see the

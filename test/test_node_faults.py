@@ -174,10 +174,17 @@ class TestRealtimeFaults:
         encoder = stage["processes"]["carriage_encoder"]
         encoder.send_signal(signal.SIGSTOP)  # the real encoder stops publishing...
         try:
-            reading = JointState(name=["carriage"], position=[math.nan])
-            reading.header.stamp = probe.node.get_clock().now().to_msg()
-            publisher.publish(reading)  # ... and a NaN reading arrives well before it is stale
-            result = client.wait_result(goal_id, 10.0)
+            # ... and NaN readings arrive, every 50 ms, so the encoder is never stale meanwhile
+            def nan_reading():
+                reading = JointState(name=["carriage"], position=[math.nan])
+                reading.header.stamp = probe.node.get_clock().now().to_msg()
+                publisher.publish(reading)
+            timer = probe.node.create_timer(0.05, nan_reading)
+            nan_reading()
+            try:
+                result = client.wait_result(goal_id, 10.0)
+            finally:
+                probe.node.destroy_timer(timer)
         finally:
             encoder.send_signal(signal.SIGKILL)
             os.kill(encoder.pid, signal.SIGCONT)
@@ -331,11 +338,13 @@ class TestPlantServicesThenSigterm:
         assert answer.accepted, answer.reason
         assert probe.spin_until(lambda: clock and clock[-1] > 0.2, 20.0)
         response = stage["pause"](True)
-        assert response.success and "paused" in response.message
-        probe.spin_until(lambda: False, 0.3)  # let in-flight samples land
-        paused_at = clock[-1]
+        assert response.success and response.message.startswith("paused at stage time ")
+        paused_at = float(response.message.split()[-2])
+        heard = len(clock)
         probe.spin_until(lambda: False, 1.0)  # the plant re-sends its state meanwhile
-        assert clock[-1] == paused_at, "stage time advanced while paused"
+        assert len(clock) > heard, "the paused plant does not re-send its state"
+        assert max(clock[heard:]) == pytest.approx(paused_at, abs=1e-9), \
+            ("stage time advanced while paused", paused_at, clock[heard:][-3:])
         assert answer.goal_id not in client.results
         response = stage["pause"](False)
         assert response.success and "running" in response.message
@@ -355,9 +364,11 @@ class TestPlantServicesThenSigterm:
         count = received["states"]
         response = stage["reset"]()
         assert response.success, response.message
-        assert probe.spin_until(lambda: received["states"] > count, 5.0)
+        # a state published before the reset may still be on its way: the reset one follows it
+        assert probe.spin_until(lambda: received["states"] > count and
+                                list(states[-1].position) == [0.0, 0.0], 5.0), \
+            [list(s.position) for s in states[-3:]]   # nano_stage starts at 0 m
         state = states[-1]
-        assert list(state.position) == [0.0, 0.0]  # nano_stage starts at 0 m
         assert list(state.velocity) == [0.0, 0.0]
         assert state.effort[0] == 0.0
         # the encoders measure the reset state, not the cached reading of that sample

@@ -600,6 +600,8 @@ class PlantNode(StageNode):
         self.paused = bool(request.data)
         response.success = True
         response.message = "paused" if self.paused else "running"
+        if self.paused and self.mode == "lockstep":   # the state it holds, to the sample
+            response.message += f" at stage time {self.sample * self.sample_time:.9f} s"
         if not self.paused and self._pending_force is not None:
             force, self._pending_force = self._pending_force, None
             self._advance(force)
