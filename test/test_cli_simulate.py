@@ -1,4 +1,5 @@
-"""``stage-simulate`` as a user runs it: a subprocess, JSON on stdout, exit 2 on bad arguments."""
+"""``stage-simulate`` as a user runs it: a subprocess, JSON on stdout, exit 2 on bad arguments
+(the argument checks also in process, one per range)."""
 import json
 import subprocess
 import sys
@@ -50,10 +51,21 @@ def test_overrides_reach_the_controller():
     (("--kp", "nan"), "--kp", "(0, inf)"),
     (("--strategy", "bang_bang"), "--strategy", "pid"),
 ])
-def test_bad_arguments_exit_2_naming_argument_and_range(args, named, allowed):
-    result = cli(*args)
+def test_bad_arguments_exit_2_naming_argument_and_range(args, named, allowed, capsys):
+    """The console script's own ``main``, in process (the process's exit code: next test)."""
+    from stage_control.cli import simulate as simulate_cli
+    with pytest.raises(SystemExit) as exited:
+        simulate_cli.main(list(args))
+    assert exited.value.code == 2
+    out, err = capsys.readouterr()
+    assert named in err and allowed in err
+    assert out == ""
+
+
+def test_a_bad_argument_exits_2_from_the_console_script():
+    result = cli("--alpha", "1.5")
     assert result.returncode == 2
-    assert named in result.stderr and allowed in result.stderr
+    assert "--alpha" in result.stderr and "[0, 1]" in result.stderr
     assert result.stdout == ""
 
 

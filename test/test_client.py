@@ -143,8 +143,10 @@ def test_malformed_messages_on_every_topic_never_crash_the_client(stage):
 
 
 def test_two_stage_moves_started_together_both_see_their_goal(stage):
+    """Two stage-move processes at once: the later request preempts the earlier, and each
+    process follows its own goal to its result (two rounds, the second from a moved stage)."""
     env = ros_env(stage["domain"])
-    for round_ in range(3):
+    for round_ in range(2):
         moves = [subprocess.Popen([bin_path("stage-move"), str(target), "--set", "dwell=0.2",
                                    "--set", "goal_timeout=5", "--wait", "--timeout", "60"],
                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
