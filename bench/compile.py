@@ -9,8 +9,9 @@ one after the other:
 * ``all_inlined``: every kernel piece inlined by numba, the policy before this
   benchmark existed (skip it with ``--shipped-only``; it takes minutes).
 
-Then the lane loop's run time of both (best of 5 ``simulate`` calls of four
-preset/strategy pairs, process CPU time), so that a cheaper compile is not
+Then the lane loop's run time of both (four preset/strategy pairs, best of 5
+``simulate`` calls each, process CPU time), the variants alternating for
+``--rounds`` rounds so that both see the same load: a cheaper compile must not be
 bought with a slower kernel.  The load average is printed with every figure.
 
 Last line: ``shipped_s=<float> all_inlined_s=<float> compile_ratio=<float>
@@ -52,39 +53,47 @@ print(total)
 """
 
 
-def run_variant(prefix: str, cache: str) -> tuple[float, float]:
-    """Cold compile wall s, then the lane loop's run CPU s, of one variant in fresh processes."""
+def compile_variant(prefix: str, cache: str) -> float:
+    """Cold compile wall s of one variant, in a fresh process with the empty cache ``cache``."""
     env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
-    compile_script = (prefix + "import runpy, sys; sys.argv = ['compile_kernels.py']; "
-                      f"runpy.run_path({str(ROOT / 'scripts' / 'compile_kernels.py')!r}, "
-                      "run_name='__main__')")
+    script = (prefix + "import runpy, sys; sys.argv = ['compile_kernels.py']; "
+              f"runpy.run_path({str(ROOT / 'scripts' / 'compile_kernels.py')!r}, run_name='__main__')")
     begin = time.perf_counter()
-    subprocess.run([sys.executable, "-c", compile_script], env=env, check=True,
-                   stdout=subprocess.DEVNULL)
-    compiled_s = time.perf_counter() - begin
+    subprocess.run([sys.executable, "-c", script], env=env, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - begin
+
+
+def run_time(prefix: str, cache: str) -> float:
+    """The lane loop's run CPU s of one compiled variant (loaded from ``cache``), fresh process."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
     out = subprocess.run([sys.executable, "-c", prefix + RUN_TIMES], env=env, check=True,
                          capture_output=True, text=True).stdout
-    return compiled_s, float(out.split()[-1])
+    return float(out.split()[-1])
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shipped-only", action="store_true", help="skip the all-inlined variant")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="run-time rounds, the variants alternating (best of each is kept)")
     args = parser.parse_args()
     before = os.getloadavg()[0]
-    results = {}
-    for name, prefix in (("shipped", ""), ("all_inlined", ALL_INLINED)):
-        if name == "all_inlined" and args.shipped_only:
-            results[name] = (float("nan"), float("nan"))
-            continue
-        with tempfile.TemporaryDirectory(prefix="numba_cold_") as cache:
-            results[name] = run_variant(prefix, cache)
-        print(f"{name}: cold compile {results[name][0]:.1f} s, lane loop {results[name][1] * 1e3:.1f} ms "
-              f"CPU (load {os.getloadavg()[0]:.2f})", flush=True)
+    variants = [("shipped", "")] + ([] if args.shipped_only else [("all_inlined", ALL_INLINED)])
+    compiled, ran = {}, {}
+    with tempfile.TemporaryDirectory(prefix="numba_cold_") as scratch:
+        for name, prefix in variants:
+            compiled[name] = compile_variant(prefix, os.path.join(scratch, name))
+            print(f"{name}: cold compile {compiled[name]:.1f} s (load {os.getloadavg()[0]:.2f})",
+                  flush=True)
+        for _ in range(args.rounds):     # alternating, so that both see the same load
+            for name, prefix in variants:
+                ran[name] = min(ran.get(name, float("inf")), run_time(prefix, os.path.join(scratch, name)))
+        for name, _ in variants:
+            print(f"{name}: lane loop {ran[name] * 1e3:.1f} ms CPU, best of {args.rounds} rounds", flush=True)
     after = os.getloadavg()[0]
-    (shipped_s, shipped_run), (inlined_s, inlined_run) = results["shipped"], results["all_inlined"]
-    print(f"shipped_s={shipped_s:.1f} all_inlined_s={inlined_s:.1f} "
-          f"compile_ratio={inlined_s / shipped_s:.2f} run_ratio={inlined_run / shipped_run:.2f} "
+    inlined_s, inlined_run = compiled.get("all_inlined", float("nan")), ran.get("all_inlined", float("nan"))
+    print(f"shipped_s={compiled['shipped']:.1f} all_inlined_s={inlined_s:.1f} "
+          f"compile_ratio={inlined_s / compiled['shipped']:.2f} run_ratio={inlined_run / ran['shipped']:.2f} "
           f"loadavg={before:.2f}/{after:.2f}")
     return 0
 
