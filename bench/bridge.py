@@ -126,14 +126,22 @@ def _take(sock, session, sent_at, answered) -> None:
             answered[command.sequence] = time.monotonic()
 
 
+def _normal_scheduling() -> None:
+    """In a child before it runs: SCHED_OTHER, not the target's inherited SCHED_FIFO.  A node
+    sets its own priority (realtime_priority); a hog left at the target's FIFO priority never
+    yields and starves every node below it, so the runs beside --hog never ended."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def _start(command, env):
     return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_normal_scheduling)
 
 
 def _hogs() -> list[subprocess.Popen]:
-    """A busy loop on every core."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+    """A busy loop on every core, at normal scheduling (as other users' work would be)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
+                             stderr=subprocess.DEVNULL, preexec_fn=_normal_scheduling)
             for _ in range(os.cpu_count() or 1)]
 
 
