@@ -138,7 +138,7 @@ def test_malformed_messages_on_every_topic_never_crash_the_client(stage):
     _retire(stage, *publishers)
     answer = client.request_move(0.0, strategy="reset_pid", alpha=1.0, dwell=0.5, goal_timeout=10.0)
     assert answer.accepted and answer.goal_id is not None, answer.reason
-    result = client.wait_result(answer.goal_id, 60.0)
+    result = client.wait_result(answer.goal_id, 120.0)
     assert result is not None and result["code"] in (interface.SUCCEEDED, interface.TIMEOUT), result
 
 

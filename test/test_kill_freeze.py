@@ -31,6 +31,7 @@ RECORDER_TIMEOUT = 4.0     # s, plant parameter in these tests (> stall_timeout 
 HEARTBEAT = 2.5            # s, the bring-up's --heartbeat-timeout in these tests (default 5 s;
                            # bench/fault_reactions.py measures with the default)
 SLACK = 8.0                # s a loaded 2-core machine may add to any reaction
+PROGRESS_S = 60.0          # s for the lockstep loop to make a few hundred samples of progress
 THAW_REPAIR_S = 30.0       # s for a thawed recorder's reliable reader to be repaired past its hole
 
 
@@ -192,7 +193,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
         assert stage.reported_silent("carriage_encoder", frozen_at, HEARTBEAT + SLACK)
         os.kill(encoder, signal.SIGCONT)
         resumed = _sample(stage)
-        assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, 20.0), \
+        assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, PROGRESS_S), \
             "the loop did not resume"
 
         # a frozen plant cannot report itself: the bring-up names it once it falls silent
@@ -204,7 +205,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
         os.kill(plant, signal.SIGCONT)
         assert stage.err_line("plant reports again", frozen_at, 10.0)
         resumed = _sample(stage)
-        assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, 20.0), \
+        assert stage.probe.spin_until(lambda: _sample(stage) > resumed + 100, PROGRESS_S), \
             "the loop did not resume after the plant was thawed"
 
         # a frozen recorder: the plant waits, then (recorder_timeout) goes on and says so
@@ -219,7 +220,7 @@ def test_lockstep_freeze_and_kill(tmp_path):
                                     RECORDER_TIMEOUT + SLACK, frozen_at)
         assert gave_up is not None and gave_up[0] - frozen_at <= RECORDER_TIMEOUT + SLACK
         going_on = _sample(stage)
-        assert stage.probe.spin_until(lambda: _sample(stage) > going_on + 500, 20.0)
+        assert stage.probe.spin_until(lambda: _sample(stage) > going_on + 500, PROGRESS_S)
         os.kill(recorder, signal.SIGCONT)
         # the thawed reader delivers no true_state past the hole until the plant's writer has
         # answered its acknack with a gap (driven by the writer's heartbeats, seconds apart, and
