@@ -126,6 +126,195 @@ def _push(history, count, value):
     return count
 
 
+#: slots of a controller's float state (:func:`controller_step`); the signal histories follow
+(X_INTEGRAL, X_STICK_CHANGED_AT, X_STICK_HELD, X_FILTERED, X_PLATEAU_FORCE, X_PLATEAU_COMMAND,
+ X_KP, X_KI, X_KD) = range(9)
+X_FORCES, X_MOTOR_POSITIONS, X_INTERNAL_FORCES, X_LOAD_HISTORY = 9, 11, 14, 17
+#: slots of a controller's integer state (counts, and 0/1 flags)
+(N_LOAD_COUNT, N_MOTOR_COUNT, N_STICK_UNCHANGED, N_STICK_INTERVAL, N_STILL_SAMPLES, N_FORCE_COUNT,
+ N_MOTOR_POSITION_COUNT, N_INTERNAL_FORCE_COUNT, N_PLATEAU_SAMPLES, N_FILTER_STARTED, N_SWITCHED,
+ N_ARMED) = range(12)
+COUNT_SLOTS = 12
+#: slots of what :func:`controller_step` computed for one sample (forces in N)
+(O_FORCE, O_PROPORTIONAL, O_INTEGRAL, O_DERIVATIVE, O_MODE, O_EVENT, O_SATURATED, O_FAULT,
+ O_EVENT_VALUES) = range(9)
+OUTPUT_SLOTS = O_EVENT_VALUES + EVENT_VALUES
+
+
+@kernel_piece
+def initial_controller_state(g, flags, integral):
+    """A controller's state before its first sample: ``(reals, counts)``, integral term ``integral`` (N)."""
+    window = flags[VELOCITY_WINDOW]
+    reals = np.zeros(X_LOAD_HISTORY + 2 * (window + 1))
+    reals[X_INTEGRAL] = integral
+    reals[X_KP], reals[X_KI], reals[X_KD] = g[KP], g[KI], g[KD]
+    counts = np.zeros(COUNT_SLOTS, dtype=np.int64)
+    counts[N_STICK_UNCHANGED] = -1
+    return reals, counts
+
+
+@entry_point
+def controller_step(g, flags, reals, counts, measured_load, measured_motor, reference, reference_rate,
+                    sample_time, out):
+    """One sample of the controller of settings ``g``/``flags`` (a row of :func:`controller_rows`).
+
+    ``reals``/``counts`` are its whole state (:func:`initial_controller_state`),
+    updated in place; ``out`` gets the force and its terms (``O_*`` slots).  The
+    lane loop and the bridge's servo loop (:mod:`stage_control.bridge.servo`)
+    both run the laws through here; the GIL is released.  A non-finite input or
+    unsaturated command gives 0 N with ``out[O_FAULT] = 1`` and the state kept.
+    """
+    strategy = flags[STRATEGY]
+    antiwindup = flags[ANTIWINDUP_STRATEGY]
+    window = flags[VELOCITY_WINDOW]
+    from_model = flags[INTERNAL_FORCE_SOURCE] == FORCE_FROM_MODEL
+    kp, ki, kd = reals[X_KP], reals[X_KI], reals[X_KD]
+    load_history = reals[X_LOAD_HISTORY:X_LOAD_HISTORY + window + 1]
+    motor_history = reals[X_LOAD_HISTORY + window + 1:X_LOAD_HISTORY + 2 * (window + 1)]
+    forces = reals[X_FORCES:X_FORCES + 2]                      # the last two commands, oldest first
+    motor_positions = reals[X_MOTOR_POSITIONS:X_MOTOR_POSITIONS + 3]  # for the second difference
+    internal_forces = reals[X_INTERNAL_FORCES:X_INTERNAL_FORCES + 3]  # the last three |F_int| (4.20b)
+    integral = reals[X_INTEGRAL]
+    switched = counts[N_SWITCHED] != 0
+    resets = strategy == RESET_PID or strategy == DAMPED_RESET
+    needs_motor = strategy == SWITCHED or strategy == DAMPED_RESET
+    event = NO_EVENT
+    values = (0.0, 0.0, 0.0, 0.0)
+    if switched or strategy == PID or strategy == IC_PID:
+        mode = MODE_PID
+    elif strategy == RESET_PID:
+        mode = MODE_RESET_PID
+    elif strategy == DAMPED_RESET:
+        mode = MODE_DAMPED_RESET
+    else:
+        mode = MODE_PD
+    saturated = False
+    faulted = False
+    usable = (math.isfinite(measured_load) and math.isfinite(reference) and math.isfinite(reference_rate)
+              and (not needs_motor or math.isfinite(measured_motor)))
+    if not usable:
+        # refused: 0 N, the state kept (PidController._fault)
+        force = proportional = derivative = 0.0
+        output_integral = integral
+        faulted = True
+    else:
+        error = measured_load - reference
+        counts[N_LOAD_COUNT] = _push(load_history, counts[N_LOAD_COUNT], measured_load)
+        load_count = counts[N_LOAD_COUNT]
+        load_velocity = difference_velocity(load_history[load_count - 1], load_history[0],
+                                            load_count - 1, sample_time)
+        relative_velocity = load_velocity - reference_rate
+        (stick_velocity, reals[X_STICK_CHANGED_AT], reals[X_STICK_HELD], counts[N_STICK_UNCHANGED],
+         counts[N_STICK_INTERVAL]) = count_interval_velocity(
+            measured_load, reals[X_STICK_CHANGED_AT], reals[X_STICK_HELD], counts[N_STICK_UNCHANGED],
+            counts[N_STICK_INTERVAL], flags[STICK_HOLD], sample_time)
+        stick_relative = stick_velocity - reference_rate
+        motor_relative = math.nan
+        if needs_motor:
+            counts[N_MOTOR_COUNT] = _push(motor_history, counts[N_MOTOR_COUNT], measured_motor)
+            motor_count = counts[N_MOTOR_COUNT]
+            motor_relative = difference_velocity(motor_history[motor_count - 1], motor_history[0],
+                                                 motor_count - 1, sample_time) - reference_rate
+        flowing = True
+        if resets:
+            # jump map on the jump set (3.13a-b), then flow only on the flow set (3.13c)
+            eta1, eta2 = g[ETA1], g[ETA2]
+            q = HybridState(-ki * error, -kp * error + integral, stick_relative)
+            if in_jump_set(q, eta1, eta2):
+                after = jump_map(q, g[ALPHA])
+                integral = saturate(after.phi + kp * error, g[INTEGRAL_LIMIT])
+                event = RESET_EVENT
+                values = (q.zeta, q.phi, after.phi, q.velocity)
+                q = HybridState(-ki * error, -kp * error + integral, stick_relative)
+            flowing = in_flow_set(q, eta1, eta2)
+            rate = flow_map(q)
+        else:
+            rate = -ki * error
+        if strategy == IC_PID and not switched and in_basin(
+                error, stick_velocity, load_velocity - relative_velocity, g[BASIN_ERROR]):
+            basin_gain = g[BASIN_GAIN]
+            switched = True
+            integral = saturate(bumpless_integral(integral, error, relative_velocity, kp, kd, basin_gain),
+                                g[INTEGRAL_LIMIT])
+            kp, ki, kd = basin_gain * kp, basin_gain * ki, basin_gain * kd
+            reals[X_KP], reals[X_KI], reals[X_KD] = kp, ki, kd
+            event = SWITCH_EVENT
+            values = (g[BASIN_ERROR], basin_gain, 0.0, 0.0)
+            rate = -ki * error
+        pd_kp, pd_kd = g[PD_KP], g[PD_KD]
+        if strategy == SWITCHED and not switched:
+            counts[N_ARMED] = counts[N_ARMED] != 0 or load_velocity != 0.0
+            counts[N_STILL_SAMPLES] = counts[N_STILL_SAMPLES] + 1 if stick_velocity == 0.0 else 0
+            motor_velocity = motor_relative + (load_velocity - relative_velocity)
+            known = True
+            internal_force = 0.0
+            force_count = counts[N_FORCE_COUNT]
+            if from_model:
+                internal_force = internal_force_from_model(
+                    g[COUPLING_STIFFNESS], g[COUPLING_DAMPING], measured_load, measured_motor,
+                    load_velocity, motor_velocity)
+            else:
+                counts[N_MOTOR_POSITION_COUNT] = _push(motor_positions, counts[N_MOTOR_POSITION_COUNT],
+                                                       measured_motor)
+                known = counts[N_MOTOR_POSITION_COUNT] == 3 and force_count == 2
+                if known:
+                    internal_force = internal_force_from_acceleration(
+                        forces[1], forces[0], g[MOTOR_MASS],
+                        second_difference(motor_positions[0], motor_positions[1], motor_positions[2],
+                                          sample_time))
+            if known:
+                counts[N_INTERNAL_FORCE_COUNT] = _push(internal_forces, counts[N_INTERNAL_FORCE_COUNT],
+                                                       abs(internal_force))
+                (counts[N_PLATEAU_SAMPLES], reals[X_PLATEAU_FORCE],
+                 reals[X_PLATEAU_COMMAND]) = plateau_update(
+                    counts[N_PLATEAU_SAMPLES], reals[X_PLATEAU_FORCE], reals[X_PLATEAU_COMMAND],
+                    abs(internal_force), forces[force_count - 1] if force_count > 0 else 0.0,
+                    g[SWITCH_FORCE_TOLERANCE])
+                if counts[N_INTERNAL_FORCE_COUNT] == 3 and missing_switch_condition(
+                        counts[N_ARMED] != 0, counts[N_STILL_SAMPLES], internal_forces[0],
+                        internal_forces[1], internal_forces[2], g[FRICTION_LEVEL],
+                        counts[N_PLATEAU_SAMPLES], flags[SWITCH_HOLD],
+                        load_velocity - relative_velocity == 0.0) == 0:
+                    # bumpless: the integral term takes the PD force the stuck carriage feels
+                    held = -pd_kp * error - pd_kd * relative_velocity
+                    switched = True
+                    mode = MODE_PID
+                    integral = saturate(held - (-kp * error - kd * relative_velocity), g[INTEGRAL_LIMIT])
+                    event = SWITCH_EVENT
+                    values = (math.copysign(internal_forces[1], internal_force), g[FRICTION_LEVEL],
+                              0.0, 0.0)
+                    rate = -ki * error
+        gain_p, gain_d = (pd_kp, pd_kd) if strategy == SWITCHED and not switched else (kp, kd)
+        proportional = -gain_p * error
+        motor_damping = g[KD_MOTOR] * motor_relative if strategy == DAMPED_RESET else 0.0
+        raw = -gain_d * relative_velocity - motor_damping
+        derivative = low_pass(reals[X_FILTERED], raw, g[FILTER_GAIN]) if counts[N_FILTER_STARTED] else raw
+        reals[X_FILTERED] = derivative
+        counts[N_FILTER_STARTED] = 1
+        unsaturated = proportional + integral + derivative
+        output_integral = integral
+        if not math.isfinite(unsaturated):
+            force = 0.0
+            faulted = True
+        else:
+            output_limit = g[OUTPUT_LIMIT]
+            force = saturate(unsaturated, output_limit)
+            saturated = force != unsaturated
+            if mode != MODE_PD and flowing:
+                integral = integral_flow(integral, rate, proportional, derivative, force, unsaturated,
+                                         sample_time, antiwindup, g[TRACKING_TIME], output_limit,
+                                         g[INTEGRAL_LIMIT])
+    if strategy == SWITCHED:
+        counts[N_FORCE_COUNT] = _push(forces, counts[N_FORCE_COUNT], force)
+    reals[X_INTEGRAL] = integral
+    counts[N_SWITCHED] = switched
+    out[O_FORCE], out[O_PROPORTIONAL], out[O_INTEGRAL], out[O_DERIVATIVE] = (
+        force, proportional, output_integral, derivative)
+    out[O_MODE], out[O_EVENT], out[O_SATURATED], out[O_FAULT] = mode, event, saturated, faulted
+    for column in range(EVENT_VALUES):
+        out[O_EVENT_VALUES + column] = values[column]
+
+
 @kernel_piece
 def run_lane(lane, plant, substeps, sample_time, reference_position, reference_velocity,
              encoders, load_noise, motor_noise, gains, flags, initial_positions, initial_velocities,
@@ -139,6 +328,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     sample from ``window_start`` on updates ``half_max/half_min[lane, half]``
     (half 1 from ``second_half_start``); ``final_state`` is that state at the
     last sample.  Every ``record_every``-th sample (0: none) is written to the traces.
+    The controller is :func:`controller_step`.
     """
     load_resolution, load_offset, motor_resolution, motor_offset = encoders
     samples = reference_position.shape[0]
@@ -146,44 +336,17 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     load = dof - 1
     contacts = int(plant[CONTACTS])
     g = gains[lane]
-    strategy = flags[lane, STRATEGY]
-    antiwindup = flags[lane, ANTIWINDUP_STRATEGY]
-    window = flags[lane, VELOCITY_WINDOW]
-    stick_hold = flags[lane, STICK_HOLD]
-    switch_hold = flags[lane, SWITCH_HOLD]
-    from_model = flags[lane, INTERNAL_FORCE_SOURCE] == FORCE_FROM_MODEL
-    kp, ki, kd, kd_motor, alpha, eta1, eta2 = g[KP], g[KI], g[KD], g[KD_MOTOR], g[ALPHA], g[ETA1], g[ETA2]
-    pd_kp, pd_kd, friction_level, motor_mass = g[PD_KP], g[PD_KD], g[FRICTION_LEVEL], g[MOTOR_MASS]
-    coupling_stiffness, coupling_damping = g[COUPLING_STIFFNESS], g[COUPLING_DAMPING]
-    switch_tolerance = g[SWITCH_FORCE_TOLERANCE]
-    basin_error, basin_gain = g[BASIN_ERROR], g[BASIN_GAIN]
-    output_limit, integral_limit, tracking_time, filter_gain = (
-        g[OUTPUT_LIMIT], g[INTEGRAL_LIMIT], g[TRACKING_TIME], g[FILTER_GAIN])
-    resets = strategy == RESET_PID or strategy == DAMPED_RESET
-    needs_motor = strategy == SWITCHED or strategy == DAMPED_RESET
+    lane_flags = flags[lane]
+    strategy = lane_flags[STRATEGY]
+    ki = g[KI]
     xi_scale = -1.0 / ki if strategy != PD and ki > 0.0 else 0.0
     load_row = lane if load_noise.shape[0] > 1 else lane - lane     # one row per lane or one shared
     motor_row = lane if motor_noise.shape[0] > 1 else lane - lane
 
     state = initial_plant_state(initial_positions[lane, 0], initial_positions[lane, dof - 1] if dof == 2 else 0.0,
                                 initial_velocities[lane, 0], initial_velocities[lane, dof - 1] if dof == 2 else 0.0)
-    integral = initial_integral[lane]
-    load_history = np.empty(window + 1)
-    motor_history = np.empty(window + 1)
-    load_count = motor_count = 0
-    stick_changed_at, stick_held, stick_unchanged, stick_interval = 0.0, 0.0, -1, 0
-    filtered = 0.0
-    filter_started = False
-    switched = False
-    armed = False
-    still_samples = 0                # samples in a row whose stick velocity read zero (4.20a)
-    forces = np.zeros(2)             # the last two commands, oldest first (switched strategy)
-    force_count = 0
-    motor_positions = np.zeros(3)    # for the second difference of the motor position
-    motor_position_count = 0
-    internal_forces = np.zeros(3)    # the last three |F_int| (4.20b)
-    internal_force_count = 0
-    plateau_samples, plateau_force, plateau_command = 0, 0.0, 0.0   # the plateau of (4.20a-b)
+    reals, counts = initial_controller_state(g, lane_flags, initial_integral[lane])
+    out = np.zeros(OUTPUT_SLOTS)
     states = 2 * dof + 1
     for k in range(samples):
         # -- the state at the start of the sample ---------------------------------------------
@@ -195,12 +358,12 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
                 elif row < 2 * dof:
                     value = state[VELOCITY + row - dof]
                 else:
-                    value = xi_scale * integral
+                    value = xi_scale * reals[X_INTEGRAL]
                 if k >= window_start:
                     half_max[lane, half, row] = max(half_max[lane, half, row], value)
                     half_min[lane, half, row] = min(half_min[lane, half, row], value)
                 if k == samples - 1:
-                    final_state[lane, row] = value if row < 2 * dof else integral
+                    final_state[lane, row] = value if row < 2 * dof else reals[X_INTEGRAL]
         recorded = record_every > 0 and k % record_every == 0
         slot = k // record_every if recorded else 0
         if recorded:
@@ -214,134 +377,26 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
         measured_load = encoder_count(state[POSITION + load], load_offset, noise, load_resolution) * load_resolution
         noise = motor_noise[motor_row, k] if motor_noise.shape[1] > 0 else 0.0
         measured_motor = encoder_count(state[POSITION], motor_offset, noise, motor_resolution) * motor_resolution
-        reference, reference_rate = reference_position[k], reference_velocity[k]
         # -- controller (stage_control.controllers) --------------------------------------------
-        event = NO_EVENT
-        values = (0.0, 0.0, 0.0, 0.0)
-        if switched or strategy == PID or strategy == IC_PID:
-            mode = MODE_PID
-        elif strategy == RESET_PID:
-            mode = MODE_RESET_PID
-        elif strategy == DAMPED_RESET:
-            mode = MODE_DAMPED_RESET
-        else:
-            mode = MODE_PD
-        usable = (math.isfinite(measured_load) and math.isfinite(reference) and math.isfinite(reference_rate)
-                  and (not needs_motor or math.isfinite(measured_motor)))
-        if not usable:
-            # refused: 0 N, the state kept (PidController._fault)
-            force = proportional = derivative = 0.0
-            output_integral = integral
-            if fault_sample[lane] < 0:
-                fault_sample[lane] = k
-        else:
-            error = measured_load - reference
-            load_count = _push(load_history, load_count, measured_load)
-            load_velocity = difference_velocity(load_history[load_count - 1], load_history[0],
-                                                load_count - 1, sample_time)
-            relative_velocity = load_velocity - reference_rate
-            stick_velocity, stick_changed_at, stick_held, stick_unchanged, stick_interval = (
-                count_interval_velocity(measured_load, stick_changed_at, stick_held, stick_unchanged,
-                                        stick_interval, stick_hold, sample_time))
-            stick_relative = stick_velocity - reference_rate
-            motor_relative = math.nan
-            if needs_motor:
-                motor_count = _push(motor_history, motor_count, measured_motor)
-                motor_relative = difference_velocity(motor_history[motor_count - 1], motor_history[0],
-                                                     motor_count - 1, sample_time) - reference_rate
-            flowing = True
-            if resets:
-                # jump map on the jump set (3.13a-b), then flow only on the flow set (3.13c)
-                q = HybridState(-ki * error, -kp * error + integral, stick_relative)
-                if in_jump_set(q, eta1, eta2):
-                    after = jump_map(q, alpha)
-                    integral = saturate(after.phi + kp * error, integral_limit)
-                    event = RESET_EVENT
-                    values = (q.zeta, q.phi, after.phi, q.velocity)
-                    q = HybridState(-ki * error, -kp * error + integral, stick_relative)
-                flowing = in_flow_set(q, eta1, eta2)
-                rate = flow_map(q)
-            else:
-                rate = -ki * error
-            if strategy == IC_PID and not switched and in_basin(
-                    error, stick_velocity, load_velocity - relative_velocity, basin_error):
-                switched = True
-                integral = saturate(bumpless_integral(integral, error, relative_velocity, kp, kd, basin_gain),
-                                    integral_limit)
-                kp, ki, kd = basin_gain * kp, basin_gain * ki, basin_gain * kd
-                event = SWITCH_EVENT
-                values = (basin_error, basin_gain, 0.0, 0.0)
-                rate = -ki * error
-            if strategy == SWITCHED and not switched:
-                armed = armed or load_velocity != 0.0
-                still_samples = still_samples + 1 if stick_velocity == 0.0 else 0
-                motor_velocity = motor_relative + (load_velocity - relative_velocity)
-                known = True
-                internal_force = 0.0
-                if from_model:
-                    internal_force = internal_force_from_model(
-                        coupling_stiffness, coupling_damping, measured_load, measured_motor,
-                        load_velocity, motor_velocity)
-                else:
-                    motor_position_count = _push(motor_positions, motor_position_count, measured_motor)
-                    known = motor_position_count == 3 and force_count == 2
-                    if known:
-                        internal_force = internal_force_from_acceleration(
-                            forces[1], forces[0], motor_mass,
-                            second_difference(motor_positions[0], motor_positions[1], motor_positions[2],
-                                              sample_time))
-                if known:
-                    internal_force_count = _push(internal_forces, internal_force_count, abs(internal_force))
-                    plateau_samples, plateau_force, plateau_command = plateau_update(
-                        plateau_samples, plateau_force, plateau_command, abs(internal_force),
-                        forces[force_count - 1] if force_count > 0 else 0.0, switch_tolerance)
-                    if internal_force_count == 3 and missing_switch_condition(
-                            armed, still_samples, internal_forces[0], internal_forces[1], internal_forces[2],
-                            friction_level, plateau_samples, switch_hold,
-                            load_velocity - relative_velocity == 0.0) == 0:
-                        # bumpless: the integral term takes the PD force the stuck carriage feels
-                        held = -pd_kp * error - pd_kd * relative_velocity
-                        switched = True
-                        mode = MODE_PID
-                        integral = saturate(held - (-kp * error - kd * relative_velocity), integral_limit)
-                        event = SWITCH_EVENT
-                        values = (math.copysign(internal_forces[1], internal_force), friction_level,
-                                  0.0, 0.0)
-                        rate = -ki * error
-            gain_p, gain_d = (pd_kp, pd_kd) if strategy == SWITCHED and not switched else (kp, kd)
-            proportional = -gain_p * error
-            motor_damping = kd_motor * motor_relative if strategy == DAMPED_RESET else 0.0
-            raw = -gain_d * relative_velocity - motor_damping
-            derivative = low_pass(filtered, raw, filter_gain) if filter_started else raw
-            filtered = derivative
-            filter_started = True
-            unsaturated = proportional + integral + derivative
-            output_integral = integral
-            if not math.isfinite(unsaturated):
-                force = 0.0
-                if fault_sample[lane] < 0:
-                    fault_sample[lane] = k
-            else:
-                force = saturate(unsaturated, output_limit)
-                if mode != MODE_PD and flowing:
-                    integral = integral_flow(integral, rate, proportional, derivative, force, unsaturated,
-                                             sample_time, antiwindup, tracking_time, output_limit,
-                                             integral_limit)
-        if strategy == SWITCHED:
-            force_count = _push(forces, force_count, force)
+        controller_step(g, lane_flags, reals, counts, measured_load, measured_motor, reference_position[k],
+                        reference_velocity[k], sample_time, out)
+        force = out[O_FORCE]
+        if out[O_FAULT] != 0.0 and fault_sample[lane] < 0:
+            fault_sample[lane] = k
+        event = int(out[O_EVENT])
         if event != NO_EVENT:
             event_counts[lane, event - 1] += 1
         if recorded:
             trace_signals[lane, slot, MEASURED_MOTOR] = measured_motor
             trace_signals[lane, slot, MEASURED_LOAD] = measured_load
             trace_signals[lane, slot, FORCE] = force
-            trace_signals[lane, slot, PROPORTIONAL] = proportional
-            trace_signals[lane, slot, INTEGRAL] = output_integral
-            trace_signals[lane, slot, DERIVATIVE] = derivative
-            trace_modes[lane, slot] = mode
+            trace_signals[lane, slot, PROPORTIONAL] = out[O_PROPORTIONAL]
+            trace_signals[lane, slot, INTEGRAL] = out[O_INTEGRAL]
+            trace_signals[lane, slot, DERIVATIVE] = out[O_DERIVATIVE]
+            trace_modes[lane, slot] = int(out[O_MODE])
             trace_events[lane, slot] = event
             for column in range(EVENT_VALUES):
-                trace_event_values[lane, slot, column] = values[column]
+                trace_event_values[lane, slot, column] = out[O_EVENT_VALUES + column]
         # -- plant (stage_sim.kernel), force held to the next sample ------------------------------
         if k < samples - 1:
             state = advance_plant(state, force, substeps, plant)
