@@ -367,6 +367,32 @@ def get_preset(name: str) -> Preset:
         raise ValueError(f"preset={name!r}: allowed values are {', '.join(PRESETS)}") from None
 
 
+def at_rate(preset: Preset, rate: float) -> Preset:
+    """``preset`` sampled at ``rate`` (Hz) with the same integration step: every other number kept.
+
+    The plant takes ``substeps = preset.substeps * preset.sample_time * rate`` Moreau steps per
+    sample, which must come out a whole number >= 1 (10 kHz on a 1 kHz preset of 10 steps: 1).
+    The controller's gains are in SI units and its sample-dependent terms (the derivative
+    filter, the stick test) are computed from the sample time, so they carry over.
+    """
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0.0):
+        raise ValueError(f"rate={rate!r}: must be a finite number > 0 (Hz)")
+    step = preset.sample_time / preset.substeps
+    substeps = 1.0 / (rate * step)
+    if substeps < 1.0 - 1e-9 or abs(substeps - round(substeps)) > 1e-9 * substeps:
+        allowed = 1.0 / step
+        raise ValueError(f"rate={rate:g}: preset {preset.name!r} integrates in steps of {step:g} s, "
+                         f"so the rate must be {allowed:g} Hz divided by a whole number")
+    if round(substeps) == preset.substeps:
+        return preset
+    sample_time = 1.0 / rate
+    return replace(preset, name=f"{preset.name}@{rate:g}Hz", sample_time=sample_time,
+                   substeps=int(round(substeps)),
+                   sources={**preset.sources, "sample_time": f"{rate:g} Hz, derived from "
+                            f"{preset.name} (stage_sim.presets.at_rate): the same integration step "
+                            f"{step:g} s, {int(round(substeps))} per sample"})
+
+
 #: plant fields a preset file may set (SI units), and the friction fields of one contact
 PRESET_FILE_PLANT_KEYS = ("masses", "stiffness", "damping", "ground_damping")
 PRESET_FILE_FRICTION_KEYS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "viscous",

@@ -27,7 +27,7 @@ from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_sim.encoder import Encoder
 from stage_sim.integrator import MoreauStepper
-from stage_sim.presets import get_preset
+from stage_sim.presets import at_rate, get_preset
 
 DEFAULT_WATCHDOG_PERIODS = 50
 #: sample send times kept for matching commands (the oldest command still applied is this old)
@@ -40,17 +40,18 @@ class EmulatedTarget:
     ``watchdog_periods`` N: a valid command is held for at most N sample periods;
     after that the output is 0 N and the WATCHDOG status bit is set until the next
     valid command.  ``loss_rate`` drops that fraction of samples (seeded by ``seed``)
-    instead of sending them, for tests of the host's loss accounting.
+    instead of sending them, for tests of the host's loss accounting.  ``rate`` (Hz) samples the
+    preset at another rate with the same integration step (:func:`stage_sim.presets.at_rate`).
     """
 
     def __init__(self, preset: str = "nano_stage", gains: AmplifierGains | None = None,
                  watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, loss_rate: float = 0.0,
-                 seed: int = 0, session: int | None = None) -> None:
+                 seed: int = 0, session: int | None = None, rate: float | None = None) -> None:
         if not (isinstance(watchdog_periods, int) and watchdog_periods >= 1):
             raise ValueError(f"watchdog_periods={watchdog_periods!r}: must be an integer >= 1")
         if not 0.0 <= loss_rate < 1.0:
             raise ValueError(f"loss_rate={loss_rate!r}: must be in [0, 1)")
-        self.preset = get_preset(preset)
+        self.preset = get_preset(preset) if rate is None else at_rate(get_preset(preset), rate)
         self.gains = gains or AmplifierGains()
         self.sample_time = self.preset.sample_time
         self.substeps = self.preset.substeps

@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-target-emulator",
                                      description=__doc__.splitlines()[0].split(": ", 1)[1])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="nano_stage")
+    parser.add_argument("--rate", type=finite_float(0.0, strict_low=True, unit="Hz"), default=None,
+                        help="sample rate (Hz); default: the preset's. The plant keeps the preset's "
+                             "integration step, so the rate must divide into it (nano_stage: "
+                             "10000 Hz divided by a whole number)")
     net = parser.add_argument_group("network (UDP, IPv4)")
     net.add_argument("--bind", type=_address, default="127.0.0.1",
                      help="address the target listens on (default loopback)")
@@ -121,8 +125,11 @@ def main(argv=None) -> int:
         parser.error(f"--session {args.session}: outside the allowed range [0, 4294967295]")
     gains = AmplifierGains(args.spindle_ratio, args.amplifier_gain, args.torque_constant,
                            args.voltage_limit)
-    target = EmulatedTarget(args.preset, gains, args.watchdog_periods, args.loss_rate, args.seed,
-                            args.session)
+    try:
+        target = EmulatedTarget(args.preset, gains, args.watchdog_periods, args.loss_rate,
+                                args.seed, args.session, rate=args.rate)
+    except ValueError as error:
+        parser.error(f"--rate: {error}")
     if args.realtime_priority:
         problem = use_fifo(args.realtime_priority)
         if problem:
