@@ -31,8 +31,7 @@ from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
-from stage_control.bridge.link import (
-    ACCEPTED, LatenessDetector, RollingStats, SampleDirectory, SequenceTracker)
+from stage_control.bridge.link import RollingStats, SampleDirectory, SampleGate
 from stage_control.nodes import in_process
 from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
 from stage_control.nodes.node_health import diagnostic_array
@@ -97,20 +96,12 @@ class HardwareBridge(StageNode):
         if target_address:
             self._check_address("target_address", target_address, allow_network)
             self.fixed_target = (target_address, target_port or None)
-        self.tracker = SequenceTracker()
-        self.lateness = LatenessDetector(self.late_threshold)
-        self.rtt = RollingStats()
+        self.gate = SampleGate(self.late_threshold, self.fixed_target)
         self.turnaround = RollingStats()
         self.samples = SampleDirectory()
-        self.counts = {"datagrams": 0, "published": 0, "late": 0, "malformed": 0,
-                       "foreign_source": 0, "commands_sent": 0, "commands_clamped": 0,
-                       "commands_non_finite": 0, "commands_before_sample": 0, "send_errors": 0,
-                       "target_watchdog_trips": 0}
-        self.malformed_kinds: dict[str, int] = {}
+        self.counts = {"published": 0, "commands_sent": 0, "commands_clamped": 0,
+                       "commands_non_finite": 0, "commands_before_sample": 0, "send_errors": 0}
         self._lock = threading.Lock()
-        self._target_status = 0
-        self._last_rtt_ns = 0
-        self._last_sample_wall: float | None = None
         qos = interface.stream_qos()
         # bytes (stage_control.bags.cdr), delivered in process first (nodes/in_process.py)
         self._writers = {joint: cdr.joint_state_writer([joint], positions=1)
@@ -214,35 +205,7 @@ class HardwareBridge(StageNode):
 
     def _accept(self, data: bytes, source, arrival: float):
         """``(sample, reply address)`` of a datagram to publish, or ``(None, None)``; counts."""
-        self.counts["datagrams"] += 1
-        if self.fixed_target is not None and source[0] != self.fixed_target[0]:
-            self.counts["foreign_source"] += 1
-            return None, None
-        packet = protocol.decode(data)
-        if not isinstance(packet, protocol.Sample):
-            kind = packet.kind if isinstance(packet, protocol.DecodeError) else "type"
-            self.counts["malformed"] += 1
-            self.malformed_kinds[kind] = self.malformed_kinds.get(kind, 0) + 1
-            return None, None
-        restarts = self.tracker.restarts + self.tracker.resyncs
-        if self.tracker.classify(packet.session, packet.sequence) != ACCEPTED:
-            return None, None
-        if self.tracker.restarts + self.tracker.resyncs != restarts:
-            self.lateness.restart()
-        if self.lateness.is_late(arrival, packet.target_time_ns * 1e-9):
-            self.counts["late"] += 1
-        if packet.rtt_ns and packet.rtt_ns != self._last_rtt_ns:
-            self.rtt.add(packet.rtt_ns * 1e-3)
-        self._last_rtt_ns = packet.rtt_ns
-        if packet.status & protocol.STATUS_WATCHDOG and not \
-                self._target_status & protocol.STATUS_WATCHDOG:
-            self.counts["target_watchdog_trips"] += 1
-        self._target_status = packet.status
-        self._last_sample_wall = arrival
-        reply = source
-        if self.fixed_target is not None:
-            reply = (self.fixed_target[0], self.fixed_target[1] or source[1])
-        return packet, reply
+        return self.gate.accept(data, source, arrival)
 
     # -- ROS -> target ---------------------------------------------------------------------
     def _on_command(self, raw: bytes) -> None:
@@ -286,21 +249,14 @@ class HardwareBridge(StageNode):
     def diagnostic_values(self) -> dict:
         """Every counter and statistic, as published on /diagnostics."""
         with self._lock:
-            tracker = self.tracker
             values = {"commands_matched": self.samples.matched,
                       "commands_unknown_sample": self.samples.unknown_sample,
-                      "received": tracker.accepted, "lost": tracker.lost,
-                      "duplicated": tracker.duplicated, "out_of_order": tracker.out_of_order,
-                      "target_restarts": tracker.restarts, "resyncs": tracker.resyncs,
-                      "highest_sequence": tracker.highest, **self.counts}
-            for kind in protocol.ERROR_KINDS + ("type",):
-                values[f"malformed_{kind}"] = self.malformed_kinds.get(kind, 0)
-            for name, stats in (("rtt", self.rtt), ("turnaround", self.turnaround)):
+                      **self.gate.values(), **self.counts}
+            for name, stats in (("rtt", self.gate.rtt), ("turnaround", self.turnaround)):
                 for key, value in stats.summary().items():
                     values[f"{name}_{key}_us"] = round(value, 1) if math.isfinite(value) else "nan"
-            values["target_status"] = ",".join(protocol.status_names(self._target_status)) or "ok"
-            silent = (time.monotonic() - self._last_sample_wall
-                      if self._last_sample_wall is not None else math.inf)
+            silent = (time.monotonic() - self.gate.last_sample_wall
+                      if self.gate.last_sample_wall is not None else math.inf)
         values["last_sample_age_s"] = round(silent, 3) if math.isfinite(silent) else "never"
         values.update(self.sources.values())
         return values

@@ -1,12 +1,15 @@
 """Host-side accounting of the sample stream: sequence rules, lateness and round-trip statistics.
 
 Pure bookkeeping, no sockets and no ROS; the rules are those of
-``msg_docs/bridge_protocol.md`` ("Sequence rules").
+``msg_docs/bridge_protocol.md`` ("Sequence rules").  :class:`SampleGate` applies
+them all to each datagram.
 """
 from __future__ import annotations
 
 import math
 from collections import OrderedDict, deque
+
+from stage_control.bridge import protocol
 
 #: how far behind the newest sequence a sample is still recognised as duplicate or reordered
 SEQUENCE_WINDOW = 1024
@@ -173,3 +176,72 @@ class SampleDirectory:
             return self.newest()
         self.matched += 1
         return ref
+
+
+class SampleGate:
+    """Every datagram from the target crosses this gate: source, decoding, sequence rules,
+    lateness, the target's status bits and round trips; the counters of each.
+
+    ``fixed_target`` is ``(address, port or None)`` when only that target is heard,
+    else None (answer wherever accepted samples come from).  The hardware bridge's
+    receive thread and its servo loop both use it, so a datagram is refused or
+    accepted by the same rules in both.
+    """
+
+    def __init__(self, late_threshold_s: float, fixed_target=None) -> None:
+        self.fixed_target = fixed_target
+        self.tracker = SequenceTracker()
+        self.lateness = LatenessDetector(late_threshold_s)
+        self.rtt = RollingStats()
+        self.counts = {"datagrams": 0, "late": 0, "malformed": 0, "foreign_source": 0,
+                       "target_watchdog_trips": 0}
+        self.malformed_kinds: dict[str, int] = {}
+        self.target_status = 0
+        self.last_sample_wall: float | None = None
+        self._last_rtt_ns = 0
+
+    def accept(self, data: bytes, source, arrival: float):
+        """``(sample, reply address)`` of a datagram to use, or ``(None, None)``; counts.
+
+        ``arrival`` is the monotonic time (s) the datagram came."""
+        self.counts["datagrams"] += 1
+        if self.fixed_target is not None and source[0] != self.fixed_target[0]:
+            self.counts["foreign_source"] += 1
+            return None, None
+        packet = protocol.decode(data)
+        if not isinstance(packet, protocol.Sample):
+            kind = packet.kind if isinstance(packet, protocol.DecodeError) else "type"
+            self.counts["malformed"] += 1
+            self.malformed_kinds[kind] = self.malformed_kinds.get(kind, 0) + 1
+            return None, None
+        restarts = self.tracker.restarts + self.tracker.resyncs
+        if self.tracker.classify(packet.session, packet.sequence) != ACCEPTED:
+            return None, None
+        if self.tracker.restarts + self.tracker.resyncs != restarts:
+            self.lateness.restart()
+        if self.lateness.is_late(arrival, packet.target_time_ns * 1e-9):
+            self.counts["late"] += 1
+        if packet.rtt_ns and packet.rtt_ns != self._last_rtt_ns:
+            self.rtt.add(packet.rtt_ns * 1e-3)
+        self._last_rtt_ns = packet.rtt_ns
+        if packet.status & protocol.STATUS_WATCHDOG and not \
+                self.target_status & protocol.STATUS_WATCHDOG:
+            self.counts["target_watchdog_trips"] += 1
+        self.target_status = packet.status
+        self.last_sample_wall = arrival
+        reply = source
+        if self.fixed_target is not None:
+            reply = (self.fixed_target[0], self.fixed_target[1] or source[1])
+        return packet, reply
+
+    def values(self) -> dict:
+        """The counters as /diagnostics shows them (msg_docs/bridge.md)."""
+        tracker = self.tracker
+        values = {"received": tracker.accepted, "lost": tracker.lost,
+                  "duplicated": tracker.duplicated, "out_of_order": tracker.out_of_order,
+                  "target_restarts": tracker.restarts, "resyncs": tracker.resyncs,
+                  "highest_sequence": tracker.highest, **self.counts}
+        for kind in protocol.ERROR_KINDS + ("type",):
+            values[f"malformed_{kind}"] = self.malformed_kinds.get(kind, 0)
+        values["target_status"] = ",".join(protocol.status_names(self.target_status)) or "ok"
+        return values
