@@ -1,0 +1,165 @@
+"""The servo loop: beside the UDP socket, one SAMPLE in, one compiled law step, one COMMAND out.
+
+No ROS here.  Per datagram :meth:`ServoLoop.on_datagram` does only this:
+
+1. the datagram crosses the bridge's gate (:class:`.link.SampleGate`: source,
+   decoding, sequence rules, lateness, the target's status; the same counters
+   as the topic loop);
+2. the counts become metres (a sample with the ``encoder_fault`` bit reads NaN,
+   which the law refuses), the reference is looked up for the sample's index
+   ``k = round(target_time / Ts)`` in the running :class:`~stage_control.servo.ReferenceProgram`;
+3. :meth:`stage_control.servo.ServoLaw.step` computes the force (the GIL is
+   released meanwhile) into the next row of the :class:`~stage_control.servo.RecordRing`;
+4. the force becomes a voltage (:class:`.amplifier.AmplifierGains`, clamped to the
+   force ceiling) and goes back as the COMMAND echoing the sample's session and
+   sequence; the row is committed.
+
+Whoever owns the loop (the executor side) swaps :attr:`ServoLoop.law` and
+:attr:`ServoLoop.program` whole (one attribute assignment each; the loop reads
+each once per sample) and drains the ring.  A fault holds the command at 0 N
+until :meth:`ServoLoop.clear`: the law's own refusal (a non-finite reading or
+command), :meth:`ServoLoop.trip` (a reason found by the owner: a divergence, a
+silent encoder), or the loop's own rate check: more than ``stale_samples``
+samples in a row late (delayed by more than the gate's lateness threshold over
+the best recent delay), or no sample for ``stale_samples`` periods.  A full ring
+does not stop the loop: the command is still computed and sent, the record is
+counted in ``RecordRing.dropped``.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+
+from stage_control.bridge import protocol
+from stage_control.bridge.amplifier import AmplifierGains
+from stage_control.bridge.link import SampleGate
+from stage_control.nodes.loop_stats import silence_fault
+from stage_control.servo import (
+    OUTPUT_SLOTS, R_CARRIAGE, R_FAULT, R_FORCE, R_MOTOR, R_REFERENCE, R_REFERENCE_VELOCITY,
+    R_SEQUENCE, R_TIME, R_TURNAROUND, RECORD_FIELDS, RecordRing, ReferenceProgram, ServoLaw)
+
+#: the longest wait for a datagram (s): the silence check and the owner's settings run this often
+RECEIVE_POLL_S = 0.05
+
+
+class ServoLoop:
+    """The per-sample loop of the servo mode (see the module docstring).
+
+    ``resolution`` is ``(motor, carriage)`` in m/count, ``sample_time`` the
+    target's period (s), ``stale_samples`` the rate check's limit (samples).
+    """
+
+    def __init__(self, sock: socket.socket, gate: SampleGate, gains: AmplifierGains,
+                 resolution: tuple[float, float], sample_time: float, ring: RecordRing,
+                 law: ServoLaw, program: ReferenceProgram, stale_samples: int) -> None:
+        if not (isinstance(stale_samples, int) and stale_samples >= 2):
+            raise ValueError(f"stale_samples={stale_samples!r}: an integer >= 2 (samples)")
+        self.socket, self.gate, self.gains = sock, gate, gains
+        self.motor_resolution, self.carriage_resolution = (float(r) for r in resolution)
+        self.sample_time = float(sample_time)
+        self.ring, self.law, self.program = ring, law, program
+        self.stale_samples = stale_samples
+        self.fault = ""
+        self.behind = 0          # samples in a row that came late
+        self.counts = {"commands_sent": 0, "commands_clamped": 0, "send_errors": 0, "faults": 0}
+        self._scratch = np.zeros(len(RECORD_FIELDS))   # the row of a record the full ring refused
+        self._running = False
+
+    # -- owner's side ----------------------------------------------------------------------
+    def trip(self, reason: str) -> None:
+        """0 N from the next sample on, until :meth:`clear`."""
+        if not self.fault:
+            self.fault = reason
+            self.counts["faults"] += 1
+
+    def clear(self, law: ServoLaw) -> str:
+        """End the fault with a fresh ``law`` (its state reset); returns the fault."""
+        self.law = law
+        self.behind = 0
+        fault, self.fault = self.fault, ""
+        return fault
+
+    def stop(self) -> None:
+        """:meth:`run` returns within one receive timeout."""
+        self._running = False
+
+    def run(self, between=None) -> None:
+        """Serve samples until :meth:`stop`; no datagram ends the loop.  ``between()`` (if given)
+        runs after each wait, before the datagram is handled: the owner's settings sent before
+        a sample are in force for it."""
+        self._running = True
+        self.socket.settimeout(min(self.stale_samples * self.sample_time, RECEIVE_POLL_S))
+        while self._running:
+            try:
+                data, source = self.socket.recvfrom(2048)
+            except TimeoutError:
+                if between is not None:
+                    between()
+                self.on_silence(time.monotonic())
+                continue
+            except OSError:
+                if not self._running:
+                    return
+                continue
+            arrival = time.monotonic()
+            if between is not None:
+                between()
+            self.on_datagram(data, source, arrival)
+
+    def on_silence(self, now: float) -> None:
+        """No datagram for a receive timeout: fault if the last sample is ``stale_samples``
+        periods old at ``now`` (monotonic s)."""
+        last = self.gate.last_sample_wall
+        if last is not None and now - last > self.stale_samples * self.sample_time:
+            self.trip(silence_fault("carriage encoder", now - last, self.sample_time,
+                                    self.stale_samples) + ": command set to 0 N")
+
+    # -- one sample ------------------------------------------------------------------------
+    def on_datagram(self, data: bytes, source, arrival: float) -> None:
+        """One datagram: accept, control, answer, record (see the module docstring)."""
+        late_before = self.gate.counts["late"]
+        packet, reply = self.gate.accept(data, source, arrival)
+        if packet is None:
+            return
+        self.behind = self.behind + 1 if self.gate.counts["late"] != late_before else 0
+        if self.behind > self.stale_samples:
+            self.trip(f"servo loop behind: {self.behind} samples in a row late by more than "
+                      f"{self.gate.lateness.threshold_s:g} s (stale_samples {self.stale_samples}): "
+                      "command set to 0 N")
+        row = self.ring.slot()
+        if row is None:
+            row = self._scratch
+        t = packet.target_time_ns * 1e-9
+        k = round(t / self.sample_time)
+        if packet.status & protocol.STATUS_ENCODER_FAULT:
+            motor = carriage = math.nan
+        else:
+            motor = packet.motor_counts * self.motor_resolution
+            carriage = packet.carriage_counts * self.carriage_resolution
+        reference, velocity = self.program.at(k)
+        if self.fault:
+            row[:OUTPUT_SLOTS] = 0.0
+            row[R_FAULT] = 1.0
+        else:
+            self.law.step(carriage, motor, reference, velocity, row)
+            if row[R_FAULT]:
+                self.trip(f"non-finite reading or command at sample {k} (carriage {carriage!r} m, "
+                          f"motor {motor!r} m): command set to 0 N, state kept")
+        force = float(row[R_FORCE])
+        volts, clamped = self.gains.voltage(force)
+        try:
+            self.socket.sendto(protocol.encode_command(protocol.Command(
+                packet.session, packet.sequence, protocol.MODE_VOLTAGE, volts)), reply)
+        except OSError:
+            self.counts["send_errors"] += 1
+        else:
+            self.counts["commands_sent"] += 1
+            self.counts["commands_clamped"] += clamped
+        row[R_SEQUENCE], row[R_TIME], row[R_MOTOR], row[R_CARRIAGE] = packet.sequence, t, motor, carriage
+        row[R_REFERENCE], row[R_REFERENCE_VELOCITY] = reference, velocity
+        row[R_TURNAROUND] = time.monotonic() - arrival
+        if row is not self._scratch:
+            self.ring.commit()

@@ -1,0 +1,212 @@
+"""The servo loop in a process of its own: no rclpy and no executor beside it, so no other thread
+wants its interpreter lock between a SAMPLE and its COMMAND.
+
+Why a process: the same loop as a thread of a process that spins an rclpy executor answered
+almost none of 10 kHz samples in time (``bench/bridge.py --rate 10000``, msg_docs/bridge.md,
+"Servo mode"): the executor's Python work holds the lock for hundreds of microseconds at a time.
+
+The owner (a node, the bench, a test) starts it with :class:`ServoSettings`, a
+:class:`~stage_control.servo.ServoLaw` and a :class:`~stage_control.servo.ReferenceProgram`:
+
+* the records come back through a :class:`~stage_control.servo.RecordRing` in shared memory
+  (:meth:`ServoProcess.drain`), written by the loop and drained by the owner, neither waiting;
+* settings go in through a pipe: a new law (the next move's), a new reference program, a
+  fault to hold (:meth:`~ServoProcess.trip`), its end (:meth:`~ServoProcess.clear`).  The
+  loop looks at a shared counter before each sample and reads the pipe only when it moved;
+* the loop's counters (gate, commands, fault, ring) come back through the pipe every
+  :data:`STATUS_PERIOD_S` of samples and whenever the fault changes (:meth:`~ServoProcess.status`).
+
+The child is started with ``spawn`` (a fork of a process with rclpy's threads is not safe) and
+ends when the owner stops it, or by itself when the owner is gone.
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing
+import os
+import socket
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+
+import numpy as np
+
+from stage_control.bridge.amplifier import AmplifierGains
+from stage_control.bridge.link import SampleGate
+from stage_control.bridge.servo_loop import RECEIVE_POLL_S, ServoLoop
+from stage_control.servo import RecordRing, ReferenceProgram, ServoLaw
+
+#: the loop reports its counters at least this often (s of samples)
+STATUS_PERIOD_S = 0.1
+#: how long :meth:`ServoProcess.start` waits for the child to bind and load its law (s)
+START_TIMEOUT_S = 60.0
+RECEIVE_BUFFER_BYTES = 1 << 20
+
+
+@dataclass(frozen=True)
+class ServoSettings:
+    """Where the loop listens and how it turns samples into commands (SI units)."""
+
+    bind_address: str
+    bind_port: int
+    gains: AmplifierGains
+    motor_resolution: float        # m/count
+    carriage_resolution: float     # m/count
+    sample_time: float             # s
+    late_threshold: float          # s, the gate's lateness rule
+    stale_samples: int             # the loop's silence and rate check (samples)
+    ring_capacity: int             # records
+    fixed_target: tuple | None = None
+    realtime_priority: int = 0     # SCHED_FIFO priority of the loop (0: normal scheduling)
+
+
+class ServoProcess:
+    """The owner's handle of the loop's process (see the module docstring)."""
+
+    def __init__(self, settings: ServoSettings, law: ServoLaw, program: ReferenceProgram) -> None:
+        self.settings = settings
+        size = RecordRing.nbytes(settings.ring_capacity) + 8
+        self._memory = shared_memory.SharedMemory(create=True, size=size)
+        self.ring = RecordRing.on_buffer(self._memory.buf, settings.ring_capacity)
+        self._mail = np.ndarray((1,), dtype=np.int64, buffer=self._memory.buf, offset=size - 8)
+        self._mail[0] = 0
+        self.counters = self.ring.counters
+        self._connection, child = multiprocessing.Pipe()
+        self._process = multiprocessing.get_context("spawn").Process(
+            target=_serve, args=(settings, law, program, child, self._memory.name, os.getpid()),
+            name="servo-loop", daemon=True)
+        self.address: tuple | None = None
+        self.scheduling_problem = ""
+        self._status: dict = {}
+
+    def start(self) -> None:
+        """Start the child; returns once it listens (``ValueError`` if it cannot bind)."""
+        self._process.start()
+        if not self._connection.poll(START_TIMEOUT_S):
+            self.stop()
+            raise RuntimeError(f"the servo loop did not start within {START_TIMEOUT_S:g} s")
+        kind, *value = self._connection.recv()
+        if kind == "error":
+            self.stop()
+            raise ValueError(value[0])
+        self.address, self.scheduling_problem = tuple(value[0]), value[1]
+
+    def _send(self, *message) -> None:
+        self._connection.send(message)
+        self._mail[0] += 1
+
+    def set_law(self, law: ServoLaw) -> None:
+        """The law of the next samples (a move with new settings, its state fresh)."""
+        self._send("law", law)
+
+    def set_program(self, program: ReferenceProgram) -> None:
+        """The reference of the next samples."""
+        self._send("program", program)
+
+    def trip(self, reason: str) -> None:
+        """0 N from the next sample the loop takes this in, until :meth:`clear`."""
+        self._send("trip", reason)
+
+    def clear(self, law: ServoLaw) -> None:
+        """End the fault with a fresh ``law``."""
+        self._send("clear", law)
+
+    def drain(self) -> np.ndarray:
+        """The records written since the last drain, oldest first."""
+        return self.ring.drain()
+
+    def status(self) -> dict:
+        """The newest counters the loop reported (``{}`` before its first report)."""
+        try:
+            while self._connection.poll():
+                kind, value = self._connection.recv()
+                if kind == "status":
+                    self._status = value
+        except (EOFError, OSError):
+            self._status = {**self._status, "fault": self._status.get("fault") or
+                            "servo loop process ended"}
+        return self._status
+
+    @property
+    def alive(self) -> bool:
+        return self._process.is_alive()
+
+    def stop(self) -> None:
+        """End the child and free the shared memory."""
+        if self._process.is_alive():
+            try:
+                self._send("stop", None)
+            except OSError:
+                pass
+            self._process.join(timeout=2.0 + 2.0 * RECEIVE_POLL_S)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join(timeout=2.0)
+        self._connection.close()
+        del self.ring, self.counters, self._mail
+        self._memory.close()
+        self._memory.unlink()
+
+
+def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, connection,
+           memory_name: str, owner: int) -> None:
+    """The child: bind, report, serve until told to stop or the owner is gone."""
+    memory = shared_memory.SharedMemory(name=memory_name)
+    size = RecordRing.nbytes(settings.ring_capacity) + 8
+    ring = RecordRing.on_buffer(memory.buf, settings.ring_capacity)
+    mail = np.ndarray((1,), dtype=np.int64, buffer=memory.buf, offset=size - 8)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        sock.bind((settings.bind_address, settings.bind_port))
+    except OSError as error:
+        connection.send(("error", f"bind_address={settings.bind_address!r}, "
+                                  f"bind_port={settings.bind_port}: cannot bind: {error}"))
+        return
+    loop = ServoLoop(sock, SampleGate(settings.late_threshold, settings.fixed_target),
+                     settings.gains, (settings.motor_resolution, settings.carriage_resolution),
+                     settings.sample_time, ring, law, program, settings.stale_samples)
+    problem = ""
+    if settings.realtime_priority:
+        from stage_control.nodes.realtime_scheduling import use_fifo
+        problem = use_fifo(settings.realtime_priority)
+    connection.send(("started", sock.getsockname(), problem))
+    every = max(1, math.ceil(STATUS_PERIOD_S / settings.sample_time))
+    state = {"mail": 0, "samples": 0, "fault": ""}
+
+    def report() -> None:
+        connection.send(("status", {**loop.gate.values(), **loop.counts, "fault": loop.fault,
+                                    "behind": loop.behind,
+                                    "rtt": loop.gate.rtt.summary(),
+                                    "last_sample_wall": loop.gate.last_sample_wall}))
+
+    def between() -> None:
+        if int(mail[0]) != state["mail"]:
+            state["mail"] = int(mail[0])
+            while connection.poll():
+                kind, value = connection.recv()
+                if kind == "law":
+                    loop.law = value
+                elif kind == "program":
+                    loop.program = value
+                elif kind == "trip":
+                    loop.trip(value)
+                elif kind == "clear":
+                    loop.clear(value)
+                elif kind == "stop":
+                    loop.stop()
+        received = loop.gate.tracker.accepted
+        if received - state["samples"] >= every or loop.fault != state["fault"] or \
+                os.getppid() != owner:
+            state["samples"], state["fault"] = received, loop.fault
+            if os.getppid() != owner:
+                loop.stop()
+            report()
+
+    try:
+        loop.run(between)
+    except (BrokenPipeError, EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        sock.close()
+        del ring, mail
+        memory.close()
