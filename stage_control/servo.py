@@ -34,7 +34,7 @@ RECORD_FIELDS = ("force", "proportional", "integral", "derivative", "mode", "eve
                  "fault", "event_value_0", "event_value_1", "event_value_2", "event_value_3",
                  "sequence", "time", "measured_motor", "measured_carriage", "reference",
                  "reference_velocity", "turnaround")
-assert RECORD_FIELDS.index("fault") == O_FAULT and len(RECORD_FIELDS[:OUTPUT_SLOTS]) == OUTPUT_SLOTS
+assert RECORD_FIELDS.index("fault") == O_FAULT and RECORD_FIELDS[OUTPUT_SLOTS] == "sequence"
 (R_SEQUENCE, R_TIME, R_MOTOR, R_CARRIAGE, R_REFERENCE, R_REFERENCE_VELOCITY,
  R_TURNAROUND) = range(OUTPUT_SLOTS, len(RECORD_FIELDS))
 R_FORCE, R_PROPORTIONAL, R_INTEGRAL, R_DERIVATIVE = O_FORCE, O_PROPORTIONAL, O_INTEGRAL, O_DERIVATIVE

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 DEFAULT_SPINDLE_RATIO = 0.5e-3 / (2.0 * math.pi)   # m/rad
 DEFAULT_AMPLIFIER_GAIN = 1.0                       # A/V
@@ -62,12 +63,12 @@ class AmplifierGains:
                              or (name == "force_limit" and getattr(self, name) == math.inf))
                         and getattr(self, name) > 0.0)]
 
-    @property
+    @cached_property
     def command_limit(self) -> float:
         """The largest command voltage sent (V): the range, narrowed to the force ceiling."""
         return min(self.voltage_limit, self.force_limit / self.newtons_per_volt)
 
-    @property
+    @cached_property
     def newtons_per_volt(self) -> float:
         """Force per command volt, g_m K_T / i (N/V)."""
         return self.amplifier_gain * self.torque_constant / self.spindle_ratio

@@ -125,8 +125,14 @@ def encode_command(command: Command) -> bytes:
                          + ", ".join(f"{k} ({v})" for k, v in MODES.items()))
     if not isinstance(command.value, (int, float)) or not math.isfinite(command.value):
         raise ValueError(f"value={command.value!r}: must be a finite number")
-    return _checked(_COMMAND_BODY.pack(MAGIC, VERSION, TYPE_COMMAND, command.mode, 0,
-                                       command.session, 0, command.sequence, float(command.value)))
+    return command_bytes(command.session, command.sequence, command.mode, float(command.value))
+
+
+def command_bytes(session: int, sequence: int, mode: int, value: float) -> bytes:
+    """The COMMAND datagram without the range checks of :func:`encode_command`: for the session
+    and sequence of a decoded sample, a known mode and a finite value (the servo loop's path)."""
+    return _checked(_COMMAND_BODY.pack(MAGIC, VERSION, TYPE_COMMAND, mode, 0, session, 0, sequence,
+                                       value))
 
 
 def decode(data) -> Sample | Command | DecodeError:

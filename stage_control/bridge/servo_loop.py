@@ -38,8 +38,8 @@ from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import SampleGate
 from stage_control.nodes.loop_stats import silence_fault
 from stage_control.servo import (
-    OUTPUT_SLOTS, R_CARRIAGE, R_FAULT, R_FORCE, R_MOTOR, R_REFERENCE, R_REFERENCE_VELOCITY,
-    R_SEQUENCE, R_TIME, R_TURNAROUND, RECORD_FIELDS, RecordRing, ReferenceProgram, ServoLaw)
+    OUTPUT_SLOTS, R_FAULT, R_FORCE, R_SEQUENCE, R_TURNAROUND, RECORD_FIELDS, RecordRing,
+    ReferenceProgram, ServoLaw)
 
 #: the longest wait for a datagram (s): the silence check and the owner's settings run this often
 RECEIVE_POLL_S = 0.05
@@ -150,16 +150,15 @@ class ServoLoop:
                           f"motor {motor!r} m): command set to 0 N, state kept")
         force = float(row[R_FORCE])
         volts, clamped = self.gains.voltage(force)
-        try:
-            self.socket.sendto(protocol.encode_command(protocol.Command(
-                packet.session, packet.sequence, protocol.MODE_VOLTAGE, volts)), reply)
+        try:   # session and sequence are a decoded sample's, the voltage finite and clamped
+            self.socket.sendto(protocol.command_bytes(packet.session, packet.sequence,
+                                                      protocol.MODE_VOLTAGE, volts), reply)
         except OSError:
             self.counts["send_errors"] += 1
         else:
             self.counts["commands_sent"] += 1
             self.counts["commands_clamped"] += clamped
-        row[R_SEQUENCE], row[R_TIME], row[R_MOTOR], row[R_CARRIAGE] = packet.sequence, t, motor, carriage
-        row[R_REFERENCE], row[R_REFERENCE_VELOCITY] = reference, velocity
-        row[R_TURNAROUND] = time.monotonic() - arrival
+        row[R_SEQUENCE:] = (packet.sequence, t, motor, carriage, reference, velocity,
+                            time.monotonic() - arrival)
         if row is not self._scratch:
             self.ring.commit()

@@ -13,15 +13,15 @@ The owner (a node, the bench, a test) starts it with :class:`ServoSettings`, a
 * settings go in through a pipe: a new law (the next move's), a new reference program, a
   fault to hold (:meth:`~ServoProcess.trip`), its end (:meth:`~ServoProcess.clear`).  The
   loop looks at a shared counter before each sample and reads the pipe only when it moved;
-* the loop's counters (gate, commands, fault, ring) come back through the pipe every
-  :data:`STATUS_PERIOD_S` of samples and whenever the fault changes (:meth:`~ServoProcess.status`).
+* the loop's counters (gate, commands, fault) come back through the pipe when the owner asks
+  (:meth:`~ServoProcess.status`) and whenever the fault changes.  The loop never sends
+  unasked, so it cannot fill the pipe and block on an owner that does not read it.
 
 The child is started with ``spawn`` (a fork of a process with rclpy's threads is not safe) and
 ends when the owner stops it, or by itself when the owner is gone.
 """
 from __future__ import annotations
 
-import math
 import multiprocessing
 import os
 import socket
@@ -33,13 +33,12 @@ import numpy as np
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import SampleGate
 from stage_control.bridge.servo_loop import RECEIVE_POLL_S, ServoLoop
-from stage_control.servo import RecordRing, ReferenceProgram, ServoLaw
+from stage_control.servo import RECORD_FIELDS, RecordRing, ReferenceProgram, ServoLaw
 
-#: the loop reports its counters at least this often (s of samples)
-STATUS_PERIOD_S = 0.1
 #: how long :meth:`ServoProcess.start` waits for the child to bind and load its law (s)
 START_TIMEOUT_S = 60.0
-RECEIVE_BUFFER_BYTES = 1 << 20
+#: the loop looks whether its owner still lives once per this many samples or receive timeouts
+OWNER_CHECK_EVERY = 1000
 
 
 @dataclass(frozen=True)
@@ -115,8 +114,11 @@ class ServoProcess:
         return self.ring.drain()
 
     def status(self) -> dict:
-        """The newest counters the loop reported (``{}`` before its first report)."""
+        """The newest counters the loop reported (``{}`` before its first report), and a request
+        for the next report: the loop answers before its next sample or within
+        ``RECEIVE_POLL_S``, so the values are at most one call old."""
         try:
+            self._send("status", None)
             while self._connection.poll():
                 kind, value = self._connection.recv()
                 if kind == "status":
@@ -154,9 +156,13 @@ def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, co
     size = RecordRing.nbytes(settings.ring_capacity) + 8
     ring = RecordRing.on_buffer(memory.buf, settings.ring_capacity)
     mail = np.ndarray((1,), dtype=np.int64, buffer=memory.buf, offset=size - 8)
+    # the compiled law loaded now (about a second), not on the first sample, which would
+    # otherwise find a second of samples queued behind it
+    ServoLaw(law.config, law.sample_time).step(0.0, 0.0, 0.0, 0.0, np.zeros(len(RECORD_FIELDS)))
+    # the socket's default receive queue: a deeper one would only turn a late loop into one
+    # later still; what overflows is lost and counted by the gate
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         sock.bind((settings.bind_address, settings.bind_port))
     except OSError as error:
         connection.send(("error", f"bind_address={settings.bind_address!r}, "
@@ -167,11 +173,15 @@ def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, co
                      settings.sample_time, ring, law, program, settings.stale_samples)
     problem = ""
     if settings.realtime_priority:
-        from stage_control.nodes.realtime_scheduling import use_fifo
-        problem = use_fifo(settings.realtime_priority)
+        # this thread only: nodes.realtime_scheduling.use_fifo puts every thread of the process
+        # on SCHED_FIFO, and the loop then answered 0 of 30,000 samples in time (the process's
+        # other threads, woken at that priority, took the core from it); this thread alone: all
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
+        except OSError as error:
+            problem = str(error)
     connection.send(("started", sock.getsockname(), problem))
-    every = max(1, math.ceil(STATUS_PERIOD_S / settings.sample_time))
-    state = {"mail": 0, "samples": 0, "fault": ""}
+    state = {"mail": 0, "fault": "", "calls": 0}
 
     def report() -> None:
         connection.send(("status", {**loop.gate.values(), **loop.counts, "fault": loop.fault,
@@ -192,15 +202,16 @@ def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, co
                     loop.trip(value)
                 elif kind == "clear":
                     loop.clear(value)
+                elif kind == "status":
+                    report()
                 elif kind == "stop":
                     loop.stop()
-        received = loop.gate.tracker.accepted
-        if received - state["samples"] >= every or loop.fault != state["fault"] or \
-                os.getppid() != owner:
-            state["samples"], state["fault"] = received, loop.fault
-            if os.getppid() != owner:
-                loop.stop()
+        if loop.fault != state["fault"]:
+            state["fault"] = loop.fault
             report()
+        state["calls"] += 1
+        if state["calls"] % OWNER_CHECK_EVERY == 0 and os.getppid() != owner:
+            loop.stop()   # the owner is gone
 
     try:
         loop.run(between)
