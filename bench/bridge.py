@@ -1,4 +1,5 @@
-"""Round trip of the hardware bridge at 1 kHz on loopback: composed, two processes, bare UDP echo.
+"""Round trip of the hardware bridge on loopback: at 1 kHz composed, two processes, bare UDP echo;
+with ``--rate`` above 1 kHz the servo loop as a thread beside rclpy, as a process, and the echo.
 
 All three run in this one invocation, one after the other; this script is the target:
 
@@ -13,6 +14,20 @@ All three run in this one invocation, one after the other; this script is the ta
   command cross DDS.
 * **echo**: a bare Python process that answers each SAMPLE at once with a COMMAND: the same
   packets over the same loopback, without ROS, the transport floor.
+
+With ``--rate R`` (Hz, above 1000) the peers are the servo loop
+(``stage_control/bridge/servo_loop.py``: per SAMPLE the gate, one compiled law step of
+nano_stage's reset PID sampled at R, one COMMAND, one record in the ring):
+
+* **servo_process** (the design kept): the loop in a process of its own
+  (``stage_control/bridge/servo_process.py``, no rclpy in it, SCHED_FIFO at ``--priority``),
+  its records in a shared-memory ring that an rclpy node of the parent process drains every
+  millisecond and publishes decimated: every ``--decimation``-th record on the two encoder
+  topics, the command and the controller state, every record kept;
+* **servo_thread**: the same loop as a thread (SCHED_FIFO) of the process whose rclpy node
+  does the same draining and publishing, sharing its interpreter lock.
+
+The last line is then that of ``servo_process``, the others before it.
 
 A sample without an answer within ``--timeout`` counts as lost.  ``--hog`` runs a busy loop
 per core beside each run.  Lines before the last: the two-process and the echo figures and
@@ -40,7 +55,7 @@ from stage_control.bridge import protocol  # noqa: E402
 from stage_control.bridge.link import percentile  # noqa: E402
 from processes import stop_all  # noqa: E402
 
-PERIOD_S = 1.0e-3
+PERIOD_S = 1.0e-3   # replaced by 1 / --rate
 
 
 def _fifo(priority: int) -> str:
@@ -68,6 +83,94 @@ def _echo(port: int, priority: int) -> None:
                     sample.session, sample.sequence, protocol.MODE_VOLTAGE, 0.0)), source)
 
 
+def _servo(port: int, variant: str, rate: float, decimation: int, priority: int) -> None:
+    """The servo role (``bridge.py --servo PORT``): the servo loop answers every SAMPLE, an rclpy
+    node drains its records every millisecond and publishes them decimated."""
+    import threading
+
+    # this process was started by the target at SCHED_FIFO and inherited it: the node's threads
+    # (executor, DDS) run at normal scheduling, as a node without realtime_priority does; only
+    # the loop's thread is put on SCHED_FIFO
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from stage_control import interface
+    from stage_control.bags import cdr
+    from stage_control.bridge.amplifier import AmplifierGains
+    from stage_control.bridge.link import SampleGate
+    from stage_control.bridge.servo_loop import ServoLoop
+    from stage_control.bridge.servo_process import ServoProcess, ServoSettings
+    from stage_control.servo import (
+        R_CARRIAGE, R_FORCE, R_MOTOR, R_TIME, RECORD_FIELDS, RecordRing, ReferenceProgram, ServoLaw)
+    from stage_control.simulation import build_scenario
+    from stage_sim.presets import at_rate, get_preset
+
+    preset = at_rate(get_preset("nano_stage"), rate)
+    scenario = build_scenario(preset, "reset_pid")
+    law = ServoLaw(scenario.controller, preset.sample_time)
+    gains = AmplifierGains(force_limit=preset.force_limit)
+    program = ReferenceProgram.hold_at(0.0)
+    capacity = int(rate)   # one second of records
+    if variant == "process":
+        servo = ServoProcess(ServoSettings(
+            "127.0.0.1", port, gains, preset.motor_encoder.resolution,
+            preset.load_encoder.resolution, preset.sample_time, 2.0 / rate, 10**6, capacity,
+            realtime_priority=priority), law, program)
+        servo.start()
+        drain = servo.drain
+    else:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", port))
+        ring = RecordRing(capacity)
+        loop = ServoLoop(sock, SampleGate(2.0 / rate), gains,
+                         (preset.motor_encoder.resolution, preset.load_encoder.resolution),
+                         preset.sample_time, ring, law, program, stale_samples=10**6)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.1 / rate))
+        drain = ring.drain
+
+        def serve():   # only the servo thread on SCHED_FIFO: the executor and DDS keep theirs
+            _fifo(priority)
+            loop.run()
+        threading.Thread(target=serve, daemon=True).start()
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    rclpy.init()
+    node = rclpy.create_node("servo_bench")
+    qos = interface.stream_qos()
+    publishers = {name: node.create_publisher(kind, name, qos) for name, kind in (
+        ("motor", JointState), ("carriage", JointState), ("command", WrenchStamped),
+        ("state", Float64MultiArray))}
+    writers = {"motor": cdr.joint_state_writer(["motor"], positions=1),
+               "carriage": cdr.joint_state_writer(["carriage"], positions=1)}
+    command_writer = cdr.wrench_stamped_writer("motor")
+    fields = len(RECORD_FIELDS)
+    state_writer = cdr.float64_array_writer([(",".join(RECORD_FIELDS), fields, fields)], fields)
+    kept = []
+
+    def publish():
+        records = drain()
+        kept.append(records)   # every record kept, as a recorder would
+        for row in records[::decimation]:
+            stamp = divmod(round(row[R_TIME] * 1e9), 1_000_000_000)
+            publishers["motor"].publish(writers["motor"].bytes((row[R_MOTOR],), stamp=stamp))
+            publishers["carriage"].publish(writers["carriage"].bytes((row[R_CARRIAGE],), stamp=stamp))
+            publishers["command"].publish(command_writer.bytes(
+                (row[R_FORCE], 0.0, 0.0, 0.0, 0.0, 0.0), stamp=stamp))
+            publishers["state"].publish(state_writer.bytes(tuple(row)))
+    node.create_timer(1e-3, publish)
+    try:
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if variant == "process":
+            servo.stop()
+        rclpy.try_shutdown()
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
@@ -75,7 +178,7 @@ def _free_port() -> int:
 
 
 def _run_target(peer_port: int, seconds: float, timeout: float, warmup_s: float):
-    """Send SAMPLEs at 1 kHz to ``peer_port``; ``(round trips in us, samples sent, answered)``."""
+    """Send SAMPLEs every ``PERIOD_S`` to ``peer_port``; ``(round trips in us, samples sent, answered)``."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         sock.setblocking(False)
@@ -163,6 +266,51 @@ def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, prior
         stop_all(processes + hogs)
 
 
+def _servo_run(variant: str, args):
+    port = _free_port()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(150, 229)),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    processes = [_start([sys.executable, __file__, "--servo", str(port), "--variant", variant,
+                         "--rate", str(args.rate), "--decimation", str(args.decimation),
+                         "--priority", str(args.priority)], env)]
+    hogs = _hogs() if args.hog else []
+    try:
+        return _run_target(port, args.seconds, args.timeout, 3.0)
+    finally:
+        stop_all(processes + hogs)
+
+
+def _line(trips, sent, answered) -> str:
+    return (f"rtt_median_us={percentile(trips, 50.0):.1f} rtt_p99_us={percentile(trips, 99.0):.1f} "
+            f"lost={sent - answered} samples={sent}")
+
+
+def _servo_main(args) -> None:
+    results = {}
+    for variant in ("thread", "process"):
+        results[variant] = _servo_run(variant, args)
+        print(f"servo_{variant} done (load average {_load()})", flush=True)
+    echo_port = _free_port()
+    echo_process = _start([sys.executable, __file__, "--echo", str(echo_port),
+                           "--priority", str(args.priority), "--rate", str(args.rate)], os.environ)
+    hogs = _hogs() if args.hog else []
+    try:
+        echo, _, _ = _run_target(echo_port, args.seconds, args.timeout, 0.5)
+    finally:
+        stop_all([echo_process] + hogs)
+    echo_median, echo_p99 = percentile(echo, 50.0), percentile(echo, 99.0)
+    print(f"echo: {len(echo)} answered; rtt_median_us={echo_median:.1f} "
+          f"rtt_p99_us={echo_p99:.1f} (load average {_load()})")
+    for variant in ("thread", "process"):
+        trips, sent, answered = results[variant]
+        print(f"servo_{variant}: {_line(trips, sent, answered)} max_us={trips[-1]:.1f} "
+              f"lost_fraction={(sent - answered) / sent:.5f} "
+              f"median_ratio_to_echo={percentile(trips, 50.0) / echo_median:.2f} "
+              f"p99_ratio_to_echo={percentile(trips, 99.0) / echo_p99:.2f}")
+    print(_line(*results["process"]))
+
+
 def _load() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
@@ -176,13 +324,29 @@ def main() -> None:
                         help="SCHED_FIFO priority of the nodes (realtime_priority, as the shipped "
                              "nano_stage_bridge.yaml) and, 5 above, of this target and the echo; 0: "
                              "normal scheduling")
+    parser.add_argument("--rate", type=float, default=1000.0,
+                        help="sample rate of this target (Hz); above 1000 the servo loop is measured")
+    parser.add_argument("--decimation", type=int, default=10,
+                        help="servo: every this many records is published on the topics")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--servo", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--variant", choices=("thread", "process"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if not (args.rate >= 1.0 and args.decimation >= 1):
+        parser.error("--rate: at least 1 Hz; --decimation: at least 1")
+    global PERIOD_S
+    PERIOD_S = 1.0 / args.rate
     if args.echo is not None:
         _echo(args.echo, args.priority + 5 if args.priority > 0 else 0)
         return
+    if args.servo is not None:
+        _servo(args.servo, args.variant, args.rate, args.decimation, args.priority)
+        return
     target = _fifo(args.priority + 5 if args.priority > 0 else 0)
-    print(f"load average before: {_load()}; target: {target}", flush=True)
+    print(f"load average before: {_load()}; target: {target}; rate {args.rate:g} Hz", flush=True)
+    if args.rate > 1000.0:
+        _servo_main(args)
+        return
     results = {}
     for name, composed in (("composed", True), ("two_processes", False)):
         results[name] = _bridge_run(composed, args.seconds, args.timeout, args.hog, args.priority)
