@@ -33,6 +33,7 @@ import numpy as np
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import SampleGate
 from stage_control.bridge.servo_loop import RECEIVE_POLL_S, ServoLoop
+from stage_control.nodes.realtime_scheduling import use_fifo
 from stage_control.servo import RECORD_FIELDS, RecordRing, ReferenceProgram, ServoLaw
 
 #: how long :meth:`ServoProcess.start` waits for the child to bind and load its law (s)
@@ -173,13 +174,10 @@ def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, co
                      settings.sample_time, ring, law, program, settings.stale_samples)
     problem = ""
     if settings.realtime_priority:
-        # this thread only: nodes.realtime_scheduling.use_fifo puts every thread of the process
-        # on SCHED_FIFO, and the loop then answered 0 of 30,000 samples in time (the process's
-        # other threads, woken at that priority, took the core from it); this thread alone: all
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
-        except OSError as error:
-            problem = str(error)
+        # above the owner's threads: a node at the same or a higher SCHED_FIFO priority takes
+        # the core from the loop whenever its executor runs (bench/bridge.py: none of 30,000
+        # samples answered in time with the owner at 45 and the loop at 40)
+        problem = use_fifo(settings.realtime_priority)
     connection.send(("started", sock.getsockname(), problem))
     state = {"mail": 0, "fault": "", "calls": 0}
 
