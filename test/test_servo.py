@@ -3,6 +3,7 @@ the ring of records, the reference program, and the loop against the emulated ta
 sample (a lockstep of real datagrams on loopback) against the lockstep simulation."""
 import math
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -17,9 +18,11 @@ from stage_control.controllers import Measurement, ReferenceSample, make_control
 from stage_control.metrics import compute_metrics
 from stage_control.reference import FourthOrderReference, MotionLimits, StepReference
 from stage_control.servo import (
-    R_CARRIAGE, R_EVENT, R_FAULT, R_FORCE, R_INTEGRAL, R_SEQUENCE, RECORD_FIELDS, RecordRing, ReferenceProgram,
+    R_CARRIAGE, R_EVENT, R_FAULT, R_FORCE, R_INTEGRAL, R_MOTOR, R_REFERENCE, R_REFERENCE_VELOCITY,
+    R_SEQUENCE, R_TIME, RECORD_FIELDS, RecordRing, ReferenceProgram,
     ServoLaw)
 from stage_control.simulation import build_scenario, simulate
+from bridge_helpers import Emulator
 from stage_sim.presets import PRESETS, at_rate
 
 NANO = PRESETS["nano_stage"]
@@ -29,7 +32,9 @@ NANO_10K = at_rate(NANO, 10_000.0)
 @pytest.mark.parametrize("strategy", ["pd", "pid", "reset_pid", "damped_reset", "switched"])
 def test_the_compiled_step_equals_the_controller_class_sample_by_sample(strategy):
     # readings of a simulated move (resets, stick, switching included), fed to both
-    scenario = build_scenario(NANO_10K, strategy, duration=1.5)
+    # long enough for the jumps where there are any (the first reset comes after 0.3 s)
+    scenario = build_scenario(NANO_10K, strategy, duration=1.5 if strategy in ("reset_pid", "switched")
+                              else 0.5)
     trace = simulate(scenario)
     law = ServoLaw(scenario.controller, scenario.sample_time)
     controller = make_controller(scenario.controller, scenario.sample_time)
@@ -196,24 +201,21 @@ def test_an_encoder_fault_and_a_silent_target_fault_the_loop():
     assert "silent" in loop.fault and "stale_samples=100" in loop.fault
 
 
-def test_a_loop_late_for_more_than_stale_samples_faults():
+def test_a_loop_that_finds_its_samples_waiting_for_more_than_stale_samples_faults():
     scenario = build_scenario(NANO_10K, "pid")
     target = EmulatedTarget("nano_stage", rate=10_000.0, session=3)
-    late = {"by": 0.0}
-
-    def prepare(k, loop):
-        late["by"] = 0.0 if k < 10 else 1e-3    # from sample 10 on every sample comes 1 ms late
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as host:
         host.bind(("127.0.0.1", 0))
         loop = ServoLoop(host, SampleGate(2e-4), target.gains, (1e-7, 1e-9), 1e-4, RecordRing(64),
                          ServoLaw(scenario.controller, 1e-4), ReferenceProgram.hold_at(0.0), 20)
-        for k in range(40):
-            prepare(k, loop)
+        for k in range(40):   # from sample 10 on every sample was queued when the loop came
             data = target.tick(0.0)
-            loop.on_datagram(data, ("127.0.0.1", 9), packet_time(data) + late["by"])
+            loop.on_datagram(data, ("127.0.0.1", 9), packet_time(data) + 5e-3 * (k >= 5),
+                             queued=k >= 10)
             if k < 30:
                 assert loop.fault == "", k
         assert "behind" in loop.fault and loop.behind == 30
+        assert loop.gate.counts["late"] == 35   # the target's lateness is counted, not a fault
 
 
 def test_the_loop_in_its_own_process_answers_as_in_process_and_takes_its_owners_settings():
@@ -258,3 +260,70 @@ def test_a_servo_process_that_cannot_bind_says_why():
                              ReferenceProgram.hold_at(0.0))
         with pytest.raises(ValueError, match="bind_port=.*cannot bind"):
             servo.start()
+
+
+def test_a_move_through_the_emulator_process_at_10_khz_records_the_laws_answer_to_every_sample():
+    # stage-target-emulator --rate 10000 and the loop's process, both at SCHED_FIFO, in real time:
+    # whatever the timing, each record is the controller's answer to that sample's readings
+    scenario = build_scenario(NANO_10K, "reset_pid", duration=2.5)
+    gains = AmplifierGains(force_limit=NANO.force_limit)
+    settings = ServoSettings("127.0.0.1", 0, gains, NANO.motor_encoder.resolution,
+                             NANO.load_encoder.resolution, scenario.sample_time,
+                             2 * scenario.sample_time, 1000, 2 * scenario.samples,
+                             realtime_priority=40)
+    servo = ServoProcess(settings, ServoLaw(scenario.controller, scenario.sample_time),
+                         ReferenceProgram.sampled(StepReference(scenario.start, scenario.target), 0,
+                                                  scenario.sample_time))
+    servo.start()
+    emulator, chunks = None, []
+    try:
+        emulator = Emulator(0, servo.address[1], "--rate", "10000", "--realtime-priority", "45",
+                            "--watchdog-periods", "2000", "--session", "11")
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not (
+                chunks and chunks[-1].size and chunks[-1][-1, R_SEQUENCE] >= scenario.samples - 1):
+            time.sleep(0.01)   # the ring is drained as a node's timer would
+            chunks.append(servo.drain())
+        status = servo.status()
+        while time.monotonic() < deadline and status.get("received", -1) < len(np.concatenate(chunks)):
+            time.sleep(0.01)
+            status = servo.status()   # the answer to a request comes with the loop's next sample
+        dropped = servo.ring.dropped
+        report = emulator.stop()
+    finally:
+        if emulator is not None and emulator.process.poll() is None:
+            emulator.stop()
+        servo.stop()
+    records = np.concatenate(chunks)
+    records = records[records[:, R_SEQUENCE] < scenario.samples]
+    sequences = records[:, R_SEQUENCE]
+    assert sequences[-1] == scenario.samples - 1, "the run did not reach its end"
+    # every sample recorded, or lost on the way and counted by the gate; none dropped by the ring
+    assert np.all(np.diff(sequences) > 0) and dropped == 0
+    assert len(records) + status["lost"] >= scenario.samples
+    # a loop that could not keep the rate faulted (named in its status): 0 N from there on
+    faulted = np.flatnonzero(records[:, R_FAULT])
+    first_fault = int(faulted[0]) if faulted.size else len(records)
+    assert status["fault"] != "" or not faulted.size
+    assert np.all(records[first_fault:, R_FORCE] == 0.0)
+    assert np.all(records[first_fault:, R_FAULT] == 1.0)
+    controller = make_controller(scenario.controller, scenario.sample_time)
+    for row in records[:first_fault]:   # the controller class on the recorded readings
+        expected = controller.update(Measurement(row[R_TIME], row[R_CARRIAGE], row[R_MOTOR]),
+                                     ReferenceSample(row[R_REFERENCE], row[R_REFERENCE_VELOCITY]))
+        assert row[R_FORCE] == pytest.approx(expected.force, rel=1e-12, abs=1e-12), row[R_SEQUENCE]
+    time_s = sequences * scenario.sample_time
+    got = compute_metrics(time_s, records[:, R_CARRIAGE], scenario.target, scenario.start, 0.0,
+                          scenario.band, scenario.dwell, resets=int(np.count_nonzero(records[:, R_EVENT])))
+    late = report["commands_late"]
+    if late or status["lost"] or faulted.size:
+        pytest.skip(f"{late} commands late, {status['lost']} samples lost, fault "
+                    f"{status['fault'] or 'none'} [{servo.scheduling_problem}] (load average "
+                    f"{' '.join(open('/proc/loadavg').read().split()[:3])}): not a lockstep run, "
+                    "so it is not compared with the lockstep simulation")
+    expected = simulate(scenario)
+    want = compute_metrics(expected.time, expected.measured_load, scenario.target, scenario.start, 0.0,
+                           scenario.band, scenario.dwell,
+                           resets=sum(e.kind == "reset" for e in expected.events))
+    assert got.settled and abs(got.settling_time_s - want.settling_time_s) <= scenario.sample_time
+    assert got.resets == want.resets and abs(got.overshoot_m - want.overshoot_m) <= 1e-9

@@ -20,14 +20,16 @@ each once per sample) and drains the ring.  A fault holds the command at 0 N
 until :meth:`ServoLoop.clear`: the law's own refusal (a non-finite reading or
 command), :meth:`ServoLoop.trip` (a reason found by the owner: a divergence, a
 silent encoder), or the loop's own rate check: more than ``stale_samples``
-samples in a row late (delayed by more than the gate's lateness threshold over
-the best recent delay), or no sample for ``stale_samples`` periods.  A full ring
+samples in a row already waiting in the socket when the loop came for them (it
+is not keeping up; the target's own lateness, which the gate counts as ``late``,
+is no part of it), or no sample for ``stale_samples`` periods.  A full ring
 does not stop the loop: the command is still computed and sent, the record is
 counted in ``RecordRing.dropped``.
 """
 from __future__ import annotations
 
 import math
+import select
 import socket
 import time
 
@@ -63,7 +65,7 @@ class ServoLoop:
         self.ring, self.law, self.program = ring, law, program
         self.stale_samples = stale_samples
         self.fault = ""
-        self.behind = 0          # samples in a row that came late
+        self.behind = 0          # samples in a row that were already waiting when the loop came
         self.counts = {"commands_sent": 0, "commands_clamped": 0, "send_errors": 0, "faults": 0}
         self._scratch = np.zeros(len(RECORD_FIELDS))   # the row of a record the full ring refused
         self._running = False
@@ -91,15 +93,24 @@ class ServoLoop:
         runs after each wait, before the datagram is handled: the owner's settings sent before
         a sample are in force for it."""
         self._running = True
-        self.socket.settimeout(min(self.stale_samples * self.sample_time, RECEIVE_POLL_S))
+        # non-blocking: a read that finds a datagram without waiting tells that it was queued
+        self.socket.setblocking(False)
+        poller = select.poll()
+        poller.register(self.socket, select.POLLIN)
+        poll_ms = 1e3 * min(self.stale_samples * self.sample_time, RECEIVE_POLL_S)
         while self._running:
+            queued = True
             try:
-                data, source = self.socket.recvfrom(2048)
-            except TimeoutError:
-                if between is not None:
-                    between()
-                self.on_silence(time.monotonic())
-                continue
+                try:   # a datagram already waiting: it came while the last one was served
+                    data, source = self.socket.recvfrom(2048)
+                except BlockingIOError:
+                    queued = False
+                    if not poller.poll(poll_ms):
+                        if between is not None:
+                            between()
+                        self.on_silence(time.monotonic())
+                        continue
+                    data, source = self.socket.recvfrom(2048)
             except OSError:
                 if not self._running:
                     return
@@ -107,7 +118,7 @@ class ServoLoop:
             arrival = time.monotonic()
             if between is not None:
                 between()
-            self.on_datagram(data, source, arrival)
+            self.on_datagram(data, source, arrival, queued)
 
     def on_silence(self, now: float) -> None:
         """No datagram for a receive timeout: fault if the last sample is ``stale_samples``
@@ -118,17 +129,17 @@ class ServoLoop:
                                     self.stale_samples) + ": command set to 0 N")
 
     # -- one sample ------------------------------------------------------------------------
-    def on_datagram(self, data: bytes, source, arrival: float) -> None:
-        """One datagram: accept, control, answer, record (see the module docstring)."""
-        late_before = self.gate.counts["late"]
+    def on_datagram(self, data: bytes, source, arrival: float, queued: bool = False) -> None:
+        """One datagram: accept, control, answer, record (see the module docstring).  ``queued``:
+        it was already waiting in the socket when the loop came for it."""
         packet, reply = self.gate.accept(data, source, arrival)
         if packet is None:
             return
-        self.behind = self.behind + 1 if self.gate.counts["late"] != late_before else 0
+        self.behind = self.behind + 1 if queued else 0
         if self.behind > self.stale_samples:
-            self.trip(f"servo loop behind: {self.behind} samples in a row late by more than "
-                      f"{self.gate.lateness.threshold_s:g} s (stale_samples {self.stale_samples}): "
-                      "command set to 0 N")
+            self.trip(f"servo loop behind: {self.behind} samples in a row were already waiting "
+                      f"when the loop came for them (stale_samples {self.stale_samples}): it "
+                      "cannot keep the rate; command set to 0 N")
         row = self.ring.slot()
         if row is None:
             row = self._scratch
