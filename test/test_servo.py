@@ -221,14 +221,24 @@ def test_a_loop_that_finds_its_samples_waiting_for_more_than_stale_samples_fault
 def test_the_loop_in_its_own_process_answers_as_in_process_and_takes_its_owners_settings():
     scenario = build_scenario(NANO_10K, "reset_pid")
     gains = AmplifierGains(force_limit=NANO.force_limit)
-    samples = 60
+    samples = 90
+
+    def fresh():
+        return ServoLaw(scenario.controller, scenario.sample_time)
+
+    def in_process_settings(k, loop):   # what the owner below does, on the loop in process
+        if k == 40:
+            loop.program = ReferenceProgram.hold_at(2e-6)
+        if k == 60:
+            loop.trip("owner's fault")
+        if k == 70:
+            loop.clear(fresh())
     in_process, _ = _lockstep_servo(EmulatedTarget("nano_stage", gains, rate=10_000.0, session=5),
-                                    ReferenceProgram.hold_at(1e-6),
-                                    ServoLaw(scenario.controller, scenario.sample_time), samples)
+                                    ReferenceProgram.hold_at(1e-6), fresh(), samples,
+                                    prepare=in_process_settings)
     settings = ServoSettings("127.0.0.1", 0, gains, NANO.motor_encoder.resolution,
                              NANO.load_encoder.resolution, scenario.sample_time, 1.0, 10**6, 16)
-    servo = ServoProcess(settings, ServoLaw(scenario.controller, scenario.sample_time),
-                         ReferenceProgram.hold_at(1e-6))
+    servo = ServoProcess(settings, fresh(), ReferenceProgram.hold_at(1e-6))
     servo.start()
     target = EmulatedTarget("nano_stage", gains, rate=10_000.0, session=5)
     records = []
@@ -236,15 +246,20 @@ def test_the_loop_in_its_own_process_answers_as_in_process_and_takes_its_owners_
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as device:
             device.bind(("127.0.0.1", 0))
             device.settimeout(10.0)
-            for k in range(samples + 10):
-                if k == samples:
+            for k in range(samples):
+                if k == 40:
+                    servo.set_program(ReferenceProgram.hold_at(2e-6))
+                if k == 60:
                     servo.trip("owner's fault")
+                if k == 70:
+                    servo.clear(fresh())
                 device.sendto(target.tick(float(k)), servo.address)
                 target.receive(device.recv(2048), float(k))
                 records.extend(servo.drain())   # a 16-record ring: drained as it goes
         records = np.array(records)
-        np.testing.assert_array_equal(records[:samples, R_FORCE], in_process[:, R_FORCE])
-        assert np.all(records[samples:, R_FORCE] == 0.0) and np.all(records[samples:, R_FAULT] == 1.0)
+        np.testing.assert_array_equal(records[:, R_FORCE], in_process[:, R_FORCE])
+        np.testing.assert_array_equal(records[:, R_REFERENCE], in_process[:, R_REFERENCE])
+        assert np.all(records[60:70, R_FORCE] == 0.0) and np.all(records[70:, R_FAULT] == 0.0)
         assert servo.ring.dropped == 0
     finally:
         servo.stop()

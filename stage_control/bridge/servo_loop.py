@@ -40,8 +40,8 @@ from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import SampleGate
 from stage_control.nodes.loop_stats import silence_fault
 from stage_control.servo import (
-    OUTPUT_SLOTS, R_FAULT, R_FORCE, R_SEQUENCE, R_TURNAROUND, RECORD_FIELDS, RecordRing,
-    ReferenceProgram, ServoLaw)
+    OUTPUT_SLOTS, R_FAULT, R_FORCE, R_SEQUENCE, RECORD_FIELDS, RecordRing, ReferenceProgram,
+    ServoLaw)
 
 #: the longest wait for a datagram (s): the silence check and the owner's settings run this often
 RECEIVE_POLL_S = 0.05
@@ -158,7 +158,7 @@ class ServoLoop:
             self.law.step(carriage, motor, reference, velocity, row)
             if row[R_FAULT]:
                 self.trip(f"non-finite reading or command at sample {k} (carriage {carriage!r} m, "
-                          f"motor {motor!r} m): command set to 0 N, state kept")
+                          f"motor {motor!r} m): command set to 0 N")
         force = float(row[R_FORCE])
         volts, clamped = self.gains.voltage(force)
         try:   # session and sequence are a decoded sample's, the voltage finite and clamped
@@ -169,6 +169,8 @@ class ServoLoop:
         else:
             self.counts["commands_sent"] += 1
             self.counts["commands_clamped"] += clamped
+        # sequence, time, measured_motor, measured_carriage, reference, reference_velocity,
+        # turnaround (servo.RECORD_FIELDS)
         row[R_SEQUENCE:] = (packet.sequence, t, motor, carriage, reference, velocity,
                             time.monotonic() - arrival)
         if row is not self._scratch:

@@ -69,7 +69,6 @@ class ServoProcess:
         self.ring = RecordRing.on_buffer(self._memory.buf, settings.ring_capacity)
         self._mail = np.ndarray((1,), dtype=np.int64, buffer=self._memory.buf, offset=size - 8)
         self._mail[0] = 0
-        self.counters = self.ring.counters
         self._connection, child = multiprocessing.Pipe()
         self._process = multiprocessing.get_context("spawn").Process(
             target=_serve, args=(settings, law, program, child, self._memory.name, os.getpid()),
@@ -145,7 +144,7 @@ class ServoProcess:
                 self._process.kill()
                 self._process.join(timeout=2.0)
         self._connection.close()
-        del self.ring, self.counters, self._mail
+        del self.ring, self._mail
         self._memory.close()
         self._memory.unlink()
 
