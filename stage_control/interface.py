@@ -20,6 +20,7 @@ CARRIAGE_ENCODER = "carriage_encoder/position"  # sensor_msgs/JointState, one jo
 COMMAND = "command"                       # geometry_msgs/WrenchStamped, force.x in N
 EXCITATION = "excitation"                 # geometry_msgs/WrenchStamped, force.x = injected d_s in N
 CONTROLLER_STATE = "controller/state"     # std_msgs/Float64MultiArray, layout STATE_FIELDS
+SERVO_RECORDS = "servo/records"           # std_msgs/Float64MultiArray, servo loop: every sample's record
 CONTROLLER_EVENTS = "controller/events"   # std_msgs/String, one JSON object per reset/switch/left_band
 FEEDBACK = "move/feedback"                # std_msgs/String, JSON, >= 10 Hz of stage time
 RESULT = "move/result"                    # std_msgs/String, JSON, latched (action-status QoS)
@@ -76,6 +77,16 @@ LOOP_MODES = ("lockstep", "realtime")
 #: result codes, as an action's terminal states
 SUCCEEDED, TIMEOUT, PREEMPTED, CANCELED, FAULT = "SUCCEEDED", "TIMEOUT", "PREEMPTED", "CANCELED", "FAULT"
 RESULT_CODES = (SUCCEEDED, TIMEOUT, PREEMPTED, CANCELED, FAULT)
+
+
+#: columns of one SERVO_RECORDS record (stage_control.servo writes them): the law's output
+#: (N; mode and event by number, closed_loop.MODES / EVENT_KINDS; saturated and fault 0 or 1;
+#: the event's values), then the sample: its sequence, target time (s), readings (m), reference
+#: (m, m/s) and the loop's turnaround (wall s from the SAMPLE's arrival to its COMMAND sent)
+SERVO_RECORD_FIELDS = (
+    "force", "proportional", "integral", "derivative", "mode", "event", "saturated", "fault",
+    "event_value_0", "event_value_1", "event_value_2", "event_value_3", "sequence", "time",
+    "measured_motor", "measured_carriage", "reference", "reference_velocity", "turnaround")
 
 
 def state_index(name: str) -> int:

@@ -110,6 +110,7 @@ class GuardedController:
     * :meth:`step` runs one sample; a fault (the law's own, or the monitor's)
       gives 0 N, is kept in :attr:`fault` and resets the controller (integral term,
       filters, velocity windows, event counts) and the monitor;
+    * :meth:`judge` is the monitor's half of :meth:`step`, for an output computed elsewhere;
     * :meth:`trip` faults for a reason found elsewhere (a silent encoder), with the
       same reset; :meth:`clear` ends the fault (``move/cancel``).
 
@@ -150,6 +151,12 @@ class GuardedController:
         output = self.controller.update(measurement, reference)
         if shape is not None:
             output = shape(output)
+        return self.judge(measurement, output)
+
+    def judge(self, measurement: Measurement, output: ControlOutput) -> ControlOutput:
+        """The law's ``output`` for ``measurement`` behind the monitor: a fault (the law's own or
+        the monitor's) trips and gives 0 N.  :meth:`step` ends here; the servo loop's records,
+        whose law ran in the loop, come here directly."""
         fault = output.fault or self.monitor.check(
             measurement.time, measurement.load_position, measurement.motor_position,
             output.force, output.saturated)

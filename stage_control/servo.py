@@ -23,17 +23,17 @@ import math
 
 import numpy as np
 
+from stage_control import interface
 from stage_control.closed_loop import (
-    O_DERIVATIVE, O_EVENT, O_EVENT_VALUES, O_FAULT, O_FORCE, O_INTEGRAL, O_MODE,
-    O_PROPORTIONAL, O_SATURATED, OUTPUT_SLOTS, X_INTEGRAL, controller_rows, controller_step,
-    initial_controller_state)
+    EVENT_KINDS, EVENT_VALUE_NAMES, IC_PID_SWITCH_VALUE_NAMES, MODES, O_DERIVATIVE, O_EVENT,
+    O_EVENT_VALUES, O_FAULT, O_FORCE, O_INTEGRAL, O_MODE, O_PROPORTIONAL, O_SATURATED,
+    OUTPUT_SLOTS, X_INTEGRAL, controller_rows, controller_step, initial_controller_state)
+from stage_control.controllers import ControlOutput, ControllerEvent
 from stage_control.controllers.config import ControllerConfig
 
-#: columns of a record: the law's output first (``closed_loop.O_*``), then the sample
-RECORD_FIELDS = ("force", "proportional", "integral", "derivative", "mode", "event", "saturated",
-                 "fault", "event_value_0", "event_value_1", "event_value_2", "event_value_3",
-                 "sequence", "time", "measured_motor", "measured_carriage", "reference",
-                 "reference_velocity", "turnaround")
+#: columns of a record: the law's output first (``closed_loop.O_*``), then the sample (the
+#: layout of the servo/records topic)
+RECORD_FIELDS = interface.SERVO_RECORD_FIELDS
 assert RECORD_FIELDS.index("fault") == O_FAULT and RECORD_FIELDS[OUTPUT_SLOTS] == "sequence"
 (R_SEQUENCE, R_TIME, R_MOTOR, R_CARRIAGE, R_REFERENCE, R_REFERENCE_VELOCITY,
  R_TURNAROUND) = range(OUTPUT_SLOTS, len(RECORD_FIELDS))
@@ -111,6 +111,28 @@ class ReferenceProgram:
         if index < 0:
             return float(self.positions[0]), 0.0
         return float(self.positions[index]), float(self.velocities[index])
+
+
+def record_output(row: np.ndarray, strategy: str) -> ControlOutput:
+    """The law's answer in a record, as the controller classes give it for one sample: force and
+    terms (N), error (m, measured minus reference), mode, saturation, event; ``fault`` names the
+    loop's refusal of a non-finite reading or command."""
+    time, carriage = float(row[R_TIME]), float(row[R_CARRIAGE])
+    error = carriage - float(row[R_REFERENCE])
+    event = None
+    kind = EVENT_KINDS[int(row[R_EVENT])]
+    if kind:
+        names = (IC_PID_SWITCH_VALUE_NAMES if kind == "switch" and strategy == "ic_pid"
+                 else EVENT_VALUE_NAMES[kind])
+        event = ControllerEvent(kind, time, error, {
+            name: float(value) for name, value in zip(names, row[R_EVENT_VALUES:])})
+    fault = ""
+    if row[R_FAULT]:
+        fault = (f"non-finite reading or command at {time:.6f} s (carriage {carriage!r} m, motor "
+                 f"{float(row[R_MOTOR])!r} m): command set to 0 N")
+    return ControlOutput(float(row[R_FORCE]), error, float(row[R_PROPORTIONAL]),
+                         float(row[R_INTEGRAL]), float(row[R_DERIVATIVE]), MODES[int(row[R_MODE])],
+                         saturated=bool(row[R_SATURATED]), event=event, fault=fault)
 
 
 #: the ring's counters, in :attr:`RecordRing.counters`
