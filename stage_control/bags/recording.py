@@ -66,6 +66,7 @@ RECORDED_TOPICS = (
     (interface.COMMAND, "geometry_msgs/msg/WrenchStamped", STREAM, OWN_STAMP),
     (interface.EXCITATION, "geometry_msgs/msg/WrenchStamped", STREAM, OWN_STAMP),
     (interface.CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray", STREAM, ARRIVAL),
+    (interface.SERVO_RECORDS, "std_msgs/msg/Float64MultiArray", STREAM, ARRIVAL),
     (interface.CONTROLLER_EVENTS, "std_msgs/msg/String", STREAM, ARRIVAL),
     (interface.FEEDBACK, "std_msgs/msg/String", STREAM, ARRIVAL),
     (interface.RESULT, "std_msgs/msg/String", LATCHED, ARRIVAL),
@@ -597,6 +598,11 @@ class Recorder:
     # -- routing -------------------------------------------------------------------------------
     def _route(self, role: str, raw) -> _GoalBag | None:
         """The open goal a per-sample message belongs to (see the class docstring)."""
+        if role == interface.SERVO_RECORDS:
+            # a chunk of records belongs to the newest goal its samples' times overlap
+            first, last = _record_span(raw)
+            return next((e for e in reversed(self._goals) if e.start_ns <= last
+                         and (e.end_ns is None or first <= e.end_ns)), None)
         carried = _goal_id(role, raw)
         if carried is not None:
             # the newest goal of that id that had started by then: after a controller restart
@@ -824,6 +830,16 @@ def _goal_id(role: str, raw) -> tuple[int, float] | None:
         time = float(time) if isinstance(time, (int, float)) and not isinstance(time, bool) else math.nan
         return (value if _valid_goal_id(value) else -1), time
     return None
+
+
+def _record_span(raw) -> tuple[float, float]:
+    """Target times (ns) of the first and the last record of a SERVO_RECORDS message."""
+    values = float64_array(raw)
+    width, column = len(interface.SERVO_RECORD_FIELDS), interface.SERVO_RECORD_FIELDS.index("time")
+    if len(values) < width or len(values) % width:
+        raise ValueError(f"{interface.SERVO_RECORDS}: {len(values)} values, not whole records of "
+                         f"{width}")
+    return values[column] * 1e9, values[len(values) - width + column] * 1e9
 
 
 def _json(raw) -> dict:

@@ -13,6 +13,14 @@ controller stamps a realtime command with the stamp of the reading it answers
 (:class:`.link.SampleDirectory`).
 Counters and round-trip statistics go to ``/diagnostics`` once a second; no
 datagram and no message can end the node (see msg_docs/bridge.md).
+
+With ``loop: servo`` the socket is not the node's: the servo loop
+(:mod:`.servo_loop`) serves it in a process of its own (:mod:`.servo_process`) and
+runs the composed controller's law on every sample.  The node offers that loop to
+the controller (:class:`stage_control.nodes.in_process.ServoPort`), drains its
+records on the executor, hands them to the controller, publishes every
+``decimation``-th sample's readings on the encoder topics and every record on
+``servo/records``.
 """
 from __future__ import annotations
 
@@ -23,25 +31,35 @@ import sys
 import threading
 import time
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from stage_control import interface
 from stage_control.bags import cdr
 from stage_control.bridge import protocol
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import RollingStats, SampleDirectory, SampleGate
+from stage_control.bridge.servo_process import ServoProcess, ServoSettings
 from stage_control.nodes import in_process
 from stage_control.nodes.base import StageNode, declare, publish_run_config, spin_node
 from stage_control.nodes.node_health import diagnostic_array
 from stage_control.nodes.stage_graph import TrustedSources
+from stage_control.servo import (
+    R_CARRIAGE, R_MOTOR, R_TIME, RECORD_FIELDS, ReferenceProgram, ServoLaw)
 from stage_sim.presets import PRESETS, get_preset
 
 NODE_NAME = interface.BRIDGE_NODE
 DEFAULT_BIND_PORT = 47810
 RECEIVE_POLL_S = 0.1
 RECEIVE_BUFFER_BYTES = 1 << 20
+LOOPS = ("topics", "servo")
+#: servo: the records are drained this often (wall s) ...
+SERVO_DRAIN_PERIOD_S = 0.01
+#: ... from a ring that holds this long of samples (s of stage time)
+SERVO_RING_S = 2.0
 
 
 class HardwareBridge(StageNode):
@@ -91,6 +109,21 @@ class HardwareBridge(StageNode):
         self.sample_timeout = declare(self, "sample_timeout", 0.1,
                                       "no sample for this long (wall s): target silent (ERROR)",
                                       low=1e-3, read_only=True)
+        self.loop = declare(self, "loop", "topics", "topics: the receive thread publishes every "
+                            "sample and the controller answers on the command topic; servo: the "
+                            "servo loop's process runs the composed controller's law on every "
+                            "sample", read_only=True, choices=LOOPS)
+        self.decimation = declare(self, "decimation", 10, "servo: the encoder topics carry every "
+                                  "this many-th sample (servo/records carries them all)", low=1,
+                                  high=100_000, read_only=True)
+        stale_samples = declare(self, "stale_samples", 100, "servo: the loop faults to 0 N after "
+                                "this many sample periods Ts without a sample, or this many "
+                                "samples in a row it came too late for", low=2, high=1_000_000,
+                                read_only=True)
+        servo_priority = declare(self, "servo_priority", 0, "servo: SCHED_FIFO priority of the "
+                                 "loop's process (0 = normal scheduling); above the nodes' "
+                                 "realtime_priority, or their threads take its core", low=0,
+                                 high=99, read_only=True)
         self._check_address("bind_address", self.bind_address, allow_network)
         self.fixed_target = None
         if target_address:
@@ -118,6 +151,10 @@ class HardwareBridge(StageNode):
             event_callbacks=self.sources.event_callbacks(interface.COMMAND))
         self.sources.local[interface.COMMAND] = lambda: subscription.subscription is None
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
+        self.servo: ServoProcess | None = None
+        if self.loop == "servo":
+            self._start_servo(preset, sample_time, stale_samples, servo_priority)
+            return
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
@@ -150,6 +187,73 @@ class HardwareBridge(StageNode):
             f"listening on udp {self.bound[0]}:{self.bound[1]}; {self.gains.newtons_per_volt:.4g} N/V, "
             f"clamp +-{self.gains.command_limit:.4g} V (voltage_limit {self.gains.voltage_limit:g} V, "
             f"force_limit {self.gains.force_limit:g} N)")
+
+    def _start_servo(self, preset, sample_time: float, stale_samples: int, priority: int) -> None:
+        """``loop: servo``: the composed controller starts the loop (:meth:`_start_loop`) with its
+        law; until then no socket is bound and the target gets no answer."""
+        self._settings = ServoSettings(
+            self.bind_address, self.bind_port, self.gains, self.resolution["motor"],
+            self.resolution["carriage"], sample_time, self.late_threshold, stale_samples,
+            max(2, round(SERVO_RING_S / sample_time)), self.fixed_target, priority)
+        self.bound = (self.bind_address, self.bind_port)
+        self.records_publisher = self.create_publisher(Float64MultiArray, interface.SERVO_RECORDS,
+                                                       interface.stream_qos())
+        self._records = Float64MultiArray()
+        self._records.layout.dim = [MultiArrayDimension(label="record"), MultiArrayDimension(
+            label=",".join(RECORD_FIELDS), size=len(RECORD_FIELDS), stride=len(RECORD_FIELDS))]
+        self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
+                          clock=_wall_clock())
+        self.create_timer(SERVO_DRAIN_PERIOD_S, self.guard(self._drain_servo, "servo_drain"),
+                          clock=_wall_clock())
+        self.create_timer(in_process.FLUSH_PERIOD_S, in_process.flush, clock=_wall_clock())
+        self.use_realtime_settings()
+        self.port = in_process.ServoPort(self._start_loop, self.decimation)
+        in_process.offer_servo(self.port)   # a controller already composed starts the loop now
+
+    def _start_loop(self, law: ServoLaw, program: ReferenceProgram) -> ServoProcess:
+        """The servo loop's process, bound and serving (ValueError naming bind_address and
+        bind_port if it cannot bind)."""
+        if self.servo is not None:
+            raise ValueError("the servo loop runs already: one controller per bridge")
+        servo = ServoProcess(self._settings, law, program)
+        servo.start()
+        self.servo, self.bound = servo, servo.address
+        if servo.scheduling_problem:
+            self.get_logger().warn(f"servo loop: {servo.scheduling_problem}")
+        self._config_publisher = publish_run_config(
+            self, {"bridge": {"listening": f"{self.bound[0]}:{self.bound[1]}", "loop": "servo",
+                              "decimation": self.decimation,
+                              "newtons_per_volt": self.gains.newtons_per_volt,
+                              "command_limit_v": self.gains.command_limit,
+                              "protocol_version": protocol.VERSION}})
+        self.get_logger().info(
+            f"servo loop listening on udp {self.bound[0]}:{self.bound[1]}; encoder topics at "
+            f"every {self.decimation}th sample, every record on {interface.SERVO_RECORDS}")
+        return servo
+
+    def _drain_servo(self) -> None:
+        """The loop's records: all on servo/records, then to the controller, then the decimated
+        readings on the encoder topics."""
+        if self.servo is None:
+            return
+        rows = self.servo.drain()
+        if not len(rows):
+            return
+        # published before the controller's results of these samples, so that a recorder that
+        # closes a goal's bag after its result has the goal's last records already
+        self._records.layout.dim[0].size = len(rows)
+        self._records.layout.dim[0].stride = rows.size
+        self._records.data = rows.ravel().tolist()
+        self.records_publisher.publish(self._records)
+        for reader in self.port.readers:
+            reader(rows)
+        samples = np.rint(rows[:, R_TIME] / self._settings.sample_time).astype(np.int64)
+        for row in rows[samples % self.decimation == 0]:
+            stamp = interface.seconds_to_stamp_fields(float(row[R_TIME]))
+            self.publishers_by_joint["motor"].publish(
+                self._writers["motor"].bytes((float(row[R_MOTOR]),), stamp=stamp))
+            self.publishers_by_joint["carriage"].publish(
+                self._writers["carriage"].bytes((float(row[R_CARRIAGE]),), stamp=stamp))
 
     @staticmethod
     def _check_address(name: str, text: str, allow_network: bool) -> None:
@@ -210,6 +314,8 @@ class HardwareBridge(StageNode):
     # -- ROS -> target ---------------------------------------------------------------------
     def _on_command(self, raw: bytes) -> None:
         """A force command goes back with the sample its stamp names (the newest if none)."""
+        if self.loop == "servo":
+            return   # the servo loop answers every sample; this is the controller's decimated copy
         message = self.take(raw, cdr.read_wrench_stamped, lambda _: "", "command")
         if message is None:
             return
@@ -248,6 +354,8 @@ class HardwareBridge(StageNode):
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostic_values(self) -> dict:
         """Every counter and statistic, as published on /diagnostics."""
+        if self.servo is not None:
+            return self._servo_values()
         with self._lock:
             values = {"commands_matched": self.samples.matched,
                       "commands_unknown_sample": self.samples.unknown_sample,
@@ -261,10 +369,37 @@ class HardwareBridge(StageNode):
         values.update(self.sources.values())
         return values
 
+    def _servo_values(self) -> dict:
+        """The servo loop's counters (its newest report) and its ring's."""
+        if self.servo is None:
+            return {"loop": "servo", "servo_process": "waiting for a controller to start it",
+                    "decimation": self.decimation, "last_sample_age_s": "never"}
+        status = dict(self.servo.status())
+        rtt = status.pop("rtt", {})
+        last = status.pop("last_sample_wall", None)
+        values = {"loop": "servo", **status, "decimation": self.decimation,
+                  "records_written": self.servo.ring.written,
+                  "records_dropped": self.servo.ring.dropped,
+                  "ring_high_water": self.servo.ring.high_water,
+                  "ring_capacity": self.servo.ring.capacity,
+                  "servo_process": "running" if self.servo.alive else "ended"}
+        for key, value in rtt.items():
+            values[f"rtt_{key}_us"] = round(value, 1) if math.isfinite(value) else "nan"
+        silent = time.monotonic() - last if last is not None else math.inf
+        values["last_sample_age_s"] = round(silent, 3) if math.isfinite(silent) else "never"
+        values.update(self.sources.values())
+        return values
+
     def _publish_diagnostics(self) -> None:
         values = self.diagnostic_values()
         age = values["last_sample_age_s"]
-        if age == "never":
+        if self.loop == "servo" and self.servo is None:
+            level, message = DiagnosticStatus.WARN, "servo loop: waiting for a controller"
+        elif self.servo is not None and not self.servo.alive:
+            level, message = DiagnosticStatus.ERROR, "servo loop process ended: command lost"
+        elif self.servo is not None and values.get("fault"):
+            level, message = DiagnosticStatus.ERROR, f"servo loop: {values['fault']}"
+        elif age == "never":
             level, message = DiagnosticStatus.WARN, "waiting for the target"
         elif age > self.sample_timeout:
             level, message = DiagnosticStatus.ERROR, f"target silent for {age:.3f} s"
@@ -282,6 +417,11 @@ class HardwareBridge(StageNode):
             f"udp://{self.bound[0]}:{self.bound[1]}"))
 
     def destroy_node(self) -> None:
+        if self.loop == "servo":
+            if self.servo is not None:
+                self.servo.stop()
+            super().destroy_node()
+            return
         self._running = False
         if self._receiver.is_alive():
             self._receiver.join(timeout=2.0 * RECEIVE_POLL_S + 1.0)

@@ -36,6 +36,18 @@ holds the last setpoint between moves; if the carriage encoder goes silent for
 more than ``stale_samples`` sample periods it commands 0 N and faults (cleared by
 ``move/cancel``); its loop statistics (period p50/p99, missed and stale
 readings) go on ``/diagnostics``.
+
+Composed with a hardware bridge in ``loop: servo`` (msg_docs/bridge.md), the law
+runs in the bridge's servo loop (:class:`stage_control.nodes.in_process.ServoPort`):
+an accepted move sends the loop its law (the prepared controller's settings and
+integral term) and its reference as samples from a sample :data:`SERVO_START_LEAD_S`
+ahead; every record the loop drains comes back here and passes the same
+bookkeeping as a sample of the topic loop (:meth:`ControllerNode._account`:
+divergence monitor, goal, events, feedback, result), with ``command`` and
+``controller/state`` published for every ``decimation``-th sample only.  The
+loop's own faults (silence, falling behind, a non-finite reading) come with its
+records; the monitor's go to the loop.  Identification experiments are refused
+there (their excitation is not in the compiled law).
 """
 from __future__ import annotations
 
@@ -62,7 +74,7 @@ from stage_control.controllers.config import (
 from stage_control.controllers.switched import SwitchedController
 from stage_control.goal import MoveGoal
 from stage_control.identification import experiment as experiments
-from stage_control.nodes import setup_check
+from stage_control.nodes import in_process, setup_check
 from stage_control.nodes.base import (
     StageNode, declare, json_message, publish_run_config, sample_index, spin_node)
 from stage_control.nodes.loop_stats import LoopStatistics, silence_fault
@@ -70,11 +82,18 @@ from stage_control.nodes.node_health import diagnostic_array
 from stage_control.nodes.stage_graph import StageWatch
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.safety import GuardedController, SafetyLimits
+from stage_control.servo import (
+    R_CARRIAGE, R_EVENT, R_FAULT, R_FORCE, R_INTEGRAL,
+    R_MOTOR, R_REFERENCE, R_REFERENCE_VELOCITY, R_TIME, ReferenceProgram, ServoLaw,
+    record_output)
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
 
 #: realtime: default stale limit in sample periods (measured, see msg_docs/parameters.md)
 DEFAULT_STALE_SAMPLES = 100
+#: servo loop: a move's reference starts this far (s of stage time) after the newest sample
+#: drained when it is accepted, so that its program is in the loop before its first sample
+SERVO_START_LEAD_S = 0.1
 #: realtime: the stale check runs at least this far apart (wall s)
 STALE_CHECK_MIN_S = 1e-3
 #: lockstep: a move requested while time stands still starts once every subscriber of
@@ -245,6 +264,7 @@ class ControllerNode(StageNode):
             # the compiled laws loaded now, not by the first sample (which would then be late)
             warm_up(self.sample_time)
             self.use_realtime_settings()
+            in_process.when_servo(self._attach_servo)
             check_period = max(self.stale_samples * self.sample_time / 2.0, STALE_CHECK_MIN_S)
             self.create_timer(check_period, self.guard(self._check_stale, "stale_check"),
                               clock=wall_clock)
@@ -375,6 +395,8 @@ class ControllerNode(StageNode):
                     "(travel limits)")
         if starts_move and self.setup_mismatch:
             return f"refused: {self.setup_mismatch}; start plant and controller with one setup"
+        if starts_move and self.servo is not None and self.last_sample < 0:
+            return "refused: no sample from the servo loop yet (is the target running?)"
         if starts_move and self.faulted:
             return f"refused: controller is faulted ({self.faulted}); call move/cancel to clear"
         outside = self.stage_watch.refusal() if starts_move else ""
@@ -406,10 +428,18 @@ class ControllerNode(StageNode):
             self._drop_pending(interface.PREEMPTED, "preempted by a new goal before it started")
         # in realtime every move starts the controller's signal histories afresh: the samples held
         # between moves are no part of it, as in lockstep (where time stands still between moves)
+        if self.servo is not None:   # the loop's integral term, carried over by prepare's rule
+            self.controller.integral = self._servo_integral
         self.guarded.prepare(self.config, afresh=self.mode == "realtime")
         self.goal_count += 1
         self._pending_goal = (self.goal_count, start, dict(values), self.config)
         self._pending_since = wall.monotonic()
+        if self.servo is not None:
+            self._servo_first = self.last_sample + math.ceil(SERVO_START_LEAD_S / self.sample_time)
+            self.servo.set_law(self._servo_law())
+            self.servo.set_program(ReferenceProgram.sampled(
+                self._move_reference(values, start, self._servo_first * self.sample_time),
+                self._servo_first, self.sample_time))
         if self.mode == "lockstep":
             self._start_waiting_goal()
         return self.goal_count
@@ -438,8 +468,7 @@ class ControllerNode(StageNode):
         self._experiment_first = round(time / self.sample_time)
         reference = (self.experiment.reference if self.experiment is not None
                      and self.experiment.reference is not None
-                     else make_reference(values["reference"], start, values["setpoint"],
-                                         self._limits(values), start_time=time))
+                     else self._move_reference(values, start, time))
         self.goal = MoveGoal(goal_id=goal_id, setpoint=values["setpoint"], start=start,
                              strategy=values["strategy"], reference=reference, start_time=time,
                              band=values["band"], dwell=values["dwell"],
@@ -448,6 +477,7 @@ class ControllerNode(StageNode):
         self.hold_position = values["setpoint"]
         self._resets_before = self.controller.reset_count
         self._switches_before = self.controller.switch_count
+        self._servo_events = [0, 0]
         self._next_feedback = time
         # band_watch_s tells the plant how long after a SUCCEEDED result it still takes commands;
         # warnings: settings that are allowed but probably not meant (rclpy drops the reason of
@@ -455,6 +485,11 @@ class ControllerNode(StageNode):
         self.goal_publisher.publish(json_message({**self.goal.description(),
                                                   "band_watch_s": self.band_watch_time,
                                                   "warnings": self.config.warnings()}))
+
+    def _move_reference(self, values: dict, start: float, time: float):
+        """The reference of a plain move of ``values`` from ``start`` (m) at ``time`` (s)."""
+        return make_reference(values["reference"], start, values["setpoint"],
+                              self._limits(values), start_time=time)
 
     def _finish(self, code: str, message: str, end_time: float | None = None) -> None:
         goal, self.goal = self.goal, None
@@ -484,15 +519,23 @@ class ControllerNode(StageNode):
         self.count_answer("cancel")
         if self.goal is not None:
             self.hold_position = self._reference_now()
+            if self.servo is not None:
+                self.servo.set_program(ReferenceProgram.hold_at(self.hold_position))
             goal_id = self.goal.goal_id
             self._finish(interface.CANCELED, "canceled on request")
             response.success, response.message = True, f"goal {goal_id} canceled; holding position"
         elif self._pending_goal is not None:
             goal_id = self._drop_pending(interface.CANCELED, "canceled before it started")
+            if self.servo is not None:
+                self.servo.set_program(ReferenceProgram.hold_at(self.hold_position))
             response.success, response.message = True, f"goal {goal_id} canceled before it started"
         elif self.faulted:
             # the controller was reset with the fault: the next move starts from rest
-            response.success, response.message = True, f"fault cleared ({self.guarded.clear()})"
+            fault = self.guarded.clear()
+            if self.servo is not None:
+                self.servo.clear(self._servo_law())
+                self.servo.set_program(ReferenceProgram.hold_at(self.hold_position))
+            response.success, response.message = True, f"fault cleared ({fault})"
         else:
             response.success, response.message = False, "no move to cancel"
         return response
@@ -519,8 +562,67 @@ class ControllerNode(StageNode):
     _experiment_first = 0
     _answered: tuple[float, float] | None = None  # (sample, force) of the last command
     _switch_wait: dict | None = None   # switched: what the PD phase waited for at the last feedback
+    servo = None   # the servo loop running the law (hardware_bridge loop: servo), or None
+    _servo_decimation = 1
+    _servo_first = 0        # sample at which the pending goal's program starts
+    _servo_integral = 0.0   # the loop's integral term at the newest record (N)
+    _servo_faults = 0       # the loop's fault count when its faults were last taken in
+
+    def _attach_servo(self, port) -> None:
+        """The bridge's servo loop runs the law from now on, starting with this node's settings."""
+        self.servo = port.start(self._servo_law(), ReferenceProgram.hold_at(self.hold_position))
+        self._servo_decimation = port.decimation
+        self._servo_events = [0, 0]   # resets and switches in the records since the goal started
+        port.readers.append(self.guard(self._on_servo_records, "servo_records"))
+        self.get_logger().info("the servo loop runs the control law; this node keeps the goals")
+
+    def _servo_law(self) -> ServoLaw:
+        """The compiled law of the prepared controller, from its integral term."""
+        return ServoLaw(self.guarded.config, self.sample_time, self.controller.integral)
+
+    def _on_servo_records(self, rows) -> None:
+        """The servo loop's records, oldest first: each the bookkeeping of one sample, as a
+        sample of :meth:`_control` (the law already ran in the loop)."""
+        strategy, fault_rows = self.guarded.config.strategy, rows[:, R_FAULT].any()
+        # a fault the loop reported after the last one taken in is new; fault rows before it
+        # are the tail of a fault move/cancel already cleared
+        status = self.servo.status() if fault_rows else {}
+        new_fault = status.get("faults", 0) > self._servo_faults
+        for row in rows:
+            k = round(float(row[R_TIME]) / self.sample_time)
+            time = k * self.sample_time
+            self.last_sample = k
+            self._servo_integral = float(row[R_INTEGRAL])
+            if self._pending_goal is not None and k >= self._servo_first:
+                self._activate_pending(time)
+            carriage, motor = float(row[R_CARRIAGE]), float(row[R_MOTOR])
+            publish = k % self._servo_decimation == 0
+            if publish:
+                self._carriage_stamp = interface.seconds_to_stamp_fields(float(row[R_TIME]))
+                self._publish_command(time, float(row[R_FORCE]))
+            if self.faulted:
+                self._account_faulted(time, carriage, motor, publish)
+                continue
+            output = record_output(row, strategy)
+            if output.fault and not new_fault:
+                continue   # 0 N of the fault cleared by move/cancel, before the loop took the clear
+            if output.fault:
+                output = dataclasses.replace(output, fault=status.get("fault") or output.fault)
+                self._servo_faults, new_fault = status["faults"], False
+            output = self.guarded.judge(Measurement(time, carriage, motor), output)
+            if output.fault and not row[R_FAULT]:   # the monitor's: the loop holds 0 N too
+                self.servo.trip(output.fault)
+                self._servo_faults += 1
+            kind = int(row[R_EVENT])
+            if kind:
+                self._servo_events[kind - 1] += 1
+            self._account(k, ReferenceSample(float(row[R_REFERENCE]),
+                                             float(row[R_REFERENCE_VELOCITY])),
+                          carriage, motor, output, *self._servo_events, publish=publish)
 
     def _on_reading(self, joint: str, raw: bytes) -> None:
+        if self.servo is not None:
+            return   # the servo loop controls every sample; these are its decimated readings
         message = self.take(raw, cdr.read_joint_state,
                             lambda reading: self._reading_problem(joint, reading), f"{joint}_reading")
         if message is None:
@@ -592,6 +694,7 @@ class ControllerNode(StageNode):
         return all(self.latest.get(j, (None,))[0] == sample for j in joints)
 
     def _control(self, k: int) -> None:
+        """One sample of the topic loop: readings -> law -> command, then :meth:`_account`."""
         time = k * self.sample_time
         if self._pending_goal is not None:
             self._activate_pending(time)
@@ -600,31 +703,45 @@ class ControllerNode(StageNode):
         motor = motor if motor_sample == sample else math.nan
         if self.faulted:   # since an earlier sample: 0 N until move/cancel
             self._publish_command(time, 0.0)
-            self._publish_state(time, ReferenceSample(self.hold_position, 0.0), carriage, motor,
-                                ControlOutput(0.0, math.nan, 0.0, self.controller.integral, 0.0,
-                                              self.controller.mode, fault=self.faulted), 0)
-            if self.goal is not None:   # accepted before the fault, started after it
-                self._finish(interface.FAULT, self.faulted, end_time=time)
+            self._account_faulted(time, carriage, motor)
             return
         reference = (self.goal.reference.sample(time) if self.goal is not None
                      else ReferenceSample(self.hold_position, 0.0))
         shape = ((lambda output: self._experiment_output(k, output))
                  if self.experiment is not None and self.goal is not None else None)
         output = self.guarded.step(Measurement(time, carriage, motor), reference, shape)
+        self._publish_command(time, output.force)
+        self._account(k, reference, carriage, motor, output,
+                      self.controller.reset_count - self._resets_before,
+                      self.controller.switch_count - self._switches_before)
+
+    def _account_faulted(self, time: float, carriage: float, motor: float,
+                         publish: bool = True) -> None:
+        """A sample while faulted (0 N): its state, and the end of a goal started after the fault."""
+        if publish:
+            self._publish_state(time, ReferenceSample(self.hold_position, 0.0), carriage, motor,
+                                ControlOutput(0.0, math.nan, 0.0, self.controller.integral, 0.0,
+                                              self.controller.mode, fault=self.faulted), 0)
+        if self.goal is not None:   # accepted before the fault, started after it
+            self._finish(interface.FAULT, self.faulted, end_time=time)
+
+    def _account(self, k: int, reference: ReferenceSample, carriage: float, motor: float,
+                 output: ControlOutput, resets: int, switches: int, publish: bool = True) -> None:
+        """The bookkeeping of one controlled sample, whichever loop ran its law: the goal's
+        phase, state (if ``publish``), events, feedback, the result.  ``resets``, ``switches``:
+        the law's events since the goal started."""
+        time = k * self.sample_time
         if output.fault:   # the controller's state has been reset with it
             self.get_logger().error(f"fault: {output.fault}")
-        self._publish_command(time, output.force)
         self.samples_processed += 1
         if output.fault:
             resets = self.goal.resets if self.goal is not None else 0
-        else:
-            resets = self.controller.reset_count - self._resets_before
-        switches = self.controller.switch_count - self._switches_before
         code = None
         if self.goal is not None and not output.fault:
             # first the goal's phase at this sample, so that the state published shows it
             code = self.goal.update(time, carriage, output.force, resets, switches)
-        self._publish_state(time, reference, carriage, motor, output, resets)
+        if publish:
+            self._publish_state(time, reference, carriage, motor, output, resets)
         goal_id = self.goal.goal_id if self.goal is not None else 0
         if output.event is not None:
             self.event_publisher.publish(json_message(
@@ -646,8 +763,9 @@ class ControllerNode(StageNode):
             code = None  # an experiment ends by its own rule, not by the in-position test
         if time >= self._next_feedback or code is not None:
             self._next_feedback = time + self.feedback_period
-            self._switch_wait = (self.controller.switch_wait(time)
-                                 if isinstance(self.controller, SwitchedController) else None)
+            # the switched controller's own wait: in the servo loop its state is the loop's
+            self._switch_wait = (self.controller.switch_wait(time) if self.servo is None and
+                                 isinstance(self.controller, SwitchedController) else None)
             self.feedback_publisher.publish(json_message(
                 {"goal_id": goal_id, "time_s": time, "error_m": self.goal.error(),
                  "phase": self.goal.phase, "resets": resets, **(self._switch_wait or {})}))
@@ -674,6 +792,9 @@ class ControllerNode(StageNode):
             return "refused: " + problems[0]
         if not starts_move or candidate["experiment"] == "none":
             return ""
+        if self.servo is not None:
+            return (f"refused: experiment={candidate['experiment']!r}: not available with the "
+                    "servo loop (hardware_bridge loop: servo); allowed there: none")
         start = self._reference_now() if self.goal is not None else self.hold_position
         try:
             self._plan_experiment(candidate, start, 0.0)
@@ -763,6 +884,9 @@ class ControllerNode(StageNode):
 
     def _check_stale(self) -> None:
         """Realtime: fault to 0 N when the carriage encoder is silent for more than stale_samples Ts."""
+        if self.servo is not None:
+            self._check_servo()
+            return
         if self.last_carriage_wall is None or self.faulted:
             return
         age = wall.monotonic() - self.last_carriage_wall
@@ -773,6 +897,19 @@ class ControllerNode(StageNode):
             self.get_logger().error(self.faulted + ": commanding 0 N")
             if self.goal is not None:
                 self._finish(interface.FAULT, self.faulted)
+
+    def _check_servo(self) -> None:
+        """The servo loop watches its samples itself (silence, falling behind): a fault it
+        reports, or its process gone, faults this node too (no record may come to tell)."""
+        status = self.servo.status()
+        if self.faulted or not status.get("fault") or (
+                status.get("faults", 0) <= self._servo_faults and self.servo.alive):
+            return
+        self._servo_faults = status.get("faults", 0)
+        self.guarded.trip(status["fault"])
+        self.get_logger().error(f"servo loop: {self.faulted}")
+        if self.goal is not None:
+            self._finish(interface.FAULT, self.faulted)
 
     def _on_run_config(self, raw: bytes) -> None:
         """The plant's run_config: does it run with this controller's preset, mode, sample time?"""

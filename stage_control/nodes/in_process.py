@@ -191,3 +191,37 @@ class _Registry:
 
 
 _REGISTRY = _Registry()
+
+
+class ServoPort:
+    """A servo loop beside this process (the hardware bridge's, ``loop: servo``), as the composed
+    controller sees it.  ``start(law, program)`` starts the loop with the controller's law and
+    reference program and returns it (``set_law``, ``set_program``, ``trip``, ``clear``,
+    ``status``); every record drained from it then goes, in order and on the executor, to each
+    of ``readers`` (``reader(rows)``, rows of ``interface.SERVO_RECORD_FIELDS``); the topics
+    carry the samples whose index is a multiple of ``decimation``."""
+
+    def __init__(self, start, decimation: int) -> None:
+        self.start = start
+        self.decimation = decimation
+        self.readers: list = []
+
+
+_servo_port: ServoPort | None = None
+_servo_waiting: list = []
+
+
+def offer_servo(port: ServoPort) -> None:
+    """The servo loop of this process: handed to every node that asked with :func:`when_servo`."""
+    global _servo_port
+    _servo_port = port
+    while _servo_waiting:
+        _servo_waiting.pop(0)(port)
+
+
+def when_servo(callback) -> None:
+    """``callback(port)`` once a servo loop is offered in this process (now if it was)."""
+    if _servo_port is not None:
+        callback(_servo_port)
+    else:
+        _servo_waiting.append(callback)
