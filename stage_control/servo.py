@@ -113,12 +113,12 @@ class ReferenceProgram:
         return float(self.positions[index]), float(self.velocities[index])
 
 
-def record_output(row: np.ndarray, strategy: str) -> ControlOutput:
-    """The law's answer in a record, as the controller classes give it for one sample: force and
-    terms (N), error (m, measured minus reference), mode, saturation, event; ``fault`` names the
-    loop's refusal of a non-finite reading or command."""
-    time, carriage = float(row[R_TIME]), float(row[R_CARRIAGE])
-    error = carriage - float(row[R_REFERENCE])
+def record_output(row, strategy: str) -> ControlOutput:
+    """The law's answer in a record (a row of floats), as the controller classes give it for one
+    sample: force and terms (N), error (m, measured minus reference), mode, saturation, event;
+    ``fault`` names the loop's refusal of a non-finite reading or command."""
+    time, carriage = row[R_TIME], row[R_CARRIAGE]
+    error = carriage - row[R_REFERENCE]
     event = None
     kind = EVENT_KINDS[int(row[R_EVENT])]
     if kind:
@@ -129,10 +129,10 @@ def record_output(row: np.ndarray, strategy: str) -> ControlOutput:
     fault = ""
     if row[R_FAULT]:
         fault = (f"non-finite reading or command at {time:.6f} s (carriage {carriage!r} m, motor "
-                 f"{float(row[R_MOTOR])!r} m): command set to 0 N")
-    return ControlOutput(float(row[R_FORCE]), error, float(row[R_PROPORTIONAL]),
-                         float(row[R_INTEGRAL]), float(row[R_DERIVATIVE]), MODES[int(row[R_MODE])],
-                         saturated=bool(row[R_SATURATED]), event=event, fault=fault)
+                 f"{row[R_MOTOR]!r} m): command set to 0 N")
+    return ControlOutput(row[R_FORCE], error, row[R_PROPORTIONAL], row[R_INTEGRAL],
+                         row[R_DERIVATIVE], MODES[int(row[R_MODE])], saturated=row[R_SATURATED] != 0.0,
+                         event=event, fault=fault)
 
 
 #: the ring's counters, in :attr:`RecordRing.counters`
@@ -200,9 +200,12 @@ class RecordRing:
         if waiting > counters[HIGH_WATER]:
             counters[HIGH_WATER] = waiting
 
-    def drain(self) -> np.ndarray:
-        """Copies of the records committed since the last drain, oldest first ``(n, fields)``."""
+    def drain(self, most: int | None = None) -> np.ndarray:
+        """Copies of the records committed since the last drain, oldest first ``(n, fields)``; at
+        most ``most`` of them (the rest stay for the next drain)."""
         written, taken = int(self.counters[WRITTEN]), int(self.counters[TAKEN])
+        if most is not None:
+            written = min(written, taken + most)
         if written == taken:
             return self.rows[:0].copy()
         first, last = taken % self.capacity, written % self.capacity

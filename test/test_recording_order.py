@@ -1,6 +1,7 @@
 """The recorder's routing on its own (no ROS graph): messages fed as CDR bytes in a chosen order."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from rclpy.serialization import serialize_message
@@ -112,3 +113,33 @@ def test_a_continuous_bag_with_reused_goal_ids_analyses_as_separate_runs(tmp_pat
     assert [len(run.state["time"]) for run in runs] == [50, 50]
     assert [len(run.events) for run in runs] == [2, 2]   # reset events at samples 20 and 40
     assert all(run.result["start_time_s"] == run.goal["start_time_s"] for run in runs)
+
+
+def _records_message(times):
+    """A servo/records message of one record per target time in ``times`` (s)."""
+    from std_msgs.msg import Float64MultiArray
+    width, column = len(interface.SERVO_RECORD_FIELDS), interface.SERVO_RECORD_FIELDS.index("time")
+    data = [0.0] * (width * len(times))
+    for row, t in enumerate(times):
+        data[row * width + column] = t
+    return Float64MultiArray(data=data)
+
+
+def test_servo_records_go_to_the_goal_their_times_overlap(tmp_path):
+    messages = list(fake_stage.goal_messages(1, 50))
+    start = next(m for m in messages if m[0] == interface.GOAL)
+    start_s = json.loads(start[1].data)["start_time_s"]
+    end_s = start_s + 49 * fake_stage.SAMPLE_TIME
+    step = fake_stage.SAMPLE_TIME
+    chunks = [[start_s - 20 * step + k * step for k in range(10)],      # before the goal
+              [start_s - 5 * step + k * step for k in range(10)],       # across its start
+              [start_s + 30 * step + k * step for k in range(30)],      # across its end
+              [end_s + 5 * step + k * step for k in range(10)]]         # after it
+    records = [(interface.SERVO_RECORDS, _records_message(chunk)) for chunk in chunks]
+    recorder = _recorder(tmp_path / "bags")
+    # the first two come before the goal message (the pre-roll), the last two after its result
+    _feed(recorder, records[:2] + messages + records[2:])
+    recorder.close()
+    runs = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    from test_recorder import topic_count
+    assert topic_count(Path(runs[0].bag), interface.SERVO_RECORDS) == 2

@@ -99,7 +99,9 @@ def test_the_ring_keeps_order_across_the_wrap_and_counts_what_it_cannot_keep():
             row[R_SEQUENCE] = 100 + k
             ring.commit()
     assert ring.dropped == 2 and ring.high_water == 4
-    assert list(ring.drain()[:, R_SEQUENCE]) == [100, 101, 102, 103]
+    # a bounded drain takes the oldest and leaves the rest, across the wrap
+    assert list(ring.drain(3)[:, R_SEQUENCE]) == [100, 101, 102]
+    assert list(ring.drain(3)[:, R_SEQUENCE]) == [103] and len(ring.drain(3)) == 0
 
 
 def test_the_reference_program_is_the_reference_at_the_sample_times_then_holds():

@@ -59,7 +59,9 @@ LOOPS = ("topics", "servo")
 #: servo: the records are drained this often (wall s) ...
 SERVO_DRAIN_PERIOD_S = 0.01
 #: ... from a ring that holds this long of samples (s of stage time)
-SERVO_RING_S = 2.0
+SERVO_RING_S = 10.0
+#: ... and published at most this many to a message (38 kB: below the 64 kB of one datagram)
+SERVO_RECORDS_PER_MESSAGE = 250
 
 
 class HardwareBridge(StageNode):
@@ -236,15 +238,19 @@ class HardwareBridge(StageNode):
         readings on the encoder topics."""
         if self.servo is None:
             return
-        rows = self.servo.drain()
+        # at most two periods' worth a call: a backlog waits in the ring (and, when that is full,
+        # is counted as dropped) instead of holding the executor from the services for seconds
+        rows = self.servo.drain(round(2.0 * SERVO_DRAIN_PERIOD_S / self._settings.sample_time))
         if not len(rows):
             return
         # published before the controller's results of these samples, so that a recorder that
         # closes a goal's bag after its result has the goal's last records already
-        self._records.layout.dim[0].size = len(rows)
-        self._records.layout.dim[0].stride = rows.size
-        self._records.data = rows.ravel().tolist()
-        self.records_publisher.publish(self._records)
+        for first in range(0, len(rows), SERVO_RECORDS_PER_MESSAGE):
+            part = rows[first:first + SERVO_RECORDS_PER_MESSAGE]
+            self._records.layout.dim[0].size = len(part)
+            self._records.layout.dim[0].stride = part.size
+            self._records.data = part.ravel().tolist()
+            self.records_publisher.publish(self._records)
         for reader in self.port.readers:
             reader(rows)
         samples = np.rint(rows[:, R_TIME] / self._settings.sample_time).astype(np.int64)

@@ -109,9 +109,9 @@ class ServoProcess:
         """End the fault with a fresh ``law``."""
         self._send("clear", law)
 
-    def drain(self) -> np.ndarray:
-        """The records written since the last drain, oldest first."""
-        return self.ring.drain()
+    def drain(self, most: int | None = None) -> np.ndarray:
+        """The records written since the last drain, oldest first (at most ``most``)."""
+        return self.ring.drain(most)
 
     def status(self) -> dict:
         """The newest counters the loop reported (``{}`` before its first report), and a request

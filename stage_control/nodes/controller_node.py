@@ -588,18 +588,18 @@ class ControllerNode(StageNode):
         # are the tail of a fault move/cancel already cleared
         status = self.servo.status() if fault_rows else {}
         new_fault = status.get("faults", 0) > self._servo_faults
-        for row in rows:
-            k = round(float(row[R_TIME]) / self.sample_time)
+        for row in rows.tolist():   # Python floats: a numpy scalar per field costs more
+            k = round(row[R_TIME] / self.sample_time)
             time = k * self.sample_time
             self.last_sample = k
-            self._servo_integral = float(row[R_INTEGRAL])
+            self._servo_integral = row[R_INTEGRAL]
             if self._pending_goal is not None and k >= self._servo_first:
                 self._activate_pending(time)
-            carriage, motor = float(row[R_CARRIAGE]), float(row[R_MOTOR])
+            carriage, motor = row[R_CARRIAGE], row[R_MOTOR]
             publish = k % self._servo_decimation == 0
             if publish:
-                self._carriage_stamp = interface.seconds_to_stamp_fields(float(row[R_TIME]))
-                self._publish_command(time, float(row[R_FORCE]))
+                self._carriage_stamp = interface.seconds_to_stamp_fields(row[R_TIME])
+                self._publish_command(time, row[R_FORCE])
             if self.faulted:
                 self._account_faulted(time, carriage, motor, publish)
                 continue
@@ -616,8 +616,7 @@ class ControllerNode(StageNode):
             kind = int(row[R_EVENT])
             if kind:
                 self._servo_events[kind - 1] += 1
-            self._account(k, ReferenceSample(float(row[R_REFERENCE]),
-                                             float(row[R_REFERENCE_VELOCITY])),
+            self._account(k, ReferenceSample(row[R_REFERENCE], row[R_REFERENCE_VELOCITY]),
                           carriage, motor, output, *self._servo_events, publish=publish)
 
     def _on_reading(self, joint: str, raw: bytes) -> None:
