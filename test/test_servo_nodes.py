@@ -1,0 +1,154 @@
+"""The servo mode end to end, as a user runs it: ``stage-target-emulator --rate 10000`` and
+``stage-bringup nano_stage_servo`` (bridge in ``loop: servo`` and the controller composed, the
+recorder beside them).  The setpoint service refuses as in the topic loop, a 1 um reset-PID
+move it accepts is run by the servo loop's process and SUCCEEDS, fed back from the drained
+records; the bag holds the record of every sample of the goal, or the loop counted the missing
+ones as lost.  Only when no command of the move came after the target's next sample is it
+compared with the lockstep simulation (settling, resets, overshoot): a machine that could not
+hold 10 kHz meanwhile is reported instead.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+
+import numpy as np
+import pytest
+
+from bridge_helpers import Emulator, free_udp_port
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from stage_control import interface
+from stage_control.nodes.bringup import resolve_config
+from test_realtime_scheduling import fifo_allowed
+
+NS = f"/servo_nodes_{os.getpid()}"
+BRIDGE = f"{NS}/{interface.BRIDGE_NODE}"
+TARGET_M = 1.0e-6
+SAMPLE_TIME_S = 1.0e-4
+SEQUENCE = interface.SERVO_RECORD_FIELDS.index("sequence")
+TIME = interface.SERVO_RECORD_FIELDS.index("time")
+
+
+@pytest.fixture(scope="module")
+def servo_move(tmp_path_factory):
+    """A refused request, one move through the servo setup: results, bag, reports, diagnostics."""
+    if not fifo_allowed(50):
+        pytest.skip("SCHED_FIFO is refused here: a 10 kHz loop cannot be held on this machine")
+    from diagnostic_msgs.msg import DiagnosticArray
+    from stage_control.nodes.client import StageClient
+    folder = tmp_path_factory.mktemp("servo_nodes")
+    port = free_udp_port()
+    config = folder / "servo.yaml"
+    config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}",
+                             resolve_config("nano_stage_servo").read_text()))
+    domain = fresh_domain()
+    emulator = Emulator(domain, port, "--rate", "10000", "--realtime-priority", "45",
+                        "--watchdog-periods", "2000")
+    stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,
+                   "--record-dir", str(folder / "bags")], domain)
+    probe = RosProbe(domain, "servo_nodes_probe")
+    diagnostics = []
+    probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
+        diagnostics.append({kv.key: kv.value for kv in status.values})
+        for status in message.status if status.name == BRIDGE], 10)
+    client = StageClient(probe.node, namespace=NS, executor=probe.executor)
+    try:
+        assert client.wait_for_server(60.0), "the servo stage did not come up"
+        assert emulator.wait_for(lambda r: r["commands_applied"] > 1000, 30.0), emulator.lines[-1:]
+        refused = [client.request_move(1.0, timeout=30.0),
+                   client.request_move(TARGET_M, timeout=30.0, experiment="force_ramp")]
+        before = emulator.latest()
+        answer = client.request_move(TARGET_M, timeout=30.0)
+        assert answer.accepted, answer.reason
+        result = client.wait_result(answer.goal_id, 60.0)
+        after = emulator.latest()
+        if result is not None:   # the recorder, a process of its own, may be behind: wait for it
+            wait_until(lambda: _recorded_until(folder / "bags") >= result["end_time_s"] - 1e-9,
+                       30.0)
+        moment = len(diagnostics)
+        assert probe.spin_until(lambda: len(diagnostics) > moment, 10.0), "no bridge diagnostics"
+        values = diagnostics[-1]
+    finally:
+        probe.close()
+        code, _, err = stop(stage, timeout=30.0)
+        emulator.stop()
+    assert code == 0, err
+    return {"refused": refused, "result": result, "bags": folder / "bags", "before": before,
+            "after": after, "diagnostics": values}
+
+
+def _records(bag_folder) -> np.ndarray:
+    """Every record on servo/records in a bag, in order."""
+    from rosbags.rosbag2 import Reader
+    from stage_control.bags import cdr
+    chunks = []
+    with Reader(bag_folder) as reader:
+        connections = [c for c in reader.connections if c.topic == f"{NS}/{interface.SERVO_RECORDS}"]
+        for _, _, raw in reader.messages(connections=connections):
+            chunks.append(np.reshape(cdr.float64_array(raw), (-1, len(interface.SERVO_RECORD_FIELDS))))
+    return np.concatenate(chunks) if chunks else np.zeros((0, len(interface.SERVO_RECORD_FIELDS)))
+
+
+def _recorded_until(bags) -> float:
+    """Target time (s) of the newest record in the closed segments of the goal's bag (-inf if none)."""
+    from stage_control.bags import analysis
+    try:
+        records = [_records(folder) for folder in analysis.bag_folders([bags])]
+    except Exception:  # noqa: BLE001 - a segment being closed right now: look again
+        return -np.inf
+    times = [r[-1, TIME] for r in records if len(r)]
+    return max(times, default=-np.inf)
+
+
+def test_the_servo_stage_refuses_as_the_topic_loop_and_its_move_succeeds(servo_move):
+    travel, experiment = servo_move["refused"]
+    assert not travel.accepted and "setpoint" in travel.reason, travel.reason
+    # the one refusal of the servo loop's own: its compiled law has no excitation
+    assert not experiment.accepted and "experiment='force_ramp'" in experiment.reason, experiment
+    result = servo_move["result"]
+    assert result is not None and result["code"] == interface.SUCCEEDED, result
+    values = servo_move["diagnostics"]
+    assert values["loop"] == "servo" and values["decimation"] == "10", values
+    assert values["fault"] == "", values
+
+
+def test_the_bag_holds_every_sample_of_the_goal_or_the_loop_counted_it(servo_move):
+    from stage_control.bags import analysis
+    result, values = servo_move["result"], servo_move["diagnostics"]
+    folders = sorted(analysis.bag_folders([servo_move["bags"]]))
+    assert len(folders) == 1, folders
+    records = _records(folders[0])
+    inside = records[(records[:, TIME] >= result["start_time_s"] - 1e-9)
+                     & (records[:, TIME] <= result["end_time_s"] + 1e-9)]
+    sequences = inside[:, SEQUENCE]
+    assert len(sequences) and np.all(np.diff(sequences) > 0), "records out of order or repeated"
+    span = round((result["end_time_s"] - result["start_time_s"]) / SAMPLE_TIME_S) + 1
+    missing = span - len(sequences)
+    # a sample the loop did not record was lost on the socket (the gate's 'lost') or not kept by
+    # a full ring ('records_dropped'): counted, never silent
+    counted = int(values["lost"]) + int(values["records_dropped"])
+    assert 0 <= missing <= counted, (missing, values)
+    print(f"goal: {len(sequences)} of {span} samples in the bag; bridge lost {values['lost']}, "
+          f"records dropped {values['records_dropped']}, late {values['late']}, ring high water "
+          f"{values['ring_high_water']} of {values['ring_capacity']} (load "
+          f"{os.getloadavg()[0]:.1f})")
+
+
+def test_a_servo_move_that_held_its_rate_settles_as_the_lockstep_simulation(servo_move):
+    """Compared only when the emulator saw no command of the move come after its next sample."""
+    from stage_control.simulation import build_scenario, simulate
+    from stage_sim.presets import at_rate, get_preset
+    result, before, after = servo_move["result"], servo_move["before"], servo_move["after"]
+    late = after["commands_late"] - before["commands_late"]
+    applied = after["commands_applied"] - before["commands_applied"]
+    if late:
+        pytest.skip(f"{late} of {applied} commands of the move came after the target's next "
+                    "sample: this machine did not hold 10 kHz meanwhile (load "
+                    f"{os.getloadavg()[0]:.1f}), so the run is not the lockstep one")
+    scenario = build_scenario(at_rate(get_preset("nano_stage"), 10_000.0), "reset_pid", alpha=1.0,
+                              target=TARGET_M)
+    simulated = simulate(dataclasses.replace(scenario, duration=5.0)).metrics()
+    assert result["resets"] == simulated.resets, (result, simulated)
+    assert result["in_position_s"] == pytest.approx(simulated.in_position_s, abs=SAMPLE_TIME_S)
+    assert result["overshoot_m"] == pytest.approx(simulated.overshoot_m, abs=1.0e-9)
