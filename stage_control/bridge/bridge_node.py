@@ -424,6 +424,7 @@ class HardwareBridge(StageNode):
 
     def destroy_node(self) -> None:
         if self.loop == "servo":
+            in_process.withdraw_servo(self.port)
             if self.servo is not None:
                 self.servo.stop()
             super().destroy_node()

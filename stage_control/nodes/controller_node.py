@@ -594,7 +594,8 @@ class ControllerNode(StageNode):
             self.last_sample = k
             self._servo_integral = row[R_INTEGRAL]
             if self._pending_goal is not None and k >= self._servo_first:
-                self._activate_pending(time)
+                # at the program's first sample, whenever the loop took it
+                self._activate_pending(self._servo_first * self.sample_time)
             carriage, motor = row[R_CARRIAGE], row[R_MOTOR]
             publish = k % self._servo_decimation == 0
             if publish:

@@ -219,6 +219,13 @@ def offer_servo(port: ServoPort) -> None:
         _servo_waiting.pop(0)(port)
 
 
+def withdraw_servo(port: ServoPort) -> None:
+    """``port``'s loop is gone (its bridge destroyed): no later node gets it."""
+    global _servo_port
+    if _servo_port is port:
+        _servo_port = None
+
+
 def when_servo(callback) -> None:
     """``callback(port)`` once a servo loop is offered in this process (now if it was)."""
     if _servo_port is not None:
