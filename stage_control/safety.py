@@ -76,6 +76,13 @@ class DivergenceMonitor:
         whether it sits at the output limit.
         """
         limits = self.limits
+        low, high = limits.travel_min - limits.margin, limits.travel_max + limits.margin
+        if not saturated and low <= carriage <= high and math.isfinite(force) and (
+                motor != motor or low <= motor <= high):
+            # the common sample, answered without building the texts below (NaN and infinity
+            # fail the comparisons and take the full test)
+            self._saturated_since = None
+            return ""
         readings = [("carriage reading", carriage)]
         if not math.isnan(motor):
             readings.append(("motor reading", motor))

@@ -258,6 +258,11 @@ def test_the_loop_in_its_own_process_answers_as_in_process_and_takes_its_owners_
                 device.sendto(target.tick(float(k)), servo.address)
                 target.receive(device.recv(2048), float(k))
                 records.extend(servo.drain())   # a 16-record ring: drained as it goes
+        # the loop commits a record after it sent the command: the last one may come after it
+        deadline = time.monotonic() + 10.0
+        while servo.ring.written < samples and time.monotonic() < deadline:
+            time.sleep(0.001)
+        records.extend(servo.drain())
         records = np.array(records)
         np.testing.assert_array_equal(records[:, R_FORCE], in_process[:, R_FORCE])
         np.testing.assert_array_equal(records[:, R_REFERENCE], in_process[:, R_REFERENCE])
