@@ -76,6 +76,13 @@ class DivergenceMonitor:
         whether it sits at the output limit.
         """
         limits = self.limits
+        low, high = limits.travel_min - limits.margin, limits.travel_max + limits.margin
+        if not saturated and low <= carriage <= high and math.isfinite(force) and (
+                motor != motor or low <= motor <= high):
+            # the common sample, answered without building the texts below (NaN and infinity
+            # fail the comparisons and take the full test)
+            self._saturated_since = None
+            return ""
         readings = [("carriage reading", carriage)]
         if not math.isnan(motor):
             readings.append(("motor reading", motor))
@@ -110,6 +117,7 @@ class GuardedController:
     * :meth:`step` runs one sample; a fault (the law's own, or the monitor's)
       gives 0 N, is kept in :attr:`fault` and resets the controller (integral term,
       filters, velocity windows, event counts) and the monitor;
+    * :meth:`judge` is the monitor's half of :meth:`step`, for an output computed elsewhere;
     * :meth:`trip` faults for a reason found elsewhere (a silent encoder), with the
       same reset; :meth:`clear` ends the fault (``move/cancel``).
 
@@ -150,6 +158,12 @@ class GuardedController:
         output = self.controller.update(measurement, reference)
         if shape is not None:
             output = shape(output)
+        return self.judge(measurement, output)
+
+    def judge(self, measurement: Measurement, output: ControlOutput) -> ControlOutput:
+        """The law's ``output`` for ``measurement`` behind the monitor: a fault (the law's own or
+        the monitor's) trips and gives 0 N.  :meth:`step` ends here; the servo loop's records,
+        whose law ran in the loop, come here directly."""
         fault = output.fault or self.monitor.check(
             measurement.time, measurement.load_position, measurement.motor_position,
             output.force, output.saturated)
