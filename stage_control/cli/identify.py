@@ -9,6 +9,8 @@ Subcommands, each on bags recorded during the controller's experiment modes
 * ``fit``: as ``frf``, and writes the fitted model as a preset file that
   ``stage-simulate --preset-file`` reads;
 * ``breakaway``: every goal is one open-loop force ramp;
+* ``presliding``: the same ramps fitted with the Maxwell-slip presliding
+  contact (stiffness, elements, levels), written as a preset file;
 * ``friction-curve``: every goal is one constant-velocity run.
 
 ``--run`` first brings the stage up (``stage-bringup CONFIG --record-dir DIR``
@@ -24,16 +26,17 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from stage_control import interface
 from stage_control.cli.common import finite_float, plotting_refused
-from stage_control.identification import excitation, fit, frf, friction as friction_id
+from stage_control.identification import excitation, fit, frf, friction as friction_id, presliding
 from stage_control.identification.bags import load_records
 from stage_control.interface import json_safe
-from stage_sim.presets import PRESETS, get_preset
+from stage_sim.presets import PRESET_FILE_FRICTION_KEYS, PRESETS, get_preset
 
 #: a record needs at least this many samples for one Welch frame of 16 and two multisine periods
 MIN_SAMPLES = 64
@@ -171,6 +174,71 @@ def command_breakaway(args) -> dict:
     return summary
 
 
+#: the resets (1 + alpha) |phi| whose elastic jumps a presliding fit predicts, and the held force
+JUMP_ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)
+JUMP_HELD_FRACTION = 0.87   # of the +x level: the held force of a stick near the level (50 N of 57.5 N)
+
+
+def command_presliding(args) -> dict:
+    """Fit the Maxwell-slip contact to the ramps of the bags; write it as a preset file."""
+    records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
+    if not records:
+        raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
+    base = get_preset(args.base or records[0].preset or "nano_stage_presliding")
+    resolution = args.resolution or base.load_encoder.resolution
+    ramps, not_broken = [], []
+    for record in records:
+        ramp = presliding.ramp_for_fit(record.force, record.carriage, record.sample_time, resolution,
+                                       args.slip_velocity)
+        if ramp is None:
+            not_broken.append({"direction": 1 if np.mean(record.force) >= 0.0 else -1,
+                               "highest_force_n": float(np.max(np.abs(record.force)))})
+        else:
+            ramps.append(ramp)
+    if not_broken:
+        raise AnalysisError(f"{len(not_broken)} ramp(s) never broke away (up to "
+                            f"{max(r['highest_force_n'] for r in not_broken):.4g} N): the levels are "
+                            "unknown; ramp further with --ramp-force-max")
+    try:
+        result = presliding.fit_presliding(ramps, resolution, args.max_elements)
+    except ValueError as error:
+        raise AnalysisError(str(error)) from None
+    held = JUMP_HELD_FRACTION * result.static_pos_n
+    summary = {**result.as_dict(), "base": base.name,
+               "ramps": [{"direction": r.direction, "global_slip_n": r.global_slip_n, "samples": len(r.force),
+                          "start_state": state} for r, state in zip(ramps, result.start_states)],
+               "jump_held_n": held,
+               "jump_per_reset_m": {str(alpha): result.jump(held, (1.0 + alpha) * held)
+                                    for alpha in JUMP_ALPHAS}}
+    contact, law = next((j, law) for j, law in enumerate(base.plant.friction) if law is not None)
+    fields_ = {key: value for key, value in asdict(law).items() if key in PRESET_FILE_FRICTION_KEYS}
+    drop_pos, drop_neg = law.coulomb_pos / law.static_pos, law.coulomb_neg / law.static_neg
+    stiffness = result.stiffness_n_per_m
+    fields_.update(static_pos=result.static_pos_n, static_neg=result.static_neg_n,
+                   coulomb_pos=drop_pos * result.static_pos_n, coulomb_neg=drop_neg * result.static_neg_n,
+                   asperity_stiffness=stiffness, presliding_elements=result.elements,
+                   presliding_scatter=args.scatter,
+                   asperity_damping=2.0 * args.damping_ratio * math.sqrt(stiffness * base.plant.masses[contact]))
+    labels = ", ".join(r.label for r in records)
+    preset = {"base": base.name, "name": args.name or f"{base.name}_presliding_identified",
+              "description": f"{base.name} with the Maxwell-slip contact fitted to {len(ramps)} breakaway ramps",
+              "contact": contact, "friction": fields_,
+              "sources": {"friction": (
+                  f"stage-identify presliding of {labels}: levels from the global slip, "
+                  f"{result.elements} elements of {stiffness:.4g} N/m in all (rms residual "
+                  f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); damping ratio "
+                  f"{args.damping_ratio:g} and scatter {args.scatter:g} given (--damping-ratio, --scatter), "
+                  "not seen by a quasi-static ramp; Stribeck drop and roughness of the base")}}
+    text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
+    path = Path(args.output)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(path.suffix + ".partial")
+    partial.write_text(text + "\n")
+    partial.replace(path)
+    summary["preset_file"] = str(path)
+    return summary
+
+
 def command_friction_curve(args) -> dict:
     records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
     points = [friction_id.steady_point(r.force, r.carriage, r.sample_time, args.settle_fraction)
@@ -201,7 +269,7 @@ def _experiment_requests(args, start: float) -> list[dict]:
                  "excitation_rms": args.rms, "experiment_velocity": args.velocity,
                  "excitation_band_low": args.excitation_band[0],
                  "excitation_band_high": args.excitation_band[1]}]
-    if args.command == "breakaway":
+    if args.command in ("breakaway", "presliding"):
         preset = get_preset(args.config)
         force_max = args.ramp_force_max or preset.gains(preset.default_strategy)["output_limit"]
         return [{"target": start + direction * args.ramp_distance, **pd, "experiment": "force_ramp",
@@ -318,6 +386,30 @@ def build_parser() -> argparse.ArgumentParser:
                               "(the controller's output_limit of --config)")
     command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
                          default=2e-6, help="--run: the ramp ends after this travel (m)")
+    command = common("presliding", "Maxwell-slip presliding contact from open-loop force ramps, "
+                     "written as a preset file")
+    command.set_defaults(config="nano_stage_presliding")
+    command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
+    command.add_argument("--name", help="name of the written preset")
+    command.add_argument("--base", choices=sorted(PRESETS),
+                         help="preset the file builds on (default: the bag's preset)")
+    command.add_argument("--resolution", type=finite_float(0.0, strict_low=True, unit="m"),
+                         help="encoder count (m; default: the base's carriage encoder)")
+    command.add_argument("--slip-velocity", type=finite_float(0.0, strict_low=True, unit="m/s"),
+                         default=1e-6, help="speed that counts as sliding (m/s)")
+    command.add_argument("--max-elements", type=int, choices=range(1, presliding.PRESLIDING_MAX_ELEMENTS + 1),
+                         default=presliding.PRESLIDING_MAX_ELEMENTS, metavar="N",
+                         help="most elements tried (1-8)")
+    command.add_argument("--damping-ratio", type=finite_float(0.0, 10.0, unit=""), default=0.5,
+                         help="damping ratio of the contact's mass on the fitted stiffness (not identified)")
+    command.add_argument("--scatter", type=finite_float(0.0, 0.99, unit=""), default=0.0,
+                         help="presliding_scatter of the written contact (not identified; 0: fixed shares)")
+    command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
+                         help="--run: force ramp rate (N/s)")
+    command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
+                         help="--run: highest ramp force (N); default: the stage's force limit")
+    command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
+                         default=2e-6, help="--run: the ramp ends after this travel (m)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")
     command.add_argument("--settle-fraction", type=finite_float(0.0, 0.99), default=0.3,
                          help="leading part of each run left out (fraction)")
@@ -347,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
             summary = command_frf(args, write_preset=args.command == "fit")
         elif args.command == "breakaway":
             summary = command_breakaway(args)
+        elif args.command == "presliding":
+            summary = command_presliding(args)
         else:
             summary = command_friction_curve(args)
     except (AnalysisError, ValueError, FileNotFoundError) as error:

@@ -1,0 +1,232 @@
+"""The Maxwell-slip presliding contact fitted to breakaway ramps (Figs 2.9, 2.11), pure numerics.
+
+The model is the one of :mod:`stage_sim.friction` (``presliding_elements``):
+``N`` elements in parallel, each a spring ``K / N`` in series with a Coulomb
+slider that holds up to ``f_i L+`` towards +x and ``f_i L-`` towards -x, with
+the Iwan shares ``f_i = 2 i / (N (N + 1))``.  Slow enough, a force ramp is
+quasi-static: the contact sits where the elements' forces sum to the applied
+force, and for a monotone ramp from a known element state the displacement is
+piecewise linear in the force, with a break each time an element reaches its
+slider's bound (:func:`ramp_curve`).
+
+What a ramp tells (:func:`fit_presliding`):
+
+* the global-slip force of each direction: the levels ``L+``, ``L-``
+  (:func:`stage_control.identification.friction.breakaway`);
+* below it, the creep ``x(F)`` (Fig. 2.9's micro-motion): the total initial
+  stiffness ``K`` and, from the curvature, the number of elements ``N``.
+
+The element state at the start of a ramp is not measured.  It is taken as the
+one of three that fits best: relaxed (a stage that has not slid since it was
+assembled, or a fresh simulation), or left by a gross slip in either direction
+and a release to the ramp's first force (Masing's rule: the elements that the
+release reversed hold part of the force backwards).  A ramp after a slip the
+other way sees the full reversal, twice the virgin curve at half the force.
+The damping of the elements is not seen by a quasi-static ramp, and neither is
+how the shares vary with position (``presliding_scatter``): the fit gives fixed
+Iwan shares.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize
+
+from stage_control.identification.friction import breakaway
+from stage_sim.friction import PRESLIDING_MAX_ELEMENTS
+
+#: the element states a ramp may start from
+START_STATES = ("relaxed", "after_slip_forward", "after_slip_backward")
+#: fraction of the global-slip force up to which a ramp's samples enter the fit
+FIT_FRACTION = 0.97
+#: the fitted total stiffness is searched within these bounds (N/m)
+STIFFNESS_BOUNDS = (1.0e5, 1.0e13)
+
+
+def iwan_shares(elements: int) -> np.ndarray:
+    """The shares ``f_i = 2 i / (N (N + 1))`` of the level carried by each element (they sum to 1)."""
+    index = np.arange(1, elements + 1, dtype=float)
+    return 2.0 * index / (elements * (elements + 1.0))
+
+
+def ramp_curve(stiffness: float, elements: int, forward: float, backward: float, start: str,
+               start_force: float) -> tuple[np.ndarray, np.ndarray]:
+    """Breakpoints ``(force, displacement)`` of a quasi-static ramp, in the ramp's direction.
+
+    ``forward``/``backward`` (N) are the levels in the ramp's direction and
+    against it, ``start`` one of :data:`START_STATES` and ``start_force`` (N,
+    signed in the ramp's direction) the force the ramp starts from.  The
+    displacement (m) is counted from the start; the last breakpoint is the
+    global slip (every element at its forward bound).
+    """
+    k = stiffness / elements
+    shares = iwan_shares(elements)
+    ahead, behind = shares * forward / k, shares * backward / k      # the sliders' bounds (m)
+    if start == "relaxed":
+        deflection = np.zeros(elements)
+    elif start == "after_slip_forward":        # at the forward bounds, then released to start_force
+        deflection = _released(ahead, -behind, k, forward - start_force)
+    elif start == "after_slip_backward":
+        deflection = -_released(behind, -ahead, k, backward + start_force)
+    else:
+        raise ValueError(f"start={start!r}: allowed values are {', '.join(START_STATES)}")
+    reach = np.sort(ahead - deflection)            # travel (m) after which each element slides
+    force = start_force + k * np.array([np.sum(np.minimum(x, reach)) for x in reach])
+    return np.concatenate(([start_force], force)), np.concatenate(([0.0], reach))
+
+
+def _released(bound: np.ndarray, other: np.ndarray, k: float, change: float) -> np.ndarray:
+    """Deflections (m) of elements at ``bound`` after the force falls by ``change`` (N, >= 0) quasi-statically."""
+    room = bound - other                           # how far each can move back before it slides back
+    if change <= 0.0:
+        return bound.copy()
+    if change >= k * np.sum(room):
+        return other.copy()
+    back = optimize.brentq(lambda x: k * np.sum(np.minimum(x, room)) - change, 0.0, float(np.max(room)))
+    return bound - np.minimum(back, room)
+
+
+def displacement(force, curve: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """The displacement (m) at each ``force`` (N, in the ramp's direction) on a :func:`ramp_curve`."""
+    return np.interp(force, curve[0], curve[1])
+
+
+@dataclass
+class Ramp:
+    """The part of one ramp that enters the fit: force and displacement in its direction, its levels."""
+
+    direction: int
+    force: np.ndarray
+    displacement: np.ndarray
+    global_slip_n: float
+
+
+@dataclass
+class PreslidingFit:
+    """Fitted Maxwell-slip contact (SI units) and how well it explains the ramps."""
+
+    stiffness_n_per_m: float
+    elements: int
+    static_pos_n: float
+    static_neg_n: float
+    rms_residual_m: float
+    start_states: list
+    residual_by_elements: dict
+    resolution_m: float
+
+    def jump(self, held: float, change: float) -> float:
+        """The displacement (m, >= 0) by which a reset of the force by ``change`` (N, >= 0) moves the contact.
+
+        The contact was loaded towards +x up to ``held`` (N) on the virgin
+        curve, then the force falls by ``change``: the elastic jump upon reset
+        of Fig. 3.10 as this model predicts it.
+        """
+        shares = iwan_shares(self.elements)
+        k = self.stiffness_n_per_m / self.elements
+        curve = ramp_curve(self.stiffness_n_per_m, self.elements, self.static_pos_n, self.static_neg_n,
+                           "relaxed", 0.0)
+        if not 0.0 <= held < self.static_pos_n:
+            raise ValueError(f"held={held!r}: allowed range is [0, {self.static_pos_n:g}) N")
+        reached = float(displacement(held, curve))
+        deflection = np.minimum(reached, shares * self.static_pos_n / k)
+        room = deflection + shares * self.static_neg_n / k
+        if change >= k * np.sum(room):
+            return math.inf                            # the reset breaks the contact loose
+        if change <= 0.0:
+            return 0.0
+        return float(optimize.brentq(lambda x: k * np.sum(np.minimum(x, room)) - change, 0.0,
+                                     float(np.max(room))))
+
+    def as_dict(self) -> dict:
+        """JSON-ready fields."""
+        return {"asperity_stiffness_n_per_m": self.stiffness_n_per_m, "presliding_elements": self.elements,
+                "static_pos_n": self.static_pos_n, "static_neg_n": self.static_neg_n,
+                "rms_residual_m": self.rms_residual_m, "start_states": self.start_states,
+                "rms_residual_by_elements_m": {str(n): r for n, r in self.residual_by_elements.items()},
+                "resolution_m": self.resolution_m}
+
+
+def ramp_for_fit(force, position, sample_time: float, resolution: float, slip_velocity: float,
+                 window: int = 10) -> Ramp | None:
+    """The presliding part of one open-loop ramp, or ``None`` if it never broke away (no level).
+
+    The part ends below the global slip (:data:`FIT_FRACTION` of its force) and
+    starts once the carriage has stopped moving faster than ``slip_velocity``
+    (m/s, over ``window`` samples): a ramp that begins while the stage still
+    slides or rings from what went before creeps only from there.
+    """
+    result = breakaway(force, position, sample_time, resolution, slip_velocity, window)
+    if not math.isfinite(result.global_slip_n):
+        return None
+    direction = result.direction
+    magnitude = direction * np.asarray(force, dtype=float)
+    position = np.asarray(position, dtype=float)
+    last = np.flatnonzero(magnitude >= FIT_FRACTION * result.global_slip_n)
+    end = int(last[0]) if len(last) else len(magnitude)
+    speed = np.abs(position[window:end] - position[:end - window]) / (window * sample_time)
+    moving = np.flatnonzero(speed > slip_velocity)
+    start = int(moving[-1]) + 2 * window if len(moving) else 0
+    if start >= end:
+        return Ramp(direction, magnitude[:0], position[:0], result.global_slip_n)
+    return Ramp(direction, magnitude[start:end], direction * (position[start:end] - position[start]),
+                result.global_slip_n)
+
+
+def fit_presliding(ramps: list[Ramp], resolution: float,
+                   max_elements: int = PRESLIDING_MAX_ELEMENTS) -> PreslidingFit:
+    """Least-squares fit of ``K`` for each ``N`` in ``1..max_elements``; the ``N`` with the smallest residual.
+
+    The levels are the mean global-slip forces per direction (both needed).
+    Each ramp takes the start state of :data:`START_STATES` that fits it best
+    and a displacement offset within one count (the start's unknown place
+    inside the count, ``resolution`` m).
+    """
+    if not 1 <= max_elements <= PRESLIDING_MAX_ELEMENTS:
+        raise ValueError(f"max_elements={max_elements!r}: allowed range is [1, {PRESLIDING_MAX_ELEMENTS}]")
+    levels = {}
+    for direction, name in ((1, "+x"), (-1, "-x")):
+        values = [r.global_slip_n for r in ramps if r.direction == direction]
+        if not values:
+            raise ValueError(f"presliding fit: no ramp in {name} broke away; both directions are needed "
+                             "(the reversal branch depends on both levels)")
+        levels[direction] = float(np.mean(values))
+    usable = [r for r in ramps if len(r.force) >= 10 and np.ptp(r.displacement) >= 2.0 * resolution]
+    if not usable:
+        raise ValueError(f"presliding fit: no ramp creeps by 2 counts ({2.0 * resolution:g} m) or more "
+                         "before it breaks away; a finer encoder or a stiffer-than-measurable contact")
+    samples = sum(len(r.force) for r in usable)
+
+    def ramp_cost(ramp: Ramp, stiffness: float, elements: int) -> tuple[float, str]:
+        best = (math.inf, "")
+        for start in START_STATES:
+            curve = ramp_curve(stiffness, elements, levels[ramp.direction], levels[-ramp.direction], start,
+                               float(ramp.force[0]))
+            residual = ramp.displacement - displacement(ramp.force, curve)
+            offset = float(np.clip(np.mean(residual), -resolution, resolution))
+            cost = float(np.sum((residual - offset) ** 2))
+            best = min(best, (cost, start))
+        return best
+
+    def total(log_stiffness: float, elements: int) -> float:
+        return sum(ramp_cost(r, math.exp(log_stiffness), elements)[0] for r in usable)
+
+    by_elements, best = {}, None
+    low, high = (math.log(b) for b in STIFFNESS_BOUNDS)
+    for elements in range(1, max_elements + 1):
+        grid = np.linspace(low, high, 49)
+        costs = [total(x, elements) for x in grid]
+        at = int(np.argmin(costs))
+        bracket = (grid[max(at - 1, 0)], grid[min(at + 1, len(grid) - 1)])
+        solution = optimize.minimize_scalar(total, bounds=bracket, args=(elements,), method="bounded",
+                                            options={"xatol": 1e-4})
+        cost = float(solution.fun)
+        by_elements[elements] = math.sqrt(cost / samples)
+        if best is None or cost < best[0]:
+            best = (cost, elements, math.exp(float(solution.x)))
+    cost, elements, stiffness = best
+    return PreslidingFit(stiffness_n_per_m=stiffness, elements=elements, static_pos_n=levels[1],
+                         static_neg_n=levels[-1], rms_residual_m=math.sqrt(cost / samples),
+                         start_states=[ramp_cost(r, stiffness, elements)[1] for r in usable],
+                         residual_by_elements=by_elements, resolution_m=resolution)
