@@ -12,7 +12,8 @@ timing of :mod:`stage_control.simulation`: at sample ``k`` (``t_k = k Ts``)
    windowed difference velocities, the stick test's count-interval velocity, the jump map / jump set / flow set / flow
    map of the reset strategies (3.13, :mod:`~stage_control.controllers.reset_pid`),
    the switching conditions (4.20, :mod:`~stage_control.controllers.switched`), the basin
-   switch of the IC-aware PID (:mod:`~stage_control.controllers.ic_pid`),
+   switch of the IC-aware PID (:mod:`~stage_control.controllers.ic_pid`), the presliding
+   feedforward jump of :mod:`~stage_control.controllers.presliding_reset`,
    derivative filter, saturation and the integral flow with anti-windup
    (:mod:`~stage_control.controllers.laws`);
 3. the plant takes ``substeps`` Moreau steps with the force held
@@ -37,12 +38,13 @@ from typing import Callable
 
 import numpy as np
 
-from stage_control.controllers import ic_pid, laws as controllers_laws, reset_pid, switched
+from stage_control.controllers import ic_pid, laws as controllers_laws, presliding_reset, reset_pid, switched
 from stage_control.controllers.config import ANTIWINDUP, INTERNAL_FORCE_SOURCES, STRATEGIES, ControllerConfig
 from stage_control.controllers.laws import (
     count_interval_velocity, difference_velocity, integral_flow, low_pass, saturate, second_difference,
     stick_hold_samples)
 from stage_control.controllers.ic_pid import bumpless_integral, in_basin
+from stage_control.controllers.presliding_reset import feedforward_jump
 from stage_control.controllers.reset_pid import HybridState, flow_map, in_flow_set, in_jump_set, jump_map
 from stage_control.controllers.switched import (
     internal_force_from_acceleration, internal_force_from_model, missing_switch_condition, plateau_update)
@@ -55,11 +57,11 @@ from stage_sim.presets import Preset
 
 # the lane loop inlines the compiled pieces of these files: recompile when one changes
 drop_stale_caches(__file__, [__file__, controllers_laws.__file__, reset_pid.__file__, switched.__file__,
-                             ic_pid.__file__,
+                             ic_pid.__file__, presliding_reset.__file__,
                              stage_kernel.__file__, friction.__file__])
 
 #: strategies by number, in the order of :data:`STRATEGIES`
-PD, PID, RESET_PID, SWITCHED, DAMPED_RESET, IC_PID = range(len(STRATEGIES))
+PD, PID, RESET_PID, SWITCHED, DAMPED_RESET, IC_PID, PRESLIDING_RESET = range(len(STRATEGIES))
 #: the controller's mode (``ControlOutput.mode``) by number
 MODES = ("pd", "pid", "reset_pid", "damped_reset")
 MODE_PD, MODE_PID, MODE_RESET_PID, MODE_DAMPED_RESET = range(len(MODES))
@@ -76,11 +78,13 @@ EVENT_VALUES = 4
 #: columns of a lane's float settings (SI units of :class:`ControllerConfig`)
 (KP, KI, KD, KD_MOTOR, ALPHA, ETA1, ETA2, PD_KP, PD_KD, FRICTION_LEVEL, MOTOR_MASS,
  COUPLING_STIFFNESS, COUPLING_DAMPING, OUTPUT_LIMIT, INTEGRAL_LIMIT, TRACKING_TIME, FILTER_GAIN,
- SWITCH_FORCE_TOLERANCE, BASIN_ERROR, BASIN_GAIN) = range(20)
-GAIN_COLUMNS = 20
+ SWITCH_FORCE_TOLERANCE, BASIN_ERROR, BASIN_GAIN, PRESLIDING_STIFFNESS, PRESLIDING_LEVEL_POS,
+ PRESLIDING_LEVEL_NEG) = range(23)
+GAIN_COLUMNS = 23
 #: columns of a lane's integer settings
-STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD, SWITCH_HOLD = range(6)
-FLAG_COLUMNS = 6
+(STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD, SWITCH_HOLD,
+ PRESLIDING_ELEMENTS) = range(7)
+FLAG_COLUMNS = 7
 FORCE_FROM_ACCELERATION, FORCE_FROM_MODEL = range(len(INTERNAL_FORCE_SOURCES))
 #: columns of the recorded signals
 (MEASURED_MOTOR, MEASURED_LOAD, FORCE, PROPORTIONAL, INTEGRAL, DERIVATIVE) = range(6)
@@ -99,7 +103,10 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
                          (COUPLING_STIFFNESS, "coupling_stiffness"), (COUPLING_DAMPING, "coupling_damping"),
                          (OUTPUT_LIMIT, "output_limit"), (INTEGRAL_LIMIT, "integral_limit"),
                          (TRACKING_TIME, "tracking_time"), (SWITCH_FORCE_TOLERANCE, "switch_force_tolerance"),
-                         (BASIN_ERROR, "basin_error"), (BASIN_GAIN, "basin_gain")):
+                         (BASIN_ERROR, "basin_error"), (BASIN_GAIN, "basin_gain"),
+                         (PRESLIDING_STIFFNESS, "presliding_stiffness"),
+                         (PRESLIDING_LEVEL_POS, "presliding_level_pos"),
+                         (PRESLIDING_LEVEL_NEG, "presliding_level_neg")):
         gains[column] = float(getattr(config, name))
     # the gain of the derivative filter, as stage_control.controllers.signals.FirstOrderLowPass
     gains[FILTER_GAIN] = sample_time / (config.derivative_filter_time + sample_time)
@@ -110,6 +117,7 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
     flags[INTERNAL_FORCE_SOURCE] = INTERNAL_FORCE_SOURCES.index(config.internal_force_source)
     flags[STICK_HOLD] = stick_hold_samples.py_func(config.stick_time, sample_time)
     flags[SWITCH_HOLD] = stick_hold_samples.py_func(config.switch_hold_time, sample_time)
+    flags[PRESLIDING_ELEMENTS] = config.presliding_elements
     return gains, flags
 
 
@@ -159,7 +167,9 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
     basin_error, basin_gain = g[BASIN_ERROR], g[BASIN_GAIN]
     output_limit, integral_limit, tracking_time, filter_gain = (
         g[OUTPUT_LIMIT], g[INTEGRAL_LIMIT], g[TRACKING_TIME], g[FILTER_GAIN])
-    resets = strategy == RESET_PID or strategy == DAMPED_RESET
+    feedforward = strategy == PRESLIDING_RESET
+    resets = strategy == RESET_PID or strategy == DAMPED_RESET or feedforward
+    elements = flags[lane, PRESLIDING_ELEMENTS]      # the presliding model of presliding_reset
     needs_motor = strategy == SWITCHED or strategy == DAMPED_RESET
     xi_scale = -1.0 / ki if strategy != PD and ki > 0.0 else 0.0
     load_row = lane if load_noise.shape[0] > 1 else lane - lane     # one row per lane or one shared
@@ -220,7 +230,7 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
         values = (0.0, 0.0, 0.0, 0.0)
         if switched or strategy == PID or strategy == IC_PID:
             mode = MODE_PID
-        elif strategy == RESET_PID:
+        elif strategy == RESET_PID or feedforward:
             mode = MODE_RESET_PID
         elif strategy == DAMPED_RESET:
             mode = MODE_DAMPED_RESET
@@ -254,7 +264,11 @@ def run_lane(lane, plant, substeps, sample_time, reference_position, reference_v
                 # jump map on the jump set (3.13a-b), then flow only on the flow set (3.13c)
                 q = HybridState(-ki * error, -kp * error + integral, stick_relative)
                 if in_jump_set(q, eta1, eta2):
-                    after = jump_map(q, alpha)
+                    if feedforward:
+                        after = feedforward_jump(q, alpha, ki, elements, g[PRESLIDING_STIFFNESS],
+                                                 g[PRESLIDING_LEVEL_POS], g[PRESLIDING_LEVEL_NEG])
+                    else:
+                        after = jump_map(q, alpha)
                     integral = saturate(after.phi + kp * error, integral_limit)
                     event = RESET_EVENT
                     values = (q.zeta, q.phi, after.phi, q.velocity)

@@ -243,6 +243,13 @@ def level_scale(ripple_amplitude: float, ripple_period: float, ripple_phase: flo
 
 
 @kernel_piece
+def iwan_share(elements: float, element: int) -> float:
+    """``f_i = 2 i / (N (N + 1))`` (``i = element + 1``): the share of the level element ``element`` of ``elements`` carries."""
+    index = element + 1.0
+    return 2.0 * index / (elements * (elements + 1.0))
+
+
+@kernel_piece
 def element_share(elements: float, scatter: float, wavelength_min: float, wavelength_max: float,
                   harmonics: float, seed: float, period: float, phase: float, junction: float,
                   element: int) -> float:
@@ -254,8 +261,7 @@ def element_share(elements: float, scatter: float, wavelength_min: float, wavele
     how the level divides among the elements depends on where the junction
     ``junction`` (m) sits.  :func:`element_shares` normalises them.
     """
-    index = element + 1.0
-    base = 2.0 * index / (elements * (elements + 1.0))
+    base = iwan_share(elements, element)
     if scatter == 0.0:
         return base
     return base * (1.0 + scatter * roughness(1.0, wavelength_min, wavelength_max, harmonics,

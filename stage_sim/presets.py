@@ -84,12 +84,17 @@ _NANO_FORCE_LIMIT = _NANO_MOTOR_TORQUE_LIMIT * 2.0 * math.pi / NANO_SPINDLE_PITC
 _IC_PID_ONLY_BENCHMARK = ("its switching surface comes from a basin sweep of the high gain, which has been "
                           "run for flexible_benchmark only (stage-sweep --basin)")
 
+#: why the presliding feedforward (Sec. 5.2) is offered only where the contact has a presliding model
+_PRESLIDING_RESET_ONLY_MAXWELL_SLIP = ("its feedforward is the force of an identified Maxwell-slip presliding "
+                                       "model (stage-identify presliding); this stage's contact has none")
+
 #: the strategies a single mass cannot run, and why
 _SINGLE_MASS_UNSUPPORTED = {
     "switched": "the switch of (4.20) reads the internal force between two masses (4.19); "
                 "this stage has one",
     "damped_reset": "(4.21) damps the motor side of a two-mass stage; this stage has one mass",
     "ic_pid": _IC_PID_ONLY_BENCHMARK,
+    "presliding_reset": _PRESLIDING_RESET_ONLY_MAXWELL_SLIP,
 }
 
 _SINGLE_MASS_GAINS = {
@@ -165,7 +170,7 @@ PRESETS: dict[str, Preset] = {
         motor_encoder=_IDEAL_ENCODER, load_encoder=_IDEAL_ENCODER,
         sample_time=1.0e-4, substeps=2, reference="step", target=5.0e-4, duration=20.0,
         band=1.0e-6, dwell=0.5, strategy_gains=_FLEXIBLE, default_strategy="pid",
-        force_limit=_FLEXIBLE_FORCE_LIMIT,
+        force_limit=_FLEXIBLE_FORCE_LIMIT, unsupported={"presliding_reset": _PRESLIDING_RESET_ONLY_MAXWELL_SLIP},
         sources={"plant": "Table 4.1: m1 = 1 kg, m2 = 0.1 kg, k = 1000 N/m, d = 10 N s/m, F_s = 0.5 N",
                  "gains": "Table 4.2: Td = 0.02 s, Ti = 1/15 s; Kc from Figs 4.4, 4.12-4.15",
                  "target": "5e-4 m, Fig. 4.4",
@@ -217,7 +222,7 @@ PRESETS: dict[str, Preset] = {
             "switched": _NANO_SWITCHED,
         },
         default_strategy="reset_pid", force_limit=_NANO_FORCE_LIMIT,
-        unsupported={"ic_pid": _IC_PID_ONLY_BENCHMARK},
+        unsupported={"ic_pid": _IC_PID_ONLY_BENCHMARK, "presliding_reset": _PRESLIDING_RESET_ONLY_MAXWELL_SLIP},
         motion_limits={"velocity": 1.0e-3, "acceleration": 1.0e-2, "jerk": 1.0, "snap": 100.0},
         travel=(-0.02, 0.02),
         sources={"plant": "Table 2.3: m1 = 171 kg, m2 = 1.6 kg, k = 1.7e6 N/m, d = 550 N s/m, "
@@ -329,6 +334,11 @@ _PRESLIDING_ELEMENTS = 6
 _PRESLIDING_STIFFNESS = 7.0e9      # N/m, the upper end of the 8e8-7e9 N/m of Sec. 3.5.3
 _PRESLIDING_DAMPING_RATIO = 0.5    # of the motor-side mass on that stiffness (Canudas de Wit et al. 1995)
 _PRESLIDING_SCATTER = 0.5
+#: the presliding model of presliding_reset: stage-identify presliding of this preset's breakaway bags
+#: (test/test_presliding_identification.py: --run --config nano_stage_presliding --ramp-rate 50
+#: --ramp-distance 3e-7)
+_PRESLIDING_IDENTIFIED = {"presliding_stiffness": 7.219e9, "presliding_elements": 7,
+                          "presliding_level_pos": 57.15, "presliding_level_neg": 65.35}
 _PRESLIDING_LAW = replace(
     _FIG38_LAW, asperity_stiffness=_PRESLIDING_STIFFNESS,
     asperity_damping=2.0 * _PRESLIDING_DAMPING_RATIO * math.sqrt(_PRESLIDING_STIFFNESS * _NANO.plant.masses[0]),
@@ -339,7 +349,15 @@ PRESETS["nano_stage_presliding"] = replace(
     description="nano_stage_fig38 with a Maxwell-slip presliding contact (Fig. 2.11): elastic jumps upon reset "
                 "that grow faster than the reset and depend on position (Figs 3.9, 3.10)",
     plant=replace(_FIG38.plant, friction=(_PRESLIDING_LAW, None), name="nano_stage_presliding"),
+    strategy_gains={**_FIG38.strategy_gains, "presliding_reset": _PRESLIDING_IDENTIFIED},
+    unsupported={"ic_pid": _IC_PID_ONLY_BENCHMARK},
     sources={**_FIG38.sources,
+             "presliding_reset": "the reset PID of Sec. 3.5.1 (alpha = 1 bounds the reset) with the presliding "
+                                 "feedforward of Sec. 5.2; its "
+                                 "model is not typed in from the plant: it is the fit of stage-identify presliding "
+                                 "to two breakaway ramps of this preset recorded through the nodes (7 elements of "
+                                 "7.219e9 N/m in all, levels 57.15 / 65.35 N; the plant has 6, 7e9 N/m, 57.5 / "
+                                 "65.55 N and element shares that scatter with position, which the model does not)",
              "friction": "the levels, Stribeck drop and roughness of nano_stage_fig38 (fitted to Fig. 3.8), the "
                          "contact made of 6 Maxwell-slip elements (Fig. 2.11: springs in stick that snap in slip; "
                          "Al-Bender, Lampaert and Swevers, 'The generalized Maxwell-slip model', IEEE TAC 50(11), "
@@ -413,7 +431,9 @@ def load_preset_file(path) -> Preset:
     of App. D included, replacing the base's first contact, ``contact`` its
     mass index) and ``sources``.  The model
     fields of the base's controller defaults (motor mass, coupling stiffness
-    and damping, total mass) follow the new plant.  ``ValueError`` names the
+    and damping, total mass) follow the new plant, and so does the presliding
+    model of ``presliding_reset`` when the file's contact is Maxwell-slip (as
+    ``stage-identify presliding`` writes it).  ``ValueError`` names the
     first bad field; nothing is registered globally.
     """
     import json
@@ -465,6 +485,12 @@ def load_preset_file(path) -> Preset:
         model = {"motor_mass": plant.masses[0], "coupling_stiffness": plant.stiffness,
                  "coupling_damping": plant.damping, "plant_mass": sum(plant.masses)}
         common.update({key: model[key] for key in _MODEL_GAIN_KEYS if key in common})
+    fitted = next((law for law in plant.friction if law is not None and law.is_presliding), None)
+    if fitted is not None and "presliding_reset" in gains:
+        # the presliding feedforward's model follows the file's (identified) contact
+        gains["presliding_reset"].update(
+            presliding_stiffness=fitted.asperity_stiffness, presliding_elements=fitted.presliding_elements,
+            presliding_level_pos=fitted.static_pos, presliding_level_neg=fitted.static_neg)
     sources = dict(base.sources)
     sources.update({str(k): str(v) for k, v in dict(data.get("sources", {})).items()})
     return replace(base, name=str(data.get("name", base.name)),

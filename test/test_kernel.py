@@ -81,7 +81,7 @@ PRESET_RUNS = [
     # reset run long enough for its first resets
     ("nano_stage_presliding", "pd", 0.4), ("nano_stage_presliding", "pid", 0.5),
     ("nano_stage_presliding", "reset_pid", 1.2), ("nano_stage_presliding", "damped_reset", 0.4),
-    ("nano_stage_presliding", "switched", 0.4),
+    ("nano_stage_presliding", "switched", 0.4), ("nano_stage_presliding", "presliding_reset", 1.2),
 ]
 
 
@@ -106,6 +106,17 @@ def test_the_comparison_sees_resets_and_switches():
         build_scenario("single_mass", "reset_pid", duration=3.0)).events)
     # ic_pid switches into the basin within its 1 s run above
     assert [e.kind for e in simulate(build_scenario("flexible_benchmark", "ic_pid", duration=1.0)).events] == ["switch"]
+
+
+def test_the_presliding_feedforward_s_own_jump_agrees():
+    # from this start (the second of stage-repeat --seed 1) the first reset is the model's, smaller than
+    # reset PID's bound -alpha phi
+    scenario = build_scenario("nano_stage_presliding", "presliding_reset", duration=1.0)
+    start = 1.4415961271963372e-07
+    scenario = dataclasses.replace(scenario, start=start, target=start + 1.0e-6)
+    trace = assert_agrees(scenario)
+    first = trace.events[0].values
+    assert 0.0 < -first["phi_after"] < scenario.controller.alpha * first["phi_before"]
 
 
 FEATURES = {

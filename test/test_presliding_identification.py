@@ -75,6 +75,11 @@ def test_the_written_preset_file_loads_with_the_fitted_contact(fitted):
     assert law.roughness_amplitude == LAW.roughness_amplitude
     assert law.asperity_damping == pytest.approx(
         2.0 * 0.5 * np.sqrt(law.asperity_stiffness * preset.plant.masses[0]))
+    # and the presliding feedforward's model is the fitted contact
+    gains = preset.gains("presliding_reset")
+    assert (gains["presliding_stiffness"], gains["presliding_elements"], gains["presliding_level_pos"],
+            gains["presliding_level_neg"]) == (law.asperity_stiffness, law.presliding_elements, law.static_pos,
+                                               law.static_neg)
 
 
 def test_a_ramp_that_never_slides_is_refused_by_name():

@@ -1,4 +1,5 @@
-"""Setpoint controllers for stages with friction: PD, PID, reset PID, PD-to-PID, damped reset, IC-aware PID.
+"""Setpoint controllers for stages with friction: PD, PID, reset PID, PD-to-PID, damped reset, IC-aware PID,
+reset PID with presliding feedforward.
 
 May import stage_sim only (its compiled helpers); no ROS.
 
@@ -13,6 +14,7 @@ from stage_control.controllers.damped_reset import DampedResetController
 from stage_control.controllers.ic_pid import IcPidController
 from stage_control.controllers.pid import (
     ControlOutput, ControllerEvent, Measurement, PidController, ReferenceSample)
+from stage_control.controllers.presliding_reset import PreslidingResetController
 from stage_control.controllers.reset_pid import ResetPidController
 from stage_control.controllers.switched import SwitchedController
 
@@ -23,6 +25,7 @@ _CLASSES = {
     "switched": SwitchedController,
     "damped_reset": DampedResetController,
     "ic_pid": IcPidController,
+    "presliding_reset": PreslidingResetController,
 }
 
 
@@ -54,6 +57,7 @@ def warm_up(sample_time: float) -> None:
 
 __all__ = [
     "ANTIWINDUP", "STRATEGIES", "ControlOutput", "ControllerConfig", "ControllerEvent",
-    "DampedResetController", "IcPidController", "Measurement", "PidController", "ReferenceSample",
+    "DampedResetController", "IcPidController", "Measurement", "PidController", "PreslidingResetController",
+    "ReferenceSample",
     "ResetPidController", "SwitchedController", "gains_from_overall", "make_controller", "warm_up",
 ]

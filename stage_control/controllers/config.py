@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
-STRATEGIES = ("pd", "pid", "reset_pid", "switched", "damped_reset", "ic_pid")
+STRATEGIES = ("pd", "pid", "reset_pid", "switched", "damped_reset", "ic_pid", "presliding_reset")
 ANTIWINDUP = ("none", "clamping", "back_calculation", "conditional_integration")
 INTERNAL_FORCE_SOURCES = ("acceleration", "model")
 
@@ -74,6 +74,10 @@ RANGES = {
     "friction_level": FieldRange(0.0, 1.0e9, "N"),
     "basin_error": FieldRange(0.0, 1.0e3, "m"),
     "basin_gain": FieldRange(1.0, 1.0e3, ""),
+    "presliding_stiffness": FieldRange(0.0, 1.0e13, "N/m"),
+    "presliding_elements": FieldRange(1, 8, "elements", integer=True),
+    "presliding_level_pos": FieldRange(0.0, 1.0e9, "N"),
+    "presliding_level_neg": FieldRange(0.0, 1.0e9, "N"),
     "switch_hold_time": FieldRange(0.0, 10.0, "s", open_low=True),
     "switch_force_tolerance": FieldRange(0.0, 1.0e9, "N"),
     "motor_mass": FieldRange(0.0, 1.0e6, "kg"),
@@ -108,6 +112,11 @@ class ControllerConfig:
     Initial-condition-aware PID (ic_pid, Sec. 5.2): PID with kp, ki, kd until the
       carriage is stuck with |e| <= basin_error (m, the switching surface from a basin
       sweep of the high gain), then basin_gain times kp, ki, kd.
+    Presliding feedforward (presliding_reset, Sec. 5.2): reset PID whose jump adds
+      the force a Maxwell-slip model of the contact needs to move the stuck carriage
+      onto the target; the model is presliding_stiffness (N/m, total), presliding_elements
+      (1-8, Iwan shares) and the levels presliding_level_pos / presliding_level_neg (N),
+      as stage-identify presliding fits them.
     Output: output_limit (N) with an anti-windup strategy; integral_limit (N)
       clamps the integral term separately; tracking_time (s) for back-calculation.
     Signals: velocity_window (samples) of the encoder difference; the D term
@@ -130,6 +139,10 @@ class ControllerConfig:
     friction_level: float = 0.0
     basin_error: float = 0.0
     basin_gain: float = 1.0
+    presliding_stiffness: float = 0.0
+    presliding_elements: int = 1
+    presliding_level_pos: float = 0.0
+    presliding_level_neg: float = 0.0
     switch_hold_time: float = 0.02
     switch_force_tolerance: float = 1.0e-3
     internal_force_source: str = "acceleration"
@@ -200,6 +213,11 @@ class ControllerConfig:
         if self.strategy == "ic_pid":
             check("basin_error", self.basin_error > 0.0,
                   "> 0 m for strategy ic_pid (the switching surface |e| <= basin_error)")
+        if self.strategy == "presliding_reset":
+            for name, unit in (("presliding_stiffness", "N/m"), ("presliding_level_pos", "N"),
+                               ("presliding_level_neg", "N")):
+                check(name, getattr(self, name) > 0.0,
+                      f"> 0 {unit} for strategy presliding_reset (the identified presliding model)")
         if not out and self.plant_mass > 0.0 and self.has_integrator:
             # scaling kp, ki, kd by basin_gain (ic_pid) scales kp kd / m by its square: the low gain decides
             bound = self.kp * self.kd / self.plant_mass
@@ -212,7 +230,7 @@ class ControllerConfig:
     def warnings(self) -> list[str]:
         """Settings that are allowed but probably not what the user wants."""
         out = []
-        resets = self.strategy in ("reset_pid", "damped_reset")
+        resets = self.strategy in ("reset_pid", "damped_reset", "presliding_reset")
         if resets and self.friction_level > 0.0 and self.eta2 >= self.friction_level:
             out.append(
                 f"eta2={self.eta2!r} N is not below friction_level={self.friction_level!r} N: "

@@ -106,13 +106,17 @@ class ResetPidController(PidController):
         q = self.hybrid_state(error, stick_relative)
         event = None
         if _in_jump_set(q, config.eta1, config.eta2):
-            after = _jump_map(q, config.alpha)
+            after = self._jump(q, error)
             self.integral = self._clamp_integral(after.phi + config.kp * error)
             event = self._record("reset", measurement.time, error, zeta=q.zeta, phi_before=q.phi,
                                  phi_after=after.phi, velocity=q.velocity)
             q = self.hybrid_state(error, stick_relative)
         self._state_after_jumps = q
         return event
+
+    def _jump(self, q: HybridState, error: float) -> HybridState:
+        """The jump map applied on D: g of (3.13a)."""
+        return _jump_map(q, self.config.alpha)
 
     def _flow(self, error, proportional, derivative, force, unsaturated) -> None:
         """Flow over one sample, only while q is in C."""

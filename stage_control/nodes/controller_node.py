@@ -258,11 +258,12 @@ class ControllerNode(StageNode):
     # -- parameters ------------------------------------------------------------------------
     def _declare_fields(self, preset) -> dict:
         defaults = resolve_gains(preset.gains(preset.default_strategy))
-        for strategy in ("switched", "damped_reset", "ic_pid"):
+        for strategy in ("switched", "damped_reset", "ic_pid", "presliding_reset"):
             if strategy in preset.strategy_gains:
                 extra = resolve_gains(preset.gains(strategy))
                 for name in ("pd_kp", "pd_kd", "switch_force_tolerance", "switch_hold_time", "kd_motor",
-                             "basin_error", "basin_gain"):
+                             "basin_error", "basin_gain", "presliding_stiffness", "presliding_elements",
+                             "presliding_level_pos", "presliding_level_neg"):
                     if name in extra:
                         defaults.setdefault(name, extra[name])
         base = ControllerConfig(strategy=preset.default_strategy)
