@@ -50,7 +50,10 @@ def test_consecutive_resets_form_episodes():
 
 @pytest.mark.parametrize("argv, words", [(["--controllers", "1.5"], "alpha=1.5"),
                                          (["--runs", "0"], "--runs=0"),
-                                         (["--preset", "moon"], "--preset='moon'")])
+                                         (["--preset", "moon"], "--preset='moon'"),
+                                         (["--controllers", "ff"], "'presliding_reset' is not offered"),
+                                         (["--friction-scale", "0"], "--friction-scale"),
+                                         (["--roughness-seed", "-1"], "--roughness-seed=-1")])
 def test_bad_arguments_exit_2_naming_them(capsys, argv, words):
     with pytest.raises(SystemExit) as stop:
         repeat.main(argv)
@@ -78,3 +81,18 @@ def test_the_spindle_orientation_turns_ripple_and_roughness_alike():
 def test_the_spindle_lead_is_the_presets_pitch():
     from stage_sim.presets import NANO_SPINDLE_PITCH_M
     assert repeat.SPINDLE_LEAD_M == NANO_SPINDLE_PITCH_M
+
+
+def test_a_plant_variant_changes_the_plant_s_friction_and_not_the_controllers():
+    from stage_sim.presets import get_preset
+    preset = get_preset("nano_stage_presliding")
+    varied = repeat.plant_variant(preset, 0.8, roughness_seed=7)
+    law, changed = preset.plant.friction[0], varied.plant.friction[0]
+    for name in repeat.VARIANT_LEVELS:
+        assert getattr(changed, name) == pytest.approx(0.8 * getattr(law, name))
+    assert (changed.roughness_seed, changed.asperity_stiffness, changed.presliding_elements) == (
+        7, law.asperity_stiffness, law.presliding_elements)
+    assert varied.strategy_gains == preset.strategy_gains          # the controllers' model stays
+    assert repeat.parse_controllers("pid,ff,0.8") == [("pid", None), ("presliding_reset", None), ("reset_pid", 0.8)]
+    with pytest.raises(ValueError, match="friction_scale=-1"):
+        repeat.plant_variant(preset, -1.0)

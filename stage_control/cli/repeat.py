@@ -23,6 +23,12 @@ position and friction phase) and compared with the in-process run of the same
 starts (exit status 1 if any number differs).  The default preset is
 ``nano_stage_fig38``, the friction model that ranks the controllers as Fig. 3.8.
 
+``--friction-scale`` and ``--roughness-seed`` make the plant's friction differ from
+the preset's while every controller keeps the preset's settings (its friction
+level, the presliding model of ``ff``): the levels of every contact scaled, the
+roughness profile drawn from another seed.  ``ff`` is reset PID with the
+presliding feedforward (``presliding_reset``, Sec. 5.2) at the preset's alpha.
+
 Per controller it reports the settled-for-good time (last entry into the 10 nm
 band, held for the dwell to the end) as min / median / max over the settled
 runs, the fraction of runs settled, and the consecutive-reset episodes: two or
@@ -56,17 +62,21 @@ ORIENTATION_SPREAD_RAD = 2.0 * math.pi / 100.0
 DEFAULT_CONTROLLERS = "pid,0,0.25,0.5,0.75"   # Fig. 3.9
 
 
+#: the controller names of ``--controllers`` besides reset PID's alphas
+NAMED_CONTROLLERS = {"pid": "pid", "ff": "presliding_reset"}
+
+
 def parse_controllers(text: str) -> list[tuple[str, float | None]]:
-    """``pid`` or an alpha in [0, 1] (reset PID), comma-separated."""
+    """``pid``, ``ff`` (presliding feedforward) or an alpha in [0, 1] (reset PID), comma-separated."""
     out = []
     for part in (p.strip() for p in text.split(",") if p.strip()):
-        if part == "pid":
-            out.append(("pid", None))
+        if part in NAMED_CONTROLLERS:
+            out.append((NAMED_CONTROLLERS[part], None))
             continue
         try:
             alpha = float(part)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{part!r}: expected 'pid' or an alpha in [0, 1]") from None
+            raise argparse.ArgumentTypeError(f"{part!r}: expected 'pid', 'ff' or an alpha in [0, 1]") from None
         if not 0.0 <= alpha <= 1.0:
             raise argparse.ArgumentTypeError(f"alpha={part}: must lie in [0, 1]")
         out.append(("reset_pid", alpha))
@@ -108,6 +118,22 @@ def oriented(preset, orientation: float):
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
 
 
+def plant_variant(preset, friction_scale: float = 1.0, roughness_seed: int | None = None):
+    """``preset`` with every contact's levels scaled by ``friction_scale`` and, if given, its roughness drawn
+    from ``roughness_seed``: the plant differs, the controllers' settings (strategy_gains) do not."""
+    if not (math.isfinite(friction_scale) and friction_scale > 0.0):
+        raise ValueError(f"friction_scale={friction_scale!r}: must be > 0")
+    laws = tuple(law if law is None else dataclasses.replace(
+        law, **{name: getattr(law, name) * friction_scale for name in VARIANT_LEVELS},
+        roughness_seed=law.roughness_seed if roughness_seed is None else int(roughness_seed))
+        for law in preset.plant.friction)
+    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
+
+
+#: the friction levels ``--friction-scale`` scales
+VARIANT_LEVELS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg")
+
+
 def run_outcome(lane: int, offset: float, orientation: float | None, time, measured_load, target: float,
                 band: float, dwell: float, reset_times, burst_gap: float) -> dict:
     """One run's outcome from its samples: stage time (s, 0 at the move's start) and carriage readings (m).
@@ -141,17 +167,21 @@ def summarise(controllers, runs: list[dict]) -> list[dict]:
     return summaries
 
 
-def _outcome(preset_name: str, step: float, duration: float, controllers, runs: list[dict]) -> dict:
+def _outcome(preset_name: str, step: float, duration: float, controllers, runs: list[dict],
+             friction_scale: float = 1.0, roughness_seed: int | None = None) -> dict:
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
-    return {"preset": preset_name, "step_m": step, "duration_s": duration, "band_m": base.band,
+    return {"preset": preset_name, "friction_scale": friction_scale, "roughness_seed": roughness_seed,
+            "step_m": step, "duration_s": duration, "band_m": base.band,
             "dwell_s": base.dwell, "sample_time_s": base.preset.sample_time,
             "controllers": summarise(controllers, runs), "runs": runs}
 
 
 def repeat(preset_name: str, controllers, starts, step: float, duration: float, burst_gap: float,
-           keep_errors: bool = False) -> dict:
-    """Every controller from every start, in process; per-run outcomes and per-controller summaries."""
+           keep_errors: bool = False, friction_scale: float = 1.0, roughness_seed: int | None = None) -> dict:
+    """Every controller from every start, in process; per-run outcomes and per-controller summaries.
+
+    The plant is :func:`plant_variant` of the preset; the controllers are the preset's."""
     from stage_control.closed_loop import EVENT_KINDS, LoopSetup, controller_rows, run_lanes
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
@@ -166,7 +196,8 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
     turns = turns_with_spindle(preset)
     runs = []
     for offset, orientation in starts:
-        setup = LoopSetup.from_preset(oriented(preset, orientation), np.full(samples, offset + step),
+        setup = LoopSetup.from_preset(oriented(plant_variant(preset, friction_scale, roughness_seed), orientation),
+                                      np.full(samples, offset + step),
                                       np.zeros(samples))
         result = run_lanes(setup, gains, flags, np.full((lanes, dof), offset), np.zeros((lanes, dof)),
                            np.zeros(lanes), record_every=1, workers=2)
@@ -177,7 +208,7 @@ def repeat(preset_name: str, controllers, starts, step: float, duration: float, 
             if keep_errors:
                 run["error"] = measured - (offset + step)
             runs.append(run)
-    return _outcome(preset_name, step, duration, controllers, runs)
+    return _outcome(preset_name, step, duration, controllers, runs, friction_scale, roughness_seed)
 
 
 # -- through the nodes, one recorded bag per move ------------------------------------------------
@@ -187,7 +218,8 @@ WALL_S_PER_STAGE_S = 20.0
 ORIENTATION_TOLERANCE_RAD = 1.0e-12
 
 
-def node_setup(preset_name: str, offset: float, orientation: float, duration: float, path: Path) -> Path:
+def node_setup(preset_name: str, offset: float, orientation: float, duration: float, path: Path,
+               friction_scale: float = 1.0, roughness_seed: int | None = None) -> Path:
     """The shipped setup of ``preset_name`` for one move from ``offset`` (m) with the spindle
     turned by ``orientation`` (rad), written to ``path``.
 
@@ -196,7 +228,9 @@ def node_setup(preset_name: str, offset: float, orientation: float, duration: fl
     plant's ``friction_<contact>.ripple_phase``); the goal times out after
     ``duration`` s and a result in position keeps the lockstep clock running
     ``duration`` s more (``band_watch_time``), so every move covers at least
-    ``duration`` s of stage time; the recorder writes one continuous bag.
+    ``duration`` s of stage time; the recorder writes one continuous bag.  The
+    plant's friction is that of :func:`plant_variant` (its parameters
+    ``friction_<joint>.<field>``).
     """
     import yaml
     from stage_control import interface
@@ -210,11 +244,18 @@ def node_setup(preset_name: str, offset: float, orientation: float, duration: fl
             document.setdefault(f"/**/{node}", {}).setdefault("ros__parameters", {})
     parameters[interface.PLANT_NODE]["initial_position"] = float(offset)
     plant = get_preset(preset_name).plant
-    for contact, law in enumerate(plant.friction):
-        if law is not None and law.is_position_dependent:
-            joint = interface.JOINTS[-plant.dof:][contact]
-            parameters[interface.PLANT_NODE][interface.friction_parameter(joint, "ripple_phase")] = \
-                oriented_phase(law, orientation)
+    varied = plant_variant(get_preset(preset_name), friction_scale, roughness_seed).plant
+    for contact, (law, changed) in enumerate(zip(plant.friction, varied.friction)):
+        if law is None:
+            continue
+        joint = interface.JOINTS[-plant.dof:][contact]
+        fields_ = {name: getattr(changed, name) for name in VARIANT_LEVELS + ("roughness_seed",)
+                   if getattr(changed, name) != getattr(law, name)}
+        if law.is_position_dependent:
+            fields_["ripple_phase"] = oriented_phase(law, orientation)
+        for name, value in fields_.items():
+            parameters[interface.PLANT_NODE][interface.friction_parameter(joint, name)] = \
+                float(value) if name != "roughness_seed" else int(value)
     parameters[interface.CONTROLLER_NODE].update(goal_timeout=float(duration), band_watch_time=float(duration))
     parameters[interface.RECORDER_NODE]["mode"] = "continuous"
     path.write_text(yaml.safe_dump(document, sort_keys=False))
@@ -247,7 +288,8 @@ def move_through_nodes(params_file: Path, record_dir: Path, strategy: str, alpha
 
 
 def repeat_through_nodes(preset_name: str, controllers, starts, step: float, duration: float,
-                         burst_gap: float, bags: Path, keep_errors: bool = False) -> dict:
+                         burst_gap: float, bags: Path, keep_errors: bool = False, friction_scale: float = 1.0,
+                         roughness_seed: int | None = None) -> dict:
     """Every controller from every start through a freshly brought-up stage, one bag per move;
     the report is then computed from the bags alone (:func:`outcome_from_bags`)."""
     import tempfile
@@ -256,18 +298,20 @@ def repeat_through_nodes(preset_name: str, controllers, starts, step: float, dur
     with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
         for index, (offset, orientation) in enumerate(starts):
             params = node_setup(preset_name, offset, orientation, duration,
-                                Path(scratch) / f"start{index:03d}.yaml")
+                                Path(scratch) / f"start{index:03d}.yaml", friction_scale, roughness_seed)
             for lane, (strategy, alpha) in enumerate(controllers):
                 folder = bags / f"start{index:03d}_controller{lane:02d}"
                 folder.mkdir()
                 problem = move_through_nodes(params, folder, strategy, alpha, offset + step, duration, env)
                 if problem:
                     raise RuntimeError(f"start {index}, {strategy} alpha={alpha}: {problem}")
-    return outcome_from_bags(bags, preset_name, controllers, step, duration, burst_gap, keep_errors)
+    return outcome_from_bags(bags, preset_name, controllers, step, duration, burst_gap, keep_errors,
+                             friction_scale, roughness_seed)
 
 
 def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, duration: float,
-                      burst_gap: float, keep_errors: bool = False) -> dict:
+                      burst_gap: float, keep_errors: bool = False, friction_scale: float = 1.0,
+                      roughness_seed: int | None = None) -> dict:
     """The report of :func:`repeat` from the bags of :func:`repeat_through_nodes` alone.
 
     Per bag (one move): the controller from the goal, the start from the
@@ -286,7 +330,7 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
     runs = []
     for run in analysis.load_runs(folders, true_state=False):
         strategy = run.goal["strategy"]
-        alpha = run.goal["controller"].get("alpha") if strategy != "pid" else None
+        alpha = run.goal["controller"].get("alpha") if strategy == "reset_pid" else None
         key = (strategy, None if alpha is None else float(alpha))
         if key not in controllers:
             raise ValueError(f"{run.bag}: controller {key} is not one of {controllers}")
@@ -316,7 +360,7 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
         if keep_errors:
             outcome["error"] = measured - target
         runs.append(outcome)
-    outcome = _outcome(preset_name, step, duration, controllers, runs)
+    outcome = _outcome(preset_name, step, duration, controllers, runs, friction_scale, roughness_seed)
     outcome["bags"] = [str(folder) for folder in folders]
     return outcome
 
@@ -354,6 +398,8 @@ def differences(outcome: dict, other: dict) -> list[str]:
 
 
 def _label(summary: dict) -> str:
+    if summary["strategy"] == "presliding_reset":
+        return "presliding ff"
     return "pid" if summary["alpha"] is None else f"reset alpha={summary['alpha']:g}"
 
 
@@ -407,7 +453,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="nano_stage_fig38",
                         help="preset (default nano_stage_fig38, the Fig. 3.8 friction model)")
     parser.add_argument("--controllers", type=parse_controllers, default=parse_controllers(DEFAULT_CONTROLLERS),
-                        help=f"'pid' and reset alphas, comma-separated (default {DEFAULT_CONTROLLERS})")
+                        help=f"'pid', 'ff' (reset PID with the presliding feedforward) and reset alphas, "
+                             f"comma-separated (default {DEFAULT_CONTROLLERS})")
     parser.add_argument("--runs", type=int, default=8, help="starts per controller (default 8, Fig. 3.9)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the starts (default 0)")
     parser.add_argument("--step", type=finite_float(0.0, 1.0e-3, strict_low=True, unit="m"), default=1.0e-6,
@@ -416,6 +463,11 @@ def main(argv: list[str] | None = None) -> int:
                         default=120.0, help="stage seconds per run (default 120)")
     parser.add_argument("--burst-gap", type=finite_float(0.0, 10.0, strict_low=True, unit="s"),
                         default=0.05, help="resets closer than this (s) form a burst (default 0.05)")
+    parser.add_argument("--friction-scale", type=finite_float(0.0, 10.0, strict_low=True, unit=""), default=1.0,
+                        help="the plant's friction levels times this; the controllers keep the preset's "
+                             "(default 1)")
+    parser.add_argument("--roughness-seed", type=int, help="the plant's roughness profile from this seed "
+                        "(default: the preset's); the controllers keep the preset's settings")
     parser.add_argument("--nodes", action="store_true",
                         help="run every move through a freshly brought-up stage (stage-bringup of the preset's "
                              "shipped setup, lockstep), one bag per move; report from the bags, checked against "
@@ -427,11 +479,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not 1 <= args.runs <= 1000:
         parser.error(f"--runs={args.runs}: must be in [1, 1000]")
+    if args.roughness_seed is not None and not 0 <= args.roughness_seed < 2 ** 53:
+        parser.error(f"--roughness-seed={args.roughness_seed}: must be in [0, 2**53)")
     if args.plot and plotting_refused("stage-repeat"):
         return 2
     from stage_sim.presets import PRESETS
     if args.preset not in PRESETS:
         parser.error(f"--preset={args.preset!r}: allowed values are {', '.join(PRESETS)}")
+    for strategy in sorted({strategy for strategy, _ in args.controllers}):
+        problem = PRESETS[args.preset].strategy_problem(strategy)
+        if problem:
+            parser.error(f"--controllers: {problem}")
     starts = draw_starts(args.seed, args.runs)
     if args.nodes:
         problem = _nodes_problem(args)
@@ -439,15 +497,19 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(problem)
         try:
             outcome = repeat_through_nodes(args.preset, args.controllers, starts, args.step, args.duration,
-                                           args.burst_gap, Path(args.bags), keep_errors=bool(args.plot))
+                                           args.burst_gap, Path(args.bags), keep_errors=bool(args.plot),
+                                           friction_scale=args.friction_scale,
+                                           roughness_seed=args.roughness_seed)
         except (RuntimeError, ValueError) as error:
             print(f"stage-repeat: --nodes: {error}", file=sys.stderr)
             return 1
-        in_process = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap)
+        in_process = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap,
+                            friction_scale=args.friction_scale, roughness_seed=args.roughness_seed)
         outcome["differences_from_in_process"] = differences(outcome, in_process)
     else:
         outcome = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap,
-                         keep_errors=bool(args.plot))
+                         keep_errors=bool(args.plot), friction_scale=args.friction_scale,
+                         roughness_seed=args.roughness_seed)
     if args.plot:
         write_plot(outcome, args.plot)
     for run in outcome["runs"]:
