@@ -422,17 +422,12 @@ def presliding_step(state, force, plant):
         junction = positions[j0]
     shares_at = state[SHARES_AT]
     if junction != shares_at:
-        raw = (_raw_share(plant, law, elements, junction, 0),
-            _raw_share(plant, law, elements, junction, 1),
-            _raw_share(plant, law, elements, junction, 2),
-            _raw_share(plant, law, elements, junction, 3),
-            _raw_share(plant, law, elements, junction, 4),
-            _raw_share(plant, law, elements, junction, 5),
-            _raw_share(plant, law, elements, junction, 6),
-            _raw_share(plant, law, elements, junction, 7))
+        # in a loop, so that the share (and its roughness profile) is inlined once, not eight times
+        raw = np.empty(PRESLIDING_MAX_ELEMENTS)
         total = 0.0
-        for value in raw:
-            total += value
+        for element in range(PRESLIDING_MAX_ELEMENTS):
+            raw[element] = _raw_share(plant, law, elements, junction, element)
+            total += raw[element]
         shares = (raw[0] / total, raw[1] / total, raw[2] / total, raw[3] / total, raw[4] / total, raw[5] / total, raw[6] / total, raw[7] / total)
         shares_at = junction
     scale = contact_scale(plant, 0, junction, state[LEVEL_SCALE], state[LEVEL_SCALE_AT])
