@@ -108,7 +108,7 @@ _feedforward_jump = python_twin(feedforward_jump)
 class PreslidingResetController(ResetPidController):
     """Reset PID whose jump adds the identified presliding model's force for the error (Sec. 5.2)."""
 
-    def _jump(self, q: HybridState, error: float) -> HybridState:
+    def _jump(self, q: HybridState) -> HybridState:
         config = self.config
         return _feedforward_jump(q, config.alpha, config.ki, config.presliding_elements, config.presliding_stiffness,
                                  config.presliding_level_pos, config.presliding_level_neg)

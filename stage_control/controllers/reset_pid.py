@@ -106,7 +106,7 @@ class ResetPidController(PidController):
         q = self.hybrid_state(error, stick_relative)
         event = None
         if _in_jump_set(q, config.eta1, config.eta2):
-            after = self._jump(q, error)
+            after = self._jump(q)
             self.integral = self._clamp_integral(after.phi + config.kp * error)
             event = self._record("reset", measurement.time, error, zeta=q.zeta, phi_before=q.phi,
                                  phi_after=after.phi, velocity=q.velocity)
@@ -114,7 +114,7 @@ class ResetPidController(PidController):
         self._state_after_jumps = q
         return event
 
-    def _jump(self, q: HybridState, error: float) -> HybridState:
+    def _jump(self, q: HybridState) -> HybridState:
         """The jump map applied on D: g of (3.13a)."""
         return _jump_map(q, self.config.alpha)
 
