@@ -69,6 +69,25 @@ def node():
         rclpy.shutdown()
 
 
+def test_a_destroyed_node_does_not_take_a_servo_loop_offered_later():
+    """A realtime controller waits for a servo loop; destroyed before one is offered, it must not
+    be handed the loop (the process's next controller is)."""
+    import rclpy
+    from stage_control.nodes import in_process
+    from stage_control.nodes.controller_node import ControllerNode
+    rclpy.init(args=["test", "--ros-args", "-p", "mode:=realtime", "-p", f"sample_time:={TS}",
+                     "-p", "use_sim_time:=false"])
+    started = []
+    port = in_process.ServoPort(lambda law, program: started.append(law) or Loop(), 10)
+    try:
+        ControllerNode().destroy_node()
+        in_process.offer_servo(port)
+        assert started == []
+    finally:
+        in_process.withdraw_servo(port)
+        rclpy.shutdown()
+
+
 def _rows(first: int, count: int, carriage, reference=None) -> np.ndarray:
     rows = np.zeros((count, len(RECORD_FIELDS)))
     k = np.arange(first, first + count)

@@ -569,6 +569,11 @@ class ControllerNode(StageNode):
     _servo_integral = 0.0   # the loop's integral term at the newest record (N)
     _servo_faults = 0       # the loop's fault count when its faults were last taken in
 
+    def destroy_node(self) -> None:
+        """Destroy the node; a wait for a servo loop that never came ends with it."""
+        in_process.forget_servo(self._attach_servo)
+        super().destroy_node()
+
     def _attach_servo(self, port) -> None:
         """The bridge's servo loop runs the law from now on, starting with this node's settings."""
         self.servo = port.start(self._servo_law(), ReferenceProgram.hold_at(self.hold_position))

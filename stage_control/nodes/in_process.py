@@ -232,3 +232,9 @@ def when_servo(callback) -> None:
         callback(_servo_port)
     else:
         _servo_waiting.append(callback)
+
+
+def forget_servo(callback) -> None:
+    """``callback`` no longer waits for a servo loop (its node is destroyed)."""
+    if callback in _servo_waiting:
+        _servo_waiting.remove(callback)
