@@ -4,4 +4,4 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 bash "$root/scripts/bootstrap.sh"
 cd "$root"
-exec "$root/.venv/bin/python" -m pytest -q -p no:cacheprovider --durations=15 test "$@"
+exec "$root/.venv/bin/python" -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --durations=15 test "$@"

@@ -316,7 +316,8 @@ class TestChain:
             assert abs(result["final_error_m"]) <= BAND, result
         # the readings on the topic are the emulator's true positions quantised to 1 nm
         checked = 0
-        for report in [line for line in emulator.lines if line.get("event") == "report"][-20:]:
+        # every report of the move (the probe may miss readings while it does not spin)
+        for report in [line for line in emulator.lines if line.get("event") == "report"][-200:]:
             stamp = report["sequence"] * 1_000_000
             readings = [x for t, x in watcher.readings["carriage"] if t == stamp]
             if readings:
