@@ -10,8 +10,8 @@
   numba inlines it into the caller's own IR, so the plant's state and data tuples
   are not copied into a call at every substep.  This costs compile time at every
   call site (numba types the inlined body again there), so it is kept to those
-  few pieces: inlining every piece this way made the lane loop's cold compile
-  five times slower (``bench/compile.py``).
+  few pieces: inlining every piece this way made the cold compile of the
+  kernels 6.6 times slower (``bench/compile.py``).
 * :func:`entry_point`: a compiled function called from Python (the lane loop,
   the plant step of the per-sample stepper), cached on disk so that a new
   process loads it instead of compiling.

@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="any other controller parameter for this move (repeatable)")
     parser.add_argument("--wait", action="store_true", help="wait for the result")
     parser.add_argument("--timeout", type=finite_float(0.0, strict_low=True, unit="s"), default=300.0,
-                        help="with --wait: wall seconds from the request to the result")
+                        help="with --wait: wall seconds from the start to the result (finding the "
+                        "controller included)")
     parser.add_argument("--answer-timeout", type=finite_float(0.0, strict_low=True, unit="s"),
                         default=10.0, help="wall seconds to wait for the controller's answer once the "
                         "request is sent (and without --wait for finding the controller and for "
