@@ -294,11 +294,8 @@ def _line(trips, sent, answered) -> str:
             f"lost={sent - answered} samples={sent}")
 
 
-def _servo_main(args) -> None:
-    results = {}
-    for variant in ("thread", "process"):
-        results[variant] = _servo_run(variant, args)
-        print(f"servo_{variant} done (load average {_load()})", flush=True)
+def _echo_run(args) -> tuple[float, float]:
+    """The bare UDP echo beside the runs above (median, p99 round trip in us); prints it."""
     echo_port = _free_port()
     echo_process = _start([sys.executable, __file__, "--echo", str(echo_port),
                            "--priority", str(args.priority), "--rate", str(args.rate)], os.environ)
@@ -308,8 +305,17 @@ def _servo_main(args) -> None:
     finally:
         stop_all([echo_process] + hogs)
     echo_median, echo_p99 = percentile(echo, 50.0), percentile(echo, 99.0)
-    print(f"echo: {len(echo)} answered; rtt_median_us={echo_median:.1f} "
-          f"rtt_p99_us={echo_p99:.1f} (load average {_load()})")
+    print(f"echo: {len(echo)} answered; rtt_median_us={echo_median:.1f} rtt_p99_us={echo_p99:.1f} "
+          f"(load average {_load()})")
+    return echo_median, echo_p99
+
+
+def _servo_main(args) -> None:
+    results = {}
+    for variant in ("thread", "process"):
+        results[variant] = _servo_run(variant, args)
+        print(f"servo_{variant} done (load average {_load()})", flush=True)
+    echo_median, echo_p99 = _echo_run(args)
     for variant in ("thread", "process"):
         trips, sent, answered = results[variant]
         print(f"servo_{variant}: {_line(trips, sent, answered)} max_us={trips[-1]:.1f} "
@@ -359,17 +365,7 @@ def main() -> None:
     for name, composed in (("composed", True), ("two_processes", False)):
         results[name] = _bridge_run(composed, args.seconds, args.timeout, args.hog, args.priority)
         print(f"{name} done (load average {_load()})", flush=True)
-    echo_port = _free_port()
-    echo_process = _start([sys.executable, __file__, "--echo", str(echo_port),
-                           "--priority", str(args.priority)], os.environ)
-    hogs = _hogs() if args.hog else []
-    try:
-        echo, _, _ = _run_target(echo_port, args.seconds, args.timeout, 0.5)
-    finally:
-        stop_all([echo_process] + hogs)
-    echo_median, echo_p99 = percentile(echo, 50.0), percentile(echo, 99.0)
-    print(f"echo: {len(echo)} answered; rtt_median_us={echo_median:.1f} rtt_p99_us={echo_p99:.1f} "
-          f"(load average {_load()})")
+    echo_median, echo_p99 = _echo_run(args)
     for name in ("two_processes", "composed"):
         trips, sent, answered = results[name]
         median, p99 = percentile(trips, 50.0), percentile(trips, 99.0)
