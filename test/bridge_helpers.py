@@ -1,12 +1,15 @@
-"""Processes of the bridge tests: the target emulator (JSON lines on stdout) and a free UDP port."""
+"""Processes of the bridge tests: the target emulator (JSON lines on stdout), a free UDP port and
+a shipped bridge config bound to it."""
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
 import threading
+from pathlib import Path
 
 from ros_helpers import bin_path, start, wait_until
 
@@ -16,6 +19,14 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
+
+
+def config_on_port(folder: Path, name: str, port: int) -> Path:
+    """The shipped config ``name`` with the bridge bound to ``port``, written into ``folder``."""
+    from stage_control.nodes.bringup import resolve_config
+    config = folder / f"{name}.yaml"
+    config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}", resolve_config(name).read_text()))
+    return config
 
 
 class Emulator:

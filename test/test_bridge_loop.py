@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import re
 
 import pytest
 
-from bridge_helpers import Emulator, free_udp_port
+from bridge_helpers import Emulator, config_on_port, free_udp_port
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
 from stage_control import interface
-from stage_control.nodes.bringup import resolve_config
 from test_realtime_scheduling import fifo_allowed
 
 NS = f"/bridge_loop_{os.getpid()}"
@@ -38,9 +36,7 @@ def bridged_move(tmp_path_factory):
     from stage_control.nodes.client import StageClient
     folder = tmp_path_factory.mktemp("bridge_loop")
     port = free_udp_port()
-    config = folder / "bridge.yaml"
-    config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}",
-                             resolve_config("nano_stage_bridge").read_text()))
+    config = config_on_port(folder, "nano_stage_bridge", port)
     domain = fresh_domain()
     emulator = Emulator(domain, port, "--realtime-priority", "45", "--watchdog-periods", "200")
     stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,

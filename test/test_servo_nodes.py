@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import re
 
 import numpy as np
 import pytest
 
-from bridge_helpers import Emulator, free_udp_port
+from bridge_helpers import Emulator, config_on_port, free_udp_port
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import interface
-from stage_control.nodes.bringup import resolve_config
 from test_realtime_scheduling import fifo_allowed
 
 NS = f"/servo_nodes_{os.getpid()}"
@@ -39,9 +37,7 @@ def servo_move(tmp_path_factory):
     from stage_control.nodes.client import StageClient
     folder = tmp_path_factory.mktemp("servo_nodes")
     port = free_udp_port()
-    config = folder / "servo.yaml"
-    config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}",
-                             resolve_config("nano_stage_servo").read_text()))
+    config = config_on_port(folder, "nano_stage_servo", port)
     domain = fresh_domain()
     emulator = Emulator(domain, port, "--rate", "10000", "--realtime-priority", "45",
                         "--watchdog-periods", "2000")
