@@ -314,16 +314,24 @@ class TestChain:
         for result in bridged:
             assert result["code"] == interface.SUCCEEDED, result
             assert abs(result["final_error_m"]) <= BAND, result
-        # the readings on the topic are the emulator's true positions quantised to 1 nm
-        checked = 0
-        # every report of the move (the probe may miss readings while it does not spin)
-        for report in [line for line in emulator.lines if line.get("event") == "report"][-200:]:
-            stamp = report["sequence"] * 1_000_000
-            readings = [x for t, x in watcher.readings["carriage"] if t == stamp]
-            if readings:
-                assert abs(readings[0] - report["carriage_position_m"]) <= 0.5e-9 + 1e-15
-                checked += 1
-        assert checked >= 5, checked
+        # the readings on the topic are the emulator's true positions quantised to 1 nm: each
+        # report (10 a second) that the probe has the reading of is compared; a busy probe
+        # drops most of the 1 kHz readings (best effort), so it listens until five have matched
+        readings: dict[int, float] = {}   # stamp ns -> position, taken in as they come
+        taken, checked = [0], []
+
+        def compare_reports() -> bool:
+            arrived = watcher.readings["carriage"]
+            readings.update(arrived[taken[0]:])
+            taken[0] = len(arrived)
+            checked[:] = [(readings[r["sequence"] * 1_000_000], r["carriage_position_m"])
+                          for r in list(emulator.lines) if r.get("event") == "report"
+                          and r["sequence"] * 1_000_000 in readings]
+            return len(checked) >= 5
+
+        assert watcher.probe.spin_until(compare_reports, 60.0), len(checked)
+        for reading, true_position in checked:
+            assert abs(reading - true_position) <= 0.5e-9 + 1e-15, (reading, true_position)
         print(f"settling times: {[r['settling_time_s'] for r in bridged]}; resets: "
               f"{[r['resets'] for r in bridged]}")
         values = watcher.values_after(time.monotonic())

@@ -16,6 +16,7 @@ extreme gains never command more than the ceiling).
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 
 import pytest
@@ -274,7 +275,12 @@ def test_the_issues_commands_end_with_a_clean_controller_and_the_next_move_succe
     assert second.returncode == 0 and "SUCCEEDED" in second.stdout, (second.stdout, second.stderr)
     integral = interface.STATE_FIELDS.index("integral")
     goal_id = interface.STATE_FIELDS.index("goal_id")
-    first_sample = next(s for s in seen["states"][since:] if s[goal_id] > 0)
+    # the second goal's own first sample: the first goal's late samples may still be arriving
+    second_goal = int(re.search(r"goal (\d+): SUCCEEDED", second.stdout).group(1))
+    arrived = stage["probe"].spin_until(
+        lambda: any(s[goal_id] == second_goal for s in seen["states"][since:]), 30.0)
+    assert arrived, f"no controller state of goal {second_goal} arrived"
+    first_sample = next(s for s in seen["states"][since:] if s[goal_id] == second_goal)
     assert abs(first_sample[integral]) < 1.0, first_sample   # reset with the fault (was -9 N)
 
 

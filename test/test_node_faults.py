@@ -134,8 +134,11 @@ class TestRealtimeFaults:
         # the safe state: 0 N is the last command on the topic (the plant holds it)
         assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0), stage["commands"][-5:]
         assert stage["commands"][-1][0] > killed_at
-        after = [force for t, force in stage["commands"] if t > killed_at + STALE_TIMEOUT + 0.5]
-        assert all(force == 0.0 for force in after), after
+        # commands answer carriage readings, so none but the fault's 0 N can follow the kill; one
+        # received late may still be an answer to a reading before it (seen at CI's load): the
+        # order on the topic is what must hold, no force after the 0 N
+        after = [force for t, force in stage["commands"] if t > killed_at]
+        assert all(force == 0.0 for force in after[after.index(0.0):]), after
         # /diagnostics reports the controller at ERROR with the reason
         from diagnostic_msgs.msg import DiagnosticStatus
         assert probe.spin_until(lambda: any(
