@@ -1,9 +1,10 @@
 """Presliding feedforward (presliding_reset, Sec. 5.2) against reset PID, from bags.
 
-``stage-repeat --nodes`` machinery: every move through a freshly brought-up nano_stage_presliding
-(lockstep), one bag each; the comparison table is computed from the bags alone and equals the
-in-process run of the same starts.  The feedforward's model is the preset's (the fit of
-``stage-identify presliding``).  The signs asserted are those of docs/nano_experiments.md
+``stage-repeat --nodes`` machinery on the plant with less friction than the model: every move
+through a freshly brought-up nano_stage_presliding (lockstep), one bag each; the comparison
+table is computed from the bags alone and equals the in-process run of the same starts (which
+is what the modelled plant's claim then uses: each bring-up costs about ten seconds).  The
+feedforward's model is the preset's (the fit of ``stage-identify presliding``).  The signs asserted are those of docs/nano_experiments.md
 section 8 for two of its starts (over whole start sets the second is mixed, as the table there
 shows): on the modelled plant the feedforward settles sooner than reset PID at its own bound
 alpha = 1; on a plant with 20 % less friction than the model it loses to reset PID at alpha = 0.8.
@@ -39,8 +40,9 @@ def _through_nodes(bags, friction_scale):
 
 @pytest.fixture(scope="module")
 def tables(tmp_path_factory):
-    root = tmp_path_factory.mktemp("feedforward")
-    return {scale: _through_nodes(root / f"scale{scale:g}", scale) for scale in CASES}
+    """Per plant: the table through the nodes (the smaller friction) or in process."""
+    return {1.0: repeat.repeat(PRESET, CASES[1.0], STARTS, 1.0e-6, DURATION_S, 0.05, friction_scale=1.0),
+            0.8: _through_nodes(tmp_path_factory.mktemp("feedforward"), 0.8)}
 
 
 def _summary(outcome, strategy):
@@ -54,12 +56,11 @@ def _median(summary):
     return DURATION_S + 1.0 if value is None else value
 
 
-@pytest.mark.parametrize("scale", list(CASES))
-def test_the_table_from_the_bags_is_the_in_process_one(tables, scale):
-    outcome = tables[scale]
-    assert len(outcome["bags"]) == len(STARTS) * len(CASES[scale])
-    assert outcome["friction_scale"] == scale
-    in_process = repeat.repeat(PRESET, CASES[scale], STARTS, 1.0e-6, DURATION_S, 0.05, friction_scale=scale)
+def test_the_table_from_the_bags_is_the_in_process_one(tables):
+    outcome = tables[0.8]
+    assert len(outcome["bags"]) == len(STARTS) * len(CASES[0.8])
+    assert outcome["friction_scale"] == 0.8
+    in_process = repeat.repeat(PRESET, CASES[0.8], STARTS, 1.0e-6, DURATION_S, 0.05, friction_scale=0.8)
     assert repeat.differences(outcome, in_process) == []
 
 
