@@ -13,6 +13,8 @@ import pytest
 
 import fake_stage
 from ros_helpers import fresh_domain, ros_env, wait_until
+from stage_control.bags.recording import BEST_EFFORT, RECORDED_TOPICS
+from stage_control.interface import CLOCK
 
 ROOT = Path(__file__).resolve().parents[1]
 FAKE = Path(__file__).with_name("fake_stage.py")
@@ -94,6 +96,10 @@ def read_mcap(bag: Path):
     return out
 
 
+def _clock_ns(message) -> int:
+    return message.clock.sec * 10**9 + message.clock.nanosec
+
+
 def expected(goal_id: int, samples: int = SAMPLES):
     messages = list(fake_stage.goal_messages(goal_id, samples))
     by_topic = {}
@@ -151,8 +157,17 @@ def test_bag_reads_back_with_rosbags_and_mcap_identically(recorded):
             if not readout["/diagnostics"]:
                 del readout["/diagnostics"]
         want = expected(goal_id)
-        assert Counter({t: len(m) for t, m in messages.items()}) == Counter(
-            {t: len(m) for t, m in want.items()})
+        # the best-effort topics (/clock, /diagnostics) may lose messages on a busy machine (5
+        # clock messages of 200 seen at load 5): what was recorded of them is a part of what
+        # was sent, the clock's in order
+        lossy = {name for name, _, kind, _ in RECORDED_TOPICS if kind == BEST_EFFORT}
+        assert Counter({t: len(m) for t, m in messages.items() if t not in lossy}) == Counter(
+            {t: len(m) for t, m in want.items() if t not in lossy})
+        for topic in lossy:
+            assert len(messages.get(topic, [])) <= len(want.get(topic, [])), topic
+        sent = iter([_clock_ns(m) for m in want[CLOCK]])
+        clock = [_clock_ns(m) for _, m in messages[CLOCK]]
+        assert clock and all(stamp in sent for stamp in clock), clock
         assert {t: len(m) for t, m in mcap.items()} == {t: len(m) for t, m in messages.items()}
         for topic in ("/stage/true_state", "/stage/motor_encoder/position",
                       "/stage/carriage_encoder/position"):

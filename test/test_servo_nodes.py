@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,13 +53,12 @@ def servo_move(tmp_path_factory):
     try:
         assert client.wait_for_server(60.0), "the servo stage did not come up"
         assert emulator.wait_for(lambda r: r["commands_applied"] > 1000, 30.0), emulator.lines[-1:]
-        refused = [client.request_move(1.0, timeout=30.0),
-                   client.request_move(TARGET_M, timeout=30.0, experiment="force_ramp")]
-        before = emulator.latest()
-        answer = client.request_move(TARGET_M, timeout=30.0)
+        refused = _after_stalls(client, lambda: [
+            client.request_move(1.0, timeout=30.0),
+            client.request_move(TARGET_M, timeout=30.0, experiment="force_ramp")], list)
+        before, answer, result, after = _after_stalls(
+            client, lambda: _move(client, emulator), lambda outcome: outcome[1:3])
         assert answer.accepted, answer.reason
-        result = client.wait_result(answer.goal_id, 60.0)
-        after = emulator.latest()
         if result is not None:   # the recorder, a process of its own, may be behind: wait for it
             wait_until(lambda: _recorded_until(folder / "bags") >= result["end_time_s"] - 1e-9,
                        30.0)
@@ -70,8 +70,38 @@ def servo_move(tmp_path_factory):
         code, _, err = stop(stage, timeout=30.0)
         emulator.stop()
     assert code == 0, err
-    return {"refused": refused, "result": result, "bags": folder / "bags", "before": before,
-            "after": after, "diagnostics": values}
+    return {"refused": refused, "goal_id": answer.goal_id, "result": result, "bags": folder / "bags",
+            "before": before, "after": after, "diagnostics": values}
+
+
+#: the servo loop's fault when the machine stalled it for stale_samples (seen at load 5 on CI)
+STALL = "servo loop behind"
+
+
+def _move(client, emulator):
+    """One move: the emulator's report before, the answer, the result (None if none came),
+    the report after."""
+    before = emulator.latest()
+    answer = client.request_move(TARGET_M, timeout=30.0)
+    result = client.wait_result(answer.goal_id, 60.0) if answer.accepted else None
+    return before, answer, result, emulator.latest()
+
+
+def _after_stalls(client, attempt, answers, attempts: int = 3):
+    """``attempt()`` again while a stall of the machine has faulted the servo loop (the
+    product's safe state, cleared by move/cancel), at most ``attempts`` times.  ``answers(outcome)``:
+    the move answers (their reason) and results (their message) of an outcome."""
+    stalls = []
+    for _ in range(attempts):
+        outcome = attempt()
+        texts = [item.reason if hasattr(item, "reason") else (item or {}).get("message", "")
+                 for item in answers(outcome)]
+        stall = next((text for text in texts if STALL in text), "")
+        if not stall:
+            return outcome
+        stalls.append(stall)
+        assert client.cancel()[0]
+    pytest.fail(f"the machine stalled the servo loop {attempts} times: {stalls}")
 
 
 def _records(bag_folder) -> np.ndarray:
@@ -112,7 +142,9 @@ def test_the_servo_stage_refuses_as_the_topic_loop_and_its_move_succeeds(servo_m
 def test_the_bag_holds_every_sample_of_the_goal_or_the_loop_counted_it(servo_move):
     from stage_control.bags import analysis
     result, values = servo_move["result"], servo_move["diagnostics"]
-    folders = sorted(analysis.bag_folders([servo_move["bags"]]))
+    # one bag per goal: a goal a stall faulted has its own (see _after_stalls)
+    folders = [f for f in analysis.bag_folders([servo_move["bags"]])
+               if f"_goal{servo_move['goal_id']:04d}_" in Path(f).name]
     assert len(folders) == 1, folders
     records = _records(folders[0])
     inside = records[(records[:, TIME] >= result["start_time_s"] - 1e-9)
