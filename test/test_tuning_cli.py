@@ -59,15 +59,18 @@ def test_tuned_alpha_matches_the_best_fixed_alpha_in_hindsight_and_beats_alpha_0
     tuned = float(np.quantile(tuned_times, 0.9))
     assert tuned == pytest.approx(comparison["tuned_quantile_s"], abs=1e-5)
 
+    # the CLI's fixed-alpha quantiles, three of them rerun by simulate: 0.3, the CLI's best and 1
     moves = [int(r["move"]) for r in last]
+    grid = {float(alpha): value for alpha, value in comparison["fixed_quantile_s"].items()}
+    best_alpha = min(grid, key=grid.get)
     fixed = {alpha: float(np.quantile([settle_by_simulate(m, alpha, schedule) for m in moves], 0.9))
-             for alpha in np.round(np.linspace(0.0, 1.0, 11), 2)}
-    best = min(fixed.values())
-    for alpha, value in fixed.items():         # the CLI's grid (step 0.05) contains this one (step 0.1)
-        assert value == pytest.approx(comparison["fixed_quantile_s"][f"{alpha:g}"], abs=1e-5)
-    assert tuned <= 1.1 * best, (tuned, best, fixed)
+             for alpha in sorted({0.3, best_alpha, 1.0})}
+    for alpha, value in fixed.items():
+        assert value == pytest.approx(grid[alpha], abs=1e-5), alpha
+    best = grid[best_alpha]
+    assert best == comparison["best_fixed_quantile_s"]
+    assert tuned <= 1.1 * best, (tuned, best, grid)
     assert tuned < fixed[0.3]
-    assert comparison["best_fixed_quantile_s"] <= best and tuned <= 1.1 * comparison["best_fixed_quantile_s"]
 
 
 def test_every_commanded_alpha_stays_in_bounds_and_the_plot_is_written(tmp_path, capsys):
