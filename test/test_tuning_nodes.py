@@ -16,7 +16,9 @@ from stage_control.tuning.moves import MoveSchedule
 from stage_sim.presets import get_preset
 from ros_helpers import bin_path, fresh_domain, ros_env
 
-ARGS = ["--rounds", "2", "--moves-per-round", "2", "--window", "3", "--level-end", "1.3"]
+#: two rounds of one move: the second's alpha comes from the first's bag (0.4, then 0.2), and
+#: the first settles while the second does not
+ARGS = ["--rounds", "2", "--moves-per-round", "1", "--window", "3", "--level-end", "1.3"]
 
 
 def test_rounds_through_the_nodes_equal_the_in_process_rounds_with_one_bag_per_move(tmp_path, capsys):
@@ -29,8 +31,9 @@ def test_rounds_through_the_nodes_equal_the_in_process_rounds_with_one_bag_per_m
     capsys.readouterr()
     rows = list(csv.DictReader(through_nodes.open()))
     assert rows == list(csv.DictReader(in_process.open()))
-    assert len(rows) == 4 and {r["settling_time_s"] == "" for r in rows} == {True, False}  # some settle, some not
-    starts = MoveSchedule(get_preset("nano_stage"), 4, window=3.0, level_end=1.3).starts()
+    assert len(rows) == 2 and [r["settling_time_s"] == "" for r in rows] == [False, True]
+    assert rows[0]["alpha"] != rows[1]["alpha"]           # the tuner moved alpha between rounds
+    starts = MoveSchedule(get_preset("nano_stage"), 2, window=3.0, level_end=1.3).starts()
     for move, row in enumerate(rows):
         runs = analysis.load_runs([bags / f"move{move:05d}"], true_state=False)
         assert len(runs) == 1                                   # one bag, one goal per move
