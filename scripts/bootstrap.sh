@@ -19,6 +19,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   pip_quiet install --no-deps -e "$root"
   echo "$want" > "$stamp"
 fi
+# byte-compile the package once: with PYTHONDONTWRITEBYTECODE set (as on these machines) every
+# node, CLI and test process would compile its sources again (about 0.25 s of a 1 s start, measured)
+"$venv/bin/python" -m compileall -q "$root/stage_control" "$root/stage_sim" "$root/test"
 # compile the numba kernels into their cache once, so that the first test, node or demo run
 # does not spend half a minute compiling (about a second when the cache is warm)
 "$venv/bin/python" "$root/scripts/compile_kernels.py"
