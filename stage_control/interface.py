@@ -127,6 +127,13 @@ def stream_qos():
     return QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def records_qos():
+    """QoS of SERVO_RECORDS: as :func:`stream_qos`, but 1000 deep (10 s of drains), so that a
+    recorder held up for seconds still gets every record (each message holds ~100 samples)."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+
+
 def latched_qos():
     """QoS of RESULT, GOAL and RUN_CONFIG: the one ROS actions use for their status."""
     from rclpy.qos import qos_profile_action_status_default

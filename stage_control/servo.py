@@ -74,9 +74,12 @@ class ServoLaw:
 
 class ReferenceProgram:
     """A reference sampled at ``t_k = k sample_time`` from sample ``first`` on; after its last
-    sample it holds the last position at zero velocity, before ``first`` the first position."""
+    sample it holds the last position at zero velocity, before ``first`` the position ``before``
+    (m; default the first position): a step's target comes at ``first``, not when the program
+    reaches the loop."""
 
-    def __init__(self, first: int, positions: np.ndarray, velocities: np.ndarray) -> None:
+    def __init__(self, first: int, positions: np.ndarray, velocities: np.ndarray,
+                 before: float | None = None) -> None:
         positions = np.ascontiguousarray(positions, dtype=float)
         velocities = np.ascontiguousarray(velocities, dtype=float)
         if positions.ndim != 1 or positions.shape != velocities.shape or positions.size == 0:
@@ -87,6 +90,9 @@ class ReferenceProgram:
         self.positions, self.velocities = positions, velocities
         self._last = positions.size - 1
         self.hold = float(positions[-1])
+        self.before = float(positions[0]) if before is None else float(before)
+        if not math.isfinite(self.before):
+            raise ValueError(f"before={before!r}: must be finite (m)")
 
     @classmethod
     def hold_at(cls, position: float) -> "ReferenceProgram":
@@ -96,11 +102,13 @@ class ReferenceProgram:
     @classmethod
     def sampled(cls, reference, first: int, sample_time: float) -> "ReferenceProgram":
         """``reference`` (``sample(t)`` and ``end_time``, stage_control.reference) sampled from
-        sample ``first`` to the first sample at or after its end."""
+        sample ``first`` to the first sample at or after its end; before ``first``, its
+        position of the sample before."""
         last = max(first, math.ceil(reference.end_time / sample_time - 1e-9))
         samples = [reference.sample(k * sample_time) for k in range(first, last + 1)]
         return cls(first, np.array([s.position for s in samples]),
-                   np.array([s.velocity for s in samples]))
+                   np.array([s.velocity for s in samples]),
+                   before=reference.sample((first - 1) * sample_time).position)
 
     def at(self, k: int) -> tuple[float, float]:
         """Reference position (m) and velocity (m/s) at sample ``k``."""
@@ -109,7 +117,7 @@ class ReferenceProgram:
             return (self.hold, 0.0) if index > self._last else (
                 float(self.positions[-1]), float(self.velocities[-1]))
         if index < 0:
-            return float(self.positions[0]), 0.0
+            return self.before, 0.0
         return float(self.positions[index]), float(self.velocities[index])
 
 

@@ -1,12 +1,14 @@
 """The shipped hardware setup end to end, as a user runs it, against the lockstep simulation.
 
-``stage-target-emulator`` (the nano stage in real time behind UDP, at 1 kHz) and
-``stage-bringup nano_stage_bridge``: the bridge and the controller composed in one process, the
-recorder beside them.  A 1 um reset-PID move is commanded through the setpoint service; it
-settles and its bag holds the goal.  When every command of the move reached the target before
-the target's next sample (the loop held its rate), the move's settling time, resets and
-overshoot are those of the in-process lockstep simulation of the same preset (within one
-sample period and 1 nm).
+``stage-target-emulator --lockstep`` (the nano stage behind UDP at 1 kHz, each sample waiting
+for the command that answers the one before) and ``stage-bringup nano_stage_bridge``: the
+bridge and the controller composed in one process, the recorder beside them.  A 1 um reset-PID
+move is commanded through the setpoint service; it settles and its bag holds the goal, and its
+settling time, resets and overshoot are those of the in-process lockstep simulation of the same
+preset (within one sample period and 1 nm).  The emulator's waiting takes this machine's delays
+out of the comparison, which tests the whole chain (datagrams, bridge, controller, recorder,
+bag); whether the loop holds 1 kHz in real time is measured by ``bench/bridge.py`` (on this
+shared machine most realtime runs had commands that came after the next sample).
 
 The emulator and the nodes run at SCHED_FIFO, as a real target and the shipped config do; a
 machine that refuses SCHED_FIFO cannot hold a 1 kHz loop for sure, and the test says so.
@@ -19,7 +21,7 @@ import os
 import pytest
 
 from bridge_helpers import Emulator, config_on_port, free_udp_port
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import interface
 from test_realtime_scheduling import fifo_allowed
 
@@ -38,7 +40,8 @@ def bridged_move(tmp_path_factory):
     port = free_udp_port()
     config = config_on_port(folder, "nano_stage_bridge", port)
     domain = fresh_domain()
-    emulator = Emulator(domain, port, "--realtime-priority", "45", "--watchdog-periods", "200")
+    emulator = Emulator(domain, port, "--lockstep", "--realtime-priority", "45",
+                        "--watchdog-periods", "200")
     stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,
                    "--record-dir", str(folder / "bags")], domain)
     probe = RosProbe(domain, "bridge_loop_probe")
@@ -51,12 +54,28 @@ def bridged_move(tmp_path_factory):
         assert answer.accepted, answer.reason
         result = client.wait_result(answer.goal_id, 60.0)
         after = emulator.latest()
+        if result is not None:   # the recorder, a process of its own, may be behind: wait for it
+            wait_until(lambda: _results_recorded(folder / "bags") >= 1, 30.0)
     finally:
         probe.close()
         code, _, err = stop(stage, timeout=30.0)
         emulator.stop()
     assert code == 0, err
     return {"result": result, "bags": folder / "bags", "before": before, "after": after}
+
+
+def _results_recorded(bags) -> int:
+    """move/result messages in the closed segments of the bags under ``bags``."""
+    from ruamel.yaml import YAML
+    count = 0
+    for metadata in bags.glob("*/metadata.yaml"):
+        try:
+            info = YAML(typ="safe").load(metadata.read_text())["rosbag2_bagfile_information"]
+        except (OSError, KeyError, TypeError, ValueError):   # being written right now
+            continue
+        count += sum(t["message_count"] for t in info["topics_with_message_count"]
+                     if t["topic_metadata"]["name"].endswith(interface.RESULT))
+    return count
 
 
 def test_a_bridged_move_settles_and_its_bag_holds_the_goal(bridged_move):
@@ -69,9 +88,9 @@ def test_a_bridged_move_settles_and_its_bag_holds_the_goal(bridged_move):
 
 
 def test_a_bridged_move_that_held_its_rate_settles_as_the_lockstep_simulation(bridged_move):
-    """Equal to the lockstep run when every command reached the target before its next sample
-    (the emulator counts the others: ``commands_late``); a loop that fell behind is a slower
-    machine's result, not the controller's, and is reported instead of compared."""
+    """Equal to the lockstep run: every command reached the target before its next sample (the
+    emulator counts the others, ``commands_late``: only a host stalled for longer than the
+    emulator's answer timeout makes one, and the run is then reported instead of compared)."""
     from stage_control.simulation import build_scenario, simulate
     from stage_sim.presets import get_preset
     result, before, after = bridged_move["result"], bridged_move["before"], bridged_move["after"]
@@ -79,12 +98,17 @@ def test_a_bridged_move_that_held_its_rate_settles_as_the_lockstep_simulation(br
     applied = after["commands_applied"] - before["commands_applied"]
     if late:
         pytest.skip(f"{late} of {applied} commands of the move came after the target's next "
-                    "sample: this machine did not hold 1 kHz meanwhile (load "
+                    "sample: the host stalled past the emulator's answer timeout (load "
                     f"{os.getloadavg()[0]:.1f}), so the run is not the lockstep one")
     scenario = build_scenario(get_preset("nano_stage"), "reset_pid", alpha=1.0, target=TARGET_M)
-    simulated = simulate(dataclasses.replace(scenario, duration=5.0)).metrics()
+    # the goal's metrics are those of its own samples, up to its result (the simulation of 5 s
+    # resets twice more after the move is in position)
+    window = result["end_time_s"] - result["start_time_s"]
+    simulated = simulate(dataclasses.replace(scenario, duration=window)).metrics()
     assert result["resets"] == simulated.resets, (result, simulated)
     assert result["in_position_s"] == pytest.approx(simulated.in_position_s, abs=SAMPLE_TIME_S), (
+        result, simulated)
+    assert result["settling_time_s"] == pytest.approx(simulated.settling_time_s, abs=SAMPLE_TIME_S), (
         result, simulated)
     assert result["overshoot_m"] == pytest.approx(simulated.overshoot_m, abs=1.0e-9), (
         result, simulated)

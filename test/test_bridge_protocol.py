@@ -309,3 +309,62 @@ def test_the_target_never_raises_on_a_datagram(data):
     target = EmulatedTarget("nano_stage", session=1)
     target.tick(0.0)
     assert target.receive(data, 0.0) is False  # random bytes are never a valid command
+
+
+# -- the emulator's loop over loopback: a host slower than the sample period ----------------
+def _slow_host_run(answer_timeout_s, samples: int = 60, delay_s: float = 3.0e-3,
+                   answers: int = 10**9) -> dict:
+    """``run_realtime`` at 1 kHz against a host thread that answers each of the first
+    ``answers`` samples ``delay_s`` after it came (three periods), until ``samples`` samples
+    were taken."""
+    import socket
+    import threading
+
+    from stage_control.bridge.target import run_realtime
+    target = EmulatedTarget("nano_stage", watchdog_periods=1000)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as target_socket, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as host_socket:
+        target_socket.bind(("127.0.0.1", 0))
+        target_socket.setblocking(False)
+        host_socket.bind(("127.0.0.1", 0))
+        host_socket.settimeout(0.2)
+        stop = threading.Event()
+
+        def host():
+            sent = 0
+            while sent < answers and not stop.is_set():
+                try:
+                    sample = protocol.decode(host_socket.recv(2048))
+                except OSError:
+                    continue
+                if stop.wait(delay_s):
+                    return
+                host_socket.sendto(protocol.encode_command(protocol.Command(
+                    session=sample.session, sequence=sample.sequence, mode=protocol.MODE_VOLTAGE,
+                    value=0.0)), target_socket.getsockname())
+                sent += 1
+
+        answering = threading.Thread(target=host, daemon=True)
+        answering.start()
+        loop = run_realtime(target, target_socket, host_socket.getsockname(),
+                            lambda: target.sequence >= samples, answer_timeout_s=answer_timeout_s)
+        stop.set()
+        answering.join(1.0)
+    return {**target.counters, **loop}
+
+
+def test_a_lockstep_emulator_waits_for_a_slow_host_so_that_no_command_acts_late():
+    realtime, lockstep = _slow_host_run(None), _slow_host_run(1.0)
+    # the host answers three periods late: its commands act late (all but those that met a late
+    # tick of the emulator itself, on a busy machine)
+    assert realtime["commands_late"] > 0, realtime
+    # the waiting starts with the first answer: only the samples sent before it was in are late
+    assert lockstep["commands_late"] <= 4 and lockstep["answer_timeouts"] == 0, lockstep
+    assert lockstep["commands_applied"] >= 59 and lockstep["answer_waits"] > 50, lockstep
+
+
+def test_a_lockstep_emulator_gives_a_silent_host_one_timeout_then_stops_waiting():
+    # five answers, then silence: one wait runs out, then the samples follow the schedule alone
+    silent = _slow_host_run(0.2, samples=100, delay_s=0.0, answers=5)
+    assert silent["commands_applied"] == 5 and silent["answer_timeouts"] == 1, silent
+    assert silent["answer_waits"] == 1 and silent["samples_taken"] == 101, silent

@@ -116,7 +116,9 @@ def recorded(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("rec")
     domain = fresh_domain()
     recorder = start_recorder(domain, cwd)
-    fake = start([FAKE, "--goals", 2, "--samples", SAMPLES], domain, cwd)
+    # 200 samples a second: a recorder held up for a moment by a busy machine still gets every
+    # message from the publishers' histories (1000 a second lost a command at load 7)
+    fake = start([FAKE, "--goals", 2, "--samples", SAMPLES, "--rate", 200], domain, cwd)
     try:
         assert wait_until(lambda: len(list(cwd.glob("bags/*goal0002*"))) == 1 and topic_count(
             next(cwd.glob("bags/*goal0002*")), "/move/result") == 1, 40), (

@@ -113,6 +113,11 @@ def test_the_reference_program_is_the_reference_at_the_sample_times_then_holds()
         assert program.at(k) == pytest.approx((expected.position, expected.velocity), abs=1e-15)
     assert program.at(10**7) == (1e-3, 0.0)
     assert ReferenceProgram.hold_at(2e-6).at(5) == (2e-6, 0.0)
+    # a program reaches the loop before its first sample: until then the old position holds
+    # (a step's target came early by the program's lead, 0.1 s, once)
+    step = ReferenceProgram.sampled(StepReference(0.0, 1e-6, start_time=100 * sample_time), 100,
+                                    sample_time)
+    assert step.at(99) == (0.0, 0.0) and step.at(100) == (1e-6, 0.0)
     with pytest.raises(ValueError, match="finite"):
         ReferenceProgram(0, np.array([math.nan]), np.zeros(1))
 

@@ -1,11 +1,11 @@
-"""The servo mode end to end, as a user runs it: ``stage-target-emulator --rate 10000`` and
-``stage-bringup nano_stage_servo`` (bridge in ``loop: servo`` and the controller composed, the
-recorder beside them).  The setpoint service refuses as in the topic loop, a 1 um reset-PID
+"""The servo mode end to end, as a user runs it: ``stage-target-emulator --rate 10000 --lockstep``
+and ``stage-bringup nano_stage_servo`` (bridge in ``loop: servo`` and the controller composed,
+the recorder beside them).  The setpoint service refuses as in the topic loop, a 1 um reset-PID
 move it accepts is run by the servo loop's process and SUCCEEDS, fed back from the drained
 records; the bag holds the record of every sample of the goal, or the loop counted the missing
-ones as lost.  Only when no command of the move came after the target's next sample is it
-compared with the lockstep simulation (settling, resets, overshoot): a machine that could not
-hold 10 kHz meanwhile is reported instead.
+ones as lost; and the move is the lockstep simulation's (settling, resets, overshoot).  The
+emulator's waiting for each command takes this machine's delays out of that comparison;
+whether the loop holds 10 kHz in real time is measured by ``bench/bridge.py --rate 10000``.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def servo_move(tmp_path_factory):
     port = free_udp_port()
     config = config_on_port(folder, "nano_stage_servo", port)
     domain = fresh_domain()
-    emulator = Emulator(domain, port, "--rate", "10000", "--realtime-priority", "45",
+    emulator = Emulator(domain, port, "--rate", "10000", "--lockstep", "--realtime-priority", "45",
                         "--watchdog-periods", "2000")
     stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,
                    "--record-dir", str(folder / "bags")], domain)
@@ -116,6 +116,16 @@ def _records(bag_folder) -> np.ndarray:
     return np.concatenate(chunks) if chunks else np.zeros((0, len(interface.SERVO_RECORD_FIELDS)))
 
 
+def _lost_samples(bag_folder) -> dict:
+    """The bag's ``stage_control/lost_samples`` (empty when it misses none)."""
+    import json
+
+    import yaml
+    from stage_control.bags.recording import LOST_KEY
+    info = yaml.safe_load((Path(bag_folder) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return json.loads((info.get("custom_data") or {}).get(LOST_KEY, "{}"))
+
+
 def _recorded_until(bags) -> float:
     """Target time (s) of the newest record in the closed segments of the goal's bag (-inf if none)."""
     from stage_control.bags import analysis
@@ -139,7 +149,7 @@ def test_the_servo_stage_refuses_as_the_topic_loop_and_its_move_succeeds(servo_m
     assert values["fault"] == "", values
 
 
-def test_the_bag_holds_every_sample_of_the_goal_or_the_loop_counted_it(servo_move):
+def test_the_bag_holds_every_sample_of_the_goal_or_names_the_missing_ones(servo_move):
     from stage_control.bags import analysis
     result, values = servo_move["result"], servo_move["diagnostics"]
     # one bag per goal: a goal a stall faulted has its own (see _after_stalls)
@@ -152,11 +162,13 @@ def test_the_bag_holds_every_sample_of_the_goal_or_the_loop_counted_it(servo_mov
     sequences = inside[:, SEQUENCE]
     assert len(sequences) and np.all(np.diff(sequences) > 0), "records out of order or repeated"
     span = round((result["end_time_s"] - result["start_time_s"]) / SAMPLE_TIME_S) + 1
-    missing = span - len(sequences)
-    # a sample the loop did not record was lost on the socket (the gate's 'lost') or not kept by
-    # a full ring ('records_dropped'): counted, never silent
-    counted = int(values["lost"]) + int(values["records_dropped"])
-    assert 0 <= missing <= counted, (missing, values)
+    first = round(result["start_time_s"] / SAMPLE_TIME_S)
+    missing = sorted(set(range(first, first + span)) - set(sequences.astype(int).tolist()))
+    # a sample the bag has no record of was lost on the socket (the gate's 'lost'), not kept by a
+    # full ring ('records_dropped') or lost on the way to the recorder: the bag's metadata names
+    # each of them, never silent
+    gaps = _lost_samples(folders[0]).get("gaps", [])
+    assert all(any(low <= k <= high for low, high in gaps) for k in missing), (missing[:10], gaps[:10])
     print(f"goal: {len(sequences)} of {span} samples in the bag; bridge lost {values['lost']}, "
           f"records dropped {values['records_dropped']}, late {values['late']}, ring high water "
           f"{values['ring_high_water']} of {values['ring_capacity']} (load "
@@ -164,7 +176,8 @@ def test_the_bag_holds_every_sample_of_the_goal_or_the_loop_counted_it(servo_mov
 
 
 def test_a_servo_move_that_held_its_rate_settles_as_the_lockstep_simulation(servo_move):
-    """Compared only when the emulator saw no command of the move come after its next sample."""
+    """Every command came before the target's next sample (a host stalled past the emulator's
+    answer timeout makes one late, and the run is then reported instead of compared)."""
     from stage_control.simulation import build_scenario, simulate
     from stage_sim.presets import at_rate, get_preset
     result, before, after = servo_move["result"], servo_move["before"], servo_move["after"]
@@ -172,11 +185,14 @@ def test_a_servo_move_that_held_its_rate_settles_as_the_lockstep_simulation(serv
     applied = after["commands_applied"] - before["commands_applied"]
     if late:
         pytest.skip(f"{late} of {applied} commands of the move came after the target's next "
-                    "sample: this machine did not hold 10 kHz meanwhile (load "
+                    "sample: the host stalled past the emulator's answer timeout (load "
                     f"{os.getloadavg()[0]:.1f}), so the run is not the lockstep one")
     scenario = build_scenario(at_rate(get_preset("nano_stage"), 10_000.0), "reset_pid", alpha=1.0,
                               target=TARGET_M)
-    simulated = simulate(dataclasses.replace(scenario, duration=5.0)).metrics()
+    # the goal's metrics are those of its own samples, up to its result
+    window = result["end_time_s"] - result["start_time_s"]
+    simulated = simulate(dataclasses.replace(scenario, duration=window)).metrics()
     assert result["resets"] == simulated.resets, (result, simulated)
     assert result["in_position_s"] == pytest.approx(simulated.in_position_s, abs=SAMPLE_TIME_S)
+    assert result["settling_time_s"] == pytest.approx(simulated.settling_time_s, abs=SAMPLE_TIME_S)
     assert result["overshoot_m"] == pytest.approx(simulated.overshoot_m, abs=1.0e-9)

@@ -70,6 +70,13 @@ def float64_array(raw) -> tuple[float, ...]:
     return struct.unpack_from(f"{_order(raw)}{count}d", raw, data_at)
 
 
+def float64_values(raw):
+    """``data`` of a ``std_msgs/Float64MultiArray`` as a read-only numpy array (no copy)."""
+    import numpy as np
+    _, data_at, count, _ = float64_array_layout(raw)
+    return np.frombuffer(raw, dtype=f"{_order(raw)}f8", count=count, offset=data_at)
+
+
 def joint_state_layout(raw) -> dict:
     """Where the parts of a ``sensor_msgs/JointState`` are.
 

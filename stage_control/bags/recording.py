@@ -36,8 +36,10 @@ from io import StringIO
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from stage_control import interface
-from stage_control.bags.cdr import float64_array, header_stamp_ns, string_data
+from stage_control.bags.cdr import float64_array, float64_values, header_stamp_ns, string_data
 
 MODES = ("per_goal", "continuous")
 STORAGES = ("mcap", "sqlite3")
@@ -344,6 +346,19 @@ class SegmentedBag:
             self.custom_data[LOST_KEY] = self.lost.as_json()
         return self.lost.count - before
 
+    def note_records(self, sequences) -> int:
+        """Record servo records written (their samples' target sequences, in order); returns the
+        samples newly found missing between them (lost on the socket, by a full ring or on the
+        way here: the bag has no record of them)."""
+        before = self.lost.count
+        ends = np.flatnonzero(np.diff(sequences) != 1)
+        for first, last in zip(np.r_[0, ends + 1], np.r_[ends, len(sequences) - 1]):
+            self.lost.note(int(sequences[first]))
+            self.lost.note(int(sequences[last]))
+        if self.lost.count > before:
+            self.custom_data[LOST_KEY] = self.lost.as_json()
+        return self.lost.count - before
+
     def segment_age(self, now: float) -> float:
         """Wall seconds since the open segment was started (0 when none is open)."""
         return now - self._opened_at if self._writer is not None else 0.0
@@ -642,6 +657,14 @@ class Recorder:
                 self.last_gap = bag.lost.gaps[-1]
                 self.log(f"{lost} samples of true_state missing before sample {sample} "
                          f"in {bag.path.name}")
+        elif self.topics[topic] == interface.SERVO_RECORDS:
+            sequences = _record_sequences(raw)
+            lost = bag.note_records(sequences)
+            if lost:
+                self.lost_samples += lost
+                self.last_gap = bag.lost.gaps[-1]
+                self.log(f"{lost} servo records missing before sample {int(sequences[-1])} "
+                         f"in {bag.path.name}")
 
     def _continuous_bag(self) -> SegmentedBag:
         if self._continuous is not None and self._continuous.broken and not self.write_error:
@@ -832,14 +855,25 @@ def _goal_id(role: str, raw) -> tuple[int, float] | None:
     return None
 
 
-def _record_span(raw) -> tuple[float, float]:
-    """Target times (ns) of the first and the last record of a SERVO_RECORDS message."""
-    values = float64_array(raw)
-    width, column = len(interface.SERVO_RECORD_FIELDS), interface.SERVO_RECORD_FIELDS.index("time")
+def _records(raw) -> np.ndarray:
+    """The records of a SERVO_RECORDS message, one row each (ValueError if not whole records)."""
+    values = float64_values(raw)
+    width = len(interface.SERVO_RECORD_FIELDS)
     if len(values) < width or len(values) % width:
         raise ValueError(f"{interface.SERVO_RECORDS}: {len(values)} values, not whole records of "
                          f"{width}")
-    return values[column] * 1e9, values[len(values) - width + column] * 1e9
+    return np.reshape(values, (-1, width))
+
+
+def _record_span(raw) -> tuple[float, float]:
+    """Target times (ns) of the first and the last record of a SERVO_RECORDS message."""
+    times = _records(raw)[:, interface.SERVO_RECORD_FIELDS.index("time")]
+    return times[0] * 1e9, times[-1] * 1e9
+
+
+def _record_sequences(raw) -> np.ndarray:
+    """The target sequence of each record of a SERVO_RECORDS message, as integers."""
+    return _records(raw)[:, interface.SERVO_RECORD_FIELDS.index("sequence")].astype(np.int64)
 
 
 def _json(raw) -> dict:

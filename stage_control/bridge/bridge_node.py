@@ -199,7 +199,7 @@ class HardwareBridge(StageNode):
             max(2, round(SERVO_RING_S / sample_time)), self.fixed_target, priority)
         self.bound = (self.bind_address, self.bind_port)
         self.records_publisher = self.create_publisher(Float64MultiArray, interface.SERVO_RECORDS,
-                                                       interface.stream_qos())
+                                                       interface.records_qos())
         self._records = Float64MultiArray()
         self._records.layout.dim = [MultiArrayDimension(label="record"), MultiArrayDimension(
             label=",".join(RECORD_FIELDS), size=len(RECORD_FIELDS), stride=len(RECORD_FIELDS))]

@@ -114,6 +114,13 @@ class EmulatedTarget:
         self.counters["samples_sent"] += 1
         return packet
 
+    def awaits_answer(self) -> float | None:
+        """Monotonic time (s) the newest sample was sent if no command has answered it yet,
+        else None (none sent yet, answered, or dropped on purpose)."""
+        if self.last_applied_sequence >= self.sequence:
+            return None
+        return self._send_times.get(self.sequence)
+
     def status(self) -> int:
         """STATUS_* bits of the sample being sent."""
         bits = protocol.STATUS_WATCHDOG if self.watchdog_active else 0
@@ -181,7 +188,8 @@ class EmulatedTarget:
 
 
 def run_realtime(target: EmulatedTarget, sock: socket.socket, host_address, should_stop,
-                 on_report=None, report_period_s: float = 1.0, max_lag_periods: int = 20) -> dict:
+                 on_report=None, report_period_s: float = 1.0, max_lag_periods: int = 20,
+                 answer_timeout_s: float | None = None) -> dict:
     """Run ``target`` on ``sock`` at its sample rate until ``should_stop()``; the loop counters.
 
     Sample ``k`` is due at ``start + k Ts`` (absolute monotonic deadlines, so the
@@ -189,21 +197,38 @@ def run_realtime(target: EmulatedTarget, sock: socket.socket, host_address, shou
     until the deadline.  A loop more than ``max_lag_periods`` behind its schedule
     (a stalled machine) restarts the schedule from now instead of bursting samples
     (counted in ``schedule_resets``); every tick later than one period is an overrun.
+
+    With ``answer_timeout_s`` (lockstep) the next sample is also not taken before the
+    command answering the newest one has come, or ``answer_timeout_s`` has passed since
+    that sample was sent (``answer_timeouts``): every command then acts from the next
+    sample, as in the lockstep simulation, whatever the host's delays.  A wait past
+    the next deadline restarts the schedule from the answer (``answer_waits``).  The
+    waiting starts with the host's first command and stops at a timeout until the next
+    command comes, so a host that is not there (yet, or any more) meets the sample rate
+    and the watchdog.
     """
     loop = {"overruns": 0, "schedule_resets": 0, "socket_errors": 0}
+    if answer_timeout_s is not None:
+        loop.update(answer_waits=0, answer_timeouts=0)
+    given_up_after = -1    # lockstep: no wait until a command newer than this one has come
     period = target.sample_time
     start = time.monotonic()
     next_report = start + report_period_s
     k = 0
     while not should_stop():
         deadline = start + k * period
-        now = time.monotonic()
-        while now < deadline:
-            readable, _, _ = select.select([sock], [], [], deadline - now)
-            if readable:
-                _drain(target, sock, loop)
-            now = time.monotonic()
-        _drain(target, sock, loop)
+        now = _take_datagrams_until(target, sock, loop, deadline)
+        waits = answer_timeout_s is not None and target.last_applied_sequence > given_up_after
+        sent = target.awaits_answer() if waits else None
+        if sent is not None:
+            now = _take_datagrams_until(target, sock, loop, sent + answer_timeout_s,
+                                        lambda: target.awaits_answer() is None or should_stop())
+            if target.awaits_answer() is not None:
+                loop["answer_timeouts"] += 1
+                given_up_after = target.last_applied_sequence
+            if now > deadline + period:
+                loop["answer_waits"] += 1
+                start, k, deadline = now, 0, now
         lag = now - deadline
         if lag > period:
             loop["overruns"] += 1
@@ -221,6 +246,20 @@ def run_realtime(target: EmulatedTarget, sock: socket.socket, host_address, shou
             next_report = now + report_period_s
             on_report({**target.report(), **loop})
     return loop
+
+
+def _take_datagrams_until(target: EmulatedTarget, sock: socket.socket, loop: dict, until: float,
+                          done=lambda: False) -> float:
+    """Hand datagrams to the target as they come until monotonic time ``until`` or ``done()``;
+    the time it ended."""
+    now = time.monotonic()
+    while now < until and not done():
+        readable, _, _ = select.select([sock], [], [], until - now)
+        if readable:
+            _drain(target, sock, loop)
+        now = time.monotonic()
+    _drain(target, sock, loop)
+    return now
 
 
 def _drain(target: EmulatedTarget, sock: socket.socket, loop: dict) -> None:

@@ -27,6 +27,8 @@ from stage_sim.presets import PRESETS
 
 DEFAULT_TARGET_PORT = 47811
 DEFAULT_HOST_PORT = 47810
+#: --lockstep: a sample waits this long (s) for its command before the next is taken anyway
+DEFAULT_ANSWER_TIMEOUT_S = 0.5
 
 
 def _port(text: str) -> int:
@@ -94,6 +96,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="session value of the samples (default random)")
     run.add_argument("--report-period", type=finite_float(0.01, 3600.0, unit="s"), default=1.0,
                      help="seconds between report lines")
+    run.add_argument("--lockstep", action="store_true",
+                     help="take the next sample only once the command answering the newest one has "
+                          "come (or --answer-timeout has passed): every command acts from the next "
+                          "sample, so a run equals the lockstep simulation whatever the host's "
+                          "delays. Not a real target's timing: for tests of the whole chain")
+    run.add_argument("--answer-timeout", type=finite_float(1e-3, 10.0, unit="s"),
+                     default=DEFAULT_ANSWER_TIMEOUT_S,
+                     help="with --lockstep: how long a sample waits for its command")
     run.add_argument("--realtime-priority", type=_priority, default=0,
                      help=f"SCHED_FIFO priority 1-{MAX_PRIORITY} of the emulator, as a real target "
                           "runs; 0 = normal scheduling (default). Refused: a warning, and it runs on")
@@ -148,10 +158,12 @@ def main(argv=None) -> int:
         _print({"event": "started", "address": bound[0], "port": bound[1],
                 "host": f"{args.host}:{args.host_port}", "session": target.session,
                 "preset": args.preset, "sample_time_s": target.sample_time,
-                "watchdog_periods": target.watchdog_periods, "loss_rate": target.loss_rate})
+                "watchdog_periods": target.watchdog_periods, "loss_rate": target.loss_rate,
+                "lockstep": args.lockstep})
         loop = run_realtime(target, sock, (args.host, args.host_port), lambda: bool(stop),
                             on_report=lambda report: _print({"event": "report", **report}),
-                            report_period_s=args.report_period)
+                            report_period_s=args.report_period,
+                            answer_timeout_s=args.answer_timeout if args.lockstep else None)
     _print({"event": "stopped", **target.report(), **loop,
             "dropped_sequences": target.dropped_sequences})
     return 0
