@@ -358,8 +358,7 @@ def test_a_lockstep_emulator_waits_for_a_slow_host_so_that_no_command_acts_late(
     # the host answers three periods late: its commands act late (all but those that met a late
     # tick of the emulator itself, on a busy machine)
     assert realtime["commands_late"] > 0, realtime
-    # the waiting starts with the first answer: only the samples sent before it was in are late
-    assert lockstep["commands_late"] <= 4 and lockstep["answer_timeouts"] == 0, lockstep
+    assert lockstep["commands_late"] == 0 and lockstep["answer_timeouts"] == 0, lockstep
     assert lockstep["commands_applied"] >= 59 and lockstep["answer_waits"] > 50, lockstep
 
 

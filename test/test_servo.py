@@ -290,8 +290,9 @@ def test_a_servo_process_that_cannot_bind_says_why():
 
 
 def test_a_move_through_the_emulator_process_at_10_khz_records_the_laws_answer_to_every_sample():
-    # stage-target-emulator --rate 10000 and the loop's process, both at SCHED_FIFO, in real time:
-    # whatever the timing, each record is the controller's answer to that sample's readings
+    # stage-target-emulator --rate 10000 --lockstep and the loop's process, both at SCHED_FIFO:
+    # each record is the controller's answer to that sample's readings, and with every command
+    # in before the next sample the move is the lockstep simulation's
     scenario = build_scenario(NANO_10K, "reset_pid", duration=2.5)
     gains = AmplifierGains(force_limit=NANO.force_limit)
     settings = ServoSettings("127.0.0.1", 0, gains, NANO.motor_encoder.resolution,
@@ -304,8 +305,8 @@ def test_a_move_through_the_emulator_process_at_10_khz_records_the_laws_answer_t
     servo.start()
     emulator, chunks = None, []
     try:
-        emulator = Emulator(0, servo.address[1], "--rate", "10000", "--realtime-priority", "45",
-                            "--watchdog-periods", "2000", "--session", "11")
+        emulator = Emulator(0, servo.address[1], "--rate", "10000", "--lockstep",
+                            "--realtime-priority", "45", "--watchdog-periods", "2000", "--session", "11")
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and not (
                 chunks and chunks[-1].size and chunks[-1][-1, R_SEQUENCE] >= scenario.samples - 1):

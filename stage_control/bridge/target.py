@@ -202,15 +202,14 @@ def run_realtime(target: EmulatedTarget, sock: socket.socket, host_address, shou
     command answering the newest one has come, or ``answer_timeout_s`` has passed since
     that sample was sent (``answer_timeouts``): every command then acts from the next
     sample, as in the lockstep simulation, whatever the host's delays.  A wait past
-    the next deadline restarts the schedule from the answer (``answer_waits``).  The
-    waiting starts with the host's first command and stops at a timeout until the next
-    command comes, so a host that is not there (yet, or any more) meets the sample rate
-    and the watchdog.
+    the next deadline restarts the schedule from the answer (``answer_waits``).  After a
+    timeout no sample waits until the next command has come, so a host that is not there
+    (yet, or any more) costs one timeout and then meets the sample rate and the watchdog.
     """
     loop = {"overruns": 0, "schedule_resets": 0, "socket_errors": 0}
     if answer_timeout_s is not None:
         loop.update(answer_waits=0, answer_timeouts=0)
-    given_up_after = -1    # lockstep: no wait until a command newer than this one has come
+    given_up_after = None   # lockstep, after a timeout: no wait until a command newer than this
     period = target.sample_time
     start = time.monotonic()
     next_report = start + report_period_s
@@ -218,7 +217,8 @@ def run_realtime(target: EmulatedTarget, sock: socket.socket, host_address, shou
     while not should_stop():
         deadline = start + k * period
         now = _take_datagrams_until(target, sock, loop, deadline)
-        waits = answer_timeout_s is not None and target.last_applied_sequence > given_up_after
+        waits = answer_timeout_s is not None and (
+            given_up_after is None or target.last_applied_sequence > given_up_after)
         sent = target.awaits_answer() if waits else None
         if sent is not None:
             now = _take_datagrams_until(target, sock, loop, sent + answer_timeout_s,
