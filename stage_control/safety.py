@@ -14,6 +14,10 @@ comes to rest) and ends the running goal with ``FAULT``.  Three classes:
   ``saturation_timeout`` s of stage time without a break (the stage is stuck or
   pushing against something, and the integrator would wind on).
 
+For the servo loop's records, :meth:`DivergenceMonitor.first_divergence` and
+:meth:`DivergenceMonitor.passed` answer the same for a block of samples at once
+(:func:`scan_divergence`, compiled from the kernel pieces that :meth:`check` runs).
+
 :class:`GuardedController` is the strategy's controller as the node runs it,
 behind the monitor: a fault resets every state the controller holds, so no
 value of a faulted sample (a non-finite integral term above all) reaches a
@@ -25,8 +29,11 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from stage_control.controllers import (
     ControlOutput, ControllerConfig, Measurement, PidController, ReferenceSample, make_controller)
+from stage_sim.compiled import entry_point, kernel_piece
 
 
 @dataclass(frozen=True)
@@ -61,11 +68,11 @@ class DivergenceMonitor:
         if problems:
             raise ValueError("; ".join(problems))
         self.limits = limits
-        self._saturated_since: float | None = None
+        self._saturated_since = math.nan   # at the output limit since (s), NaN when not
 
     def reset(self) -> None:
         """Forget the saturation history (after a fault is cleared)."""
-        self._saturated_since = None
+        self._saturated_since = math.nan
 
     def check(self, time: float, carriage: float, motor: float, force: float,
               saturated: bool) -> str:
@@ -76,35 +83,91 @@ class DivergenceMonitor:
         whether it sits at the output limit.
         """
         limits = self.limits
-        low, high = limits.travel_min - limits.margin, limits.travel_max + limits.margin
-        if not saturated and low <= carriage <= high and math.isfinite(force) and (
-                motor != motor or low <= motor <= high):
-            # the common sample, answered without building the texts below (NaN and infinity
-            # fail the comparisons and take the full test)
-            self._saturated_since = None
-            return ""
+        low, high = self._allowed()
+        if not _sound(carriage, motor, force, low, high):
+            return self._divergence(carriage, motor, force)
+        self._saturated_since = _saturated_since(time, saturated, self._saturated_since)
+        if saturated and _too_long(time, self._saturated_since, limits.saturation_timeout):
+            return (f"command saturated at {force:g} N for {time - self._saturated_since:g} s "
+                    f"(> saturation_timeout {limits.saturation_timeout:g} s): command set to 0 N")
+        return ""
+
+    def first_divergence(self, time: np.ndarray, carriage: np.ndarray, motor: np.ndarray,
+                         force: np.ndarray, saturated: np.ndarray) -> int:
+        """:meth:`check` for a block of samples (contiguous arrays, in order) without changing
+        the monitor: the index of the first it would fault, their count if none."""
+        return scan_divergence(time, carriage, motor, force, saturated, self._saturated_since,
+                               *self._allowed(), self.limits.saturation_timeout)[0]
+
+    def passed(self, time: np.ndarray, carriage: np.ndarray, motor: np.ndarray,
+               force: np.ndarray, saturated: np.ndarray) -> None:
+        """:meth:`check` for a block of samples at none of which it faults (see
+        :meth:`first_divergence`)."""
+        self._saturated_since = scan_divergence(
+            time, carriage, motor, force, saturated, self._saturated_since, *self._allowed(),
+            self.limits.saturation_timeout)[1]
+
+    def _allowed(self) -> tuple[float, float]:
+        """The lowest and highest reading allowed (m): the travel widened by the margin."""
+        limits = self.limits
+        return limits.travel_min - limits.margin, limits.travel_max + limits.margin
+
+    def _divergence(self, carriage: float, motor: float, force: float) -> str:
+        """The text of a sample that is not :func:`sound`."""
+        limits = self.limits
         readings = [("carriage reading", carriage)]
         if not math.isnan(motor):
             readings.append(("motor reading", motor))
         for name, value in readings + [("command", force)]:
             if not math.isfinite(value):
                 return f"non-finite {name} ({value!r}): command set to 0 N"
-        low, high = limits.travel_min - limits.margin, limits.travel_max + limits.margin
-        for name, value in readings:
-            if not low <= value <= high:
-                return (f"{name} {value!r} m outside the travel [{limits.travel_min:g}, "
-                        f"{limits.travel_max:g}] m by more than the margin {limits.margin:g} m: "
-                        "command set to 0 N")
-        if not saturated:
-            self._saturated_since = None
-            return ""
-        if self._saturated_since is None:
-            self._saturated_since = time
-        duration = time - self._saturated_since
-        if duration > limits.saturation_timeout:
-            return (f"command saturated at {force:g} N for {duration:g} s (> saturation_timeout "
-                    f"{limits.saturation_timeout:g} s): command set to 0 N")
-        return ""
+        low, high = self._allowed()
+        name, value = next((name, value) for name, value in readings if not low <= value <= high)
+        return (f"{name} {value!r} m outside the travel [{limits.travel_min:g}, "
+                f"{limits.travel_max:g}] m by more than the margin {limits.margin:g} m: "
+                "command set to 0 N")
+
+
+# The tests of a sample, written once: compiled into the block scan below, and run by Python
+# (``.py_func``: for a few comparisons a compiled call costs more) in DivergenceMonitor.check,
+# so no piece calls another (its ``py_func`` would call the compiled one).
+@kernel_piece
+def sound(carriage: float, motor: float, force: float, low: float, high: float) -> bool:
+    """Finite readings and command, the readings within ``[low, high]`` (m); ``motor`` NaN: no
+    reading (NaN and infinity fail the comparisons)."""
+    return (low <= carriage <= high and abs(force) < math.inf
+            and (motor != motor or low <= motor <= high))
+
+
+@kernel_piece
+def saturated_since(time: float, saturated: bool, since: float) -> float:
+    """At the output limit since (s; NaN: not) after a sample at ``time`` (s), ``since`` before."""
+    if not saturated:
+        return math.nan
+    return time if math.isnan(since) else since
+
+
+@kernel_piece
+def too_long(time: float, since: float, timeout: float) -> bool:
+    """At the output limit since ``since`` (s) for more than ``timeout`` (s) at ``time``."""
+    return time - since > timeout
+
+
+_sound, _saturated_since, _too_long = sound.py_func, saturated_since.py_func, too_long.py_func
+
+
+@entry_point
+def scan_divergence(time, carriage, motor, force, saturated, since, low, high, timeout):
+    """:meth:`DivergenceMonitor.check` for samples in order: how many come before the first it
+    faults, and the saturated-since (s, NaN) after them."""
+    for i in range(time.size):
+        if not sound(carriage[i], motor[i], force[i], low, high):
+            return i, since
+        after = saturated_since(time[i], saturated[i], since)
+        if saturated[i] and too_long(time[i], after, timeout):
+            return i, since
+        since = after
+    return time.size, since
 
 
 class GuardedController:

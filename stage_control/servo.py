@@ -30,6 +30,9 @@ from stage_control.closed_loop import (
     OUTPUT_SLOTS, X_INTEGRAL, controller_rows, controller_step, initial_controller_state)
 from stage_control.controllers import ControlOutput, ControllerEvent
 from stage_control.controllers.config import ControllerConfig
+from stage_control.goal import scan_band_watch, scan_goal
+from stage_control.safety import scan_divergence
+from stage_sim.compiled import entry_point
 
 #: columns of a record: the law's output first (``closed_loop.O_*``), then the sample (the
 #: layout of the servo/records topic)
@@ -133,6 +136,40 @@ def record_output(row, strategy: str) -> ControlOutput:
     return ControlOutput(row[R_FORCE], error, row[R_PROPORTIONAL], row[R_INTEGRAL],
                          row[R_DERIVATIVE], MODES[int(row[R_MODE])], saturated=row[R_SATURATED] != 0.0,
                          event=event, fault=fault)
+
+
+@entry_point
+def record_marks(times, saturated, faults, events, sample_time, decimation):
+    """Of records in order (their ``time``, ``saturated``, ``fault`` and ``event`` fields):
+    each one's sample index k (``time / sample_time`` rounded half to even, as ``round``) and
+    time k·Ts (s), whether it is saturated, the indices of those with a fault or an event, and of
+    those whose k is a multiple of ``decimation``."""
+    size = times.size
+    samples, sample_times = np.empty(size), np.empty(size)
+    at_limit = np.empty(size, np.bool_)
+    marked, published = np.empty(size, np.int64), np.empty(size, np.int64)
+    marks = publishes = 0
+    for i in range(size):
+        samples[i] = np.rint(times[i] / sample_time)
+        sample_times[i] = samples[i] * sample_time
+        at_limit[i] = saturated[i] != 0.0
+        if faults[i] != 0.0 or events[i] != 0.0:
+            marked[marks] = i
+            marks += 1
+        if samples[i] % decimation == 0.0:
+            published[publishes] = i
+            publishes += 1
+    return samples, sample_times, at_limit, marked[:marks], published[:publishes]
+
+
+def load_block_scans() -> None:
+    """Load the compiled scans of the records' block bookkeeping (:func:`record_marks`, the goal's,
+    the band watch's and the monitor's) from numba's cache now, not at the first block."""
+    values, flags = np.zeros(1), np.zeros(1, dtype=np.bool_)
+    record_marks(values, values, values, values, 1.0, 1)
+    scan_goal(values, values, math.nan, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    scan_band_watch(values, True, 0.0, 1.0)
+    scan_divergence(values, values, values, values, flags, math.nan, -1.0, 1.0, 1.0)
 
 
 #: the ring's counters, in :attr:`RecordRing.counters`

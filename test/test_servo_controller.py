@@ -10,10 +10,13 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings, strategies as st
 
 from stage_control import interface
 from stage_control.servo import (
-    R_CARRIAGE, R_FAULT, R_MOTOR, R_REFERENCE, R_SEQUENCE, R_TIME, RECORD_FIELDS)
+    R_CARRIAGE, R_DERIVATIVE, R_EVENT, R_EVENT_VALUES, R_FAULT, R_FORCE, R_INTEGRAL, R_MODE,
+    R_MOTOR, R_PROPORTIONAL, R_REFERENCE, R_REFERENCE_VELOCITY, R_SATURATED, R_SEQUENCE, R_TIME,
+    RECORD_FIELDS, ReferenceProgram)
 
 TS = 1.0e-4
 START_S = 3.0   # target time of the first record (s)
@@ -156,3 +159,182 @@ def test_a_divergence_in_the_records_trips_the_loop_and_a_loop_fault_ends_the_go
     reader(silent)
     assert node.faulted == "carriage encoder silent"
     assert [r["code"] for r in node.result_publisher][-1] == interface.FAULT
+
+
+# -- the block path of the records against the per-record path ---------------------------------
+BLOCK_TS = 1.0e-3   # 100 samples of SERVO_START_LEAD_S, so a script's moves start soon
+BAND = 2.0e-6
+#: a segment's carriage reading, relative to the target (m)
+LEVELS = {"in": 0.0, "edge": 0.9 * BAND, "low": -0.5 * BAND, "out": 1.5 * BAND, "under": -3 * BAND,
+          "far": 5.0e-5}
+#: what may go wrong at one record of a segment: a reading or the command the monitor faults,
+#: a fault record of a fault the loop reports (new) or of one already cleared (tail)
+TROUBLES = ("nan", "inf", "outside", "motor_outside", "command", "new", "tail")
+segments = st.tuples(
+    st.integers(1, 100), st.sampled_from(["in"] * 4 + ["edge", "low", "out", "under"] * 2 + ["far"]),
+    st.sampled_from(["same"] * 4 + ["none"]),   # the motor reading: the carriage's, or none
+    st.sampled_from([0] * 6 + [2, 4, 100]),    # its first records saturated
+    st.sampled_from([0] * 6 + [1, 2]),   # an event (reset, switch) ...
+    st.sampled_from([""] * 42 + list(TROUBLES)),   # ... or trouble ...
+    st.integers(0, 99),   # ... at this record of the segment (if it has as many)
+    st.sampled_from([0.0, 1.0, -40.0]))   # command (N)
+rows_steps = st.tuples(st.lists(segments, min_size=1, max_size=10),
+                       st.lists(st.integers(1, 150), min_size=1, max_size=5))   # block sizes
+moves = st.tuples(st.just("move"), st.sampled_from([1.0e-6, -2.0e-6, 2.0e-5]),
+                  st.sampled_from(["step", "fourth_order"]), st.sampled_from([0.0, 0.002, 0.01]),
+                  st.sampled_from([0.005, 0.03, 1.0]))
+actions = st.one_of(st.none(), st.just(("cancel",)), moves, moves, moves)
+scripts = st.fixed_dictionaries({
+    "decimation": st.sampled_from([1, 3, 10]), "feedback_period": st.sampled_from([0.001, 0.004, 0.05]),
+    "saturation_timeout": st.sampled_from([0.003, 0.05]),
+    "steps": st.lists(st.tuples(actions, rows_steps), min_size=1, max_size=6)})
+
+
+def _segment(length, level="in", saturated=0, event=0, trouble="", at=0, motor="same"):
+    """A segment as ``segments`` draws them, with a command of 1 N."""
+    return (length, level, motor, saturated, event, trouble, at, 1.0)
+
+
+class Recorded(list):
+    """A publisher that keeps what it is given (CDR bytes, or a std_msgs/String's text)."""
+
+    def publish(self, message):
+        self.append(getattr(message, "data", message))
+
+
+class TrippedLoop(Loop):
+    """A loop whose status reports the faults the node trips it with, as the servo loop does."""
+
+    def trip(self, reason):
+        super().trip(reason)
+        self.report = {"faults": self.report["faults"] + 1, "fault": reason}
+
+
+def _segment_rows(k: int, segment, target: float, program) -> np.ndarray:
+    length, level, motor, saturated, event, trouble, at, force = segment
+    rows = np.zeros((length, len(RECORD_FIELDS)))
+    samples = np.arange(k, k + length)
+    rows[:, R_SEQUENCE] = samples
+    rows[:, R_TIME] = samples * BLOCK_TS
+    rows[:, R_CARRIAGE] = target + LEVELS[level] + 1.0e-8 * np.sin(samples)
+    rows[:, R_MOTOR] = rows[:, R_CARRIAGE] if motor == "same" else np.nan
+    rows[:, R_REFERENCE] = [program.at(int(i))[0] for i in samples]
+    rows[:, R_REFERENCE_VELOCITY] = [program.at(int(i))[1] for i in samples]
+    rows[:, R_FORCE] = force
+    rows[:, R_PROPORTIONAL] = 0.5 * np.cos(samples)
+    rows[:, R_INTEGRAL] = 1.0e-3 * samples
+    rows[:, R_DERIVATIVE] = 0.25 * np.sin(samples)
+    rows[:, R_MODE] = 2.0
+    rows[:saturated, R_SATURATED] = 1.0
+    row = rows[min(at, length - 1)]
+    row[R_EVENT] = event
+    row[R_EVENT_VALUES:R_EVENT_VALUES + 4] = (0.1, 0.2, 0.3, 0.4)
+    if trouble in ("nan", "inf", "outside"):
+        row[R_CARRIAGE] = {"nan": np.nan, "inf": np.inf, "outside": 0.5}[trouble]
+    elif trouble == "motor_outside":
+        row[R_MOTOR] = -0.5
+    elif trouble == "command":
+        row[R_FORCE] = np.inf
+    elif trouble:
+        row[R_FAULT] = 1.0
+    return rows
+
+
+def _snapshot(node, loop, recorded) -> dict:
+    """Everything the records' bookkeeping leaves: messages, counters, goal and monitor state."""
+    goal, watch = node.goal, node._band_watch
+    return {name: repr(value) for name, value in {
+        **{topic: list(messages) for topic, messages in recorded.items()},
+        "last_sample": node.last_sample, "integral": node._servo_integral,
+        "samples_processed": node.samples_processed, "fault": node.faulted,
+        "fault_count": node.guarded.fault_count, "trips": loop.trips, "clears": len(loop.clears),
+        "servo_faults": node._servo_faults, "events": node._servo_events,
+        "next_feedback": node._next_feedback, "hold": node.hold_position,
+        "saturated_since": node.guarded.monitor._saturated_since,
+        "pending": node._pending_goal is not None,
+        "goal": None if goal is None else (
+            goal.goal_id, goal.times.tobytes(), goal.measured.tobytes(), goal.forces.tobytes(),
+            goal.phase, goal._in_band_since, goal.resets, goal.switches),
+        "band_watch": None if watch is None else (watch.goal_id, watch.inside, watch.exits)}.items()}
+
+
+def _run_script(script, one_by_one: bool) -> list[dict]:
+    """The script's records and requests through a fresh node; its snapshot after each step."""
+    import rclpy
+    from std_srvs.srv import Trigger
+    from stage_control.nodes import in_process
+    from stage_control.nodes.controller_node import ControllerNode
+    rclpy.init(args=["test", "--ros-args", "-p", "mode:=realtime", "-p", f"sample_time:={BLOCK_TS}",
+                     "-p", "use_sim_time:=false", "-p", "strategy:=reset_pid",
+                     "-p", f"feedback_period:={script['feedback_period']}",
+                     "-p", f"saturation_timeout:={script['saturation_timeout']}"])
+    loop = TrippedLoop()
+    port = in_process.ServoPort(lambda law, program: loop, script["decimation"])
+    in_process.offer_servo(port)
+    node = ControllerNode()
+    recorded = {}
+    for name in ("state", "command", "event", "feedback", "result", "goal"):
+        recorded[name] = Recorded()
+        setattr(node, f"{name}_publisher", recorded[name])
+    snapshots, k, target = [], round(START_S / BLOCK_TS), 0.0
+    try:
+        for action, (segments_, sizes) in [(None, ([_segment(5)], [5]))] \
+                + script["steps"]:
+            if action == ("cancel",):
+                response = node._on_cancel(Trigger.Request(), Trigger.Response())
+                snapshots.append({"cancel": repr((response.success, response.message))})
+            elif action is not None:
+                _, offset, reference, dwell, timeout = action
+                if node.faulted:   # cleared first, so that the move runs
+                    node._on_cancel(Trigger.Request(), Trigger.Response())
+                target = node.hold_position + offset
+                answer = _move(node, target, band=BAND, dwell=dwell, goal_timeout=timeout,
+                               reference=reference, velocity_limit=0.01, acceleration_limit=1.0,
+                               jerk_limit=1.0e3, snap_limit=1.0e6)
+                snapshots.append({"move": repr((answer.successful, answer.reason))})
+            blocks = []
+            for segment in segments_:
+                if segment[5] == "new":   # the loop's fault, in its status before its records
+                    loop.report = {"faults": loop.report["faults"] + 1, "fault": f"loop fault {k}"}
+                program = (loop.programs[-1] if loop.programs
+                           else ReferenceProgram.hold_at(node.hold_position))
+                blocks.append(_segment_rows(k, segment, target, program))
+                k += segment[0]
+            rows = np.concatenate(blocks)
+            cuts = np.cumsum(sizes * (len(rows) // sum(sizes) + 1))
+            for block in np.split(rows, cuts[cuts < len(rows)]):
+                node._on_servo_records(block, one_by_one)
+            snapshots.append(_snapshot(node, loop, recorded))
+    finally:
+        in_process.withdraw_servo(port)
+        node.destroy_node()
+        rclpy.shutdown()
+    return snapshots
+
+
+@settings(max_examples=40, deadline=None)
+@given(scripts)
+@example({"decimation": 3, "feedback_period": 0.05, "saturation_timeout": 0.003, "steps": [
+    (("move", 1.0e-6, "fourth_order", 0.01, 1.0),   # in, out, in again: in position after the dwell
+     ([_segment(150, "out"), _segment(8, "edge"), _segment(7, "under"), _segment(40, "low"),
+       _segment(5, "out")], [37, 100, 1])),   # ... and out of the band: the band watch
+    (("move", -2.0e-6, "step", 0.002, 0.03),   # saturated, an event, never in: TIMEOUT
+     ([_segment(103, "out", saturated=2), _segment(20, "far", event=1, at=5, motor="none"),
+       _segment(30, "far")], [64])),
+    (None, ([_segment(50, "edge"), _segment(10, "out")], [13, 2]))]})   # no goal, no band watch
+@example({"decimation": 10, "feedback_period": 0.001, "saturation_timeout": 0.003, "steps": [
+    (("move", 2.0e-5, "step", 0.0, 1.0),   # the loop's fault during the move
+     ([_segment(105, "out"), _segment(20, "out", trouble="new", at=7)], [50])),
+    (("cancel",), ([_segment(5, "in", trouble="tail"), _segment(20, "in", saturated=100)],
+                   [3, 40])),   # its tail, then saturated too long: the monitor's fault
+    (("move", 1.0e-6, "step", 0.002, 1.0),   # in position, then a reading outside the travel
+     ([_segment(130, "in"), _segment(20, "in", trouble="outside", at=9)], [9, 11]))]})
+def test_the_records_taken_as_blocks_leave_what_they_leave_one_by_one(script):
+    """Band entries and exits, dwell, timeouts, feedback, events, the monitor's faults (travel,
+    non-finite, saturated too long), the loop's fault records, a pending goal, decimated states,
+    block boundaries anywhere: the block path publishes and keeps what the per-record path does."""
+    expected = _run_script(script, one_by_one=True)
+    found = _run_script(script, one_by_one=False)
+    for step, (want, got) in enumerate(zip(expected, found)):
+        for name in want:
+            assert got[name] == want[name], f"step {step}: {name}"

@@ -44,18 +44,23 @@ integral term) and its reference as samples from a sample :data:`SERVO_START_LEA
 ahead; every record the loop drains comes back here and passes the same
 bookkeeping as a sample of the topic loop (:meth:`ControllerNode._account`:
 divergence monitor, goal, events, feedback, result), with ``command`` and
-``controller/state`` published for every ``decimation``-th sample only.  The
+``controller/state`` published for every ``decimation``-th sample only.  The runs of
+records at which nothing happens but the goal's sample are taken at once
+(:meth:`ControllerNode._servo_block`: the compiled scans of the goal's and the
+monitor's tests), with the same outcome.  The
 loop's own faults (silence, falling behind, a non-finite reading) come with its
 records; the monitor's go to the loop.  Identification experiments are refused
 there (their excitation is not in the compiled law).
 """
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import math
 import time as wall
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
@@ -83,9 +88,9 @@ from stage_control.nodes.stage_graph import StageWatch
 from stage_control.reference import MotionLimits, make_reference
 from stage_control.safety import GuardedController, SafetyLimits
 from stage_control.servo import (
-    R_CARRIAGE, R_EVENT, R_FAULT, R_FORCE, R_INTEGRAL,
-    R_MOTOR, R_REFERENCE, R_REFERENCE_VELOCITY, R_TIME, ReferenceProgram, ServoLaw,
-    record_output)
+    R_CARRIAGE, R_EVENT, R_FAULT, R_FORCE, R_INTEGRAL, R_MOTOR, R_REFERENCE,
+    R_REFERENCE_VELOCITY, R_SATURATED, R_TIME, ReferenceProgram, ServoLaw, load_block_scans,
+    record_marks, record_output)
 from stage_control.simulation import resolve_gains
 from stage_sim.presets import PRESETS, get_preset
 
@@ -576,6 +581,7 @@ class ControllerNode(StageNode):
 
     def _attach_servo(self, port) -> None:
         """The bridge's servo loop runs the law from now on, starting with this node's settings."""
+        load_block_scans()   # before the first block, which would wait for them
         self.servo = port.start(self._servo_law(), ReferenceProgram.hold_at(self.hold_position))
         self._servo_decimation = port.decimation
         self._servo_events = [0, 0]   # resets and switches in the records since the goal started
@@ -586,45 +592,115 @@ class ControllerNode(StageNode):
         """The compiled law of the prepared controller, from its integral term."""
         return ServoLaw(self.guarded.config, self.sample_time, self.controller.integral)
 
-    def _on_servo_records(self, rows) -> None:
+    def _on_servo_records(self, rows, one_by_one: bool = False) -> None:
         """The servo loop's records, oldest first: each the bookkeeping of one sample, as a
-        sample of :meth:`_control` (the law already ran in the loop)."""
+        sample of :meth:`_control` (the law already ran in the loop).  The records at which
+        nothing happens but the goal's sample (and the decimated state) are taken as a block
+        (:meth:`_servo_block`); each of the others by :meth:`_servo_record`, every one of them
+        if ``one_by_one`` (the same outcome, to compare with)."""
         strategy, fault_rows = self.guarded.config.strategy, rows[:, R_FAULT].any()
         # a fault the loop reported after the last one taken in is new; fault rows before it
         # are the tail of a fault move/cancel already cleared
         status = self.servo.status() if fault_rows else {}
         new_fault = status.get("faults", 0) > self._servo_faults
-        for row in rows.tolist():   # Python floats: a numpy scalar per field costs more
-            k = round(row[R_TIME] / self.sample_time)
-            time = k * self.sample_time
-            self.last_sample = k
-            self._servo_integral = row[R_INTEGRAL]
-            if self._pending_goal is not None and k >= self._servo_first:
-                # at the program's first sample, whenever the loop took it
-                self._activate_pending(self._servo_first * self.sample_time)
-            carriage, motor = row[R_CARRIAGE], row[R_MOTOR]
-            publish = k % self._servo_decimation == 0
-            if publish:
-                self._carriage_stamp = interface.seconds_to_stamp_fields(row[R_TIME])
-                self._publish_command(time, row[R_FORCE])
-            if self.faulted:
-                self._account_faulted(time, carriage, motor, publish)
-                continue
+        if one_by_one:
+            for row in rows.tolist():   # Python floats: a numpy scalar per field costs more
+                new_fault = self._servo_record(row, strategy, status, new_fault)
+            return
+        columns = rows.T.copy()   # each field's values in one contiguous array
+        block = (columns, *record_marks(columns[R_TIME], columns[R_SATURATED], columns[R_FAULT],
+                                        columns[R_EVENT], self.sample_time, self._servo_decimation))
+        first = 0
+        while first < len(rows):
+            first = self._servo_block(block, first)
+            if first < len(rows):
+                new_fault = self._servo_record(rows[first].tolist(), strategy, status, new_fault)
+                first += 1
+
+    def _servo_block(self, block, first: int) -> int:
+        """The records from ``first`` on at which nothing happens but the goal's sample and the
+        decimated ``command`` and ``controller/state``: their bookkeeping at once; returns the
+        index of the record after them.  ``block``: the records' fields (``columns[R_...]``) and
+        their :func:`~stage_control.servo.record_marks`."""
+        if self.faulted or self.experiment is not None:
+            return first
+        columns, samples, times, saturated, marked, published = block
+        stop = len(times)
+        after = bisect.bisect_left(marked, first)
+        if after < len(marked):
+            stop = marked[after]
+        if self._pending_goal is not None:   # its first sample
+            stop = min(stop, bisect.bisect_left(samples, self._servo_first, first))
+        if self.goal is not None:   # the next feedback
+            stop = min(stop, bisect.bisect_left(times, self._next_feedback, first))
+        if stop == first:
+            return first
+        span = slice(first, stop)
+        checked = (times[span], columns[R_CARRIAGE, span], columns[R_MOTOR, span],
+                   columns[R_FORCE, span], saturated[span])
+        count = self.guarded.monitor.first_divergence(*checked)
+        if self.goal is not None:
+            count = self.goal.extend(checked[0][:count], checked[1][:count], checked[3][:count],
+                                     *self._servo_events)
+        elif self._band_watch is not None:
+            count = self._band_watch.extend(checked[1][:count])
+        if not count:
+            return first
+        stop = first + count
+        self.guarded.monitor.passed(*(values[:count] for values in checked))
+        self.samples_processed += count
+        self.last_sample = int(samples[stop - 1])
+        self._servo_integral = float(columns[R_INTEGRAL, stop - 1])
+        strategy = self.guarded.config.strategy
+        for index in published[bisect.bisect_left(published, first):
+                               bisect.bisect_left(published, stop)]:
+            row = columns[:, index].tolist()
+            sample_time = float(times[index])
             output = record_output(row, strategy)
-            if output.fault and not new_fault:
-                continue   # 0 N of the fault cleared by move/cancel, before the loop took the clear
-            if output.fault:
-                output = dataclasses.replace(output, fault=status.get("fault") or output.fault)
-                self._servo_faults, new_fault = status["faults"], False
-            output = self.guarded.judge(Measurement(time, carriage, motor), output)
-            if output.fault and not row[R_FAULT]:   # the monitor's: the loop holds 0 N too
-                self.servo.trip(output.fault)
-                self._servo_faults += 1
-            kind = int(row[R_EVENT])
-            if kind:
-                self._servo_events[kind - 1] += 1
-            self._account(k, ReferenceSample(row[R_REFERENCE], row[R_REFERENCE_VELOCITY]),
-                          carriage, motor, output, *self._servo_events, publish=publish)
+            self._carriage_stamp = interface.seconds_to_stamp_fields(row[R_TIME])
+            self._publish_command(sample_time, output.force)
+            phase = self.goal.phase_at(sample_time, False) if self.goal is not None else "idle"
+            self._publish_state(sample_time, ReferenceSample(row[R_REFERENCE],
+                                                             row[R_REFERENCE_VELOCITY]),
+                                row[R_CARRIAGE], row[R_MOTOR], output, self._servo_events[0],
+                                phase)
+        return stop
+
+    def _servo_record(self, row: list, strategy: str, status: dict, new_fault: bool) -> bool:
+        """The bookkeeping of one record (a row of floats), as a sample of :meth:`_control`;
+        ``status`` the loop's (read if the block has fault rows), ``new_fault`` whether its
+        fault is still to be taken in; returns that for the next record."""
+        k = round(row[R_TIME] / self.sample_time)
+        time = k * self.sample_time
+        self.last_sample = k
+        self._servo_integral = row[R_INTEGRAL]
+        if self._pending_goal is not None and k >= self._servo_first:
+            # at the program's first sample, whenever the loop took it
+            self._activate_pending(self._servo_first * self.sample_time)
+        carriage, motor = row[R_CARRIAGE], row[R_MOTOR]
+        publish = k % self._servo_decimation == 0
+        if publish:
+            self._carriage_stamp = interface.seconds_to_stamp_fields(row[R_TIME])
+            self._publish_command(time, row[R_FORCE])
+        if self.faulted:
+            self._account_faulted(time, carriage, motor, publish)
+            return new_fault
+        output = record_output(row, strategy)
+        if output.fault and not new_fault:
+            return new_fault   # 0 N of the fault cleared by move/cancel, before the loop took the clear
+        if output.fault:
+            output = dataclasses.replace(output, fault=status.get("fault") or output.fault)
+            self._servo_faults, new_fault = status["faults"], False
+        output = self.guarded.judge(Measurement(time, carriage, motor), output)
+        if output.fault and not row[R_FAULT]:   # the monitor's: the loop holds 0 N too
+            self.servo.trip(output.fault)
+            self._servo_faults += 1
+        kind = int(row[R_EVENT])
+        if kind:
+            self._servo_events[kind - 1] += 1
+        self._account(k, ReferenceSample(row[R_REFERENCE], row[R_REFERENCE_VELOCITY]),
+                      carriage, motor, output, *self._servo_events, publish=publish)
+        return new_fault
 
     def _on_reading(self, joint: str, raw: bytes) -> None:
         if self.servo is not None:
@@ -854,8 +930,12 @@ class ControllerNode(StageNode):
         return (interface.seconds_to_stamp_fields(time) if self.mode == "lockstep"
                 else self._carriage_stamp)
 
-    def _publish_state(self, time, reference, carriage, motor, output, resets) -> None:
-        phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None else "idle")
+    def _publish_state(self, time, reference, carriage, motor, output, resets,
+                       phase: str | None = None) -> None:
+        """``controller/state`` of a sample; ``phase`` that of the node now unless given."""
+        if phase is None:
+            phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None
+                                                    else "idle")
         # entries in STATE_FIELDS order
         self.state_publisher.publish(self._state_writer.bytes((
             time, self.goal.goal_id if self.goal else 0, reference.position, reference.velocity,
