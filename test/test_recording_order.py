@@ -119,9 +119,11 @@ def _records_message(times):
     """A servo/records message of one record per target time in ``times`` (s)."""
     from std_msgs.msg import Float64MultiArray
     width, column = len(interface.SERVO_RECORD_FIELDS), interface.SERVO_RECORD_FIELDS.index("time")
+    sequence = interface.SERVO_RECORD_FIELDS.index("sequence")
     data = [0.0] * (width * len(times))
     for row, t in enumerate(times):
         data[row * width + column] = t
+        data[row * width + sequence] = round(t / fake_stage.SAMPLE_TIME)
     return Float64MultiArray(data=data)
 
 
@@ -143,3 +145,24 @@ def test_servo_records_go_to_the_goal_their_times_overlap(tmp_path):
     runs = analysis.load_runs([tmp_path / "bags"], true_state=False)
     from test_recorder import topic_count
     assert topic_count(Path(runs[0].bag), interface.SERVO_RECORDS) == 2
+
+
+def test_servo_records_missing_from_a_goals_bag_are_counted_by_their_sequences(tmp_path):
+    import yaml
+    from stage_control.bags.recording import LOST_KEY
+    messages = list(fake_stage.goal_messages(1, 50))
+    start = next(m for m in messages if m[0] == interface.GOAL)
+    first = round(json.loads(start[1].data)["start_time_s"] / fake_stage.SAMPLE_TIME)
+    samples = [list(range(first, first + 10)), list(range(first + 10, first + 20)),
+               # a message lost on the way (samples first+20..29), one with a hole inside it
+               [first + 30, first + 31, first + 35, first + 36]]
+    records = [(interface.SERVO_RECORDS, _records_message([k * fake_stage.SAMPLE_TIME for k in chunk]))
+               for chunk in samples]
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, messages[:1] + records + messages[1:])
+    recorder.close()
+    (bag,) = [p for p in (tmp_path / "bags").iterdir() if p.is_dir()]
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    lost = json.loads(info["custom_data"][LOST_KEY])
+    assert lost == {"count": 13, "gaps": [[first + 20, first + 29], [first + 32, first + 34]]}
+    assert recorder.lost_samples == 13

@@ -260,6 +260,12 @@ class SampleGaps:
             self.gaps[-1] = [self.gaps[-1][0], sample - 1]
         return True
 
+    def note_run(self, first: int, last: int) -> bool:
+        """Record that samples ``first`` to ``last`` were written; True when ``first`` closes a gap."""
+        closed = self.note(first)
+        self._last = max(self._last, last)
+        return closed
+
     def as_json(self) -> str:
         return json.dumps({"count": self.count, "gaps": self.gaps})
 
@@ -353,8 +359,7 @@ class SegmentedBag:
         before = self.lost.count
         ends = np.flatnonzero(np.diff(sequences) != 1)
         for first, last in zip(np.r_[0, ends + 1], np.r_[ends, len(sequences) - 1]):
-            self.lost.note(int(sequences[first]))
-            self.lost.note(int(sequences[last]))
+            self.lost.note_run(int(sequences[first]), int(sequences[last]))
         if self.lost.count > before:
             self.custom_data[LOST_KEY] = self.lost.as_json()
         return self.lost.count - before
