@@ -113,6 +113,15 @@ class ReferenceProgram:
                    np.array([s.velocity for s in samples]),
                    before=reference.sample((first - 1) * sample_time).position)
 
+    @property
+    def standing(self) -> bool:
+        """One position at rest whatever the sample (:meth:`hold_at`): no start to be late for."""
+        return self.positions.size == 1 and self.before == self.hold and self.velocities[0] == 0.0
+
+    def delayed_to(self, first: int) -> "ReferenceProgram":
+        """The same program from sample ``first`` on (one that reached the loop too late)."""
+        return ReferenceProgram(first, self.positions, self.velocities, self.before)
+
     def at(self, k: int) -> tuple[float, float]:
         """Reference position (m) and velocity (m/s) at sample ``k``."""
         index = k - self.first

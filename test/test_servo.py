@@ -118,6 +118,30 @@ def test_the_reference_program_is_the_reference_at_the_sample_times_then_holds()
     step = ReferenceProgram.sampled(StepReference(0.0, 1e-6, start_time=100 * sample_time), 100,
                                     sample_time)
     assert step.at(99) == (0.0, 0.0) and step.at(100) == (1e-6, 0.0)
+    assert ReferenceProgram.hold_at(2e-6).standing and not step.standing
+
+
+def test_a_program_that_reaches_the_loop_after_its_first_sample_starts_at_the_next_one():
+    # a move's reference must not jump into its middle when the owner's program came late
+    scenario = build_scenario(NANO_10K, "reset_pid")
+    target = EmulatedTarget("nano_stage", rate=10_000.0, session=9)
+    move = ReferenceProgram.sampled(FourthOrderReference(0.0, 1e-4, MotionLimits(), start_time=3e-4),
+                                    3, scenario.sample_time)
+
+    def prepare(k, loop):
+        if k == 8:   # five samples after the program's first
+            loop.take_program(move)
+        if k == 9:
+            loop.take_program(ReferenceProgram.hold_at(0.0))   # a standing program is never late
+            loop.take_program(move.delayed_to(20))
+    records, loop = _lockstep_servo(target, ReferenceProgram.hold_at(0.0),
+                                    ServoLaw(scenario.controller, scenario.sample_time), 30,
+                                    prepare=prepare)
+    references = records[:, R_REFERENCE]
+    assert np.all(references[:8] == 0.0)
+    assert references[8] == move.positions[0] and references[9] == move.before  # from its start
+    assert references[20] == move.positions[0] and references[21] == move.positions[1] > 0.0
+    assert loop.counts["programs_late"] == 1 and loop.counts["program_delay_samples"] == 5
     with pytest.raises(ValueError, match="finite"):
         ReferenceProgram(0, np.array([math.nan]), np.zeros(1))
 

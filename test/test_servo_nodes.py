@@ -187,6 +187,11 @@ def test_a_servo_move_that_held_its_rate_settles_as_the_lockstep_simulation(serv
         pytest.skip(f"{late} of {applied} commands of the move came after the target's next "
                     "sample: the host stalled past the emulator's answer timeout (load "
                     f"{os.getloadavg()[0]:.1f}), so the run is not the lockstep one")
+    delay = int(servo_move["diagnostics"].get("program_delay_samples", 0))
+    if int(servo_move["diagnostics"].get("programs_late", 0)):
+        pytest.skip(f"the move's reference reached the servo loop {delay} samples after its first "
+                    f"sample (load {os.getloadavg()[0]:.1f}): the loop started it then, so the "
+                    "goal's times count from a sample the stage did not move at")
     scenario = build_scenario(at_rate(get_preset("nano_stage"), 10_000.0), "reset_pid", alpha=1.0,
                               target=TARGET_M)
     # the goal's metrics are those of its own samples, up to its result

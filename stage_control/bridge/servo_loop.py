@@ -14,9 +14,11 @@ No ROS here.  Per datagram :meth:`ServoLoop.on_datagram` does only this:
    force ceiling) and goes back as the COMMAND echoing the sample's session and
    sequence; the row is committed.
 
-Whoever owns the loop (the executor side) swaps :attr:`ServoLoop.law` and
-:attr:`ServoLoop.program` whole (one attribute assignment each; the loop reads
-each once per sample) and drains the ring.  A fault holds the command at 0 N
+Whoever owns the loop (the executor side) swaps :attr:`ServoLoop.law` whole (one
+attribute assignment; the loop reads it once per sample), hands over a program with
+:meth:`ServoLoop.take_program` and drains the ring.  A program whose first sample the
+loop has already taken starts at the next one instead (``programs_late``, the delay in
+``program_delay_samples``): its reference never jumps into the middle of a move.  A fault holds the command at 0 N
 until :meth:`ServoLoop.clear`: the law's own refusal (a non-finite reading or
 command), :meth:`ServoLoop.trip` (a reason found by the owner: a divergence, a
 silent encoder), or the loop's own rate check: more than ``stale_samples``
@@ -66,7 +68,9 @@ class ServoLoop:
         self.stale_samples = stale_samples
         self.fault = ""
         self.behind = 0          # samples in a row that were already waiting when the loop came
-        self.counts = {"commands_sent": 0, "commands_clamped": 0, "send_errors": 0, "faults": 0}
+        self.counts = {"commands_sent": 0, "commands_clamped": 0, "send_errors": 0, "faults": 0,
+                       "programs_late": 0, "program_delay_samples": 0}
+        self.last_sample = -1    # k of the newest sample taken
         self._scratch = np.zeros(len(RECORD_FIELDS))   # the row of a record the full ring refused
         self._running = False
 
@@ -76,6 +80,15 @@ class ServoLoop:
         if not self.fault:
             self.fault = reason
             self.counts["faults"] += 1
+
+    def take_program(self, program: ReferenceProgram) -> None:
+        """The reference from the next sample on: ``program``, or, if the loop has taken its
+        first sample already, ``program`` from the next sample (counted, with the delay)."""
+        if program.first <= self.last_sample and not program.standing:
+            self.counts["programs_late"] += 1
+            self.counts["program_delay_samples"] = self.last_sample + 1 - program.first
+            program = program.delayed_to(self.last_sample + 1)
+        self.program = program
 
     def clear(self, law: ServoLaw) -> str:
         """End the fault with a fresh ``law`` (its state reset); returns the fault."""
@@ -150,6 +163,7 @@ class ServoLoop:
         else:
             motor = packet.motor_counts * self.motor_resolution
             carriage = packet.carriage_counts * self.carriage_resolution
+        self.last_sample = k
         reference, velocity = self.program.at(k)
         if self.fault:
             row[:OUTPUT_SLOTS] = 0.0

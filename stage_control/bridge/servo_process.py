@@ -194,7 +194,7 @@ def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, co
                 if kind == "law":
                     loop.law = value
                 elif kind == "program":
-                    loop.program = value
+                    loop.take_program(value)
                 elif kind == "trip":
                     loop.trip(value)
                 elif kind == "clear":
