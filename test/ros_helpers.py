@@ -136,6 +136,19 @@ class RosProbe:
         from stage_control.nodes.base import spin_until
         return spin_until(self.executor, predicate, timeout)
 
+    def call(self, client, request, timeout: float, attempts: int = 3):
+        """``client``'s answer to ``request`` (None if none in ``timeout`` s), asked again when an
+        answer does not come within its share of the time: a request sent just after the
+        service showed up can be answered before the server's reply writer has found this
+        client (rmw_fastrtps waits at most 100 ms for it), and that reply is lost (seen at
+        load 5, with no answer in 20 s)."""
+        for _ in range(attempts):
+            future = client.call_async(request)
+            if self.spin_until(future.done, timeout / attempts):
+                return future.result()
+            client.remove_pending_request(future)
+        return None
+
     def close(self) -> None:
         self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.context)

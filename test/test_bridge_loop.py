@@ -96,9 +96,12 @@ def test_a_bridged_move_that_held_its_rate_settles_as_the_lockstep_simulation(br
     result, before, after = bridged_move["result"], bridged_move["before"], bridged_move["after"]
     late = after["commands_late"] - before["commands_late"]
     applied = after["commands_applied"] - before["commands_applied"]
+    # a sample whose command never came (lost, or later than the emulator's answer timeout)
+    # was held one period longer: late as well
+    late += after.get("answer_timeouts", 0) - before.get("answer_timeouts", 0)
     if late:
         pytest.skip(f"{late} of {applied} commands of the move came after the target's next "
-                    "sample: the host stalled past the emulator's answer timeout (load "
+                    "sample or not at all: the host stalled past the emulator's answer timeout (load "
                     f"{os.getloadavg()[0]:.1f}), so the run is not the lockstep one")
     scenario = build_scenario(get_preset("nano_stage"), "reset_pid", alpha=1.0, target=TARGET_M)
     # the goal's metrics are those of its own samples, up to its result (the simulation of 5 s

@@ -26,9 +26,9 @@ def test_the_rough_preset_runs_on_the_plant_node_and_takes_a_roughness_override(
         names = [PREFIX + field for field in ("roughness_amplitude", "roughness_seed", "roughness_wavelength_min",
                                               "roughness_wavelength_max", "roughness_harmonics", "static_neg",
                                               "asperity_stiffness")]
-        future = client.call_async(GetParameters.Request(names=names))
-        assert probe.spin_until(future.done, 20.0)
-        values = [v.double_value for v in future.result().values]
+        answer = probe.call(client, GetParameters.Request(names=names), 30.0)
+        assert answer is not None, "no answer from plant/get_parameters"
+        values = [v.double_value for v in answer.values]
         # the override, and the preset's values for the rest (stage_sim/presets.py)
         law = get_preset("nano_stage_fig38").plant.friction[0]
         assert values == [law.roughness_amplitude, 5.0, law.roughness_wavelength_min,
