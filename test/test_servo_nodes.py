@@ -2,8 +2,8 @@
 and ``stage-bringup nano_stage_servo`` (bridge in ``loop: servo`` and the controller composed,
 the recorder beside them).  The setpoint service refuses as in the topic loop, a 1 um reset-PID
 move it accepts is run by the servo loop's process and SUCCEEDS, fed back from the drained
-records; the bag holds the record of every sample of the goal, or the loop counted the missing
-ones as lost; and the move is the lockstep simulation's (settling, resets, overshoot).  The
+records; the bag holds the record of every sample of the goal, or its metadata names the
+missing ones; and the move is the lockstep simulation's (settling, resets, overshoot).  The
 emulator's waiting for each command takes this machine's delays out of that comparison;
 whether the loop holds 10 kHz in real time is measured by ``bench/bridge.py --rate 10000``.
 """
@@ -74,7 +74,7 @@ def servo_move(tmp_path_factory):
             "before": before, "after": after, "diagnostics": values}
 
 
-#: the servo loop's fault when the machine stalled it for stale_samples (seen at load 5 on CI)
+#: the servo loop's fault when the machine stalled it for stale_samples (seen here at load 5)
 STALL = "servo loop behind"
 
 
