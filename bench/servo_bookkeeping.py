@@ -12,8 +12,9 @@ For each case and block size (10 and 100 records) the two paths of
 ``_on_servo_records`` (``one_by_one=True``: every record through the per-record
 code, as before the block path; the default: the block path) take turns on the
 same node for ``--rounds`` rounds, so that both see the same load.  Printed per
-case: the median and best wall time per record of each path, their ratio, and
-the load average (``os.getloadavg``) before and after.
+case: the CPU time (of the executor's thread) and the wall time per record of each
+path, their CPU ratio and the load average (``os.getloadavg``); the last line the
+ratios with the load averages before and after.
 """
 from __future__ import annotations
 

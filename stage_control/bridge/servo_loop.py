@@ -18,10 +18,10 @@ Whoever owns the loop (the executor side) swaps :attr:`ServoLoop.law` whole (one
 attribute assignment; the loop reads it once per sample), hands over a program with
 :meth:`ServoLoop.take_program` and drains the ring.  A program whose first sample the
 loop has already taken starts at the next one instead (``programs_late``, the delay in
-``program_delay_samples``): its reference never jumps into the middle of a move.  A fault holds the command at 0 N
-until :meth:`ServoLoop.clear`: the law's own refusal (a non-finite reading or
-command), :meth:`ServoLoop.trip` (a reason found by the owner: a divergence, a
-silent encoder), or the loop's own rate check: more than ``stale_samples``
+``program_delay_samples``): its reference never jumps into the middle of a move.  A fault
+holds the command at 0 N until :meth:`ServoLoop.clear`: the law's own refusal (a
+non-finite reading or command), :meth:`ServoLoop.trip` (a reason found by the owner: a
+divergence, a silent encoder), or the loop's own rate check: more than ``stale_samples``
 samples in a row already waiting in the socket when the loop came for them (it
 is not keeping up; the target's own lateness, which the gate counts as ``late``,
 is no part of it), or no sample for ``stale_samples`` periods.  A full ring
