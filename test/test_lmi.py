@@ -131,7 +131,8 @@ def _random_scaling(data, n):
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_verdict_is_invariant_to_state_scaling(data):
-    """x = D z with random signs and powers of ten: the same verdict and the sign of the margin.
+    """x = D z with random signs and powers of ten: the same verdict and the sign of the margin
+    (where it is not within the tolerance of 0).
 
     The margin's size is measured in the balanced coordinates and moves with them (by up to a few times).
     """
@@ -146,7 +147,10 @@ def test_verdict_is_invariant_to_state_scaling(data):
     reference = condition(system)
     scaled = condition(system.scaled(_random_scaling(data, system.n)))
     assert scaled.verdict == reference.verdict
-    assert np.sign(scaled.margin) == np.sign(reference.margin)
+    # a margin within the solver's tolerance of 0 has no sign to keep (the synthesis LMI's fails
+    # at zero frequency and can only approach 0: -5e-5 unscaled, +2.4e-10 scaled, seen once)
+    if min(abs(reference.margin), abs(scaled.margin)) > max(reference.tolerance, scaled.tolerance):
+        assert np.sign(scaled.margin) == np.sign(reference.margin)
 
 
 def test_cli_json_keys(capsys):
