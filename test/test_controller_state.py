@@ -393,11 +393,12 @@ def test_a_burst_of_parameter_requests_is_answered_and_counted(stage):
     from rcl_interfaces.srv import SetParameters
     from rclpy.qos import qos_profile_parameters
     probe, burst = stage["probe"], 300
-    counted = {}
+    counted, reports = {}, []   # the answered_* counters (absent before the first answer)
 
     def on_diagnostics(message):
         for status in message.status:
             if status.name == f"{NS}/{interface.CONTROLLER_NODE}":
+                reports.append(status)
                 counted.update({kv.key: int(kv.value) for kv in status.values
                                 if kv.key.startswith("answered_")})
 
@@ -406,7 +407,7 @@ def test_a_burst_of_parameter_requests_is_answered_and_counted(stage):
     client = probe.node.create_client(SetParameters, f"{NS}/controller/set_parameters",
                                       qos_profile=qos_profile_parameters)
     try:
-        assert probe.spin_until(lambda: client.service_is_ready() and counted, 30.0)
+        assert probe.spin_until(lambda: client.service_is_ready() and reports, 30.0)
         before = counted.get("answered_set_parameters", 0)
         value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=PRESET.dwell)
         request = SetParameters.Request(parameters=[Parameter(name="dwell", value=value)])
@@ -414,7 +415,8 @@ def test_a_burst_of_parameter_requests_is_answered_and_counted(stage):
         assert probe.spin_until(lambda: all(f.done() for f in futures), 60.0), \
             sum(f.done() for f in futures)
         assert all(f.result().results[0].successful for f in futures)
-        assert probe.spin_until(lambda: counted["answered_set_parameters"] >= before + burst, 10.0)
+        assert probe.spin_until(lambda: counted.get("answered_set_parameters", 0) >= before + burst,
+                                10.0)
         assert counted["answered_set_parameters"] == before + burst, (before, counted)
     finally:
         probe.node.destroy_client(client)
