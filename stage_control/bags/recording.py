@@ -345,24 +345,21 @@ class SegmentedBag:
         self.unwritten[1] = sample
         self.unwritten[2] += 1
 
-    def note_sample(self, sample: int) -> int:
-        """Record a ``true_state`` sample index written; returns the samples newly found lost."""
+    def note_run(self, first: int, last: int) -> int:
+        """Record samples ``first`` to ``last`` written (sample indices of ``true_state``, or
+        target sequences of servo records); returns the samples newly found missing before them."""
         before = self.lost.count
-        if self.lost.note(sample):
+        if self.lost.note_run(first, last):
             self.custom_data[LOST_KEY] = self.lost.as_json()
         return self.lost.count - before
 
     def note_records(self, sequences) -> int:
-        """Record servo records written (their samples' target sequences, in order); returns the
-        samples newly found missing between them (lost on the socket, by a full ring or on the
-        way here: the bag has no record of them)."""
-        before = self.lost.count
+        """:meth:`note_run` for each run of consecutive target sequences of servo records (in
+        order); a sample missing between them was lost on the socket, by a full ring or on the
+        way here: the bag has no record of it."""
         ends = np.flatnonzero(np.diff(sequences) != 1)
-        for first, last in zip(np.r_[0, ends + 1], np.r_[ends, len(sequences) - 1]):
-            self.lost.note_run(int(sequences[first]), int(sequences[last]))
-        if self.lost.count > before:
-            self.custom_data[LOST_KEY] = self.lost.as_json()
-        return self.lost.count - before
+        return sum(self.note_run(int(sequences[first]), int(sequences[last]))
+                   for first, last in zip(np.r_[0, ends + 1], np.r_[ends, len(sequences) - 1]))
 
     def segment_age(self, now: float) -> float:
         """Wall seconds since the open segment was started (0 when none is open)."""
@@ -656,20 +653,16 @@ class Recorder:
             return
         if self._sample_time_ns and self.topics[topic] == interface.TRUE_STATE:
             sample = round(stamp / self._sample_time_ns)
-            lost = bag.note_sample(sample)
-            if lost:
-                self.lost_samples += lost
-                self.last_gap = bag.lost.gaps[-1]
-                self.log(f"{lost} samples of true_state missing before sample {sample} "
-                         f"in {bag.path.name}")
+            lost, what = bag.note_run(sample, sample), "samples of true_state"
         elif self.topics[topic] == interface.SERVO_RECORDS:
             sequences = _record_sequences(raw)
-            lost = bag.note_records(sequences)
-            if lost:
-                self.lost_samples += lost
-                self.last_gap = bag.lost.gaps[-1]
-                self.log(f"{lost} servo records missing before sample {int(sequences[-1])} "
-                         f"in {bag.path.name}")
+            lost, what, sample = bag.note_records(sequences), "servo records", int(sequences[-1])
+        else:
+            return
+        if lost:
+            self.lost_samples += lost
+            self.last_gap = bag.lost.gaps[-1]
+            self.log(f"{lost} {what} missing before sample {sample} in {bag.path.name}")
 
     def _continuous_bag(self) -> SegmentedBag:
         if self._continuous is not None and self._continuous.broken and not self.write_error:
