@@ -9,9 +9,11 @@ import signal
 import socket
 import subprocess
 import threading
+from contextlib import contextmanager
 from pathlib import Path
+from types import SimpleNamespace
 
-from ros_helpers import bin_path, start, wait_until
+from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 
 
 def free_udp_port() -> int:
@@ -27,6 +29,34 @@ def config_on_port(folder: Path, name: str, port: int) -> Path:
     config = folder / f"{name}.yaml"
     config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}", resolve_config(name).read_text()))
     return config
+
+
+@contextmanager
+def bridged_stage(folder: Path, config_name: str, namespace: str, probe_name: str,
+                  emulator_args: tuple, commands_before: int):
+    """``stage-target-emulator *emulator_args`` and ``stage-bringup config_name`` (the shipped
+    config bound to a free port, in ``namespace``, recording into ``folder/bags``), a probe and
+    a StageClient on a fresh domain, yielded once the target has applied ``commands_before``
+    commands; then all stopped, the bring-up's ``(exit code, stdout, stderr)`` in ``.exit``."""
+    from stage_control.nodes.client import StageClient
+    port = free_udp_port()
+    config = config_on_port(folder, config_name, port)
+    domain = fresh_domain()
+    emulator = Emulator(domain, port, *emulator_args)
+    bringup = start([bin_path("stage-bringup"), str(config), "--namespace", namespace,
+                     "--record-dir", str(folder / "bags")], domain)
+    probe = RosProbe(domain, probe_name)
+    stage = SimpleNamespace(emulator=emulator, probe=probe, exit=None,
+                            client=StageClient(probe.node, namespace=namespace, executor=probe.executor))
+    try:
+        assert stage.client.wait_for_server(60.0), f"{config_name} did not come up"
+        assert emulator.wait_for(lambda r: r["commands_applied"] > commands_before, 30.0), \
+            emulator.lines[-1:]
+        yield stage
+    finally:
+        probe.close()
+        stage.exit = stop(bringup, timeout=30.0)
+        emulator.stop()
 
 
 class Emulator:

@@ -20,8 +20,8 @@ import os
 
 import pytest
 
-from bridge_helpers import Emulator, config_on_port, free_udp_port
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from bridge_helpers import bridged_stage
+from ros_helpers import wait_until
 from stage_control import interface
 from test_realtime_scheduling import fifo_allowed
 
@@ -35,20 +35,11 @@ def bridged_move(tmp_path_factory):
     """One move through the shipped setup: its result, the bag folder and the emulator's report."""
     if not fifo_allowed(45):
         pytest.skip("SCHED_FIFO is refused here: a 1 kHz loop cannot be held on this machine")
-    from stage_control.nodes.client import StageClient
     folder = tmp_path_factory.mktemp("bridge_loop")
-    port = free_udp_port()
-    config = config_on_port(folder, "nano_stage_bridge", port)
-    domain = fresh_domain()
-    emulator = Emulator(domain, port, "--lockstep", "--realtime-priority", "45",
-                        "--watchdog-periods", "200")
-    stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,
-                   "--record-dir", str(folder / "bags")], domain)
-    probe = RosProbe(domain, "bridge_loop_probe")
-    client = StageClient(probe.node, namespace=NS, executor=probe.executor)
-    try:
-        assert client.wait_for_server(60.0), "the bridged stage did not come up"
-        assert emulator.wait_for(lambda r: r["commands_applied"] > 100, 30.0), emulator.lines[-1:]
+    with bridged_stage(folder, "nano_stage_bridge", NS, "bridge_loop_probe",
+                       ("--lockstep", "--realtime-priority", "45", "--watchdog-periods", "200"),
+                       100) as stage:
+        client, emulator = stage.client, stage.emulator
         before = emulator.latest()
         answer = client.request_move(TARGET_M, timeout=30.0)
         assert answer.accepted, answer.reason
@@ -56,26 +47,15 @@ def bridged_move(tmp_path_factory):
         after = emulator.latest()
         if result is not None:   # the recorder, a process of its own, may be behind: wait for it
             wait_until(lambda: _results_recorded(folder / "bags") >= 1, 30.0)
-    finally:
-        probe.close()
-        code, _, err = stop(stage, timeout=30.0)
-        emulator.stop()
+    code, _, err = stage.exit
     assert code == 0, err
     return {"result": result, "bags": folder / "bags", "before": before, "after": after}
 
 
 def _results_recorded(bags) -> int:
     """move/result messages in the closed segments of the bags under ``bags``."""
-    from ruamel.yaml import YAML
-    count = 0
-    for metadata in bags.glob("*/metadata.yaml"):
-        try:
-            info = YAML(typ="safe").load(metadata.read_text())["rosbag2_bagfile_information"]
-        except (OSError, KeyError, TypeError, ValueError):   # being written right now
-            continue
-        count += sum(t["message_count"] for t in info["topics_with_message_count"]
-                     if t["topic_metadata"]["name"].endswith(interface.RESULT))
-    return count
+    from test_recorder import topic_count
+    return sum(topic_count(bag, interface.RESULT) for bag in bags.glob("*") if bag.is_dir())
 
 
 def test_a_bridged_move_settles_and_its_bag_holds_the_goal(bridged_move):

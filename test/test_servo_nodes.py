@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge_helpers import Emulator, config_on_port, free_udp_port
-from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
+from bridge_helpers import bridged_stage
+from ros_helpers import wait_until
 from stage_control import interface
 from test_realtime_scheduling import fifo_allowed
 
@@ -35,24 +35,15 @@ def servo_move(tmp_path_factory):
     if not fifo_allowed(50):
         pytest.skip("SCHED_FIFO is refused here: a 10 kHz loop cannot be held on this machine")
     from diagnostic_msgs.msg import DiagnosticArray
-    from stage_control.nodes.client import StageClient
     folder = tmp_path_factory.mktemp("servo_nodes")
-    port = free_udp_port()
-    config = config_on_port(folder, "nano_stage_servo", port)
-    domain = fresh_domain()
-    emulator = Emulator(domain, port, "--rate", "10000", "--lockstep", "--realtime-priority", "45",
-                        "--watchdog-periods", "2000")
-    stage = start([bin_path("stage-bringup"), str(config), "--namespace", NS,
-                   "--record-dir", str(folder / "bags")], domain)
-    probe = RosProbe(domain, "servo_nodes_probe")
-    diagnostics = []
-    probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
-        diagnostics.append({kv.key: kv.value for kv in status.values})
-        for status in message.status if status.name == BRIDGE], 10)
-    client = StageClient(probe.node, namespace=NS, executor=probe.executor)
-    try:
-        assert client.wait_for_server(60.0), "the servo stage did not come up"
-        assert emulator.wait_for(lambda r: r["commands_applied"] > 1000, 30.0), emulator.lines[-1:]
+    with bridged_stage(folder, "nano_stage_servo", NS, "servo_nodes_probe",
+                       ("--rate", "10000", "--lockstep", "--realtime-priority", "45",
+                        "--watchdog-periods", "2000"), 1000) as stage:
+        probe, client, emulator = stage.probe, stage.client, stage.emulator
+        diagnostics = []
+        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
+            diagnostics.append({kv.key: kv.value for kv in status.values})
+            for status in message.status if status.name == BRIDGE], 10)
         refused = _after_stalls(client, lambda: [
             client.request_move(1.0, timeout=30.0),
             client.request_move(TARGET_M, timeout=30.0, experiment="force_ramp")], list)
@@ -65,10 +56,7 @@ def servo_move(tmp_path_factory):
         moment = len(diagnostics)
         assert probe.spin_until(lambda: len(diagnostics) > moment, 10.0), "no bridge diagnostics"
         values = diagnostics[-1]
-    finally:
-        probe.close()
-        code, _, err = stop(stage, timeout=30.0)
-        emulator.stop()
+    code, _, err = stage.exit
     assert code == 0, err
     return {"refused": refused, "goal_id": answer.goal_id, "result": result, "bags": folder / "bags",
             "before": before, "after": after, "diagnostics": values}
