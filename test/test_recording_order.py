@@ -153,8 +153,9 @@ def test_servo_records_missing_from_a_goals_bag_are_counted_by_their_sequences(t
     messages = list(fake_stage.goal_messages(1, 50))
     start = next(m for m in messages if m[0] == interface.GOAL)
     first = round(json.loads(start[1].data)["start_time_s"] / fake_stage.SAMPLE_TIME)
-    samples = [list(range(first, first + 10)), list(range(first + 10, first + 20)),
-               # a message lost on the way (samples first+20..29), one with a hole inside it
+    # the goal's first three samples lost, a message lost on the way (samples first+20..29),
+    # one with a hole inside it
+    samples = [list(range(first + 3, first + 10)), list(range(first + 10, first + 20)),
                [first + 30, first + 31, first + 35, first + 36]]
     records = [(interface.SERVO_RECORDS, _records_message([k * fake_stage.SAMPLE_TIME for k in chunk]))
                for chunk in samples]
@@ -164,5 +165,6 @@ def test_servo_records_missing_from_a_goals_bag_are_counted_by_their_sequences(t
     (bag,) = [p for p in (tmp_path / "bags").iterdir() if p.is_dir()]
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     lost = json.loads(info["custom_data"][LOST_KEY])
-    assert lost == {"count": 13, "gaps": [[first + 20, first + 29], [first + 32, first + 34]]}
-    assert recorder.lost_samples == 13
+    assert lost == {"count": 16, "gaps": [[first, first + 2], [first + 20, first + 29],
+                                          [first + 32, first + 34]]}
+    assert recorder.lost_samples == 16

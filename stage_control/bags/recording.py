@@ -715,8 +715,13 @@ class Recorder:
         bag = self._new_bag(bag_name(time.time(), goal_id, strategy))
         bag.custom_data[GOALS_KEY] = json.dumps([goal])
         entry = _GoalBag(bag, goal_id, start_ns, last_write=time.monotonic())
+        sample_time = goal.get("sample_time_s")
         if self._sample_time_ns:   # samples of the goal that never arrive count as lost, its first too
             bag.lost.expect_from(round(start_ns / self._sample_time_ns))
+        elif (isinstance(sample_time, (int, float)) and not isinstance(sample_time, bool)
+              and math.isfinite(sample_time) and sample_time > 0.0):
+            # the servo loop's records: their sequences are k (target_time = k Ts), its first too
+            bag.lost.expect_from(round(start_ns / (sample_time * 1e9)))
         self._goals.append(entry)
         self._update_run_config()
         config_topic = self._by_role[interface.RUN_CONFIG]
