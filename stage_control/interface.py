@@ -128,8 +128,9 @@ def stream_qos():
 
 
 def records_qos():
-    """QoS of SERVO_RECORDS: as :func:`stream_qos`, but 1000 deep (10 s of drains), so that a
-    recorder held up for seconds still gets every record (each message holds ~100 samples)."""
+    """QoS of SERVO_RECORDS: as :func:`stream_qos`, but 1000 deep (40 s at 10 kHz: a message
+    holds up to 400 samples, or 0.04 s of them), so that a recorder held up for seconds still
+    gets every record."""
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     return QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from rclpy.serialization import serialize_message
@@ -9,7 +10,8 @@ from rclpy.serialization import serialize_message
 import fake_stage
 from stage_control import interface
 from stage_control.bags import analysis, cdr
-from stage_control.bags.recording import RECORDED_TOPICS, Recorder, RecorderConfig
+from stage_control.bags.recording import (MISSING_TAIL_S, RECORDED_TOPICS, RESULT_TAIL_S, Recorder,
+                                          RecorderConfig)
 
 
 def _recorder(folder):
@@ -157,14 +159,54 @@ def test_servo_records_missing_from_a_goals_bag_are_counted_by_their_sequences(t
     # one with a hole inside it
     samples = [list(range(first + 3, first + 10)), list(range(first + 10, first + 20)),
                [first + 30, first + 31, first + 35, first + 36]]
+    # and the last 13 (first+37..49, up to the result's end) never come
     records = [(interface.SERVO_RECORDS, _records_message([k * fake_stage.SAMPLE_TIME for k in chunk]))
                for chunk in samples]
     recorder = _recorder(tmp_path / "bags")
-    _feed(recorder, messages[:1] + records + messages[1:])
-    recorder.close()
+    _feed(recorder, [_servo_bridge_config()] + messages[:1] + records + messages[1:])
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert len(recorder._goals) == 1, "closed while its last records may still come"
+    recorder.tick(time.monotonic() + MISSING_TAIL_S + 0.1)
+    assert not recorder._goals, "still open long after its result"
     (bag,) = [p for p in (tmp_path / "bags").iterdir() if p.is_dir()]
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     lost = json.loads(info["custom_data"][LOST_KEY])
-    assert lost == {"count": 16, "gaps": [[first, first + 2], [first + 20, first + 29],
-                                          [first + 32, first + 34]]}
-    assert recorder.lost_samples == 16
+    assert lost == {"count": 29, "gaps": [[first, first + 2], [first + 20, first + 29],
+                                          [first + 32, first + 34], [first + 37, first + 49]]}
+    assert recorder.lost_samples == 29 and recorder.last_gap == [first + 37, first + 49]
+
+
+def test_a_servo_goals_bag_waits_for_its_last_records_and_closes_when_they_come(tmp_path):
+    """The result may overtake the goal's last records (a lost fragment of a large reliable
+    message is repaired later): the bag stays open for them, and closes once they came."""
+    messages = list(fake_stage.goal_messages(1, 50))
+    first = round(json.loads(messages[0][1].data)["start_time_s"] / fake_stage.SAMPLE_TIME)
+    early, late = ([(interface.SERVO_RECORDS, _records_message(
+        [k * fake_stage.SAMPLE_TIME for k in range(first + low, first + high)]))]
+        for low, high in ((0, 30), (30, 50)))
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, [_servo_bridge_config()] + messages + early)
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert len(recorder._goals) == 1
+    _feed(recorder, late)
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert not recorder._goals and recorder.lost_samples == 0
+    from test_recorder import topic_count
+    (bag,) = [p for p in (tmp_path / "bags").iterdir() if p.is_dir()]
+    assert topic_count(bag, interface.SERVO_RECORDS) == 2
+
+
+def test_without_a_servo_bridge_a_goals_bag_counts_no_records(tmp_path):
+    """A topic-loop goal (no servo loop records every sample): nothing is awaited or counted."""
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, list(fake_stage.goal_messages(1, 50)))
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert not recorder._goals and recorder.lost_samples == 0
+
+
+def _servo_bridge_config():
+    """The latched run_config of a bridge whose servo loop runs."""
+    from std_msgs.msg import String
+    return (interface.RUN_CONFIG, String(data=interface.encode_json(
+        {"node": "/stage/hardware_bridge", "parameters": {"loop": "servo"},
+         "bridge": {"loop": "servo", "decimation": 10}})))

@@ -156,11 +156,14 @@ def test_the_bag_holds_every_sample_of_the_goal_or_names_the_missing_ones(servo_
     # full ring ('records_dropped') or lost on the way to the recorder: the bag's metadata names
     # each of them, never silent
     gaps = _lost_samples(folders[0]).get("gaps", [])
-    assert all(any(low <= k <= high for low, high in gaps) for k in missing), (missing[:10], gaps[:10])
+    unnamed = [k for k in missing if not any(low <= k <= high for low, high in gaps)]
+    assert not unnamed, (f"{len(unnamed)} of {len(missing)} missing samples unnamed, from "
+                         f"{unnamed[:1]} to {unnamed[-1:]} (goal {first}..{first + span - 1})",
+                         gaps[:10])
     print(f"goal: {len(sequences)} of {span} samples in the bag; bridge lost {values['lost']}, "
           f"records dropped {values['records_dropped']}, late {values['late']}, ring high water "
           f"{values['ring_high_water']} of {values['ring_capacity']} (load "
-          f"{os.getloadavg()[0]:.1f})")
+          f"{os.getloadavg()[0]:.1f}); {len(gaps)} gaps named")
 
 
 def test_a_servo_move_that_held_its_rate_settles_as_the_lockstep_simulation(servo_move):

@@ -105,6 +105,9 @@ MAX_GAPS_LISTED = 100
 RESULT_GRACE_S = 2.0
 #: a finished goal's bag is closed after this long (wall s) without messages still in flight
 RESULT_TAIL_S = 0.5
+#: ... or, while it lacks samples up to the result's end, this long (longer than a reliable
+#: writer's repair of a lost fragment); the samples still missing then are named in its metadata
+MISSING_TAIL_S = 5.0
 #: results kept for goals whose goal message has not arrived yet
 MAX_EARLY_RESULTS = 100
 #: recent messages kept for the bag of a goal whose goal message arrives after them
@@ -248,6 +251,19 @@ class SampleGaps:
         if self._last is None:
             self._last = sample - 1
 
+    def has(self, sample: int) -> bool:
+        """Whether the samples up to ``sample`` have been written or counted missing."""
+        return self._last is not None and self._last >= sample
+
+    def expect_until(self, sample: int) -> bool:
+        """The bag's last sample should be ``sample`` (a goal's end): the ones after the newest
+        written up to it are a gap (they never came); True when there were any."""
+        if self._last is None or self._last >= sample:
+            return False
+        self.note(sample + 1)          # as if sample + 1 came: the ones before it are the gap
+        self._last = sample
+        return True
+
     def note(self, sample: int) -> bool:
         """Record that sample ``sample`` was written; True when it closes a new gap."""
         last, self._last = self._last, sample if self._last is None else max(self._last, sample)
@@ -353,6 +369,13 @@ class SegmentedBag:
             self.custom_data[LOST_KEY] = self.lost.as_json()
         return self.lost.count - before
 
+    def note_end(self, sample: int) -> int:
+        """The goal ended at ``sample``: returns the samples missing after the newest written."""
+        before = self.lost.count
+        if self.lost.expect_until(sample):
+            self.custom_data[LOST_KEY] = self.lost.as_json()
+        return self.lost.count - before
+
     def note_records(self, sequences) -> int:
         """:meth:`note_run` for each run of consecutive target sequences of servo records (in
         order); a sample missing between them was lost on the socket, by a full ring or on the
@@ -448,6 +471,14 @@ class _GoalBag:
     done: bool = False                   # result written
     superseded: bool = False             # a newer goal exists
     last_write: float = 0.0              # wall time (time.monotonic) of the last message
+    sample_time_ns: int | None = None    # Ts of the samples its bag counts (None: it counts none)
+    last_sample: int | None = None       # the result's end sample, when its bag counts samples
+    newer_start_ns: int = 2**63 - 1      # stage time of the start of the first newer goal
+
+    def lacks_tail(self) -> bool:
+        """Whether samples up to the result's end are neither written nor counted missing yet."""
+        return (self.last_sample is not None and not self.bag.broken
+                and not self.bag.lost.has(self.last_sample))
 
     @property
     def key(self) -> tuple[int, int]:
@@ -506,6 +537,7 @@ class Recorder:
         self._goal_markers: list[dict] = []
         self._preroll: deque = deque(maxlen=PREROLL)
         self._sample_time_ns: int | None = None   # lockstep plant's Ts; None: no gap accounting
+        self._servo_nodes: set[str] = set()       # bridges whose servo loop records every sample
         self.lost_samples = 0
         self.last_gap: list[int] | None = None
         self.write_error = ""        # why the recorder cannot write now (empty: it can)
@@ -554,8 +586,10 @@ class Recorder:
         """Periodic housekeeping (wall time ``now`` from ``time.monotonic``): rotate, expire."""
         for entry in list(self._goals):
             quiet = now - entry.last_write
-            if (entry.done and quiet >= RESULT_TAIL_S) or (
-                    entry.superseded and quiet >= RESULT_GRACE_S):
+            if entry.done:     # a late fragment of a large message may still be repaired
+                if quiet >= (MISSING_TAIL_S if entry.lacks_tail() else RESULT_TAIL_S):
+                    self._close_goal(entry)
+            elif entry.superseded and quiet >= RESULT_GRACE_S:
                 self._close_goal(entry)
         for bag in self._all_bags():
             if bag.segment_age(now) >= self.config.segment_s:
@@ -685,6 +719,11 @@ class Recorder:
         self._run_configs[node] = (bytes(raw), payload)
         self._update_run_config()
         parameters = payload.get("parameters")
+        bridge = payload.get("bridge")
+        if isinstance(bridge, dict) and bridge.get("loop") == "servo":
+            self._servo_nodes.add(node)        # its goals' records carry their sample sequence
+        else:
+            self._servo_nodes.discard(node)
         if isinstance(parameters, dict) and "sample_time" in parameters and \
                 parameters.get("mode") in ("lockstep", "realtime"):   # the plant's configuration
             sample_time = parameters["sample_time"]
@@ -710,6 +749,7 @@ class Recorder:
             return                      # a latched goal delivered again, or already finished
         for entry in self._goals:
             entry.superseded = True
+            entry.newer_start_ns = min(entry.newer_start_ns, start_ns)
             if entry.end_ns is None or entry.end_ns > start_ns:
                 entry.end_ns = start_ns
         bag = self._new_bag(bag_name(time.time(), goal_id, strategy))
@@ -717,11 +757,14 @@ class Recorder:
         entry = _GoalBag(bag, goal_id, start_ns, last_write=time.monotonic())
         sample_time = goal.get("sample_time_s")
         if self._sample_time_ns:   # samples of the goal that never arrive count as lost, its first too
-            bag.lost.expect_from(round(start_ns / self._sample_time_ns))
-        elif (isinstance(sample_time, (int, float)) and not isinstance(sample_time, bool)
-              and math.isfinite(sample_time) and sample_time > 0.0):
+            entry.sample_time_ns = self._sample_time_ns
+        elif (self._servo_nodes and isinstance(sample_time, (int, float))
+              and not isinstance(sample_time, bool) and math.isfinite(sample_time)
+              and sample_time > 0.0):
             # the servo loop's records: their sequences are k (target_time = k Ts), its first too
-            bag.lost.expect_from(round(start_ns / (sample_time * 1e9)))
+            entry.sample_time_ns = round(sample_time * 1e9)
+        if entry.sample_time_ns:
+            bag.lost.expect_from(round(start_ns / entry.sample_time_ns))
         self._goals.append(entry)
         self._update_run_config()
         config_topic = self._by_role[interface.RUN_CONFIG]
@@ -763,12 +806,21 @@ class Recorder:
             self._write(entry, topic, stamp, raw)
             if end_ns is not None:
                 entry.end_ns = min(end_ns, entry.end_ns or 2**63 - 1)
+                if entry.sample_time_ns:     # a newer goal's samples are in the newer bag
+                    entry.last_sample = min(round(end_ns / entry.sample_time_ns),
+                                            -(-entry.newer_start_ns // entry.sample_time_ns) - 1)
             entry.done = True
         self._finished.add(key)
 
     def _close_goal(self, entry: _GoalBag) -> None:
         self._goals.remove(entry)
         self._finished.add(entry.key)
+        if entry.lacks_tail():     # the goal's last samples never came
+            lost = entry.bag.note_end(entry.last_sample)
+            self.lost_samples += lost
+            self.last_gap = entry.bag.lost.gaps[-1]
+            self.log(f"{lost} samples missing at the end of {entry.bag.path.name} "
+                     f"(up to sample {entry.last_sample})")
         self._finish(entry.bag)
 
     def _finish(self, bag: SegmentedBag) -> None:

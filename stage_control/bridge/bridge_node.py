@@ -60,8 +60,11 @@ LOOPS = ("topics", "servo")
 SERVO_DRAIN_PERIOD_S = 0.01
 #: ... from a ring that holds this long of samples (s of stage time)
 SERVO_RING_S = 10.0
-#: ... and published at most this many to a message (38 kB: below the 64 kB of one datagram)
-SERVO_RECORDS_PER_MESSAGE = 250
+#: ... and published this many to a message (61 kB: below the 64 kB of one datagram) ...
+SERVO_RECORDS_PER_MESSAGE = 400
+#: ... or, when fewer are waiting, what came in this long (wall s): a recorder's cost is per
+#: message, and the records QoS keeps its last 1000 messages (40 s at 10 kHz)
+SERVO_RECORDS_PERIOD_S = 0.04
 
 
 class HardwareBridge(StageNode):
@@ -201,6 +204,8 @@ class HardwareBridge(StageNode):
         self.records_publisher = self.create_publisher(Float64MultiArray, interface.SERVO_RECORDS,
                                                        interface.records_qos())
         self._records = Float64MultiArray()
+        self._unpublished: list[np.ndarray] = []     # drained records not on servo/records yet
+        self._records_published_at = time.monotonic()
         self._records.layout.dim = [MultiArrayDimension(label="record"), MultiArrayDimension(
             label=",".join(RECORD_FIELDS), size=len(RECORD_FIELDS), stride=len(RECORD_FIELDS))]
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),
@@ -234,23 +239,18 @@ class HardwareBridge(StageNode):
         return servo
 
     def _drain_servo(self) -> None:
-        """The loop's records: all on servo/records, then to the controller, then the decimated
-        readings on the encoder topics."""
+        """The loop's records: all on servo/records (a few drains to a message), to the
+        controller, and the decimated readings on the encoder topics."""
         if self.servo is None:
             return
         # at most two periods' worth a call: a backlog waits in the ring (and, when that is full,
         # is counted as dropped) instead of holding the executor from the services for seconds
         rows = self.servo.drain(round(2.0 * SERVO_DRAIN_PERIOD_S / self._settings.sample_time))
+        if len(rows):
+            self._unpublished.append(rows)
+        self._publish_records(flush=False)
         if not len(rows):
             return
-        # published before the controller's results of these samples, so that a recorder that
-        # closes a goal's bag after its result has the goal's last records already
-        for first in range(0, len(rows), SERVO_RECORDS_PER_MESSAGE):
-            part = rows[first:first + SERVO_RECORDS_PER_MESSAGE]
-            self._records.layout.dim[0].size = len(part)
-            self._records.layout.dim[0].stride = part.size
-            self._records.data = part.ravel().tolist()
-            self.records_publisher.publish(self._records)
         for reader in self.port.readers:
             reader(rows)
         samples = np.rint(rows[:, R_TIME] / self._settings.sample_time).astype(np.int64)
@@ -260,6 +260,27 @@ class HardwareBridge(StageNode):
                 self._writers["motor"].bytes((float(row[R_MOTOR]),), stamp=stamp))
             self.publishers_by_joint["carriage"].publish(
                 self._writers["carriage"].bytes((float(row[R_CARRIAGE]),), stamp=stamp))
+
+    def _publish_records(self, flush: bool) -> None:
+        """The drained records on servo/records: every full message, and the rest too when
+        ``flush`` or SERVO_RECORDS_PERIOD_S have passed since the last message.  A goal's last
+        records may come after its result; the recorder waits for them (recorder.md)."""
+        if not self._unpublished:
+            return
+        now = time.monotonic()
+        rows = np.concatenate(self._unpublished)
+        due = flush or now - self._records_published_at >= SERVO_RECORDS_PERIOD_S
+        whole = len(rows) if due else len(rows) - len(rows) % SERVO_RECORDS_PER_MESSAGE
+        if not whole:
+            return
+        self._unpublished = [rows[whole:]] if whole < len(rows) else []
+        for first in range(0, whole, SERVO_RECORDS_PER_MESSAGE):
+            part = rows[first:min(first + SERVO_RECORDS_PER_MESSAGE, whole)]
+            self._records.layout.dim[0].size = len(part)
+            self._records.layout.dim[0].stride = part.size
+            self._records.data = part.ravel().tolist()
+            self.records_publisher.publish(self._records)
+        self._records_published_at = now
 
     @staticmethod
     def _check_address(name: str, text: str, allow_network: bool) -> None:
@@ -426,6 +447,8 @@ class HardwareBridge(StageNode):
         if self.loop == "servo":
             in_process.withdraw_servo(self.port)
             if self.servo is not None:
+                self._unpublished.append(self.servo.drain())   # the bag gets the loop's last records
+                self._publish_records(flush=True)
                 self.servo.stop()
             super().destroy_node()
             return
