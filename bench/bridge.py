@@ -15,7 +15,10 @@ All three run in this one invocation, one after the other; this script is the ta
 * **echo**: a bare Python process that answers each SAMPLE at once with a COMMAND: the same
   packets over the same loopback, without ROS, the transport floor.
 
-With ``--rate R`` (Hz, above 1000) the peers are the servo loop
+With ``--with-servo`` at 1 kHz a third setup runs after the two: the composed nodes with the
+bridge in ``loop: servo`` (``stage-bringup nano_stage_servo_1khz``: the law in the servo loop's
+process at this rate, every ``--decimation``-th sample on the topics); its line
+``servo_nodes: ...`` comes before the last.  With ``--rate R`` (Hz, above 1000) the peers are the servo loop
 (``stage_control/bridge/servo_loop.py``: per SAMPLE the gate, one compiled law step of
 nano_stage's reset PID sampled at R, one COMMAND, one record in the ring):
 
@@ -248,8 +251,10 @@ def _hogs() -> list[subprocess.Popen]:
             for _ in range(os.cpu_count() or 1)]
 
 
-def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, priority: int):
-    """Bridge and controller (composed or one process each) against this script as target."""
+def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, priority: int,
+                servo_decimation: int = 0):
+    """Bridge and controller (composed or one process each; with ``servo_decimation``: composed,
+    the bridge's servo loop at this script's rate) against this script as target."""
     bin_dir = Path(sys.executable).parent
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(150, 229)),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
@@ -259,6 +264,9 @@ def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, prior
     scheduling = ["-p", f"realtime_priority:={priority}", "-p", "cpu_wakeup_latency_us:=0"] \
         if priority > 0 else []
     bridge = ["-p", f"bind_port:={port}", *scheduling]
+    if servo_decimation:
+        bridge += ["-p", "loop:=servo", "-p", f"sample_time:={PERIOD_S!r}",
+                   "-p", f"decimation:={servo_decimation}"]
     controller = ["-p", "mode:=realtime", "-p", "stale_samples:=5000", *scheduling]
     if composed:
         processes = [_start([str(bin_dir / "stage_container"), "--nodes", "controller", "--component",
@@ -342,6 +350,8 @@ def main() -> None:
                         help="sample rate of this target (Hz); above 1000 the servo loop is measured")
     parser.add_argument("--decimation", type=int, default=10,
                         help="servo: every this many records is published on the topics")
+    parser.add_argument("--with-servo", action="store_true",
+                        help="at 1 kHz, also the composed nodes with the bridge in loop: servo")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--servo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--variant", choices=("thread", "process"), help=argparse.SUPPRESS)
@@ -365,7 +375,16 @@ def main() -> None:
     for name, composed in (("composed", True), ("two_processes", False)):
         results[name] = _bridge_run(composed, args.seconds, args.timeout, args.hog, args.priority)
         print(f"{name} done (load average {_load()})", flush=True)
+    if args.with_servo:
+        results["servo_nodes"] = _bridge_run(True, args.seconds, args.timeout, args.hog,
+                                             args.priority, servo_decimation=args.decimation)
+        print(f"servo_nodes done (load average {_load()})", flush=True)
     echo_median, echo_p99 = _echo_run(args)
+    if args.with_servo:
+        trips, sent, answered = results["servo_nodes"]
+        print(f"servo_nodes (decimation {args.decimation}): {_line(trips, sent, answered)} "
+              f"max_us={trips[-1]:.1f} median_ratio_to_echo={percentile(trips, 50.0) / echo_median:.2f} "
+              f"p99_ratio_to_composed={percentile(trips, 99.0) / percentile(results['composed'][0], 99.0):.3f}")
     for name in ("two_processes", "composed"):
         trips, sent, answered = results[name]
         median, p99 = percentile(trips, 50.0), percentile(trips, 99.0)

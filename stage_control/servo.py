@@ -237,6 +237,11 @@ class RecordRing:
     def high_water(self) -> int:
         return int(self.counters[HIGH_WATER])
 
+    @property
+    def waiting(self) -> int:
+        """Records committed that no drain has taken yet."""
+        return int(self.counters[WRITTEN] - self.counters[TAKEN])
+
     def slot(self) -> np.ndarray | None:
         """The row for the next record, or None (counted in :attr:`dropped`) if the ring is full."""
         counters = self.counters

@@ -1,8 +1,9 @@
-"""The shipped hardware setup end to end, as a user runs it, against the lockstep simulation.
+"""The shipped 1 kHz hardware setups end to end, as a user runs them, against the lockstep simulation.
 
 ``stage-target-emulator --lockstep`` (the nano stage behind UDP at 1 kHz, each sample waiting
-for the command that answers the one before) and ``stage-bringup nano_stage_bridge``: the
-bridge and the controller composed in one process, the recorder beside them.  A 1 um reset-PID
+for the command that answers the one before) and ``stage-bringup nano_stage_bridge`` (the
+bridge and the controller composed in one process, the topic loop) or ``nano_stage_servo_1khz``
+(the same with the law in the bridge's servo loop), the recorder beside them.  A 1 um reset-PID
 move is commanded through the setpoint service; it settles and its bag holds the goal, and its
 settling time, resets and overshoot are those of the in-process lockstep simulation of the same
 preset (within one sample period and 1 nm).  The emulator's waiting takes this machine's delays
@@ -30,16 +31,22 @@ TARGET_M = 1.0e-6
 SAMPLE_TIME_S = 1.0e-3
 
 
-@pytest.fixture(scope="module")
-def bridged_move(tmp_path_factory):
-    """One move through the shipped setup: its result, the bag folder and the emulator's report."""
-    if not fifo_allowed(45):
+@pytest.fixture(scope="module", params=["nano_stage_bridge", "nano_stage_servo_1khz"])
+def bridged_move(request, tmp_path_factory):
+    """One move through a shipped setup: its result, the bag folder, the emulator's reports and
+    the bridge's diagnostics after it."""
+    if not fifo_allowed(50):
         pytest.skip("SCHED_FIFO is refused here: a 1 kHz loop cannot be held on this machine")
+    from diagnostic_msgs.msg import DiagnosticArray
     folder = tmp_path_factory.mktemp("bridge_loop")
-    with bridged_stage(folder, "nano_stage_bridge", NS, "bridge_loop_probe",
+    with bridged_stage(folder, request.param, NS, "bridge_loop_probe",
                        ("--lockstep", "--realtime-priority", "45", "--watchdog-periods", "200"),
                        100) as stage:
-        client, emulator = stage.client, stage.emulator
+        client, emulator, probe = stage.client, stage.emulator, stage.probe
+        diagnostics = []
+        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
+            diagnostics.append({kv.key: kv.value for kv in status.values})
+            for status in message.status if status.name == f"{NS}/{interface.BRIDGE_NODE}"], 10)
         before = emulator.latest()
         answer = client.request_move(TARGET_M, timeout=30.0)
         assert answer.accepted, answer.reason
@@ -47,9 +54,12 @@ def bridged_move(tmp_path_factory):
         after = emulator.latest()
         if result is not None:   # the recorder, a process of its own, may be behind: wait for it
             wait_until(lambda: _results_recorded(folder / "bags") >= 1, 30.0)
+        moment = len(diagnostics)
+        assert probe.spin_until(lambda: len(diagnostics) > moment, 10.0), "no bridge diagnostics"
     code, _, err = stage.exit
     assert code == 0, err
-    return {"result": result, "bags": folder / "bags", "before": before, "after": after}
+    return {"result": result, "bags": folder / "bags", "before": before, "after": after,
+            "diagnostics": diagnostics[-1]}
 
 
 def _results_recorded(bags) -> int:
@@ -83,6 +93,11 @@ def test_a_bridged_move_that_held_its_rate_settles_as_the_lockstep_simulation(br
         pytest.skip(f"{late} of {applied} commands of the move came after the target's next "
                     "sample or not at all: the host stalled past the emulator's answer timeout (load "
                     f"{os.getloadavg()[0]:.1f}), so the run is not the lockstep one")
+    if int(bridged_move["diagnostics"].get("programs_late", 0)):   # servo loop only
+        pytest.skip(f"the move's reference reached the servo loop "
+                    f"{bridged_move['diagnostics'].get('program_delay_samples')} samples after its "
+                    f"first sample (load {os.getloadavg()[0]:.1f}): the goal's times count from a "
+                    "sample the stage did not move at")
     scenario = build_scenario(get_preset("nano_stage"), "reset_pid", alpha=1.0, target=TARGET_M)
     # the goal's metrics are those of its own samples, up to its result (the simulation of 5 s
     # resets twice more after the move is in position)

@@ -29,6 +29,10 @@ class Loop:
         self.laws, self.programs, self.trips, self.clears = [], [], [], []
         self.report = {"faults": 0, "fault": ""}
         self.alive = True
+        self.behind = 0     # records written that no drain has taken
+
+    def waiting(self):
+        return self.behind
 
     def set_law(self, law):
         self.laws.append(law)
@@ -127,6 +131,17 @@ def test_a_move_sends_law_and_program_and_its_records_end_it_in_position(node):
     assert [g["goal_id"] for g in node.goal_publisher] == [1]
     assert node.goal_publisher[0]["start_time_s"] == pytest.approx(k0 * TS)
     assert [r["code"] for r in node.result_publisher] == [interface.SUCCEEDED], node.result_publisher
+
+
+def test_a_move_asked_while_the_drain_is_behind_starts_its_lead_after_the_loops_newest_sample(node):
+    """The drain 1500 samples (0.15 s) behind the loop, more than the lead: counted from the
+    newest drained record, the program would reach the loop after its first sample."""
+    node, loop, reader, _ = node
+    first = round(START_S / TS)
+    reader(_rows(first, 100, 0.0))
+    loop.behind = 1500
+    assert _move(node, 1.0e-6, dwell=0.01).successful
+    assert loop.programs[-1].first == first + 99 + 1500 + round(0.1 / TS)
 
 
 def test_a_divergence_in_the_records_trips_the_loop_and_a_loop_fault_ends_the_goal(node):

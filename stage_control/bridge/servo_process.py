@@ -113,6 +113,11 @@ class ServoProcess:
         """The records written since the last drain, oldest first (at most ``most``)."""
         return self.ring.drain(most)
 
+    def waiting(self) -> int:
+        """Records the loop has written that no drain has taken yet: how many samples the newest
+        drained record is behind the loop."""
+        return self.ring.waiting
+
     def status(self) -> dict:
         """The newest counters the loop reported (``{}`` before its first report), and a request
         for the next report: the loop answers before its next sample or within

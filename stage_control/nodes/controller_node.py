@@ -441,7 +441,10 @@ class ControllerNode(StageNode):
         self._pending_goal = (self.goal_count, start, dict(values), self.config)
         self._pending_since = wall.monotonic()
         if self.servo is not None:
-            self._servo_first = self.last_sample + math.ceil(SERVO_START_LEAD_S / self.sample_time)
+            # the lead counts from the loop's newest sample, not the newest drained one: after a
+            # stall (or at start-up) the drain is behind by the records waiting in the ring
+            self._servo_first = (self.last_sample + self.servo.waiting()
+                                 + math.ceil(SERVO_START_LEAD_S / self.sample_time))
             self.servo.set_law(self._servo_law())
             self.servo.set_program(ReferenceProgram.sampled(
                 self._move_reference(values, start, self._servo_first * self.sample_time),
