@@ -1,6 +1,6 @@
 # The nano stage behind a real-time target at 1 kHz, with the law in the servo loop: hardware_bridge
 # in servo mode (msg_docs/bridge.md, "The servo loop at 1 kHz") at the rate of nano_stage_bridge.
-# The loop answers every sample from its own process (round trip a third of the composed topic
+# The loop answers every sample from its own process (median round trip half the composed topic
 # loop's in bench/bridge.py --with-servo), and every sample is on the topics. What it does not
 # do: excitation experiments (stage-identify needs nano_stage_bridge). Start the target
 # (`stage-target-emulator`), then `stage-bringup nano_stage_servo_1khz`.

@@ -177,8 +177,8 @@ def test_servo_records_missing_from_a_goals_bag_are_counted_by_their_sequences(t
 
 
 def test_a_servo_goals_bag_waits_for_its_last_records_and_closes_when_they_come(tmp_path):
-    """The result may overtake the goal's last records (a lost fragment of a large reliable
-    message is repaired later): the bag stays open for them, and closes once they came."""
+    """The result may overtake the goal's last records (the bridge holds records up to 0.04 s
+    for a fuller message): the bag stays open for them, and closes once they came."""
     messages = list(fake_stage.goal_messages(1, 50))
     first = round(json.loads(messages[0][1].data)["start_time_s"] / fake_stage.SAMPLE_TIME)
     early, late = ([(interface.SERVO_RECORDS, _records_message(

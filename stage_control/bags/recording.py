@@ -105,8 +105,9 @@ MAX_GAPS_LISTED = 100
 RESULT_GRACE_S = 2.0
 #: a finished goal's bag is closed after this long (wall s) without messages still in flight
 RESULT_TAIL_S = 0.5
-#: ... or, while it lacks samples up to the result's end, this long (longer than a reliable
-#: writer's repair of a lost fragment); the samples still missing then are named in its metadata
+#: ... or, while it lacks samples up to the result's end, this long (a servo bridge publishes a
+#: goal's last records up to 0.04 s after its result, and a recorder that is behind gets them
+#: later still); the samples still missing then are named in its metadata
 MISSING_TAIL_S = 5.0
 #: results kept for goals whose goal message has not arrived yet
 MAX_EARLY_RESULTS = 100
@@ -586,7 +587,7 @@ class Recorder:
         """Periodic housekeeping (wall time ``now`` from ``time.monotonic``): rotate, expire."""
         for entry in list(self._goals):
             quiet = now - entry.last_write
-            if entry.done:     # a late fragment of a large message may still be repaired
+            if entry.done:     # its last samples may still be on their way
                 if quiet >= (MISSING_TAIL_S if entry.lacks_tail() else RESULT_TAIL_S):
                     self._close_goal(entry)
             elif entry.superseded and quiet >= RESULT_GRACE_S:
