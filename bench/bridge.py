@@ -18,7 +18,9 @@ All three run in this one invocation, one after the other; this script is the ta
 With ``--with-servo`` at 1 kHz a third setup runs after the two: the composed nodes with the
 bridge in ``loop: servo`` (``stage-bringup nano_stage_servo_1khz``: the law in the servo loop's
 process at this rate, every ``--decimation``-th sample on the topics); its line
-``servo_nodes: ...`` comes before the last.  With ``--rate R`` (Hz, above 1000) the peers are the servo loop
+``servo_nodes: ...`` comes before the last.  ``--slices K`` runs the 1 kHz setups (and the
+echo) in turn K times for ``--seconds / K`` each, so that a stall of the host falls on each of
+them alike rather than on whichever ran in that minute.  With ``--rate R`` (Hz, above 1000) the peers are the servo loop
 (``stage_control/bridge/servo_loop.py``: per SAMPLE the gate, one compiled law step of
 nano_stage's reset PID sampled at R, one COMMAND, one record in the ring):
 
@@ -302,20 +304,42 @@ def _line(trips, sent, answered) -> str:
             f"lost={sent - answered} samples={sent}")
 
 
-def _echo_run(args) -> tuple[float, float]:
-    """The bare UDP echo beside the runs above (median, p99 round trip in us); prints it."""
+def _echo_trips(args, seconds: float):
+    """The bare UDP echo for ``seconds``: ``(round trips in us, samples sent, answered)``."""
     echo_port = _free_port()
     echo_process = _start([sys.executable, __file__, "--echo", str(echo_port),
                            "--priority", str(args.priority), "--rate", str(args.rate)], os.environ)
     hogs = _hogs() if args.hog else []
     try:
-        echo, _, _ = _run_target(echo_port, args.seconds, args.timeout, 0.5)
+        return _run_target(echo_port, seconds, args.timeout, 0.5)
     finally:
         stop_all([echo_process] + hogs)
+
+
+def _print_echo(echo) -> tuple[float, float]:
     echo_median, echo_p99 = percentile(echo, 50.0), percentile(echo, 99.0)
     print(f"echo: {len(echo)} answered; rtt_median_us={echo_median:.1f} rtt_p99_us={echo_p99:.1f} "
           f"(load average {_load()})")
     return echo_median, echo_p99
+
+
+def _echo_run(args) -> tuple[float, float]:
+    """The bare UDP echo beside the runs above (median, p99 round trip in us); prints it."""
+    return _print_echo(_echo_trips(args, args.seconds)[0])
+
+
+def _sliced(runs: dict, seconds: float, slices: int) -> dict:
+    """Each of ``runs`` (name -> ``run(seconds)`` giving round trips, sent, answered) for
+    ``seconds`` in all, as ``slices`` slices taken in turn, so that every setup meets the same
+    minutes of the host's stalls; the slices' round trips together (sorted), sent, answered."""
+    results = {name: ([], 0, 0) for name in runs}
+    for index in range(slices):
+        for name, run in runs.items():
+            trips, sent, answered = run(seconds / slices)
+            before = results[name]
+            results[name] = (before[0] + trips, before[1] + sent, before[2] + answered)
+        print(f"slice {index + 1} of {slices} done (load average {_load()})", flush=True)
+    return {name: (sorted(trips), sent, answered) for name, (trips, sent, answered) in results.items()}
 
 
 def _servo_main(args) -> None:
@@ -352,12 +376,15 @@ def main() -> None:
                         help="servo: every this many records is published on the topics")
     parser.add_argument("--with-servo", action="store_true",
                         help="at 1 kHz, also the composed nodes with the bridge in loop: servo")
+    parser.add_argument("--slices", type=int, default=1,
+                        help="at 1 kHz: run the setups in turn this many times, --seconds / slices "
+                             "each, so that all of them meet the same minutes of the host")
     parser.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--servo", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--variant", choices=("thread", "process"), help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if not (args.rate >= 1.0 and args.decimation >= 1):
-        parser.error("--rate: at least 1 Hz; --decimation: at least 1")
+    if not (args.rate >= 1.0 and args.decimation >= 1 and args.slices >= 1):
+        parser.error("--rate: at least 1 Hz; --decimation: at least 1; --slices: at least 1")
     global PERIOD_S
     PERIOD_S = 1.0 / args.rate
     if args.echo is not None:
@@ -371,15 +398,15 @@ def main() -> None:
     if args.rate > 1000.0:
         _servo_main(args)
         return
-    results = {}
-    for name, composed in (("composed", True), ("two_processes", False)):
-        results[name] = _bridge_run(composed, args.seconds, args.timeout, args.hog, args.priority)
-        print(f"{name} done (load average {_load()})", flush=True)
+    runs = {name: (lambda seconds, composed=composed: _bridge_run(
+        composed, seconds, args.timeout, args.hog, args.priority))
+        for name, composed in (("composed", True), ("two_processes", False))}
     if args.with_servo:
-        results["servo_nodes"] = _bridge_run(True, args.seconds, args.timeout, args.hog,
-                                             args.priority, servo_decimation=args.decimation)
-        print(f"servo_nodes done (load average {_load()})", flush=True)
-    echo_median, echo_p99 = _echo_run(args)
+        runs["servo_nodes"] = lambda seconds: _bridge_run(
+            True, seconds, args.timeout, args.hog, args.priority, servo_decimation=args.decimation)
+    runs["echo"] = lambda seconds: _echo_trips(args, seconds)
+    results = _sliced(runs, args.seconds, args.slices)
+    echo_median, echo_p99 = _print_echo(results["echo"][0])
     if args.with_servo:
         trips, sent, answered = results["servo_nodes"]
         print(f"servo_nodes (decimation {args.decimation}): {_line(trips, sent, answered)} "
