@@ -1,7 +1,8 @@
 """Round trip of the hardware bridge on loopback: at 1 kHz composed, two processes, bare UDP echo;
 with ``--rate`` above 1 kHz the servo loop as a thread beside rclpy, as a process, and the echo.
 
-All three run in this one invocation, one after the other; this script is the target:
+All run in this one invocation, one after the other (or in turn, ``--slices``); this script is
+the target:
 
 * **composed** (the shipped setup, ``stage-bringup nano_stage_bridge``): ``hardware_bridge``
   and ``controller`` (nano_stage, realtime mode) in one ``stage_container`` process, on a
@@ -20,7 +21,9 @@ bridge in ``loop: servo`` (``stage-bringup nano_stage_servo_1khz``: the law in t
 process at this rate, every ``--decimation``-th sample on the topics); its line
 ``servo_nodes: ...`` comes before the last.  ``--slices K`` runs the 1 kHz setups (and the
 echo) in turn K times for ``--seconds / K`` each, so that a stall of the host falls on each of
-them alike rather than on whichever ran in that minute.  With ``--rate R`` (Hz, above 1000) the peers are the servo loop
+them alike rather than on whichever ran in that minute.
+
+With ``--rate R`` (Hz, above 1000) the peers are the servo loop
 (``stage_control/bridge/servo_loop.py``: per SAMPLE the gate, one compiled law step of
 nano_stage's reset PID sampled at R, one COMMAND, one record in the ring):
 
