@@ -16,11 +16,26 @@ from types import SimpleNamespace
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 
 
+#: ports handed out for bridges to bind: below Linux's ephemeral range (32768-60999), from which
+#: the kernel gives the emulators and probes their own ports.  An ephemeral port comes back to
+#: the next socket soon after it is closed, so a bridge bound to one can get the late datagrams
+#: another test's peer still sends there (the likely source of 25 datagrams a TestChain bridge
+#: counted malformed in one full run; the loopback emulator sends none).
+BRIDGE_PORTS = range(20000, 32768)
+
+
 def free_udp_port() -> int:
-    """A UDP port on loopback that nothing is bound to right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    """A UDP port on loopback that nothing is bound to right now, from BRIDGE_PORTS."""
+    import secrets
+    for _ in range(100):
+        port = BRIDGE_PORTS[secrets.randbelow(len(BRIDGE_PORTS))]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free UDP port in {BRIDGE_PORTS}")
 
 
 def config_on_port(folder: Path, name: str, port: int) -> Path:
