@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import signal
 import socket
 import subprocess
@@ -26,7 +27,6 @@ BRIDGE_PORTS = range(20000, 32768)
 
 def free_udp_port() -> int:
     """A UDP port on loopback that nothing is bound to right now, from BRIDGE_PORTS."""
-    import secrets
     for _ in range(100):
         port = BRIDGE_PORTS[secrets.randbelow(len(BRIDGE_PORTS))]
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
