@@ -52,7 +52,11 @@ def bridged_stage(folder: Path, config_name: str, namespace: str, probe_name: st
     """``stage-target-emulator *emulator_args`` and ``stage-bringup config_name`` (the shipped
     config bound to a free port, in ``namespace``, recording into ``folder/bags``), a probe and
     a StageClient on a fresh domain, yielded once the target has applied ``commands_before``
-    commands; then all stopped, the bring-up's ``(exit code, stdout, stderr)`` in ``.exit``."""
+    commands; then all stopped, the bring-up's ``(exit code, stdout, stderr)`` in ``.exit``.
+    ``.next_bridge_values()`` waits for the bridge's next ``/diagnostics`` report and gives its
+    values."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from stage_control import interface
     from stage_control.nodes.client import StageClient
     port = free_udp_port()
     config = config_on_port(folder, config_name, port)
@@ -63,6 +67,16 @@ def bridged_stage(folder: Path, config_name: str, namespace: str, probe_name: st
     probe = RosProbe(domain, probe_name)
     stage = SimpleNamespace(emulator=emulator, probe=probe, exit=None,
                             client=StageClient(probe.node, namespace=namespace, executor=probe.executor))
+    reports = []
+    probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
+        reports.append({kv.key: kv.value for kv in status.values}) for status in message.status
+        if status.name == f"{namespace}/{interface.BRIDGE_NODE}"], 10)
+
+    def next_bridge_values() -> dict:
+        moment = len(reports)
+        assert probe.spin_until(lambda: len(reports) > moment, 10.0), "no bridge diagnostics"
+        return reports[-1]
+    stage.next_bridge_values = next_bridge_values
     try:
         assert stage.client.wait_for_server(60.0), f"{config_name} did not come up"
         assert emulator.wait_for(lambda r: r["commands_applied"] > commands_before, 30.0), \

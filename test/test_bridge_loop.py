@@ -37,16 +37,11 @@ def bridged_move(request, tmp_path_factory):
     the bridge's diagnostics after it."""
     if not fifo_allowed(50):
         pytest.skip("SCHED_FIFO is refused here: a 1 kHz loop cannot be held on this machine")
-    from diagnostic_msgs.msg import DiagnosticArray
     folder = tmp_path_factory.mktemp("bridge_loop")
     with bridged_stage(folder, request.param, NS, "bridge_loop_probe",
                        ("--lockstep", "--realtime-priority", "45", "--watchdog-periods", "200"),
                        100) as stage:
-        client, emulator, probe = stage.client, stage.emulator, stage.probe
-        diagnostics = []
-        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
-            diagnostics.append({kv.key: kv.value for kv in status.values})
-            for status in message.status if status.name == f"{NS}/{interface.BRIDGE_NODE}"], 10)
+        client, emulator = stage.client, stage.emulator
         before = emulator.latest()
         answer = client.request_move(TARGET_M, timeout=30.0)
         assert answer.accepted, answer.reason
@@ -54,12 +49,11 @@ def bridged_move(request, tmp_path_factory):
         after = emulator.latest()
         if result is not None:   # the recorder, a process of its own, may be behind: wait for it
             wait_until(lambda: _results_recorded(folder / "bags") >= 1, 30.0)
-        moment = len(diagnostics)
-        assert probe.spin_until(lambda: len(diagnostics) > moment, 10.0), "no bridge diagnostics"
+        diagnostics = stage.next_bridge_values()
     code, _, err = stage.exit
     assert code == 0, err
     return {"result": result, "bags": folder / "bags", "before": before, "after": after,
-            "diagnostics": diagnostics[-1]}
+            "diagnostics": diagnostics}
 
 
 def _results_recorded(bags) -> int:

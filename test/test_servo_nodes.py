@@ -22,7 +22,6 @@ from stage_control import interface
 from test_realtime_scheduling import fifo_allowed
 
 NS = f"/servo_nodes_{os.getpid()}"
-BRIDGE = f"{NS}/{interface.BRIDGE_NODE}"
 TARGET_M = 1.0e-6
 SAMPLE_TIME_S = 1.0e-4
 SEQUENCE = interface.SERVO_RECORD_FIELDS.index("sequence")
@@ -34,16 +33,11 @@ def servo_move(tmp_path_factory):
     """A refused request, one move through the servo setup: results, bag, reports, diagnostics."""
     if not fifo_allowed(50):
         pytest.skip("SCHED_FIFO is refused here: a 10 kHz loop cannot be held on this machine")
-    from diagnostic_msgs.msg import DiagnosticArray
     folder = tmp_path_factory.mktemp("servo_nodes")
     with bridged_stage(folder, "nano_stage_servo", NS, "servo_nodes_probe",
                        ("--rate", "10000", "--lockstep", "--realtime-priority", "45",
                         "--watchdog-periods", "2000"), 1000) as stage:
-        probe, client, emulator = stage.probe, stage.client, stage.emulator
-        diagnostics = []
-        probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, lambda message: [
-            diagnostics.append({kv.key: kv.value for kv in status.values})
-            for status in message.status if status.name == BRIDGE], 10)
+        client, emulator = stage.client, stage.emulator
         refused = _after_stalls(client, lambda: [
             client.request_move(1.0, timeout=30.0),
             client.request_move(TARGET_M, timeout=30.0, experiment="force_ramp")], list)
@@ -53,9 +47,7 @@ def servo_move(tmp_path_factory):
         if result is not None:   # the recorder, a process of its own, may be behind: wait for it
             wait_until(lambda: _recorded_until(folder / "bags") >= result["end_time_s"] - 1e-9,
                        30.0)
-        moment = len(diagnostics)
-        assert probe.spin_until(lambda: len(diagnostics) > moment, 10.0), "no bridge diagnostics"
-        values = diagnostics[-1]
+        values = stage.next_bridge_values()
     code, _, err = stage.exit
     assert code == 0, err
     return {"refused": refused, "goal_id": answer.goal_id, "result": result, "bags": folder / "bags",
