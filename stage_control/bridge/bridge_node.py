@@ -265,14 +265,13 @@ class HardwareBridge(StageNode):
         """The drained records on servo/records: every full message, and the rest too when
         ``flush`` or SERVO_RECORDS_PERIOD_S have passed since the last message.  A goal's last
         records may come after its result; the recorder waits for them (recorder.md)."""
-        if not self._unpublished:
-            return
+        waiting = sum(len(rows) for rows in self._unpublished)
         now = time.monotonic()
-        rows = np.concatenate(self._unpublished)
         due = flush or now - self._records_published_at >= SERVO_RECORDS_PERIOD_S
-        whole = len(rows) if due else len(rows) - len(rows) % SERVO_RECORDS_PER_MESSAGE
+        whole = waiting if due else waiting - waiting % SERVO_RECORDS_PER_MESSAGE
         if not whole:
-            return
+            return       # nothing, or less than a message before it is due: joined later
+        rows = np.concatenate(self._unpublished)
         self._unpublished = [rows[whole:]] if whole < len(rows) else []
         for first in range(0, whole, SERVO_RECORDS_PER_MESSAGE):
             part = rows[first:min(first + SERVO_RECORDS_PER_MESSAGE, whole)]
