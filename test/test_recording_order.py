@@ -196,6 +196,20 @@ def test_a_servo_goals_bag_waits_for_its_last_records_and_closes_when_they_come(
     assert topic_count(bag, interface.SERVO_RECORDS) == 2
 
 
+def test_servo_records_before_their_bridges_run_config_still_name_the_goals_last_ones(tmp_path):
+    """The bridge's latched run_config may reach a recorder after the goal (topics are served in
+    no fixed order): the records the bag got still make it count the ones that never came."""
+    messages = list(fake_stage.goal_messages(1, 50))
+    first = round(json.loads(messages[0][1].data)["start_time_s"] / fake_stage.SAMPLE_TIME)
+    records = [(interface.SERVO_RECORDS, _records_message(
+        [k * fake_stage.SAMPLE_TIME for k in range(first, first + 30)]))]
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, messages[:1] + records + messages[1:] + [_servo_bridge_config()])
+    recorder.tick(time.monotonic() + MISSING_TAIL_S + 0.1)
+    assert not recorder._goals
+    assert recorder.lost_samples == 20 and recorder.last_gap == [first + 30, first + 49]
+
+
 def test_without_a_servo_bridge_a_goals_bag_counts_no_records(tmp_path):
     """A topic-loop goal (no servo loop records every sample): nothing is awaited or counted."""
     recorder = _recorder(tmp_path / "bags")

@@ -246,6 +246,7 @@ class SampleGaps:
         self.count = 0
         self.gaps: list[list[int]] = []      # [first, last] sample index of each gap
         self._last: int | None = None
+        self.noted = False                   # a sample was written
 
     def expect_from(self, sample: int) -> None:
         """The bag's first sample should be ``sample`` (a goal's start): a later first one is a gap."""
@@ -261,12 +262,14 @@ class SampleGaps:
         written up to it are a gap (they never came); True when there were any."""
         if self._last is None or self._last >= sample:
             return False
+        noted = self.noted
         self.note(sample + 1)          # as if sample + 1 came: the ones before it are the gap
-        self._last = sample
+        self._last, self.noted = sample, noted
         return True
 
     def note(self, sample: int) -> bool:
         """Record that sample ``sample`` was written; True when it closes a new gap."""
+        self.noted = True
         last, self._last = self._last, sample if self._last is None else max(self._last, sample)
         if last is None or sample <= last + 1:
             return False
@@ -472,13 +475,18 @@ class _GoalBag:
     done: bool = False                   # result written
     superseded: bool = False             # a newer goal exists
     last_write: float = 0.0              # wall time (time.monotonic) of the last message
-    sample_time_ns: int | None = None    # Ts of the samples its bag counts (None: it counts none)
+    sample_time_ns: int | None = None    # Ts of the samples its bag may count (None: none)
+    counting: bool = False               # it counts them whether or not any came (lockstep, or
+    #                                      a servo bridge known when it started)
     last_sample: int | None = None       # the result's end sample, when its bag counts samples
     newer_start_ns: int = 2**63 - 1      # stage time of the start of the first newer goal
 
     def lacks_tail(self) -> bool:
-        """Whether samples up to the result's end are neither written nor counted missing yet."""
+        """Whether samples up to the result's end are neither written nor counted missing yet,
+        in a bag that counts samples (or has been given some: servo records whose bridge's
+        run_config has not come yet)."""
         return (self.last_sample is not None and not self.bag.broken
+                and (self.counting or self.bag.lost.noted)
                 and not self.bag.lost.has(self.last_sample))
 
     @property
@@ -758,12 +766,12 @@ class Recorder:
         entry = _GoalBag(bag, goal_id, start_ns, last_write=time.monotonic())
         sample_time = goal.get("sample_time_s")
         if self._sample_time_ns:   # samples of the goal that never arrive count as lost, its first too
-            entry.sample_time_ns = self._sample_time_ns
-        elif (self._servo_nodes and isinstance(sample_time, (int, float))
-              and not isinstance(sample_time, bool) and math.isfinite(sample_time)
-              and sample_time > 0.0):
-            # the servo loop's records: their sequences are k (target_time = k Ts), its first too
+            entry.sample_time_ns, entry.counting = self._sample_time_ns, True
+        elif (isinstance(sample_time, (int, float)) and not isinstance(sample_time, bool)
+              and math.isfinite(sample_time) and sample_time > 0.0):
+            # a servo loop's records: their sequences are k (target_time = k Ts), its first too
             entry.sample_time_ns = round(sample_time * 1e9)
+            entry.counting = bool(self._servo_nodes)
         if entry.sample_time_ns:
             bag.lost.expect_from(round(start_ns / entry.sample_time_ns))
         self._goals.append(entry)
