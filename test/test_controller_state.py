@@ -22,7 +22,8 @@ import subprocess
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start_composed, stop
+from ros_helpers import (RosProbe, bin_path, fresh_domain, ros_env, start_composed, stop,
+                         wait_until)
 from stage_control import interface
 from stage_control.controllers import ControllerConfig, Measurement, ReferenceSample
 from stage_control.controllers.config import ANTIWINDUP, RANGES
@@ -221,13 +222,15 @@ def test_the_bridge_clamps_to_the_force_ceiling_before_the_voltage_range():
 
 # -- through real nodes -------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def stage():
+def stage(tmp_path_factory):
     from geometry_msgs.msg import WrenchStamped
     from rcl_interfaces.srv import SetParameters
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
     domain = fresh_domain()
-    container = start_composed(domain, extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
+    bags = tmp_path_factory.mktemp("controller_state_bags")
+    container = start_composed(domain, record_dir=bags,
+                               extra=["-p", f"saturation_timeout:={SATURATION_TIMEOUT}"])
     probe = RosProbe(domain, "state_probe")
     node, qos = probe.node, interface.stream_qos()
     seen = {"commands": [], "states": [], "applied": []}
@@ -239,10 +242,12 @@ def stage():
                              lambda m: seen["applied"].append(m.effort[0]), qos)
     from stage_control.nodes.client import StageClient
     client = StageClient(node, executor=probe.executor)
-    handles = {"probe": probe, "client": client, "seen": seen, "domain": domain,
+    handles = {"probe": probe, "client": client, "seen": seen, "domain": domain, "bags": bags,
                "set": node.create_client(SetParameters, f"{NS}/controller/set_parameters")}
     try:
         assert client.wait_for_server(30.0), "controller not up"
+        # the recorder's subscription and this probe's, matched: a bag gets a goal's first sample
+        assert client.wait_for_state_subscribers(2, 30.0), "the recorder is not subscribed"
         yield handles
     finally:
         probe.close()
@@ -277,15 +282,24 @@ def test_the_issues_commands_end_with_a_clean_controller_and_the_next_move_succe
     second = _stage_move(stage, "2e-6", "--set", "antiwindup=conditional_integration",
                          "--set", "tracking_time=0.1", "--set", f"output_limit={PRESET.force_limit!r}")
     assert second.returncode == 0 and "SUCCEEDED" in second.stdout, (second.stdout, second.stderr)
-    integral = interface.STATE_FIELDS.index("integral")
-    goal_id = interface.STATE_FIELDS.index("goal_id")
-    # the second goal's own first sample: the first goal's late samples may still be arriving
+    # the goal's own first sample, from its bag: the probe's stream may drop samples when the
+    # lockstep stage outruns it (CI: the first one it got was 77 samples into the goal)
     second_goal = int(re.search(r"goal (\d+): SUCCEEDED", second.stdout).group(1))
-    arrived = stage["probe"].spin_until(
-        lambda: any(s[goal_id] == second_goal for s in seen["states"][since:]), 30.0)
-    assert arrived, f"no controller state of goal {second_goal} arrived"
-    first_sample = next(s for s in seen["states"][since:] if s[goal_id] == second_goal)
-    assert abs(first_sample[integral]) < 1.0, first_sample   # reset with the fault (was -9 N)
+    run = _recorded_run(stage["bags"], second_goal, 60.0)
+    assert run.state["time"][0] == pytest.approx(run.goal["start_time_s"], abs=PRESET.sample_time / 2)
+    integral = run.state["integral"][0]
+    assert abs(integral) < 1.0, integral   # reset with the fault (was -9 N)
+
+
+def _recorded_run(folder, goal_id: int, timeout: float):
+    """The recorded run of ``goal_id`` once its bag holds the goal's result."""
+    from stage_control.bags import analysis
+
+    def finished():   # a bag's metadata lists closed segments only, so an open bag reads too
+        runs = analysis.load_runs([folder], true_state=False)
+        return next((run for run in runs if run.goal_id == goal_id and run.result is not None), None)
+    assert wait_until(lambda: finished() is not None, timeout), f"no bag of goal {goal_id} with its result"
+    return finished()
 
 
 def test_output_limit_cannot_lift_the_force_ceiling_and_force_limit_is_read_only(stage):
