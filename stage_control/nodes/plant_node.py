@@ -375,8 +375,10 @@ class PlantNode(StageNode):
             self._advance(force)
 
     def _on_resend_timer(self) -> None:
-        """Re-send the state while the plant waits for its command or for the recorder (not
-        while a pause holds it): a recorder that matched late still gets this sample."""
+        """Re-send the state while the plant waits for its command or for the recorder: a
+        recorder that matched late still gets this sample.  Not once a pause holds the sample's
+        command: the controller would take the sample again, and a goal waiting for its first
+        sample would start on one whose command is already held."""
         if self._waiting_force is not None:
             self._release_waiting()  # the recorder may have caught up, or gone silent
             if self._waiting_force is not None:
