@@ -56,6 +56,7 @@ class MoveGoal:
     forces: array = field(default_factory=lambda: array("d"))
     resets: int = 0
     switches: int = 0
+    states_published: int = 0          # controller/state messages sent with this goal's id
     phase: str = "moving"
     _in_band_since: float = math.nan   # inside the band since (s), NaN when outside
 
@@ -124,7 +125,8 @@ class MoveGoal:
                    "strategy": self.strategy, "setpoint_m": self.setpoint,
                    "start_time_s": self.start_time,
                    "end_time_s": end_time if end_time is not None
-                   else self.times[-1] if self.times else self.start_time}
+                   else self.times[-1] if self.times else self.start_time,
+                   "states_published": self.states_published}
         if self.times:
             try:
                 metrics = compute_metrics(self.times, self.measured, self.setpoint, self.start,

@@ -119,7 +119,7 @@ def goal_messages(goal_id: int, samples: int, strategies=STRATEGIES, alpha: floa
     result = {"goal_id": goal_id, "code": api.SUCCEEDED, "message": "in position",
               "settling_time_s": None, "final_error_m": carriage_reading(end, goal) - target,
               "overshoot_m": 0.0, "resets": resets, "switches": 1,
-              "start_time_s": goal["start_time_s"], "end_time_s": end}
+              "start_time_s": goal["start_time_s"], "end_time_s": end, "states_published": samples}
     yield api.RESULT, String(data=api.encode_json(result))
 
 

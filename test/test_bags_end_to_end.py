@@ -34,6 +34,7 @@ def test_analysis_of_a_recorded_run_equals_the_in_process_simulation(tmp_path):
     run = runs[0]
     expected_samples = round(result["end_time_s"] / scenario.sample_time) + 1
     assert len(run.state["time"]) == expected_samples
+    assert result["states_published"] == expected_samples and run.lost_states == 0
     recorded = run.metrics()
     simulated = simulate(dataclasses.replace(scenario, duration=result["end_time_s"])).metrics()
     for name in ("settled", "settling_time_s", "resets", "stick_phases", "limit_cycle"):

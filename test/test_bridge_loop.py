@@ -69,6 +69,9 @@ def test_a_bridged_move_settles_and_its_bag_holds_the_goal(bridged_move):
     runs = analysis.load_runs(sorted(analysis.bag_folders([bridged_move["bags"]])), true_state=False)
     assert [run.goal_id for run in runs] == [result["goal_id"]], [run.bag for run in runs]
     assert runs[0].code == interface.SUCCEEDED and runs[0].summary()["samples"] > 0
+    # every controller state the goal published is in its bag, or the bag names the missing ones
+    assert len(runs[0].state["time"]) + runs[0].lost_states == result["states_published"], (
+        len(runs[0].state["time"]), runs[0].lost_states, result["states_published"])
 
 
 def test_a_bridged_move_that_held_its_rate_settles_as_the_lockstep_simulation(bridged_move):

@@ -218,6 +218,39 @@ def test_without_a_servo_bridge_a_goals_bag_counts_no_records(tmp_path):
     assert not recorder._goals and recorder.lost_samples == 0
 
 
+def test_controller_states_missing_from_a_goals_bag_are_counted_against_its_result(tmp_path):
+    """Any loop mode: the result says how many states the controller sent with the goal's id, so
+    the bag names the ones it did not get (lost on the way, as a starved recorder loses them)."""
+    messages = list(fake_stage.goal_messages(1, 50))
+    states = [i for i, (topic, _) in enumerate(messages) if topic == interface.CONTROLLER_STATE]
+    lost = set(states[10:17])
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, [m for i, m in enumerate(messages) if i not in lost])
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert len(recorder._goals) == 1, "the bag closed while states were still missing"
+    recorder.tick(time.monotonic() + MISSING_TAIL_S + 0.1)
+    assert not recorder._goals and recorder.lost_states == 7 and recorder.lost_samples == 0
+    (run,) = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    assert run.lost_states == 7 and run.summary()["lost_states"] == 7
+    assert len(run.state["time"]) == 43
+
+
+def test_a_goals_bag_waits_for_states_that_come_after_its_result(tmp_path):
+    messages = list(fake_stage.goal_messages(1, 50))
+    result = [m for m in messages if m[0] == interface.RESULT]
+    states = [m for m in messages if m[0] == interface.CONTROLLER_STATE]
+    rest = [m for m in messages if m[0] != interface.RESULT and m not in states[-5:]]
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, rest + result)
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert len(recorder._goals) == 1
+    _feed(recorder, states[-5:])
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)
+    assert not recorder._goals and recorder.lost_states == 0
+    (run,) = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    assert run.lost_states == 0 and len(run.state["time"]) == 50
+
+
 def _servo_bridge_config():
     """The latched run_config of a bridge whose servo loop runs."""
     from std_msgs.msg import String

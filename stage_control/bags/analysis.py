@@ -164,6 +164,7 @@ class Run:
     events: list
     true_state: JointStates | None = None  # the plant's state during the goal (if loaded)
     lost_samples: dict | None = None       # the bag's stage_control/lost_samples, if it has one
+    lost_states: int = 0                   # the goal's controller states missing from the bag
     held: dict | None = None               # STATE_FIELDS name -> array, samples after the goal
                                            # (goal id 0, holding its setpoint) until the next goal
 
@@ -254,6 +255,7 @@ class Run:
             "alpha": controller.get("alpha"), "controller": controller,
             "samples": int(len(time)),
             "lost_samples": (self.lost_samples or {}).get("count", 0),
+            "lost_states": self.lost_states,
             **self.metrics(band).as_dict(),
             "held_s": float(self.held["time"][-1] - time[-1]) if self.held and len(self.held["time"]) else 0.0,
             "settled_at_s": self.settled_at(band),
@@ -370,7 +372,7 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
             raise ValueError(f"{path}: controller/state has {table.shape[1]} fields, "
                              f"expected {len(fields)} ({', '.join(fields)})")
         joint_states = decode_joint_states(raws[interface.TRUE_STATE]) if true_state else None
-        lost = _lost_samples(path)
+        lost, lost_states = _losses(path)
         for index, goal in enumerate(goals):
             if not table.size:
                 break
@@ -398,20 +400,24 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
                             run_config=configs, state=state,
                             events=[e for e in events if e.get("goal_id") == goal_id
                                     and _within(e.get("time_s"), start, until)],
-                            true_state=plant, lost_samples=lost, held=held))
+                            true_state=plant, lost_samples=lost, lost_states=lost_states,
+                            held=held))
     return runs
 
 
-def _lost_samples(path: Path) -> dict | None:
-    """The recorder's count of samples missing from the bag (metadata custom_data), if any."""
+def _losses(path: Path) -> tuple[dict | None, int]:
+    """The recorder's counts of what is missing from the bag (metadata custom_data): the
+    samples (LOST_KEY, None if none) and the goal's controller states (LOST_STATES_KEY)."""
     from ruamel.yaml import YAML
-    from stage_control.bags.recording import LOST_KEY
+    from stage_control.bags.recording import LOST_KEY, LOST_STATES_KEY
     try:
         info = YAML(typ="safe").load((Path(path) / "metadata.yaml").read_text())
-        text = (info["rosbag2_bagfile_information"].get("custom_data") or {}).get(LOST_KEY)
-        return json.loads(text) if text else None
-    except (OSError, KeyError, TypeError, ValueError):
-        return None
+        custom = info["rosbag2_bagfile_information"].get("custom_data") or {}
+        samples, states = custom.get(LOST_KEY), custom.get(LOST_STATES_KEY)
+        return (json.loads(samples) if samples else None,
+                int(json.loads(states)["count"]) if states else 0)
+    except (OSError, KeyError, TypeError, ValueError, AttributeError):
+        return None, 0
 
 
 def _goals_in_order(goals: list[dict]) -> list[dict]:

@@ -20,6 +20,8 @@ the topic's fully qualified name.  Everything else lives here:
   fails it is dropped and counted, never raised.
 * :class:`SampleGaps`: samples of ``true_state`` missing from a bag (lockstep),
   written to the bag's ``custom_data`` under :data:`LOST_KEY`.
+* Per goal, the ``controller/state`` messages its bag got against the result's
+  ``states_published`` (any loop mode): the missing ones under :data:`LOST_STATES_KEY`.
 """
 from __future__ import annotations
 
@@ -85,6 +87,9 @@ GOALS_KEY = "stage_control/goals"
 
 #: custom_data key with the samples of true_state missing from the bag (JSON, see SampleGaps)
 LOST_KEY = "stage_control/lost_samples"
+#: custom_data key with the goal's controller/state messages missing from its bag (JSON:
+#: count, and the result's states_published)
+LOST_STATES_KEY = "stage_control/lost_states"
 
 #: custom_data key with the goals whose bag could not be written (JSON list, see Recorder)
 UNRECORDED_KEY = "stage_control/unrecorded_goals"
@@ -480,6 +485,8 @@ class _GoalBag:
     #                                      a servo bridge known when it started)
     last_sample: int | None = None       # the result's end sample, when its bag counts samples
     newer_start_ns: int = 2**63 - 1      # stage time of the start of the first newer goal
+    states: int = 0                      # controller/state messages of the goal written
+    states_published: int | None = None  # how many the controller sent, from the result
 
     def lacks_tail(self) -> bool:
         """Whether samples up to the result's end are neither written nor counted missing yet,
@@ -488,6 +495,11 @@ class _GoalBag:
         return (self.last_sample is not None and not self.bag.broken
                 and (self.counting or self.bag.lost.noted)
                 and not self.bag.lost.has(self.last_sample))
+
+    def lacks_states(self) -> bool:
+        """Whether controller states the result says were published have not been written."""
+        return (self.states_published is not None and not self.bag.broken
+                and self.states < self.states_published)
 
     @property
     def key(self) -> tuple[int, int]:
@@ -519,7 +531,8 @@ class Recorder:
     what fails, and any message that cannot be read, is dropped and reported
     through ``count_drop(kind, reason)``.  When the plant's ``run_config`` says
     lockstep, the samples missing from ``true_state`` are counted per bag
-    (:class:`SampleGaps`) and in :attr:`lost_samples`.
+    (:class:`SampleGaps`) and in :attr:`lost_samples`; in every mode, the goal's
+    ``controller/state`` messages missing from its bag in :attr:`lost_states`.
     """
 
     config: RecorderConfig
@@ -548,6 +561,7 @@ class Recorder:
         self._sample_time_ns: int | None = None   # lockstep plant's Ts; None: no gap accounting
         self._servo_nodes: set[str] = set()       # bridges whose servo loop records every sample
         self.lost_samples = 0
+        self.lost_states = 0
         self.last_gap: list[int] | None = None
         self.write_error = ""        # why the recorder cannot write now (empty: it can)
         self.unrecorded: list[dict] = []   # goals whose bag failed, until a bag names them
@@ -596,7 +610,8 @@ class Recorder:
         for entry in list(self._goals):
             quiet = now - entry.last_write
             if entry.done:     # its last samples may still be on their way
-                if quiet >= (MISSING_TAIL_S if entry.lacks_tail() else RESULT_TAIL_S):
+                missing = entry.lacks_tail() or entry.lacks_states()
+                if quiet >= (MISSING_TAIL_S if missing else RESULT_TAIL_S):
                     self._close_goal(entry)
             elif entry.superseded and quiet >= RESULT_GRACE_S:
                 self._close_goal(entry)
@@ -681,6 +696,8 @@ class Recorder:
     def _write(self, entry: _GoalBag, topic: str, stamp: int, raw) -> None:
         self._write_bag(entry.bag, topic, stamp, raw)
         entry.last_write = time.monotonic()
+        if self.topics[topic] == interface.CONTROLLER_STATE and not entry.bag.broken:
+            entry.states += 1
 
     def _write_bag(self, bag: SegmentedBag, topic: str, stamp: int, raw) -> None:
         if not bag.broken:
@@ -818,6 +835,7 @@ class Recorder:
                 if entry.sample_time_ns:     # a newer goal's samples are in the newer bag
                     entry.last_sample = min(round(end_ns / entry.sample_time_ns),
                                             -(-entry.newer_start_ns // entry.sample_time_ns) - 1)
+            entry.states_published = _states_published(result)
             entry.done = True
         self._finished.add(key)
 
@@ -830,6 +848,13 @@ class Recorder:
             self.last_gap = entry.bag.lost.gaps[-1]
             self.log(f"{lost} samples missing at the end of {entry.bag.path.name} "
                      f"(up to sample {entry.last_sample})")
+        if entry.lacks_states():
+            missing = entry.states_published - entry.states
+            entry.bag.custom_data[LOST_STATES_KEY] = json.dumps(
+                {"count": missing, "published": entry.states_published})
+            self.lost_states += missing
+            self.log(f"{missing} of the {entry.states_published} controller states of goal "
+                     f"{entry.goal_id} missing from {entry.bag.path.name}")
         self._finish(entry.bag)
 
     def _finish(self, bag: SegmentedBag) -> None:
@@ -900,6 +925,13 @@ def _error_text(error: BaseException) -> str:
 def _marker_key(goal: dict) -> tuple[int, int]:
     """(goal id, start ns) of a goal message that passed :func:`goal_fields`."""
     return goal["goal_id"], round(goal["start_time_s"] * 1e9)
+
+
+def _states_published(result: dict) -> int | None:
+    """The result's count of the goal's controller states, if it has a valid one."""
+    value = result.get("states_published")
+    valid = isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= 2**53
+    return value if valid else None
 
 
 def _goal_id(role: str, raw) -> tuple[int, float] | None:

@@ -939,6 +939,8 @@ class ControllerNode(StageNode):
         if phase is None:
             phase = "faulted" if self.faulted else (self.goal.phase if self.goal is not None
                                                     else "idle")
+        if self.goal is not None:   # the result says how many, so a recorder can count its losses
+            self.goal.states_published += 1
         # entries in STATE_FIELDS order
         self.state_publisher.publish(self._state_writer.bytes((
             time, self.goal.goal_id if self.goal else 0, reference.position, reference.velocity,

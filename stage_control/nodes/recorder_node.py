@@ -139,16 +139,21 @@ class RecorderNode(StageNode):
             level = DiagnosticStatus.ERROR
             message = (f"cannot write bags: {recorder.write_error}; {recorder.lost_samples} "
                        "samples missing from the bags")
-        elif recorder.lost_samples:
+        elif recorder.lost_samples or recorder.lost_states:
             level = DiagnosticStatus.ERROR
-            message = f"{recorder.lost_samples} samples missing from the bags"
-            if recorder.last_gap is not None:
-                message += f" (last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})"
+            losses = []
+            if recorder.lost_samples:
+                losses.append(f"{recorder.lost_samples} samples missing from the bags")
+                if recorder.last_gap is not None:
+                    losses[-1] += f" (last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})"
+            if recorder.lost_states:
+                losses.append(f"{recorder.lost_states} controller states missing from their goals' bags")
+            message = "; ".join(losses)
         else:
             level = DiagnosticStatus.WARN if self.drops else DiagnosticStatus.OK
             message = "recording"
         values = [("received", self._received), ("bags_written", len(recorder.bags_written)),
-                  ("lost_samples", recorder.lost_samples),
+                  ("lost_samples", recorder.lost_samples), ("lost_states", recorder.lost_states),
                   # what the controller's require_recording reads (stage_control.nodes.stage_graph)
                   ("write_error", recorder.write_error),
                   ("unrecorded_bags", recorder.unrecorded_count)]
