@@ -2,6 +2,7 @@
 a shipped bridge config bound to it."""
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import re
@@ -38,11 +39,37 @@ def free_udp_port() -> int:
     raise RuntimeError(f"no free UDP port in {BRIDGE_PORTS}")
 
 
+def realtime_cpu() -> int:
+    """The core the tests' SCHED_FIFO loops (the target emulator, the servo loop) run on: the
+    last one, so that the other cores stay to everything else, as ``isolcpus`` keeps a core for
+    a real loop.  Unpinned, the 10 kHz emulator and servo loop at SCHED_FIFO had used 72 % and
+    64 % of a core since their start (ps, 33 s into test_servo_nodes), and stages of the other
+    xdist worker starved meanwhile (one did not come up in 40 s; a goal's bag got none of its
+    records).  -1 (no pinning) with a single core."""
+    cores = os.sched_getaffinity(0)
+    return max(cores) if len(cores) >= 2 else -1
+
+
+@contextmanager
+def realtime_core():
+    """Hold :func:`realtime_cpu` for one setup of SCHED_FIFO loops: two setups on one core take
+    it from each other (a 10 kHz and a 1 kHz setup side by side FAULTed the 1 kHz move even
+    unpinned), so a second one, from the other xdist worker or another test run here, waits."""
+    with open(Path(os.environ.get("TMPDIR", "/tmp")) / "stage_control_test_realtime.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 def config_on_port(folder: Path, name: str, port: int) -> Path:
-    """The shipped config ``name`` with the bridge bound to ``port``, written into ``folder``."""
+    """The shipped config ``name`` with the bridge bound to ``port`` (and a servo loop on
+    :func:`realtime_cpu`), written into ``folder``."""
     from stage_control.nodes.bringup import resolve_config
     config = folder / f"{name}.yaml"
-    config.write_text(re.sub(r"bind_port: \d+", f"bind_port: {port}", resolve_config(name).read_text()))
+    text = re.sub(r"bind_port: \d+", f"bind_port: {port}", resolve_config(name).read_text())
+    if realtime_cpu() >= 0:
+        text = re.sub(r"\n( *)servo_priority: (.*)", rf"\n\1servo_priority: \2\n\1servo_cpu: {realtime_cpu()}",
+                      text)
+    config.write_text(text)
     return config
 
 
@@ -55,6 +82,12 @@ def bridged_stage(folder: Path, config_name: str, namespace: str, probe_name: st
     commands; then all stopped, the bring-up's ``(exit code, stdout, stderr)`` in ``.exit``.
     ``.next_bridge_values()`` waits for the bridge's next ``/diagnostics`` report and gives its
     values."""
+    with realtime_core():
+        yield from _bridged_stage(folder, config_name, namespace, probe_name, emulator_args,
+                                  commands_before)
+
+
+def _bridged_stage(folder, config_name, namespace, probe_name, emulator_args, commands_before):
     from diagnostic_msgs.msg import DiagnosticArray
     from stage_control import interface
     from stage_control.nodes.client import StageClient
@@ -92,6 +125,8 @@ class Emulator:
     """``stage-target-emulator`` as a process; its report lines are collected as they come."""
 
     def __init__(self, domain: int, host_port: int, *args: str) -> None:
+        if "--realtime-priority" in args and realtime_cpu() >= 0:
+            args = (*args, "--cpu", str(realtime_cpu()))
         self.process = start([bin_path("stage-target-emulator"), "--port", "0",
                               "--host-port", str(host_port), "--report-period", "0.1", *args], domain)
         self.lines: list[dict] = []

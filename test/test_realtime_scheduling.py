@@ -108,3 +108,42 @@ def test_a_device_that_cannot_be_written_is_a_refusal_not_an_error(tmp_path):
 def test_a_wake_up_latency_outside_its_range_is_refused(microseconds):
     assert hold_cpu_wakeup_latency(microseconds).startswith(
         f"cpu_wakeup_latency_us={microseconds}: allowed range is [0, 100000]")
+
+
+PIN_CHILD = """
+import json, os, threading
+from stage_control.nodes.realtime_scheduling import pin_to_cpu
+stop = threading.Event()
+before = threading.Thread(target=stop.wait); before.start()       # a thread that exists already
+problem = pin_to_cpu({cpu})
+after = threading.Thread(target=stop.wait); after.start()         # one started afterwards
+cores = {{tid: sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir("/proc/self/task")}}
+stop.set()
+print(json.dumps({{"problem": problem, "cores": cores}}))
+"""
+
+
+def _pinned_child(cpu: int) -> dict:
+    done = subprocess.run([sys.executable, "-c", PIN_CHILD.format(cpu=cpu)], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_pinning_puts_every_thread_on_the_core_or_names_a_core_it_may_not_use():
+    cores = sorted(os.sched_getaffinity(0))
+    outcome = _pinned_child(cores[-1])
+    assert outcome["problem"] == "" and len(outcome["cores"]) >= 3, outcome
+    assert all(on == [cores[-1]] for on in outcome["cores"].values()), outcome  # later ones too
+    outside = _pinned_child(4095)
+    assert outside["problem"] == (f"cpu=4095: not one of the cores this process may run on "
+                                  f"({cores}); on every core"), outside
+    assert all(on == cores for on in outside["cores"].values()), outside       # nothing changed
+
+
+def test_the_emulator_refuses_a_core_outside_its_range_naming_it():
+    done = subprocess.run([shutil.which("stage-target-emulator") or
+                           os.path.join(os.path.dirname(sys.executable), "stage-target-emulator"),
+                           "--cpu", "-2"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "--cpu: -2: outside the allowed range [-1, 4095] (-1 = any core)" in done.stderr, done.stderr

@@ -22,7 +22,7 @@ from stage_control.servo import (
     R_SEQUENCE, R_TIME, RECORD_FIELDS, RecordRing, ReferenceProgram,
     ServoLaw)
 from stage_control.simulation import build_scenario, simulate
-from bridge_helpers import Emulator
+from bridge_helpers import Emulator, realtime_core, realtime_cpu
 from stage_sim.presets import PRESETS, at_rate
 
 NANO = PRESETS["nano_stage"]
@@ -314,38 +314,40 @@ def test_a_servo_process_that_cannot_bind_says_why():
 
 
 def test_a_move_through_the_emulator_process_at_10_khz_records_the_laws_answer_to_every_sample():
-    # stage-target-emulator --rate 10000 --lockstep and the loop's process, both at SCHED_FIFO:
-    # each record is the controller's answer to that sample's readings, and with every command
+    # stage-target-emulator --rate 10000 --lockstep and the loop's process, both at SCHED_FIFO on
+    # one core, the loop above the emulator (below it, the emulator's next sample would come
+    # while the loop still records the last, every time: "behind"): each record is the controller's answer to that sample's readings, and with every command
     # in before the next sample the move is the lockstep simulation's
     scenario = build_scenario(NANO_10K, "reset_pid", duration=2.5)
     gains = AmplifierGains(force_limit=NANO.force_limit)
     settings = ServoSettings("127.0.0.1", 0, gains, NANO.motor_encoder.resolution,
                              NANO.load_encoder.resolution, scenario.sample_time,
                              2 * scenario.sample_time, 1000, 2 * scenario.samples,
-                             realtime_priority=40)
+                             realtime_priority=50, cpu=realtime_cpu())
     servo = ServoProcess(settings, ServoLaw(scenario.controller, scenario.sample_time),
                          ReferenceProgram.sampled(StepReference(scenario.start, scenario.target), 0,
                                                   scenario.sample_time))
-    servo.start()
-    emulator, chunks = None, []
-    try:
-        emulator = Emulator(0, servo.address[1], "--rate", "10000", "--lockstep",
-                            "--realtime-priority", "45", "--watchdog-periods", "2000", "--session", "11")
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and not (
-                chunks and chunks[-1].size and chunks[-1][-1, R_SEQUENCE] >= scenario.samples - 1):
-            time.sleep(0.01)   # the ring is drained as a node's timer would
-            chunks.append(servo.drain())
-        status = servo.status()
-        while time.monotonic() < deadline and status.get("received", -1) < len(np.concatenate(chunks)):
-            time.sleep(0.01)
-            status = servo.status()   # the answer to a request comes with the loop's next sample
-        dropped = servo.ring.dropped
-        report = emulator.stop()
-    finally:
-        if emulator is not None and emulator.process.poll() is None:
-            emulator.stop()
-        servo.stop()
+    with realtime_core():   # the emulator and the loop on the realtime core, no other setup there
+        servo.start()
+        emulator, chunks = None, []
+        try:
+            emulator = Emulator(0, servo.address[1], "--rate", "10000", "--lockstep",
+                                "--realtime-priority", "45", "--watchdog-periods", "2000", "--session", "11")
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline and not (
+                    chunks and chunks[-1].size and chunks[-1][-1, R_SEQUENCE] >= scenario.samples - 1):
+                time.sleep(0.01)   # the ring is drained as a node's timer would
+                chunks.append(servo.drain())
+            status = servo.status()
+            while time.monotonic() < deadline and status.get("received", -1) < len(np.concatenate(chunks)):
+                time.sleep(0.01)
+                status = servo.status()   # the answer to a request comes with the loop's next sample
+            dropped = servo.ring.dropped
+            report = emulator.stop()
+        finally:
+            if emulator is not None and emulator.process.poll() is None:
+                emulator.stop()
+            servo.stop()
     records = np.concatenate(chunks)
     records = records[records[:, R_SEQUENCE] < scenario.samples]
     sequences = records[:, R_SEQUENCE]

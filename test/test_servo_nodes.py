@@ -91,7 +91,8 @@ def _records(bag_folder) -> np.ndarray:
     chunks = []
     with Reader(bag_folder) as reader:
         connections = [c for c in reader.connections if c.topic == f"{NS}/{interface.SERVO_RECORDS}"]
-        for _, _, raw in reader.messages(connections=connections):
+        # no connection at all: rosbags reads every message when given none
+        for _, _, raw in reader.messages(connections=connections) if connections else ():
             chunks.append(np.reshape(cdr.float64_array(raw), (-1, len(interface.SERVO_RECORD_FIELDS))))
     return np.concatenate(chunks) if chunks else np.zeros((0, len(interface.SERVO_RECORD_FIELDS)))
 
@@ -140,7 +141,7 @@ def test_the_bag_holds_every_sample_of_the_goal_or_names_the_missing_ones(servo_
     inside = records[(records[:, TIME] >= result["start_time_s"] - 1e-9)
                      & (records[:, TIME] <= result["end_time_s"] + 1e-9)]
     sequences = inside[:, SEQUENCE]
-    assert len(sequences) and np.all(np.diff(sequences) > 0), "records out of order or repeated"
+    assert np.all(np.diff(sequences) > 0), "records out of order or repeated"
     span = round((result["end_time_s"] - result["start_time_s"]) / SAMPLE_TIME_S) + 1
     first = round(result["start_time_s"] / SAMPLE_TIME_S)
     missing = sorted(set(range(first, first + span)) - set(sequences.astype(int).tolist()))

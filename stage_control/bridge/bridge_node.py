@@ -129,6 +129,9 @@ class HardwareBridge(StageNode):
                                  "loop's process (0 = normal scheduling); above the nodes' "
                                  "realtime_priority, or their threads take its core", low=0,
                                  high=99, read_only=True)
+        servo_cpu = declare(self, "servo_cpu", -1, "servo: the core the loop's process runs on "
+                            "(-1 = any); a core of its own leaves the others to the nodes",
+                            low=-1, high=4095, read_only=True)
         self._check_address("bind_address", self.bind_address, allow_network)
         self.fixed_target = None
         if target_address:
@@ -158,7 +161,7 @@ class HardwareBridge(StageNode):
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.servo: ServoProcess | None = None
         if self.loop == "servo":
-            self._start_servo(preset, sample_time, stale_samples, servo_priority)
+            self._start_servo(preset, sample_time, stale_samples, servo_priority, servo_cpu)
             return
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -193,13 +196,14 @@ class HardwareBridge(StageNode):
             f"clamp +-{self.gains.command_limit:.4g} V (voltage_limit {self.gains.voltage_limit:g} V, "
             f"force_limit {self.gains.force_limit:g} N)")
 
-    def _start_servo(self, preset, sample_time: float, stale_samples: int, priority: int) -> None:
+    def _start_servo(self, preset, sample_time: float, stale_samples: int, priority: int,
+                     cpu: int) -> None:
         """``loop: servo``: the composed controller starts the loop (:meth:`_start_loop`) with its
         law; until then no socket is bound and the target gets no answer."""
         self._settings = ServoSettings(
             self.bind_address, self.bind_port, self.gains, self.resolution["motor"],
             self.resolution["carriage"], sample_time, self.late_threshold, stale_samples,
-            max(2, round(SERVO_RING_S / sample_time)), self.fixed_target, priority)
+            max(2, round(SERVO_RING_S / sample_time)), self.fixed_target, priority, cpu)
         self.bound = (self.bind_address, self.bind_port)
         self.records_publisher = self.create_publisher(Float64MultiArray, interface.SERVO_RECORDS,
                                                        interface.records_qos())

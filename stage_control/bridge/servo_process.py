@@ -33,7 +33,7 @@ import numpy as np
 from stage_control.bridge.amplifier import AmplifierGains
 from stage_control.bridge.link import SampleGate
 from stage_control.bridge.servo_loop import RECEIVE_POLL_S, ServoLoop
-from stage_control.nodes.realtime_scheduling import use_fifo
+from stage_control.nodes.realtime_scheduling import pin_to_cpu, use_fifo
 from stage_control.servo import RECORD_FIELDS, RecordRing, ReferenceProgram, ServoLaw
 
 #: how long :meth:`ServoProcess.start` waits for the child to bind and load its law (s)
@@ -57,6 +57,7 @@ class ServoSettings:
     ring_capacity: int             # records
     fixed_target: tuple | None = None
     realtime_priority: int = 0     # SCHED_FIFO priority of the loop (0: normal scheduling)
+    cpu: int = -1                  # the core the loop's process runs on (-1: any)
 
 
 class ServoProcess:
@@ -176,13 +177,15 @@ def _serve(settings: ServoSettings, law: ServoLaw, program: ReferenceProgram, co
     loop = ServoLoop(sock, SampleGate(settings.late_threshold, settings.fixed_target),
                      settings.gains, (settings.motor_resolution, settings.carriage_resolution),
                      settings.sample_time, ring, law, program, settings.stale_samples)
-    problem = ""
+    problems = []
+    if settings.cpu >= 0:
+        problems.append(pin_to_cpu(settings.cpu))
     if settings.realtime_priority:
         # above the owner's threads: a node at the same or a higher SCHED_FIFO priority takes
         # the core from the loop whenever its executor runs (bench/bridge.py: none of 30,000
         # samples answered in time with the owner at 45 and the loop at 40)
-        problem = use_fifo(settings.realtime_priority)
-    connection.send(("started", sock.getsockname(), problem))
+        problems.append(use_fifo(settings.realtime_priority))
+    connection.send(("started", sock.getsockname(), "; ".join(p for p in problems if p)))
     state = {"mail": 0, "fault": "", "calls": 0}
 
     def report() -> None:

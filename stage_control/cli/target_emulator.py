@@ -22,7 +22,7 @@ from stage_control.bridge.amplifier import (
 from stage_control.bridge.target import DEFAULT_WATCHDOG_PERIODS, EmulatedTarget, run_realtime
 from stage_control.cli.common import finite_float
 from stage_control.interface import json_safe
-from stage_control.nodes.realtime_scheduling import MAX_PRIORITY, use_fifo
+from stage_control.nodes.realtime_scheduling import MAX_PRIORITY, pin_to_cpu, use_fifo
 from stage_sim.presets import PRESETS
 
 DEFAULT_TARGET_PORT = 47811
@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--realtime-priority", type=_priority, default=0,
                      help=f"SCHED_FIFO priority 1-{MAX_PRIORITY} of the emulator, as a real target "
                           "runs; 0 = normal scheduling (default). Refused: a warning, and it runs on")
+    run.add_argument("--cpu", type=_cpu, default=-1,
+                     help="the core the emulator runs on (default -1: any), e.g. one apart from the "
+                          "host's nodes. Refused: a warning, and it runs on every core")
     return parser
 
 
@@ -117,6 +120,16 @@ def _priority(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r}: an integer in [0, {MAX_PRIORITY}]") from None
     if not 0 <= value <= MAX_PRIORITY:
         raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [0, {MAX_PRIORITY}]")
+    return value
+
+
+def _cpu(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: an integer in [-1, 4095]") from None
+    if not -1 <= value <= 4095:
+        raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [-1, 4095] (-1 = any core)")
     return value
 
 
@@ -140,6 +153,10 @@ def main(argv=None) -> int:
                                 args.seed, args.session, rate=args.rate)
     except ValueError as error:
         parser.error(f"--rate: {error}")
+    if args.cpu >= 0:
+        problem = pin_to_cpu(args.cpu)
+        if problem:
+            print(f"warning: --cpu {args.cpu}: {problem}", file=sys.stderr)
     if args.realtime_priority:
         problem = use_fifo(args.realtime_priority)
         if problem:

@@ -53,6 +53,30 @@ def use_fifo(priority: int) -> str:
     return ""
 
 
+def pin_to_cpu(cpu: int) -> str:
+    """Run every thread of this process on core ``cpu`` only; threads started afterwards
+    inherit it.  A loop at SCHED_FIFO on a core of its own leaves the other cores to everything
+    else (on a real machine, one kept free with ``isolcpus``).  Returns an empty string, or why
+    it could not be done (then the threads keep the cores they had)."""
+    if not hasattr(os, "sched_setaffinity"):
+        return "CPU affinity is not available on this system"
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        return f"cpu={cpu}: not one of the cores this process may run on ({allowed}); on every core"
+    try:
+        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]                                   # no /proc: this thread only
+    for tid in threads:
+        try:
+            os.sched_setaffinity(tid, {cpu})
+        except ProcessLookupError:
+            continue                                    # the thread has ended meanwhile
+        except OSError as error:
+            return f"cpu={cpu}: {error.strerror}; on every core"
+    return ""
+
+
 def hold_cpu_wakeup_latency(microseconds: int, device: str = CPU_LATENCY_DEVICE) -> str:
     """Ask Linux to keep every core's wake-up latency at most ``microseconds`` (PM QoS).
 
