@@ -172,7 +172,7 @@ def test_a_container_started_by_launch_stops_when_launch_dies_of_a_sigterm():
     children = {}
     try:
         for owned, namespace in ((True, "/owned"), (False, "/orphan")):
-            env = ros_env(domain, **({STOP_WITH_PARENT_ENV: "1"} if owned else {}))
+            env = ros_env(domain, **{STOP_WITH_PARENT_ENV: "1" if owned else "0"})
             parent = subprocess.Popen([sys.executable, "-c", PARENT, bin_path("stage_container"),
                                        "--nodes", "plant", "--ros-args", "-r", f"__ns:={namespace}"],
                                       env=env, stdout=subprocess.PIPE, text=True)

@@ -44,7 +44,11 @@ def stage():
     from sensor_msgs.msg import JointState
     domain = fresh_domain()
     process = start_composed(domain)
-    probe, client = _client(domain, "intruder_probe")
+    try:
+        probe, client = _client(domain, "intruder_probe")
+    except BaseException:   # the stage did not come up: it must not outlive this test run
+        stop(process)
+        raise
     states: list = []
     probe.node.create_subscription(JointState, f"{NS}/{interface.TRUE_STATE}", states.append,
                                    interface.stream_qos())

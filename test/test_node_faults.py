@@ -396,3 +396,39 @@ class TestPlantServicesThenSigterm:
         code, out, err = stop(bringup, signal.SIGTERM, timeout=20.0)
         assert code == 0, err
         assert not any(_alive(pid) for pid in nodes), {p: c for p, c in nodes.items() if _alive(p)}
+
+
+def test_a_pause_holds_a_command_that_waited_for_the_recorder_past_its_timeout():
+    """A command that came while the plant waited for a recorder (here none ever reports) is
+    held; when recorder_timeout ends that wait during a pause, the pause still holds it."""
+    from rosgraph_msgs.msg import Clock
+    from std_srvs.srv import SetBool
+    from ros_helpers import start_composed
+    from stage_control.nodes.client import StageClient
+    domain = fresh_domain()
+    process = start_composed(domain, extra=["-p", "wait_for_recorder:=true",
+                                            "-p", "recorder_timeout:=2.0"])
+    probe = RosProbe(domain, "paused_wait_probe")
+    try:
+        clock: list[float] = []
+        probe.node.create_subscription(Clock, interface.CLOCK,
+                                       lambda m: clock.append(_stamp_seconds(m.clock)),
+                                       interface.stream_qos())
+        client = StageClient(probe.node, namespace=NS, executor=probe.executor)
+        assert client.wait_for_server(60.0), "the stage did not come up"
+        pause = probe.node.create_client(SetBool, f"{NS}/{interface.PLANT_PAUSE}")
+        assert probe.spin_until(pause.service_is_ready, 10.0)
+        answer = client.request_move(1.0e-6, goal_timeout=30.0, announcement_timeout=0.5)
+        assert answer.accepted, answer.reason   # its first command waits for the recorder
+        paused = probe.call(pause, SetBool.Request(data=True), 10.0)
+        assert paused is not None and paused.success, paused
+        held_at = float(paused.message.split()[-2])
+        heard = len(clock)
+        probe.spin_until(lambda: False, 4.0)   # recorder_timeout passes during the pause
+        assert all(t <= held_at + 1e-9 for t in clock[heard:]), (held_at, clock[heard:][-3:])
+        running = probe.call(pause, SetBool.Request(data=False), 10.0)
+        assert running is not None and running.success, running
+        assert probe.spin_until(lambda: clock and clock[-1] > held_at + 0.05, 20.0), clock[-3:]
+    finally:
+        probe.close()
+        stop(process)

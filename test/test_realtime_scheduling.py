@@ -137,7 +137,7 @@ def test_pinning_puts_every_thread_on_the_core_or_names_a_core_it_may_not_use():
     assert all(on == [cores[-1]] for on in outcome["cores"].values()), outcome  # later ones too
     outside = _pinned_child(4095)
     assert outside["problem"] == (f"cpu=4095: not one of the cores this process may run on "
-                                  f"({cores}); on every core"), outside
+                                  f"({cores}); on the cores it had"), outside
     assert all(on == cores for on in outside["cores"].values()), outside       # nothing changed
 
 

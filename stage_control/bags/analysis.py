@@ -413,11 +413,17 @@ def _losses(path: Path) -> tuple[dict | None, int]:
     try:
         info = YAML(typ="safe").load((Path(path) / "metadata.yaml").read_text())
         custom = info["rosbag2_bagfile_information"].get("custom_data") or {}
-        samples, states = custom.get(LOST_KEY), custom.get(LOST_STATES_KEY)
-        return (json.loads(samples) if samples else None,
-                int(json.loads(states)["count"]) if states else 0)
     except (OSError, KeyError, TypeError, ValueError, AttributeError):
         return None, 0
+    try:
+        samples = json.loads(custom[LOST_KEY]) if custom.get(LOST_KEY) else None
+    except (TypeError, ValueError):
+        samples = None
+    try:
+        states = int(json.loads(custom[LOST_STATES_KEY])["count"]) if custom.get(LOST_STATES_KEY) else 0
+    except (TypeError, ValueError, KeyError):
+        states = 0
+    return samples, states
 
 
 def _goals_in_order(goals: list[dict]) -> list[dict]:

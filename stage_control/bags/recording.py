@@ -836,6 +836,10 @@ class Recorder:
                     entry.last_sample = min(round(end_ns / entry.sample_time_ns),
                                             -(-entry.newer_start_ns // entry.sample_time_ns) - 1)
             entry.states_published = _states_published(result)
+            if entry.states_published is None and "states_published" in result:
+                self.count_drop(interface.RESULT, f"states_published="
+                                f"{str(result['states_published'])[:40]}: must be an integer in "
+                                "[0, 2**53]; the goal's states are not counted")
             entry.done = True
         self._finished.add(key)
 

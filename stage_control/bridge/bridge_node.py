@@ -229,8 +229,10 @@ class HardwareBridge(StageNode):
         servo = ServoProcess(self._settings, law, program)
         servo.start()
         self.servo, self.bound = servo, servo.address
-        if servo.scheduling_problem:
+        if servo.scheduling_problem:   # a WARN on /diagnostics, with the nodes' own
             self.get_logger().warn(f"servo loop: {servo.scheduling_problem}")
+            self.scheduling_problem = "; ".join(filter(None, (
+                self.scheduling_problem, f"servo loop: {servo.scheduling_problem}")))
         self._config_publisher = publish_run_config(
             self, {"bridge": {"listening": f"{self.bound[0]}:{self.bound[1]}", "loop": "servo",
                               "decimation": self.decimation,

@@ -370,7 +370,8 @@ class PlantNode(StageNode):
         return now - self._idle_refusals[1]
 
     def _release_waiting(self) -> None:
-        if self._waiting_force is not None and not self._recorder_lags():
+        """The command held for a lagging recorder, once it caught up (not while paused)."""
+        if self._waiting_force is not None and not self.paused and not self._recorder_lags():
             force, self._waiting_force = self._waiting_force, None
             self._advance(force)
 

@@ -62,18 +62,27 @@ def pin_to_cpu(cpu: int) -> str:
         return "CPU affinity is not available on this system"
     allowed = sorted(os.sched_getaffinity(0))
     if cpu not in allowed:
-        return f"cpu={cpu}: not one of the cores this process may run on ({allowed}); on every core"
+        return (f"cpu={cpu}: not one of the cores this process may run on ({allowed}); on the "
+                "cores it had")
     try:
         threads = [int(tid) for tid in os.listdir("/proc/self/task")]
     except OSError:
         threads = [0]                                   # no /proc: this thread only
+    done = {}
     for tid in threads:
         try:
+            before = os.sched_getaffinity(tid)
             os.sched_setaffinity(tid, {cpu})
         except ProcessLookupError:
             continue                                    # the thread has ended meanwhile
         except OSError as error:
-            return f"cpu={cpu}: {error.strerror}; on every core"
+            for pinned, cores in done.items():          # nothing half-done
+                try:
+                    os.sched_setaffinity(pinned, cores)
+                except OSError:
+                    pass
+            return f"cpu={cpu}: {error.strerror}; on the cores it had"
+        done[tid] = before
     return ""
 
 

@@ -139,6 +139,8 @@ class RecorderNode(StageNode):
             level = DiagnosticStatus.ERROR
             message = (f"cannot write bags: {recorder.write_error}; {recorder.lost_samples} "
                        "samples missing from the bags")
+            if recorder.lost_states:
+                message += f"; {recorder.lost_states} controller states missing from their goals' bags"
         elif recorder.lost_samples or recorder.lost_states:
             level = DiagnosticStatus.ERROR
             losses = []
