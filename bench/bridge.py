@@ -18,8 +18,10 @@ the target:
 
 With ``--with-servo`` at 1 kHz a third setup runs after the two: the composed nodes with the
 bridge in ``loop: servo`` (``stage-bringup nano_stage_servo_1khz``: the law in the servo loop's
-process at this rate, every ``--decimation``-th sample on the topics); its line
-``servo_nodes: ...`` comes before the last.  ``--slices K`` runs the 1 kHz setups (and the
+process at this rate, its SCHED_FIFO 10 above the nodes', every ``--decimation``-th sample on
+the topics); its line ``servo_nodes: ...`` comes before the last.  With ``--servo-cpu C`` the same
+setup runs once more with the loop on core C (``servo_cpu``), line ``servo_nodes_pinned``.
+``--slices K`` runs the 1 kHz setups (and the
 echo) in turn K times for ``--seconds / K`` each, so that a stall of the host falls on each of
 them alike rather than on whichever ran in that minute.
 
@@ -257,9 +259,10 @@ def _hogs() -> list[subprocess.Popen]:
 
 
 def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, priority: int,
-                servo_decimation: int = 0):
+                servo_decimation: int = 0, servo_cpu: int = -1):
     """Bridge and controller (composed or one process each; with ``servo_decimation``: composed,
-    the bridge's servo loop at this script's rate) against this script as target."""
+    the bridge's servo loop at this script's rate, SCHED_FIFO 10 above the nodes as shipped, on
+    core ``servo_cpu`` if not -1) against this script as target."""
     bin_dir = Path(sys.executable).parent
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(150, 229)),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
@@ -271,7 +274,9 @@ def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, prior
     bridge = ["-p", f"bind_port:={port}", *scheduling]
     if servo_decimation:
         bridge += ["-p", "loop:=servo", "-p", f"sample_time:={PERIOD_S!r}",
-                   "-p", f"decimation:={servo_decimation}"]
+                   "-p", f"decimation:={servo_decimation}", "-p", f"servo_cpu:={servo_cpu}"]
+        if priority > 0:
+            bridge += ["-p", f"servo_priority:={priority + 10}"]
     controller = ["-p", "mode:=realtime", "-p", "stale_samples:=5000", *scheduling]
     if composed:
         processes = [_start([str(bin_dir / "stage_container"), "--nodes", "controller", "--component",
@@ -379,6 +384,9 @@ def main() -> None:
                         help="servo: every this many records is published on the topics")
     parser.add_argument("--with-servo", action="store_true",
                         help="at 1 kHz, also the composed nodes with the bridge in loop: servo")
+    parser.add_argument("--servo-cpu", type=int, default=-1,
+                        help="with --with-servo: also the servo setup with its loop on this core "
+                             "(servo_cpu), line servo_nodes_pinned")
     parser.add_argument("--slices", type=int, default=1,
                         help="at 1 kHz: run the setups in turn this many times, --seconds / slices "
                              "each, so that all of them meet the same minutes of the host")
@@ -407,13 +415,20 @@ def main() -> None:
     if args.with_servo:
         runs["servo_nodes"] = lambda seconds: _bridge_run(
             True, seconds, args.timeout, args.hog, args.priority, servo_decimation=args.decimation)
+        if args.servo_cpu >= 0:
+            runs["servo_nodes_pinned"] = lambda seconds: _bridge_run(
+                True, seconds, args.timeout, args.hog, args.priority,
+                servo_decimation=args.decimation, servo_cpu=args.servo_cpu)
     runs["echo"] = lambda seconds: _echo_trips(args, seconds)
     results = _sliced(runs, args.seconds, args.slices)
     echo_median, echo_p99 = _print_echo(results["echo"][0])
-    if args.with_servo:
-        trips, sent, answered = results["servo_nodes"]
-        print(f"servo_nodes (decimation {args.decimation}): {_line(trips, sent, answered)} "
+    for name in ("servo_nodes", "servo_nodes_pinned"):
+        if name not in results:
+            continue
+        trips, sent, answered = results[name]
+        print(f"{name} (decimation {args.decimation}): {_line(trips, sent, answered)} "
               f"max_us={trips[-1]:.1f} median_ratio_to_echo={percentile(trips, 50.0) / echo_median:.2f} "
+              f"p99_ratio_to_echo={percentile(trips, 99.0) / echo_p99:.2f} "
               f"p99_ratio_to_composed={percentile(trips, 99.0) / percentile(results['composed'][0], 99.0):.3f}")
     for name in ("two_processes", "composed"):
         trips, sent, answered = results[name]
