@@ -83,6 +83,21 @@ def test_a_restarted_controller_reusing_goal_ids_gets_a_bag_per_goal(tmp_path):
     assert all(run.result is not None and len(run.state["time"]) == 50 for run in runs)
 
 
+def test_a_restarted_controllers_states_before_their_goal_message_stay_out_of_the_old_bag(tmp_path):
+    """States of the new goal 1 that overtake its goal message are kept for its bag, not written
+    into the bag of the old goal 1 that ended before them (whose state count they would pad)."""
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, list(fake_stage.goal_messages(1, 50)))
+    new = _renumbered(fake_stage.goal_messages(2, 50), 1)
+    early = [m for m in new if m[0] == interface.CONTROLLER_STATE][:5]
+    _feed(recorder, early + [m for m in new if m not in early])
+    recorder.close()
+    from test_recorder import topic_count
+    bags = sorted(p for p in (tmp_path / "bags").iterdir() if p.is_dir())
+    assert [topic_count(bag, f"/stage/{interface.CONTROLLER_STATE}") for bag in bags] == [50, 50]
+    assert recorder.lost_states == 0
+
+
 def test_an_early_result_naming_a_later_goal_id_without_its_start_does_not_end_it(tmp_path):
     import json
 

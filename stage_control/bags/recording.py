@@ -681,10 +681,14 @@ class Recorder:
         carried = _goal_id(role, raw)
         if carried is not None:
             # the newest goal of that id that had started by then: after a controller restart
-            # an older goal of the same id may still be open
+            # an older goal of the same id may still be open.  A state also falls within its
+            # goal's end (events may come later: left_band after the result)
             goal_id, time = carried
+            state = role == interface.CONTROLLER_STATE
             return next((e for e in reversed(self._goals) if e.goal_id == goal_id
-                         and not time * 1e9 < e.start_ns - 1), None)
+                         and not time * 1e9 < e.start_ns - 1
+                         and not (state and e.end_ns is not None and time * 1e9 > e.end_ns + 1)),
+                        None)
         stamp = header_stamp_ns(raw)                    # Clock has the same layout
         owner = None
         for entry in self._goals:
