@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "runs; 0 = normal scheduling (default). Refused: a warning, and it runs on")
     run.add_argument("--cpu", type=_cpu, default=-1,
                      help="the core the emulator runs on (default -1: any), e.g. one apart from the "
-                          "host's nodes. Refused: a warning, and it runs on every core")
+                          "host's nodes. Refused: a warning, and it runs on the cores it had")
     return parser
 
 
