@@ -179,3 +179,19 @@ def test_fig_3_10_the_elastic_jump_upon_reset_grows_with_the_reset_and_depends_o
     # between stick positions, by 2 % for the small resets and 5 % for the largest
     spread = np.ptp(by_position, axis=0) / by_position.mean(axis=0)
     assert np.all(spread > 0.01) and spread[-1] > 0.03
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_the_largest_reset_loses_its_robustness_over_seeded_start_sets(seed):
+    """The robustness loss of large resets (Fig. 3.9, Sec. 3.5.3) on nano_stage_presliding, over start
+    sets chosen here (docs/nano_experiments.md section 7): the full reset's elastic jump carries the
+    stuck carriage past the target so that the next reset fires at once.  alpha = 1 then settles
+    later than alpha = 0.8 in the median over all 15 runs (60 s each), with many more
+    consecutive-reset bursts."""
+    from stage_control.cli.repeat import draw_starts, repeat
+    outcome = repeat("nano_stage_presliding", [("reset_pid", 0.8), ("reset_pid", 1.0)],
+                     draw_starts(seed, 15), 1.0e-6, 60.0, 0.05)
+    smaller, full = outcome["controllers"]
+    never = math.inf   # the median run did not settle in 60 s
+    assert (full["settling_median_all_s"] or never) > (smaller["settling_median_all_s"] or never), outcome["controllers"]
+    assert full["consecutive_reset_episodes"] > 5 * max(1, smaller["consecutive_reset_episodes"]), outcome["controllers"]
