@@ -35,10 +35,7 @@ def use_fifo(priority: int) -> str:
     if not hasattr(os, "sched_setscheduler"):
         return "SCHED_FIFO is not available on this system"
     fifo = os.sched_param(priority)
-    try:
-        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
-    except OSError:
-        threads = [0]                                   # no /proc: this thread only
+    threads = _threads()
     before = {tid: _policy_of(tid) for tid in threads}
     for tid in threads:
         try:
@@ -64,12 +61,8 @@ def pin_to_cpu(cpu: int) -> str:
     if cpu not in allowed:
         return (f"cpu={cpu}: not one of the cores this process may run on ({allowed}); on the "
                 "cores it had")
-    try:
-        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
-    except OSError:
-        threads = [0]                                   # no /proc: this thread only
     done = {}
-    for tid in threads:
+    for tid in _threads():
         try:
             before = os.sched_getaffinity(tid)
             os.sched_setaffinity(tid, {cpu})
@@ -114,6 +107,14 @@ def policy_description(tid: int = 0) -> str:
                                                    "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, name)}
     name = names.get(policy, f"policy {policy}")
     return f"{name} {priority}" if priority else name
+
+
+def _threads() -> list[int]:
+    """Ids of this process's threads (just this thread, 0, without /proc)."""
+    try:
+        return [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
 
 
 def _policy_of(tid: int) -> tuple[int, int]:

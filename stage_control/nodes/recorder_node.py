@@ -135,22 +135,21 @@ class RecorderNode(StageNode):
     def _publish_diagnostics(self) -> None:
         """Received, bags written, samples lost; ERROR once samples are lost, WARN on drops."""
         recorder = self.recorder
+        states = (f"{recorder.lost_states} controller states missing from their goals' bags"
+                  if recorder.lost_states else "")
         if recorder.write_error:
             level = DiagnosticStatus.ERROR
-            message = (f"cannot write bags: {recorder.write_error}; {recorder.lost_samples} "
-                       "samples missing from the bags")
-            if recorder.lost_states:
-                message += f"; {recorder.lost_states} controller states missing from their goals' bags"
+            message = "; ".join(filter(None, (
+                f"cannot write bags: {recorder.write_error}",
+                f"{recorder.lost_samples} samples missing from the bags", states)))
         elif recorder.lost_samples or recorder.lost_states:
             level = DiagnosticStatus.ERROR
-            losses = []
+            samples = ""
             if recorder.lost_samples:
-                losses.append(f"{recorder.lost_samples} samples missing from the bags")
+                samples = f"{recorder.lost_samples} samples missing from the bags"
                 if recorder.last_gap is not None:
-                    losses[-1] += f" (last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})"
-            if recorder.lost_states:
-                losses.append(f"{recorder.lost_states} controller states missing from their goals' bags")
-            message = "; ".join(losses)
+                    samples += f" (last gap: samples {recorder.last_gap[0]}-{recorder.last_gap[1]})"
+            message = "; ".join(filter(None, (samples, states)))
         else:
             level = DiagnosticStatus.WARN if self.drops else DiagnosticStatus.OK
             message = "recording"
