@@ -250,6 +250,22 @@ def test_controller_states_missing_from_a_goals_bag_are_counted_against_its_resu
     assert len(run.state["time"]) == 43
 
 
+def test_a_result_with_an_unreadable_state_count_is_counted_and_its_bag_still_closes(tmp_path):
+    from std_msgs.msg import String
+    drops = []
+    recorder = _recorder(tmp_path / "bags")
+    recorder.count_drop = lambda kind, reason: drops.append((kind, reason))
+    for goal_id, value in ((1, "many"), (2, -1), (3, True)):
+        _feed(recorder, [
+            (topic, String(data=json.dumps({**json.loads(m.data), "states_published": value})))
+            if topic == interface.RESULT else (topic, m)
+            for topic, m in fake_stage.goal_messages(goal_id, 50)])
+    recorder.tick(time.monotonic() + RESULT_TAIL_S + 0.1)   # nothing awaited: no count to await
+    assert not recorder._goals and recorder.lost_states == 0
+    assert [kind for kind, _ in drops] == [interface.RESULT] * 3
+    assert all("states_published=" in reason and "[0, 2**53]" in reason for _, reason in drops), drops
+
+
 def test_a_goals_bag_waits_for_states_that_come_after_its_result(tmp_path):
     messages = list(fake_stage.goal_messages(1, 50))
     result = [m for m in messages if m[0] == interface.RESULT]
