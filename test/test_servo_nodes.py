@@ -54,8 +54,10 @@ def servo_move(tmp_path_factory):
             "before": before, "after": after, "diagnostics": values}
 
 
-#: the servo loop's fault when the machine stalled it for stale_samples (seen here at load 5)
-STALL = "servo loop behind"
+#: the servo loop's faults when the machine stalled it, or the emulator that stands in for the
+#: target, for stale_samples: samples piled up (seen here at load 5), or none came for 100 ms
+#: (seen once in a full run with the pair pinned to one core, right after bring-up)
+STALLS = ("servo loop behind", "carriage encoder silent")
 
 
 def _move(client, emulator):
@@ -76,7 +78,7 @@ def _after_stalls(client, attempt, answers, attempts: int = 3):
         outcome = attempt()
         texts = [item.reason if hasattr(item, "reason") else (item or {}).get("message", "")
                  for item in answers(outcome)]
-        stall = next((text for text in texts if STALL in text), "")
+        stall = next((text for text in texts if any(kind in text for kind in STALLS)), "")
         if not stall:
             return outcome
         stalls.append(stall)
