@@ -374,8 +374,40 @@ def test_a_force_ramp_plan_rises_and_ends_by_distance_or_force():
     assert not plan.done(10, 1e-3 - 1e-6) and plan.done(10, 1e-3 - 2e-6) and plan.done(750, 1e-3)
 
 
+def test_a_force_reset_plan_slides_then_holds_then_resets_and_ends_after_two_dwells():
+    from stage_control.identification import experiment
+    plan = experiment.plan(_settings(experiment="force_reset", ramp_rate=50.0, reset_held_fraction=0.8,
+                                     reset_alpha=0.5, reset_dwell=0.01),
+                           start=0.0, setpoint=3e-7, sample_time=1e-3, force_limit=188.5)
+    assert plan.dwell_samples == 10 and plan.outcome() == {"slid": 0}
+    # the ramp until the carriage has covered the distance at sample 1000 (50 N)
+    assert plan.open_loop_force(1000) == pytest.approx(50.0) and not plan.done(1000, 3e-7)
+    assert plan.slid_at == 1000 and plan.held_force == pytest.approx(40.0)
+    assert [plan.open_loop_force(k) for k in (1001, 1010)] == pytest.approx([40.0, 40.0])
+    assert [plan.open_loop_force(k) for k in (1011, 1020)] == pytest.approx([-20.0, -20.0])
+    assert not plan.done(1019, 2.9e-7) and plan.done(1020, 2.9e-7)
+    assert plan.outcome() == pytest.approx({"slid": 1, "slip_force_n": 50.0, "held_force_n": 40.0,
+                                            "reset_force_n": -20.0, "broke_loose": 0})
+    assert plan.description() == {"kind": "force_reset", "ramp_rate_n_per_s": 50.0, "reset_held_fraction": 0.8,
+                                  "reset_alpha": 0.5, "reset_dwell_s": 0.01}
+    # towards -x the forces change sign; a ramp that never slides ends at ramp_force_max
+    down = experiment.plan(_settings(experiment="force_reset", ramp_rate=50.0, ramp_force_max=20.0),
+                           start=0.0, setpoint=-3e-7, sample_time=1e-3, force_limit=188.5)
+    assert down.open_loop_force(200) == pytest.approx(-10.0)
+    # a reset that breaks the contact loose ends the experiment once the carriage has moved the distance again
+    loose = experiment.plan(_settings(experiment="force_reset", ramp_rate=50.0), start=0.0, setpoint=3e-7,
+                            sample_time=1e-3, force_limit=188.5)
+    assert not loose.done(1000, 3.1e-7) and not loose.done(1250, 2e-8) and loose.done(1251, 1e-9)
+    assert loose.outcome()["broke_loose"] == 1
+    assert not down.done(399, 0.0) and down.done(400, 0.0) and down.outcome() == {"slid": 0}
+
+
 @pytest.mark.parametrize("changes, setpoint, words", [
     (dict(experiment="chirp"), 1e-3, "experiment="),
+    (dict(experiment="force_reset", reset_dwell=1e-3), 1e-3, "reset_dwell=0.001: shorter than 2"),
+    (dict(experiment="force_reset", reset_held_fraction=1.0), 1e-3, r"reset_held_fraction=1.0 is outside"),
+    (dict(experiment="force_reset", reset_alpha=-1.0), 1e-3, r"reset_alpha=-1.0 is outside the allowed range: \(-1, 2\]"),
+    (dict(experiment="force_reset", ramp_force_max=500.0), 1e-3, "ramp_force_max"),
     (dict(experiment="noise", excitation_rms=100.0), 1e-3, "output_limit"),
     (dict(experiment="noise", excitation_band_high=600.0), 1e-3, "Nyquist"),
     (dict(experiment="noise", excitation_rms=-1.0), 1e-3, "excitation_rms"),

@@ -1,8 +1,8 @@
 """``stage-identify presliding``: the Maxwell-slip contact fitted to breakaway bags recorded through the nodes.
 
 ``--run`` brings ``nano_stage_presliding`` up (lockstep, recorder composed), ramps the force
-open loop once up and once down (the experiments of ``stage-identify breakaway``) and fits
-the recorded bags.  The reference plant's contact is known, so the fit is checked against
+open loop once up and once down (the experiments of ``stage-identify breakaway``), then runs a
+``force_reset`` per alpha (0.5, 0.75, 1) and direction, and fits the recorded bags.  The reference plant's contact is known, so the fit is checked against
 it: levels, total stiffness, number of elements, the start state of each ramp, and the
 elastic jumps upon reset that the fitted model predicts against the jumps the plant itself
 makes (simulated here, independently of the fit).  The plant's element shares scatter with
@@ -12,18 +12,23 @@ stated tolerances include that.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from ros_helpers import bin_path, fresh_domain, ros_env
-from stage_control.identification import presliding
+from stage_control.identification import experiment, presliding
+from stage_sim.integrator import MoreauStepper
 from stage_sim.presets import get_preset, load_preset_file
 from test_presliding import reset_jumps
 
 PRESET = get_preset("nano_stage_presliding")
 LAW = PRESET.plant.friction[0]
+#: the reference contact's damping ratio: of the motor-side mass on the total stiffness
+DAMPING_RATIO = LAW.asperity_damping / (2.0 * math.sqrt(LAW.asperity_stiffness * PRESET.plant.masses[0]))
 
 
 @pytest.fixture(scope="module")
@@ -70,16 +75,74 @@ def test_the_written_preset_file_loads_with_the_fitted_contact(fitted):
     assert (law.asperity_stiffness, law.presliding_elements, law.static_pos, law.static_neg) == (
         summary["asperity_stiffness_n_per_m"], summary["presliding_elements"], summary["static_pos_n"],
         summary["static_neg_n"])
-    # the base's Stribeck drop and roughness carried over; the damping ratio 0.5 of --damping-ratio
+    # the base's Stribeck drop and roughness carried over; the damping fitted to the resets
     assert law.coulomb_pos / law.static_pos == pytest.approx(LAW.coulomb_pos / LAW.static_pos)
     assert law.roughness_amplitude == LAW.roughness_amplitude
     assert law.asperity_damping == pytest.approx(
-        2.0 * 0.5 * np.sqrt(law.asperity_stiffness * preset.plant.masses[0]))
+        2.0 * summary["damping_ratio"] * np.sqrt(law.asperity_stiffness * preset.plant.masses[0]))
+    assert "fitted to the jumps of 5 resets" in preset.sources["friction"]
     # and the presliding feedforward's model is the fitted contact
     gains = preset.gains("presliding_reset")
     assert (gains["presliding_stiffness"], gains["presliding_elements"], gains["presliding_level_pos"],
             gains["presliding_level_neg"]) == (law.asperity_stiffness, law.presliding_elements, law.static_pos,
                                                law.static_neg)
+
+
+def test_the_damping_is_fitted_to_the_jumps_of_the_resets_through_the_nodes(fitted):
+    """The resets' jumps tell the contact's damping that the ramps cannot (25 % here: the fitted model
+    has fixed shares and 7 elements where the plant has 6 whose shares scatter with position)."""
+    summary, _ = fitted
+    assert summary["damping_ratio"] == pytest.approx(DAMPING_RATIO, rel=0.25)
+    low, high = summary["damping_ratio_range"]
+    assert low <= summary["damping_ratio"] <= high
+    # the full reset towards +x from 0.9 of the -x level passes the +x level: it broke the contact
+    # loose and is left out; the other five are fitted within two counts each
+    assert len(summary["resets_broke_loose"]) == 1
+    assert len(summary["reset_jumps"]) == 5
+    for jump in summary["reset_jumps"]:
+        assert abs(jump["fitted_m"] - jump["measured_m"]) <= 3.0 * PRESET.load_encoder.resolution, jump
+    # and the larger reset, the larger jump, in each direction
+    for sign in (1, -1):
+        measured = [j["measured_m"] for j in summary["reset_jumps"] if np.sign(j["held_n"]) == sign]
+        assert measured == sorted(measured) and measured[0] < measured[-1]
+
+
+def _reset_record(preset, direction, alpha, start=0.0):
+    """A force_reset run in process as the controller node samples it (1 nm carriage counts)."""
+    settings = experiment.default_settings(preset.sample_time, 188.5)
+    settings.update(experiment="force_reset", ramp_rate=50.0, reset_alpha=alpha)
+    plan = experiment.plan(settings, start, start + direction * 3e-7, preset.sample_time, 188.5)
+    stepper = MoreauStepper(preset.plant, preset.sample_time / preset.substeps)
+    stepper.reset([start, start])
+    forces, carriage, sample = [], [], 0
+    while True:
+        reading = round(stepper.state.positions[1] / 1e-9) * 1e-9
+        forces.append(plan.open_loop_force(sample))
+        carriage.append(reading)
+        if plan.done(sample, reading):
+            return presliding.reset_jump(f"{direction:+d} {alpha:g}", forces, carriage, preset.sample_time)
+        stepper.advance(forces[-1], preset.substeps)
+        sample += 1
+
+
+@pytest.mark.parametrize("ratio", [0.2, 0.5, 1.5])
+def test_the_damping_fit_recovers_the_plant_s_own_ratio_when_the_model_is_the_plant(ratio):
+    """With the plant's own contact as the model, only the 1 nm counts stand between the fit and the ratio.
+    A contact damped well beyond critical jumps nearly as a quasi-static one, whatever the ratio: the range
+    then says the jumps cannot tell it."""
+    def plant_for(value):
+        damping = 2.0 * value * math.sqrt(LAW.asperity_stiffness * PRESET.plant.masses[0])
+        return replace(PRESET.plant, friction=(replace(LAW, asperity_damping=damping), None))
+    plant = replace(PRESET, plant=plant_for(ratio))
+    records = [_reset_record(plant, 1, alpha) for alpha in (0.5, 1.0)] + [_reset_record(plant, -1, 0.5)]
+    fit = presliding.fit_damping_ratio(records, plant_for, PRESET.sample_time, PRESET.substeps,
+                                       (LAW.static_pos, LAW.static_neg), 1e-9)
+    low, high = fit.ratio_range
+    assert low <= ratio <= high and fit.rms_residual_m < 1e-9
+    if ratio < 1.0:
+        assert fit.damping_ratio == pytest.approx(ratio, rel=0.15) and high / low < 1.5
+    else:
+        assert high / low > 3.0
 
 
 def test_a_ramp_that_never_slides_is_refused_by_name():

@@ -10,7 +10,8 @@ Subcommands, each on bags recorded during the controller's experiment modes
   ``stage-simulate --preset-file`` reads;
 * ``breakaway``: every goal is one open-loop force ramp;
 * ``presliding``: the same ramps fitted with the Maxwell-slip presliding
-  contact (stiffness, elements, levels), written as a preset file;
+  contact (stiffness, elements, levels), and the contact's damping fitted to
+  the jumps of ``force_reset`` experiments, written as a preset file;
 * ``friction-curve``: every goal is one constant-velocity run.
 
 ``--run`` first brings the stage up (``stage-bringup CONFIG --record-dir DIR``
@@ -26,7 +27,7 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -180,14 +181,16 @@ JUMP_HELD_FRACTION = 0.87   # of the +x level: the held force of a stick near th
 
 
 def command_presliding(args) -> dict:
-    """Fit the Maxwell-slip contact to the ramps of the bags; write it as a preset file."""
+    """Fit the Maxwell-slip contact to the ramps of the bags and its damping to their resets; write it
+    as a preset file."""
     records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
     if not records:
         raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
     base = get_preset(args.base or records[0].preset or "nano_stage_presliding")
     resolution = args.resolution or base.load_encoder.resolution
+    resets = [r for r in records if r.experiment.get("kind") == "force_reset"]
     ramps, not_broken = [], []
-    for record in records:
+    for record in (r for r in records if r.experiment.get("kind") != "force_reset"):
         ramp = presliding.ramp_for_fit(record.force, record.carriage, record.sample_time, resolution,
                                        args.slip_velocity)
         if ramp is None:
@@ -217,8 +220,20 @@ def command_presliding(args) -> dict:
     fields_.update(static_pos=result.static_pos_n, static_neg=result.static_neg_n,
                    coulomb_pos=drop_pos * result.static_pos_n, coulomb_neg=drop_neg * result.static_neg_n,
                    asperity_stiffness=stiffness, presliding_elements=result.elements,
-                   presliding_scatter=args.scatter,
-                   asperity_damping=2.0 * args.damping_ratio * math.sqrt(stiffness * base.plant.masses[contact]))
+                   presliding_scatter=args.scatter)
+
+    def damping(ratio: float) -> float:
+        return 2.0 * ratio * math.sqrt(stiffness * base.plant.masses[contact])
+
+    damping_fit = _fit_reset_damping(resets, base, contact, law, fields_, damping, resolution, summary)
+    ratio = args.damping_ratio if damping_fit is None else damping_fit.damping_ratio
+    fields_["asperity_damping"] = damping(ratio)
+    if damping_fit is None:
+        damping_source = f"damping ratio {ratio:g} given (--damping-ratio; no force_reset experiment in the bags)"
+    else:
+        damping_source = (f"damping ratio {ratio:.3g} fitted to the jumps of {len(damping_fit.measured_m)} "
+                          f"resets (rms residual {damping_fit.rms_residual_m:.3g} m)")
+    summary["damping_ratio"] = ratio
     labels = ", ".join(r.label for r in records)
     preset = {"base": base.name, "name": args.name or f"{base.name}_presliding_identified",
               "description": f"{base.name} with the Maxwell-slip contact fitted to {len(ramps)} breakaway ramps",
@@ -226,9 +241,8 @@ def command_presliding(args) -> dict:
               "sources": {"friction": (
                   f"stage-identify presliding of {labels}: levels from the global slip, "
                   f"{result.elements} elements of {stiffness:.4g} N/m in all (rms residual "
-                  f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); damping ratio "
-                  f"{args.damping_ratio:g} and scatter {args.scatter:g} given (--damping-ratio, --scatter), "
-                  "not seen by a quasi-static ramp; Stribeck drop and roughness of the base")}}
+                  f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); {damping_source}; "
+                  f"scatter {args.scatter:g} given (--scatter); Stribeck drop and roughness of the base")}}
     text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
     path = Path(args.output)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -237,6 +251,48 @@ def command_presliding(args) -> dict:
     partial.replace(path)
     summary["preset_file"] = str(path)
     return summary
+
+
+def _fit_reset_damping(resets, base, contact, law, fields_, damping, resolution, summary):
+    """The damping fit of the ``force_reset`` records (``None`` without any); notes in ``summary``.
+
+    A reset that broke the contact loose (its reset phase ended before its held phase's length)
+    says nothing about the presliding and is left out, named.
+    """
+    jumps, loose = [], []
+    for record in resets:
+        jump = presliding.reset_jump(record.label, record.force, record.carriage, record.sample_time)
+        if jump is None:
+            raise AnalysisError(f"{record.label}: a force_reset goal without a held and a reset phase "
+                                "of 2 samples each (it never slid: ramp further with --ramp-force-max)")
+        if len(jump.forces) - jump.reset_index < jump.reset_index:
+            loose.append(record.label)
+        else:
+            jumps.append(jump)
+    summary["resets_broke_loose"] = loose
+    if not resets:
+        return None
+    if not jumps:
+        raise AnalysisError(f"every force_reset goal broke the contact loose ({', '.join(loose)}): "
+                            "reset less (--reset-alphas) or from a lower force (--reset-held-fraction)")
+    step = base.sample_time / base.substeps
+    sample_time = resets[0].sample_time
+    substeps = max(1, round(sample_time / step))
+
+    def plant_for(ratio: float):
+        fitted = replace(law, **{**fields_, "asperity_damping": damping(ratio)})
+        friction = tuple(fitted if j == contact else other for j, other in enumerate(base.plant.friction))
+        return replace(base.plant, friction=friction)
+
+    try:
+        result = presliding.fit_damping_ratio(jumps, plant_for, sample_time, substeps,
+                                              (fields_["static_pos"], fields_["static_neg"]), resolution)
+    except ValueError as error:
+        raise AnalysisError(str(error)) from None
+    summary.update(result.as_dict())
+    for entry, jump in zip(summary["reset_jumps"], jumps):
+        entry.update(label=jump.label, held_n=jump.held_n, reset_n=jump.reset_n)
+    return result
 
 
 def command_friction_curve(args) -> dict:
@@ -272,9 +328,15 @@ def _experiment_requests(args, start: float) -> list[dict]:
     if args.command in ("breakaway", "presliding"):
         preset = get_preset(args.config)
         force_max = args.ramp_force_max or preset.gains(preset.default_strategy)["output_limit"]
-        return [{"target": start + direction * args.ramp_distance, **pd, "experiment": "force_ramp",
-                 "ramp_rate": args.ramp_rate, "ramp_force_max": force_max}
-                for direction in (1.0, -1.0)]
+        ramp = {**pd, "ramp_rate": args.ramp_rate, "ramp_force_max": force_max}
+        requests = [{"target": start + direction * args.ramp_distance, **ramp, "experiment": "force_ramp"}
+                    for direction in (1.0, -1.0)]
+        if args.command == "presliding":   # then the resets, each after a slide of its own
+            requests += [{"target": start + direction * args.ramp_distance, **ramp, "experiment": "force_reset",
+                          "reset_alpha": alpha, "reset_held_fraction": args.reset_held_fraction,
+                          "reset_dwell": args.reset_dwell}
+                         for alpha in args.reset_alphas for direction in (1.0, -1.0)]
+        return requests
     requests, position = [], start
     for sign in (1.0, -1.0):
         for speed in args.velocities:
@@ -401,7 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
                          default=presliding.PRESLIDING_MAX_ELEMENTS, metavar="N",
                          help="most elements tried (1-8)")
     command.add_argument("--damping-ratio", type=finite_float(0.0, 10.0, unit=""), default=0.5,
-                         help="damping ratio of the contact's mass on the fitted stiffness (not identified)")
+                         help="damping ratio of the contact's mass on the fitted stiffness, used only when "
+                              "the bags hold no force_reset experiment to fit it to")
     command.add_argument("--scatter", type=finite_float(0.0, 0.99, unit=""), default=0.0,
                          help="presliding_scatter of the written contact (not identified; 0: fixed shares)")
     command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
@@ -410,6 +473,14 @@ def build_parser() -> argparse.ArgumentParser:
                          help="--run: highest ramp force (N); default: the stage's force limit")
     command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
                          default=2e-6, help="--run: the ramp ends after this travel (m)")
+    command.add_argument("--reset-alphas", type=finite_float(-1.0, 2.0, strict_low=True, unit=""), nargs="+",
+                         default=[0.5, 0.75, 1.0], metavar="ALPHA",
+                         help="--run: after the ramps, one force_reset per alpha and direction: the force "
+                              "held after a slide is reset to -alpha times itself")
+    command.add_argument("--reset-held-fraction", type=finite_float(0.0, 0.999, strict_low=True, unit=""),
+                         default=0.9, help="--run: the held force, as a fraction of the force the stage slid at")
+    command.add_argument("--reset-dwell", type=finite_float(0.0, 60.0, strict_low=True, unit="s"), default=0.2,
+                         help="--run: how long the held and the reset force last (s)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")
     command.add_argument("--settle-fraction", type=finite_float(0.0, 0.99), default=0.3,
                          help="leading part of each run left out (fraction)")

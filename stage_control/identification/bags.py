@@ -13,7 +13,7 @@ stretch, and the record says how many samples were left out.
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,8 @@ class Record:
     preset: str
     has_excitation_topic: bool
     left_out: int = 0
+    #: the goal message's ``experiment`` (kind and settings; empty for a move or an older bag)
+    experiment: dict = field(default_factory=dict)
 
 
 def _wrench_force_x(raw) -> tuple[int, float]:
@@ -94,5 +96,6 @@ def load_records(bag_paths) -> list[Record]:
                                   carriage=run.state["measured_carriage"][keep],
                                   motor=run.state["measured_motor"][keep], preset=preset,
                                   has_excitation_topic=present,
-                                  left_out=int(len(run.state["time"]) - len(keep))))
+                                  left_out=int(len(run.state["time"]) - len(keep)),
+                                  experiment=dict(run.goal.get("experiment") or {})))
     return records

@@ -12,7 +12,15 @@ with ``experiment`` and its settings.  The stage then goes from where it is
   multisine of period ``multisine_period`` (s) (:mod:`.excitation`);
 * ``force_ramp``: open loop, the force rises at ``ramp_rate`` (N/s) towards
   the setpoint's side until the carriage has covered the distance to the
-  setpoint or the force reaches ``ramp_force_max`` (N) (breakaway, Sec. 2.5.1).
+  setpoint or the force reaches ``ramp_force_max`` (N) (breakaway, Sec. 2.5.1);
+* ``force_reset``: the same ramp, and once the carriage has covered the
+  distance (a gross slip, which leaves every presliding element at its bound
+  whatever came before) the force falls to ``reset_held_fraction`` of the
+  force it slid at, is held for ``reset_dwell`` (s), and is then reset to
+  ``-reset_alpha`` times the held force for another ``reset_dwell``: the
+  elastic jump upon a reset of (3.10) (Fig. 3.10) in open loop.  If the
+  carriage moves the distance once more after the slip (a reset beyond the
+  other direction's level), the experiment ends there (``broke_loose``).
 
 :func:`plan` checks the settings against the sample time, the force limit and
 the travel and raises ``ValueError`` naming the field; the node only samples
@@ -28,7 +36,9 @@ import numpy as np
 from stage_control.controllers.pid import ReferenceSample
 from stage_control.identification import excitation
 
-EXPERIMENTS = ("none", "noise", "multisine", "constant_velocity", "force_ramp")
+EXPERIMENTS = ("none", "noise", "multisine", "constant_velocity", "force_ramp", "force_reset")
+#: the experiments that command the force open loop (the controller only watches)
+OPEN_LOOP = ("force_ramp", "force_reset")
 #: settings of an experiment with their units; (low, high) ranges are checked by :func:`settings_problems`
 SETTINGS = {
     "excitation_rms": ("N", 0.0, 1.0e4),
@@ -38,6 +48,9 @@ SETTINGS = {
     "experiment_velocity": ("m/s", 1.0e-9, 1.0),
     "ramp_rate": ("N/s", 1.0e-6, 1.0e6),
     "ramp_force_max": ("N", 1.0e-6, 1.0e6),
+    "reset_held_fraction": ("of the slip force", 0.0, 0.999),
+    "reset_alpha": ("", -1.0, 2.0),
+    "reset_dwell": ("s", 0.0, 60.0),
 }
 TEXT_SETTINGS = {"multisine_grid": excitation.GRIDS, "multisine_phases": excitation.PHASES}
 #: longest experiment (s of stage time)
@@ -45,11 +58,13 @@ MAX_DURATION_S = 3600.0
 
 
 def default_settings(sample_time: float, force_limit: float) -> dict:
-    """Defaults: 1 N rms over 1 Hz to 0.4 f_s, 1 s multisine period, 0.1 mm/s (Sec. 2.3.1), 1 N/s ramp."""
+    """Defaults: 1 N rms over 1 Hz to 0.4 f_s, 1 s multisine period, 0.1 mm/s (Sec. 2.3.1), 1 N/s
+    ramp; a reset to -1 times 0.9 of the slip force after 0.2 s, watched for 0.2 s."""
     return {"experiment": "none", "excitation_rms": 1.0, "excitation_band_low": 1.0,
             "excitation_band_high": 0.4 / sample_time, "excitation_seed": 0,
             "multisine_period": 1.0, "multisine_grid": "linear", "multisine_phases": "random",
-            "experiment_velocity": 1.0e-4, "ramp_rate": 1.0, "ramp_force_max": float(force_limit)}
+            "experiment_velocity": 1.0e-4, "ramp_rate": 1.0, "ramp_force_max": float(force_limit),
+            "reset_held_fraction": 0.9, "reset_alpha": 1.0, "reset_dwell": 0.2}
 
 
 def settings_problems(settings: dict) -> list[str]:
@@ -103,6 +118,15 @@ class Experiment:
     ramp_rate: float = 0.0
     ramp_force_max: float = 0.0
     summary: dict | None = None
+    reset_held_fraction: float = 0.0
+    reset_alpha: float = 0.0
+    dwell_samples: int = 0
+    #: force_reset: the sample at which the ramp's slip covered the distance, and its force (N)
+    slid_at: int | None = None
+    slip_force: float = 0.0
+    slid_from: float = 0.0        # carriage (m) at that sample
+    #: force_reset: the carriage moved the distance once more after the slip (it slid again)
+    broke_loose: bool = False
 
     @property
     def direction(self) -> float:
@@ -115,16 +139,48 @@ class Experiment:
             return 0.0
         return float(self.injected[sample])
 
+    @property
+    def held_force(self) -> float:
+        """force_reset: the force (N, signed) held after the slip, before the reset."""
+        return self.reset_held_fraction * self.slip_force
+
     def open_loop_force(self, sample: int) -> float:
-        """Force ramp (N) at ``sample``, capped at ``ramp_force_max``."""
-        return self.direction * min(self.ramp_rate * sample * self.sample_time, self.ramp_force_max)
+        """The open-loop force (N) at ``sample``: the ramp, capped at ``ramp_force_max``; for
+        ``force_reset`` after its slip the held force, then the reset one."""
+        if self.slid_at is None:
+            return self.direction * min(self.ramp_rate * sample * self.sample_time, self.ramp_force_max)
+        if sample <= self.slid_at + self.dwell_samples:
+            return self.held_force
+        return -self.reset_alpha * self.held_force
 
     def done(self, sample: int, carriage: float) -> bool:
-        """True at the sample that ends the experiment."""
-        if self.kind == "force_ramp":
-            covered = self.direction * (carriage - self.start) >= abs(self.setpoint - self.start)
+        """True at the sample that ends the experiment (a ``force_reset`` notes its slip here)."""
+        if self.kind in OPEN_LOOP:
+            distance = abs(self.setpoint - self.start)
+            if self.slid_at is not None:
+                if abs(carriage - self.slid_from) >= distance:   # the reset broke the contact loose
+                    self.broke_loose = True
+                return self.broke_loose or sample >= self.slid_at + 2 * self.dwell_samples
+            covered = self.direction * (carriage - self.start) >= distance
+            if covered and self.kind == "force_reset":
+                self.slid_at, self.slip_force = sample, self.open_loop_force(sample)
+                self.slid_from = carriage
+                return False
             return covered or self.ramp_rate * sample * self.sample_time >= self.ramp_force_max
         return sample >= self.samples - 1
+
+    def outcome(self) -> dict:
+        """What the result reports besides the settings: a force_reset's slip and held forces (N)."""
+        if self.kind != "force_reset":
+            return {}
+        if self.slid_at is None:
+            return {"slid": 0}
+        return {"slid": 1, "slip_force_n": self.slip_force, "held_force_n": self.held_force,
+                "reset_force_n": -self.reset_alpha * self.held_force, "broke_loose": int(self.broke_loose)}
+
+    def description(self) -> dict:
+        """JSON-ready: the kind and its settings (what the goal message carries)."""
+        return {"kind": self.kind, **(self.summary or {})}
 
 
 def plan(settings: dict, start: float, setpoint: float, sample_time: float, force_limit: float,
@@ -142,7 +198,7 @@ def plan(settings: dict, start: float, setpoint: float, sample_time: float, forc
     if distance == 0.0:
         raise ValueError(f"setpoint={setpoint!r}: an experiment runs towards the setpoint, "
                          f"which must differ from the position held ({start!r} m)")
-    if kind == "force_ramp":
+    if kind in OPEN_LOOP:
         if settings["ramp_force_max"] > force_limit:
             raise ValueError(f"ramp_force_max={settings['ramp_force_max']!r} exceeds the force "
                              f"limit output_limit={force_limit!r} N")
@@ -150,9 +206,19 @@ def plan(settings: dict, start: float, setpoint: float, sample_time: float, forc
         if samples * sample_time > MAX_DURATION_S:
             raise ValueError(f"ramp_rate={settings['ramp_rate']!r}: reaching ramp_force_max takes "
                              f"longer than {MAX_DURATION_S:g} s")
-        return Experiment(kind, start, setpoint, sample_time, samples, None, None,
-                          settings["ramp_rate"], settings["ramp_force_max"],
-                          {"ramp_rate_n_per_s": settings["ramp_rate"]})
+        summary = {"ramp_rate_n_per_s": settings["ramp_rate"]}
+        if kind == "force_ramp":
+            return Experiment(kind, start, setpoint, sample_time, samples, None, None,
+                              settings["ramp_rate"], settings["ramp_force_max"], summary)
+        dwell = int(round(settings["reset_dwell"] / sample_time))
+        if dwell < 2:
+            raise ValueError(f"reset_dwell={settings['reset_dwell']!r}: shorter than 2 sample periods "
+                             f"({2.0 * sample_time:g} s)")
+        summary.update(reset_held_fraction=settings["reset_held_fraction"],
+                       reset_alpha=settings["reset_alpha"], reset_dwell_s=dwell * sample_time)
+        return Experiment(kind, start, setpoint, sample_time, samples + 2 * dwell, None, None,
+                          settings["ramp_rate"], settings["ramp_force_max"], summary,
+                          settings["reset_held_fraction"], settings["reset_alpha"], dwell)
     speed = settings["experiment_velocity"]
     duration = distance / speed
     if duration > MAX_DURATION_S:

@@ -25,10 +25,20 @@ other way sees the full reversal, twice the virgin curve at half the force.
 The damping of the elements is not seen by a quasi-static ramp, and neither is
 how the shares vary with position (``presliding_scatter``): the fit gives fixed
 Iwan shares.
+
+What a reset tells (:func:`fit_damping_ratio`): a force changed in one sample
+makes the contact's mass ring on the elements, and the ringing overshoots
+the new force by an amount the damping sets, so a large reset breaks more
+elements than the same change made slowly and the stuck stage jumps further
+(Fig. 3.10).  The jumps of ``force_reset`` experiments are compared with the
+jumps the fitted contact makes in a simulation of the same forces (the plant
+of the base preset, Moreau steps at its sample time), and the damping ratio
+of the contact's mass on the fitted stiffness is the one that matches best.
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +46,8 @@ from scipy import optimize
 
 from stage_control.identification.friction import breakaway
 from stage_sim.friction import PRESLIDING_MAX_ELEMENTS, iwan_share
+from stage_sim.integrator import MoreauStepper
+from stage_sim.plant import PlantModel
 
 #: the element states a ramp may start from
 START_STATES = ("relaxed", "after_slip_forward", "after_slip_backward")
@@ -229,3 +241,142 @@ def fit_presliding(ramps: list[Ramp], resolution: float,
                          static_neg_n=levels[-1], rms_residual_m=math.sqrt(cost / samples),
                          start_states=[ramp_cost(r, stiffness, elements)[1] for r in usable],
                          residual_by_elements=by_elements, resolution_m=resolution)
+
+
+#: the damping ratio is searched within these bounds (of the contact's mass on the fitted stiffness)
+DAMPING_RATIO_BOUNDS = (0.02, 5.0)
+#: how far above its level the model's force may ramp before it counts as never sliding
+SLIDE_FORCE_FACTOR = 2.0
+
+
+@dataclass
+class ResetJump:
+    """One ``force_reset`` experiment: the forces (N) from its first held sample on and the jump (m) seen."""
+
+    label: str
+    direction: int
+    start_position: float      # carriage (m) at the record's first sample
+    slide_distance: float      # how far (m) the carriage slid before the force fell to the held one
+    ramp_rate: float           # N/s of the ramp that made it slide
+    forces: np.ndarray         # N per sample, the held force and then the reset one
+    reset_index: int           # the first sample of ``forces`` with the reset force
+    jump_m: float              # measured: how far the carriage moved back upon the reset (m)
+
+    @property
+    def held_n(self) -> float:
+        return float(self.forces[0])
+
+    @property
+    def reset_n(self) -> float:
+        return float(self.forces[-1])
+
+
+def reset_jump(label: str, force, carriage, sample_time: float) -> ResetJump | None:
+    """The reset of a ``force_reset`` record, or ``None`` if it has no held and reset phase of 2 samples each.
+
+    The reset is the last change of the force, the held phase the constant run before it; the jump is
+    the carriage's move from the last held sample to the record's end, towards the reset.
+    """
+    force, carriage = np.asarray(force, dtype=float), np.asarray(carriage, dtype=float)
+    scale = max(1.0, float(np.max(np.abs(force)))) if len(force) else 1.0
+    changes = np.flatnonzero(np.abs(np.diff(force)) > 1e-9 * scale) + 1
+    if len(changes) < 2:
+        return None
+    held_from, reset_at = int(changes[-2]), int(changes[-1])
+    if reset_at - held_from < 2 or len(force) - reset_at < 2 or held_from < 2:
+        return None
+    direction = 1 if force[held_from] > 0.0 else -1
+    ramp = np.abs(np.diff(force[:held_from]))
+    return ResetJump(label, direction, float(carriage[0]), float(direction * (carriage[held_from] - carriage[0])),
+                     float(np.median(ramp)) / sample_time, force[held_from:].copy(), reset_at - held_from,
+                     float(direction * (carriage[reset_at] - carriage[-1])))
+
+
+def simulated_jump(plant: PlantModel, sample_time: float, substeps: int, record: ResetJump,
+                   level: float) -> float:
+    """The jump (m) ``plant`` makes under ``record``'s forces after a slide like the record's.
+
+    The model ramps at the record's rate until its carriage has slid the record's distance (a
+    gross slip leaves every element at its bound, so the contact's history before it does not
+    matter), then takes the record's forces sample by sample.  ``level`` (N) is the model's
+    level in the record's direction: a model that has not slid by ``SLIDE_FORCE_FACTOR`` times
+    it raises ``ValueError``.
+    """
+    stepper = MoreauStepper(plant, sample_time / substeps)
+    stepper.reset([record.start_position] * plant.dof)
+    force, increment = 0.0, record.direction * record.ramp_rate * sample_time
+    while record.direction * (stepper.state.positions[-1] - record.start_position) < record.slide_distance:
+        force += increment
+        if abs(force) > SLIDE_FORCE_FACTOR * level:
+            raise ValueError(f"{record.label}: the model did not slide by {abs(force):.4g} N "
+                             f"({SLIDE_FORCE_FACTOR:g} times its level)")
+        stepper.advance(force, substeps)
+    before = 0.0
+    for index, value in enumerate(record.forces):
+        if index == record.reset_index:
+            before = stepper.state.positions[-1]
+        stepper.advance(float(value), substeps)
+    return float(record.direction * (before - stepper.state.positions[-1]))
+
+
+@dataclass
+class DampingFit:
+    """The contact's damping ratio fitted to reset jumps, and how well it explains them (SI units)."""
+
+    damping_ratio: float
+    ratio_range: tuple[float, float]
+    rms_residual_m: float
+    measured_m: list
+    fitted_m: list
+
+    def as_dict(self) -> dict:
+        return {"damping_ratio": self.damping_ratio, "damping_ratio_range": list(self.ratio_range),
+                "jump_rms_residual_m": self.rms_residual_m,
+                "reset_jumps": [{"measured_m": m, "fitted_m": f} for m, f in zip(self.measured_m, self.fitted_m)]}
+
+
+def fit_damping_ratio(records: list[ResetJump], plant_for: Callable[[float], PlantModel], sample_time: float,
+                      substeps: int, levels: tuple[float, float], resolution: float) -> DampingFit:
+    """Least squares over the jumps: the damping ratio ``z`` for which ``plant_for(z)`` jumps as measured.
+
+    ``levels`` (N) are the model's levels towards +x and -x.  ``ratio_range`` spans the ratios of a
+    log grid over :data:`DAMPING_RATIO_BOUNDS` whose rms residual is within half a count
+    (``resolution``, m) of the best: the ratios these jumps cannot tell apart at this encoder.
+    """
+    if not records:
+        raise ValueError("damping fit: no force_reset record with a held and a reset phase")
+
+    def jumps(ratio: float) -> np.ndarray:
+        plant = plant_for(ratio)
+        return np.array([simulated_jump(plant, sample_time, substeps, r, levels[0 if r.direction > 0 else 1])
+                         for r in records])
+
+    measured = np.array([r.jump_m for r in records])
+
+    def rms(log_ratio: float) -> float:
+        return float(np.sqrt(np.mean((jumps(math.exp(log_ratio)) - measured) ** 2)))
+
+    grid = np.linspace(*(math.log(b) for b in DAMPING_RATIO_BOUNDS), 25)
+    costs = np.array([rms(x) for x in grid])
+    at = int(np.argmin(costs))
+    solution = optimize.minimize_scalar(rms, bounds=(grid[max(at - 1, 0)], grid[min(at + 1, len(grid) - 1)]),
+                                        method="bounded", options={"xatol": 1e-3})
+    best_x, best = ((float(solution.x), float(solution.fun)) if solution.fun <= costs[at]
+                    else (float(grid[at]), float(costs[at])))
+    threshold = best + 0.5 * resolution
+
+    def edge(step: int) -> float:
+        """Where the rms residual crosses ``threshold`` on one side of the best (a bound if it never does)."""
+        inside = best_x
+        for index in range(at + (step > 0), len(grid) if step > 0 else -1, step):
+            if (grid[index] - best_x) * step <= 0.0:
+                continue
+            if costs[index] > threshold:
+                return math.exp(optimize.brentq(lambda x: rms(x) - threshold, inside, float(grid[index]),
+                                                xtol=1e-3))
+            inside = float(grid[index])
+        return math.exp(inside)
+
+    ratio = math.exp(best_x)
+    return DampingFit(damping_ratio=ratio, ratio_range=(edge(-1), edge(1)), rms_residual_m=best,
+                      measured_m=measured.tolist(), fitted_m=jumps(ratio).tolist())

@@ -492,6 +492,8 @@ class ControllerNode(StageNode):
         # warnings: settings that are allowed but probably not meant (rclpy drops the reason of
         # an accepted parameter request, so the announcement is where a caller can see them)
         self.goal_publisher.publish(json_message({**self.goal.description(),
+                                                  "experiment": (self.experiment.description()
+                                                                 if self.experiment else None),
                                                   "band_watch_s": self.band_watch_time,
                                                   "warnings": self.config.warnings()}))
 
@@ -895,10 +897,10 @@ class ControllerNode(StageNode):
                                 values["output_limit"], start_time=time)
 
     def _experiment_output(self, k: int, output: ControlOutput) -> ControlOutput:
-        """The command with the experiment's force: ``u + d_s`` (Fig. 2.4), or the open-loop ramp."""
+        """The command with the experiment's force: ``u + d_s`` (Fig. 2.4), or the open-loop force."""
         sample = k - self._experiment_first
         limit = self.config.output_limit
-        if self.experiment.kind == "force_ramp":
+        if self.experiment.kind in experiments.OPEN_LOOP:
             injected, force = 0.0, self.experiment.open_loop_force(sample)
         else:
             injected = self.experiment.excitation(sample)
@@ -913,9 +915,10 @@ class ControllerNode(StageNode):
 
     def _finish_experiment(self, time: float, carriage: float) -> None:
         """End the experiment with a result; the stage then holds where it is."""
-        kind, summary = self.experiment.kind, self.experiment.summary or {}
-        if kind == "force_ramp":
-            # the open-loop ramp left the controller's integral meaningless: start afresh
+        kind = self.experiment.kind
+        summary = {**(self.experiment.summary or {}), **self.experiment.outcome()}
+        if kind in experiments.OPEN_LOOP:
+            # the open-loop force left the controller's integral meaningless: start afresh
             self.controller.reset()
         self.hold_position = carriage
         details = ", ".join(f"{key}={value:.6g}" for key, value in summary.items())
