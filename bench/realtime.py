@@ -43,7 +43,7 @@ def _hog() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
 
 
-def run(duration: float, composed: bool, tick_source: str, hog: bool,
+def run(duration: float, composed: bool, hog: bool,
         realtime_priority: int | None = None,
         cpu_wakeup_latency_us: int | None = None) -> dict[str, dict[str, str]]:
     """Last diagnostic values of plant and controller after ``duration`` s of realtime control."""
@@ -56,7 +56,7 @@ def run(duration: float, composed: bool, tick_source: str, hog: bool,
     domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 150)  # tests draw 150-229
     env = ros_env(domain)
     params = bringup.resolve_config("nano_stage_realtime")
-    extra = ["-p", f"tick_source:={tick_source}"] if tick_source else []
+    extra = []
     if realtime_priority is not None:
         extra += ["-p", f"realtime_priority:={realtime_priority}"]
     if cpu_wakeup_latency_us is not None:
@@ -114,8 +114,6 @@ def main(argv=None) -> None:
     parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of control")
     parser.add_argument("--compose", action=argparse.BooleanOptionalAction, default=True,
                         help="one stage_container process (default) or one process per node")
-    parser.add_argument("--tick-source", choices=("thread", "timer"),
-                        help="the plant's tick_source (default: the node's default)")
     parser.add_argument("--hog", action="store_true", help="busy loop on the last core meanwhile")
     parser.add_argument("--realtime-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority of the loop, 0 = normal scheduling (default: the "
@@ -124,7 +122,7 @@ def main(argv=None) -> None:
                         help="PM QoS wake-up latency held by the loop, -1 = none (default: the "
                              "config's, 0)")
     args = parser.parse_args(argv)
-    report = run(args.duration, args.compose, args.tick_source, args.hog, args.realtime_priority,
+    report = run(args.duration, args.compose, args.hog, args.realtime_priority,
                  args.cpu_wakeup_latency_us)
     for name, values in report.items():
         print(f"{name}: " + " ".join(f"{k}={v}" for k, v in values.items()), file=sys.stderr)

@@ -6,7 +6,6 @@
   ros__parameters:
     preset: nano_stage
     mode: realtime
-    tick_source: timer            # steady-clock timer (or thread: absolute deadlines)
     command_timeout_samples: 50   # sample periods without a command before the plant applies 0 N
     realtime_priority: 40         # SCHED_FIFO for the loop's process (0 = normal scheduling; msg_docs/parameters.md)
     cpu_wakeup_latency_us: 0      # keep idle cores awake while it runs (PM QoS; -1 = leave the machine's setting)

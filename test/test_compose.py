@@ -68,22 +68,19 @@ def test_a_failing_composed_node_is_named_and_ends_the_bringup_non_zero():
     assert "a composed callback failed on purpose" in err, err
 
 
-def test_a_dead_tick_thread_is_named_and_ends_the_container_non_zero(tmp_path):
-    report = tmp_path / "failure.json"
+def test_the_withdrawn_tick_thread_is_refused_by_name_at_start():
+    """tick_source: thread (a thread that woke the events executor, which can deadlock it) is gone;
+    asking for it ends the start with status 2 and the allowed value named."""
     params = bringup.resolve_config("nano_stage_realtime")
-    command = [bin_path("stage_container"), "--nodes", "motor_encoder,carriage_encoder,controller",
-               "--component", "faulty_components:TicksDieAfterAWhile", "--failure-report", str(report),
-               "--ros-args", "-r", "__ns:=/stage", "--params-file", str(params),
-               "-p", "tick_source:=thread"]
-    container = start(command, fresh_domain(), PYTHONPATH=TEST_DIR)
+    command = [bin_path("stage_container"), "--nodes", "plant",
+               "--ros-args", "-r", "__ns:=/stage", "--params-file", str(params), "-p", "tick_source:=thread"]
+    container = start(command, fresh_domain())
     try:
-        assert wait_until(lambda: container.poll() is not None, 60.0), "the dead thread was not noticed"
+        assert wait_until(lambda: container.poll() is not None, 60.0), "the withdrawn source was taken"
     finally:
         code, out, err = stop(container, signal.SIGKILL)
-    assert code == 1, err
-    assert "node plant failed: tick thread ended" in err, err
-    import json
-    assert json.loads(report.read_text())["node"] == "plant"
+    assert code == 2, err
+    assert "tick_source" in err and "timer" in err, err
 
 
 def test_container_refuses_an_unknown_node_naming_the_allowed_ones():

@@ -71,8 +71,7 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
       ``DRAIN_QUIET_S`` (at most ``DRAIN_MAX_S``), so messages already received are
       not lost.
     * Supervision: a callback exception that escapes (a callback not wrapped by
-      :meth:`StageNode.guard`) or a node whose ``worker_failure()`` returns a reason
-      (a dead worker thread) ends the spin: the failing node is named on stderr and
+      :meth:`StageNode.guard`) ends the spin: the failing node is named on stderr and
       to ``on_failure(node_name, reason)``, every node is destroyed and the process
       exits with status 1.  A bad start parameter exits with status 2.
     * What start-up built is frozen out of the cyclic garbage collector
@@ -120,17 +119,12 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
             executor.add_node(node)
         in_process.bind_executor()
         housekeeping = [h for h in (getattr(n, "housekeeping", None) for n in nodes) if h]
-        supervised = [n for n in nodes if hasattr(n, "worker_failure")]
         try:
             while not stop_requested.done() and rclpy.ok():
                 # events are dispatched inside the executor for a whole slice (no Python loop per event)
                 executor.spin_until_future_complete(stop_requested, timeout_sec=SPIN_SLICE_S)
                 for run in housekeeping:
                     run()
-                for node in supervised:
-                    reason = node.worker_failure()
-                    if reason:
-                        raise NodeFailure(node.get_name(), reason)
             draining = [n for n in nodes if hasattr(n, "activity")]
             if draining and rclpy.ok():
                 # the others fall silent first (their timers stop), so that nothing new arrives
@@ -141,8 +135,6 @@ def spin_nodes(node_factories, args=None, on_failure=None) -> None:
                     for timer in node.timers:
                         timer.cancel()
                 _drain(executor, lambda: tuple(node.activity() for node in draining))
-        except NodeFailure as failure:
-            _report_failure(failure.node_name, failure.reason, on_failure)
         except (KeyboardInterrupt, ExternalShutdownException):
             raise
         except Exception as error:  # noqa: BLE001 - an escaped callback exception: name the node
@@ -176,14 +168,6 @@ def refuse_ros_arguments(error: Exception) -> None:
         text = text.removeprefix(prefix)
     print(f"error: ROS arguments: {text.split(', at /')[0].strip()}", file=sys.stderr)
     raise SystemExit(2) from None
-
-
-class NodeFailure(Exception):
-    """A node of the spin loop can no longer work (e.g. its worker thread ended)."""
-
-    def __init__(self, node_name: str, reason: str) -> None:
-        super().__init__(f"{node_name}: {reason}")
-        self.node_name, self.reason = node_name, reason
 
 
 def _report_failure(node_name: str, reason: str, on_failure) -> None:

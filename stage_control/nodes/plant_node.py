@@ -27,9 +27,8 @@ Wiring only; the physics is :class:`stage_sim.integrator.MoreauStepper`.
   because it knows of no running move.
 * Travel: hard end-stops at ``travel_min``/``travel_max`` (:mod:`stage_sim.travel`),
   in both modes; every hit is counted and reported.
-* ``realtime``: a tick every Ts of wall time (``tick_source``: a thread with
-  absolute monotonic deadlines that hands the tick to the executor, or an rclpy
-  timer) advances one sample with the latest command held (zero-order hold).
+* ``realtime``: a tick every Ts of wall time (an rclpy timer on the steady
+  clock) advances one sample with the latest command held (zero-order hold).
   Ticks without a new command are counted (missed), so are commands that
   arrive after the plant has moved on (stale); after ``command_timeout_samples``
   silent periods the watchdog applies 0 N until commands come back.  Loop
@@ -42,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-import threading
 import time as wall_time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -68,8 +66,6 @@ from stage_sim.presets import PRESETS, get_preset
 from stage_sim.travel import clamp_to_travel
 
 RESEND_PERIOD_S = 0.2
-#: realtime: a tick thread this many periods late restarts its schedule from now
-TICK_RESYNC_PERIODS = 5
 #: realtime: a tick later than this fraction of a period restarts the tick grid from itself
 #: (TickSchedule), so that the next sample still leaves a whole period for the answer
 LATE_TICK_FRACTION = 0.25
@@ -406,12 +402,13 @@ class PlantNode(StageNode):
 
     # -- realtime ------------------------------------------------------------------------
     def _start_realtime(self) -> None:
-        """Realtime parameters, loop statistics and the tick source (timer or thread)."""
+        """Realtime parameters, loop statistics and the tick timer."""
+        # one source is left: a thread that woke the events executor with create_task deadlocked
+        # it (nodes/in_process.py); the parameter stays so that a request for it is refused by name
         self.tick_source = declare(
             self, "tick_source", "timer",
-            "realtime tick source: timer (an rclpy steady-clock timer) or thread (absolute "
-            "monotonic deadlines, the tick runs on the executor)", read_only=True,
-            choices=("timer", "thread"))
+            "realtime tick source: timer (an rclpy steady-clock timer; the thread source of "
+            "earlier versions is withdrawn)", read_only=True, choices=("timer",))
         self.command_timeout_samples = declare(
             self, "command_timeout_samples", DEFAULT_COMMAND_TIMEOUT_SAMPLES,
             "realtime watchdog: after this many sample periods without a command the plant applies "
@@ -421,65 +418,13 @@ class PlantNode(StageNode):
         self.watchdog_trips = 0
         self.skipped_periods = 0
         self.late_ticks = 0
-        self._tick_timer = None
-        self._restart_ticks_at: float | None = None   # thread source: a late tick's time
         self._silent_ticks = 0
         self._commands_heard = False
-        self.use_realtime_settings()   # before the tick thread starts: it inherits the policy
-        tick = self.guard(self._realtime_tick, "realtime_tick")
-        self._tick_queued = False
-        self._tick_error = ""
-        self._tick_stop = threading.Event()
-        self._tick_thread = None
+        self.use_realtime_settings()
         # a thread waiting for the GIL gets it within a fraction of a period, not the 5 ms default
         sys.setswitchinterval(min(sys.getswitchinterval(), self.sample_time * SWITCH_INTERVAL_PERIODS))
-        if self.tick_source == "timer":
-            self._tick_timer = self.create_timer(self.sample_time, tick, clock=_wall_clock())
-        else:
-            self._tick_thread = threading.Thread(target=self._run_ticks, args=(tick,),
-                                                 name="plant_ticks", daemon=True)
-            self._tick_thread.start()
-
-    def _run_ticks(self, tick) -> None:
-        """Tick thread: hands ``tick`` to the node's executor at absolute deadlines k * Ts.
-
-        Deadlines do not drift with the time a tick takes.  A late tick restarts them
-        from itself (``_restart_ticks_at``, see :class:`TickSchedule`), even while this
-        thread sleeps.  A deadline whose previous tick still waits in the executor
-        queues nothing (no burst of late ticks), and after a stall of more than
-        ``TICK_RESYNC_PERIODS`` periods the schedule restarts from now.
-        """
-        try:
-            next_tick = wall_time.monotonic()
-            while not self._tick_stop.is_set():
-                next_tick += self.sample_time
-                while True:
-                    restart, self._restart_ticks_at = self._restart_ticks_at, None
-                    if restart is not None:
-                        next_tick = restart + self.sample_time
-                    delay = next_tick - wall_time.monotonic()
-                    if delay <= 0.0:
-                        break
-                    wall_time.sleep(delay)
-                    if self._restart_ticks_at is None:
-                        break
-                if next_tick < wall_time.monotonic() - TICK_RESYNC_PERIODS * self.sample_time:
-                    next_tick = wall_time.monotonic()
-                executor = self.executor
-                if executor is not None and not self._tick_queued and not self._tick_stop.is_set():
-                    self._tick_queued = True
-                    executor.create_task(tick)
-        except Exception as error:  # noqa: BLE001 - reported by worker_failure(), the node is supervised
-            self._tick_error = f"tick thread ended: {type(error).__name__}: {error}"
-
-    def worker_failure(self) -> str:
-        """Why the realtime tick thread no longer runs, or an empty string (see ``spin_nodes``)."""
-        thread = getattr(self, "_tick_thread", None)
-        if thread is None or self._tick_stop.is_set():
-            return ""
-        if self._tick_error:
-            return self._tick_error
-        return "" if thread.is_alive() else "tick thread ended"
+        self._tick_timer = self.create_timer(self.sample_time, self.guard(self._realtime_tick, "realtime_tick"),
+                                             clock=_wall_clock())
 
     def _on_realtime_command(self, message: cdr.WrenchStampedData, force: float) -> None:
         """Latest finite command, held from the next tick on; one that answers a state older than
@@ -502,7 +447,6 @@ class PlantNode(StageNode):
 
     def _realtime_tick(self) -> None:
         """One sample with the held command; the watchdog turns a silence into 0 N."""
-        self._tick_queued = False
         if self.paused:
             self.loop.restart_period()
             self.schedule.forget()
@@ -513,10 +457,7 @@ class PlantNode(StageNode):
             self.skipped_periods += max(0, round(period / self.sample_time) - 1)
         if self.schedule.on_tick(now):  # late: the next tick comes a whole period after this one
             self.late_ticks += 1
-            if self._tick_timer is not None:
-                self._tick_timer.reset()
-            else:
-                self._restart_ticks_at = now
+            self._tick_timer.reset()
         if not self._command_fresh and self._commands_heard:
             self.missed_commands += 1
             self._silent_ticks += 1
@@ -528,13 +469,6 @@ class PlantNode(StageNode):
                     f"(command_timeout_samples): applying 0 N until commands come back")
         self._command_fresh = False
         self._advance(self.force)
-
-    def destroy_node(self) -> None:
-        """Stop the realtime tick thread (if any), then destroy the node."""
-        stop = getattr(self, "_tick_stop", None)
-        if stop is not None:
-            stop.set()
-        super().destroy_node()
 
     def _publish_diagnostics(self) -> None:
         """Sample count, refused commands, end-stop hits; a stall or a lost recorder is ERROR;
