@@ -1,8 +1,9 @@
 """``stage-identify presliding``: the Maxwell-slip contact fitted to breakaway bags recorded through the nodes.
 
 ``--run`` brings ``nano_stage_presliding`` up (lockstep, recorder composed), ramps the force
-open loop once up and once down (the experiments of ``stage-identify breakaway``), then runs a
-``force_reset`` per alpha (0.5, 0.75, 1) and direction, and fits the recorded bags.  The reference plant's contact is known, so the fit is checked against
+open loop once up and once down (the experiments of ``stage-identify breakaway``), then runs the
+full reset towards +x at 12 places and a ``force_reset`` per alpha (0.5, 1) and direction, and
+fits the recorded bags.  The reference plant's contact is known, so the fit is checked against
 it: levels, total stiffness, number of elements, the start state of each ramp, and the
 elastic jumps upon reset that the fitted model predicts against the jumps the plant itself
 makes (simulated here, independently of the fit).  The plant's element shares scatter with
@@ -38,7 +39,7 @@ def fitted(tmp_path_factory):
     # of 14 nm in a second against the elements' 1.1e6 N s/m is 0.015 N); each ramp ends 0.3 um on
     done = subprocess.run(
         [bin_path("stage-identify"), "presliding", str(root / "bags"), "--run", "--config",
-         "nano_stage_presliding", "--ramp-rate", "50", "--ramp-distance", "3e-7",
+         "nano_stage_presliding", "--ramp-rate", "50", "--ramp-distance", "3e-7", "--reset-alphas", "0.5", "1",
          "--output", str(root / "fitted.json"), "--json"],
         capture_output=True, text=True, timeout=300, env=ros_env(fresh_domain()))
     assert done.returncode == 0, done.stderr[-3000:]
@@ -80,7 +81,9 @@ def test_the_written_preset_file_loads_with_the_fitted_contact(fitted):
     assert law.roughness_amplitude == LAW.roughness_amplitude
     assert law.asperity_damping == pytest.approx(
         2.0 * summary["damping_ratio"] * np.sqrt(law.asperity_stiffness * preset.plant.masses[0]))
-    assert "fitted to the jumps of 5 resets" in preset.sources["friction"]
+    assert "fitted to the jumps of 15 resets" in preset.sources["friction"]
+    assert law.presliding_scatter == summary["presliding_scatter"]
+    assert "from the spread of one reset's jumps over 13 places" in preset.sources["friction"]
     # and the presliding feedforward's model is the fitted contact
     gains = preset.gains("presliding_reset")
     assert (gains["presliding_stiffness"], gains["presliding_elements"], gains["presliding_level_pos"],
@@ -96,15 +99,29 @@ def test_the_damping_is_fitted_to_the_jumps_of_the_resets_through_the_nodes(fitt
     low, high = summary["damping_ratio_range"]
     assert low <= summary["damping_ratio"] <= high
     # the full reset towards +x from 0.9 of the -x level passes the +x level: it broke the contact
-    # loose and is left out; the other five are fitted within two counts each
+    # loose and is left out (it comes last); the other 15 are fitted with fixed shares, within the
+    # jumps' spread from place to place
     assert len(summary["resets_broke_loose"]) == 1
-    assert len(summary["reset_jumps"]) == 5
-    for jump in summary["reset_jumps"]:
-        assert abs(jump["fitted_m"] - jump["measured_m"]) <= 3.0 * PRESET.load_encoder.resolution, jump
-    # and the larger reset, the larger jump, in each direction
-    for sign in (1, -1):
-        measured = [j["measured_m"] for j in summary["reset_jumps"] if np.sign(j["held_n"]) == sign]
-        assert measured == sorted(measured) and measured[0] < measured[-1]
+    assert len(summary["reset_jumps"]) == 15
+    assert summary["jump_rms_residual_m"] < 5.0 * PRESET.load_encoder.resolution
+    # and the larger reset, the larger jump: alpha = 0.5 towards +x (third from the end) below every full one
+    half = summary["reset_jumps"][-3]
+    full = [j["measured_m"] for j in summary["reset_jumps"] if j["held_n"] > 0 and j is not half]
+    assert half["reset_n"] == pytest.approx(-0.5 * half["held_n"]) and len(full) == 13
+    assert half["measured_m"] < min(full)
+
+
+def test_the_scatter_is_fitted_to_the_spread_of_the_repeated_reset_through_the_nodes(fitted):
+    """The full reset towards +x at 13 places (12 and the one of the alphas): its jumps spread as a
+    model's whose shares scatter, not as fixed shares' (docs/identification.md: the spread of a dozen
+    jumps places the plant's 0.5 between 0.4 and 0.8)."""
+    summary, _ = fitted
+    assert summary["jump_spread_places"] == 13
+    by_scatter = summary["jump_spread_by_scatter"]
+    assert summary["jump_spread_measured"] > 3.0 * by_scatter["0"]     # fixed shares spread far less
+    assert 0.25 <= summary["presliding_scatter"] <= 0.9
+    low, high = summary["scatter_range"]
+    assert low <= summary["presliding_scatter"] <= high
 
 
 def _reset_record(preset, direction, alpha, start=0.0):
@@ -143,6 +160,23 @@ def test_the_damping_fit_recovers_the_plant_s_own_ratio_when_the_model_is_the_pl
         assert fit.damping_ratio == pytest.approx(ratio, rel=0.15) and high / low < 1.5
     else:
         assert high / low > 3.0
+
+
+@pytest.mark.parametrize("scatter, places, allowed", [(0.5, 16, (0.3, 0.75)), (0.0, 8, (0.0, 0.1))])
+def test_the_scatter_fit_tells_scattered_shares_from_fixed_ones_in_process(scatter, places, allowed):
+    """The plant's own contact as the model, its scatter unknown: the spread of the full reset's jumps over
+    ``places`` places 0.3 um apart gives the scatter within the range stated in docs/identification.md."""
+    law = replace(LAW, presliding_scatter=scatter)
+    plant = replace(PRESET, plant=replace(PRESET.plant, friction=(law, None)))
+    records = [_reset_record(plant, 1, 1.0, start=1e-6 + place * 3e-7) for place in range(places)]
+
+    def plant_for(value, seed):
+        return replace(PRESET.plant, friction=(replace(LAW, presliding_scatter=value, roughness_seed=seed), None))
+    fit = presliding.fit_scatter(records, plant_for, PRESET.sample_time, PRESET.substeps, LAW.static_pos, 1e-9)
+    assert allowed[0] <= fit.scatter <= allowed[1], fit
+    assert fit.scatter_range[0] <= fit.scatter <= fit.scatter_range[1] and fit.places == places
+    with pytest.raises(ValueError, match="3 places; a repeated reset needs at least 4"):
+        presliding.fit_scatter(records[:3], plant_for, PRESET.sample_time, PRESET.substeps, LAW.static_pos, 1e-9)
 
 
 def test_a_ramp_that_never_slides_is_refused_by_name():

@@ -219,13 +219,13 @@ def command_presliding(args) -> dict:
     stiffness = result.stiffness_n_per_m
     fields_.update(static_pos=result.static_pos_n, static_neg=result.static_neg_n,
                    coulomb_pos=drop_pos * result.static_pos_n, coulomb_neg=drop_neg * result.static_neg_n,
-                   asperity_stiffness=stiffness, presliding_elements=result.elements,
-                   presliding_scatter=args.scatter)
+                   asperity_stiffness=stiffness, presliding_elements=result.elements, presliding_scatter=0.0)
 
     def damping(ratio: float) -> float:
         return 2.0 * ratio * math.sqrt(stiffness * base.plant.masses[contact])
 
-    damping_fit = _fit_reset_damping(resets, base, contact, law, fields_, damping, resolution, summary)
+    fits = _ResetFits(resets, base, contact, law, fields_, damping, resolution, summary)
+    damping_fit = fits.damping()
     ratio = args.damping_ratio if damping_fit is None else damping_fit.damping_ratio
     fields_["asperity_damping"] = damping(ratio)
     if damping_fit is None:
@@ -233,7 +233,16 @@ def command_presliding(args) -> dict:
     else:
         damping_source = (f"damping ratio {ratio:.3g} fitted to the jumps of {len(damping_fit.measured_m)} "
                           f"resets (rms residual {damping_fit.rms_residual_m:.3g} m)")
-    summary["damping_ratio"] = ratio
+    scatter_fit = fits.scatter() if args.scatter is None else None
+    scatter = scatter_fit.scatter if scatter_fit is not None else (args.scatter or 0.0)
+    fields_["presliding_scatter"] = scatter
+    if scatter_fit is not None:
+        scatter_source = (f"scatter {scatter:.3g} from the spread of one reset's jumps over "
+                          f"{scatter_fit.places} places")
+    else:
+        scatter_source = (f"scatter {scatter:g} given (--scatter)" if args.scatter is not None else
+                          f"scatter 0 (no reset repeated at {presliding.SCATTER_MIN_PLACES} places or more)")
+    summary.update(damping_ratio=ratio, presliding_scatter=scatter)
     labels = ", ".join(r.label for r in records)
     preset = {"base": base.name, "name": args.name or f"{base.name}_presliding_identified",
               "description": f"{base.name} with the Maxwell-slip contact fitted to {len(ramps)} breakaway ramps",
@@ -242,7 +251,7 @@ def command_presliding(args) -> dict:
                   f"stage-identify presliding of {labels}: levels from the global slip, "
                   f"{result.elements} elements of {stiffness:.4g} N/m in all (rms residual "
                   f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); {damping_source}; "
-                  f"scatter {args.scatter:g} given (--scatter); Stribeck drop and roughness of the base")}}
+                  f"{scatter_source}; Stribeck drop and roughness of the base")}}
     text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
     path = Path(args.output)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -253,46 +262,75 @@ def command_presliding(args) -> dict:
     return summary
 
 
-def _fit_reset_damping(resets, base, contact, law, fields_, damping, resolution, summary):
-    """The damping fit of the ``force_reset`` records (``None`` without any); notes in ``summary``.
+class _ResetFits:
+    """The damping and the scatter from the ``force_reset`` records; notes in ``summary``.
 
     A reset that broke the contact loose (its reset phase ended before its held phase's length)
-    says nothing about the presliding and is left out, named.
+    says nothing about the presliding and is left out, named.  The damping is fitted with fixed
+    shares (the model's scatter 0) to every other reset; the scatter to the spread of the reset
+    repeated at the most places, with the damping found.
     """
-    jumps, loose = [], []
-    for record in resets:
-        jump = presliding.reset_jump(record.label, record.force, record.carriage, record.sample_time)
-        if jump is None:
-            raise AnalysisError(f"{record.label}: a force_reset goal without a held and a reset phase "
-                                "of 2 samples each (it never slid: ramp further with --ramp-force-max)")
-        if len(jump.forces) - jump.reset_index < jump.reset_index:
-            loose.append(record.label)
-        else:
-            jumps.append(jump)
-    summary["resets_broke_loose"] = loose
-    if not resets:
-        return None
-    if not jumps:
-        raise AnalysisError(f"every force_reset goal broke the contact loose ({', '.join(loose)}): "
-                            "reset less (--reset-alphas) or from a lower force (--reset-held-fraction)")
-    step = base.sample_time / base.substeps
-    sample_time = resets[0].sample_time
-    substeps = max(1, round(sample_time / step))
 
-    def plant_for(ratio: float):
-        fitted = replace(law, **{**fields_, "asperity_damping": damping(ratio)})
-        friction = tuple(fitted if j == contact else other for j, other in enumerate(base.plant.friction))
-        return replace(base.plant, friction=friction)
+    def __init__(self, resets, base, contact, law, fields_, damping, resolution, summary) -> None:
+        self.base, self.contact, self.law, self.fields, self.damping_of = base, contact, law, fields_, damping
+        self.resolution, self.summary = resolution, summary
+        self.jumps, self.settings, loose = [], [], []
+        for record in resets:
+            jump = presliding.reset_jump(record.label, record.force, record.carriage, record.sample_time)
+            if jump is None:
+                raise AnalysisError(f"{record.label}: a force_reset goal without a held and a reset phase "
+                                    "of 2 samples each (it never slid: ramp further with --ramp-force-max)")
+            if len(jump.forces) - jump.reset_index < jump.reset_index:
+                loose.append(record.label)
+            else:
+                self.jumps.append(jump)
+                self.settings.append(record.experiment)
+        summary["resets_broke_loose"] = loose
+        if resets and not self.jumps:
+            raise AnalysisError(f"every force_reset goal broke the contact loose ({', '.join(loose)}): "
+                                "reset less (--reset-alphas) or from a lower force (--reset-held-fraction)")
+        if resets:
+            self.sample_time = resets[0].sample_time
+            self.substeps = max(1, round(self.sample_time / (base.sample_time / base.substeps)))
 
-    try:
-        result = presliding.fit_damping_ratio(jumps, plant_for, sample_time, substeps,
-                                              (fields_["static_pos"], fields_["static_neg"]), resolution)
-    except ValueError as error:
-        raise AnalysisError(str(error)) from None
-    summary.update(result.as_dict())
-    for entry, jump in zip(summary["reset_jumps"], jumps):
-        entry.update(label=jump.label, held_n=jump.held_n, reset_n=jump.reset_n)
-    return result
+    def _plant(self, **changes):
+        fitted = replace(self.law, **{**self.fields, **changes})
+        friction = tuple(fitted if j == self.contact else other for j, other in enumerate(self.base.plant.friction))
+        return replace(self.base.plant, friction=friction)
+
+    def damping(self):
+        """The damping fit, or ``None`` without a reset."""
+        if not self.jumps:
+            return None
+        try:
+            result = presliding.fit_damping_ratio(
+                self.jumps, lambda ratio: self._plant(asperity_damping=self.damping_of(ratio)), self.sample_time,
+                self.substeps, (self.fields["static_pos"], self.fields["static_neg"]), self.resolution)
+        except ValueError as error:
+            raise AnalysisError(str(error)) from None
+        self.summary.update(result.as_dict())
+        for entry, jump in zip(self.summary["reset_jumps"], self.jumps):
+            entry.update(label=jump.label, held_n=jump.held_n, reset_n=jump.reset_n)
+        return result
+
+    def scatter(self):
+        """The scatter fit of the reset repeated at the most places, or ``None`` if none has enough."""
+        groups = {}
+        for jump, settings in zip(self.jumps, self.settings):
+            key = (jump.direction, settings.get("reset_alpha"), settings.get("reset_held_fraction"))
+            groups.setdefault(key, []).append(jump)
+        repeated = max(groups.values(), key=len, default=[])
+        if len(repeated) < presliding.SCATTER_MIN_PLACES:
+            return None
+        level = self.fields["static_pos"] if repeated[0].direction > 0 else self.fields["static_neg"]
+        try:
+            result = presliding.fit_scatter(
+                repeated, lambda scatter, seed: self._plant(presliding_scatter=scatter, roughness_seed=seed),
+                self.sample_time, self.substeps, level, self.resolution)
+        except ValueError as error:
+            raise AnalysisError(str(error)) from None
+        self.summary.update(result.as_dict())
+        return result
 
 
 def command_friction_curve(args) -> dict:
@@ -332,10 +370,15 @@ def _experiment_requests(args, start: float) -> list[dict]:
         requests = [{"target": start + direction * args.ramp_distance, **ramp, "experiment": "force_ramp"}
                     for direction in (1.0, -1.0)]
         if args.command == "presliding":   # then the resets, each after a slide of its own
-            requests += [{"target": start + direction * args.ramp_distance, **ramp, "experiment": "force_reset",
-                          "reset_alpha": alpha, "reset_held_fraction": args.reset_held_fraction,
-                          "reset_dwell": args.reset_dwell}
-                         for alpha in args.reset_alphas for direction in (1.0, -1.0)]
+            reset = {**ramp, "experiment": "force_reset", "reset_held_fraction": args.reset_held_fraction,
+                     "reset_dwell": args.reset_dwell}
+            # the largest towards +x at each of --scatter-resets places one distance apart, then each
+            # alpha both ways: the largest towards -x last, since a reset that breaks the contact
+            # loose leaves the stage sliding into the next experiment
+            requests += [{"target": start + (1 + place) * args.ramp_distance, **reset,
+                          "reset_alpha": max(args.reset_alphas)} for place in range(args.scatter_resets)]
+            requests += [{"target": start + direction * args.ramp_distance, **reset, "reset_alpha": alpha}
+                         for alpha in sorted(args.reset_alphas) for direction in (1.0, -1.0)]
         return requests
     requests, position = [], start
     for sign in (1.0, -1.0):
@@ -465,8 +508,9 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--damping-ratio", type=finite_float(0.0, 10.0, unit=""), default=0.5,
                          help="damping ratio of the contact's mass on the fitted stiffness, used only when "
                               "the bags hold no force_reset experiment to fit it to")
-    command.add_argument("--scatter", type=finite_float(0.0, 0.99, unit=""), default=0.0,
-                         help="presliding_scatter of the written contact (not identified; 0: fixed shares)")
+    command.add_argument("--scatter", type=finite_float(0.0, 0.99, unit=""),
+                         help="presliding_scatter of the written contact instead of the one fitted to a "
+                              "reset repeated at several places (without such resets: 0, fixed shares)")
     command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
                          help="--run: force ramp rate (N/s)")
     command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
@@ -475,12 +519,16 @@ def build_parser() -> argparse.ArgumentParser:
                          default=2e-6, help="--run: the ramp ends after this travel (m)")
     command.add_argument("--reset-alphas", type=finite_float(-1.0, 2.0, strict_low=True, unit=""), nargs="+",
                          default=[0.5, 0.75, 1.0], metavar="ALPHA",
-                         help="--run: after the ramps, one force_reset per alpha and direction: the force "
-                              "held after a slide is reset to -alpha times itself")
+                         help="--run: after the ramps, one force_reset per alpha and direction (the "
+                              "largest towards -x last): the force held after a slide is reset to -alpha "
+                              "times itself")
     command.add_argument("--reset-held-fraction", type=finite_float(0.0, 0.999, strict_low=True, unit=""),
                          default=0.9, help="--run: the held force, as a fraction of the force the stage slid at")
     command.add_argument("--reset-dwell", type=finite_float(0.0, 60.0, strict_low=True, unit="s"), default=0.2,
                          help="--run: how long the held and the reset force last (s)")
+    command.add_argument("--scatter-resets", type=int, choices=range(0, 101), default=12, metavar="N",
+                         help="--run: before those, the largest reset towards +x at N places one "
+                              "--ramp-distance apart, for the scatter (0-100; 0: none)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")
     command.add_argument("--settle-fraction", type=finite_float(0.0, 0.99), default=0.3,
                          help="leading part of each run left out (fraction)")

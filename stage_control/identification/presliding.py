@@ -34,6 +34,12 @@ elements than the same change made slowly and the stuck stage jumps further
 jumps the fitted contact makes in a simulation of the same forces (the plant
 of the base preset, Moreau steps at its sample time), and the damping ratio
 of the contact's mass on the fitted stiffness is the one that matches best.
+
+What a reset repeated at several places tells (:func:`fit_scatter`): with
+shares that vary with position, the same reset makes jumps that differ from
+one stick to the next (Fig. 3.10).  The profile of a real stage's shares is
+not known, only how much the jumps spread; the scatter is the one whose model
+spreads the jumps of that reset as much, over as many places.
 """
 from __future__ import annotations
 
@@ -42,7 +48,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
+from scipy import optimize, stats
 
 from stage_control.identification.friction import breakaway
 from stage_sim.friction import PRESLIDING_MAX_ELEMENTS, iwan_share
@@ -247,6 +253,9 @@ def fit_presliding(ramps: list[Ramp], resolution: float,
 DAMPING_RATIO_BOUNDS = (0.02, 5.0)
 #: how far above its level the model's force may ramp before it counts as never sliding
 SLIDE_FORCE_FACTOR = 2.0
+#: the model's ramp goes in steps of RAMP_CHUNK samples up to this fraction of its level, then sample by sample
+RAMP_START_FRACTION = 0.9
+RAMP_CHUNK = 20
 
 
 @dataclass
@@ -296,26 +305,34 @@ def simulated_jump(plant: PlantModel, sample_time: float, substeps: int, record:
                    level: float) -> float:
     """The jump (m) ``plant`` makes under ``record``'s forces after a slide like the record's.
 
-    The model ramps at the record's rate until its carriage has slid the record's distance (a
-    gross slip leaves every element at its bound, so the contact's history before it does not
-    matter), then takes the record's forces sample by sample.  ``level`` (N) is the model's
-    level in the record's direction: a model that has not slid by ``SLIDE_FORCE_FACTOR`` times
-    it raises ``ValueError``.
+    The model ramps at the record's rate (in steps of :data:`RAMP_CHUNK` samples up to
+    :data:`RAMP_START_FRACTION` of ``level``, N, its level in the record's direction) until its
+    carriage has slid the record's distance: a gross slip leaves every element at its bound, so
+    the contact's history before it does not matter.  It then takes the record's forces.  A model that has not slid by ``SLIDE_FORCE_FACTOR``
+    times its level raises ``ValueError``.
     """
     stepper = MoreauStepper(plant, sample_time / substeps)
     stepper.reset([record.start_position] * plant.dof)
-    force, increment = 0.0, record.direction * record.ramp_rate * sample_time
+    increment = record.direction * record.ramp_rate * sample_time
+    # far below the level the ramp goes in steps of RAMP_CHUNK samples: each small enough to stay quasi-static
+    chunks = int(RAMP_START_FRACTION * level / (record.ramp_rate * sample_time) // RAMP_CHUNK)
+    for chunk in range(chunks):
+        stepper.advance((chunk + 0.5) * RAMP_CHUNK * increment, substeps * RAMP_CHUNK)
+    force = chunks * RAMP_CHUNK * increment
     while record.direction * (stepper.state.positions[-1] - record.start_position) < record.slide_distance:
         force += increment
         if abs(force) > SLIDE_FORCE_FACTOR * level:
             raise ValueError(f"{record.label}: the model did not slide by {abs(force):.4g} N "
                              f"({SLIDE_FORCE_FACTOR:g} times its level)")
         stepper.advance(force, substeps)
-    before = 0.0
-    for index, value in enumerate(record.forces):
-        if index == record.reset_index:
+    held, reset = record.forces[:record.reset_index], record.forces[record.reset_index:]
+    for part in (held, reset):
+        if part is reset:
             before = stepper.state.positions[-1]
-        stepper.advance(float(value), substeps)
+        # runs of one force in one call: the held and the reset force are constant
+        starts = np.flatnonzero(np.concatenate(([True], part[1:] != part[:-1])))
+        for start, end in zip(starts, np.append(starts[1:], len(part))):
+            stepper.advance(float(part[start]), substeps * int(end - start))
     return float(record.direction * (before - stepper.state.positions[-1]))
 
 
@@ -380,3 +397,75 @@ def fit_damping_ratio(records: list[ResetJump], plant_for: Callable[[float], Pla
     ratio = math.exp(best_x)
     return DampingFit(damping_ratio=ratio, ratio_range=(edge(-1), edge(1)), rms_residual_m=best,
                       measured_m=measured.tolist(), fitted_m=jumps(ratio).tolist())
+
+
+#: the scatters tried by :func:`fit_scatter` (presliding_scatter is in [0, 1))
+SCATTER_GRID = tuple(np.round(np.arange(0.0, 0.91, 0.1), 2))
+#: the model's own profiles of shares (roughness seeds): a stage's profile is not known, only its spread
+SCATTER_SEEDS = tuple(range(101, 111))
+#: the fewest places a repeated reset needs for its spread to enter the scatter fit
+SCATTER_MIN_PLACES = 4
+
+
+@dataclass
+class ScatterFit:
+    """The shares' scatter matched to the spread of repeated resets' jumps."""
+
+    scatter: float
+    scatter_range: tuple[float, float]   # the scatters of the spread's 90 % interval over this many places
+    measured_spread: float          # the jumps' coefficient of variation (count noise taken out)
+    places: int
+    spread_by_scatter: dict         # model's coefficient of variation for each scatter tried
+
+    def as_dict(self) -> dict:
+        return {"scatter": self.scatter, "scatter_range": list(self.scatter_range),
+                "jump_spread_measured": self.measured_spread,
+                "jump_spread_places": self.places,
+                "jump_spread_by_scatter": {f"{s:g}": v for s, v in self.spread_by_scatter.items()}}
+
+
+def _spread(jumps: np.ndarray) -> tuple[float, float]:
+    return float(np.mean(jumps)), float(np.std(jumps, ddof=1))
+
+
+def fit_scatter(records: list[ResetJump], plant_for: Callable[[float, int], PlantModel], sample_time: float,
+                substeps: int, level: float, resolution: float) -> ScatterFit:
+    """The scatter whose model spreads the jumps of one repeated reset as much as measured.
+
+    ``records`` are one reset (same direction, nearly the same held and reset forces) at
+    several places; ``plant_for(scatter, seed)`` is the model with its profile drawn from
+    ``seed``; ``level`` (N) its level in the resets' direction.  The measured variance loses
+    that of the counts (two readings of ``resolution`` each, ``resolution^2 / 6``).  The model is
+    simulated at the measured places for each of :data:`SCATTER_SEEDS`, and its coefficient of
+    variation over all of them, made non-decreasing in the scatter, is interpolated to the
+    measured one.
+    """
+    if len(records) < SCATTER_MIN_PLACES:
+        raise ValueError(f"scatter fit: {len(records)} places; a repeated reset needs at least "
+                         f"{SCATTER_MIN_PLACES}")
+    mean, std = _spread(np.array([r.jump_m for r in records]))
+    measured = math.sqrt(max(std ** 2 - resolution ** 2 / 6.0, 0.0)) / mean
+    spreads = {}
+    for scatter in SCATTER_GRID:
+        jumps = np.array([simulated_jump(plant_for(float(scatter), seed), sample_time, substeps, r, level)
+                          for seed in SCATTER_SEEDS for r in records])
+        model_mean, model_std = _spread(jumps)
+        spreads[float(scatter)] = model_std / model_mean
+    grid = np.array(list(spreads))
+    rising = np.maximum.accumulate(np.array(list(spreads.values())))
+
+    def scatter_at(spread: float) -> float:
+        if spread <= rising[0]:
+            return 0.0
+        if spread >= rising[-1]:
+            return float(grid[-1])
+        upper = int(np.argmax(rising >= spread))
+        low, high = rising[upper - 1], rising[upper]
+        fraction = 0.0 if high == low else (spread - low) / (high - low)
+        return float(grid[upper - 1] + fraction * (grid[upper] - grid[upper - 1]))
+
+    # a standard deviation from n places is known to within the chi-square interval of n - 1 degrees
+    degrees = len(records) - 1
+    interval = [measured * math.sqrt(degrees / stats.chi2.ppf(q, degrees)) for q in (0.95, 0.05)]
+    return ScatterFit(scatter=scatter_at(measured), scatter_range=tuple(scatter_at(v) for v in interval),
+                      measured_spread=measured, places=len(records), spread_by_scatter=spreads)
