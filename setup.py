@@ -10,8 +10,9 @@ setup(
     version="0.1.0",
     # every folder with an __init__.py (the layers: stage_control/__init__.py lists them)
     packages=find_packages(include=["stage_control", "stage_control.*", "stage_sim", "stage_sim.*"]),
-    # the Fast DDS profile of localhost-only discovery (stage_control/nodes/node_health.py)
-    package_data={"stage_control.nodes": ["*.xml"]},
+    # the Fast DDS profile of localhost-only discovery (stage_control/nodes/node_health.py) and the
+    # identified presliding preset (stage_sim/presets.py)
+    package_data={"stage_control.nodes": ["*.xml"], "stage_sim": ["*.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

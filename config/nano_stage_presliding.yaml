@@ -25,7 +25,7 @@
     alpha: 1.0
     eta1: 1.0           # N/s  (= ki * 10 nm)
     eta2: 1.0           # N
-    friction_level: 57.5  # N: the preset's static level towards +x (used by the switched strategy)
+    friction_level: 57.15  # N: the preset's static level towards +x, as identified (used by the switched strategy)
     output_limit: 188.49555921538757   # N: 15 mN m of motor torque through the 0.5 mm spindle (estimate, presets.py)
     antiwindup: conditional_integration
     saturation_timeout: 10.0            # s of stage time at the limit before a FAULT

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 from stage_sim.encoder import EncoderSpec
 from stage_sim.friction import FrictionLaw
@@ -329,13 +330,14 @@ PRESETS["nano_stage_fig38"] = replace(
                          "linear in alpha. The 57.5 N level is far below the 188.5 N force limit"})
 
 
-# nano_stage_presliding: the contact of nano_stage_fig38 split into Maxwell-slip elements (see its sources)
+# nano_stage_presliding_reference: the contact of nano_stage_fig38 split into Maxwell-slip elements (see its
+# sources), typed in from the literature: the stand-in for a real stage that nano_stage_presliding is identified on
 _PRESLIDING_ELEMENTS = 6
 _PRESLIDING_STIFFNESS = 7.0e9      # N/m, the upper end of the 8e8-7e9 N/m of Sec. 3.5.3
 _PRESLIDING_DAMPING_RATIO = 0.5    # of the motor-side mass on that stiffness (Canudas de Wit et al. 1995)
 _PRESLIDING_SCATTER = 0.5
 #: the presliding model of presliding_reset: stage-identify presliding of this preset's breakaway bags
-#: (test/test_presliding_identification.py: --run --config nano_stage_presliding --ramp-rate 50
+#: (test/test_presliding_identification.py: --run --config nano_stage_presliding_reference --ramp-rate 50
 #: --ramp-distance 3e-7)
 _PRESLIDING_IDENTIFIED = {"presliding_stiffness": 7.219e9, "presliding_elements": 7,
                           "presliding_level_pos": 57.15, "presliding_level_neg": 65.35}
@@ -344,20 +346,21 @@ _PRESLIDING_LAW = replace(
     asperity_damping=2.0 * _PRESLIDING_DAMPING_RATIO * math.sqrt(_PRESLIDING_STIFFNESS * _NANO.plant.masses[0]),
     presliding_elements=_PRESLIDING_ELEMENTS, presliding_scatter=_PRESLIDING_SCATTER)
 _FIG38 = PRESETS["nano_stage_fig38"]
-PRESETS["nano_stage_presliding"] = replace(
-    _FIG38, name="nano_stage_presliding",
-    description="nano_stage_fig38 with a Maxwell-slip presliding contact (Fig. 2.11): elastic jumps upon reset "
-                "that grow faster than the reset and depend on position (Figs 3.9, 3.10)",
-    plant=replace(_FIG38.plant, friction=(_PRESLIDING_LAW, None), name="nano_stage_presliding"),
+PRESETS["nano_stage_presliding_reference"] = replace(
+    _FIG38, name="nano_stage_presliding_reference",
+    description="the reference plant that nano_stage_presliding is identified on: nano_stage_fig38 with a "
+                "Maxwell-slip presliding contact (Fig. 2.11) typed in from the literature",
+    plant=replace(_FIG38.plant, friction=(_PRESLIDING_LAW, None), name="nano_stage_presliding_reference"),
     strategy_gains={**_FIG38.strategy_gains, "presliding_reset": _PRESLIDING_IDENTIFIED},
     unsupported={"ic_pid": _IC_PID_ONLY_BENCHMARK},
     sources={**_FIG38.sources,
              "presliding_reset": "the reset PID of Sec. 3.5.1 (alpha = 1 bounds the reset) with the presliding "
                                  "feedforward of Sec. 5.2; its "
                                  "model is not typed in from the plant: it is the fit of stage-identify presliding "
-                                 "to two breakaway ramps of this preset recorded through the nodes (7 elements of "
-                                 "7.219e9 N/m in all, levels 57.15 / 65.35 N; the plant has 6, 7e9 N/m, 57.5 / "
-                                 "65.55 N and element shares that scatter with position, which the model does not)",
+                                 "to two breakaway ramps of nano_stage_presliding_reference recorded through the "
+                                 "nodes (7 elements of 7.219e9 N/m in all, levels 57.15 / 65.35 N; that plant has "
+                                 "6, 7e9 N/m, 57.5 / 65.55 N and element shares that scatter with position, which "
+                                 "the model does not)",
              "friction": "the levels, Stribeck drop and roughness of nano_stage_fig38 (fitted to Fig. 3.8), the "
                          "contact made of 6 Maxwell-slip elements (Fig. 2.11: springs in stick that snap in slip; "
                          "Al-Bender, Lampaert and Swevers, 'The generalized Maxwell-slip model', IEEE TAC 50(11), "
@@ -375,6 +378,12 @@ PRESETS["nano_stage_presliding"] = replace(
                          "of a given reset depends on where the stage sticks (Fig. 3.10) while the macroscopic "
                          "level keeps the 0.5 % roughness that Fig. 2.12's small spread allows. "
                          "docs/nano_experiments.md section 7 has what it reproduces and what it does not"})
+
+
+#: nano_stage_presliding, the nano preset with a presliding contact: the file stage-identify presliding
+#: wrote from experiments on nano_stage_presliding_reference through the nodes (docs/nano_experiments.md
+#: section 7 has the command; test/test_presliding_identification.py fits again and compares)
+PRESLIDING_FIT_FILE = Path(__file__).with_name("nano_stage_presliding.json")
 
 
 def get_preset(name: str) -> Preset:
@@ -457,14 +466,13 @@ def load_preset_file(path) -> Preset:
     of App. D included, replacing the base's first contact, ``contact`` its
     mass index) and ``sources``.  The model
     fields of the base's controller defaults (motor mass, coupling stiffness
-    and damping, total mass) follow the new plant, and so does the presliding
-    model of ``presliding_reset`` when the file's contact is Maxwell-slip (as
-    ``stage-identify presliding`` writes it).  ``ValueError`` names the
+    and damping, total mass) follow the new plant, and so do the presliding
+    model of ``presliding_reset`` and the ``friction_level`` of the switched
+    strategy when the file's contact is Maxwell-slip (as ``stage-identify
+    presliding`` writes it).  ``ValueError`` names the
     first bad field; nothing is registered globally.
     """
     import json
-    from dataclasses import replace
-    from pathlib import Path
 
     try:
         data = json.loads(Path(path).read_text())
@@ -511,14 +519,24 @@ def load_preset_file(path) -> Preset:
         model = {"motor_mass": plant.masses[0], "coupling_stiffness": plant.stiffness,
                  "coupling_damping": plant.damping, "plant_mass": sum(plant.masses)}
         common.update({key: model[key] for key in _MODEL_GAIN_KEYS if key in common})
+    sources = dict(base.sources)
     fitted = next((law for law in plant.friction if law is not None and law.is_presliding), None)
     if fitted is not None and "presliding_reset" in gains:
         # the presliding feedforward's model follows the file's (identified) contact
         gains["presliding_reset"].update(
             presliding_stiffness=fitted.asperity_stiffness, presliding_elements=fitted.presliding_elements,
             presliding_level_pos=fitted.static_pos, presliding_level_neg=fitted.static_neg)
-    sources = dict(base.sources)
+        sources["presliding_reset"] = (
+            "the reset PID of Sec. 3.5.1 (alpha = 1 bounds the reset) with the presliding feedforward of "
+            f"Sec. 5.2; its model is this preset's own contact ({fitted.presliding_elements} elements of "
+            f"{fitted.asperity_stiffness:.4g} N/m in all, levels {fitted.static_pos:.4g} / {fitted.static_neg:.4g} N) "
+            "without the scatter of its shares")
+    if fitted is not None and "friction_level" in common:
+        common["friction_level"] = fitted.static_pos   # the switched strategy's level: the identified one
     sources.update({str(k): str(v) for k, v in dict(data.get("sources", {})).items()})
     return replace(base, name=str(data.get("name", base.name)),
                    description=str(data.get("description", base.description)),
                    plant=plant, strategy_gains=gains, sources=sources)
+
+
+PRESETS["nano_stage_presliding"] = load_preset_file(PRESLIDING_FIT_FILE)

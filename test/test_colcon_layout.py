@@ -112,6 +112,13 @@ def test_an_installed_executable_runs_from_the_install(workspace):
     assert profile.returncode == 0, profile.stderr
     path, found = profile.stdout.split()
     assert path.startswith(str(site)) and found == "True", profile.stdout
+    # and the identified presliding preset, a data file of stage_sim (issue 25)
+    fitted = subprocess.run([sys.executable, "-c", "from stage_sim.presets import PRESLIDING_FIT_FILE as p, "
+                             "get_preset; print(p, get_preset('nano_stage_presliding').plant.friction[0]"
+                             ".presliding_elements)"], env=env, capture_output=True, text=True, timeout=60, cwd=install)
+    assert fitted.returncode == 0, fitted.stderr
+    path, elements = fitted.stdout.split()
+    assert path.startswith(str(site)) and elements == "7", fitted.stdout
 
 
 def test_every_package_folder_is_installed(workspace):

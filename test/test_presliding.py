@@ -137,8 +137,8 @@ def test_a_maxwell_slip_contact_must_be_the_only_contact():
         PlantModel(masses=(1.0, 0.1), stiffness=1e3, friction=(law, FrictionLaw(static_pos=0.5)))
 
 
-def test_the_presliding_preset_keeps_fig38_s_levels():
-    fig38, presliding = get_preset("nano_stage_fig38"), get_preset("nano_stage_presliding")
+def test_the_reference_presliding_plant_keeps_fig38_s_levels():
+    fig38, presliding = get_preset("nano_stage_fig38"), get_preset("nano_stage_presliding_reference")
     old, new = fig38.plant.friction[0], presliding.plant.friction[0]
     assert (new.static_pos, new.static_neg, new.coulomb_pos, new.roughness_amplitude) == (
         old.static_pos, old.static_neg, old.coulomb_pos, old.roughness_amplitude)

@@ -1,6 +1,6 @@
 """``stage-identify presliding``: the Maxwell-slip contact fitted to breakaway bags recorded through the nodes.
 
-``--run`` brings ``nano_stage_presliding`` up (lockstep, recorder composed), ramps the force
+``--run`` brings ``nano_stage_presliding_reference`` up (lockstep, recorder composed), ramps the force
 open loop once up and once down (the experiments of ``stage-identify breakaway``), then runs the
 full reset towards +x at 12 places and a ``force_reset`` per alpha (0.5, 1) and direction, and
 fits the recorded bags.  The reference plant's contact is known, so the fit is checked against
@@ -26,7 +26,7 @@ from stage_sim.integrator import MoreauStepper
 from stage_sim.presets import get_preset, load_preset_file
 from test_presliding import reset_jumps
 
-PRESET = get_preset("nano_stage_presliding")
+PRESET = get_preset("nano_stage_presliding_reference")
 LAW = PRESET.plant.friction[0]
 #: the reference contact's damping ratio: of the motor-side mass on the total stiffness
 DAMPING_RATIO = LAW.asperity_damping / (2.0 * math.sqrt(LAW.asperity_stiffness * PRESET.plant.masses[0]))
@@ -39,7 +39,7 @@ def fitted(tmp_path_factory):
     # of 14 nm in a second against the elements' 1.1e6 N s/m is 0.015 N); each ramp ends 0.3 um on
     done = subprocess.run(
         [bin_path("stage-identify"), "presliding", str(root / "bags"), "--run", "--config",
-         "nano_stage_presliding", "--ramp-rate", "50", "--ramp-distance", "3e-7", "--reset-alphas", "0.5", "1",
+         "nano_stage_presliding_reference", "--ramp-rate", "50", "--ramp-distance", "3e-7", "--reset-alphas", "0.5", "1",
          "--output", str(root / "fitted.json"), "--json"],
         capture_output=True, text=True, timeout=300, env=ros_env(fresh_domain()))
     assert done.returncode == 0, done.stderr[-3000:]
@@ -89,6 +89,24 @@ def test_the_written_preset_file_loads_with_the_fitted_contact(fitted):
     assert (gains["presliding_stiffness"], gains["presliding_elements"], gains["presliding_level_pos"],
             gains["presliding_level_neg"]) == (law.asperity_stiffness, law.presliding_elements, law.static_pos,
                                                law.static_neg)
+
+
+def test_the_shipped_presliding_preset_is_this_fit(fitted):
+    """nano_stage_presliding is the file this command wrote from the same experiments with 40 places
+    for the scatter (docs/nano_experiments.md section 7): the ramps' contact to the bit, the damping
+    and the scatter within what this shorter run can tell."""
+    summary, _ = fitted
+    shipped = get_preset("nano_stage_presliding")
+    law = shipped.plant.friction[0]
+    assert (law.asperity_stiffness, law.presliding_elements, law.static_pos, law.static_neg) == pytest.approx(
+        (summary["asperity_stiffness_n_per_m"], summary["presliding_elements"], summary["static_pos_n"],
+         summary["static_neg_n"]), rel=1e-9)
+    ratio = law.asperity_damping / (2.0 * math.sqrt(law.asperity_stiffness * shipped.plant.masses[0]))
+    low, high = summary["damping_ratio_range"]
+    assert low <= ratio <= high
+    assert law.presliding_scatter > 0.25 and abs(law.presliding_scatter - summary["presliding_scatter"]) < 0.3
+    assert shipped.description.startswith("nano_stage_presliding_reference with the Maxwell-slip contact that "
+                                          "stage-identify presliding fitted to 2 breakaway ramps")
 
 
 def test_the_damping_is_fitted_to_the_jumps_of_the_resets_through_the_nodes(fitted):

@@ -186,7 +186,7 @@ def command_presliding(args) -> dict:
     records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
     if not records:
         raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
-    base = get_preset(args.base or records[0].preset or "nano_stage_presliding")
+    base = get_preset(args.base or records[0].preset or "nano_stage_presliding_reference")
     resolution = args.resolution or base.load_encoder.resolution
     resets = [r for r in records if r.experiment.get("kind") == "force_reset"]
     ramps, not_broken = [], []
@@ -245,7 +245,8 @@ def command_presliding(args) -> dict:
     summary.update(damping_ratio=ratio, presliding_scatter=scatter)
     labels = ", ".join(r.label for r in records)
     preset = {"base": base.name, "name": args.name or f"{base.name}_presliding_identified",
-              "description": f"{base.name} with the Maxwell-slip contact fitted to {len(ramps)} breakaway ramps",
+              "description": (f"{base.name} with the Maxwell-slip contact that stage-identify presliding fitted to "
+                              f"{len(ramps)} breakaway ramps and {len(resets)} resets"),
               "contact": contact, "friction": fields_,
               "sources": {"friction": (
                   f"stage-identify presliding of {labels}: levels from the global slip, "
@@ -493,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
                          default=2e-6, help="--run: the ramp ends after this travel (m)")
     command = common("presliding", "Maxwell-slip presliding contact from open-loop force ramps, "
                      "written as a preset file")
-    command.set_defaults(config="nano_stage_presliding")
+    command.set_defaults(config="nano_stage_presliding_reference")
     command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
     command.add_argument("--name", help="name of the written preset")
     command.add_argument("--base", choices=sorted(PRESETS),

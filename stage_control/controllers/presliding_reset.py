@@ -35,7 +35,7 @@ the target, the reset is that smaller one; where the target lies beyond what
 the bound can move the contact (out of the presliding range, ``R`` saturates at
 ``W``), the jump is reset PID's.  The bound matters: a change of the force by
 nearly ``W`` in one sample makes the contact ring past its level and slide, and
-the next reset then slides it back (measured on nano_stage_presliding: an
+the next reset then slides it back (measured on nano_stage_presliding_reference: an
 unbounded feedforward hunts between the levels).  With an exact model a reset
 within the bound puts the stuck carriage on the target; with a model off by a
 fraction the jump misses by about that fraction, and the jump set fires again.
