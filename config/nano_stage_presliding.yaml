@@ -1,6 +1,6 @@
-# The nano stage of Ch. 2 (Table 2.3) with the presliding friction model (preset nano_stage_presliding: the
-# levels of nano_stage_fig38 carried by 6 Maxwell-slip elements, Fig. 2.11; stage_sim/presets.py) in lockstep,
-# controlled by reset PID with the gains of Sec. 3.5.1.
+# The nano stage of Ch. 2 (Table 2.3) with the identified presliding friction model (preset nano_stage_presliding:
+# 7 Maxwell-slip elements, Fig. 2.11, that stage-identify presliding fitted to nano_stage_presliding_reference;
+# stage_sim/nano_stage_presliding.json) in lockstep, controlled by reset PID with the gains of Sec. 3.5.1.
 # One file for the whole setup; node keys match any namespace (/**). Units: SI (m, s, N, kg).
 # Encoders and controller take their time stamps from the messages (k * Ts); only the
 # recorder follows /clock, to stamp the messages that have no header.

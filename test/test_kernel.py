@@ -112,9 +112,9 @@ def test_the_comparison_sees_resets_and_switches():
 
 
 def test_the_presliding_feedforward_s_own_jump_agrees():
-    # from this start (the second of stage-repeat --seed 1) the first reset is the model's, smaller than
-    # reset PID's bound -alpha phi
-    scenario = build_scenario("nano_stage_presliding", "presliding_reset", duration=1.0)
+    # on the reference plant from this start (the second of stage-repeat --seed 1) the first reset is the
+    # model's, smaller than reset PID's bound -alpha phi
+    scenario = build_scenario("nano_stage_presliding_reference", "presliding_reset", duration=1.0)
     start = 1.4415961271963372e-07
     scenario = dataclasses.replace(scenario, start=start, target=start + 1.0e-6)
     trace = assert_agrees(scenario)

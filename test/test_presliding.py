@@ -175,23 +175,24 @@ def test_fig_3_10_the_elastic_jump_upon_reset_grows_with_the_reset_and_depends_o
     assert np.all(np.diff(by_position / resets, axis=1) > 0.0)              # and not in proportion
     secant = resets / by_position
     assert np.all((secant > 8e8) & (secant < 7e9))
-    # position-dependent, but weakly (docs/nano_experiments.md section 7): the same reset gives jumps that differ
-    # between stick positions, by 2 % for the small resets and 5 % for the largest
+    # position-dependent (docs/nano_experiments.md section 7): the same reset gives jumps that differ between
+    # stick positions, by 2-3 % for the small resets and 15 % for the largest (on the reference: 2 % and 5 %)
     spread = np.ptp(by_position, axis=0) / by_position.mean(axis=0)
     assert np.all(spread > 0.01) and spread[-1] > 0.03
 
 
 @pytest.mark.parametrize("seed", [21, 22, 23])
-def test_the_largest_reset_loses_its_robustness_over_seeded_start_sets(seed):
-    """The robustness loss of large resets (Fig. 3.9, Sec. 3.5.3) on nano_stage_presliding, over start
-    sets chosen here (docs/nano_experiments.md section 7): the full reset's elastic jump carries the
-    stuck carriage past the target so that the next reset fires at once.  alpha = 1 then settles
-    later than alpha = 0.8 in the median over all 15 runs (60 s each), with many more
-    consecutive-reset bursts."""
+def test_the_smaller_resets_rank_as_fig_3_8_and_the_full_one_bursts_over_seeded_start_sets(seed):
+    """nano_stage_presliding over start sets chosen here (docs/nano_experiments.md section 7; it held on
+    all nine measured): alpha 0 > 0.3 > 0.8 in the median over all 15 runs (90 s each), Fig. 3.8's
+    ranking, and the robustness loss of the full reset (Fig. 3.9, Sec. 3.5.3): its elastic jump carries
+    the stuck carriage past the target so that the next reset fires at once, in many more
+    consecutive-reset bursts than alpha = 0.8 has."""
     from stage_control.cli.repeat import draw_starts, repeat
-    outcome = repeat("nano_stage_presliding", [("reset_pid", 0.8), ("reset_pid", 1.0)],
-                     draw_starts(seed, 15), 1.0e-6, 60.0, 0.05)
-    smaller, full = outcome["controllers"]
-    never = math.inf   # the median run did not settle in 60 s
-    assert (full["settling_median_all_s"] or never) > (smaller["settling_median_all_s"] or never), outcome["controllers"]
+    outcome = repeat("nano_stage_presliding", [("reset_pid", alpha) for alpha in (0.0, 0.3, 0.8, 1.0)],
+                     draw_starts(seed, 15), 1.0e-6, 90.0, 0.05)
+    never = math.inf   # the median run did not settle in 90 s
+    medians = [c["settling_median_all_s"] or never for c in outcome["controllers"]]
+    assert medians[0] > medians[1] > medians[2], outcome["controllers"]
+    smaller, full = outcome["controllers"][2:]
     assert full["consecutive_reset_episodes"] > 5 * max(1, smaller["consecutive_reset_episodes"]), outcome["controllers"]

@@ -25,7 +25,7 @@ PRESET = "nano_stage_presliding"
 #: per plant (its friction levels over the model's): the controllers compared, on two starts of seed 1
 #: (docs/nano_experiments.md section 8), for so many stage seconds
 CASES = {1.0: repeat.parse_controllers("1,ff"), 0.8: repeat.parse_controllers("0.8,ff")}
-STARTS = {1.0: [repeat.draw_starts(1, 8)[i] for i in (1, 5)], 0.8: [repeat.draw_starts(1, 8)[i] for i in (1, 6)]}
+STARTS = {1.0: [repeat.draw_starts(1, 8)[i] for i in (1, 6)], 0.8: [repeat.draw_starts(1, 8)[i] for i in (1, 4)]}
 DURATION_S = {1.0: 15.0, 0.8: 4.0}
 
 

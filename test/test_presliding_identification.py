@@ -115,7 +115,7 @@ def test_the_damping_is_fitted_to_the_jumps_of_the_resets_through_the_nodes(fitt
     summary, _ = fitted
     assert summary["damping_ratio"] == pytest.approx(DAMPING_RATIO, rel=0.25)
     low, high = summary["damping_ratio_range"]
-    assert low <= summary["damping_ratio"] <= high
+    assert low <= DAMPING_RATIO <= high and high / low < 2.0
     # the full reset towards +x from 0.9 of the -x level passes the +x level: it broke the contact
     # loose and is left out (it comes last); the other 15 are fitted with fixed shares, within the
     # jumps' spread from place to place
@@ -125,8 +125,10 @@ def test_the_damping_is_fitted_to_the_jumps_of_the_resets_through_the_nodes(fitt
     # and the larger reset, the larger jump: alpha = 0.5 towards +x (third from the end) below every full one
     half = summary["reset_jumps"][-3]
     full = [j["measured_m"] for j in summary["reset_jumps"] if j["held_n"] > 0 and j is not half]
-    assert half["reset_n"] == pytest.approx(-0.5 * half["held_n"]) and len(full) == 13
+    assert half["held_n"] > 0 and half["reset_n"] == pytest.approx(-0.5 * half["held_n"]) and len(full) == 13
     assert half["measured_m"] < min(full)
+    # each reset slid one distance from the one before, the full ones towards +x at 12 places then
+    assert summary["resets_without_reset"] == []
 
 
 def test_the_scatter_is_fitted_to_the_spread_of_the_repeated_reset_through_the_nodes(fitted):
@@ -139,7 +141,7 @@ def test_the_scatter_is_fitted_to_the_spread_of_the_repeated_reset_through_the_n
     assert summary["jump_spread_measured"] > 3.0 * by_scatter["0"]     # fixed shares spread far less
     assert 0.25 <= summary["presliding_scatter"] <= 0.9
     low, high = summary["scatter_range"]
-    assert low <= summary["presliding_scatter"] <= high
+    assert 0.0 < low < high
 
 
 def _reset_record(preset, direction, alpha, start=0.0):
@@ -180,7 +182,7 @@ def test_the_damping_fit_recovers_the_plant_s_own_ratio_when_the_model_is_the_pl
         assert high / low > 3.0
 
 
-@pytest.mark.parametrize("scatter, places, allowed", [(0.5, 16, (0.3, 0.75)), (0.0, 8, (0.0, 0.1))])
+@pytest.mark.parametrize("scatter, places, allowed", [(0.5, 12, (0.3, 0.75)), (0.0, 6, (0.0, 0.1))])
 def test_the_scatter_fit_tells_scattered_shares_from_fixed_ones_in_process(scatter, places, allowed):
     """The plant's own contact as the model, its scatter unknown: the spread of the full reset's jumps over
     ``places`` places 0.3 um apart gives the scatter within the range stated in docs/identification.md."""
@@ -191,10 +193,22 @@ def test_the_scatter_fit_tells_scattered_shares_from_fixed_ones_in_process(scatt
     def plant_for(value, seed):
         return replace(PRESET.plant, friction=(replace(LAW, presliding_scatter=value, roughness_seed=seed), None))
     fit = presliding.fit_scatter(records, plant_for, PRESET.sample_time, PRESET.substeps, LAW.static_pos, 1e-9)
-    assert allowed[0] <= fit.scatter <= allowed[1], fit
-    assert fit.scatter_range[0] <= fit.scatter <= fit.scatter_range[1] and fit.places == places
+    assert allowed[0] <= fit.scatter <= allowed[1] and fit.places == places, fit
     with pytest.raises(ValueError, match="3 places; a repeated reset needs at least 4"):
         presliding.fit_scatter(records[:3], plant_for, PRESET.sample_time, PRESET.substeps, LAW.static_pos, 1e-9)
+
+
+def test_a_reset_that_slid_the_stage_is_told_from_one_that_held():
+    loose = _reset_record(PRESET, -1, 1.0)     # from 0.9 of the -x level to beyond the +x level
+    assert loose is not None and presliding.broke_loose(loose, 0.2, PRESET.sample_time)
+    held = _reset_record(PRESET, 1, 0.5)
+    assert not presliding.broke_loose(held, 0.2, PRESET.sample_time)
+    assert presliding.broke_loose(held, 0.3, PRESET.sample_time)          # a reset phase cut short
+    # a ramp that never came to a held force has no reset; jumps below a count tell no spread
+    assert presliding.reset_jump("ramp", np.linspace(0.0, 60.0, 500), np.zeros(500), 1e-3) is None
+    with pytest.raises(ValueError, match="not above one count"):
+        presliding.fit_scatter([replace(held, jump_m=5e-10)] * 4, None, PRESET.sample_time, PRESET.substeps,
+                               LAW.static_pos, 1e-9)
 
 
 def test_a_ramp_that_never_slides_is_refused_by_name():

@@ -153,7 +153,8 @@ def command_frf(args, write_preset: bool = False) -> dict:
 
 
 def command_breakaway(args) -> dict:
-    records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
+    records = [r for r in load_records(args.bags)
+               if len(r.time) >= MIN_SAMPLES and r.experiment.get("kind") != "force_reset"]
     if not records:
         raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
     ramps = []
@@ -266,8 +267,8 @@ def command_presliding(args) -> dict:
 class _ResetFits:
     """The damping and the scatter from the ``force_reset`` records; notes in ``summary``.
 
-    A reset that broke the contact loose (its reset phase ended before its held phase's length)
-    says nothing about the presliding and is left out, named.  The damping is fitted with fixed
+    A reset that broke the contact loose (:func:`presliding.broke_loose`), or a record without a
+    held and a reset phase, says nothing about the presliding and is left out, named.  The damping is fitted with fixed
     shares (the model's scatter 0) to every other reset; the scatter to the spread of the reset
     repeated at the most places, with the damping found.
     """
@@ -275,21 +276,24 @@ class _ResetFits:
     def __init__(self, resets, base, contact, law, fields_, damping, resolution, summary) -> None:
         self.base, self.contact, self.law, self.fields, self.damping_of = base, contact, law, fields_, damping
         self.resolution, self.summary = resolution, summary
-        self.jumps, self.settings, loose = [], [], []
+        self.jumps, self.settings, loose, incomplete = [], [], [], []
         for record in resets:
             jump = presliding.reset_jump(record.label, record.force, record.carriage, record.sample_time)
             if jump is None:
-                raise AnalysisError(f"{record.label}: a force_reset goal without a held and a reset phase "
-                                    "of 2 samples each (it never slid: ramp further with --ramp-force-max)")
-            if len(jump.forces) - jump.reset_index < jump.reset_index:
+                incomplete.append(record.label)
+            elif presliding.broke_loose(jump, float(record.experiment.get("reset_dwell_s", 0.0)),
+                                        record.sample_time):
                 loose.append(record.label)
             else:
                 self.jumps.append(jump)
                 self.settings.append(record.experiment)
-        summary["resets_broke_loose"] = loose
+        summary.update(resets_broke_loose=loose, resets_without_reset=incomplete)
         if resets and not self.jumps:
-            raise AnalysisError(f"every force_reset goal broke the contact loose ({', '.join(loose)}): "
-                                "reset less (--reset-alphas) or from a lower force (--reset-held-fraction)")
+            raise AnalysisError(
+                f"no force_reset goal held its contact through the reset: {len(loose)} broke it loose "
+                f"(reset less, --reset-alphas, or from a lower force, --reset-held-fraction), {len(incomplete)} "
+                "had no held and reset phase of 2 samples each (they never slid, --ramp-force-max, or slid "
+                "on while held, --reset-held-fraction)")
         if resets:
             self.sample_time = resets[0].sample_time
             self.substeps = max(1, round(self.sample_time / (base.sample_time / base.substeps)))
@@ -375,11 +379,14 @@ def _experiment_requests(args, start: float) -> list[dict]:
                      "reset_dwell": args.reset_dwell}
             # the largest towards +x at each of --scatter-resets places one distance apart, then each
             # alpha both ways: the largest towards -x last, since a reset that breaks the contact
-            # loose leaves the stage sliding into the next experiment
-            requests += [{"target": start + (1 + place) * args.ramp_distance, **reset,
-                          "reset_alpha": max(args.reset_alphas)} for place in range(args.scatter_resets)]
-            requests += [{"target": start + direction * args.ramp_distance, **reset, "reset_alpha": alpha}
-                         for alpha in sorted(args.reset_alphas) for direction in (1.0, -1.0)]
+            # loose leaves the stage sliding into the next experiment.  An experiment runs from where
+            # the stage holds, so each target lies one distance from the one before
+            position = start - args.ramp_distance   # where the ramps left the stage
+            moves = [(1.0, max(args.reset_alphas))] * args.scatter_resets + [
+                (direction, alpha) for alpha in sorted(args.reset_alphas) for direction in (1.0, -1.0)]
+            for direction, alpha in moves:
+                position += direction * args.ramp_distance
+                requests.append({"target": position, **reset, "reset_alpha": alpha})
         return requests
     requests, position = [], start
     for sign in (1.0, -1.0):

@@ -203,17 +203,22 @@ def plan(settings: dict, start: float, setpoint: float, sample_time: float, forc
             raise ValueError(f"ramp_force_max={settings['ramp_force_max']!r} exceeds the force "
                              f"limit output_limit={force_limit!r} N")
         samples = int(math.ceil(settings["ramp_force_max"] / settings["ramp_rate"] / sample_time)) + 1
-        if samples * sample_time > MAX_DURATION_S:
-            raise ValueError(f"ramp_rate={settings['ramp_rate']!r}: reaching ramp_force_max takes "
-                             f"longer than {MAX_DURATION_S:g} s")
+        dwell = int(round(settings["reset_dwell"] / sample_time)) if kind == "force_reset" else 0
+        if (samples + 2 * dwell) * sample_time > MAX_DURATION_S:
+            raise ValueError(f"ramp_rate={settings['ramp_rate']!r}: reaching ramp_force_max (and "
+                             f"2 reset_dwell for force_reset) takes longer than {MAX_DURATION_S:g} s")
         summary = {"ramp_rate_n_per_s": settings["ramp_rate"]}
         if kind == "force_ramp":
             return Experiment(kind, start, setpoint, sample_time, samples, None, None,
                               settings["ramp_rate"], settings["ramp_force_max"], summary)
-        dwell = int(round(settings["reset_dwell"] / sample_time))
-        if dwell < 2:
+        if settings["reset_dwell"] < 2.0 * sample_time * (1.0 - 1e-9):
             raise ValueError(f"reset_dwell={settings['reset_dwell']!r}: shorter than 2 sample periods "
                              f"({2.0 * sample_time:g} s)")
+        reset_most = abs(settings["reset_alpha"]) * settings["reset_held_fraction"] * settings["ramp_force_max"]
+        if reset_most > force_limit:
+            raise ValueError(f"reset_alpha={settings['reset_alpha']!r}: the reset force may reach "
+                             f"|reset_alpha| reset_held_fraction ramp_force_max = {reset_most:.4g} N, above "
+                             f"the force limit output_limit={force_limit!r} N")
         summary.update(reset_held_fraction=settings["reset_held_fraction"],
                        reset_alpha=settings["reset_alpha"], reset_dwell_s=dwell * sample_time)
         return Experiment(kind, start, setpoint, sample_time, samples + 2 * dwell, None, None,

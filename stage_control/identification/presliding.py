@@ -295,10 +295,24 @@ def reset_jump(label: str, force, carriage, sample_time: float) -> ResetJump | N
     if reset_at - held_from < 2 or len(force) - reset_at < 2 or held_from < 2:
         return None
     direction = 1 if force[held_from] > 0.0 else -1
-    ramp = np.abs(np.diff(force[:held_from]))
+    ramp_rate = float(np.median(np.abs(np.diff(force[:held_from])))) / sample_time
+    if not ramp_rate > 0.0:
+        return None
     return ResetJump(label, direction, float(carriage[0]), float(direction * (carriage[held_from] - carriage[0])),
-                     float(np.median(ramp)) / sample_time, force[held_from:].copy(), reset_at - held_from,
+                     ramp_rate, force[held_from:].copy(), reset_at - held_from,
                      float(direction * (carriage[reset_at] - carriage[-1])))
+
+
+#: a reset whose jump reaches this fraction of the slide before it has not held (a jump is tens of nm)
+LOOSE_FRACTION = 0.5
+
+
+def broke_loose(record: ResetJump, dwell: float, sample_time: float) -> bool:
+    """True if the reset of ``record`` slid the stage: its reset phase ended before ``dwell`` (s; the
+    experiment stops once the carriage has moved the distance again), or it jumped by half the slide."""
+    reset_samples = len(record.forces) - record.reset_index
+    short = dwell > 0.0 and reset_samples < round(dwell / sample_time) - 1
+    return short or abs(record.jump_m) >= LOOSE_FRACTION * record.slide_distance
 
 
 def simulated_jump(plant: PlantModel, sample_time: float, substeps: int, record: ResetJump,
@@ -444,12 +458,17 @@ def fit_scatter(records: list[ResetJump], plant_for: Callable[[float, int], Plan
         raise ValueError(f"scatter fit: {len(records)} places; a repeated reset needs at least "
                          f"{SCATTER_MIN_PLACES}")
     mean, std = _spread(np.array([r.jump_m for r in records]))
+    if not mean > resolution:
+        raise ValueError(f"scatter fit: the jumps average {mean:.3g} m, not above one count ({resolution:g} m); "
+                         "a larger reset or a finer encoder")
     measured = math.sqrt(max(std ** 2 - resolution ** 2 / 6.0, 0.0)) / mean
     spreads = {}
     for scatter in SCATTER_GRID:
         jumps = np.array([simulated_jump(plant_for(float(scatter), seed), sample_time, substeps, r, level)
                           for seed in SCATTER_SEEDS for r in records])
         model_mean, model_std = _spread(jumps)
+        if not model_mean > 0.0:
+            raise ValueError(f"scatter fit: the model does not jump back upon these resets (scatter {scatter:g})")
         spreads[float(scatter)] = model_std / model_mean
     grid = np.array(list(spreads))
     rising = np.maximum.accumulate(np.array(list(spreads.values())))
