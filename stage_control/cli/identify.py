@@ -10,8 +10,9 @@ Subcommands, each on bags recorded during the controller's experiment modes
   ``stage-simulate --preset-file`` reads;
 * ``breakaway``: every goal is one open-loop force ramp;
 * ``presliding``: the same ramps fitted with the Maxwell-slip presliding
-  contact (stiffness, elements, levels), and the contact's damping fitted to
-  the jumps of ``force_reset`` experiments, written as a preset file;
+  contact (stiffness, elements, levels), its damping fitted to the jumps of
+  ``force_reset`` experiments and its scatter to their spread over many
+  places, written as a preset file;
 * ``friction-curve``: every goal is one constant-velocity run.
 
 ``--run`` first brings the stage up (``stage-bringup CONFIG --record-dir DIR``
@@ -182,8 +183,8 @@ JUMP_HELD_FRACTION = 0.87   # of the +x level: the held force of a stick near th
 
 
 def command_presliding(args) -> dict:
-    """Fit the Maxwell-slip contact to the ramps of the bags and its damping to their resets; write it
-    as a preset file."""
+    """Fit the Maxwell-slip contact to the ramps of the bags, its damping and scatter to their resets;
+    write it as a preset file."""
     records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
     if not records:
         raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
@@ -268,9 +269,9 @@ class _ResetFits:
     """The damping and the scatter from the ``force_reset`` records; notes in ``summary``.
 
     A reset that broke the contact loose (:func:`presliding.broke_loose`), or a record without a
-    held and a reset phase, says nothing about the presliding and is left out, named.  The damping is fitted with fixed
-    shares (the model's scatter 0) to every other reset; the scatter to the spread of the reset
-    repeated at the most places, with the damping found.
+    held and a reset phase, says nothing about the presliding and is left out, named.  The
+    damping is fitted with fixed shares (the model's scatter 0) to every other reset; the scatter
+    to the spread of the reset repeated at the most places, with the damping found.
     """
 
     def __init__(self, resets, base, contact, law, fields_, damping, resolution, summary) -> None:

@@ -322,8 +322,8 @@ def simulated_jump(plant: PlantModel, sample_time: float, substeps: int, record:
     The model ramps at the record's rate (in steps of :data:`RAMP_CHUNK` samples up to
     :data:`RAMP_START_FRACTION` of ``level``, N, its level in the record's direction) until its
     carriage has slid the record's distance: a gross slip leaves every element at its bound, so
-    the contact's history before it does not matter.  It then takes the record's forces.  A model that has not slid by ``SLIDE_FORCE_FACTOR``
-    times its level raises ``ValueError``.
+    the contact's history before it does not matter.  It then takes the record's forces.  A model
+    that has not slid by ``SLIDE_FORCE_FACTOR`` times its level raises ``ValueError``.
     """
     stepper = MoreauStepper(plant, sample_time / substeps)
     stepper.reset([record.start_position] * plant.dof)
@@ -370,9 +370,10 @@ def fit_damping_ratio(records: list[ResetJump], plant_for: Callable[[float], Pla
                       substeps: int, levels: tuple[float, float], resolution: float) -> DampingFit:
     """Least squares over the jumps: the damping ratio ``z`` for which ``plant_for(z)`` jumps as measured.
 
-    ``levels`` (N) are the model's levels towards +x and -x.  ``ratio_range`` spans the ratios of a
-    log grid over :data:`DAMPING_RATIO_BOUNDS` whose rms residual is within half a count
-    (``resolution``, m) of the best: the ratios these jumps cannot tell apart at this encoder.
+    ``levels`` (N) are the model's levels towards +x and -x.  The best ratio is searched on a log
+    grid over :data:`DAMPING_RATIO_BOUNDS` and refined; ``ratio_range`` reaches on each side to
+    where the rms residual has grown by half a count (``resolution``, m), or to the bound: the
+    ratios these jumps cannot tell apart at this encoder.
     """
     if not records:
         raise ValueError("damping fit: no force_reset record with a held and a reset phase")
@@ -432,7 +433,7 @@ class ScatterFit:
     spread_by_scatter: dict         # model's coefficient of variation for each scatter tried
 
     def as_dict(self) -> dict:
-        return {"scatter": self.scatter, "scatter_range": list(self.scatter_range),
+        return {"scatter_range": list(self.scatter_range),
                 "jump_spread_measured": self.measured_spread,
                 "jump_spread_places": self.places,
                 "jump_spread_by_scatter": {f"{s:g}": v for s, v in self.spread_by_scatter.items()}}
