@@ -371,7 +371,10 @@ class TestChain:
             later = len(emulator.lines)
             assert wait_until(lambda: len(emulator.lines) > later + 2, 5.0)
             assert emulator.latest()["force_N"] == 0.0 and emulator.latest()["watchdog_active"]
-            values = watcher.values_after(time.monotonic(), lambda v: "watchdog" in v["target_status"])
+            # the 1 Hz report can reach a probe busy with the 1 kHz readings late under load (once, in
+            # a full run: none within 10 s); the emulator's own report above already showed the trip
+            values = watcher.values_after(time.monotonic(), lambda v: "watchdog" in v["target_status"],
+                                          timeout=30.0)
             assert int(values["target_watchdog_trips"]) >= 1
             assert chain["bridge"].poll() is None
         finally:
