@@ -250,6 +250,23 @@ def test_controller_states_missing_from_a_goals_bag_are_counted_against_its_resu
     assert len(run.state["time"]) == 43
 
 
+def test_losses_found_after_the_last_segment_closed_reach_the_metadata(tmp_path):
+    """The bag's last segment may close (a segment rotation) before its goal does, with nothing
+    after it: the losses found when the goal closes are still written (seen through the nodes:
+    a starved recorder's bag without its lost states)."""
+    messages = list(fake_stage.goal_messages(1, 50))
+    states = [i for i, (topic, _) in enumerate(messages) if topic == interface.CONTROLLER_STATE]
+    lost = set(states[10:17])
+    recorder = _recorder(tmp_path / "bags")
+    _feed(recorder, [m for i, m in enumerate(messages) if i not in lost])
+    for bag in recorder._all_bags():
+        bag.rotate()                       # the segment is on disk, nothing follows it
+    recorder.tick(time.monotonic() + MISSING_TAIL_S + 0.1)
+    assert not recorder._goals and recorder.lost_states == 7
+    (run,) = analysis.load_runs([tmp_path / "bags"], true_state=False)
+    assert run.lost_states == 7 and len(run.state["time"]) == 43
+
+
 def test_a_result_with_an_unreadable_state_count_is_counted_and_its_bag_still_closes(tmp_path):
     from std_msgs.msg import String
     drops = []

@@ -418,9 +418,12 @@ class SegmentedBag:
         self._write_metadata()
 
     def close(self) -> None:
-        """Close the last segment; a bag without any message is removed."""
+        """Close the last segment and write the metadata once more, with what was noted since
+        the last segment closed (losses, found at the end); a bag without any message is removed."""
         if not self.broken:
             self.rotate()
+            if self._files:
+                self._write_metadata()
         if not self._files:
             shutil.rmtree(self.path, ignore_errors=True)
 
