@@ -82,9 +82,10 @@ PRESET_RUNS = [
     ("nano_stage_presliding", "pd", 0.4), ("nano_stage_presliding", "pid", 0.5),
     ("nano_stage_presliding", "reset_pid", 1.2), ("nano_stage_presliding", "damped_reset", 0.4),
     ("nano_stage_presliding", "switched", 0.4), ("nano_stage_presliding", "presliding_reset", 1.2),
+    # the reference runs the same contact solve with other numbers: its resets are in the next test
     ("nano_stage_presliding_reference", "pd", 0.3), ("nano_stage_presliding_reference", "pid", 0.3),
-    ("nano_stage_presliding_reference", "reset_pid", 1.2), ("nano_stage_presliding_reference", "damped_reset", 0.3),
-    ("nano_stage_presliding_reference", "switched", 0.3), ("nano_stage_presliding_reference", "presliding_reset", 1.2),
+    ("nano_stage_presliding_reference", "reset_pid", 0.3), ("nano_stage_presliding_reference", "damped_reset", 0.3),
+    ("nano_stage_presliding_reference", "switched", 0.3), ("nano_stage_presliding_reference", "presliding_reset", 0.3),
 ]
 
 
