@@ -113,24 +113,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _priority(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: an integer in [0, {MAX_PRIORITY}]") from None
-    if not 0 <= value <= MAX_PRIORITY:
-        raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [0, {MAX_PRIORITY}]")
-    return value
+def _integer_in(low: int, high: int, note: str = ""):
+    """An argparse type: an integer within ``[low, high]`` (``note`` follows the range when refused)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: an integer in [{low}, {high}]") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [{low}, {high}]{note}")
+        return value
+    return parse
 
 
-def _cpu(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: an integer in [-1, 4095]") from None
-    if not -1 <= value <= 4095:
-        raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [-1, 4095] (-1 = any core)")
-    return value
+_priority = _integer_in(0, MAX_PRIORITY)
+_cpu = _integer_in(-1, 4095, " (-1 = any core)")
 
 
 def _print(payload: dict) -> None:
