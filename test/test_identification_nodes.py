@@ -64,6 +64,9 @@ def bags(tmp_path_factory):
             "fewer than 2 periods": dict(experiment="multisine", multisine_period=20.0),
             "ramp_force_max": dict(experiment="force_ramp", ramp_force_max=1.0e3),
             "experiment=": dict(experiment="chirp"),
+            "reset_dwell=0.0005: shorter than 2 sample periods": dict(experiment="force_reset", reset_dwell=5e-4),
+            "reset_held_fraction=1.5 is outside": dict(experiment="force_reset", reset_held_fraction=1.5),
+            "reset_alpha=2.0: the reset force may reach": dict(experiment="force_reset", reset_alpha=2.0),
         }
         for words, settings in refusals.items():
             answer = client.request_move(1.0e-3, **PD, **settings)
