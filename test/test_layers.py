@@ -172,7 +172,7 @@ ROSDEP_KEYS = {
     "numpy": "python3-numpy", "scipy": "python3-scipy", "numba": "python3-numba",
     "matplotlib": "python3-matplotlib", "rosbags": "python3-rosbags-pip",
     "zstandard": "python3-rosbags-pip", "lz4": "python3-rosbags-pip",   # rosbags' own dependencies
-    "ruamel": "python3-ruamel.yaml", "yaml": "python3-yaml", "launch": "launch",
+    "yaml": "python3-yaml", "launch": "launch",
     "launch_ros": "launch_ros", "ament_index_python": "ament_index_python", "rclpy": "rclpy",
     "builtin_interfaces": "builtin_interfaces", "diagnostic_msgs": "diagnostic_msgs",
     "geometry_msgs": "geometry_msgs", "rcl_interfaces": "rcl_interfaces",

@@ -408,10 +408,9 @@ def load_runs(bag_paths, true_state: bool = True) -> list[Run]:
 def _losses(path: Path) -> tuple[dict | None, int]:
     """The recorder's counts of what is missing from the bag (metadata custom_data): the
     samples (LOST_KEY, None if none) and the goal's controller states (LOST_STATES_KEY)."""
-    from ruamel.yaml import YAML
-    from stage_control.bags.recording import LOST_KEY, LOST_STATES_KEY
+    from stage_control.bags.recording import LOST_KEY, LOST_STATES_KEY, load_yaml
     try:
-        info = YAML(typ="safe").load((Path(path) / "metadata.yaml").read_text())
+        info = load_yaml((Path(path) / "metadata.yaml").read_text())
         custom = info["rosbag2_bagfile_information"].get("custom_data") or {}
     except (OSError, KeyError, TypeError, ValueError, AttributeError):
         return None, 0

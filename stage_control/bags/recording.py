@@ -34,7 +34,6 @@ import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from io import StringIO
 from pathlib import Path
 from typing import Callable
 
@@ -295,11 +294,19 @@ class SampleGaps:
         return json.dumps({"count": self.count, "gaps": self.gaps})
 
 
-def _yaml():
-    from ruamel.yaml import YAML
-    yaml = YAML(typ="safe")
-    yaml.default_flow_style = False
-    return yaml
+def load_yaml(text: str):
+    """A YAML document (a bag's metadata) parsed by libyaml through PyYAML, which comes with
+    rclpy: about ten times faster than rosbags' ruamel.yaml, and the recorder reads a segment's
+    metadata and writes the bag's own at every rotation (0.09 s each in pure Python, measured)."""
+    import yaml
+    return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+
+
+def dump_yaml(document) -> str:
+    """``document`` as block-style YAML, in the order given (see :func:`load_yaml`)."""
+    import yaml
+    return yaml.dump(document, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper),
+                     default_flow_style=False, sort_keys=False, allow_unicode=True)
 
 
 class SegmentedBag:
@@ -408,7 +415,7 @@ class SegmentedBag:
             shutil.rmtree(writer.path, ignore_errors=True)
             return
         writer.close()
-        info = _yaml().load((writer.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        info = load_yaml((writer.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         suffix = ".mcap" if self.storage == "mcap" else ".db3"
         target = f"{self.path.name}_{self._segment}{suffix}"
         (writer.path / info["relative_file_paths"][0]).replace(self.path / target)
@@ -467,10 +474,8 @@ class SegmentedBag:
             "custom_data": dict(self.custom_data) or None,
             "ros_distro": "jazzy",
         }
-        stream = StringIO()
-        _yaml().dump({"rosbag2_bagfile_information": info}, stream)
         tmp = self.path / "metadata.yaml.tmp"
-        tmp.write_text(stream.getvalue(), "utf8")
+        tmp.write_text(dump_yaml({"rosbag2_bagfile_information": info}), "utf8")
         tmp.replace(self.path / "metadata.yaml")
 
 
