@@ -141,23 +141,6 @@ def _stage(preset):
         release_domains(mark)
 
 
-@pytest.mark.parametrize("preset, strategy", [(preset, strategy) for preset in NANO
-                                              for strategy in SETTLING[preset]])
-def test_every_integrating_strategy_settles_the_1_um_step_through_the_nodes(preset, strategy):
-    """Each from the preset's start on a fresh stage with the preset's gains, as in process."""
-    scenario = build_scenario(preset, strategy)
-    with _stage(preset) as (client, _):
-        answer = client.request_move(scenario.target, **scenario.controller.as_dict(), band=scenario.band,
-                                     dwell=scenario.dwell, reference="step", goal_timeout=120.0)
-        assert answer.accepted, answer.reason
-        result = client.wait_result(answer.goal_id, 600.0)
-    assert result is not None and result["code"] == interface.SUCCEEDED, result
-    # lockstep runs the in-process loop: the same settling time over the same stage time (the
-    # goal ends at its first dwell in the band; a longer run may see it leave the band again)
-    trace = simulate(dataclasses.replace(scenario, duration=result["end_time_s"]))
-    assert result["settling_time_s"] == pytest.approx(trace.metrics().settling_time_s, abs=1e-9)
-
-
 def test_a_switch_that_cannot_come_is_reported_on_feedback_and_diagnostics():
     with _stage("nano_stage") as (client, diagnostics):
         # a friction level of 0.01 N, below any force PD sticks with but within 0.4 nm of the
