@@ -4,19 +4,20 @@ process, and the same loop through the nodes.
 In process, each pair's default move (the preset's start, target, band and run length) ends as
 the README's table "What each strategy does on each preset" says: it settles, it sticks off the
 target (PD), it limit-cycles, it is in position but leaves the band again, or it has not settled
-by the end of the run.  Through the nodes, each pair runs on a freshly brought-up lockstep stage
-(one composed process each, all of a preset's strategies side by side) until just past its first
-reset or switch; the move's result equals the in-process loop over the same stage time: code,
-settling time or final error, resets, switches.
+by the end of the run.  Through the nodes, one lockstep stage per preset runs its strategies in
+turn, each from the preset's start as on a fresh stage, until just past the move's first reset or
+switch; each move's result equals the in-process loop over the same stage time: code, settling
+time or final error, resets, switches.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
 
-from ros_helpers import RosProbe, domains_held, fresh_domain, release_domains, start_composed, stop_all
+from ros_helpers import RosProbe, domains_held, fresh_domain, release_domains, start_composed, stop
 from stage_control import interface
 from stage_control.simulation import build_scenario, simulate
 from stage_sim.presets import PRESETS
@@ -44,11 +45,19 @@ PAIRS = [(preset, strategy) for preset, strategies in OUTCOME.items() for strate
 #: stage seconds a move through the nodes runs past its first reset or switch (or in all, without one)
 PAST_FIRST_EVENT_S = 0.05
 WITHOUT_EVENTS_S = 0.2
+#: the shortest goal the controller takes (s): the PD move that clears the integral term before each
+SHORTEST_GOAL_S = 1.0e-3
 
 
 def test_the_table_names_every_strategy_of_every_preset():
     assert {(p, s) for p, s in PAIRS} == {(name, strategy) for name, preset in PRESETS.items()
                                           for strategy in preset.strategy_gains if strategy != "common"}
+
+
+@functools.lru_cache(maxsize=None)
+def default_move(preset: str, strategy: str):
+    """The in-process trace of the pair's default move (both tests use it)."""
+    return simulate(build_scenario(preset, strategy))
 
 
 def outcome(trace) -> str:
@@ -69,7 +78,7 @@ def outcome(trace) -> str:
 
 @pytest.mark.parametrize("preset, strategy", PAIRS, ids=[f"{p}-{s}" for p, s in PAIRS])
 def test_the_default_move_ends_as_the_table_says(preset, strategy):
-    trace = simulate(build_scenario(preset, strategy))
+    trace = default_move(preset, strategy)
     metrics = trace.metrics()
     assert outcome(trace) == OUTCOME[preset][strategy], metrics
     if OUTCOME[preset][strategy] == STICKS:
@@ -77,12 +86,6 @@ def test_the_default_move_ends_as_the_table_says(preset, strategy):
         assert abs(metrics.final_error_m) > metrics.band_m
     if strategy in ("reset_pid", "damped_reset", "presliding_reset") and OUTCOME[preset][strategy] == SETTLES:
         assert metrics.resets > 0 or strategy == "damped_reset" or preset == "nano_stage_fig38"
-
-
-def _first_event_time(scenario) -> float | None:
-    """Stage time (s) of the default move's first reset or switch, in process."""
-    events = simulate(scenario).events
-    return events[0].time if events else None
 
 
 def _setup(preset: str, folder) -> str:
@@ -100,51 +103,53 @@ def _setup(preset: str, folder) -> str:
 
 @pytest.mark.parametrize("preset", OUTCOME)
 def test_every_strategy_runs_through_the_nodes_as_in_process(preset, tmp_path):
-    setup = _setup(preset, tmp_path)
-    strategies = list(OUTCOME[preset])
-    scenarios = {s: build_scenario(preset, s) for s in strategies}
-    first_events = {s: _first_event_time(scenarios[s]) for s in strategies}
-    # stage seconds of each move through the nodes: just past its first event
-    durations = {s: WITHOUT_EVENTS_S if first_events[s] is None else first_events[s] + PAST_FIRST_EVENT_S
-                 for s in strategies}
+    """One stage per preset, each strategy from the start of a fresh one: before each move a
+    shortest PD move (the next move's new controller takes its integral term, zero, as the
+    carried-over one) and ``plant/reset`` (the plant at the preset's start, at rest, relaxed)."""
+    from std_srvs.srv import Trigger
+    from stage_control.nodes.client import StageClient
     mark = domains_held()
-    stages = {}
+    domain = fresh_domain()
+    process = start_composed(domain, config=_setup(preset, tmp_path))
+    probe = RosProbe(domain, "every_preset_probe")
+    results, first_events = {}, {}
     try:
-        for strategy in strategies:     # every stage starts before the first is waited for
-            domain = fresh_domain()
-            stages[strategy] = [domain, start_composed(domain, config=setup), None, None]
-        from stage_control.nodes.client import StageClient
-        for strategy, stage in stages.items():
-            stage[2] = RosProbe(stage[0], f"every_preset_{strategy}")
-            stage[3] = StageClient(stage[2].node, executor=stage[2].executor)
-        answers = {}
-        for strategy, (_, _, _, client) in stages.items():
-            scenario = scenarios[strategy]
-            assert client.wait_for_server(60.0), f"{preset}: the {strategy} stage did not come up"
-            answers[strategy] = client.request_move(
-                scenario.target, **scenario.controller.as_dict(), band=scenario.band, dwell=scenario.dwell,
-                reference="step", goal_timeout=durations[strategy])
-            assert answers[strategy].accepted, (strategy, answers[strategy].reason)
-        results = {s: stages[s][3].wait_result(answers[s].goal_id, 120.0) for s in strategies}
+        client = StageClient(probe.node, executor=probe.executor)
+        plant_reset = probe.node.create_client(Trigger, f"/stage/{interface.PLANT_RESET}")
+        assert client.wait_for_server(60.0), f"the {preset} stage did not come up"
+        for strategy in OUTCOME[preset]:
+            scenario = build_scenario(preset, strategy)
+            events = default_move(preset, strategy).events
+            first_events[strategy] = events[0].time if events else None
+            # stage seconds of the move: just past its first jump
+            duration = (WITHOUT_EVENTS_S if first_events[strategy] is None
+                        else first_events[strategy] + PAST_FIRST_EVENT_S)
+            clearing = client.request_move(scenario.target, strategy="pd", goal_timeout=SHORTEST_GOAL_S)
+            assert clearing.accepted and client.wait_result(clearing.goal_id, 30.0) is not None, clearing.reason
+            assert probe.call(plant_reset, Trigger.Request(), 10.0).success
+            answer = client.request_move(scenario.target, **scenario.controller.as_dict(), band=scenario.band,
+                                         dwell=scenario.dwell, reference="step", goal_timeout=duration)
+            assert answer.accepted, (strategy, answer.reason)
+            results[strategy] = (scenario, client.wait_result(answer.goal_id, 120.0))
     finally:
-        for _, _, probe, _ in stages.values():
-            if probe is not None:
-                probe.close()
-        stop_all({strategy: stage[1] for strategy, stage in stages.items()})
+        probe.close()
+        stop(process)
         release_domains(mark)
-    for strategy in strategies:
-        result = results[strategy]
+    for strategy, (scenario, result) in results.items():
         assert result is not None, (preset, strategy)
         assert result["strategy"] == strategy
-        # lockstep runs the in-process loop: a fresh stage starts the goal at stage time 0
-        trace = simulate(dataclasses.replace(scenarios[strategy], duration=result["end_time_s"]))
-        expected = trace.metrics()
-        code = interface.SUCCEEDED if expected.in_position_s is not None else interface.TIMEOUT
-        assert result["code"] == code, (strategy, result)
-        if code == interface.SUCCEEDED:
-            assert result["settling_time_s"] == pytest.approx(expected.settling_time_s, abs=1e-9), strategy
+        # lockstep runs the in-process loop, whatever the stage time the move starts at
+        elapsed = result["end_time_s"] - result["start_time_s"]
+        expected = simulate(dataclasses.replace(scenario, duration=elapsed)).metrics()
         assert result["final_error_m"] == pytest.approx(expected.final_error_m, abs=1e-15), strategy
         assert result["resets"] == expected.resets, strategy
         assert result["switches"] == expected.switches, strategy
-        if first_events[strategy] is not None and first_events[strategy] <= result["end_time_s"]:
+        # in position for the dwell ends a move SUCCEEDED (the dwell's last sample is the end's)
+        held = simulate(dataclasses.replace(scenario, duration=elapsed + scenario.sample_time)).metrics()
+        if held.in_position_s is not None:
+            assert result["code"] == interface.SUCCEEDED, (strategy, result)
+            assert result["settling_time_s"] == pytest.approx(held.in_position_s, abs=1e-9), strategy
+        else:
+            assert result["code"] == interface.TIMEOUT, (strategy, result)
+        if first_events[strategy] is not None and first_events[strategy] <= elapsed:
             assert result["resets"] + result["switches"] > 0, strategy   # the run held its first jump
