@@ -1,0 +1,82 @@
+"""Two studies of docs/nano_experiments.md on nano_stage_presliding (sections 7 and 8), in process.
+
+``stiffness``: every Maxwell-slip element's stiffness scaled (the creep's reach shrinks as 1 /
+scale), PID and reset PID (alpha 0, 0.8, 1) over seeded start sets as ``stage-repeat``, and the
+elastic jump of a reset from 50 N held (alpha 0, 0.25, 0.75, 1; ``reset_jumps`` of
+``test/test_presliding.py``, the stage stuck at 0 m).  ``stick-time``: the controllers' stick test
+(``stick_time``) lengthened, reset PID (alpha 0.8, 1) and the presliding feedforward over the same
+start sets.  One line per variant and seed: each controller's median over all runs (``None``: the
+median run did not settle), settled runs and consecutive-reset bursts.
+
+    .venv/bin/python scripts/presliding_studies.py stiffness --scales 1,3,10
+    .venv/bin/python scripts/presliding_studies.py stick-time --times 0.001,0.004,0.008
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "test"))
+
+from stage_control.cli import repeat  # noqa: E402
+from stage_sim.presets import get_preset  # noqa: E402
+from test_presliding import reset_jumps  # noqa: E402
+
+PRESET = "nano_stage_presliding"
+RUNS, STEP_M, DURATION_S, BURST_GAP_S = 15, 1.0e-6, 120.0, 0.05
+
+
+def stiffer(preset, scale: float):
+    """``preset`` with its contacts' stiffness (and so every element's) times ``scale``."""
+    laws = tuple(None if law is None else dataclasses.replace(law, asperity_stiffness=law.asperity_stiffness * scale)
+                 for law in preset.plant.friction)
+    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
+
+
+def with_stick_time(preset, stick_time: float):
+    """``preset`` whose controllers all take ``stick_time`` (s) for their stick test."""
+    gains = {name: dict(values) for name, values in preset.strategy_gains.items()}
+    gains["common"]["stick_time"] = stick_time
+    return dataclasses.replace(preset, strategy_gains=gains)
+
+
+def summary_line(preset, controllers: str, seed: int) -> str:
+    outcome = repeat.repeat(preset, repeat.parse_controllers(controllers), repeat.draw_starts(seed, RUNS),
+                            STEP_M, DURATION_S, BURST_GAP_S)
+    return " | ".join(f"{s['strategy']}/{s['alpha']}: median {s['settling_median_all_s']}, "
+                      f"settled {s['settled']}/{s['runs']}, bursts {s['consecutive_reset_episodes']}"
+                      for s in outcome["controllers"])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study", choices=("stiffness", "stick-time"))
+    parser.add_argument("--scales", default="1,3,10", help="stiffness factors (stiffness study)")
+    parser.add_argument("--times", default="0.001,0.004,0.008", help="stick times in s (stick-time study)")
+    parser.add_argument("--seeds", default="1,2,3", help="start-set seeds, as stage-repeat --seed")
+    args = parser.parse_args()
+    base = get_preset(PRESET)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if args.study == "stiffness":
+        for scale in (float(v) for v in args.scales.split(",")):
+            plant = stiffer(base, scale)
+            jumps = reset_jumps(plant, 0.0, 50.0, np.array([0.0, 0.25, 0.75, 1.0]))
+            print(f"stiffness x {scale:g}: jumps {np.round(jumps * 1e9, 2).tolist()} nm", flush=True)
+            for seed in seeds:
+                print(f"  seed {seed}: {summary_line(plant, 'pid,0,0.8,1', seed)}", flush=True)
+    else:
+        for stick_time in (float(v) for v in args.times.split(",")):
+            for seed in seeds:
+                print(f"stick_time {stick_time:g} s, seed {seed}: "
+                      f"{summary_line(with_stick_time(base, stick_time), '0.8,1,ff', seed)}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
