@@ -27,12 +27,14 @@ from stage_sim.presets import PRESETS  # noqa: E402
 
 
 def _scenarios():
+    """A ten-sample scenario of every preset and strategy."""
     for name, preset in PRESETS.items():
         for strategy in sorted(k for k in preset.strategy_gains if k != "common"):
             yield build_scenario(name, strategy, duration=10 * preset.sample_time)
 
 
 def compile_per_sample_classes() -> None:
+    """The nodes' per-sample classes: each preset's stepper, one sample of every controller."""
     for preset in PRESETS.values():
         stepper = MoreauStepper(preset.plant, preset.sample_time / preset.substeps)
         stepper.advance(0.0, preset.substeps)
@@ -43,6 +45,7 @@ def compile_per_sample_classes() -> None:
 
 
 def compile_lane_loop() -> None:
+    """The lane loop, once per preset and strategy."""
     for scenario in _scenarios():
         simulate(scenario)
 

@@ -1,7 +1,7 @@
 """Two studies of docs/nano_experiments.md on nano_stage_presliding (sections 7 and 8), in process.
 
 ``stiffness``: every Maxwell-slip element's stiffness scaled (the creep's reach shrinks as 1 /
-scale), PID and reset PID (alpha 0, 0.8, 1) over seeded start sets as ``stage-repeat``, and the
+scale; the damping as its square root, so that the damping ratio stays the identified one), PID and reset PID (alpha 0, 0.8, 1) over seeded start sets as ``stage-repeat``, and the
 elastic jump of a reset from 50 N held (alpha 0, 0.25, 0.75, 1; ``reset_jumps`` of
 ``test/test_presliding.py``, the stage stuck at 0 m).  ``stick-time``: the controllers' stick test
 (``stick_time``) lengthened, reset PID (alpha 0.8, 1) and the presliding feedforward over the same
@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT / "test"))
 
 from stage_control.cli import repeat  # noqa: E402
 from stage_sim.presets import get_preset  # noqa: E402
+# the jump helper the Fig. 3.10 test checks the preset with, so that both measure the same way
 from test_presliding import reset_jumps  # noqa: E402
 
 PRESET = "nano_stage_presliding"
@@ -33,9 +34,11 @@ RUNS, STEP_M, DURATION_S, BURST_GAP_S = 15, 1.0e-6, 120.0, 0.05
 
 
 def stiffer(preset, scale: float):
-    """``preset`` with its contacts' stiffness (and so every element's) times ``scale``."""
-    laws = tuple(None if law is None else dataclasses.replace(law, asperity_stiffness=law.asperity_stiffness * scale)
-                 for law in preset.plant.friction)
+    """``preset`` with its presliding contacts' stiffness (and so every element's) times ``scale``
+    and their damping times its square root: the identified damping ratio is kept."""
+    laws = tuple(law if law is None or not law.is_presliding else dataclasses.replace(
+        law, asperity_stiffness=law.asperity_stiffness * scale, asperity_damping=law.asperity_damping * scale ** 0.5)
+        for law in preset.plant.friction)
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
 
 
@@ -47,6 +50,7 @@ def with_stick_time(preset, stick_time: float):
 
 
 def summary_line(preset, controllers: str, seed: int) -> str:
+    """One start set's ``stage-repeat`` summary per controller, in one line."""
     outcome = repeat.repeat(preset, repeat.parse_controllers(controllers), repeat.draw_starts(seed, RUNS),
                             STEP_M, DURATION_S, BURST_GAP_S)
     return " | ".join(f"{s['strategy']}/{s['alpha']}: median {s['settling_median_all_s']}, "
@@ -65,11 +69,11 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.study == "stiffness":
         for scale in (float(v) for v in args.scales.split(",")):
-            plant = stiffer(base, scale)
-            jumps = reset_jumps(plant, 0.0, 50.0, np.array([0.0, 0.25, 0.75, 1.0]))
+            preset = stiffer(base, scale)
+            jumps = reset_jumps(preset, 0.0, 50.0, np.array([0.0, 0.25, 0.75, 1.0]))
             print(f"stiffness x {scale:g}: jumps {np.round(jumps * 1e9, 2).tolist()} nm", flush=True)
             for seed in seeds:
-                print(f"  seed {seed}: {summary_line(plant, 'pid,0,0.8,1', seed)}", flush=True)
+                print(f"  seed {seed}: {summary_line(preset, 'pid,0,0.8,1', seed)}", flush=True)
     else:
         for stick_time in (float(v) for v in args.times.split(",")):
             for seed in seeds:

@@ -2,10 +2,10 @@
 
 In process: the plateau test of (4.20b) on hand-made readings; every strategy that
 integrates settles the presets' 1 um step, switched no later than PID where PID
-settles; 1-10 mm moves of every such strategy settle on nano_stage.  Through a
-composed lockstep stage per nano preset: the same 1 um moves, each SUCCEEDED, a
-switched move that cannot switch says why on ``move/feedback`` and ``/diagnostics``,
-and a strategy a preset does not offer is refused with the reason.
+settles; 1-10 mm moves of every such strategy settle on nano_stage (test_every_preset runs
+every strategy of every preset through the nodes).  Through a composed lockstep stage: a
+switched move that cannot switch says why on ``move/feedback`` and ``/diagnostics``, and a
+strategy a preset does not offer is refused with the reason.
 """
 from __future__ import annotations
 

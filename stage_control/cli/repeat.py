@@ -177,11 +177,13 @@ def _outcome(preset_name: str, step: float, duration: float, controllers, runs: 
             "controllers": summarise(controllers, runs), "runs": runs}
 
 
-def repeat(preset_name: str, controllers, starts, step: float, duration: float, burst_gap: float,
+def repeat(preset_name, controllers, starts, step: float, duration: float, burst_gap: float,
            keep_errors: bool = False, friction_scale: float = 1.0, roughness_seed: int | None = None) -> dict:
     """Every controller from every start, in process; per-run outcomes and per-controller summaries.
 
-    The plant is :func:`plant_variant` of the preset; the controllers are the preset's."""
+    ``preset_name`` is a preset's name or a :class:`stage_sim.presets.Preset` (a variant built in
+    code, as ``scripts/presliding_studies.py`` builds them).  The plant is :func:`plant_variant`
+    of the preset; the controllers are the preset's."""
     from stage_control.closed_loop import EVENT_KINDS, LoopSetup, controller_rows, run_lanes
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
