@@ -1,9 +1,9 @@
 """Compile the numba kernels once, into their on-disk cache, so that no test, node or demo waits.
 
 ``scripts/bootstrap.sh`` runs it after installing; with a warm cache it takes about a second.
-Two independent compiles, each about half of the cold time, run side by side on two
-processes (a forked child, so that whatever the caller set up before, as bench/compile.py's
-variants do, holds in both):
+Two independent compiles (about 27 s and 38 s cold here, one after the other) run side by side
+on two processes (a forked child, so that whatever the caller set up before, as
+bench/compile.py's variants do, holds in both):
 
 * the per-sample classes the nodes use: ``MoreauStepper`` per preset and one sample of every
   controller class (they call the compiled pieces' cached twins), then the scans of the servo
