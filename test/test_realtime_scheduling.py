@@ -146,4 +146,4 @@ def test_the_emulator_refuses_a_core_outside_its_range_naming_it():
                            os.path.join(os.path.dirname(sys.executable), "stage-target-emulator"),
                            "--cpu", "-2"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
-    assert "--cpu: -2: outside the allowed range [-1, 4095] (-1 = any core)" in done.stderr, done.stderr
+    assert "--cpu: -2 is outside the allowed range [-1, 4095] (-1 = any core)" in done.stderr, done.stderr

@@ -27,6 +27,21 @@ def finite_float(low: float | None = None, high: float | None = None, *, strict_
     return parse
 
 
+def integer_in(low: int, high: int | None = None, note: str = ""):
+    """An argparse type: an integer within ``[low, high]`` (``[low, inf)`` without ``high``);
+    ``note`` follows the range when a value is refused."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            bounds = f"[{low}, inf)" if high is None else f"[{low}, {high}]"
+            raise argparse.ArgumentTypeError(f"{value} is outside the allowed range {bounds}{note}")
+        return value
+    return parse
+
+
 def format_metrics_row(label: str, metrics: dict) -> str:
     """One aligned table row: label, settled, settling time, final error, overshoot, resets, cycle."""
     settle = metrics.get("settling_time_s")

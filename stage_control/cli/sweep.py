@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from stage_control.cli.common import finite_float, plotting_refused
+from stage_control.cli.common import finite_float, integer_in, plotting_refused
 from stage_control.controllers import STRATEGIES
 from stage_control.design.batch import RESET_STRATEGIES
 from stage_control.design.reset_sweep import FIG_4_14_TARGET_M, ResetSweepSpec, sweep_reset_alpha
@@ -39,19 +39,6 @@ from stage_control.interface import json_safe
 from stage_sim.presets import PRESETS, get_preset
 
 MAX_KC_STEPS = 10000
-
-
-def positive_int(low: int, high: int):
-    """An argparse type: an integer in ``[low, high]``."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"{text} is outside the allowed range [{low}, {high}]")
-        return value
-    return parse
 
 
 def alpha_list(text: str) -> tuple[float, ...]:
@@ -112,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="smallest gain (required, except with --damped-reset-td1)")
     gains.add_argument("--kc-max", type=finite_float(0.0, strict_low=True, unit="N/m"),
                        help="largest gain (required, except with --damped-reset-td1)")
-    gains.add_argument("--kc-steps", type=positive_int(1, MAX_KC_STEPS), default=20,
+    gains.add_argument("--kc-steps", type=integer_in(1, MAX_KC_STEPS), default=20,
                        help="number of gains, evenly spaced from --kc-min to --kc-max (default 20)")
     gains.add_argument("--td", type=finite_float(0.0, unit="s"), help="derivative time Td (default: preset's)")
     gains.add_argument("--ti", type=finite_float(0.0, strict_low=True, unit="s"),
@@ -141,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--tolerance", type=finite_float(0.0, strict_low=True, unit="m"),
                      help="distance to the equilibrium set that counts as inside "
                           "(default: 1%% of the step, at least 2 encoder counts)")
-    run.add_argument("--workers", type=positive_int(1, max(1, os.cpu_count() or 1)),
+    run.add_argument("--workers", type=integer_in(1, max(1, os.cpu_count() or 1)),
                      default=min(2, os.cpu_count() or 1), help="threads running the lanes (default: 2)")
     output = parser.add_argument_group("output")
     output.add_argument("--json", action="store_true", help="print one JSON object")

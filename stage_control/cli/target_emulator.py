@@ -20,7 +20,7 @@ from stage_control.bridge.amplifier import (
     DEFAULT_AMPLIFIER_GAIN, DEFAULT_SPINDLE_RATIO, DEFAULT_TORQUE_CONSTANT, DEFAULT_VOLTAGE_LIMIT,
     AmplifierGains)
 from stage_control.bridge.target import DEFAULT_WATCHDOG_PERIODS, EmulatedTarget, run_realtime
-from stage_control.cli.common import finite_float
+from stage_control.cli.common import finite_float, integer_in
 from stage_control.interface import json_safe
 from stage_control.nodes.realtime_scheduling import MAX_PRIORITY, pin_to_cpu, use_fifo
 from stage_sim.presets import PRESETS
@@ -30,25 +30,10 @@ DEFAULT_HOST_PORT = 47810
 #: --lockstep: a sample waits this long (s) for its command before the next is taken anyway
 DEFAULT_ANSWER_TIMEOUT_S = 0.5
 
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{value} is outside the allowed range [0, 65535]")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is outside the allowed range [1, inf)")
-    return value
+_port = integer_in(0, 65535)
+_positive_int = integer_in(1)
+_priority = integer_in(0, MAX_PRIORITY)
+_cpu = integer_in(-1, 4095, " (-1 = any core)")
 
 
 def _address(text: str) -> str:
@@ -111,23 +96,6 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the core the emulator runs on (default -1: any), e.g. one apart from the "
                           "host's nodes. Refused: a warning, and it runs on the cores it had")
     return parser
-
-
-def _integer_in(low: int, high: int, note: str = ""):
-    """An argparse type: an integer within ``[low, high]`` (``note`` follows the range when refused)."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: an integer in [{low}, {high}]") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"{value}: outside the allowed range [{low}, {high}]{note}")
-        return value
-    return parse
-
-
-_priority = _integer_in(0, MAX_PRIORITY)
-_cpu = _integer_in(-1, 4095, " (-1 = any core)")
 
 
 def _print(payload: dict) -> None:
