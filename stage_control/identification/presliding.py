@@ -339,15 +339,18 @@ def simulated_jump(plant: PlantModel, sample_time: float, substeps: int, record:
             raise ValueError(f"{record.label}: the model did not slide by {abs(force):.4g} N "
                              f"({SLIDE_FORCE_FACTOR:g} times its level)")
         stepper.advance(force, substeps)
-    held, reset = record.forces[:record.reset_index], record.forces[record.reset_index:]
-    for part in (held, reset):
-        if part is reset:
-            before = stepper.state.positions[-1]
-        # runs of one force in one call: the held and the reset force are constant
-        starts = np.flatnonzero(np.concatenate(([True], part[1:] != part[:-1])))
-        for start, end in zip(starts, np.append(starts[1:], len(part))):
-            stepper.advance(float(part[start]), substeps * int(end - start))
+    _advance_through(stepper, record.forces[:record.reset_index], substeps)
+    before = stepper.state.positions[-1]
+    _advance_through(stepper, record.forces[record.reset_index:], substeps)
     return float(record.direction * (before - stepper.state.positions[-1]))
+
+
+def _advance_through(stepper: MoreauStepper, forces, substeps: int) -> None:
+    """``substeps`` steps per sample of ``forces`` (N), each run of one force in one call (the held
+    and the reset force are constant)."""
+    starts = np.flatnonzero(np.concatenate(([True], forces[1:] != forces[:-1])))
+    for start, end in zip(starts, np.append(starts[1:], len(forces))):
+        stepper.advance(float(forces[start]), substeps * int(end - start))
 
 
 @dataclass
