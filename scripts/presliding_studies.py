@@ -1,15 +1,19 @@
-"""Two studies of docs/nano_experiments.md on nano_stage_presliding (sections 7 and 8), in process.
+"""Three studies of docs/nano_experiments.md on nano_stage_presliding (sections 7, 8 and 9), in process.
 
 ``stiffness``: every Maxwell-slip element's stiffness scaled (the creep's reach shrinks as 1 /
 scale; the damping as its square root, so that the damping ratio stays the identified one), PID and reset PID (alpha 0, 0.8, 1) over seeded start sets as ``stage-repeat``, and the
 elastic jump of a reset from 50 N held (alpha 0, 0.25, 0.75, 1; ``reset_jumps`` of
 ``test/test_presliding.py``, the stage stuck at 0 m).  ``stick-time``: the controllers' stick test
 (``stick_time``) lengthened, reset PID (alpha 0.8, 1) and the presliding feedforward over the same
-start sets.  One line per variant and seed: each controller's median over all runs (``None``: the
-median run did not settle), settled runs and consecutive-reset bursts.
+start sets.  ``creep``: a creep junction (``creep_viscosity`` N s/m beyond ``creep_onset`` of the
+levels) in the plant, PID and reset PID (alpha 0, 0.3, 0.8, 1) over the same start sets, and how
+reset PID's (alpha 0) first reset of each run waits (``first_resets`` of ``test/test_creep.py``).
+One line per variant and seed: each controller's median over all runs (``None``: the median run did
+not settle), settled runs and consecutive-reset bursts.
 
     .venv/bin/python scripts/presliding_studies.py stiffness --scales 1,3,10
     .venv/bin/python scripts/presliding_studies.py stick-time --times 0.001,0.004,0.008
+    .venv/bin/python scripts/presliding_studies.py creep --creeps 0:1,1e6:0.98,3e6:0.99
 """
 from __future__ import annotations
 
@@ -26,7 +30,8 @@ sys.path.insert(0, str(ROOT / "test"))
 
 from stage_control.cli import repeat  # noqa: E402
 from stage_sim.presets import get_preset  # noqa: E402
-# the jump helper the Fig. 3.10 test checks the preset with, so that both measure the same way
+# the helpers the Fig. 3.10 and creep tests check the preset with, so that both measure the same way
+from test_creep import first_resets  # noqa: E402
 from test_presliding import reset_jumps  # noqa: E402
 
 PRESET = "nano_stage_presliding"
@@ -60,9 +65,11 @@ def summary_line(preset, controllers: str, seed: int) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("study", choices=("stiffness", "stick-time"))
+    parser.add_argument("study", choices=("stiffness", "stick-time", "creep"))
     parser.add_argument("--scales", default="1,3,10", help="stiffness factors (stiffness study)")
     parser.add_argument("--times", default="0.001,0.004,0.008", help="stick times in s (stick-time study)")
+    parser.add_argument("--creeps", default="0:1,1e6:0.98,3e6:0.99",
+                        help="creep_viscosity:creep_onset pairs (creep study; 0: no creep)")
     parser.add_argument("--seeds", default="1,2,3", help="start-set seeds, as stage-repeat --seed")
     args = parser.parse_args()
     base = get_preset(PRESET)
@@ -74,6 +81,17 @@ def main() -> int:
             print(f"stiffness x {scale:g}: jumps {np.round(jumps * 1e9, 2).tolist()} nm", flush=True)
             for seed in seeds:
                 print(f"  seed {seed}: {summary_line(preset, 'pid,0,0.8,1', seed)}", flush=True)
+    elif args.study == "creep":
+        for pair in args.creeps.split(","):
+            viscosity, onset = (float(v) for v in pair.split(":"))
+            preset = repeat.PlantVariant(creep_viscosity=viscosity, creep_onset=onset).apply(base)
+            for seed in seeds:
+                waits = first_resets(preset, seed, runs=RUNS)
+                first = ("no reset in 3 s" if len(waits) == 0 else
+                         f"{len(waits)} first resets: wait {np.median(waits[:, 0]) * 1e3:.0f} ms, crept "
+                         f"{np.median(waits[:, 1]) * 1e9:.0f} nm, |phi| {np.median(waits[:, 2]):.2f} N (medians)")
+                print(f"creep {viscosity:g} N s/m beyond {onset:g}, seed {seed}: "
+                      f"{summary_line(preset, 'pid,0,0.3,0.8,1', seed)} || alpha 0: {first}", flush=True)
     else:
         for stick_time in (float(v) for v in args.times.split(",")):
             for seed in seeds:

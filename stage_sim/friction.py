@@ -32,6 +32,16 @@ for, each off by default:
   (Masing's rule): more than in proportion to the reset.  ``presliding_scatter``
   lets the shares vary with the position of the junction (:func:`element_shares`),
   while their sum, the macroscopic level, does not.
+* creep (``creep_viscosity = eta > 0``, with Maxwell-slip elements): the
+  elements sit behind a visco-plastic junction (a Bingham element, the
+  lubricated junction that yields before the asperities let go) that carries
+  the same force.  Within ``creep_onset`` times the levels it holds; beyond,
+  it flows at ``(|F| - onset . level) / eta``, a creep that stops only when
+  the force has fallen back below the onset.  So a stage that sticks after a
+  slip, pushed at nearly the level, keeps creeping forward while the force
+  falls, and the stick test waits (Sec. 3.6); under a slow breakaway ramp it
+  creeps before it slides (Fig. 2.9).  The law stays set-valued: no smoothing
+  of Sign, at the onset or at the level.
 
 The viscous term ``gamma . v`` is linear; the integrator folds it into the
 plant's damping matrix.  The set-valued part and the Stribeck drop are handled
@@ -67,6 +77,8 @@ class FrictionLaw:
     ``asperity_stiffness`` and total damping ``asperity_damping``;
     ``presliding_scatter`` (relative, in [0, 1)) is how much each element's
     share of the level varies with the junction's position (0: fixed shares).
+    ``creep_viscosity`` (N s/m, 0: none) and ``creep_onset`` (fraction of the
+    levels, in (0, 1]) put a visco-plastic creep junction in series with them.
 
     Position dependence (App. D): ``ripple_amplitude`` (relative) with period
     ``ripple_period`` (m; the default 0.5 mm is one spindle turn, App. D.1) and
@@ -95,6 +107,8 @@ class FrictionLaw:
     roughness_seed: int = 0
     presliding_elements: int = 0
     presliding_scatter: float = 0.0
+    creep_onset: float = 1.0
+    creep_viscosity: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("roughness_harmonics", "roughness_seed", "presliding_elements"):
@@ -149,6 +163,13 @@ class FrictionLaw:
                        "(the elements' total stiffness, N/m)")
         if not (math.isfinite(self.presliding_scatter) and 0.0 <= self.presliding_scatter < 1.0):
             out.append(f"presliding_scatter={self.presliding_scatter!r}: must be in [0, 1)")
+        if not (math.isfinite(self.creep_onset) and 0.0 < self.creep_onset <= 1.0):
+            out.append(f"creep_onset={self.creep_onset!r}: must be in (0, 1] (a fraction of the levels)")
+        if not (math.isfinite(self.creep_viscosity) and self.creep_viscosity >= 0.0):
+            out.append(f"creep_viscosity={self.creep_viscosity!r}: must be finite and >= 0 N s/m (0: no creep)")
+        elif self.creep_viscosity > 0.0 and self.presliding_elements == 0:
+            out.append(f"creep_viscosity={self.creep_viscosity!r}: needs presliding_elements >= 1 (the creep "
+                       "junction sits in series with the Maxwell-slip elements; 0 N s/m: no creep)")
         if self.asperity_stiffness is not None and not (
                 math.isfinite(self.asperity_stiffness) and self.asperity_stiffness > 0.0):
             out.append(f"asperity_stiffness={self.asperity_stiffness!r}: must be > 0 N/m or None")

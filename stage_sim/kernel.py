@@ -42,8 +42,8 @@ from stage_sim.plant import PlantModel
 (STATIC_POS, STATIC_NEG, COULOMB_POS, COULOMB_NEG, STRIBECK_SHAPE, RIPPLE_AMPLITUDE,
  RIPPLE_PERIOD, RIPPLE_PHASE, ASPERITY_STIFFNESS, CONSTANT_BOUNDS, ROUGHNESS_AMPLITUDE,
  ROUGHNESS_WAVELENGTH_MIN, ROUGHNESS_WAVELENGTH_MAX, ROUGHNESS_HARMONICS, ROUGHNESS_SEED,
- ASPERITY_DAMPING, PRESLIDING_ELEMENTS, PRESLIDING_SCATTER) = range(18)
-LAW_COLUMNS = 18
+ ASPERITY_DAMPING, PRESLIDING_ELEMENTS, PRESLIDING_SCATTER, CREEP_ONSET, CREEP_VISCOSITY) = range(20)
+LAW_COLUMNS = 20
 #: slope of a rigid contact's law in stick
 RIGID = math.inf
 #: stick/slip regime of a contact in the two-contact solve
@@ -69,10 +69,10 @@ POSITION, VELOCITY, DEFLECTION, FRICTION, STUCK, REGIME, LEVEL_SCALE, LEVEL_SCAL
 #: then the Maxwell-slip elements of a presliding contact (the first contact; a plant with one is
 #: allowed only one contact): deflections (m), their shares of the level, the junction (m: the
 #: slider position of the strongest element, NaN: the contact's position) and the junction the
-#: shares were computed at (NaN: not yet)
-ELEMENT_DEFLECTION, ELEMENT_SHARE, JUNCTION, SHARES_AT = 16, 16 + PRESLIDING_MAX_ELEMENTS, \
-    16 + 2 * PRESLIDING_MAX_ELEMENTS, 17 + 2 * PRESLIDING_MAX_ELEMENTS
-STATE_SIZE = 18 + 2 * PRESLIDING_MAX_ELEMENTS
+#: shares were computed at (NaN: not yet), and the deflection (m) of its creep element
+ELEMENT_DEFLECTION, ELEMENT_SHARE, JUNCTION, SHARES_AT, CREEP_DEFLECTION = 16, 16 + PRESLIDING_MAX_ELEMENTS, \
+    16 + 2 * PRESLIDING_MAX_ELEMENTS, 17 + 2 * PRESLIDING_MAX_ELEMENTS, 18 + 2 * PRESLIDING_MAX_ELEMENTS
+STATE_SIZE = 19 + 2 * PRESLIDING_MAX_ELEMENTS
 assert PRESLIDING_MAX_ELEMENTS == 8, "presliding_step and initial_plant_state spell out eight elements"
 
 
@@ -122,8 +122,9 @@ class PlantArrays:
                 law.roughness_amplitude, law.roughness_wavelength_min, law.roughness_wavelength_max,
                 law.roughness_harmonics, law.roughness_seed)
             row[ASPERITY_STIFFNESS] = 0.0 if law.is_rigid else law.asperity_stiffness
-            row[[ASPERITY_DAMPING, PRESLIDING_ELEMENTS, PRESLIDING_SCATTER]] = (
-                law.asperity_damping, law.presliding_elements, law.presliding_scatter)
+            row[[ASPERITY_DAMPING, PRESLIDING_ELEMENTS, PRESLIDING_SCATTER, CREEP_ONSET, CREEP_VISCOSITY]] = (
+                law.asperity_damping, law.presliding_elements, law.presliding_scatter, law.creep_onset,
+                law.creep_viscosity)
             row[CONSTANT_BOUNDS] = float(not law.is_position_dependent and (
                 law.stribeck_shape == 0.0 or (law.coulomb_pos == law.static_pos
                                               and law.coulomb_neg == law.static_neg)))
@@ -404,6 +405,16 @@ def presliding_step(state, force, plant):
     element, which moves only in gross slip; in presliding they are not
     recomputed.  The contact never sticks rigidly: its velocity is that of the
     elements' springs and dampers until each slides.
+
+    With a creep element (``creep_viscosity`` eta > 0) the elements sit behind a
+    visco-plastic junction that carries the same force: it holds while the
+    force stays within ``creep_onset`` times the levels and flows at
+    ``d' = (F - F_y) / eta`` beyond (Bingham: ``F in F_y Sign(d') + eta d'``),
+    so the contact velocity ``w`` is the elements' velocity ``u`` plus ``d'``.
+    Where the junction flows, ``w = w0 - G F`` becomes
+    ``u = w0 + F_y / eta - (G + 1 / eta) F(u)``: the elements' solve with a
+    larger Delassus number, taken when the solve without flow gives a force
+    beyond the onset (the law is monotone, so one of the two holds).
     """
     dof = int(plant[DOF])
     step = plant[STEP]
@@ -439,28 +450,42 @@ def presliding_step(state, force, plant):
     lower, upper = contact_bounds(plant, 0, scale, velocities[j0])
     new_0 = free_velocity(plant, positions, velocities, force, 0)
     new_1 = free_velocity(plant, positions, velocities, force, 1) if dof == 2 else 0.0
-    w, friction = solve_maxwell_slip(new_1 if j0 == 1 else new_0, plant[DELASSUS], elements, shares,
-                                     deflections, lower, upper, stiffness, damping, step, velocities[j0])
+    viscosity = plant[law + CREEP_VISCOSITY]
+    w0 = new_1 if j0 == 1 else new_0
+    u, friction = solve_maxwell_slip(w0, plant[DELASSUS], elements, shares, deflections, lower, upper,
+                                     stiffness, damping, step, velocities[j0])
+    if viscosity > 0.0:
+        onset = plant[law + CREEP_ONSET]
+        if friction > onset * upper or friction < -onset * lower:      # the junction creeps over the step
+            threshold = onset * upper if friction > 0.0 else -onset * lower
+            u, friction = solve_maxwell_slip(w0 + threshold / viscosity, plant[DELASSUS] + 1.0 / viscosity,
+                                             elements, shares, deflections, lower, upper, stiffness, damping,
+                                             step, u)
     new_0 -= plant[first + CONTACT_IMPULSE] * friction
     if dof == 2:
         new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction
     w = new_1 if j0 == 1 else new_0
-    updated = (_element_deflection(deflections, shares, 0, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 1, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 2, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 3, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 4, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 5, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 6, elements, w, step, lower, upper, stiffness),
-                   _element_deflection(deflections, shares, 7, elements, w, step, lower, upper, stiffness))
+    creep = state[CREEP_DEFLECTION]
+    if viscosity > 0.0:
+        creep += step * (w - u)
+    else:
+        u = w
+    updated = (_element_deflection(deflections, shares, 0, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 1, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 2, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 3, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 4, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 5, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 6, elements, u, step, lower, upper, stiffness),
+                   _element_deflection(deflections, shares, 7, elements, u, step, lower, upper, stiffness))
     x0 = positions[0] + 0.5 * step * (velocities[0] + new_0)
     x1 = positions[1] + 0.5 * step * (velocities[1] + new_1) if dof == 2 else 0.0
     scale_at = junction
     strongest = elements - 1
-    if updated[strongest] != deflections[strongest] + step * w:      # the strongest element slid
-        junction = (x1 if j0 == 1 else x0) - updated[strongest]
+    if updated[strongest] != deflections[strongest] + step * u:      # the strongest element slid
+        junction = (x1 if j0 == 1 else x0) - creep - updated[strongest]
     return ((x0, x1, new_0, new_1, 0.0, 0.0, friction, 0.0, 0.0, 0.0, float(INTERIOR), float(INTERIOR),
-             scale, 1.0, scale_at, math.nan) + updated + shares + (junction, shares_at))
+             scale, 1.0, scale_at, math.nan) + updated + shares + (junction, shares_at, creep))
 
 
 @inlined_piece
@@ -548,7 +573,7 @@ def initial_plant_state(motor_position, load_position, motor_velocity, load_velo
     return ((motor_position, load_position, motor_velocity, load_velocity, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
              float(INTERIOR), float(INTERIOR), 1.0, 1.0, math.nan, math.nan)
             + (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) + (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-            + (math.nan, math.nan))
+            + (math.nan, math.nan, 0.0))
 
 
 @kernel_piece

@@ -427,7 +427,7 @@ PRESET_FILE_FRICTION_KEYS = ("static_pos", "static_neg", "coulomb_pos", "coulomb
                              "ripple_amplitude", "ripple_period", "ripple_phase",
                              "roughness_amplitude", "roughness_wavelength_min", "roughness_wavelength_max",
                              "roughness_harmonics", "roughness_seed", "presliding_elements",
-                             "presliding_scatter")
+                             "presliding_scatter", "creep_onset", "creep_viscosity")
 #: friction fields of a preset file that may be null (rigid contact) or must be whole numbers
 _NULLABLE_FRICTION_KEYS = ("static_neg", "coulomb_pos", "coulomb_neg", "asperity_stiffness")
 _INTEGER_FRICTION_KEYS = ("roughness_harmonics", "roughness_seed", "presliding_elements")

@@ -5,7 +5,10 @@ it: the contact velocity of a step is found by sorting the elements'
 breakpoints and walking them (the kernel brackets the root without sorting),
 the levels come from :func:`stage_sim.friction.friction_bounds` and the shares
 from :func:`stage_sim.friction.element_shares`, both at the junction (the slider
-position of the strongest element).
+position of the strongest element).  A creep junction (``creep_viscosity`` > 0)
+in series with the elements flows at ``(|F| - onset level) / eta`` beyond the
+onset; over a step where it flows, the elements see the contact's free
+velocity raised by ``F_y / eta`` and its Delassus number by ``1 / eta``.
 """
 from __future__ import annotations
 
@@ -47,6 +50,7 @@ class PreslidingReference:
         self.deflections = np.zeros(self.law.presliding_elements)
         self.junction = self.state.positions[self.mass_index]
         self.friction = 0.0
+        self.creep = 0.0
 
     def _force(self, w, shares, lower, upper):
         demand = self.k * (self.deflections + self.step * w) + self.c * w
@@ -55,11 +59,12 @@ class PreslidingReference:
             total += value      # element by element, as the kernel adds them
         return total
 
-    def _contact_velocity(self, w0, shares, lower, upper):
+    def _contact_velocity(self, w0, delassus, shares, lower, upper):
+        """The elements' velocity (m/s) at which ``u = w0 - delassus F(u)``."""
         slope = self.k * self.step + self.c
         points = np.sort(np.concatenate(((-shares * lower - self.k * self.deflections) / slope,
                                          (shares * upper - self.k * self.deflections) / slope)))
-        residual = [p - w0 + self.delassus * self._force(p, shares, lower, upper) for p in points]
+        residual = [p - w0 + delassus * self._force(p, shares, lower, upper) for p in points]
         if residual[0] >= 0.0:
             inside = points[0] - 1.0
         elif residual[-1] < 0.0:
@@ -78,7 +83,7 @@ class PreslidingReference:
             else:
                 fixed += self.k * deflection
                 elastic += 1
-        return (w0 - self.delassus * fixed) / (1.0 + self.delassus * elastic * (self.k * self.step + self.c))
+        return (w0 - delassus * fixed) / (1.0 + delassus * elastic * (self.k * self.step + self.c))
 
     def _free(self, x, v, force):
         """Velocities (m/s) after the step without friction, summed term by term as the kernel does."""
@@ -99,12 +104,21 @@ class PreslidingReference:
             shares = element_shares(self.law, self.junction)
             lower, upper = friction_bounds(self.law, self.junction, v[j])
             free = self._free(x, v, force)
-            w = self._contact_velocity(free[j], shares, lower, upper)
-            self.friction = self._force(w, shares, lower, upper)
+            u = self._contact_velocity(free[j], self.delassus, shares, lower, upper)
+            self.friction = self._force(u, shares, lower, upper)
+            eta, onset = self.law.creep_viscosity, self.law.creep_onset
+            if eta > 0.0 and not -onset * lower <= self.friction <= onset * upper:
+                threshold = onset * upper if self.friction > 0.0 else -onset * lower
+                u = self._contact_velocity(free[j] + threshold / eta, self.delassus + 1.0 / eta, shares, lower, upper)
+                self.friction = self._force(u, shares, lower, upper)
             new = free - self.impulse * self.friction
-            moved = self.deflections + h * new[j]
+            if eta > 0.0:
+                self.creep += h * (new[j] - u)
+            else:
+                u = new[j]
+            moved = self.deflections + h * u
             self.deflections = np.minimum(np.maximum(moved, -shares * lower / self.k), shares * upper / self.k)
             x = x + 0.5 * h * (v + new)
             if self.deflections[-1] != moved[-1]:
-                self.junction = x[j] - self.deflections[-1]
+                self.junction = x[j] - self.creep - self.deflections[-1]
             self.state = PreslidingState(x.tolist(), new.tolist())

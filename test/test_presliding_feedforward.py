@@ -34,7 +34,8 @@ def _through_nodes(bags, friction_scale):
     os.environ.update(ros_env(fresh_domain()))
     try:
         return repeat.repeat_through_nodes(PRESET, CASES[friction_scale], STARTS[friction_scale], 1.0e-6,
-                                           DURATION_S[friction_scale], 0.05, bags, friction_scale=friction_scale)
+                                           DURATION_S[friction_scale], 0.05, bags,
+                                           variant=repeat.PlantVariant(friction_scale))
     finally:
         os.environ.clear()
         os.environ.update(saved)
@@ -43,7 +44,7 @@ def _through_nodes(bags, friction_scale):
 @pytest.fixture(scope="module")
 def tables(tmp_path_factory):
     """Per plant: the table through the nodes (the smaller friction) or in process."""
-    return {1.0: repeat.repeat(PRESET, CASES[1.0], STARTS[1.0], 1.0e-6, DURATION_S[1.0], 0.05, friction_scale=1.0),
+    return {1.0: repeat.repeat(PRESET, CASES[1.0], STARTS[1.0], 1.0e-6, DURATION_S[1.0], 0.05),
             0.8: _through_nodes(tmp_path_factory.mktemp("feedforward"), 0.8)}
 
 
@@ -62,7 +63,8 @@ def test_the_table_from_the_bags_is_the_in_process_one(tables):
     outcome = tables[0.8]
     assert len(outcome["bags"]) == len(STARTS[0.8]) * len(CASES[0.8])
     assert outcome["friction_scale"] == 0.8
-    in_process = repeat.repeat(PRESET, CASES[0.8], STARTS[0.8], 1.0e-6, DURATION_S[0.8], 0.05, friction_scale=0.8)
+    in_process = repeat.repeat(PRESET, CASES[0.8], STARTS[0.8], 1.0e-6, DURATION_S[0.8], 0.05,
+                               variant=repeat.PlantVariant(0.8))
     assert repeat.differences(outcome, in_process) == []
 
 

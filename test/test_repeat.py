@@ -53,7 +53,11 @@ def test_consecutive_resets_form_episodes():
                                          (["--preset", "moon"], "--preset='moon'"),
                                          (["--controllers", "ff"], "'presliding_reset' is not offered"),
                                          (["--friction-scale", "0"], "--friction-scale"),
-                                         (["--roughness-seed", "-1"], "--roughness-seed=-1")])
+                                         (["--roughness-seed", "-1"], "--roughness-seed=-1"),
+                                         (["--creep-onset", "0"], "--creep-onset"),
+                                         (["--creep-viscosity", "-1"], "--creep-viscosity"),
+                                         (["--creep-viscosity", "1e6"],
+                                          "--preset='nano_stage_fig38' with this plant: creep_viscosity")])
 def test_bad_arguments_exit_2_naming_them(capsys, argv, words):
     with pytest.raises(SystemExit) as stop:
         repeat.main(argv)
@@ -86,7 +90,7 @@ def test_the_spindle_lead_is_the_presets_pitch():
 def test_a_plant_variant_changes_the_plant_s_friction_and_not_the_controllers():
     from stage_sim.presets import get_preset
     preset = get_preset("nano_stage_presliding")
-    varied = repeat.plant_variant(preset, 0.8, roughness_seed=7)
+    varied = repeat.PlantVariant(0.8, roughness_seed=7).apply(preset)
     law, changed = preset.plant.friction[0], varied.plant.friction[0]
     for name in repeat.VARIANT_LEVELS:
         assert getattr(changed, name) == pytest.approx(0.8 * getattr(law, name))
@@ -95,4 +99,8 @@ def test_a_plant_variant_changes_the_plant_s_friction_and_not_the_controllers():
     assert varied.strategy_gains == preset.strategy_gains          # the controllers' model stays
     assert repeat.parse_controllers("pid,ff,0.8") == [("pid", None), ("presliding_reset", None), ("reset_pid", 0.8)]
     with pytest.raises(ValueError, match="friction_scale=-1"):
-        repeat.plant_variant(preset, -1.0)
+        repeat.PlantVariant(-1.0)
+    creeping = repeat.PlantVariant(creep_viscosity=1e6, creep_onset=0.98).apply(preset).plant.friction[0]
+    assert (creeping.creep_viscosity, creeping.creep_onset, creeping.static_pos) == (1e6, 0.98, law.static_pos)
+    with pytest.raises(ValueError, match="creep_viscosity=1000000.0: needs presliding_elements"):
+        repeat.PlantVariant(creep_viscosity=1e6).apply(get_preset("nano_stage_fig38"))

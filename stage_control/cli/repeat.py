@@ -23,10 +23,12 @@ position and friction phase) and compared with the in-process run of the same
 starts (exit status 1 if any number differs).  The default preset is
 ``nano_stage_fig38``, the friction model that ranks the controllers as Fig. 3.8.
 
-``--friction-scale`` and ``--roughness-seed`` make the plant's friction differ from
-the preset's while every controller keeps the preset's settings (its friction
-level, the presliding model of ``ff``): the levels of every contact scaled, the
-roughness profile drawn from another seed.  ``ff`` is reset PID with the
+``--friction-scale``, ``--roughness-seed`` and ``--creep-viscosity`` /
+``--creep-onset`` make the plant's friction differ from the preset's while every
+controller keeps the preset's settings (its friction level, the presliding
+model of ``ff``): the levels of every contact scaled, the roughness profile
+drawn from another seed, a creep junction in series with a Maxwell-slip
+contact (:class:`PlantVariant`).  ``ff`` is reset PID with the
 presliding feedforward (``presliding_reset``, Sec. 5.2) at the preset's alpha.
 
 Per controller it reports the settled-for-good time (last entry into the 10 nm
@@ -118,20 +120,48 @@ def oriented(preset, orientation: float):
     return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
 
 
-def plant_variant(preset, friction_scale: float = 1.0, roughness_seed: int | None = None):
-    """``preset`` with every contact's levels scaled by ``friction_scale`` and, if given, its roughness drawn
-    from ``roughness_seed``: the plant differs, the controllers' settings (strategy_gains) do not."""
-    if not (math.isfinite(friction_scale) and friction_scale > 0.0):
-        raise ValueError(f"friction_scale={friction_scale!r}: must be > 0")
-    laws = tuple(law if law is None else dataclasses.replace(
-        law, **{name: getattr(law, name) * friction_scale for name in VARIANT_LEVELS},
-        roughness_seed=law.roughness_seed if roughness_seed is None else int(roughness_seed))
-        for law in preset.plant.friction)
-    return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
+@dataclasses.dataclass(frozen=True)
+class PlantVariant:
+    """How the plant differs from its preset's, while the controllers keep the preset's settings.
+
+    Every contact's levels times ``friction_scale``; the roughness profile drawn
+    from ``roughness_seed``; a creep junction that flows at ``creep_viscosity``
+    (N s/m) beyond ``creep_onset`` of the levels (:class:`stage_sim.friction.FrictionLaw`).
+    ``None``: the preset's.  A bad value raises ``ValueError`` naming the field.
+    """
+
+    friction_scale: float = 1.0
+    roughness_seed: int | None = None
+    creep_viscosity: float | None = None
+    creep_onset: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.friction_scale) and self.friction_scale > 0.0):
+            raise ValueError(f"friction_scale={self.friction_scale!r}: must be > 0")
+
+    def changes(self, law) -> dict:
+        """The fields of ``law`` this variant sets, with their new values."""
+        out = {name: getattr(law, name) * self.friction_scale for name in VARIANT_LEVELS}
+        for name in ("roughness_seed", "creep_viscosity", "creep_onset"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
+
+    def apply(self, preset):
+        """``preset`` with this plant (``ValueError`` naming the field if the law refuses it)."""
+        laws = tuple(law if law is None else dataclasses.replace(law, **self.changes(law))
+                     for law in preset.plant.friction)
+        return dataclasses.replace(preset, plant=dataclasses.replace(preset.plant, friction=laws))
+
+    def report(self) -> dict:
+        """The variant as the report's fields."""
+        return dataclasses.asdict(self)
 
 
 #: the friction levels ``--friction-scale`` scales
 VARIANT_LEVELS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg")
+#: the fields of a variant that reach the plant node as parameters ``friction_<joint>.<field>``
+VARIANT_FIELDS = VARIANT_LEVELS + ("roughness_seed", "creep_viscosity", "creep_onset")
 
 
 def run_outcome(lane: int, offset: float, orientation: float | None, time, measured_load, target: float,
@@ -168,22 +198,21 @@ def summarise(controllers, runs: list[dict]) -> list[dict]:
 
 
 def _outcome(preset_name: str, step: float, duration: float, controllers, runs: list[dict],
-             friction_scale: float = 1.0, roughness_seed: int | None = None) -> dict:
+             variant: PlantVariant) -> dict:
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
-    return {"preset": preset_name, "friction_scale": friction_scale, "roughness_seed": roughness_seed,
-            "step_m": step, "duration_s": duration, "band_m": base.band,
+    return {"preset": preset_name, **variant.report(), "step_m": step, "duration_s": duration, "band_m": base.band,
             "dwell_s": base.dwell, "sample_time_s": base.preset.sample_time,
             "controllers": summarise(controllers, runs), "runs": runs}
 
 
 def repeat(preset_name, controllers, starts, step: float, duration: float, burst_gap: float,
-           keep_errors: bool = False, friction_scale: float = 1.0, roughness_seed: int | None = None) -> dict:
+           keep_errors: bool = False, variant: PlantVariant = PlantVariant()) -> dict:
     """Every controller from every start, in process; per-run outcomes and per-controller summaries.
 
     ``preset_name`` is a preset's name or a :class:`stage_sim.presets.Preset` (a variant built in
-    code, as ``scripts/presliding_studies.py`` builds them).  The plant is :func:`plant_variant`
-    of the preset; the controllers are the preset's."""
+    code, as ``scripts/presliding_studies.py`` builds them).  The plant is ``variant`` of the
+    preset's; the controllers are the preset's."""
     from stage_control.closed_loop import EVENT_KINDS, LoopSetup, controller_rows, run_lanes
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
@@ -196,9 +225,10 @@ def repeat(preset_name, controllers, starts, step: float, duration: float, burst
     lanes, dof = len(controllers), preset.plant.dof
     reset_code = EVENT_KINDS.index("reset")
     turns = turns_with_spindle(preset)
+    plant_preset = variant.apply(preset)
     runs = []
     for offset, orientation in starts:
-        setup = LoopSetup.from_preset(oriented(plant_variant(preset, friction_scale, roughness_seed), orientation),
+        setup = LoopSetup.from_preset(oriented(plant_preset, orientation),
                                       np.full(samples, offset + step),
                                       np.zeros(samples))
         result = run_lanes(setup, gains, flags, np.full((lanes, dof), offset), np.zeros((lanes, dof)),
@@ -210,7 +240,7 @@ def repeat(preset_name, controllers, starts, step: float, duration: float, burst
             if keep_errors:
                 run["error"] = measured - (offset + step)
             runs.append(run)
-    return _outcome(preset_name, step, duration, controllers, runs, friction_scale, roughness_seed)
+    return _outcome(preset_name, step, duration, controllers, runs, variant)
 
 
 # -- through the nodes, one recorded bag per move ------------------------------------------------
@@ -221,7 +251,7 @@ ORIENTATION_TOLERANCE_RAD = 1.0e-12
 
 
 def node_setup(preset_name: str, offset: float, orientation: float, duration: float, path: Path,
-               friction_scale: float = 1.0, roughness_seed: int | None = None) -> Path:
+               variant: PlantVariant = PlantVariant()) -> Path:
     """The shipped setup of ``preset_name`` for one move from ``offset`` (m) with the spindle
     turned by ``orientation`` (rad), written to ``path``.
 
@@ -231,7 +261,7 @@ def node_setup(preset_name: str, offset: float, orientation: float, duration: fl
     ``duration`` s and a result in position keeps the lockstep clock running
     ``duration`` s more (``band_watch_time``), so every move covers at least
     ``duration`` s of stage time; the recorder writes one continuous bag.  The
-    plant's friction is that of :func:`plant_variant` (its parameters
+    plant's friction is that of ``variant`` (its parameters
     ``friction_<joint>.<field>``).
     """
     import yaml
@@ -246,12 +276,12 @@ def node_setup(preset_name: str, offset: float, orientation: float, duration: fl
             document.setdefault(f"/**/{node}", {}).setdefault("ros__parameters", {})
     parameters[interface.PLANT_NODE]["initial_position"] = float(offset)
     plant = get_preset(preset_name).plant
-    varied = plant_variant(get_preset(preset_name), friction_scale, roughness_seed).plant
+    varied = variant.apply(get_preset(preset_name)).plant
     for contact, (law, changed) in enumerate(zip(plant.friction, varied.friction)):
         if law is None:
             continue
         joint = interface.JOINTS[-plant.dof:][contact]
-        fields_ = {name: getattr(changed, name) for name in VARIANT_LEVELS + ("roughness_seed",)
+        fields_ = {name: getattr(changed, name) for name in VARIANT_FIELDS
                    if getattr(changed, name) != getattr(law, name)}
         if law.is_position_dependent:
             fields_["ripple_phase"] = oriented_phase(law, orientation)
@@ -290,8 +320,8 @@ def move_through_nodes(params_file: Path, record_dir: Path, strategy: str, alpha
 
 
 def repeat_through_nodes(preset_name: str, controllers, starts, step: float, duration: float,
-                         burst_gap: float, bags: Path, keep_errors: bool = False, friction_scale: float = 1.0,
-                         roughness_seed: int | None = None) -> dict:
+                         burst_gap: float, bags: Path, keep_errors: bool = False,
+                         variant: PlantVariant = PlantVariant()) -> dict:
     """Every controller from every start through a freshly brought-up stage, one bag per move;
     the report is then computed from the bags alone (:func:`outcome_from_bags`)."""
     import tempfile
@@ -300,20 +330,19 @@ def repeat_through_nodes(preset_name: str, controllers, starts, step: float, dur
     with tempfile.TemporaryDirectory(prefix="stage_repeat_") as scratch:
         for index, (offset, orientation) in enumerate(starts):
             params = node_setup(preset_name, offset, orientation, duration,
-                                Path(scratch) / f"start{index:03d}.yaml", friction_scale, roughness_seed)
+                                Path(scratch) / f"start{index:03d}.yaml", variant)
             for lane, (strategy, alpha) in enumerate(controllers):
                 folder = bags / f"start{index:03d}_controller{lane:02d}"
                 folder.mkdir()
                 problem = move_through_nodes(params, folder, strategy, alpha, offset + step, duration, env)
                 if problem:
                     raise RuntimeError(f"start {index}, {strategy} alpha={alpha}: {problem}")
-    return outcome_from_bags(bags, preset_name, controllers, step, duration, burst_gap, keep_errors,
-                             friction_scale, roughness_seed)
+    return outcome_from_bags(bags, preset_name, controllers, step, duration, burst_gap, keep_errors, variant)
 
 
 def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, duration: float,
-                      burst_gap: float, keep_errors: bool = False, friction_scale: float = 1.0,
-                      roughness_seed: int | None = None) -> dict:
+                      burst_gap: float, keep_errors: bool = False,
+                      variant: PlantVariant = PlantVariant()) -> dict:
     """The report of :func:`repeat` from the bags of :func:`repeat_through_nodes` alone.
 
     Per bag (one move): the controller from the goal, the start from the
@@ -362,7 +391,7 @@ def outcome_from_bags(bags: Path, preset_name: str, controllers, step: float, du
         if keep_errors:
             outcome["error"] = measured - target
         runs.append(outcome)
-    outcome = _outcome(preset_name, step, duration, controllers, runs, friction_scale, roughness_seed)
+    outcome = _outcome(preset_name, step, duration, controllers, runs, variant)
     outcome["bags"] = [str(folder) for folder in folders]
     return outcome
 
@@ -470,6 +499,11 @@ def main(argv: list[str] | None = None) -> int:
                              "(default 1)")
     parser.add_argument("--roughness-seed", type=int, help="the plant's roughness profile from this seed "
                         "(default: the preset's); the controllers keep the preset's settings")
+    parser.add_argument("--creep-viscosity", type=finite_float(0.0, unit="N s/m"),
+                        help="the plant's Maxwell-slip contact creeps through a junction of this viscosity beyond "
+                             "--creep-onset of its levels (default: the preset's; 0: no creep)")
+    parser.add_argument("--creep-onset", type=finite_float(0.0, 1.0, strict_low=True, unit=""),
+                        help="the fraction of the levels beyond which that junction flows (default: the preset's)")
     parser.add_argument("--nodes", action="store_true",
                         help="run every move through a freshly brought-up stage (stage-bringup of the preset's "
                              "shipped setup, lockstep), one bag per move; report from the bags, checked against "
@@ -492,6 +526,11 @@ def main(argv: list[str] | None = None) -> int:
         problem = PRESETS[args.preset].strategy_problem(strategy)
         if problem:
             parser.error(f"--controllers: {problem}")
+    variant = PlantVariant(args.friction_scale, args.roughness_seed, args.creep_viscosity, args.creep_onset)
+    try:
+        variant.apply(PRESETS[args.preset])
+    except ValueError as error:
+        parser.error(f"--preset={args.preset!r} with this plant: {error}")
     starts = draw_starts(args.seed, args.runs)
     if args.nodes:
         problem = _nodes_problem(args)
@@ -500,18 +539,16 @@ def main(argv: list[str] | None = None) -> int:
         try:
             outcome = repeat_through_nodes(args.preset, args.controllers, starts, args.step, args.duration,
                                            args.burst_gap, Path(args.bags), keep_errors=bool(args.plot),
-                                           friction_scale=args.friction_scale,
-                                           roughness_seed=args.roughness_seed)
+                                           variant=variant)
         except (RuntimeError, ValueError) as error:
             print(f"stage-repeat: --nodes: {error}", file=sys.stderr)
             return 1
         in_process = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap,
-                            friction_scale=args.friction_scale, roughness_seed=args.roughness_seed)
+                            variant=variant)
         outcome["differences_from_in_process"] = differences(outcome, in_process)
     else:
         outcome = repeat(args.preset, args.controllers, starts, args.step, args.duration, args.burst_gap,
-                         keep_errors=bool(args.plot), friction_scale=args.friction_scale,
-                         roughness_seed=args.roughness_seed)
+                         keep_errors=bool(args.plot), variant=variant)
     if args.plot:
         write_plot(outcome, args.plot)
     for run in outcome["runs"]:

@@ -85,7 +85,7 @@ FRICTION_FIELDS = ("static_pos", "static_neg", "coulomb_pos", "coulomb_neg", "vi
                    "stribeck_shape", "ripple_amplitude", "ripple_period", "ripple_phase",
                    "asperity_damping", "roughness_amplitude", "roughness_wavelength_min",
                    "roughness_wavelength_max", "roughness_harmonics", "roughness_seed",
-                   "presliding_elements", "presliding_scatter")
+                   "presliding_elements", "presliding_scatter", "creep_onset", "creep_viscosity")
 
 
 class PlantNode(StageNode):
