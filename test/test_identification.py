@@ -406,7 +406,7 @@ def test_a_force_reset_plan_slides_then_holds_then_resets_and_ends_after_two_dwe
     (dict(experiment="chirp"), 1e-3, "experiment="),
     (dict(experiment="force_reset", reset_dwell=1e-3), 1e-3, "reset_dwell=0.001: shorter than 2"),
     (dict(experiment="force_reset", reset_held_fraction=1.0), 1e-3, r"reset_held_fraction=1.0 is outside"),
-    (dict(experiment="force_reset", reset_alpha=-1.0), 1e-3, r"reset_alpha=-1.0 is outside the allowed range: \(-1, 2\]"),
+    (dict(experiment="force_reset", reset_alpha=-1.5), 1e-3, r"reset_alpha=-1.5 is outside the allowed range: \[-1, 2\]"),
     (dict(experiment="force_reset", ramp_force_max=500.0), 1e-3, "ramp_force_max"),
     (dict(experiment="force_reset", reset_dwell=1.5e-3), 1e-3, "reset_dwell=0.0015: shorter than 2"),
     (dict(experiment="force_reset", reset_alpha=2.0, reset_held_fraction=0.9), 1e-3,

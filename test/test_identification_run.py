@@ -32,7 +32,7 @@ def test_breakaway_ramps_to_the_stage_force_limit_by_default():
     # command once ramped to by default, and every force came back null with status 0
     from stage_control.cli.identify import _experiment_requests, build_parser
     args = build_parser().parse_args(["breakaway", "bags", "--run", "--config", "nano_stage_fig38"])
-    requests = _experiment_requests(args, 0.0)
+    requests = _experiment_requests(args, 0.0, get_preset("nano_stage_fig38"))
     limit = get_preset("nano_stage_fig38").gains("reset_pid")["output_limit"]
     assert [r["ramp_force_max"] for r in requests] == [limit, limit]
     assert limit > max(get_preset("nano_stage_fig38").plant.friction[0].static_pos,
@@ -54,3 +54,15 @@ def test_a_breakaway_run_names_the_ramp_that_never_broke_away(tmp_path):
     assert abs(summary["not_broken_away"][0]["highest_force_n"] - 60.0) < 1.0
     lines = [line for line in run.stderr.splitlines() if "never broke away" in line]
     assert len(lines) == 1 and "-x" in lines[0] and "--ramp-force-max" in lines[0], run.stderr
+
+
+def test_run_reads_the_start_from_a_parameter_file_and_refuses_a_setup_without_a_plant(tmp_path, capsys):
+    from stage_control.cli.identify import _setup_start, main
+    setup = tmp_path / "moved.yaml"
+    setup.write_text("/**/plant:\n  ros__parameters:\n    preset: nano_stage_fig38\n    initial_position: 2.0e-6\n")
+    preset, start = _setup_start(str(setup))
+    assert (preset.name, start) == ("nano_stage_fig38", 2.0e-6)
+    # a bridged stage's setup has no plant to say where the stage is: nothing is brought up
+    assert main(["breakaway", str(tmp_path / "bags"), "--run", "--config", "nano_stage_bridge"]) == 2
+    assert "--run needs a setup with a simulated plant" in capsys.readouterr().err
+    assert not (tmp_path / "bags").exists()

@@ -13,10 +13,13 @@ Subcommands, each on bags recorded during the controller's experiment modes
   contact (stiffness, elements, levels), its damping fitted to the jumps of
   ``force_reset`` experiments and its scatter to their spread over many
   places, written as a preset file;
+* ``creep``: every goal is one force held after a slide (``force_reset`` with
+  ``reset_alpha`` -1); the creep junction fitted to the rates under the held
+  forces, written as a preset file;
 * ``friction-curve``: every goal is one constant-velocity run.
 
 ``--run`` first brings the stage up (``stage-bringup CONFIG --record-dir DIR``
-as a subprocess), runs the subcommand's experiments through the client and
+as a subprocess; CONFIG a shipped setup or a parameter file), runs the subcommand's experiments through the client and
 analyses the bags it recorded.  ``--json`` prints one object; ``--plot DIR``
 writes PNG figures.  A bag that
 lacks what the analysis needs exits with status 2 and a message naming it;
@@ -35,7 +38,7 @@ import numpy as np
 
 from stage_control import interface
 from stage_control.cli.common import finite_float, plotting_refused
-from stage_control.identification import excitation, fit, frf, friction as friction_id, presliding
+from stage_control.identification import creep, excitation, fit, frf, friction as friction_id, presliding
 from stage_control.identification.bags import load_records
 from stage_control.interface import json_safe
 from stage_sim.presets import PRESET_FILE_FRICTION_KEYS, PRESETS, get_preset
@@ -255,13 +258,7 @@ def command_presliding(args) -> dict:
                   f"{result.elements} elements of {stiffness:.4g} N/m in all (rms residual "
                   f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); {damping_source}; "
                   f"{scatter_source}; Stribeck drop and roughness of the base")}}
-    text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
-    path = Path(args.output)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(path.suffix + ".partial")
-    partial.write_text(text + "\n")
-    partial.replace(path)
-    summary["preset_file"] = str(path)
+    summary["preset_file"] = _write_preset_file(args.output, preset)
     return summary
 
 
@@ -339,6 +336,69 @@ class _ResetFits:
         return result
 
 
+def _write_preset_file(path: str, preset: dict) -> str:
+    """Write ``preset`` as JSON to ``path`` (through a partial file, so a reader never sees half)."""
+    text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_suffix(target.suffix + ".partial")
+    partial.write_text(text + "\n")
+    partial.replace(target)
+    return str(target)
+
+
+def command_creep(args) -> dict:
+    """Fit the creep junction to the holds of the bags; write the base's contact with it as a preset file."""
+    records = load_records(args.bags)
+    holds, skipped = [], []
+    for record in records:
+        settings = record.experiment
+        if settings.get("kind") != "force_reset" or settings.get("reset_alpha") != -1.0:
+            skipped.append(record.label)
+            continue
+        hold = creep.creep_hold(record.label, record.force, record.carriage, record.sample_time, args.settle)
+        if hold is None:
+            skipped.append(record.label)
+        else:
+            holds.append(hold)
+    if not holds:
+        raise AnalysisError(f"no held force to fit: {len(records)} goal(s), none a force_reset with reset_alpha "
+                            f"-1 holding {creep.MIN_HOLD_SAMPLES} samples or more after --settle {args.settle:g} s")
+    base = get_preset(args.base or records[0].preset or "nano_stage_presliding")
+    contact, law = next((j, law) for j, law in enumerate(base.plant.friction) if law is not None)
+    if not law.is_presliding:
+        raise AnalysisError(f"--base={base.name!r}: its contact has no Maxwell-slip elements, which a creep "
+                            "junction needs; fit them first (stage-identify presliding)")
+    resolution = args.resolution or base.load_encoder.resolution
+    levels = {1: law.static_pos, -1: law.static_neg}
+    # where the level, with its ripple and roughness, may lie below the held force, the contact may slide
+    lowest = 1.0 - law.ripple_amplitude - law.roughness_amplitude
+    sliding = [h.label for h in holds if abs(h.force_n) >= lowest * levels[h.direction]]
+    holds = [h for h in holds if abs(h.force_n) < lowest * levels[h.direction]]
+    if not holds:
+        raise AnalysisError(f"every held force lay within the levels' ripple and roughness of the base's levels "
+                            f"({lowest * levels[1]:.4g} / {lowest * levels[-1]:.4g} N or more), where the contact "
+                            "may slide: hold at smaller fractions (--hold-fractions), or slide less before the "
+                            "hold (--ramp-distance, --ramp-rate)")
+    result = creep.fit_creep(holds, levels, resolution)
+    summary = {**result.as_dict(), "base": base.name, "goals_left_out": skipped, "holds_near_the_level": sliding,
+               "holds": [{"label": h.label, "direction": h.direction, "force_n": h.force_n,
+                          "rate_m_per_s": h.rate_m_per_s, "creeps": h.creeps(resolution)} for h in holds]}
+    fields_ = {key: value for key, value in asdict(law).items() if key in PRESET_FILE_FRICTION_KEYS}
+    fields_.update(creep_viscosity=result.viscosity, creep_onset=result.onset)
+    seen = (f"creep junction of {result.viscosity:.4g} N s/m beyond {result.onset:.4g} of the levels, fitted to "
+            f"{result.creeping} creeping holds (rms residual {result.rms_residual_m_per_s:.3g} m/s)"
+            if result.viscosity > 0.0 else "no creep seen")
+    preset = {"base": base.name, "name": args.name or f"{base.name}_creep_identified",
+              "description": f"{base.name} with the creep junction stage-identify creep fitted to {len(holds)} "
+                             "held forces",
+              "contact": contact, "friction": fields_,
+              "sources": {"friction": f"stage-identify creep of {', '.join(h.label for h in holds)}: {seen}, "
+                                      f"{result.held_still} holds still; every other field the base's"}}
+    summary["preset_file"] = _write_preset_file(args.output, preset)
+    return summary
+
+
 def command_friction_curve(args) -> dict:
     records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
     points = [friction_id.steady_point(r.force, r.carriage, r.sample_time, args.settle_fraction)
@@ -360,8 +420,8 @@ def command_friction_curve(args) -> dict:
     return summary
 
 
-def _experiment_requests(args, start: float) -> list[dict]:
-    """The requests ``--run`` sends for the subcommand, from the position held at bring-up."""
+def _experiment_requests(args, start: float, preset) -> list[dict]:
+    """The requests ``--run`` sends for the subcommand, from the position held at bring-up on ``preset``."""
     pd = {"strategy": "pd", "kp": args.kp, "kd": args.kd, "ki": 0.0}
     if args.command in ("frf", "fit"):
         kind = "multisine" if args.multisine else "noise"
@@ -369,8 +429,17 @@ def _experiment_requests(args, start: float) -> list[dict]:
                  "excitation_rms": args.rms, "experiment_velocity": args.velocity,
                  "excitation_band_low": args.excitation_band[0],
                  "excitation_band_high": args.excitation_band[1]}]
+    if args.command == "creep":   # each hold after a slide of its own, alternately towards +x and -x
+        force_max = args.ramp_force_max or preset.gains(preset.default_strategy)["output_limit"]
+        hold = {**pd, "experiment": "force_reset", "ramp_rate": args.ramp_rate, "ramp_force_max": force_max,
+                "reset_alpha": -1.0, "reset_dwell": 0.5 * args.hold_time}
+        requests, position = [], start
+        for fraction in args.hold_fractions:
+            for direction in (1.0, -1.0):
+                position += direction * args.ramp_distance
+                requests.append({"target": position, **hold, "reset_held_fraction": fraction})
+        return requests
     if args.command in ("breakaway", "presliding"):
-        preset = get_preset(args.config)
         force_max = args.ramp_force_max or preset.gains(preset.default_strategy)["output_limit"]
         ramp = {**pd, "ramp_rate": args.ramp_rate, "ramp_force_max": force_max}
         requests = [{"target": start + direction * args.ramp_distance, **ramp, "experiment": "force_ramp"}
@@ -398,15 +467,27 @@ def _experiment_requests(args, start: float) -> list[dict]:
     return requests
 
 
+def _setup_start(config: str):
+    """The plant's preset and start position (m) of a setup: a shipped name or a parameter file."""
+    import yaml
+    from stage_control.nodes.bringup import node_parameters, resolve_config
+    document = yaml.safe_load(resolve_config(config).read_text()) or {}
+    plant = node_parameters(document, interface.PLANT_NODE)
+    if plant is None:
+        raise AnalysisError(f"--config={config!r}: --run needs a setup with a simulated plant, whose preset and "
+                            "initial_position say where the stage starts (a bridged stage: record the "
+                            "experiments through the setpoint service, then fit the bags)")
+    preset = get_preset(plant.get("preset", "nano_stage"))
+    return preset, float(plant.get("initial_position", preset.start))
+
+
 def run_experiments(args, folder: Path) -> None:
     """Bring the stage up recording into ``folder``, run the experiments, shut it down."""
     import os
     import signal
     import subprocess
 
-    if args.config not in PRESETS:
-        raise AnalysisError(f"--config={args.config!r}: --run needs a shipped setup name "
-                            f"({', '.join(sorted(PRESETS))}) to know where the stage starts")
+    preset, start = _setup_start(args.config)
     bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), args.config,
                                 "--record-dir", str(folder)], env=dict(os.environ),
                                stdout=sys.stderr.fileno())   # stdout stays one JSON object
@@ -422,7 +503,7 @@ def run_experiments(args, folder: Path) -> None:
             lambda: node.count_subscribers(f"/stage/{interface.CONTROLLER_STATE}") >= 1, 60.0)
         if not recorder_ready:
             raise AnalysisError("--run: the recorder did not come up within 60 s")
-        for request in _experiment_requests(args, get_preset(args.config).start):
+        for request in _experiment_requests(args, start, preset):
             answer = client.request_move(request.pop("target"), **request)
             if not answer.accepted:
                 raise AnalysisError(f"--run: experiment refused: {answer.reason}")
@@ -452,7 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--plot", metavar="DIR", help="write PNG figures into DIR")
         run = command.add_argument_group("--run: bring up the stage and record the experiments first")
         run.add_argument("--run", action="store_true")
-        run.add_argument("--config", default="nano_stage", help="shipped setup of stage-bringup")
+        run.add_argument("--config", default="nano_stage",
+                         help="shipped setup or parameter file of stage-bringup")
         run.add_argument("--kp", type=finite_float(0.0, strict_low=True, unit="N/m"), default=1.0e7,
                          help="stabilising PD, N/m")
         run.add_argument("--kd", type=finite_float(0.0, unit="N s/m"), default=2.0e3, help="N s/m")
@@ -538,6 +620,31 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--scatter-resets", type=int, choices=range(0, 101), default=12, metavar="N",
                          help="--run: before those, the largest reset towards +x at N places one "
                               "--ramp-distance apart, for the scatter (0-100; 0: none)")
+    command = common("creep", "creep junction of a Maxwell-slip contact from forces held after a slide, "
+                     "written as a preset file")
+    command.set_defaults(config="nano_stage_presliding")
+    command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
+    command.add_argument("--name", help="name of the written preset")
+    command.add_argument("--base", choices=sorted(PRESETS),
+                         help="preset whose Maxwell-slip contact the junction joins, and whose levels the "
+                              "onset is a fraction of (default: the bag's preset)")
+    command.add_argument("--resolution", type=finite_float(0.0, strict_low=True, unit="m"),
+                         help="encoder count (m; default: the base's carriage encoder)")
+    command.add_argument("--settle", type=finite_float(0.0, 10.0, unit="s"), default=0.02,
+                         help="leading part of each hold left out (s): the ringing of the release")
+    command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=50.0,
+                         help="--run: force ramp rate up to the slide (N/s)")
+    command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
+                         help="--run: highest ramp force (N); default: the stage's force limit")
+    command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
+                         default=2e-7, help="--run: the slide before each hold, and the travel that ends a "
+                                            "hold that creeps on (m)")
+    command.add_argument("--hold-fractions", type=finite_float(0.0, 0.999, strict_low=True, unit=""), nargs="+",
+                         default=[0.95, 0.96, 0.97, 0.975, 0.98, 0.985], metavar="FRACTION",
+                         help="--run: the held forces, as fractions of the force each slide slid at; "
+                              "each towards +x and then -x")
+    command.add_argument("--hold-time", type=finite_float(0.0, 120.0, strict_low=True, unit="s"), default=0.4,
+                         help="--run: how long each force is held (s)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")
     command.add_argument("--settle-fraction", type=finite_float(0.0, 0.99), default=0.3,
                          help="leading part of each run left out (fraction)")
@@ -569,6 +676,8 @@ def main(argv: list[str] | None = None) -> int:
             summary = command_breakaway(args)
         elif args.command == "presliding":
             summary = command_presliding(args)
+        elif args.command == "creep":
+            summary = command_creep(args)
         else:
             summary = command_friction_curve(args)
     except (AnalysisError, ValueError, FileNotFoundError) as error:

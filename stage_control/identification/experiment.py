@@ -18,7 +18,9 @@ with ``experiment`` and its settings.  The stage then goes from where it is
   whatever came before) the force falls to ``reset_held_fraction`` of the
   force it slid at, is held for ``reset_dwell`` (s), and is then reset to
   ``-reset_alpha`` times the held force for another ``reset_dwell``: the
-  elastic jump upon a reset of (3.10) (Fig. 3.10) in open loop.  If the
+  elastic jump upon a reset of (3.10) (Fig. 3.10) in open loop; ``reset_alpha``
+  -1 keeps the held force for both dwells, a hold whose creep
+  ``stage-identify creep`` measures.  If the
   carriage moves the distance once more after the slip (a reset beyond the
   other direction's level), the experiment ends there (``broke_loose``).
 
@@ -39,7 +41,8 @@ from stage_control.identification import excitation
 EXPERIMENTS = ("none", "noise", "multisine", "constant_velocity", "force_ramp", "force_reset")
 #: the experiments that command the force open loop (the controller only watches)
 OPEN_LOOP = ("force_ramp", "force_reset")
-#: settings of an experiment with their units; (low, high) ranges are checked by :func:`settings_problems`
+#: settings of an experiment with their units and (low, high] ranges, checked by :func:`settings_problems`;
+#: a fourth entry True closes the range at low: [low, high]
 SETTINGS = {
     "excitation_rms": ("N", 0.0, 1.0e4),
     "excitation_band_low": ("Hz", 0.0, 1.0e6),
@@ -49,7 +52,7 @@ SETTINGS = {
     "ramp_rate": ("N/s", 1.0e-6, 1.0e6),
     "ramp_force_max": ("N", 1.0e-6, 1.0e6),
     "reset_held_fraction": ("of the slip force", 0.0, 0.999),
-    "reset_alpha": ("", -1.0, 2.0),
+    "reset_alpha": ("", -1.0, 2.0, True),
     "reset_dwell": ("s", 0.0, 60.0),
 }
 TEXT_SETTINGS = {"multisine_grid": excitation.GRIDS, "multisine_phases": excitation.PHASES}
@@ -72,10 +75,13 @@ def settings_problems(settings: dict) -> list[str]:
     out = []
     if settings["experiment"] not in EXPERIMENTS:
         out.append(f"experiment={settings['experiment']!r}: allowed values are {', '.join(EXPERIMENTS)}")
-    for name, (unit, low, high) in SETTINGS.items():
+    for name, (unit, low, high, *closed) in SETTINGS.items():
         value = settings[name]
-        if not (isinstance(value, float) and math.isfinite(value) and low < value <= high):
-            out.append(f"{name}={value!r} is outside the allowed range: ({low:g}, {high:g}] {unit}")
+        inclusive = bool(closed and closed[0])
+        if not (isinstance(value, float) and math.isfinite(value) and (value >= low if inclusive else value > low)
+                and value <= high):
+            left = "[" if inclusive else "("
+            out.append(f"{name}={value!r} is outside the allowed range: {left}{low:g}, {high:g}] {unit}".rstrip())
     for name, allowed in TEXT_SETTINGS.items():
         if settings[name] not in allowed:
             out.append(f"{name}={settings[name]!r}: allowed values are {', '.join(allowed)}")
