@@ -41,7 +41,9 @@ for, each off by default:
   slip, pushed at nearly the level, keeps creeping forward while the force
   falls, and the stick test waits (Sec. 3.6); under a slow breakaway ramp it
   creeps before it slides (Fig. 2.9).  The law stays set-valued: no smoothing
-  of Sign, at the onset or at the level.
+  of Sign, at the onset or at the level.  While the junction flows the
+  elements hold, so the shares and the level stay those of the place where
+  they last slid, however far the creep carries the contact.
 
 The viscous term ``gamma . v`` is linear; the integrator folds it into the
 plant's damping matrix.  The set-valued part and the Stribeck drop are handled
@@ -165,11 +167,16 @@ class FrictionLaw:
             out.append(f"presliding_scatter={self.presliding_scatter!r}: must be in [0, 1)")
         if not (math.isfinite(self.creep_onset) and 0.0 < self.creep_onset <= 1.0):
             out.append(f"creep_onset={self.creep_onset!r}: must be in (0, 1] (a fraction of the levels)")
-        if not (math.isfinite(self.creep_viscosity) and self.creep_viscosity >= 0.0):
+        if not (math.isfinite(self.creep_viscosity) and self.creep_viscosity >= 0.0
+                and (self.creep_viscosity == 0.0 or math.isfinite(1.0 / self.creep_viscosity))):
             out.append(f"creep_viscosity={self.creep_viscosity!r}: must be finite and >= 0 N s/m (0: no creep)")
-        elif self.creep_viscosity > 0.0 and self.presliding_elements == 0:
-            out.append(f"creep_viscosity={self.creep_viscosity!r}: needs presliding_elements >= 1 (the creep "
-                       "junction sits in series with the Maxwell-slip elements; 0 N s/m: no creep)")
+        elif self.creep_viscosity > 0.0:
+            if self.presliding_elements == 0:
+                out.append(f"creep_viscosity={self.creep_viscosity!r}: needs presliding_elements >= 1 (the creep "
+                           "junction sits in series with the Maxwell-slip elements; 0 N s/m: no creep)")
+            if self.creep_onset >= 1.0:
+                out.append(f"creep_onset={self.creep_onset!r}: must be below 1 with creep_viscosity > 0 (at the "
+                           "level the elements slide, so a junction with its onset there never flows)")
         if self.asperity_stiffness is not None and not (
                 math.isfinite(self.asperity_stiffness) and self.asperity_stiffness > 0.0):
             out.append(f"asperity_stiffness={self.asperity_stiffness!r}: must be > 0 N/m or None")

@@ -69,8 +69,8 @@ POSITION, VELOCITY, DEFLECTION, FRICTION, STUCK, REGIME, LEVEL_SCALE, LEVEL_SCAL
 #: then the Maxwell-slip elements of a presliding contact (the first contact; a plant with one is
 #: allowed only one contact): deflections (m), their shares of the level, the junction (m: the
 #: slider position of the strongest element, NaN: the contact's position) and the junction the
-#: shares were computed at (NaN: not yet), and the deflection (m) of its creep element
-ELEMENT_DEFLECTION, ELEMENT_SHARE, JUNCTION, SHARES_AT, CREEP_DEFLECTION = 16, 16 + PRESLIDING_MAX_ELEMENTS, \
+#: shares were computed at (NaN: not yet), and how far (m) its creep junction has flowed
+ELEMENT_DEFLECTION, ELEMENT_SHARE, JUNCTION, SHARES_AT, CREEP_TRAVEL = 16, 16 + PRESLIDING_MAX_ELEMENTS, \
     16 + 2 * PRESLIDING_MAX_ELEMENTS, 17 + 2 * PRESLIDING_MAX_ELEMENTS, 18 + 2 * PRESLIDING_MAX_ELEMENTS
 STATE_SIZE = 19 + 2 * PRESLIDING_MAX_ELEMENTS
 assert PRESLIDING_MAX_ELEMENTS == 8, "presliding_step and initial_plant_state spell out eight elements"
@@ -454,19 +454,18 @@ def presliding_step(state, force, plant):
     w0 = new_1 if j0 == 1 else new_0
     u, friction = solve_maxwell_slip(w0, plant[DELASSUS], elements, shares, deflections, lower, upper,
                                      stiffness, damping, step, velocities[j0])
-    if viscosity > 0.0:
-        onset = plant[law + CREEP_ONSET]
-        if friction > onset * upper or friction < -onset * lower:      # the junction creeps over the step
-            threshold = onset * upper if friction > 0.0 else -onset * lower
-            u, friction = solve_maxwell_slip(w0 + threshold / viscosity, plant[DELASSUS] + 1.0 / viscosity,
-                                             elements, shares, deflections, lower, upper, stiffness, damping,
-                                             step, u)
+    onset = plant[law + CREEP_ONSET]
+    flowing = viscosity > 0.0 and (friction > onset * upper or friction < -onset * lower)
+    if flowing:                                                        # the junction creeps over the step
+        threshold = onset * upper if friction > 0.0 else -onset * lower
+        u, friction = solve_maxwell_slip(w0 + threshold / viscosity, plant[DELASSUS] + 1.0 / viscosity,
+                                         elements, shares, deflections, lower, upper, stiffness, damping, step, u)
     new_0 -= plant[first + CONTACT_IMPULSE] * friction
     if dof == 2:
         new_1 -= plant[first + CONTACT_IMPULSE + 1] * friction
     w = new_1 if j0 == 1 else new_0
-    creep = state[CREEP_DEFLECTION]
-    if viscosity > 0.0:
+    creep = state[CREEP_TRAVEL]
+    if flowing:
         creep += step * (w - u)
     else:
         u = w

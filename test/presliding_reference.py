@@ -107,12 +107,13 @@ class PreslidingReference:
             u = self._contact_velocity(free[j], self.delassus, shares, lower, upper)
             self.friction = self._force(u, shares, lower, upper)
             eta, onset = self.law.creep_viscosity, self.law.creep_onset
-            if eta > 0.0 and not -onset * lower <= self.friction <= onset * upper:
+            flowing = eta > 0.0 and not -onset * lower <= self.friction <= onset * upper
+            if flowing:
                 threshold = onset * upper if self.friction > 0.0 else -onset * lower
                 u = self._contact_velocity(free[j] + threshold / eta, self.delassus + 1.0 / eta, shares, lower, upper)
                 self.friction = self._force(u, shares, lower, upper)
             new = free - self.impulse * self.friction
-            if eta > 0.0:
+            if flowing:
                 self.creep += h * (new[j] - u)
             else:
                 u = new[j]

@@ -20,7 +20,7 @@ from stage_sim.presets import get_preset
 
 MASS, STIFFNESS, LEVEL, VISCOSITY, ONSET = 1.0, 1.0e6, 1.0, 50.0, 0.9     # kg, N/m, N, N s/m, -
 STEP = 1.0e-4                                                            # s
-#: the creep of docs/nano_experiments.md section 7 on nano_stage_presliding (onset 0.98, 1e6 N s/m)
+#: the creep of docs/nano_experiments.md section 9 on nano_stage_presliding (onset 0.98, 1e6 N s/m)
 NANO_CREEP = dict(creep_viscosity=1.0e6, creep_onset=0.98)
 #: samples of :func:`held` after which the ramp's transient has died out (the creep's own is m / eta = 20 ms)
 SETTLED = 10
@@ -52,6 +52,9 @@ def held(plant, force, seconds):
     (dict(creep_viscosity=1e6), "creep_viscosity=1000000.0: needs presliding_elements"),
     (dict(creep_onset=0.0), "creep_onset"),
     (dict(creep_onset=1.5), r"creep_onset=1.5: must be in \(0, 1\]"),
+    (dict(creep_viscosity=1e6, presliding_elements=3, asperity_stiffness=1e9), "creep_onset=1.0: must be below 1"),
+    (dict(creep_viscosity=1e-320, creep_onset=0.9, presliding_elements=3, asperity_stiffness=1e9),
+     "creep_viscosity"),
 ])
 def test_bad_creep_fields_are_refused_by_name(fields, named):
     with pytest.raises(ValueError, match=named):
@@ -110,7 +113,7 @@ def first_resets(preset, seed, runs=5, duration=3.0, alpha=0.0):
 
 
 def test_the_first_reset_waits_for_the_creep_and_is_milder():
-    """Sec. 3.6 on nano_stage_presliding with the creep of section 7: after the approach the carriage keeps
+    """Sec. 3.6 on nano_stage_presliding with the creep of section 9: after the approach the carriage keeps
     creeping in the direction of phi, so phi v > 0 and the jump set's stick test waits; meanwhile the
     integrator depletes, and the reset starts from a smaller |phi|.  Without the junction the same starts
     reset within a few samples of the last motion."""

@@ -33,13 +33,22 @@ def test_the_fit_recovers_an_exact_junction_and_the_still_holds_bound_it():
     assert (result.creeping, result.held_still) == (5, 2)
 
 
+def test_one_hold_is_enough_in_the_other_direction_since_the_viscosity_is_shared():
+    holds = [bingham_hold(1, 56.0), bingham_hold(1, 57.0), bingham_hold(-1, 64.5)]
+    result = fit_creep(holds, LEVELS, RESOLUTION)
+    assert result.viscosity == pytest.approx(1.0e6, rel=1e-9)
+    assert result.threshold_n["-1"] == pytest.approx(0.97 * LEVELS[-1], rel=1e-9)
+
+
 def test_no_creeping_hold_is_no_creep():
     result = fit_creep([bingham_hold(1, 50.0), bingham_hold(-1, 60.0)], LEVELS, RESOLUTION)
     assert (result.viscosity, result.onset, result.creeping) == (0.0, 1.0, 0)
 
 
 @pytest.mark.parametrize("holds,words", [
-    ([bingham_hold(1, 56.5), bingham_hold(1, 56.5)], r"towards \+1 creep at 1 force"),
+    ([bingham_hold(1, 56.5), bingham_hold(1, 56.5), bingham_hold(-1, 64.0)], "one force per direction"),
+    ([CreepHold("a", 1, 56.0, 1.0e-7, 3.0e-8, 0.3), CreepHold("b", 1, 57.0, 1.01e-7, 3.03e-8, 0.3)],
+     r"creep_onset=-.* towards \+1 .* is outside the allowed range \(0, 1\]"),
     ([bingham_hold(1, 56.0), bingham_hold(1, 57.0), CreepHold("still", 1, 57.2, 0.0, 0.0, 0.3)],
      "still: held 57.2 N still, above the fitted onset"),
     ([CreepHold("a", 1, 56.0, 2e-6, 6e-7, 0.3), CreepHold("b", 1, 57.0, 1e-6, 3e-7, 0.3)],

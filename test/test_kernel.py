@@ -123,7 +123,6 @@ def test_the_presliding_feedforward_s_own_jump_agrees():
     assert 0.0 < -first["phi_after"] < scenario.controller.alpha * first["phi_before"]
 
 
-
 def test_a_creeping_presliding_contact_agrees():
     """The creep junction in series with the Maxwell-slip elements (creep_viscosity > 0), in the lanes and
     in the per-sample loop, over a run whose last approach is a creep and whose first reset waits for it."""
@@ -134,10 +133,14 @@ def test_a_creeping_presliding_contact_agrees():
                                    preset=preset)
     trace = assert_agrees(scenario)
     assert [e.kind for e in trace.events][:1] == ["reset"]
+    # the junction did flow in the run: without it the same run goes otherwise
+    plain = simulate(build_scenario("nano_stage_presliding", "reset_pid", duration=1.0))
+    assert np.max(np.abs(trace.positions - plain.positions)) > 1.0e-8
     stepper = PreslidingReference(preset.plant, preset.sample_time / preset.substeps)
     stepper.reset([scenario.start] * 2)
     stepper.advance(0.99 * law.static_pos, 2000)       # held above the onset, below the level: it creeps
     assert stepper.creep > 1.0e-8
+
 
 FEATURES = {
     "output-limit-none": dict(output_limit=0.8, antiwindup="none"),

@@ -430,6 +430,9 @@ def _experiment_requests(args, start: float, preset) -> list[dict]:
                  "excitation_band_low": args.excitation_band[0],
                  "excitation_band_high": args.excitation_band[1]}]
     if args.command == "creep":   # each hold after a slide of its own, alternately towards +x and -x
+        if args.hold_time < 4.0 * preset.sample_time * (1.0 - 1e-9):
+            raise AnalysisError(f"--hold-time={args.hold_time!r} is outside the allowed range: at least 4 sample "
+                                f"periods ({4.0 * preset.sample_time:g} s)")
         force_max = args.ramp_force_max or preset.gains(preset.default_strategy)["output_limit"]
         hold = {**pd, "experiment": "force_reset", "ramp_rate": args.ramp_rate, "ramp_force_max": force_max,
                 "reset_alpha": -1.0, "reset_dwell": 0.5 * args.hold_time}
@@ -642,7 +645,8 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--hold-fractions", type=finite_float(0.0, 0.999, strict_low=True, unit=""), nargs="+",
                          default=[0.95, 0.96, 0.97, 0.975, 0.98, 0.985], metavar="FRACTION",
                          help="--run: the held forces, as fractions of the force each slide slid at; "
-                              "each towards +x and then -x")
+                              "each towards +x and then -x (the default scans for an onset not known yet: "
+                              "holds that slide on, near the level, are left out of the fit)")
     command.add_argument("--hold-time", type=finite_float(0.0, 120.0, strict_low=True, unit="s"), default=0.4,
                          help="--run: how long each force is held (s)")
     command = common("friction-curve", "friction characteristic from constant-velocity runs")

@@ -127,7 +127,8 @@ class PlantVariant:
     Every contact's levels times ``friction_scale``; the roughness profile drawn
     from ``roughness_seed``; a creep junction that flows at ``creep_viscosity``
     (N s/m) beyond ``creep_onset`` of the levels (:class:`stage_sim.friction.FrictionLaw`).
-    ``None``: the preset's.  A bad value raises ``ValueError`` naming the field.
+    ``None``: the preset's.  A bad value raises ``ValueError`` naming the field: ``friction_scale``
+    at once, the others in :meth:`apply`, where the friction law checks them.
     """
 
     friction_scale: float = 1.0

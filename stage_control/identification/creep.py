@@ -82,19 +82,22 @@ def fit_creep(holds: list[CreepHold], levels: dict, resolution: float) -> CreepF
     ``levels`` maps each direction (+1, -1) to the contact's level (N); the onset is the mean of
     ``F_y,d / level_d`` weighted by the creeping holds of each direction.  Without a creeping hold
     the result is no creep (``viscosity`` 0, ``onset`` 1).  Raises ``ValueError`` when the creeping
-    holds cannot give a line (fewer than two forces in every direction that creeps, a rate that does
-    not grow with the force) or when a hold that held still lies above the fitted threshold.
+    holds cannot give the line (no direction that creeps at two forces: the viscosity, the slope, is
+    shared, so one hold suffices in the other direction), when the rate does not grow with the
+    force, when a threshold lies outside ``(0, level]`` (an onset outside ``(0, 1]``), or when a hold
+    that held still lies above the fitted threshold.
     """
+    if set(levels) != {1, -1} or not all(level > 0.0 for level in levels.values()):
+        raise ValueError(f"levels={levels!r}: need a level > 0 N for each direction, +1 and -1")
     creeping = [h for h in holds if h.creeps(resolution)]
     still = [h for h in holds if not h.creeps(resolution)]
     if not creeping:
         return CreepFit(0.0, 1.0, {}, 0.0, 0, len(still))
     directions = sorted({h.direction for h in creeping}, reverse=True)
-    for direction in directions:
-        forces = {round(abs(h.force_n), 9) for h in creeping if h.direction == direction}
-        if len(forces) < 2:
-            raise ValueError(f"the holds towards {direction:+d} creep at {len(forces)} force(s): a line through "
-                             "the rates needs two; hold at more forces between the onset and the level")
+    forces = {d: {round(abs(h.force_n), 9) for h in creeping if h.direction == d} for d in directions}
+    if max(len(found) for found in forces.values()) < 2:
+        raise ValueError("the holds creep at one force per direction: a line through the rates needs two forces "
+                         "in one direction at least; hold at more forces between the onset and the level")
     # unknowns: 1 / eta and F_y,d / eta per direction; |rate| = |F| / eta - F_y,d / eta
     rows = np.array([[abs(h.force_n)] + [-1.0 if h.direction == d else 0.0 for d in directions] for h in creeping])
     rates = np.array([h.direction * h.rate_m_per_s for h in creeping])
@@ -103,6 +106,11 @@ def fit_creep(holds: list[CreepHold], levels: dict, resolution: float) -> CreepF
         raise ValueError("the creep rate does not grow with the held force; the holds show no creep junction")
     viscosity = 1.0 / float(solution[0])
     thresholds = {d: float(solution[1 + i]) * viscosity for i, d in enumerate(directions)}
+    for direction, threshold in thresholds.items():
+        if not 0.0 < threshold <= levels[direction]:
+            raise ValueError(f"creep_onset={threshold / levels[direction]!r} towards {direction:+d} (threshold "
+                             f"{threshold:.4g} N of the {levels[direction]:.4g} N level) is outside the allowed "
+                             "range (0, 1]; the holds' rates do not fit one creep junction")
     for hold in still:
         threshold = thresholds.get(hold.direction)
         # held still: it moved less than CREEP_COUNTS counts, so its force lies at most that rate's
