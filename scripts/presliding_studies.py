@@ -14,11 +14,14 @@ not settle), settled runs and consecutive-reset bursts.
     .venv/bin/python scripts/presliding_studies.py stiffness --scales 1,3,10
     .venv/bin/python scripts/presliding_studies.py stick-time --times 0.001,0.004,0.008
     .venv/bin/python scripts/presliding_studies.py creep --creeps 0:1,1e6:0.98,3e6:0.99
+    .venv/bin/python scripts/presliding_studies.py creep --creeps 0:1,1e6:0.97 \
+        --controllers pid,0,0.25,0.5,0.75 --runs 8
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -36,6 +39,8 @@ from test_presliding import reset_jumps  # noqa: E402
 
 PRESET = "nano_stage_presliding"
 RUNS, STEP_M, DURATION_S, BURST_GAP_S = 15, 1.0e-6, 120.0, 0.05
+#: an unsettled run in the quartiles: longer than any run (s)
+UNSETTLED_S = 1.0e300
 
 
 def stiffer(preset, scale: float):
@@ -54,13 +59,23 @@ def with_stick_time(preset, stick_time: float):
     return dataclasses.replace(preset, strategy_gains=gains)
 
 
-def summary_line(preset, controllers: str, seed: int) -> str:
+def quartile_spread(outcome: dict, lane: int) -> float:
+    """Upper minus lower quartile (s) of one controller's settling times, an unsettled run as infinitely long
+    (``inf`` when the upper quartile did not settle): Fig. 3.9's spread."""
+    times = np.array([UNSETTLED_S if r["settling_time_s"] is None else r["settling_time_s"]
+                      for r in outcome["runs"] if r["controller"] == lane])
+    lower, upper = np.quantile(times, [0.25, 0.75])
+    return math.inf if upper > DURATION_S else float(upper - lower)
+
+
+def summary_line(preset, controllers: str, seed: int, runs: int = RUNS) -> str:
     """One start set's ``stage-repeat`` summary per controller, in one line."""
-    outcome = repeat.repeat(preset, repeat.parse_controllers(controllers), repeat.draw_starts(seed, RUNS),
+    outcome = repeat.repeat(preset, repeat.parse_controllers(controllers), repeat.draw_starts(seed, runs),
                             STEP_M, DURATION_S, BURST_GAP_S)
     return " | ".join(f"{s['strategy']}/{s['alpha']}: median {s['settling_median_all_s']}, "
+                      f"quartile spread {quartile_spread(outcome, lane):.3g}, "
                       f"settled {s['settled']}/{s['runs']}, bursts {s['consecutive_reset_episodes']}"
-                      for s in outcome["controllers"])
+                      for lane, s in enumerate(outcome["controllers"]))
 
 
 def main() -> int:
@@ -70,6 +85,9 @@ def main() -> int:
     parser.add_argument("--times", default="0.001,0.004,0.008", help="stick times in s (stick-time study)")
     parser.add_argument("--creeps", default="0:1,1e6:0.98,3e6:0.99",
                         help="creep_viscosity:creep_onset pairs (creep study; 0: no creep)")
+    parser.add_argument("--controllers", default="pid,0,0.3,0.8,1",
+                        help="stage-repeat's controllers (creep study; Fig. 3.9's: pid,0,0.25,0.5,0.75)")
+    parser.add_argument("--runs", type=int, default=RUNS, help="starts per set (creep study; Fig. 3.9: 8)")
     parser.add_argument("--seeds", default="1,2,3", help="start-set seeds, as stage-repeat --seed")
     args = parser.parse_args()
     base = get_preset(PRESET)
@@ -86,12 +104,12 @@ def main() -> int:
             viscosity, onset = (float(v) for v in pair.split(":"))
             preset = repeat.PlantVariant(creep_viscosity=viscosity, creep_onset=onset).apply(base)
             for seed in seeds:
-                waits = first_resets(preset, seed, runs=RUNS)
+                waits = first_resets(preset, seed, runs=args.runs)
                 first = ("no reset in 3 s" if len(waits) == 0 else
                          f"{len(waits)} first resets: wait {np.median(waits[:, 0]) * 1e3:.0f} ms, crept "
                          f"{np.median(waits[:, 1]) * 1e9:.0f} nm, |phi| {np.median(waits[:, 2]):.2f} N (medians)")
                 print(f"creep {viscosity:g} N s/m beyond {onset:g}, seed {seed}: "
-                      f"{summary_line(preset, 'pid,0,0.3,0.8,1', seed)} || alpha 0: {first}", flush=True)
+                      f"{summary_line(preset, args.controllers, seed, args.runs)} || alpha 0: {first}", flush=True)
     else:
         for stick_time in (float(v) for v in args.times.split(",")):
             for seed in seeds:

@@ -80,7 +80,8 @@ class FrictionLaw:
     ``presliding_scatter`` (relative, in [0, 1)) is how much each element's
     share of the level varies with the junction's position (0: fixed shares).
     ``creep_viscosity`` (N s/m, 0: none) and ``creep_onset`` (fraction of the
-    levels, in (0, 1]) put a visco-plastic creep junction in series with them.
+    levels, in (0, 1], below 1 with a viscosity) put a visco-plastic creep
+    junction in series with them.
 
     Position dependence (App. D): ``ripple_amplitude`` (relative) with period
     ``ripple_period`` (m; the default 0.5 mm is one spindle turn, App. D.1) and

@@ -406,7 +406,7 @@ def presliding_step(state, force, plant):
     recomputed.  The contact never sticks rigidly: its velocity is that of the
     elements' springs and dampers until each slides.
 
-    With a creep element (``creep_viscosity`` eta > 0) the elements sit behind a
+    With a creep junction (``creep_viscosity`` eta > 0) the elements sit behind a
     visco-plastic junction that carries the same force: it holds while the
     force stays within ``creep_onset`` times the levels and flows at
     ``d' = (F - F_y) / eta`` beyond (Bingham: ``F in F_y Sign(d') + eta d'``),

@@ -61,7 +61,8 @@ def test_holds_that_are_not_one_junction_are_refused_naming_why(holds, words):
 
 def test_the_run_holds_each_fraction_after_a_slide_each_way():
     from stage_control.cli.identify import _experiment_requests, build_parser
-    args = build_parser().parse_args(["creep", "bags", "--output", "c.json", "--run", "--hold-fractions", "0.96", "0.97"])
+    args = build_parser().parse_args(["creep", "bags", "--output", "c.json", "--run",
+                                      "--hold-fractions", "0.96", "0.97"])
     preset = get_preset("nano_stage_presliding")
     requests = _experiment_requests(args, 0.0, preset)
     assert [(r["reset_held_fraction"], r["reset_alpha"], r["experiment"]) for r in requests] == [
@@ -93,7 +94,8 @@ def test_the_fit_through_the_nodes_recovers_the_plant_s_junction(tmp_path):
     assert summary["creeping_holds"] >= 4 and summary["still_holds"] >= 1
     law = load_preset_file(output).plant.friction[0]
     assert (law.creep_viscosity, law.creep_onset) == (summary["creep_viscosity_ns_per_m"], summary["creep_onset"])
-    assert law.presliding_elements == get_preset("nano_stage_presliding_reference").plant.friction[0].presliding_elements
+    reference = get_preset("nano_stage_presliding_reference").plant.friction[0]
+    assert law.presliding_elements == reference.presliding_elements
 
 
 def get_preset_config(name):

@@ -19,8 +19,8 @@ Subcommands, each on bags recorded during the controller's experiment modes
 * ``friction-curve``: every goal is one constant-velocity run.
 
 ``--run`` first brings the stage up (``stage-bringup CONFIG --record-dir DIR``
-as a subprocess; CONFIG a shipped setup or a parameter file), runs the subcommand's experiments through the client and
-analyses the bags it recorded.  ``--json`` prints one object; ``--plot DIR``
+as a subprocess; CONFIG a shipped setup or a parameter file), runs the
+subcommand's experiments through the client and analyses the bags it recorded.  ``--json`` prints one object; ``--plot DIR``
 writes PNG figures.  A bag that
 lacks what the analysis needs exits with status 2 and a message naming it;
 nothing is written then.

@@ -202,8 +202,8 @@ def _outcome(preset_name: str, step: float, duration: float, controllers, runs: 
              variant: PlantVariant) -> dict:
     from stage_control.simulation import build_scenario
     base = build_scenario(preset_name, "pid")
-    return {"preset": preset_name, **variant.report(), "step_m": step, "duration_s": duration, "band_m": base.band,
-            "dwell_s": base.dwell, "sample_time_s": base.preset.sample_time,
+    return {"preset": preset_name, **variant.report(), "step_m": step, "duration_s": duration,
+            "band_m": base.band, "dwell_s": base.dwell, "sample_time_s": base.preset.sample_time,
             "controllers": summarise(controllers, runs), "runs": runs}
 
 
