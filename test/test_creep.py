@@ -159,3 +159,20 @@ def test_through_the_nodes_the_plant_creeps_as_in_process(tmp_path):
     (run,) = analysis.load_runs(analysis.bag_folders([tmp_path / "bags" / "start000_controller00"]), true_state=False)
     recorded = run.plant["friction"][0]
     assert (recorded["creep_viscosity"], recorded["creep_onset"]) == (1.0e6, 0.98)
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_with_a_creep_onset_of_0_97_the_four_resets_rank_as_fig_3_8(seed):
+    """Section 9's finding over start sets chosen here (8 starts, 60 s): with 1e6 N s/m beyond 0.97 of the
+    levels every run settles and alpha 0 > 0.3 > 0.8 > 1 in the median, alpha 0 more than 3 times slower than
+    alpha = 1 (measured: 27-29 / 22-23 / 11-13 / 2.5-3.0 s), which the contact without the junction does not
+    give (alpha = 1 slower than 0.8 on eight of nine sets, section 7)."""
+    from stage_control.cli.repeat import PlantVariant, draw_starts, repeat
+    creeping = PlantVariant(creep_viscosity=1.0e6, creep_onset=0.97).apply(get_preset("nano_stage_presliding"))
+    outcome = repeat(creeping, [("reset_pid", alpha) for alpha in (0.0, 0.3, 0.8, 1.0)], draw_starts(seed, 8),
+                     1.0e-6, 60.0, 0.05)
+    summaries = outcome["controllers"]
+    assert all(s["settled"] == s["runs"] for s in summaries), summaries
+    medians = [s["settling_median_all_s"] for s in summaries]
+    assert all(slower > 1.1 * faster for slower, faster in zip(medians, medians[1:])), medians
+    assert medians[0] > 3.0 * medians[-1]
