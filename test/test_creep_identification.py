@@ -13,7 +13,7 @@ import yaml
 
 from ros_helpers import bin_path, fresh_domain, ros_env
 from stage_control.identification.creep import CreepHold, fit_creep
-from stage_sim.presets import get_preset, load_preset_file
+from stage_sim.presets import PRESLIDING_FIT_FILE, get_preset, load_preset_file
 
 RESOLUTION = 1.0e-9
 LEVELS = {1: 57.5, -1: 65.55}
@@ -96,6 +96,23 @@ def test_the_fit_through_the_nodes_recovers_the_plant_s_junction(tmp_path):
     assert (law.creep_viscosity, law.creep_onset) == (summary["creep_viscosity_ns_per_m"], summary["creep_onset"])
     reference = get_preset("nano_stage_presliding_reference").plant.friction[0]
     assert law.presliding_elements == reference.presliding_elements
+    # the same bags on an identified contact given as its preset file (the shipped fit): the junction joins
+    # that contact, its levels (57.15 / 65.35 N) make the onset, and the file's base and sources carry over
+    chained = tmp_path / "chained.json"
+    again = subprocess.run(
+        [bin_path("stage-identify"), "creep", str(tmp_path / "bags"), "--base", str(PRESLIDING_FIT_FILE),
+         "--output", str(chained), "--json"], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr[-3000:]
+    refit = json.loads(again.stdout)
+    identified = load_preset_file(PRESLIDING_FIT_FILE).plant.friction[0]
+    assert refit["creep_viscosity_ns_per_m"] == pytest.approx(summary["creep_viscosity_ns_per_m"], rel=1e-9)
+    assert refit["creep_onset"] == pytest.approx(summary["creep_onset"] * 57.5 / 57.15, rel=0.01)
+    written = json.loads(chained.read_text())
+    assert written["base"] == json.loads(PRESLIDING_FIT_FILE.read_text())["base"]
+    assert "stage-identify presliding" in written["sources"]["friction"]
+    law = load_preset_file(chained).plant.friction[0]
+    assert (law.static_pos, law.asperity_stiffness, law.creep_viscosity) == (
+        identified.static_pos, identified.asperity_stiffness, refit["creep_viscosity_ns_per_m"])
 
 
 def get_preset_config(name):

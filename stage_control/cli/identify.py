@@ -41,7 +41,7 @@ from stage_control.cli.common import finite_float, plotting_refused
 from stage_control.identification import creep, excitation, fit, frf, friction as friction_id, presliding
 from stage_control.identification.bags import load_records
 from stage_control.interface import json_safe
-from stage_sim.presets import PRESET_FILE_FRICTION_KEYS, PRESETS, get_preset
+from stage_sim.presets import PRESET_FILE_FRICTION_KEYS, PRESETS, get_preset, load_preset_file
 
 #: a record needs at least this many samples for one Welch frame of 16 and two multisine periods
 MIN_SAMPLES = 64
@@ -364,11 +364,13 @@ def command_creep(args) -> dict:
     if not holds:
         raise AnalysisError(f"no held force to fit: {len(records)} goal(s), none a force_reset with reset_alpha "
                             f"-1 holding {creep.MIN_HOLD_SAMPLES} samples or more after --settle {args.settle:g} s")
-    base = get_preset(args.base or records[0].preset or "nano_stage_presliding")
+    base_file = args.base if args.base and Path(args.base).is_file() else None
+    base = load_preset_file(base_file) if base_file else get_preset(args.base or records[0].preset
+                                                                    or "nano_stage_presliding")
     contact, law = next((j, law) for j, law in enumerate(base.plant.friction) if law is not None)
     if not law.is_presliding:
-        raise AnalysisError(f"--base={base.name!r}: its contact has no Maxwell-slip elements, which a creep "
-                            "junction needs; fit them first (stage-identify presliding)")
+        raise AnalysisError(f"--base={args.base or base.name!r}: its contact has no Maxwell-slip elements, which a "
+                            "creep junction needs; fit them first (stage-identify presliding)")
     resolution = args.resolution or base.load_encoder.resolution
     levels = {1: law.static_pos, -1: law.static_neg}
     # where the level, with its ripple and roughness, may lie below the held force, the contact may slide
@@ -389,12 +391,21 @@ def command_creep(args) -> dict:
     seen = (f"creep junction of {result.viscosity:.4g} N s/m beyond {result.onset:.4g} of the levels, fitted to "
             f"{result.creeping} creeping holds (rms residual {result.rms_residual_m_per_s:.3g} m/s)"
             if result.viscosity > 0.0 else "no creep seen")
-    preset = {"base": base.name, "name": args.name or f"{base.name}_creep_identified",
-              "description": f"{base.name} with the creep junction stage-identify creep fitted to {len(holds)} "
-                             "held forces",
-              "contact": contact, "friction": fields_,
-              "sources": {"friction": f"stage-identify creep of {', '.join(h.label for h in holds)}: {seen}, "
-                                      f"{result.held_still} holds still; every other field the base's"}}
+    source = (f"stage-identify creep of {', '.join(h.label for h in holds)}: {seen}, {result.held_still} holds "
+              "still")
+    if base_file:   # the base file with its contact's junction: its plant, base and sources carried over
+        preset = json.loads(Path(base_file).read_text())
+        sources = dict(preset.get("sources", {}))
+        sources["friction"] = "; ".join(filter(None, (sources.get("friction"), source)))
+        preset.update(name=args.name or f"{base.name}_creep_identified", contact=contact, friction=fields_,
+                      description=f"{base.name} with the creep junction stage-identify creep fitted to "
+                                  f"{len(holds)} held forces", sources=sources)
+    else:
+        preset = {"base": base.name, "name": args.name or f"{base.name}_creep_identified",
+                  "description": f"{base.name} with the creep junction stage-identify creep fitted to "
+                                 f"{len(holds)} held forces",
+                  "contact": contact, "friction": fields_,
+                  "sources": {"friction": f"{source}; every other field the base's"}}
     summary["preset_file"] = _write_preset_file(args.output, preset)
     return summary
 
@@ -628,9 +639,10 @@ def build_parser() -> argparse.ArgumentParser:
     command.set_defaults(config="nano_stage_presliding")
     command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
     command.add_argument("--name", help="name of the written preset")
-    command.add_argument("--base", choices=sorted(PRESETS),
-                         help="preset whose Maxwell-slip contact the junction joins, and whose levels the "
-                              "onset is a fraction of (default: the bag's preset)")
+    command.add_argument("--base", metavar="PRESET_OR_FILE",
+                         help="preset name or preset file (as stage-identify presliding writes it) whose "
+                              "Maxwell-slip contact the junction joins, and whose levels the onset is a fraction "
+                              "of (default: the bag's preset); a file's plant and sources carry over")
     command.add_argument("--resolution", type=finite_float(0.0, strict_low=True, unit="m"),
                          help="encoder count (m; default: the base's carriage encoder)")
     command.add_argument("--settle", type=finite_float(0.0, 10.0, unit="s"), default=0.02,
