@@ -101,11 +101,11 @@ def first_resets(preset, seed, runs=5, duration=3.0, alpha=0.0):
         result = run_lanes(setup, np.array([gains]), np.array([flags]), np.full((1, 2), offset), np.zeros((1, 2)),
                            np.zeros(1), record_every=1, workers=1)
         resets = np.nonzero(result.events[0] == RESET_EVENT)[0]
-        if len(resets) == 0:
+        reading = result.signals[0, :, 1]
+        macroscopic = np.nonzero(np.abs(np.diff(reading[:resets[0]])) >= 5.0e-9)[0] if len(resets) else []
+        if len(macroscopic) == 0:        # no reset, or none after a macroscopic motion
             continue
-        first, reading = resets[0], result.signals[0, :, 1]
-        macroscopic = np.nonzero(np.abs(np.diff(reading[:first])) >= 5.0e-9)[0]
-        still_from = macroscopic[-1] + 1
+        first, still_from = resets[0], macroscopic[-1] + 1
         phi = result.event_values[0, first, 1]
         out.append(((first - still_from) * preset.sample_time,
                     math.copysign(1.0, phi) * (reading[first] - reading[still_from]), abs(phi)))

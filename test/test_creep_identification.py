@@ -48,7 +48,7 @@ def test_no_creeping_hold_is_no_creep():
 @pytest.mark.parametrize("holds,words", [
     ([bingham_hold(1, 56.5), bingham_hold(1, 56.5), bingham_hold(-1, 64.0)], "one force per direction"),
     ([CreepHold("a", 1, 56.0, 1.0e-7, 3.0e-8, 0.3), CreepHold("b", 1, 57.0, 1.01e-7, 3.03e-8, 0.3)],
-     r"creep_onset=-.* towards \+1 .* is outside the allowed range \(0, 1\]"),
+     r"creep_onset=-.* towards \+1 .* is outside the allowed range \(0, 1\)"),
     ([bingham_hold(1, 56.0), bingham_hold(1, 57.0), CreepHold("still", 1, 57.2, 0.0, 0.0, 0.3)],
      "still: held 57.2 N still, above the fitted onset"),
     ([CreepHold("a", 1, 56.0, 2e-6, 6e-7, 0.3), CreepHold("b", 1, 57.0, 1e-6, 3e-7, 0.3)],

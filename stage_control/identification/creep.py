@@ -84,7 +84,7 @@ def fit_creep(holds: list[CreepHold], levels: dict, resolution: float) -> CreepF
     the result is no creep (``viscosity`` 0, ``onset`` 1).  Raises ``ValueError`` when the creeping
     holds cannot give the line (no direction that creeps at two forces: the viscosity, the slope, is
     shared, so one hold suffices in the other direction), when the rate does not grow with the
-    force, when a threshold lies outside ``(0, level]`` (an onset outside ``(0, 1]``), or when a hold
+    force, when a threshold lies outside ``(0, level)`` (an onset outside ``(0, 1)``), or when a hold
     that held still lies above the fitted threshold.
     """
     if set(levels) != {1, -1} or not all(level > 0.0 for level in levels.values()):
@@ -107,10 +107,10 @@ def fit_creep(holds: list[CreepHold], levels: dict, resolution: float) -> CreepF
     viscosity = 1.0 / float(solution[0])
     thresholds = {d: float(solution[1 + i]) * viscosity for i, d in enumerate(directions)}
     for direction, threshold in thresholds.items():
-        if not 0.0 < threshold <= levels[direction]:
+        if not 0.0 < threshold < levels[direction]:
             raise ValueError(f"creep_onset={threshold / levels[direction]!r} towards {direction:+d} (threshold "
                              f"{threshold:.4g} N of the {levels[direction]:.4g} N level) is outside the allowed "
-                             "range (0, 1]; the holds' rates do not fit one creep junction")
+                             "range (0, 1); the holds' rates do not fit one creep junction")
     for hold in still:
         threshold = thresholds.get(hold.direction)
         # held still: it moved less than CREEP_COUNTS counts, so its force lies at most that rate's
