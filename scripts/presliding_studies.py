@@ -9,6 +9,7 @@ start sets.  ``creep``: a creep junction (``creep_viscosity`` N s/m beyond ``cre
 levels) in the plant, PID and reset PID (alpha 0, 0.3, 0.8, 1) over the same start sets, and how
 reset PID's (alpha 0) first reset of each run waits (``first_resets`` of ``test/test_creep.py``).
 One line per variant and seed: each controller's median over all runs (``None``: the median run did
+not settle), the spread between the quartiles of its settling times (``inf``: the upper quartile did
 not settle), settled runs and consecutive-reset bursts.
 
     .venv/bin/python scripts/presliding_studies.py stiffness --scales 1,3,10
