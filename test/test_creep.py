@@ -7,7 +7,6 @@ a single mass, and in the closed loop for what the thesis says creep does to
 reset PID: the first reset waits for the creep to stop, and by then the
 integrator has given up some of its force, so the reset is milder.
 """
-import dataclasses
 import math
 
 import numpy as np
@@ -117,9 +116,10 @@ def test_the_first_reset_waits_for_the_creep_and_is_milder():
     creeping in the direction of phi, so phi v > 0 and the jump set's stick test waits; meanwhile the
     integrator depletes, and the reset starts from a smaller |phi|.  Without the junction the same starts
     reset within a few samples of the last motion."""
+    from stage_control.cli.repeat import PlantVariant
     plain = get_preset("nano_stage_presliding")
-    law = dataclasses.replace(plain.plant.friction[0], **NANO_CREEP)
-    creeping = dataclasses.replace(plain, plant=dataclasses.replace(plain.plant, friction=(law, None)))
+    creeping = PlantVariant(**NANO_CREEP).apply(plain)
+    law = creeping.plant.friction[0]
     without, with_creep = first_resets(plain, 22), first_resets(creeping, 22)
     assert len(without) >= 3 and len(with_creep) >= 3
     assert np.median(without[:, 0]) < 0.02 < 0.1 < np.median(with_creep[:, 0])

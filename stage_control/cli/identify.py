@@ -124,6 +124,17 @@ def _frf_result(args, record) -> tuple[dict, list, fit.FitResult, str]:
     return summary, estimates, result, base
 
 
+def _write_preset_file(path: str, preset: dict) -> str:
+    """Write ``preset`` as JSON to ``path`` (through a partial file, so a reader never sees half)."""
+    text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_suffix(target.suffix + ".partial")
+    partial.write_text(text + "\n")
+    partial.replace(target)
+    return str(target)
+
+
 def command_frf(args, write_preset: bool = False) -> dict:
     records = _excited(load_records(args.bags))
     record = records[-1] if args.goal is None else next(
@@ -132,7 +143,7 @@ def command_frf(args, write_preset: bool = False) -> dict:
         raise AnalysisError(f"--goal={args.goal}: no goal with an excitation has that id "
                             f"(found: {', '.join(r.label for r in records)})")
     summary, estimates, result, base = _frf_result(args, record)
-    outputs = []
+    preset = None
     if write_preset:
         values = result.values
         preset = {"base": base, "name": args.name or f"{base}_identified",
@@ -143,16 +154,12 @@ def command_frf(args, write_preset: bool = False) -> dict:
                                                values["load_ground_damping"]]},
                   "sources": {"plant": f"stage-identify fit of {record.label} ({summary['method']}, "
                                        f"free: {', '.join(result.free)})"}}
-        outputs.append((Path(args.output), json.dumps(json_safe(preset), indent=2, allow_nan=False)))
         summary["preset_file"] = str(args.output)
     if args.plot:
         from stage_control.identification.plots import plot_frf
         summary["plots"] = plot_frf(estimates, result, args.plot, record.sample_time)
-    for path, text in outputs:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(path.suffix + ".partial")
-        partial.write_text(text + "\n")
-        partial.replace(path)
+    if preset is not None:     # written last: a failed plot leaves no file
+        _write_preset_file(args.output, preset)
     return summary
 
 
@@ -336,17 +343,6 @@ class _ResetFits:
         return result
 
 
-def _write_preset_file(path: str, preset: dict) -> str:
-    """Write ``preset`` as JSON to ``path`` (through a partial file, so a reader never sees half)."""
-    text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_suffix(target.suffix + ".partial")
-    partial.write_text(text + "\n")
-    partial.replace(target)
-    return str(target)
-
-
 def command_creep(args) -> dict:
     """Fit the creep junction to the holds of the bags; write the base's contact with it as a preset file."""
     records = load_records(args.bags)
@@ -397,15 +393,11 @@ def command_creep(args) -> dict:
         preset = json.loads(Path(base_file).read_text())
         sources = dict(preset.get("sources", {}))
         sources["friction"] = "; ".join(filter(None, (sources.get("friction"), source)))
-        preset.update(name=args.name or f"{base.name}_creep_identified", contact=contact, friction=fields_,
-                      description=f"{base.name} with the creep junction stage-identify creep fitted to "
-                                  f"{len(holds)} held forces", sources=sources)
     else:
-        preset = {"base": base.name, "name": args.name or f"{base.name}_creep_identified",
-                  "description": f"{base.name} with the creep junction stage-identify creep fitted to "
-                                 f"{len(holds)} held forces",
-                  "contact": contact, "friction": fields_,
-                  "sources": {"friction": f"{source}; every other field the base's"}}
+        preset, sources = {"base": base.name}, {"friction": f"{source}; every other field the base's"}
+    preset.update(name=args.name or f"{base.name}_creep_identified", contact=contact, friction=fields_,
+                  description=f"{base.name} with the creep junction stage-identify creep fitted to "
+                              f"{len(holds)} held forces", sources=sources)
     summary["preset_file"] = _write_preset_file(args.output, preset)
     return summary
 
