@@ -144,6 +144,40 @@ def test_the_scatter_is_fitted_to_the_spread_of_the_repeated_reset_through_the_n
     assert 0.0 < low < high
 
 
+def test_the_fit_builds_on_a_preset_file_as_a_real_stage_s_chain_does(fitted, tmp_path):
+    """A real stage's plant comes from ``stage-identify fit`` as a preset file; ``--base FILE`` puts the
+    fitted contact on it: the file's plant and sources carry over, and the damping ratio is of its masses."""
+    summary, path = fitted
+    heavier = (1.25 * PRESET.plant.masses[0], PRESET.plant.masses[1])
+    frf_file = tmp_path / "frf_fitted.json"
+    frf_file.write_text(json.dumps({"base": PRESET.name, "name": "frf_fitted", "plant": {"masses": heavier},
+                                    "sources": {"plant": "stage-identify fit of a test"}}))
+    output = tmp_path / "on_file.json"
+    run = subprocess.run(
+        [bin_path("stage-identify"), "presliding", str(path.parent / "bags"), "--base", str(frf_file),
+         "--scatter", "0.5", "--output", str(output), "--json"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    refit = json.loads(run.stdout)
+    written = json.loads(output.read_text())
+    assert (written["base"], written["plant"]["masses"]) == (PRESET.name, list(heavier))
+    assert written["sources"]["plant"] == "stage-identify fit of a test"
+    assert "stage-identify presliding" in written["sources"]["friction"]
+    # the ramps tell the same contact whatever the masses; the damping follows the file's motor mass
+    assert (refit["asperity_stiffness_n_per_m"], refit["static_pos_n"]) == (
+        summary["asperity_stiffness_n_per_m"], summary["static_pos_n"])
+    preset = load_preset_file(output)
+    law = preset.plant.friction[0]
+    assert preset.plant.masses == heavier
+    assert law.asperity_damping == pytest.approx(
+        2.0 * refit["damping_ratio"] * math.sqrt(law.asperity_stiffness * heavier[0]))
+    # a base that is neither a file nor a preset is refused by name, and nothing is written
+    bad = subprocess.run(
+        [bin_path("stage-identify"), "presliding", str(path.parent / "bags"), "--base", "no_such_stage",
+         "--output", str(tmp_path / "bad.json")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--base" in bad.stderr and "no_such_stage" in bad.stderr, bad.stderr
+    assert not (tmp_path / "bad.json").exists()
+
+
 def _reset_record(preset, direction, alpha, start=0.0):
     """A force_reset run in process as the controller node samples it (1 nm carriage counts)."""
     settings = experiment.default_settings(preset.sample_time, 188.5)

@@ -124,6 +124,36 @@ def _frf_result(args, record) -> tuple[dict, list, fit.FitResult, str]:
     return summary, estimates, result, base
 
 
+def _base_preset(base_arg, records, default: str):
+    """The preset a fit builds on, and its file (or ``None``): ``--base`` as a preset file or name,
+    else the bag's preset, else ``default``."""
+    if base_arg and Path(base_arg).is_file():
+        try:
+            return load_preset_file(base_arg), base_arg
+        except ValueError as error:
+            raise AnalysisError(f"--base={base_arg!r}: {error}") from None
+    try:
+        return get_preset(base_arg or records[0].preset or default), None
+    except ValueError as error:
+        raise AnalysisError(f"--base: {error}; or a preset file") from None
+
+
+def _preset_on_base(base, base_file, name, contact, friction, description, source) -> dict:
+    """The preset file's content: ``base`` with its contact ``contact`` replaced by ``friction``.
+
+    On a base file (``base_file``), the file's own plant, base and sources carry over, and ``source``
+    joins its friction source; on a preset name, the file names the base, and every field not
+    fitted is the base's."""
+    if base_file:
+        preset = json.loads(Path(base_file).read_text())
+        sources = dict(preset.get("sources", {}))
+        sources["friction"] = "; ".join(filter(None, (sources.get("friction"), source)))
+    else:
+        preset, sources = {"base": base.name}, {"friction": f"{source}; every other field the base's"}
+    preset.update(name=name, description=description, contact=contact, friction=friction, sources=sources)
+    return preset
+
+
 def _write_preset_file(path: str, preset: dict) -> str:
     """Write ``preset`` as JSON to ``path`` (through a partial file, so a reader never sees half)."""
     text = json.dumps(json_safe(preset), indent=2, allow_nan=False)
@@ -198,7 +228,7 @@ def command_presliding(args) -> dict:
     records = [r for r in load_records(args.bags) if len(r.time) >= MIN_SAMPLES]
     if not records:
         raise AnalysisError(f"no goal with at least {MIN_SAMPLES} samples (one force ramp each)")
-    base = get_preset(args.base or records[0].preset or "nano_stage_presliding_reference")
+    base, base_file = _base_preset(args.base, records, "nano_stage_presliding_reference")
     resolution = args.resolution or base.load_encoder.resolution
     resets = [r for r in records if r.experiment.get("kind") == "force_reset"]
     ramps, not_broken = [], []
@@ -256,15 +286,13 @@ def command_presliding(args) -> dict:
                           f"scatter 0 (no reset repeated at {presliding.SCATTER_MIN_PLACES} places or more)")
     summary.update(damping_ratio=ratio, presliding_scatter=scatter)
     labels = ", ".join(r.label for r in records)
-    preset = {"base": base.name, "name": args.name or f"{base.name}_presliding_identified",
-              "description": (f"{base.name} with the Maxwell-slip contact that stage-identify presliding fitted to "
-                              f"{len(ramps)} breakaway ramps and {len(resets)} resets"),
-              "contact": contact, "friction": fields_,
-              "sources": {"friction": (
-                  f"stage-identify presliding of {labels}: levels from the global slip, "
-                  f"{result.elements} elements of {stiffness:.4g} N/m in all (rms residual "
-                  f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); {damping_source}; "
-                  f"{scatter_source}; Stribeck drop and roughness of the base")}}
+    source = (f"stage-identify presliding of {labels}: levels from the global slip, "
+              f"{result.elements} elements of {stiffness:.4g} N/m in all (rms residual "
+              f"{result.rms_residual_m:.3g} m at a {resolution:g} m count); {damping_source}; "
+              f"{scatter_source}; Stribeck drop and roughness of the base")
+    preset = _preset_on_base(base, base_file, args.name or f"{base.name}_presliding_identified", contact, fields_,
+                             f"{base.name} with the Maxwell-slip contact that stage-identify presliding fitted to "
+                             f"{len(ramps)} breakaway ramps and {len(resets)} resets", source)
     summary["preset_file"] = _write_preset_file(args.output, preset)
     return summary
 
@@ -360,9 +388,7 @@ def command_creep(args) -> dict:
     if not holds:
         raise AnalysisError(f"no held force to fit: {len(records)} goal(s), none a force_reset with reset_alpha "
                             f"-1 holding {creep.MIN_HOLD_SAMPLES} samples or more after --settle {args.settle:g} s")
-    base_file = args.base if args.base and Path(args.base).is_file() else None
-    base = load_preset_file(base_file) if base_file else get_preset(args.base or records[0].preset
-                                                                    or "nano_stage_presliding")
+    base, base_file = _base_preset(args.base, records, "nano_stage_presliding")
     contact, law = next((j, law) for j, law in enumerate(base.plant.friction) if law is not None)
     if not law.is_presliding:
         raise AnalysisError(f"--base={args.base or base.name!r}: its contact has no Maxwell-slip elements, which a "
@@ -389,15 +415,9 @@ def command_creep(args) -> dict:
             if result.viscosity > 0.0 else "no creep seen")
     source = (f"stage-identify creep of {', '.join(h.label for h in holds)}: {seen}, {result.held_still} holds "
               "still")
-    if base_file:   # the base file with its contact's junction: its plant, base and sources carried over
-        preset = json.loads(Path(base_file).read_text())
-        sources = dict(preset.get("sources", {}))
-        sources["friction"] = "; ".join(filter(None, (sources.get("friction"), source)))
-    else:
-        preset, sources = {"base": base.name}, {"friction": f"{source}; every other field the base's"}
-    preset.update(name=args.name or f"{base.name}_creep_identified", contact=contact, friction=fields_,
-                  description=f"{base.name} with the creep junction stage-identify creep fitted to "
-                              f"{len(holds)} held forces", sources=sources)
+    preset = _preset_on_base(base, base_file, args.name or f"{base.name}_creep_identified", contact, fields_,
+                             f"{base.name} with the creep junction stage-identify creep fitted to "
+                             f"{len(holds)} held forces", source)
     summary["preset_file"] = _write_preset_file(args.output, preset)
     return summary
 
@@ -593,8 +613,10 @@ def build_parser() -> argparse.ArgumentParser:
     command.set_defaults(config="nano_stage_presliding_reference")
     command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
     command.add_argument("--name", help="name of the written preset")
-    command.add_argument("--base", choices=sorted(PRESETS),
-                         help="preset the file builds on (default: the bag's preset)")
+    command.add_argument("--base", metavar="PRESET_OR_FILE",
+                         help="preset name or preset file (as stage-identify fit writes it) whose contact the "
+                              "fit replaces and whose masses the damping ratio is of (default: the bag's "
+                              "preset); a file's plant and sources carry over")
     command.add_argument("--resolution", type=finite_float(0.0, strict_low=True, unit="m"),
                          help="encoder count (m; default: the base's carriage encoder)")
     command.add_argument("--slip-velocity", type=finite_float(0.0, strict_low=True, unit="m/s"),
