@@ -199,3 +199,15 @@ def consecutive_reset_episodes(reset_times, gap: float) -> int:
         in_episode = close
         previous = t
     return episodes
+
+
+def resets_that_slid(time, position, reset_times, distance: float, gap: float) -> int:
+    """Resets after which ``position`` (m, sampled at ``time``, s) moved more than ``distance`` (m)
+    within ``gap`` s: the reset broke the stuck contact loose (a slide), not an elastic jump."""
+    time, position = np.asarray(time), np.asarray(position)
+    slid = 0
+    for t in reset_times:
+        first, stop = np.searchsorted(time, [t, t + gap])
+        window = position[first:stop]
+        slid += window.size > 0 and float(np.max(np.abs(window - window[0]))) > distance
+    return slid

@@ -185,9 +185,8 @@ def test_fig_3_10_the_elastic_jump_upon_reset_grows_with_the_reset_and_depends_o
 def test_the_smaller_resets_rank_as_fig_3_8_and_the_full_one_bursts_over_seeded_start_sets(seed):
     """nano_stage_presliding over start sets chosen here (docs/nano_experiments.md section 7; it held on
     all nine measured): alpha 0 > 0.3 > 0.8 in the median over all 15 runs (90 s each), Fig. 3.8's
-    ranking, and the robustness loss of the full reset (Fig. 3.9, Sec. 3.5.3): its elastic jump carries
-    the stuck carriage past the target so that the next reset fires at once, in many more
-    consecutive-reset bursts than alpha = 0.8 has."""
+    ranking, and the robustness loss of the full reset (Fig. 3.9): many more consecutive-reset bursts
+    than alpha = 0.8 has, most of them slides of the stage (the next test tells why)."""
     from stage_control.cli.repeat import draw_starts, repeat
     outcome = repeat("nano_stage_presliding", [("reset_pid", alpha) for alpha in (0.0, 0.3, 0.8, 1.0)],
                      draw_starts(seed, 15), 1.0e-6, 90.0, 0.05)
@@ -196,3 +195,53 @@ def test_the_smaller_resets_rank_as_fig_3_8_and_the_full_one_bursts_over_seeded_
     assert medians[0] > medians[1] > medians[2], outcome["controllers"]
     smaller, full = outcome["controllers"][2:]
     assert full["consecutive_reset_episodes"] > 5 * max(1, smaller["consecutive_reset_episodes"]), outcome["controllers"]
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_fig_3_9_elastic_bursts_shrink_by_alpha_and_the_full_reset_slides_the_stage(seed):
+    """Where the robustness loss of large resets comes from on nano_stage_presliding (docs/nano_experiments.md
+    section 7).  At alpha = 0.75 no reset slides the stage, and in a burst each reset leaves |phi| at most
+    alpha times the last one's, so the elastic jumps shrink and the burst dies within a few resets.  The
+    full reset slides the stage in most of its bursts; its gross slides (half the step or more) all
+    follow a stick held by the stronger -x level, whose force it turns into one above the +x level
+    (57.15 / 65.35 N = 0.875 < 1)."""
+    from stage_control.cli.repeat import SLIDE_DISTANCE_M, draw_starts, oriented
+    from stage_control.closed_loop import RESET_EVENT, EVENT_VALUE_NAMES, LoopSetup, controller_rows, run_lanes
+    from stage_control.metrics import consecutive_reset_episodes, resets_that_slid
+    from stage_control.simulation import build_scenario
+    preset = get_preset("nano_stage_presliding")
+    law = preset.plant.friction[0]
+    alphas = (0.75, 1.0)
+    assert alphas[0] < law.static_pos / law.static_neg < alphas[1]
+    rows = [controller_rows(build_scenario(preset, "reset_pid", alpha=alpha).controller, preset.sample_time)
+            for alpha in alphas]
+    gains, flags = np.array([g for g, _ in rows]), np.array([f for _, f in rows])
+    samples, gap = int(round(60.0 / preset.sample_time)) + 1, 0.05
+    time = np.arange(samples) * preset.sample_time
+    before, after = (EVENT_VALUE_NAMES["reset"].index(name) for name in ("phi_before", "phi_after"))
+    ratios, longest, slid, slid_from, bursts_full = [], 0, [0, 0], [], 0
+    for offset, orientation in draw_starts(seed, 8):
+        setup = LoopSetup.from_preset(oriented(preset, orientation), np.full(samples, offset + 1e-6),
+                                      np.zeros(samples))
+        result = run_lanes(setup, gains, flags, np.full((2, 2), offset), np.zeros((2, 2)), np.zeros(2),
+                           record_every=1)
+        for lane in range(2):
+            index = np.nonzero(result.events[lane] == RESET_EVENT)[0]
+            carriage, values = result.signals[lane, :, 1], result.event_values[lane, index]
+            slid[lane] += resets_that_slid(time, carriage, time[index], SLIDE_DISTANCE_M, gap)
+            close = np.diff(time[index]) < gap
+            if lane == 0:
+                ratios += list(np.abs(values[1:, after][close] / values[:-1, after][close]))
+                run = 0
+                for link in close:
+                    run = run + 1 if link else 0
+                    longest = max(longest, run + 1)
+            else:
+                bursts_full += consecutive_reset_episodes(time[index], gap)
+                # a slide of half the step or more: the gross slip of an overcompensating reset
+                gross = [np.ptp(carriage[k:k + round(gap / preset.sample_time)]) > 5e-7 for k in index]
+                slid_from += [values[j, before] for j in np.nonzero(gross)[0]]
+    assert slid[0] == 0
+    assert ratios and max(ratios) <= alphas[0] + 0.01 and longest <= 6, (max(ratios, default=None), longest)
+    assert slid_from and all(phi < -law.static_pos for phi in slid_from), slid_from
+    assert slid[1] >= 0.5 * bursts_full, (slid[1], bursts_full)

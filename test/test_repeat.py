@@ -8,7 +8,7 @@ import pytest
 
 from stage_control.cli import repeat
 from stage_control.cli.repeat import draw_starts
-from stage_control.metrics import consecutive_reset_episodes
+from stage_control.metrics import consecutive_reset_episodes, resets_that_slid
 
 ARGS = ["--controllers", "0.5,0.75", "--runs", "3", "--duration", "15", "--json"]
 
@@ -46,6 +46,16 @@ def test_consecutive_resets_form_episodes():
     assert consecutive_reset_episodes([1.0, 1.01, 1.02, 3.0, 5.0, 5.04], gap=0.05) == 2
     assert consecutive_reset_episodes([1.0, 2.0, 3.0], gap=0.05) == 0
     assert consecutive_reset_episodes([], gap=0.05) == 0
+
+
+def test_a_reset_slid_the_stage_when_the_carriage_then_moved_beyond_the_distance_within_the_gap():
+    time = [0.0, 0.01, 0.02, 0.03, 0.04, 0.1, 0.2]
+    position = [0.0, 0.0, 3e-8, -2e-8, 0.0, 5e-7, 5e-7]     # an elastic jump, later a slide
+    assert resets_that_slid(time, position, [0.01], 1e-7, 0.05) == 0   # 30 nm within 50 ms
+    assert resets_that_slid(time, position, [0.04], 1e-7, 0.05) == 0   # the slide came after the gap
+    assert resets_that_slid(time, position, [0.04], 1e-7, 0.1) == 1
+    assert resets_that_slid(time, position, [0.01, 0.04], 1e-7, 0.07) == 1
+    assert resets_that_slid(time, position, [], 1e-7, 0.05) == 0
 
 
 @pytest.mark.parametrize("argv, words", [(["--controllers", "1.5"], "alpha=1.5"),

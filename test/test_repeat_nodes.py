@@ -83,7 +83,8 @@ def test_cli_refuses_an_existing_bag_folder(tmp_path, capsys):
 
 def test_differences_names_the_run_and_field():
     report = {"runs": [{"controller": 0, "carriage_offset_m": 0.0, "orientation_rad": 0.0,
-                        "settling_time_s": 0.7, "resets": 2, "consecutive_reset_episodes": 1}],
+                        "settling_time_s": 0.7, "resets": 2, "consecutive_reset_episodes": 1,
+                        "resets_that_slid": 0}],
               "controllers": []}
     other = json.loads(json.dumps(report))
     other["runs"][0]["settling_time_s"] = 0.701

@@ -33,9 +33,13 @@ presliding feedforward (``presliding_reset``, Sec. 5.2) at the preset's alpha.
 
 Per controller it reports the settled-for-good time (last entry into the 10 nm
 band, held for the dwell to the end) as min / median / max over the settled
-runs, the fraction of runs settled, and the consecutive-reset episodes: two or
+runs, the fraction of runs settled, the consecutive-reset episodes: two or
 more resets less than ``--burst-gap`` apart (the elastic overshoot after a large
-reset that Sec. 3.5.3 describes).  Same seed, same numbers.  ``--plot FILE``
+reset that Sec. 3.5.3 describes), and the resets that slid the stage: after
+which the carriage moved more than ``SLIDE_DISTANCE_M`` within the burst gap, a
+reset that broke the contact loose (alpha above the ratio of the friction
+levels overcompensates after a stick reached from the stronger side) rather
+than an elastic jump.  Same seed, same numbers.  ``--plot FILE``
 draws the error of every run per controller, the fastest one highlighted, like
 Fig. 3.9.  Bad arguments exit with status 2.
 """
@@ -54,7 +58,7 @@ import numpy as np
 from stage_control.cli.common import finite_float, plotting_refused
 from stage_control.cli.session import BringupFailed, local_environment, stage_session
 from stage_control.interface import json_safe
-from stage_control.metrics import consecutive_reset_episodes
+from stage_control.metrics import consecutive_reset_episodes, resets_that_slid
 
 #: carriage travel per spindle turn (Table A.1, App. D.1): presets.NANO_SPINDLE_PITCH_M, written
 #: out so that the command line starts without the compiled kernels (a test keeps them equal)
@@ -62,6 +66,9 @@ SPINDLE_LEAD_M = 5.0e-4
 CARRIAGE_SPREAD_M = 1.0e-6               # Sec. 3.5.4
 ORIENTATION_SPREAD_RAD = 2.0 * math.pi / 100.0
 DEFAULT_CONTROLLERS = "pid,0,0.25,0.5,0.75"   # Fig. 3.9
+#: a reset slid the stage if the carriage then moved farther than this (m): ten 10 nm bands, beyond
+#: the elastic jumps of the shipped contacts (up to 2 x 14 nm at 57 N on nano_stage_presliding)
+SLIDE_DISTANCE_M = 1.0e-7
 
 
 #: the controller names of ``--controllers`` besides reset PID's alphas
@@ -174,7 +181,8 @@ def run_outcome(lane: int, offset: float, orientation: float | None, time, measu
     return {"controller": lane, "carriage_offset_m": offset, "orientation_rad": orientation,
             "settling_time_s": settling_time(time, np.asarray(measured_load) - target, 0.0, band, dwell),
             "resets": len(reset_times),
-            "consecutive_reset_episodes": consecutive_reset_episodes(reset_times, burst_gap)}
+            "consecutive_reset_episodes": consecutive_reset_episodes(reset_times, burst_gap),
+            "resets_that_slid": resets_that_slid(time, measured_load, reset_times, SLIDE_DISTANCE_M, burst_gap)}
 
 
 def summarise(controllers, runs: list[dict]) -> list[dict]:
@@ -194,7 +202,8 @@ def summarise(controllers, runs: list[dict]) -> list[dict]:
             "settling_median_s": statistics.median(times) if times else None,
             "settling_max_s": max(times) if times else None,
             "settling_median_all_s": every if math.isfinite(every) else None,
-            "consecutive_reset_episodes": sum(r["consecutive_reset_episodes"] for r in mine)})
+            "consecutive_reset_episodes": sum(r["consecutive_reset_episodes"] for r in mine),
+            "resets_that_slid": sum(r["resets_that_slid"] for r in mine)})
     return summaries
 
 
@@ -415,7 +424,7 @@ def differences(outcome: dict, other: dict) -> list[str]:
     if len(outcome["runs"]) != len(other["runs"]):
         return [f"{len(outcome['runs'])} runs against {len(other['runs'])}"]
     fields = ("controller", "carriage_offset_m", "orientation_rad", "settling_time_s", "resets",
-              "consecutive_reset_episodes")
+              "consecutive_reset_episodes", "resets_that_slid")
     for number, (mine, theirs) in enumerate(zip(outcome["runs"], other["runs"])):
         for name in fields:
             a, b = mine[name], theirs[name]
@@ -440,14 +449,15 @@ def table_rows(outcome: dict) -> list[str]:
     def seconds(value):
         return f"{value:9.2f}" if value is not None else f"{'-':>9}"
     rows = [f"{'controller':<20} {'settled':>8} {'min [s]':>9} {'median [s]':>10} {'max [s]':>9} "
-            f"{'median all [s]':>14} {'reset bursts':>12}"]
+            f"{'median all [s]':>14} {'reset bursts':>12} {'resets slid':>11}"]
     for s in outcome["controllers"]:
         rows.append(f"{_label(s):<20} {str(s['settled']) + '/' + str(s['runs']):>8} "
                     f"{seconds(s['settling_min_s'])} {seconds(s['settling_median_s']):>10} "
                     f"{seconds(s['settling_max_s'])} {seconds(s['settling_median_all_s']):>14} "
-                    f"{s['consecutive_reset_episodes']:12d}")
+                    f"{s['consecutive_reset_episodes']:12d} {s['resets_that_slid']:11d}")
     rows.append("min / median / max over the settled runs; median all: over every run, an unsettled one "
-                "counting as longer than any ('-': the median run did not settle)")
+                "counting as longer than any ('-': the median run did not settle); resets slid: resets that "
+                "broke the contact loose")
     return rows
 
 
