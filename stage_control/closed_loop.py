@@ -79,8 +79,8 @@ EVENT_VALUES = 4
 (KP, KI, KD, KD_MOTOR, ALPHA, ETA1, ETA2, PD_KP, PD_KD, FRICTION_LEVEL, MOTOR_MASS,
  COUPLING_STIFFNESS, COUPLING_DAMPING, OUTPUT_LIMIT, INTEGRAL_LIMIT, TRACKING_TIME, FILTER_GAIN,
  SWITCH_FORCE_TOLERANCE, BASIN_ERROR, BASIN_GAIN, PRESLIDING_STIFFNESS, PRESLIDING_LEVEL_POS,
- PRESLIDING_LEVEL_NEG) = range(23)
-GAIN_COLUMNS = 23
+ PRESLIDING_LEVEL_NEG, PRESLIDING_DAMPING_RATIO) = range(24)
+GAIN_COLUMNS = 24
 #: columns of a lane's integer settings
 (STRATEGY, ANTIWINDUP_STRATEGY, VELOCITY_WINDOW, INTERNAL_FORCE_SOURCE, STICK_HOLD, SWITCH_HOLD,
  PRESLIDING_ELEMENTS) = range(7)
@@ -106,7 +106,8 @@ def controller_rows(config: ControllerConfig, sample_time: float) -> tuple[np.nd
                          (BASIN_ERROR, "basin_error"), (BASIN_GAIN, "basin_gain"),
                          (PRESLIDING_STIFFNESS, "presliding_stiffness"),
                          (PRESLIDING_LEVEL_POS, "presliding_level_pos"),
-                         (PRESLIDING_LEVEL_NEG, "presliding_level_neg")):
+                         (PRESLIDING_LEVEL_NEG, "presliding_level_neg"),
+                         (PRESLIDING_DAMPING_RATIO, "presliding_damping_ratio")):
         gains[column] = float(getattr(config, name))
     # the gain of the derivative filter, as stage_control.controllers.signals.FirstOrderLowPass
     gains[FILTER_GAIN] = sample_time / (config.derivative_filter_time + sample_time)
@@ -233,7 +234,7 @@ def controller_step(g, flags, reals, counts, measured_load, measured_motor, refe
                 if feedforward:   # the presliding model of presliding_reset sizes the jump
                     after = feedforward_jump(q, g[ALPHA], ki, flags[PRESLIDING_ELEMENTS],
                                              g[PRESLIDING_STIFFNESS], g[PRESLIDING_LEVEL_POS],
-                                             g[PRESLIDING_LEVEL_NEG])
+                                             g[PRESLIDING_LEVEL_NEG], g[PRESLIDING_DAMPING_RATIO])
                 else:
                     after = jump_map(q, g[ALPHA])
                 integral = saturate(after.phi + kp * error, g[INTEGRAL_LIMIT])

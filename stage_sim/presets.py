@@ -338,9 +338,11 @@ _PRESLIDING_DAMPING_RATIO = 0.5    # of the motor-side mass on that stiffness (C
 _PRESLIDING_SCATTER = 0.5
 #: the presliding model of presliding_reset: stage-identify presliding of this preset's breakaway bags
 #: (test/test_presliding_identification.py: --run --config nano_stage_presliding_reference --ramp-rate 50
-#: --ramp-distance 3e-7)
+#: --ramp-distance 3e-7); the damping ratio the same command fits to the resets of the shipped fit
+#: (stage_sim/nano_stage_presliding.json, docs/nano_experiments.md section 7)
 _PRESLIDING_IDENTIFIED = {"presliding_stiffness": 7.219e9, "presliding_elements": 7,
-                          "presliding_level_pos": 57.15, "presliding_level_neg": 65.35}
+                          "presliding_level_pos": 57.15, "presliding_level_neg": 65.35,
+                          "presliding_damping_ratio": 0.44}
 _PRESLIDING_LAW = replace(
     _FIG38_LAW, asperity_stiffness=_PRESLIDING_STIFFNESS,
     asperity_damping=2.0 * _PRESLIDING_DAMPING_RATIO * math.sqrt(_PRESLIDING_STIFFNESS * _NANO.plant.masses[0]),
@@ -523,9 +525,12 @@ def load_preset_file(path) -> Preset:
     fitted = next((law for law in plant.friction if law is not None and law.is_presliding), None)
     if fitted is not None and "presliding_reset" in gains:
         # the presliding feedforward's model follows the file's (identified) contact
+        contact_mass = plant.masses[next(j for j, law in enumerate(plant.friction) if law is fitted)]
         gains["presliding_reset"].update(
             presliding_stiffness=fitted.asperity_stiffness, presliding_elements=fitted.presliding_elements,
-            presliding_level_pos=fitted.static_pos, presliding_level_neg=fitted.static_neg)
+            presliding_level_pos=fitted.static_pos, presliding_level_neg=fitted.static_neg,
+            presliding_damping_ratio=fitted.asperity_damping / (2.0 * math.sqrt(fitted.asperity_stiffness
+                                                                               * contact_mass)))
         sources["presliding_reset"] = (
             "the reset PID of Sec. 3.5.1 (alpha = 1 bounds the reset) with the presliding feedforward of "
             f"Sec. 5.2; its model is this preset's own contact ({fitted.presliding_elements} elements of "

@@ -78,6 +78,7 @@ RANGES = {
     "presliding_elements": FieldRange(1, 8, "elements", integer=True),
     "presliding_level_pos": FieldRange(0.0, 1.0e9, "N"),
     "presliding_level_neg": FieldRange(0.0, 1.0e9, "N"),
+    "presliding_damping_ratio": FieldRange(0.0, 10.0, ""),
     "switch_hold_time": FieldRange(0.0, 10.0, "s", open_low=True),
     "switch_force_tolerance": FieldRange(0.0, 1.0e9, "N"),
     "motor_mass": FieldRange(0.0, 1.0e6, "kg"),
@@ -116,7 +117,9 @@ class ControllerConfig:
       the force a Maxwell-slip model of the contact needs to move the stuck carriage
       onto the target; the model is presliding_stiffness (N/m, total), presliding_elements
       (1-8, Iwan shares) and the levels presliding_level_pos / presliding_level_neg (N),
-      as stage-identify presliding fits them.
+      as stage-identify presliding fits them; presliding_damping_ratio (of the motor side
+      on the contact; 1 or more: no ringing) keeps the jump small enough that the
+      contact's ringing after it stays within the level the other way.
     Output: output_limit (N) with an anti-windup strategy; integral_limit (N)
       clamps the integral term separately; tracking_time (s) for back-calculation.
     Signals: velocity_window (samples) of the encoder difference; the D term
@@ -143,6 +146,7 @@ class ControllerConfig:
     presliding_elements: int = 1
     presliding_level_pos: float = 0.0
     presliding_level_neg: float = 0.0
+    presliding_damping_ratio: float = 1.0
     switch_hold_time: float = 0.02
     switch_force_tolerance: float = 1.0e-3
     internal_force_source: str = "acceleration"

@@ -25,8 +25,9 @@ The force that holds it there is ``s (L_s - R(x_r + s e))``.  In the hybrid
 form of (3.13), with ``q = (zeta, phi, v)`` of (3.11):
 
     F(q) = (-ki v, zeta - kp v, phi - kd v - F_s Sign(v))          q in C   (reset PID's)
-    g(q) = (zeta, phi - s min(|u_ff(zeta, phi)|, (1 + alpha) |phi|), v)   q in D
+    g(q) = (zeta, phi - s min(|u_ff(zeta, phi)|, (1 + alpha) |phi|, (|phi| + L_-s) / (1 + o)), v)   q in D
     u_ff(zeta, phi) = s (L_s - R(R^-1(L_s - s phi) + s e)) - phi
+    o = exp(-pi z / sqrt(1 - z^2))  (z < 1; o = 0 from z = 1 on)
     C, D: those of reset PID (3.13b-c)
 
 ``u_ff`` is the feedforward, and reset PID's own jump ``-(1 + alpha) phi``
@@ -39,6 +40,15 @@ the next reset then slides it back (measured on nano_stage_presliding_reference:
 unbounded feedforward hunts between the levels).  With an exact model a reset
 within the bound puts the stuck carriage on the target; with a model off by a
 fraction the jump misses by about that fraction, and the jump set fires again.
+
+The model is quasi-static, the jump is not: it steps the force, and the motor
+side rings on the contact (damping ratio ``z``, ``presliding_damping_ratio``, as
+``stage-identify presliding`` fits it to the jumps of resets), so the contact's
+force overshoots the new one by ``o`` times the change.  The third bound keeps
+that overshoot within the level ``L_-s`` the other way, so the jump does not
+break the contact loose (measured on nano_stage_presliding: the quasi-static
+jump slid the stage 59-84 times per 15 starts, this one never;
+docs/nano_experiments.md section 8).
 """
 from __future__ import annotations
 
@@ -94,11 +104,30 @@ def presliding_feedforward(zeta, phi, ki, elements, total_stiffness, level_pos, 
 
 
 @kernel_piece
-def feedforward_jump(q: HybridState, alpha, ki, elements, total_stiffness, level_pos,
-                     level_neg) -> HybridState:
-    """Jump map g: ``(zeta, phi, v) -> (zeta, phi - s min(|u_ff|, (1 + alpha) |phi|), v)``."""
+def step_overshoot(damping_ratio):
+    """The fraction by which a damped mass on a spring overshoots a step of its force: ``exp(-pi z / sqrt(1 - z^2))``,
+    0 from critical damping (``z >= 1``) on."""
+    if damping_ratio >= 1.0:
+        return 0.0
+    return math.exp(-math.pi * damping_ratio / math.sqrt(1.0 - damping_ratio * damping_ratio))
+
+
+@kernel_piece
+def feedforward_jump(q: HybridState, alpha, ki, elements, total_stiffness, level_pos, level_neg,
+                     damping_ratio) -> HybridState:
+    """Jump map g: ``(zeta, phi, v) -> (zeta, phi - s min(|u_ff|, (1 + alpha) |phi|, (|phi| + L_-s) / (1 + o)), v)``.
+
+    The third bound sizes the jump with the contact's dynamics: the jump steps the force, and the motor
+    side rings on the contact, so the contact's force runs past the new force by ``o`` (:func:`step_overshoot`
+    of the contact's damping ratio) times the change.  Kept within the level the other way (``L_-s``),
+    the ringing does not break the contact loose.
+    """
     feedforward = presliding_feedforward(q.zeta, q.phi, ki, elements, total_stiffness, level_pos, level_neg)
     change = min(abs(feedforward), (1.0 + alpha) * abs(q.phi))
+    overshoot = step_overshoot(damping_ratio)
+    if overshoot > 0.0:   # without ringing the model's force already lies within the other level
+        other_level = level_neg if q.phi > 0.0 else level_pos
+        change = min(change, (abs(q.phi) + other_level) / (1.0 + overshoot))
     return HybridState(q.zeta, q.phi - change if q.phi > 0.0 else q.phi + change, q.velocity)
 
 
@@ -111,4 +140,5 @@ class PreslidingResetController(ResetPidController):
     def _jump(self, q: HybridState) -> HybridState:
         config = self.config
         return _feedforward_jump(q, config.alpha, config.ki, config.presliding_elements, config.presliding_stiffness,
-                                 config.presliding_level_pos, config.presliding_level_neg)
+                                 config.presliding_level_pos, config.presliding_level_neg,
+                                 config.presliding_damping_ratio)

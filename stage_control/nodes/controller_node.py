@@ -288,7 +288,7 @@ class ControllerNode(StageNode):
                 extra = resolve_gains(preset.gains(strategy))
                 for name in ("pd_kp", "pd_kd", "switch_force_tolerance", "switch_hold_time", "kd_motor",
                              "basin_error", "basin_gain", "presliding_stiffness", "presliding_elements",
-                             "presliding_level_pos", "presliding_level_neg"):
+                             "presliding_level_pos", "presliding_level_neg", "presliding_damping_ratio"):
                     if name in extra:
                         defaults.setdefault(name, extra[name])
         base = ControllerConfig(strategy=preset.default_strategy)
