@@ -89,6 +89,8 @@ def test_the_written_preset_file_loads_with_the_fitted_contact(fitted):
     assert (gains["presliding_stiffness"], gains["presliding_elements"], gains["presliding_level_pos"],
             gains["presliding_level_neg"]) == (law.asperity_stiffness, law.presliding_elements, law.static_pos,
                                                law.static_neg)
+    # with the damping ratio fitted to the resets, which sizes its jump against the ringing
+    assert gains["presliding_damping_ratio"] == pytest.approx(summary["damping_ratio"], rel=1e-12)
 
 
 def test_the_shipped_presliding_preset_is_this_fit(fitted):
