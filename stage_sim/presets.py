@@ -534,8 +534,9 @@ def load_preset_file(path) -> Preset:
         sources["presliding_reset"] = (
             "the reset PID of Sec. 3.5.1 (alpha = 1 bounds the reset) with the presliding feedforward of "
             f"Sec. 5.2; its model is this preset's own contact ({fitted.presliding_elements} elements of "
-            f"{fitted.asperity_stiffness:.4g} N/m in all, levels {fitted.static_pos:.4g} / {fitted.static_neg:.4g} N) "
-            "without the scatter of its shares")
+            f"{fitted.asperity_stiffness:.4g} N/m in all, levels {fitted.static_pos:.4g} / {fitted.static_neg:.4g} N, "
+            f"damping ratio {gains['presliding_reset']['presliding_damping_ratio']:.3g}) without the scatter of its "
+            "shares")
     if fitted is not None and "friction_level" in common:
         common["friction_level"] = fitted.static_pos   # the switched strategy's level: the identified one
     sources.update({str(k): str(v) for k, v in dict(data.get("sources", {})).items()})

@@ -37,9 +37,9 @@ runs, the fraction of runs settled, the consecutive-reset episodes: two or
 more resets less than ``--burst-gap`` apart (the elastic overshoot after a large
 reset that Sec. 3.5.3 describes), and the resets that slid the stage: after
 which the carriage moved more than ``SLIDE_DISTANCE_M`` within the burst gap, a
-reset that broke the contact loose (alpha above the ratio of the friction
-levels overcompensates after a stick reached from the stronger side) rather
-than an elastic jump.  Same seed, same numbers.  ``--plot FILE``
+reset that broke the contact loose rather than an elastic jump (a large alpha
+overcompensates after a stick held by the stronger level, and the step of the
+force rings the contact past its level).  Same seed, same numbers.  ``--plot FILE``
 draws the error of every run per controller, the fastest one highlighted, like
 Fig. 3.9.  Bad arguments exit with status 2.
 """
@@ -67,7 +67,8 @@ CARRIAGE_SPREAD_M = 1.0e-6               # Sec. 3.5.4
 ORIENTATION_SPREAD_RAD = 2.0 * math.pi / 100.0
 DEFAULT_CONTROLLERS = "pid,0,0.25,0.5,0.75"   # Fig. 3.9
 #: a reset slid the stage if the carriage then moved farther than this (m): ten 10 nm bands, beyond
-#: the elastic jumps of the shipped contacts (up to 2 x 14 nm at 57 N on nano_stage_presliding)
+#: the elastic jumps of the shipped contacts and the ringing after them up to alpha = 0.75
+#: (docs/nano_experiments.md section 4)
 SLIDE_DISTANCE_M = 1.0e-7
 
 
