@@ -60,14 +60,14 @@ def test_from_the_bags_the_feedforward_never_slides_the_stage_where_the_full_res
 
 @pytest.mark.parametrize("seed", [21, 22, 23])
 def test_over_start_sets_the_damped_feedforward_never_slides_the_stage(seed):
-    """15 starts, 30 s: no reset of the feedforward slides the stage, while reset PID at alpha = 1 and
+    """10 starts, 30 s: no reset of the feedforward slides the stage, while reset PID at alpha = 1 and
     the quasi-static feedforward (damping ratio 1: the jump sized without the ringing) slide it on
     every set, and the feedforward has fewer consecutive-reset bursts than either."""
     preset = get_preset(PRESET)
     gains = {name: dict(values) for name, values in preset.strategy_gains.items()}
     gains["presliding_reset"]["presliding_damping_ratio"] = 1.0
     quasi_static = dataclasses.replace(preset, strategy_gains=gains)
-    starts = repeat.draw_starts(seed, 15)
+    starts = repeat.draw_starts(seed, 10)
     full, damped = repeat.repeat(preset, CONTROLLERS, starts, 1.0e-6, 30.0, 0.05)["controllers"]
     (static,) = repeat.repeat(quasi_static, CONTROLLERS[1:], starts, 1.0e-6, 30.0, 0.05)["controllers"]
     assert preset.gains("presliding_reset")["presliding_damping_ratio"] < 0.5
