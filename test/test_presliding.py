@@ -202,9 +202,9 @@ def test_fig_3_9_elastic_bursts_shrink_by_alpha_and_the_full_reset_slides_the_st
     """Where the robustness loss of large resets comes from on nano_stage_presliding (docs/nano_experiments.md
     section 7).  At alpha = 0.75 no reset slides the stage, and in a burst each reset leaves |phi| at most
     alpha times the last one's, so the elastic jumps shrink and the burst dies within a few resets.  The
-    full reset slides the stage in most of its bursts; its gross slides (half the step or more) all
-    follow a stick held by the stronger -x level, whose force it turns into one above the +x level
-    (57.15 / 65.35 N = 0.875 < 1)."""
+    full reset slides the stage at least once per two of its bursts (measured: more slides than bursts);
+    its gross slides (half the step or more) all follow a stick held by the stronger -x level, whose
+    force it turns into one above the +x level (57.15 / 65.35 N = 0.875 < 1)."""
     from stage_control.cli.repeat import SLIDE_DISTANCE_M, draw_starts, oriented
     from stage_control.closed_loop import RESET_EVENT, EVENT_VALUE_NAMES, LoopSetup, controller_rows, run_lanes
     from stage_control.metrics import consecutive_reset_episodes, resets_that_slid
