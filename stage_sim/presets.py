@@ -522,15 +522,15 @@ def load_preset_file(path) -> Preset:
                  "coupling_damping": plant.damping, "plant_mass": sum(plant.masses)}
         common.update({key: model[key] for key in _MODEL_GAIN_KEYS if key in common})
     sources = dict(base.sources)
-    fitted = next((law for law in plant.friction if law is not None and law.is_presliding), None)
+    fitted_index, fitted = next(((j, law) for j, law in enumerate(plant.friction)
+                            if law is not None and law.is_presliding), (None, None))
     if fitted is not None and "presliding_reset" in gains:
         # the presliding feedforward's model follows the file's (identified) contact
-        contact_mass = plant.masses[next(j for j, law in enumerate(plant.friction) if law is fitted)]
         gains["presliding_reset"].update(
             presliding_stiffness=fitted.asperity_stiffness, presliding_elements=fitted.presliding_elements,
             presliding_level_pos=fitted.static_pos, presliding_level_neg=fitted.static_neg,
             presliding_damping_ratio=fitted.asperity_damping / (2.0 * math.sqrt(fitted.asperity_stiffness
-                                                                               * contact_mass)))
+                                                                               * plant.masses[fitted_index])))
         sources["presliding_reset"] = (
             "the reset PID of Sec. 3.5.1 (alpha = 1 bounds the reset) with the presliding feedforward of "
             f"Sec. 5.2; its model is this preset's own contact ({fitted.presliding_elements} elements of "

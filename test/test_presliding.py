@@ -239,7 +239,7 @@ def test_fig_3_9_elastic_bursts_shrink_by_alpha_and_the_full_reset_slides_the_st
             else:
                 bursts_full += consecutive_reset_episodes(time[index], gap)
                 # a slide of half the step or more: the gross slip of an overcompensating reset
-                gross = [np.ptp(carriage[k:k + round(gap / preset.sample_time)]) > 5e-7 for k in index]
+                gross = [resets_that_slid(time, carriage, [time[k]], 5e-7, gap) for k in index]
                 slid_from += [values[j, before] for j in np.nonzero(gross)[0]]
     assert slid[0] == 0
     assert ratios and max(ratios) <= alphas[0] + 0.01 and longest <= 6, (max(ratios, default=None), longest)

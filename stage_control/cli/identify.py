@@ -551,6 +551,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stage-identify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
+    def preset_output(command):
+        """``--output`` and ``--name`` of a command that writes a preset file."""
+        command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
+        command.add_argument("--name", help="name of the written preset")
+
+    def ramp_arguments(command, rate: float, rate_help: str, distance: float, distance_help: str):
+        """The open-loop force ramp of ``--run``: its rate (N/s), highest force (N) and travel (m)."""
+        command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=rate,
+                             help=f"--run: {rate_help} (N/s)")
+        command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
+                             help="--run: highest ramp force (N); default: the stage's force limit "
+                                  "(the controller's output_limit of --config)")
+        command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
+                             default=distance, help=f"--run: {distance_help} (m)")
+
     def common(name, help_text):
         command = sub.add_parser(name, help=help_text)
         command.add_argument("bags", nargs="+", help="bag folders or folders of bags (with --run: "
@@ -594,25 +609,17 @@ def build_parser() -> argparse.ArgumentParser:
                              nargs=2, default=(1.0, 450.0), metavar=("LOW", "HIGH"))
         command.add_argument("--multisine", action="store_true", help="--run: a multisine, not noise")
         if name == "fit":
-            command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
-            command.add_argument("--name", help="name of the written preset")
+            preset_output(command)
     command = common("breakaway", "static friction from open-loop force ramps")
     command.add_argument("--resolution", type=finite_float(0.0, strict_low=True, unit="m"),
                          help="encoder count (m; default: the bag's preset's carriage encoder)")
     command.add_argument("--slip-velocity", type=finite_float(0.0, strict_low=True, unit="m/s"),
                          default=1e-6, help="speed that counts as sliding (m/s)")
-    command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
-                         help="--run: force ramp rate (N/s)")
-    command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
-                         help="--run: highest ramp force (N); default: the stage's force limit "
-                              "(the controller's output_limit of --config)")
-    command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
-                         default=2e-6, help="--run: the ramp ends after this travel (m)")
+    ramp_arguments(command, 20.0, "force ramp rate", 2e-6, "the ramp ends after this travel")
     command = common("presliding", "Maxwell-slip presliding contact from open-loop force ramps, "
                      "written as a preset file")
     command.set_defaults(config="nano_stage_presliding_reference")
-    command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
-    command.add_argument("--name", help="name of the written preset")
+    preset_output(command)
     command.add_argument("--base", metavar="PRESET_OR_FILE",
                          help="preset name or preset file (as stage-identify fit writes it) whose contact the "
                               "fit replaces and whose masses the damping ratio is of (default: the bag's "
@@ -630,12 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--scatter", type=finite_float(0.0, 0.99, unit=""),
                          help="presliding_scatter of the written contact instead of the one fitted to a "
                               "reset repeated at several places (without such resets: 0, fixed shares)")
-    command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=20.0,
-                         help="--run: force ramp rate (N/s)")
-    command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
-                         help="--run: highest ramp force (N); default: the stage's force limit")
-    command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
-                         default=2e-6, help="--run: the ramp ends after this travel (m)")
+    ramp_arguments(command, 20.0, "force ramp rate", 2e-6, "the ramp ends after this travel")
     command.add_argument("--reset-alphas", type=finite_float(-1.0, 2.0, strict_low=True, unit=""), nargs="+",
                          default=[0.5, 0.75, 1.0], metavar="ALPHA",
                          help="--run: after the ramps, one force_reset per alpha and direction (the "
@@ -651,8 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
     command = common("creep", "creep junction of a Maxwell-slip contact from forces held after a slide, "
                      "written as a preset file")
     command.set_defaults(config="nano_stage_presliding")
-    command.add_argument("--output", required=True, metavar="FILE", help="preset file (JSON) to write")
-    command.add_argument("--name", help="name of the written preset")
+    preset_output(command)
     command.add_argument("--base", metavar="PRESET_OR_FILE",
                          help="preset name or preset file (as stage-identify presliding writes it) whose "
                               "Maxwell-slip contact the junction joins, and whose levels the onset is a fraction "
@@ -661,13 +662,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="encoder count (m; default: the base's carriage encoder)")
     command.add_argument("--settle", type=finite_float(0.0, 10.0, unit="s"), default=0.02,
                          help="leading part of each hold left out (s): the ringing of the release")
-    command.add_argument("--ramp-rate", type=finite_float(0.0, strict_low=True, unit="N/s"), default=50.0,
-                         help="--run: force ramp rate up to the slide (N/s)")
-    command.add_argument("--ramp-force-max", type=finite_float(0.0, strict_low=True, unit="N"),
-                         help="--run: highest ramp force (N); default: the stage's force limit")
-    command.add_argument("--ramp-distance", type=finite_float(0.0, strict_low=True, unit="m"),
-                         default=2e-7, help="--run: the slide before each hold, and the travel that ends a "
-                                            "hold that creeps on (m)")
+    ramp_arguments(command, 50.0, "force ramp rate up to the slide", 2e-7,
+                   "the slide before each hold, and the travel that ends a hold that creeps on")
     command.add_argument("--hold-fractions", type=finite_float(0.0, 0.999, strict_low=True, unit=""), nargs="+",
                          default=[0.95, 0.96, 0.97, 0.975, 0.98, 0.985], metavar="FRACTION",
                          help="--run: the held forces, as fractions of the force each slide slid at; "
