@@ -76,9 +76,6 @@ def realtime():
         yield stage
     finally:
         probe.close()
-        for process in processes.values():
-            if process.poll() is None:
-                os.kill(process.pid, signal.SIGCONT)  # in case a test left it stopped
         stop_all(processes)
 
 
@@ -171,29 +168,27 @@ class TestRealtimeFaults:
         client.cancel()  # clears a fault left by an earlier test, if any
         goal_id = _running_move(stage)
         publisher = stage["fake_carriage"]
-        assert probe.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+        topic = publisher.topic_name
+        assert probe.spin_until(  # every subscriber of the topic matched, the controller's too
+            lambda: publisher.get_subscription_count() >= probe.node.count_subscribers(topic), 10.0)
 
+        # NaN readings arrive every 50 ms between the real encoder's, which keeps publishing: the
+        # controller is never without readings, so only the NaN can fault it (a stopped encoder
+        # made this a race against the silence limit, lost once on a loaded CI machine)
         from sensor_msgs.msg import JointState
-        encoder = stage["processes"]["carriage_encoder"]
-        encoder.send_signal(signal.SIGSTOP)  # the real encoder stops publishing...
+
+        def nan_reading():
+            reading = JointState(name=["carriage"], position=[math.nan])
+            reading.header.stamp = probe.node.get_clock().now().to_msg()
+            publisher.publish(reading)
+        timer = probe.node.create_timer(0.05, nan_reading)
+        nan_reading()
         try:
-            # ... and NaN readings arrive, every 50 ms, so the encoder is never stale meanwhile
-            def nan_reading():
-                reading = JointState(name=["carriage"], position=[math.nan])
-                reading.header.stamp = probe.node.get_clock().now().to_msg()
-                publisher.publish(reading)
-            timer = probe.node.create_timer(0.05, nan_reading)
-            nan_reading()
-            try:
-                result = client.wait_result(goal_id, 10.0)
-            finally:
-                probe.node.destroy_timer(timer)
+            result = client.wait_result(goal_id, 10.0)
         finally:
-            encoder.send_signal(signal.SIGKILL)
-            os.kill(encoder.pid, signal.SIGCONT)
-            encoder.wait(10)
+            probe.node.destroy_timer(timer)
         assert result is not None and result["code"] == interface.FAULT, result
-        assert "non-finite" in result["message"], result  # the NaN, not the silence, faulted it
+        assert "non-finite" in result["message"], result
         assert probe.spin_until(lambda: stage["commands"][-1][1] == 0.0, 5.0)
         forces = [force for _, force in stage["commands"]]
         assert forces and all(math.isfinite(force) for force in forces)
