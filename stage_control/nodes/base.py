@@ -19,6 +19,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -46,6 +47,10 @@ _PR_SET_PDEATHSIG = 1   # prctl option (linux/prctl.h)
 DROP_LOG_PERIOD_S = 5.0
 #: longest parameter name the parameter services accept
 MAX_PARAMETER_NAME = 255
+#: a stream subscription silent this long (wall s; ten lockstep re-sends) is created anew
+REVIVE_AFTER_S = 2.0
+#: period (wall s) of that check
+LINK_WATCH_PERIOD_S = 0.5
 DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 10.0
 
@@ -223,6 +228,7 @@ class StageNode(Node):
         self._last_drop_log: dict[str, float] = {}
         self.callback_lock = threading.RLock()
         self._loop_endpoints: list[LoopPublisher | LoopSubscription] = []
+        self._link_watch = None   # the timer of _watch_links, once a stream subscription exists
         self._parameter_service = GuardedParameterService(self)
 
     def create_publisher(self, *args, **kwargs) -> ThreadSafePublisher:
@@ -236,13 +242,32 @@ class StageNode(Node):
         self._loop_endpoints.append(publisher)
         return publisher
 
-    def loop_subscription(self, message_type, topic: str, callback, qos, **dds) -> LoopSubscription:
+    def loop_subscription(self, message_type, topic: str, callback, qos, stream: bool = False,
+                          **dds) -> LoopSubscription:
         """A per-sample subscription of CDR bytes, in process when this process publishes the
         topic (:mod:`~stage_control.nodes.in_process`); ``callback`` should be guarded; ``dds``:
-        ``admit`` and ``event_callbacks`` of the DDS path (:class:`LoopSubscription`)."""
-        subscription = LoopSubscription(self, message_type, topic, callback, qos, **dds)
+        ``admit`` and ``event_callbacks`` of the DDS path (:class:`LoopSubscription`).
+        ``stream``: the topic never pauses while its publisher runs, so a DDS subscription that
+        hears nothing for :data:`REVIVE_AFTER_S` is created anew (checked every
+        :data:`LINK_WATCH_PERIOD_S`, counted as ``revived_<topic>``)."""
+        subscription = LoopSubscription(self, message_type, topic, callback, qos,
+                                        revive_after=REVIVE_AFTER_S if stream else None, **dds)
         self._loop_endpoints.append(subscription)
+        if stream and self._link_watch is None:
+            self._link_watch = self.create_timer(
+                LINK_WATCH_PERIOD_S, self.guard(self._watch_links, "link_watch"),
+                clock=Clock(clock_type=ClockType.STEADY_TIME))  # runs while stage time stands still
         return subscription
+
+    def _watch_links(self) -> None:
+        """Revive the stream subscriptions that went silent (:meth:`LoopSubscription.watch`)."""
+        now = time.monotonic()
+        for endpoint in self._loop_endpoints:
+            if isinstance(endpoint, LoopSubscription) and endpoint.watch(
+                    now, lambda topic=endpoint.topic_name: self.count_publishers(topic)):
+                self.get_logger().warn(
+                    f"{endpoint.topic_name}: nothing heard for {endpoint.revive_after:g} s or more "
+                    f"while it has a publisher: subscribed anew ({endpoint.revivals} so far)")
 
     def count_drop(self, kind: str, reason: str) -> None:
         """Count one dropped message or refused request of ``kind`` and log why (throttled)."""
@@ -329,10 +354,18 @@ class StageNode(Node):
         self.answered[service] = self.answered.get(service, 0) + 1
 
     def drop_values(self) -> list[tuple[str, int]]:
-        """``(key, count)`` of every kind dropped and every service's requests answered so far,
-        for a diagnostic status."""
+        """``(key, count)`` of every kind dropped, every service's requests answered and every
+        stream subscription revived so far, for a diagnostic status."""
         return ([(f"dropped_{kind}", count) for kind, count in sorted(self.drops.items())]
-                + [(f"answered_{service}", count) for service, count in sorted(self.answered.items())])
+                + [(f"answered_{service}", count) for service, count in sorted(self.answered.items())]
+                + [(f"revived_{self._relative(endpoint.topic_name)}", endpoint.revivals)
+                   for endpoint in self._loop_endpoints
+                   if isinstance(endpoint, LoopSubscription) and endpoint.revivals])
+
+    def _relative(self, topic: str) -> str:
+        """``topic`` without this node's namespace (``/stage/true_state`` -> ``true_state``)."""
+        prefix = self.get_namespace().rstrip("/") + "/"
+        return topic.removeprefix(prefix)
 
 
 def parameter_message_problem(message) -> str:

@@ -248,9 +248,9 @@ class ControllerNode(StageNode):
         self.goal_publisher = self.create_publisher(String, interface.GOAL, interface.latched_qos())
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.loop_subscription(JointState, interface.CARRIAGE_ENCODER, self.guard(
-            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos)
+            lambda raw: self._on_reading("carriage", raw), "carriage_reading"), qos, stream=True)
         self.loop_subscription(JointState, interface.MOTOR_ENCODER, self.guard(
-            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos)
+            lambda raw: self._on_reading("motor", raw), "motor_reading"), qos, stream=True)
         # as deep a request queue as the parameter services (1000, rclpy's qos_profile_parameters)
         self.create_service(Trigger, interface.CANCEL, self.guard(
             self._on_cancel, "cancel", answer=_refuse_trigger), qos_profile=qos_profile_parameters)

@@ -64,7 +64,7 @@ class EncoderNode(StageNode):
         # in process first when composed (nodes/in_process.py)
         self.publisher = self.loop_publisher(JointState, TOPICS[joint], qos)
         self.loop_subscription(JointState, interface.TRUE_STATE,
-                               self.guard(self._on_state, "true_state"), qos)
+                               self.guard(self._on_state, "true_state"), qos, stream=True)
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, interface.DIAGNOSTICS, 10)
         self.create_timer(1.0, self.guard(self._publish_diagnostics, "diagnostics"),

@@ -32,11 +32,27 @@ a queue that the node owning that thread flushes from a timer every
 
 The lockstep plant takes its commands through DDS: it answers a command with its
 next state, so a same-thread delivery would recurse instead of loop.
+
+**A silent stream is subscribed anew** (``revive_after``): a DDS subscription of a
+stream that never pauses while its publisher runs (the plant's state, the
+readings; lockstep re-sends them every 0.2 s while it waits) that has heard
+nothing for ``revive_after`` s while the topic has a publisher is replaced by a
+new one, a new reader that the publishers match afresh (the old one is destroyed
+once the new one has matched, so that nothing is lost meanwhile).
+Under random freezes of the plant, one subscription now and then stopped
+hearing one publisher for good while that publisher's other subscribers went on
+receiving, so the lockstep re-sends could not get through either
+(test/test_link_revival.py).  The wait doubles after each revival that heard
+nothing (a paused plant), up to :data:`REVIVE_MAX_S`.
 """
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
+
+#: longest wait (wall s) between two revivals of a subscription that hears nothing
+REVIVE_MAX_S = 32.0
 
 #: a node whose own thread publishes (the hardware bridge's receive thread) flushes the queue
 #: of those messages this often (wall s), on the executor
@@ -92,28 +108,69 @@ class LoopSubscription:
     through DDS (see the module docstring); ``callback(data)``."""
 
     def __init__(self, node, message_type, topic: str, callback, qos, admit=None,
-                 event_callbacks=None) -> None:
+                 event_callbacks=None, revive_after: float | None = None) -> None:
         """``admit()`` (if given) decides whether a message that came through DDS is taken (a
         stranger may publish there, stage_control.nodes.stage_graph); ``event_callbacks`` go to
-        the DDS subscription."""
+        the DDS subscription; ``revive_after`` (wall s, None: never) see :meth:`watch`."""
         self._node, self._message_type, self._qos = node, message_type, qos
         self.callback = callback
         self._admit, self._event_callbacks = admit, event_callbacks
         self.topic_name = node.resolve_topic_name(topic)
         self.subscription = None
+        self.revive_after = revive_after
+        self.revivals = 0   # DDS subscriptions created anew by watch()
+        self._heard = self._revived = time.monotonic()  # wall s of the last message, revival
+        self._wait = revive_after
+        self._retired = None  # the subscription a revival replaced, until the new one matched
         _REGISTRY.add_subscription(self)
 
     def take_from_dds(self, wanted: bool) -> None:
         """Create (or destroy) the DDS subscription; called by the registry."""
         if wanted and self.subscription is None:
-            callback = self.callback if self._admit is None else (
-                lambda data: self._admit() and self.callback(data))
-            self.subscription = self._node.create_subscription(
-                self._message_type, self.topic_name, callback, self._qos, raw=True,
-                event_callbacks=self._event_callbacks)
+            self.subscription = self._create()
         elif not wanted and self.subscription is not None:
             self._node.destroy_subscription(self.subscription)
             self.subscription = None
+
+    def _create(self):
+        """A DDS subscription of raw bytes to the topic, which notes when it hears (if revived)."""
+        callback = self.callback if self._admit is None else (
+            lambda data: self._admit() and self.callback(data))
+        if self.revive_after is not None:
+            take = callback
+
+            def callback(data):
+                self._heard = time.monotonic()
+                take(data)
+        return self._node.create_subscription(
+            self._message_type, self.topic_name, callback, self._qos, raw=True,
+            event_callbacks=self._event_callbacks)
+
+    def watch(self, now: float, publishers) -> bool:
+        """Create the DDS subscription anew if it has heard nothing for the current wait while
+        ``publishers()`` (a count) is not 0; True if it did (module docstring).  The wait is
+        ``revive_after``, doubled after each revival up to :data:`REVIVE_MAX_S`, and
+        ``revive_after`` again once a message has come.  The old subscription goes on taking
+        messages until the new one has matched a publisher (or none is left), so that a
+        subscription that was only waiting loses nothing to its revival."""
+        if self.subscription is None or self.revive_after is None:
+            return False
+        if self._retired is not None and (self.subscription.get_publisher_count() or not publishers()):
+            self._node.destroy_subscription(self._retired)
+            self._retired = None
+        if self._heard > self._revived:
+            self._wait = self.revive_after
+        if now - max(self._heard, self._revived) <= self._wait or not publishers():
+            return False
+        if self._retired is not None:   # the last new one never matched: it goes, not the older
+            self._node.destroy_subscription(self.subscription)
+        else:
+            self._retired = self.subscription
+        self.subscription = self._create()
+        self._revived = now
+        self._wait = min(2.0 * self._wait, REVIVE_MAX_S)
+        self.revivals += 1
+        return True
 
     def deliver(self, data: bytes) -> None:
         """A message published in this process."""

@@ -1,0 +1,151 @@
+"""A stream subscription that hears nothing while its topic has a publisher is subscribed anew.
+
+Under random freezes of the lockstep plant, one DDS subscription now and then
+stopped hearing one publisher for good (the carriage encoder's ``true_state``,
+the controller's carriage reading) while that publisher's other subscribers went
+on receiving, and the loop stalled.  The middleware's fault itself cannot be
+produced on purpose here, so these tests drive what the nodes do about it: a
+stream subscription silent for ``REVIVE_AFTER_S`` while published is replaced by
+a new reader, with a doubling wait, counted on ``/diagnostics``, and the new
+reader hears the publisher.  ``stage_control/nodes/in_process.py`` has the rule.
+"""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from ros_helpers import LatestStatuses, RosProbe, bin_path, fresh_domain, start, stop
+from stage_control import interface
+from stage_control.nodes.base import REVIVE_AFTER_S
+from stage_control.nodes.in_process import REVIVE_MAX_S
+
+NS = "/stage"
+
+
+@pytest.fixture()
+def probe():
+    probe = RosProbe(fresh_domain(), "revival_probe")
+    yield probe
+    probe.close()
+
+
+def _state(seconds: int):
+    from sensor_msgs.msg import JointState
+    message = JointState(name=list(interface.JOINTS), position=[0.0, 1.0e-6])
+    message.header.stamp.sec = seconds
+    return message
+
+
+def test_a_silent_stream_is_subscribed_anew_and_the_new_reader_hears(probe):
+    """In real time, on the node's own watch timer."""
+    from sensor_msgs.msg import JointState
+    from stage_control.nodes.base import StageNode
+    node = StageNode("revived_node", namespace="/revival_test", context=probe.context)
+    probe.executor.add_node(node)
+    heard: list[float] = []
+    topic = "/revival_test/true_state"
+    stream = node.loop_subscription(JointState, topic, lambda raw: heard.append(time.monotonic()),
+                                    interface.stream_qos(), stream=True)
+    publisher = probe.node.create_publisher(JointState, topic, interface.stream_qos())
+    matched = lambda: stream.subscription.get_publisher_count() == 1  # noqa: E731
+    readers = lambda: [s for s in node.subscriptions if s.topic_name == topic]  # noqa: E731
+    try:
+        assert probe.spin_until(matched, 10.0)
+        publisher.publish(_state(1))
+        assert probe.spin_until(lambda: len(heard) == 1, 10.0)
+        first = stream.subscription
+
+        # silent while published: a new reader after REVIVE_AFTER_S; the old one stays until
+        # the new one has matched the publisher, then goes
+        assert probe.spin_until(lambda: stream.revivals == 1, REVIVE_AFTER_S + 5.0)
+        assert time.monotonic() - heard[0] >= REVIVE_AFTER_S
+        assert stream.subscription is not first
+        assert probe.spin_until(lambda: first not in node.subscriptions, 5.0)
+        assert readers() == [stream.subscription]
+        publisher.publish(_state(2))
+        assert probe.spin_until(lambda: len(heard) == 2, 10.0), "the new subscription hears nothing"
+
+        # the message set the wait back to REVIVE_AFTER_S; a revival that hears nothing doubles it
+        assert probe.spin_until(lambda: stream.revivals == 2, REVIVE_AFTER_S + 5.0)
+        second = time.monotonic()
+        assert second - heard[1] < 2 * REVIVE_AFTER_S
+        assert probe.spin_until(lambda: stream.revivals == 3, 2 * REVIVE_AFTER_S + 5.0)
+        assert time.monotonic() - second >= 2 * REVIVE_AFTER_S - 0.6  # the watch runs every 0.5 s
+        assert dict(node.drop_values())["revived_true_state"] == 3
+        assert len(readers()) <= 2   # the reader and, until it matched, the one it replaced
+    finally:
+        probe.executor.remove_node(node)
+        stream.close()
+        node.destroy_node()
+
+
+def test_the_wait_doubles_up_to_its_cap_and_needs_a_publisher(probe):
+    """The rule of LoopSubscription.watch, on times given to it (no message ever comes)."""
+    from sensor_msgs.msg import JointState
+    from stage_control.nodes.base import StageNode
+    node = StageNode("watched_node", context=probe.context)
+    topic = "/revival_test/silent"
+    try:
+        stream = node.loop_subscription(JointState, topic, lambda raw: None,
+                                        interface.stream_qos(), stream=True)
+        base = time.monotonic()   # no message: the wait runs from the creation on
+        published, unpublished = (lambda: 1), (lambda: 0)
+        assert not stream.watch(base + 0.99 * REVIVE_AFTER_S, published)
+        assert not stream.watch(base + 5.0 * REVIVE_AFTER_S, unpublished)
+        assert stream.revivals == 0
+        waits, wait = [], REVIVE_AFTER_S
+        for _ in range(8):
+            assert not stream.watch(base + 0.99 * wait, published)
+            assert stream.watch(base + 1.01 * wait, published)
+            waits.append(wait)
+            base += 1.01 * wait
+            wait = min(2.0 * wait, REVIVE_MAX_S)
+        assert waits == [REVIVE_AFTER_S * 2 ** i for i in range(5)] + [REVIVE_MAX_S] * 3
+        assert stream.revivals == 8
+        # none of the new readers matched a publisher: each replaced the last new one, so the
+        # node holds the first reader and one new one, not nine
+        assert len([s for s in node.subscriptions if s.topic_name == topic]) == 2
+        stream.close()
+    finally:
+        node.destroy_node()
+
+
+def test_the_encoder_process_subscribes_anew_when_the_plant_falls_silent_and_measures_again():
+    """Through a real encoder process: the state stream stops for 3 s while its publisher
+    stays (what a dead link looks like from the encoder's side); the encoder reports the
+    revival on /diagnostics and measures the next state."""
+    from sensor_msgs.msg import JointState
+    domain = fresh_domain()
+    encoder = start([bin_path("carriage_encoder_node"), "--ros-args", "-r", f"__ns:={NS}",
+                     "-p", "noise_std:=0.0"], domain)
+    probe = RosProbe(domain, "revival_probe")
+    try:
+        diagnostics = LatestStatuses(probe)
+        readings: list[int] = []
+        probe.node.create_subscription(JointState, f"{NS}/{interface.CARRIAGE_ENCODER}",
+                                       lambda m: readings.append(m.header.stamp.sec),
+                                       interface.stream_qos())
+        plant = probe.node.create_publisher(JointState, f"{NS}/{interface.TRUE_STATE}",
+                                            interface.stream_qos())
+        status = lambda: diagnostics.latest.get(f"{NS}/carriage_encoder", (0, "", {}))[2]  # noqa: E731
+        assert probe.spin_until(lambda: plant.get_subscription_count() == 1 and status(), 30.0), \
+            "encoder not up"
+        for second in range(1, 6):   # a stream, as the plant's
+            plant.publish(_state(second))
+            probe.spin_until(lambda: False, 0.1)
+        assert probe.spin_until(lambda: 5 in readings, 10.0)
+        assert "revived_true_state" not in status()
+
+        silent_from = time.monotonic()
+        assert probe.spin_until(lambda: "revived_true_state" in status(), 3 * REVIVE_AFTER_S + 5.0), \
+            status()
+        assert time.monotonic() - silent_from >= REVIVE_AFTER_S
+        assert int(status()["revived_true_state"]) >= 1
+        assert probe.spin_until(lambda: plant.get_subscription_count() == 1, 10.0)
+        plant.publish(_state(6))
+        assert probe.spin_until(lambda: 6 in readings, 10.0), "no reading after the revival"
+        assert encoder.poll() is None
+    finally:
+        probe.close()
+        stop(encoder)
