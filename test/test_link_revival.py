@@ -81,7 +81,7 @@ def test_a_silent_stream_is_subscribed_anew_and_the_new_reader_hears(probe):
 
 
 def test_the_wait_doubles_up_to_its_cap_and_needs_a_publisher(probe):
-    """The rule of LoopSubscription.watch, on times given to it (no message ever comes)."""
+    """The rule of LoopSubscription.watch, on times given to it (one message, then none)."""
     from sensor_msgs.msg import JointState
     from stage_control.nodes.base import StageNode
     node = StageNode("watched_node", context=probe.context)
@@ -89,8 +89,11 @@ def test_the_wait_doubles_up_to_its_cap_and_needs_a_publisher(probe):
     try:
         stream = node.loop_subscription(JointState, topic, lambda raw: None,
                                         interface.stream_qos(), stream=True)
-        base = time.monotonic()   # no message: the wait runs from the creation on
         published, unpublished = (lambda: 1), (lambda: 0)
+        # before its first message a stream is starting, not silent (a plant still compiling)
+        assert not stream.watch(time.monotonic() + 100.0, published)
+        stream.subscription.callback(b"")   # a first message, as DDS hands it over
+        base = time.monotonic()
         assert not stream.watch(base + 0.99 * REVIVE_AFTER_S, published)
         assert not stream.watch(base + 5.0 * REVIVE_AFTER_S, unpublished)
         assert stream.revivals == 0

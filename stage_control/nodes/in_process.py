@@ -36,7 +36,8 @@ next state, so a same-thread delivery would recurse instead of loop.
 **A silent stream is subscribed anew** (``revive_after``): a DDS subscription of a
 stream that never pauses while its publisher runs (the plant's state, the
 readings; lockstep re-sends them every 0.2 s while it waits) that has heard
-nothing for ``revive_after`` s while the topic has a publisher is replaced by a
+nothing for ``revive_after`` s after its first message while the topic has a
+publisher is replaced by a
 new one, a new reader that the publishers match afresh (the old one is destroyed
 once the new one has matched, so that nothing is lost meanwhile).
 Under random freezes of the plant, one subscription now and then stopped
@@ -119,7 +120,8 @@ class LoopSubscription:
         self.subscription = None
         self.revive_after = revive_after
         self.revivals = 0   # DDS subscriptions created anew by watch()
-        self._heard = self._revived = time.monotonic()  # wall s of the last message, revival
+        self._heard = None   # wall s of the last message (None: none yet)
+        self._revived = 0.0  # wall s of the last revival
         self._wait = revive_after
         self._retired = None  # the subscription a revival replaced, until the new one matched
         _REGISTRY.add_subscription(self)
@@ -147,14 +149,15 @@ class LoopSubscription:
             event_callbacks=self._event_callbacks)
 
     def watch(self, now: float, publishers) -> bool:
-        """Create the DDS subscription anew if it has heard nothing for the current wait while
-        ``publishers()`` (a count) is not 0; True if it did (module docstring).  The wait is
+        """Create the DDS subscription anew if, since its first message, it has heard nothing
+        for the current wait while ``publishers()`` (a count) is not 0; True if it did (module
+        docstring).  The wait is
         ``revive_after``, doubled after each revival up to :data:`REVIVE_MAX_S`, and
         ``revive_after`` again once a message has come.  The old subscription goes on taking
         messages until the new one has matched a publisher (or none is left), so that a
         subscription that was only waiting loses nothing to its revival."""
-        if self.subscription is None or self.revive_after is None:
-            return False
+        if self.subscription is None or self.revive_after is None or self._heard is None:
+            return False   # a stream that has not started (a publisher still starting up)
         if self._retired is not None and (self.subscription.get_publisher_count() or not publishers()):
             self._node.destroy_subscription(self._retired)
             self._retired = None
