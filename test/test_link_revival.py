@@ -57,19 +57,28 @@ def test_a_silent_stream_is_subscribed_anew_and_the_new_reader_hears(probe):
         first = stream.subscription
 
         # silent while published: a new reader after REVIVE_AFTER_S; the old one stays until
-        # the new one has matched the publisher, then goes
+        # the new one has heard a message, then goes
         assert probe.spin_until(lambda: stream.revivals == 1, REVIVE_AFTER_S + 5.0)
         assert time.monotonic() - heard[0] >= REVIVE_AFTER_S
         assert stream.subscription is not first
+        assert probe.spin_until(matched, 10.0)
+        probe.spin_until(lambda: False, 1.0)
+        assert first in node.subscriptions   # nothing heard by the new one yet
+        publisher.publish(_state(2))
+        assert probe.spin_until(lambda: len(heard) >= 2, 10.0)
         assert probe.spin_until(lambda: first not in node.subscriptions, 5.0)
         assert readers() == [stream.subscription]
-        publisher.publish(_state(2))
-        assert probe.spin_until(lambda: len(heard) == 2, 10.0), "the new subscription hears nothing"
+        assert len(heard) in (2, 3)   # message 2 reached both readers: taken once or twice
+        count = len(heard)
+        publisher.publish(_state(3))
+        assert probe.spin_until(lambda: len(heard) == count + 1, 10.0), "the new one hears nothing"
+        probe.spin_until(lambda: False, 0.3)
+        assert len(heard) == count + 1   # taken once: the old reader is gone
 
         # the message set the wait back to REVIVE_AFTER_S; a revival that hears nothing doubles it
         assert probe.spin_until(lambda: stream.revivals == 2, REVIVE_AFTER_S + 5.0)
         second = time.monotonic()
-        assert second - heard[1] < 2 * REVIVE_AFTER_S
+        assert second - heard[-1] < 2 * REVIVE_AFTER_S
         assert probe.spin_until(lambda: stream.revivals == 3, 2 * REVIVE_AFTER_S + 5.0)
         assert time.monotonic() - second >= 2 * REVIVE_AFTER_S - 0.6  # the watch runs every 0.5 s
         assert dict(node.drop_values())["revived_true_state"] == 3
@@ -106,7 +115,7 @@ def test_the_wait_doubles_up_to_its_cap_and_needs_a_publisher(probe):
             wait = min(2.0 * wait, REVIVE_MAX_S)
         assert waits == [REVIVE_AFTER_S * 2 ** i for i in range(5)] + [REVIVE_MAX_S] * 3
         assert stream.revivals == 8
-        # none of the new readers matched a publisher: each replaced the last new one, so the
+        # none of the new readers heard a message: each replaced the last new one, so the
         # node holds the first reader and one new one, not nine
         assert len([s for s in node.subscriptions if s.topic_name == topic]) == 2
         stream.close()
@@ -145,9 +154,13 @@ def test_the_encoder_process_subscribes_anew_when_the_plant_falls_silent_and_mea
             status()
         assert time.monotonic() - silent_from >= REVIVE_AFTER_S
         assert int(status()["revived_true_state"]) >= 1
-        assert probe.spin_until(lambda: plant.get_subscription_count() == 1, 10.0)
+        # the replaced reader and the new one, until the new one has heard
+        assert probe.spin_until(lambda: plant.get_subscription_count() == 2, 10.0)
         plant.publish(_state(6))
         assert probe.spin_until(lambda: 6 in readings, 10.0), "no reading after the revival"
+        assert probe.spin_until(lambda: plant.get_subscription_count() == 1, 10.0)
+        plant.publish(_state(7))
+        assert probe.spin_until(lambda: 7 in readings, 10.0), "no reading from the new reader"
         assert encoder.poll() is None
     finally:
         probe.close()

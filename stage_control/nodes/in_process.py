@@ -38,8 +38,8 @@ stream that never pauses while its publisher runs (the plant's state, the
 readings; lockstep re-sends them every 0.2 s while it waits) that has heard
 nothing for ``revive_after`` s after its first message while the topic has a
 publisher is replaced by a
-new one, a new reader that the publishers match afresh (the old one is destroyed
-once the new one has matched, so that nothing is lost meanwhile).
+new one, a new reader that the publishers match afresh (the old one serves until
+the new one has heard a message, so that nothing is lost meanwhile).
 Under random freezes of the plant, one subscription now and then stopped
 hearing one publisher for good while that publisher's other subscribers went on
 receiving, so the lockstep re-sends could not get through either
@@ -123,7 +123,9 @@ class LoopSubscription:
         self._heard = None   # wall s of the last message (None: none yet)
         self._revived = 0.0  # wall s of the last revival
         self._wait = revive_after
-        self._retired = None  # the subscription a revival replaced, until the new one matched
+        self._generation = 0        # of the newest DDS subscription
+        self._newest_heard = False  # whether the newest one has had a message
+        self._retired = None  # the subscription a revival replaced, until the new one hears
         _REGISTRY.add_subscription(self)
 
     def take_from_dds(self, wanted: bool) -> None:
@@ -135,15 +137,20 @@ class LoopSubscription:
             self.subscription = None
 
     def _create(self):
-        """A DDS subscription of raw bytes to the topic, which notes when it hears (if revived)."""
+        """A DDS subscription of raw bytes to the topic (a new generation, if watched)."""
         callback = self.callback if self._admit is None else (
             lambda data: self._admit() and self.callback(data))
         if self.revive_after is not None:
-            take = callback
+            self._generation += 1
+            self._newest_heard = False
+            take, generation = callback, self._generation
 
             def callback(data):
-                self._heard = time.monotonic()
-                take(data)
+                newest = generation == self._generation
+                if newest or not self._newest_heard:  # a replaced one serves until the new one hears
+                    self._heard = time.monotonic()
+                    self._newest_heard = self._newest_heard or newest
+                    take(data)
         return self._node.create_subscription(
             self._message_type, self.topic_name, callback, self._qos, raw=True,
             event_callbacks=self._event_callbacks)
@@ -151,21 +158,22 @@ class LoopSubscription:
     def watch(self, now: float, publishers) -> bool:
         """Create the DDS subscription anew if, since its first message, it has heard nothing
         for the current wait while ``publishers()`` (a count) is not 0; True if it did (module
-        docstring).  The wait is
-        ``revive_after``, doubled after each revival up to :data:`REVIVE_MAX_S`, and
-        ``revive_after`` again once a message has come.  The old subscription goes on taking
-        messages until the new one has matched a publisher (or none is left), so that a
-        subscription that was only waiting loses nothing to its revival."""
+        docstring).  The wait is ``revive_after``, doubled after each revival up to
+        :data:`REVIVE_MAX_S`, and ``revive_after`` again once a message has come.  The replaced
+        subscription goes on taking messages until the new one has heard one (then it is
+        destroyed here, or once the topic has no publisher): a subscription that was only
+        waiting loses nothing to its revival, and takes no message twice but the one that
+        reached both at the change."""
         if self.subscription is None or self.revive_after is None or self._heard is None:
             return False   # a stream that has not started (a publisher still starting up)
-        if self._retired is not None and (self.subscription.get_publisher_count() or not publishers()):
+        if self._retired is not None and (self._newest_heard or not publishers()):
             self._node.destroy_subscription(self._retired)
             self._retired = None
         if self._heard > self._revived:
             self._wait = self.revive_after
         if now - max(self._heard, self._revived) <= self._wait or not publishers():
             return False
-        if self._retired is not None:   # the last new one never matched: it goes, not the older
+        if self._retired is not None:   # the last new one never heard: it goes, not the older
             self._node.destroy_subscription(self.subscription)
         else:
             self._retired = self.subscription
