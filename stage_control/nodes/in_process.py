@@ -37,10 +37,9 @@ next state, so a same-thread delivery would recurse instead of loop.
 stream that never pauses while its publisher runs (the plant's state, the
 readings; lockstep re-sends them every 0.2 s while it waits) that has heard
 nothing for ``revive_after`` s after its first message while the topic has a
-publisher is replaced by a
-new one, a new reader that the publishers match afresh (the old one serves until
-the new one has heard a message, so that nothing is lost meanwhile).
-Under random freezes of the plant, one subscription now and then stopped
+publisher is replaced by a new one, a new reader that the publishers match
+afresh (the old one serves until the new one has heard a message, so that
+nothing is lost meanwhile).  Under random freezes of the plant, one subscription now and then stopped
 hearing one publisher for good while that publisher's other subscribers went on
 receiving, so the lockstep re-sends could not get through either
 (test/test_link_revival.py).  The wait doubles after each revival that heard
