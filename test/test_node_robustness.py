@@ -434,6 +434,9 @@ def test_recorder_survives_random_strings_without_opening_bags(recorder, drawn):
 
 def test_a_latched_poison_goal_does_not_stop_a_later_recorder(recorder, tmp_path):
     """The probe's latched goal publisher holds poison goals; a recorder started now records."""
+    # the last ones latched (whatever earlier tests of the file published), within the depth
+    # that a new recorder's latched subscription takes (10)
+    _publish_counted(recorder, {interface.GOAL: POISON_GOALS})
     later = _recorder(recorder["domain"], tmp_path, "recorder2")
     d = recorder["diagnostics"]
     try:
