@@ -116,7 +116,8 @@ class TestRealtimeFaults:
     def test_stale_carriage_encoder_faults_to_zero_force_and_cancel_clears(self, realtime):
         stage, client, probe = realtime, realtime["client"], realtime["probe"]
         goal_id = _running_move(stage)
-        assert any(abs(f) > 0.0 for _, f in stage["commands"])  # the loop is really controlling
+        # the loop is really controlling (the command topic can lag behind the feedback at load)
+        assert probe.spin_until(lambda: any(abs(f) > 0.0 for _, f in stage["commands"]), 10.0)
 
         encoder = stage["processes"]["carriage_encoder"]
         encoder.send_signal(signal.SIGKILL)
