@@ -82,7 +82,7 @@ def test_a_silent_stream_is_subscribed_anew_and_the_new_reader_hears(probe):
         assert probe.spin_until(lambda: stream.revivals == 3, 2 * REVIVE_AFTER_S + 5.0)
         assert time.monotonic() - second >= 2 * REVIVE_AFTER_S - 0.6  # the watch runs every 0.5 s
         assert dict(node.drop_values())["revived_true_state"] == 3
-        assert len(readers()) <= 2   # the reader and, until it matched, the one it replaced
+        assert len(readers()) <= 2   # the newest reader and, until it hears, the one it replaced
     finally:
         probe.executor.remove_node(node)
         stream.close()
