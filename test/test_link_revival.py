@@ -17,8 +17,7 @@ import pytest
 
 from ros_helpers import LatestStatuses, RosProbe, bin_path, fresh_domain, start, stop
 from stage_control import interface
-from stage_control.nodes.base import REVIVE_AFTER_S
-from stage_control.nodes.in_process import REVIVE_MAX_S
+from stage_control.nodes.in_process import REVIVE_AFTER_S, REVIVE_MAX_S
 
 NS = "/stage"
 

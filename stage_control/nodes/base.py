@@ -32,7 +32,8 @@ from std_msgs.msg import String
 
 from stage_control import __version__, interface
 from stage_control.nodes import in_process
-from stage_control.nodes.in_process import LoopPublisher, LoopSubscription, ThreadSafePublisher
+from stage_control.nodes.in_process import (
+    REVIVE_AFTER_S, LoopPublisher, LoopSubscription, ThreadSafePublisher)
 from stage_control.nodes.node_health import set_discovery_range
 from stage_control.nodes.realtime_scheduling import (
     MAX_CPU_LATENCY_US, MAX_PRIORITY, hold_cpu_wakeup_latency, policy_description, use_fifo)
@@ -47,9 +48,7 @@ _PR_SET_PDEATHSIG = 1   # prctl option (linux/prctl.h)
 DROP_LOG_PERIOD_S = 5.0
 #: longest parameter name the parameter services accept
 MAX_PARAMETER_NAME = 255
-#: a stream subscription silent this long (wall s; ten lockstep re-sends) is created anew
-REVIVE_AFTER_S = 2.0
-#: period (wall s) of that check
+#: period (wall s) of the check of the stream subscriptions (in_process.REVIVE_AFTER_S)
 LINK_WATCH_PERIOD_S = 0.5
 DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 10.0

@@ -39,11 +39,11 @@ readings; lockstep re-sends them every 0.2 s while it waits) that has heard
 nothing for ``revive_after`` s after its first message while the topic has a
 publisher is replaced by a new one, a new reader that the publishers match
 afresh (the old one serves until the new one has heard a message, so that
-nothing is lost meanwhile).  Under random freezes of the plant, one subscription now and then stopped
-hearing one publisher for good while that publisher's other subscribers went on
-receiving, so the lockstep re-sends could not get through either
-(test/test_link_revival.py).  The wait doubles after each revival that heard
-nothing (a paused plant), up to :data:`REVIVE_MAX_S`.
+nothing is lost meanwhile).  Under random freezes of the plant, one subscription
+now and then stopped hearing one publisher for good while that publisher's other
+subscribers went on receiving, so the lockstep re-sends could not get through
+either (test/test_link_revival.py).  The wait doubles after each revival that
+heard nothing (a paused plant), up to :data:`REVIVE_MAX_S`.
 """
 from __future__ import annotations
 
@@ -51,6 +51,8 @@ import threading
 import time
 from collections import deque
 
+#: a stream subscription silent this long (wall s; ten lockstep re-sends) is created anew
+REVIVE_AFTER_S = 2.0
 #: longest wait (wall s) between two revivals of a subscription that hears nothing
 REVIVE_MAX_S = 32.0
 
