@@ -11,7 +11,7 @@ import subprocess
 
 import pytest
 
-from ros_helpers import RosProbe, bin_path, fresh_domain, ros_env, start_nodes, stop, stop_all
+from ros_helpers import LatestStatuses, RosProbe, bin_path, fresh_domain, ros_env, start_nodes, stop, stop_all
 from stage_control import interface
 
 NS = "/stage"
@@ -31,10 +31,11 @@ def stage():
     probe.node.create_subscription(String, f"{NS}/{interface.GOAL}",
                                    lambda m: goals.append(json.loads(m.data)), interface.latched_qos())
     client = StageClient(probe.node, executor=probe.executor)
+    statuses = LatestStatuses(probe)
     try:
         assert client.wait_for_server(30.0), "controller not up"
         yield {"client": client, "probe": probe, "forger": forger, "goals": goals,
-               "domain": domain, "processes": processes}
+               "domain": domain, "processes": processes, "statuses": statuses}
     finally:
         forger.destroy_node()
         probe.close()
@@ -215,7 +216,9 @@ def test_stage_move_waits_for_a_goal_that_a_paused_plant_starts_late(stage):
         if move is not None and move.poll() is None:
             move.kill()
             move.communicate()
-    assert move.returncode == 0, (out, err)
+    if move.returncode != 0:   # what each node says of itself (a stall names what it waits for)
+        client.spin_until(lambda: False, 2.5)
+    assert move.returncode == 0, (out, err, stage["statuses"].latest)
     assert out.startswith("accepted goal") and "SUCCEEDED" in out, (out, err)
 
 

@@ -7,15 +7,20 @@ on receiving, and the loop stalled.  The middleware's fault itself cannot be
 produced on purpose here, so these tests drive what the nodes do about it: a
 stream subscription silent for ``REVIVE_AFTER_S`` while published is replaced by
 a new reader, with a doubling wait, counted on ``/diagnostics``, and the new
-reader hears the publisher.  ``stage_control/nodes/in_process.py`` has the rule.
+reader hears the publisher; the lockstep plant's command subscription is
+revived only while a move waits for its command, and the one with the
+matched-event callbacks is kept.  ``stage_control/nodes/in_process.py`` has the
+rule.
 """
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 import pytest
 
-from ros_helpers import LatestStatuses, RosProbe, bin_path, fresh_domain, start, stop
+from ros_helpers import LatestStatuses, RosProbe, bin_path, fresh_domain, start, start_nodes, stop, stop_all
 from stage_control import interface
 from stage_control.nodes.in_process import REVIVE_AFTER_S, REVIVE_MAX_S
 
@@ -164,3 +169,88 @@ def test_the_encoder_process_subscribes_anew_when_the_plant_falls_silent_and_mea
     finally:
         probe.close()
         stop(encoder)
+
+
+def test_a_due_command_subscription_keeps_its_event_callbacks_one_and_revives_only_when_due(probe):
+    """The lockstep plant's command subscription (LoopSubscription with ``due`` and ``dds_only``):
+    it goes through DDS although this process publishes the topic, it is revived only while a
+    command is due, and the subscription with the matched-event callbacks is never destroyed
+    (ros2/rclpy#1644); its messages are dropped once a revived one has heard."""
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from stage_control.nodes.base import StageNode
+    node = StageNode("commanded_node", namespace="/revival_test", context=probe.context)
+    topic = "/revival_test/command"
+    taken: list[bytes] = []
+    due = [False]
+    local = node.loop_publisher(WrenchStamped, topic, interface.stream_qos())
+    stream = node.loop_subscription(
+        WrenchStamped, topic, taken.append, interface.stream_qos(), stream=True, dds_only=True,
+        due=lambda: due[0], event_callbacks=SubscriptionEventCallbacks(matched=lambda status: None))
+    readers = lambda: [s for s in node.subscriptions if s.topic_name == topic]  # noqa: E731
+    published = lambda: 1  # noqa: E731
+    try:
+        first = stream.subscription
+        assert first is not None and readers() == [first]   # DDS although published here
+        local.publish(b"local")
+        assert taken == []                                  # never in process
+        first.callback(b"1")
+        base = time.monotonic()
+        assert not stream.watch(base + 10.0 * REVIVE_AFTER_S, published)   # not due: between moves
+        due[0] = True
+        assert stream.watch(base + 10.0 * REVIVE_AFTER_S, published)
+        second = stream.subscription
+        # no matched-event handler on the new one (rclpy's default handlers only)
+        assert second is not first and len(second.event_handlers) < len(first.event_handlers)
+        first.callback(b"2")                  # the old one serves until the new one hears
+        second.callback(b"3")
+        first.callback(b"4")                  # ... and is not heard after that
+        assert taken == [b"1", b"2", b"3"]
+        assert not stream.watch(base + 10.5 * REVIVE_AFTER_S, published)
+        assert first in readers()             # retired, but kept: it has the event callbacks
+        assert stream.watch(base + 20.0 * REVIVE_AFTER_S, published)
+        third = stream.subscription
+        third.callback(b"5")
+        assert not stream.watch(base + 20.5 * REVIVE_AFTER_S, published)
+        assert second not in readers() and readers() == [first, third]   # a plain one goes
+        assert stream.revivals == 2 and dict(node.drop_values())["revived_command"] == 2
+    finally:
+        stream.close()
+        local.close()
+        node.destroy_node()
+
+
+def test_the_lockstep_plant_subscribes_to_commands_anew_while_a_move_waits_and_the_move_succeeds():
+    """Through the stage's processes: the controller freezes mid-move (what a dead command link
+    looks like from the plant's side); the plant, waiting for the move's command, reports a
+    revived command subscription on /diagnostics, and after the thaw the move succeeds."""
+    from stage_control.nodes.client import StageClient
+    domain = fresh_domain()
+    processes = start_nodes(domain)
+    probe = RosProbe(domain, "revival_client")
+    controller = processes[interface.CONTROLLER_NODE]
+    try:
+        diagnostics = LatestStatuses(probe)
+        client = StageClient(probe.node, executor=probe.executor)
+        assert client.wait_for_server(30.0), "the stage did not come up"
+        status = lambda: diagnostics.latest.get(f"{NS}/{interface.PLANT_NODE}", (0, "", {}))[2]  # noqa: E731
+        answer = client.request_move(1.0e-6, strategy="reset_pid", dwell=1.0)
+        assert answer.accepted and answer.goal_id is not None, answer.reason
+        os.kill(controller.pid, signal.SIGSTOP)
+        frozen_at = time.monotonic()
+        try:
+            assert probe.spin_until(lambda: "revived_command" in status(), REVIVE_AFTER_S + 8.0), status()
+            assert time.monotonic() - frozen_at >= REVIVE_AFTER_S
+        finally:
+            os.kill(controller.pid, signal.SIGCONT)
+        result = client.wait_result(answer.goal_id, 60.0)
+        assert result is not None and result["code"] == interface.SUCCEEDED, result
+        # the first subscription (it has the matched-event callbacks) is kept beside the new one
+        assert probe.node.count_subscribers(f"{NS}/{interface.COMMAND}") == 2
+        assert all(process.poll() is None for process in processes.values())
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                os.kill(process.pid, signal.SIGCONT)
+        probe.close()
+        stop_all(processes)

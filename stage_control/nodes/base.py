@@ -245,10 +245,10 @@ class StageNode(Node):
                           **dds) -> LoopSubscription:
         """A per-sample subscription of CDR bytes, in process when this process publishes the
         topic (:mod:`~stage_control.nodes.in_process`); ``callback`` should be guarded; ``dds``:
-        ``admit`` and ``event_callbacks`` of the DDS path (:class:`LoopSubscription`).
-        ``stream``: the topic never pauses while its publisher runs, so a DDS subscription that
-        hears nothing for :data:`REVIVE_AFTER_S` is created anew (checked every
-        :data:`LINK_WATCH_PERIOD_S`, counted as ``revived_<topic>``)."""
+        ``admit``, ``event_callbacks``, ``due`` and ``dds_only`` (:class:`LoopSubscription`).
+        ``stream``: the topic never pauses while its publisher runs (or while ``due()``), so a
+        DDS subscription that hears nothing for :data:`REVIVE_AFTER_S` is created anew (checked
+        every :data:`LINK_WATCH_PERIOD_S`, counted as ``revived_<topic>``)."""
         subscription = LoopSubscription(self, message_type, topic, callback, qos,
                                         revive_after=REVIVE_AFTER_S if stream else None, **dds)
         self._loop_endpoints.append(subscription)

@@ -43,7 +43,9 @@ nothing is lost meanwhile).  Under random freezes of the plant, one subscription
 now and then stopped hearing one publisher for good while that publisher's other
 subscribers went on receiving, so the lockstep re-sends could not get through
 either (test/test_link_revival.py).  The wait doubles after each revival that
-heard nothing (a paused plant), up to :data:`REVIVE_MAX_S`.
+heard nothing (a paused plant), up to :data:`REVIVE_MAX_S`.  A topic that pauses
+between bursts is watched only while a message is ``due`` (the lockstep plant's
+commands, while a move waits for one).
 """
 from __future__ import annotations
 
@@ -110,16 +112,20 @@ class LoopSubscription:
     through DDS (see the module docstring); ``callback(data)``."""
 
     def __init__(self, node, message_type, topic: str, callback, qos, admit=None,
-                 event_callbacks=None, revive_after: float | None = None) -> None:
+                 event_callbacks=None, revive_after: float | None = None, due=None,
+                 dds_only: bool = False) -> None:
         """``admit()`` (if given) decides whether a message that came through DDS is taken (a
         stranger may publish there, stage_control.nodes.stage_graph); ``event_callbacks`` go to
-        the DDS subscription; ``revive_after`` (wall s, None: never) see :meth:`watch`."""
+        the first DDS subscription; ``revive_after`` (wall s, None: never) and ``due`` see
+        :meth:`watch`; ``dds_only``: always through DDS, never from a publisher in this process
+        (the lockstep plant's commands, which it answers with its next state)."""
         self._node, self._message_type, self._qos = node, message_type, qos
         self.callback = callback
         self._admit, self._event_callbacks = admit, event_callbacks
         self.topic_name = node.resolve_topic_name(topic)
         self.subscription = None
         self.revive_after = revive_after
+        self._due = due
         self.revivals = 0   # DDS subscriptions created anew by watch()
         self._heard = None   # wall s of the last message (None: none yet)
         self._revived = 0.0  # wall s of the last revival
@@ -127,7 +133,12 @@ class LoopSubscription:
         self._generation = 0        # of the newest DDS subscription
         self._newest_heard = False  # whether the newest one has had a message
         self._retired = None  # the subscription a revival replaced, until the new one hears
-        _REGISTRY.add_subscription(self)
+        self._kept = None     # the one with the event callbacks: never destroyed by a revival
+        if dds_only:
+            self.subscription = self._create()
+        else:
+            _REGISTRY.add_subscription(self)
+        self._registered = not dds_only
 
     def take_from_dds(self, wanted: bool) -> None:
         """Create (or destroy) the DDS subscription; called by the registry."""
@@ -137,8 +148,11 @@ class LoopSubscription:
             self._node.destroy_subscription(self.subscription)
             self.subscription = None
 
-    def _create(self):
-        """A DDS subscription of raw bytes to the topic (a new generation, if watched)."""
+    def _create(self, revived: bool = False):
+        """A DDS subscription of raw bytes to the topic (a new generation, if watched).  A
+        revived one has no event callbacks: rclpy's events executor can crash when a
+        subscription with event callbacks is destroyed while it spins (ros2/rclpy#1644), so
+        the one that has them is kept, not destroyed, when a revival replaces it."""
         callback = self.callback if self._admit is None else (
             lambda data: self._admit() and self.callback(data))
         if self.revive_after is not None:
@@ -152,33 +166,43 @@ class LoopSubscription:
                     self._heard = time.monotonic()
                     self._newest_heard = self._newest_heard or newest
                     take(data)
-        return self._node.create_subscription(
+        events = None if revived else self._event_callbacks
+        subscription = self._node.create_subscription(
             self._message_type, self.topic_name, callback, self._qos, raw=True,
-            event_callbacks=self._event_callbacks)
+            event_callbacks=events)
+        if events is not None:
+            self._kept = subscription
+        return subscription
+
+    def _destroy(self, subscription) -> None:
+        """Destroy a replaced DDS subscription, unless it is the one kept (:meth:`_create`)."""
+        if subscription is not self._kept:
+            self._node.destroy_subscription(subscription)
 
     def watch(self, now: float, publishers) -> bool:
         """Create the DDS subscription anew if, since its first message, it has heard nothing
-        for the current wait while ``publishers()`` (a count) is not 0; True if it did (module
-        docstring).  The wait is ``revive_after``, doubled after each revival up to
-        :data:`REVIVE_MAX_S`, and ``revive_after`` again once a message has come.  The replaced
-        subscription goes on taking messages until the new one has heard one (then it is
-        destroyed here, or once the topic has no publisher): a subscription that was only
-        waiting loses nothing to its revival, and takes no message twice but the one that
-        reached both at the change."""
+        for the current wait while ``publishers()`` (a count) is not 0 and a message is due
+        (``due()``, if given; else always); True if it did (module docstring).  The wait is
+        ``revive_after``, doubled after each revival up to :data:`REVIVE_MAX_S`, and
+        ``revive_after`` again once a message has come.  The replaced subscription goes on
+        taking messages until the new one has heard one (then it is destroyed here, or once the
+        topic has no publisher): a subscription that was only waiting loses nothing to its
+        revival, and takes no message twice but the one that reached both at the change."""
         if self.subscription is None or self.revive_after is None or self._heard is None:
             return False   # a stream that has not started (a publisher still starting up)
         if self._retired is not None and (self._newest_heard or not publishers()):
-            self._node.destroy_subscription(self._retired)
+            self._destroy(self._retired)
             self._retired = None
         if self._heard > self._revived:
             self._wait = self.revive_after
-        if now - max(self._heard, self._revived) <= self._wait or not publishers():
+        if now - max(self._heard, self._revived) <= self._wait or not publishers() or (
+                self._due is not None and not self._due()):
             return False
         if self._retired is not None:   # the last new one never heard: it goes, not the older
-            self._node.destroy_subscription(self.subscription)
+            self._destroy(self.subscription)
         else:
             self._retired = self.subscription
-        self.subscription = self._create()
+        self.subscription = self._create(revived=True)
         self._revived = now
         self._wait = min(2.0 * self._wait, REVIVE_MAX_S)
         self.revivals += 1
@@ -190,7 +214,8 @@ class LoopSubscription:
 
     def close(self) -> None:
         """No more same-process deliveries (before the node is destroyed)."""
-        _REGISTRY.remove_subscription(self)
+        if self._registered:
+            _REGISTRY.remove_subscription(self)
 
 
 class LoopPublisher:

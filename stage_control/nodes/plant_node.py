@@ -172,10 +172,9 @@ class PlantNode(StageNode):
             subscription = self.loop_subscription(WrenchStamped, interface.COMMAND, command, qos,
                                                   **from_dds)
             self.sources.local[interface.COMMAND] = lambda: subscription.subscription is None
-        else:
-            self.create_subscription(
-                WrenchStamped, interface.COMMAND, lambda raw: from_dds["admit"]() and command(raw),
-                qos, raw=True, event_callbacks=from_dds["event_callbacks"])
+        else:   # through DDS even when composed; subscribed anew if a due command never comes
+            self.loop_subscription(WrenchStamped, interface.COMMAND, command, qos, stream=True,
+                                   dds_only=True, due=self._waits_for_command, **from_dds)
         self.create_service(Trigger, interface.PLANT_RESET, self.guard(self._on_reset, "reset"))
         self.create_service(SetBool, interface.PLANT_PAUSE, self.guard(self._on_pause, "pause"))
         if self.wait_for_recorder and self.mode == "lockstep":
@@ -290,6 +289,12 @@ class PlantNode(StageNode):
             self._waiting_force = force
             return
         self._advance(force)
+
+    def _waits_for_command(self) -> bool:
+        """Lockstep: the current sample's command belongs to a move and nothing else holds the
+        plant (a pause, a lagging recorder), so the controller should be sending it."""
+        return (self.moves.takes_command(self.sample) and not self.paused
+                and self._waiting_force is None and self._pending_force is None)
 
     def _recorder_lags(self) -> bool:
         """Lockstep with a recorder: it has not reported yet (it reports once it is matched with
