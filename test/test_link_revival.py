@@ -127,6 +127,42 @@ def test_the_wait_doubles_up_to_its_cap_and_needs_a_publisher(probe):
         node.destroy_node()
 
 
+def test_a_late_watch_counts_the_silence_from_when_the_process_runs_again(probe, monkeypatch):
+    """A node that was itself stopped (SIGSTOP) does not blame its links: its first watch after
+    the thaw comes late, and the silence is counted from then on (StageNode._watch_links)."""
+    from sensor_msgs.msg import JointState
+    from stage_control.nodes.base import LINK_WATCH_LATE_S, LINK_WATCH_PERIOD_S, StageNode
+    clock = [1000.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
+    node = StageNode("thawed_node", namespace="/revival_test", context=probe.context)
+    topic = "/revival_test/late"
+    stream = node.loop_subscription(JointState, topic, lambda raw: None, interface.stream_qos(),
+                                    stream=True)
+    publisher = probe.node.create_publisher(JointState, topic, interface.stream_qos())
+
+    def watch_for(seconds: float) -> None:
+        for _ in range(round(seconds / LINK_WATCH_PERIOD_S)):
+            clock[0] += LINK_WATCH_PERIOD_S
+            node._watch_links()
+    try:
+        node._watch_links()
+        stream.subscription.callback(b"")       # a first message
+        clock[0] += 10.0 * LINK_WATCH_LATE_S     # stopped: the next watch comes late
+        node._watch_links()
+        watch_for(0.9 * REVIVE_AFTER_S)
+        assert stream.revivals == 0
+        watch_for(0.3 * REVIVE_AFTER_S)
+        assert stream.revivals == 1              # silent for REVIVE_AFTER_S since the thaw
+        clock[0] += LINK_WATCH_PERIOD_S + 0.9 * LINK_WATCH_LATE_S   # late, but not by this much
+        node._watch_links()
+        watch_for(2.0 * REVIVE_AFTER_S)
+        assert stream.revivals == 2
+    finally:
+        probe.node.destroy_publisher(publisher)
+        stream.close()
+        node.destroy_node()
+
+
 def test_the_encoder_process_subscribes_anew_when_the_plant_falls_silent_and_measures_again():
     """Through a real encoder process: the state stream stops for 3 s while its publisher
     stays (what a dead link looks like from the encoder's side); the encoder reports the

@@ -50,6 +50,9 @@ DROP_LOG_PERIOD_S = 5.0
 MAX_PARAMETER_NAME = 255
 #: period (wall s) of the check of the stream subscriptions (in_process.REVIVE_AFTER_S)
 LINK_WATCH_PERIOD_S = 0.5
+#: a check that comes this much (wall s) later than its period found this process stopped or
+#: starved, not its links silent: the silences are counted from then on
+LINK_WATCH_LATE_S = 1.0
 DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 10.0
 
@@ -228,6 +231,7 @@ class StageNode(Node):
         self.callback_lock = threading.RLock()
         self._loop_endpoints: list[LoopPublisher | LoopSubscription] = []
         self._link_watch = None   # the timer of _watch_links, once a stream subscription exists
+        self._last_link_watch: float | None = None   # wall s of its last run
         self._parameter_service = GuardedParameterService(self)
 
     def create_publisher(self, *args, **kwargs) -> ThreadSafePublisher:
@@ -259,11 +263,19 @@ class StageNode(Node):
         return subscription
 
     def _watch_links(self) -> None:
-        """Revive the stream subscriptions that went silent (:meth:`LoopSubscription.watch`)."""
+        """Revive the stream subscriptions that went silent (:meth:`LoopSubscription.watch`),
+        unless this check comes late: then this process was stopped (SIGSTOP) or starved, and a
+        silence is counted from now (:meth:`LoopSubscription.excuse`)."""
         now = time.monotonic()
+        late = (self._last_link_watch is not None
+                and now - self._last_link_watch > LINK_WATCH_PERIOD_S + LINK_WATCH_LATE_S)
+        self._last_link_watch = now
         for endpoint in self._loop_endpoints:
-            if isinstance(endpoint, LoopSubscription) and endpoint.watch(
-                    now, lambda topic=endpoint.topic_name: self.count_publishers(topic)):
+            if not isinstance(endpoint, LoopSubscription):
+                continue
+            if late:
+                endpoint.excuse(now)
+            elif endpoint.watch(now, lambda topic=endpoint.topic_name: self.count_publishers(topic)):
                 self.get_logger().warn(
                     f"{endpoint.topic_name}: nothing heard for {endpoint.revive_after:g} s or more "
                     f"while it has a publisher: subscribed anew ({endpoint.revivals} so far)")

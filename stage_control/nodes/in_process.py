@@ -45,7 +45,8 @@ subscribers went on receiving, so the lockstep re-sends could not get through
 either (test/test_link_revival.py).  The wait doubles after each revival that
 heard nothing (a paused plant), up to :data:`REVIVE_MAX_S`.  A topic that pauses
 between bursts is watched only while a message is ``due`` (the lockstep plant's
-commands, while a move waits for one).
+commands, while a move waits for one).  A process that was stopped itself counts
+the silence from when it runs again (:meth:`LoopSubscription.excuse`).
 """
 from __future__ import annotations
 
@@ -129,6 +130,7 @@ class LoopSubscription:
         self.revivals = 0   # DDS subscriptions created anew by watch()
         self._heard = None   # wall s of the last message (None: none yet)
         self._revived = 0.0  # wall s of the last revival
+        self._excused = 0.0  # wall s from which a silence counts (this process was stopped)
         self._wait = revive_after
         self._generation = 0        # of the newest DDS subscription
         self._newest_heard = False  # whether the newest one has had a message
@@ -195,7 +197,7 @@ class LoopSubscription:
             self._retired = None
         if self._heard > self._revived:
             self._wait = self.revive_after
-        if now - max(self._heard, self._revived) <= self._wait or not publishers() or (
+        if now - max(self._heard, self._revived, self._excused) <= self._wait or not publishers() or (
                 self._due is not None and not self._due()):
             return False
         if self._retired is not None:   # the last new one never heard: it goes, not the older
@@ -207,6 +209,10 @@ class LoopSubscription:
         self._wait = min(2.0 * self._wait, REVIVE_MAX_S)
         self.revivals += 1
         return True
+
+    def excuse(self, now: float) -> None:
+        """Count a silence from ``now`` on: until then this process did not run."""
+        self._excused = now
 
     def deliver(self, data: bytes) -> None:
         """A message published in this process."""
