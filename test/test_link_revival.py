@@ -157,6 +157,11 @@ def test_a_late_watch_counts_the_silence_from_when_the_process_runs_again(probe,
         node._watch_links()
         watch_for(2.0 * REVIVE_AFTER_S)
         assert stream.revivals == 2
+        # late twice in a row (a process starved for good): only the first check excuses
+        for _ in range(2):
+            clock[0] += 5.0 * REVIVE_AFTER_S
+            node._watch_links()
+        assert stream.revivals == 3
     finally:
         probe.node.destroy_publisher(publisher)
         stream.close()
@@ -209,9 +214,10 @@ def test_the_encoder_process_subscribes_anew_when_the_plant_falls_silent_and_mea
 
 def test_a_due_command_subscription_keeps_its_event_callbacks_one_and_revives_only_when_due(probe):
     """The lockstep plant's command subscription (LoopSubscription with ``due`` and ``dds_only``):
-    it goes through DDS although this process publishes the topic, it is revived only while a
-    command is due, and the subscription with the matched-event callbacks is never destroyed
-    (ros2/rclpy#1644); its messages are dropped once a revived one has heard."""
+    it goes through DDS although this process publishes the topic, its silence counts only while
+    a command is due, and the subscription with the matched-event callbacks is never destroyed
+    (ros2/rclpy#1644); its messages are dropped once a revived one has heard, also after later
+    revivals."""
     from geometry_msgs.msg import WrenchStamped
     from rclpy.event_handler import SubscriptionEventCallbacks
     from stage_control.nodes.base import StageNode
@@ -232,21 +238,27 @@ def test_a_due_command_subscription_keeps_its_event_callbacks_one_and_revives_on
         assert taken == []                                  # never in process
         first.callback(b"1")
         base = time.monotonic()
-        assert not stream.watch(base + 10.0 * REVIVE_AFTER_S, published)   # not due: between moves
+        # not due (between moves): no revival, and the silence does not build up meanwhile
+        assert not stream.watch(base + 10.0 * REVIVE_AFTER_S, published)
         due[0] = True
-        assert stream.watch(base + 10.0 * REVIVE_AFTER_S, published)
+        assert not stream.watch(base + 10.1 * REVIVE_AFTER_S, published)
+        assert stream.watch(base + 11.1 * REVIVE_AFTER_S, published)
         second = stream.subscription
-        # no matched-event handler on the new one (rclpy's default handlers only)
-        assert second is not first and len(second.event_handlers) < len(first.event_handlers)
+        assert second is not first and second.event_handlers == []   # no handlers at all
+        assert first.event_handlers
         first.callback(b"2")                  # the old one serves until the new one hears
         second.callback(b"3")
         first.callback(b"4")                  # ... and is not heard after that
         assert taken == [b"1", b"2", b"3"]
-        assert not stream.watch(base + 10.5 * REVIVE_AFTER_S, published)
+        assert not stream.watch(base + 11.5 * REVIVE_AFTER_S, published)
         assert first in readers()             # retired, but kept: it has the event callbacks
         assert stream.watch(base + 20.0 * REVIVE_AFTER_S, published)
         third = stream.subscription
-        third.callback(b"5")
+        first.callback(b"5")                  # the kept one stays unheard
+        second.callback(b"6")                 # the replaced one serves until the third hears
+        third.callback(b"7")
+        second.callback(b"8")
+        assert taken == [b"1", b"2", b"3", b"6", b"7"]
         assert not stream.watch(base + 20.5 * REVIVE_AFTER_S, published)
         assert second not in readers() and readers() == [first, third]   # a plain one goes
         assert stream.revivals == 2 and dict(node.drop_values())["revived_command"] == 2

@@ -51,7 +51,8 @@ MAX_PARAMETER_NAME = 255
 #: period (wall s) of the check of the stream subscriptions (in_process.REVIVE_AFTER_S)
 LINK_WATCH_PERIOD_S = 0.5
 #: a check that comes this much (wall s) later than its period found this process stopped or
-#: starved, not its links silent: the silences are counted from then on
+#: starved, not its links silent: the silences are counted from then on (not again at the next
+#: check, if that is late too: a process starved for good still revives its links)
 LINK_WATCH_LATE_S = 1.0
 DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 10.0
@@ -232,6 +233,7 @@ class StageNode(Node):
         self._loop_endpoints: list[LoopPublisher | LoopSubscription] = []
         self._link_watch = None   # the timer of _watch_links, once a stream subscription exists
         self._last_link_watch: float | None = None   # wall s of its last run
+        self._link_watch_was_late = False             # ... and whether it excused the silences
         self._parameter_service = GuardedParameterService(self)
 
     def create_publisher(self, *args, **kwargs) -> ThreadSafePublisher:
@@ -264,12 +266,13 @@ class StageNode(Node):
 
     def _watch_links(self) -> None:
         """Revive the stream subscriptions that went silent (:meth:`LoopSubscription.watch`),
-        unless this check comes late: then this process was stopped (SIGSTOP) or starved, and a
-        silence is counted from now (:meth:`LoopSubscription.excuse`)."""
+        unless this check comes late (and the one before did not): then this process was
+        stopped (SIGSTOP) or starved, and a silence counts from now
+        (:meth:`LoopSubscription.excuse`)."""
         now = time.monotonic()
-        late = (self._last_link_watch is not None
+        late = (self._last_link_watch is not None and not self._link_watch_was_late
                 and now - self._last_link_watch > LINK_WATCH_PERIOD_S + LINK_WATCH_LATE_S)
-        self._last_link_watch = now
+        self._last_link_watch, self._link_watch_was_late = now, late
         for endpoint in self._loop_endpoints:
             if not isinstance(endpoint, LoopSubscription):
                 continue

@@ -59,6 +59,12 @@ REVIVE_AFTER_S = 2.0
 #: longest wait (wall s) between two revivals of a subscription that hears nothing
 REVIVE_MAX_S = 32.0
 
+
+def _no_event_callbacks():
+    """Event callbacks of a revived subscription: none, and none of rclpy's defaults."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    return SubscriptionEventCallbacks(use_default_callbacks=False)
+
 #: a node whose own thread publishes (the hardware bridge's receive thread) flushes the queue
 #: of those messages this often (wall s), on the executor
 FLUSH_PERIOD_S = 1.0e-3
@@ -134,6 +140,7 @@ class LoopSubscription:
         self._wait = revive_after
         self._generation = 0        # of the newest DDS subscription
         self._newest_heard = False  # whether the newest one has had a message
+        self._replaced = 0          # generation of the one that serves until the newest hears
         self._retired = None  # the subscription a revival replaced, until the new one hears
         self._kept = None     # the one with the event callbacks: never destroyed by a revival
         if dds_only:
@@ -164,15 +171,17 @@ class LoopSubscription:
 
             def callback(data):
                 newest = generation == self._generation
-                if newest or not self._newest_heard:  # a replaced one serves until the new one hears
+                # the one a revival replaced serves until the new one hears; older ones never
+                if newest or (generation == self._replaced and not self._newest_heard):
                     self._heard = time.monotonic()
                     self._newest_heard = self._newest_heard or newest
                     take(data)
-        events = None if revived else self._event_callbacks
+        # a revived one has no event handlers at all (not even rclpy's default ones)
+        events = _no_event_callbacks() if revived else self._event_callbacks
         subscription = self._node.create_subscription(
             self._message_type, self.topic_name, callback, self._qos, raw=True,
             event_callbacks=events)
-        if events is not None:
+        if not revived and events is not None:
             self._kept = subscription
         return subscription
 
@@ -184,7 +193,8 @@ class LoopSubscription:
     def watch(self, now: float, publishers) -> bool:
         """Create the DDS subscription anew if, since its first message, it has heard nothing
         for the current wait while ``publishers()`` (a count) is not 0 and a message is due
-        (``due()``, if given; else always); True if it did (module docstring).  The wait is
+        (``due()``, if given; else always: a silence counts only while it is); True if it did
+        (module docstring).  The wait is
         ``revive_after``, doubled after each revival up to :data:`REVIVE_MAX_S`, and
         ``revive_after`` again once a message has come.  The replaced subscription goes on
         taking messages until the new one has heard one (then it is destroyed here, or once the
@@ -197,13 +207,15 @@ class LoopSubscription:
             self._retired = None
         if self._heard > self._revived:
             self._wait = self.revive_after
-        if now - max(self._heard, self._revived, self._excused) <= self._wait or not publishers() or (
-                self._due is not None and not self._due()):
+        if self._due is not None and not self._due():
+            self._excused = now   # a silence counts only while a message is due
+            return False
+        if now - max(self._heard, self._revived, self._excused) <= self._wait or not publishers():
             return False
         if self._retired is not None:   # the last new one never heard: it goes, not the older
             self._destroy(self.subscription)
         else:
-            self._retired = self.subscription
+            self._retired, self._replaced = self.subscription, self._generation
         self.subscription = self._create(revived=True)
         self._revived = now
         self._wait = min(2.0 * self._wait, REVIVE_MAX_S)
