@@ -59,12 +59,6 @@ REVIVE_AFTER_S = 2.0
 #: longest wait (wall s) between two revivals of a subscription that hears nothing
 REVIVE_MAX_S = 32.0
 
-
-def _no_event_callbacks():
-    """Event callbacks of a revived subscription: none, and none of rclpy's defaults."""
-    from rclpy.event_handler import SubscriptionEventCallbacks
-    return SubscriptionEventCallbacks(use_default_callbacks=False)
-
 #: a node whose own thread publishes (the hardware bridge's receive thread) flushes the queue
 #: of those messages this often (wall s), on the executor
 FLUSH_PERIOD_S = 1.0e-3
@@ -114,6 +108,12 @@ class ThreadSafePublisher:
         return getattr(self.publisher, name)
 
 
+def _no_event_callbacks():
+    """Event callbacks of a revived subscription: none, and none of rclpy's defaults."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    return SubscriptionEventCallbacks(use_default_callbacks=False)
+
+
 class LoopSubscription:
     """Raw (bytes) messages of a loop topic: from this process if it publishes the topic, else
     through DDS (see the module docstring); ``callback(data)``."""
@@ -159,9 +159,10 @@ class LoopSubscription:
 
     def _create(self, revived: bool = False):
         """A DDS subscription of raw bytes to the topic (a new generation, if watched).  A
-        revived one has no event callbacks: rclpy's events executor can crash when a
-        subscription with event callbacks is destroyed while it spins (ros2/rclpy#1644), so
-        the one that has them is kept, not destroyed, when a revival replaces it."""
+        revived one has no event handlers, not even rclpy's defaults: rclpy's events executor
+        can crash when a subscription with event callbacks is destroyed while it spins
+        (ros2/rclpy#1644), so the one that has them is kept, not destroyed, when a revival
+        replaces it."""
         callback = self.callback if self._admit is None else (
             lambda data: self._admit() and self.callback(data))
         if self.revive_after is not None:
@@ -176,7 +177,6 @@ class LoopSubscription:
                     self._heard = time.monotonic()
                     self._newest_heard = self._newest_heard or newest
                     take(data)
-        # a revived one has no event handlers at all (not even rclpy's default ones)
         events = _no_event_callbacks() if revived else self._event_callbacks
         subscription = self._node.create_subscription(
             self._message_type, self.topic_name, callback, self._qos, raw=True,
@@ -194,12 +194,12 @@ class LoopSubscription:
         """Create the DDS subscription anew if, since its first message, it has heard nothing
         for the current wait while ``publishers()`` (a count) is not 0 and a message is due
         (``due()``, if given; else always: a silence counts only while it is); True if it did
-        (module docstring).  The wait is
-        ``revive_after``, doubled after each revival up to :data:`REVIVE_MAX_S`, and
-        ``revive_after`` again once a message has come.  The replaced subscription goes on
-        taking messages until the new one has heard one (then it is destroyed here, or once the
-        topic has no publisher): a subscription that was only waiting loses nothing to its
-        revival, and takes no message twice but the one that reached both at the change."""
+        (module docstring).  The wait is ``revive_after``, doubled after each revival up to
+        :data:`REVIVE_MAX_S`, and ``revive_after`` again once a message has come.  The replaced
+        subscription goes on taking messages until the new one has heard one (then it is
+        destroyed here, or once the topic has no publisher; the kept one is left unheard): a
+        subscription that was only waiting loses nothing to its revival, and takes no message
+        twice but the one that reached both at the change."""
         if self.subscription is None or self.revive_after is None or self._heard is None:
             return False   # a stream that has not started (a publisher still starting up)
         if self._retired is not None and (self._newest_heard or not publishers()):
