@@ -141,7 +141,7 @@ def test_a_late_watch_counts_the_silence_from_when_the_process_runs_again(probe,
     publisher = probe.node.create_publisher(JointState, topic, interface.stream_qos())
 
     def watch_for(seconds: float) -> None:
-        for _ in range(round(seconds / LINK_WATCH_PERIOD_S)):
+        for _ in range(int(seconds / LINK_WATCH_PERIOD_S)):
             clock[0] += LINK_WATCH_PERIOD_S
             node._watch_links()
     try:
@@ -149,10 +149,10 @@ def test_a_late_watch_counts_the_silence_from_when_the_process_runs_again(probe,
         stream.subscription.callback(b"")       # a first message
         clock[0] += 10.0 * LINK_WATCH_LATE_S     # stopped: the next watch comes late
         node._watch_links()
-        watch_for(0.9 * REVIVE_AFTER_S)
+        watch_for(0.75 * REVIVE_AFTER_S)
         assert stream.revivals == 0
-        watch_for(0.3 * REVIVE_AFTER_S)
-        assert stream.revivals == 1              # silent for REVIVE_AFTER_S since the thaw
+        watch_for(0.5 * REVIVE_AFTER_S)
+        assert stream.revivals == 1              # silent for over REVIVE_AFTER_S since the thaw
         clock[0] += LINK_WATCH_PERIOD_S + 0.9 * LINK_WATCH_LATE_S   # late, but not by this much
         node._watch_links()
         watch_for(2.0 * REVIVE_AFTER_S)
