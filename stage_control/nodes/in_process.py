@@ -208,7 +208,7 @@ class LoopSubscription:
         if self._heard > self._revived:
             self._wait = self.revive_after
         if self._due is not None and not self._due():
-            self._excused = now   # a silence counts only while a message is due
+            self.excuse(now)   # a silence counts only while a message is due
             return False
         if now - max(self._heard, self._revived, self._excused) <= self._wait or not publishers():
             return False
