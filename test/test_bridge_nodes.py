@@ -21,7 +21,7 @@ import zlib
 import numpy as np
 import pytest
 
-from bridge_helpers import Emulator, free_udp_port
+from bridge_helpers import Emulator, free_udp_port, realtime_core
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import interface
 from stage_sim.presets import PRESETS
@@ -243,6 +243,12 @@ def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
 MOVES = (1.0e-6,)   # m: one 1 um move (the shipped, composed setup: test_bridge_loop.py)
 BAND = 1.0e-8                   # m, the nano_stage band
 MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
+#: SCHED_FIFO priority of bridge and controller, as the shipped nano_stage_bridge.yaml asks (the
+#: emulator 5 above, as a target runs above its host).  At normal scheduling the round trip of
+#: this two-process loop beside one busy loop (load 5.5) was 2-60 ms, and a move with gains
+#: that tolerate a few periods of delay swung +-0.4 mm at the force limit for 70 s
+#: (msg_docs/bridge.md, "Two processes").
+CHAIN_PRIORITY = 40
 
 
 def _moves_one(client, target, attempts: int = 3) -> list[dict]:
@@ -273,19 +279,27 @@ def _moves_one(client, target, attempts: int = 3) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def chain():
-    """Emulator + bridge + the real controller node in realtime mode, one set for the tests below."""
+    """Emulator + bridge + the real controller node in realtime mode, one set for the tests
+    below, scheduled as ``nano_stage_bridge.yaml`` asks (see :data:`CHAIN_PRIORITY`)."""
+    with realtime_core():
+        yield from _chain()
+
+
+def _chain():
     from stage_control.nodes.client import StageClient
     domain, port = fresh_domain(), free_udp_port()
-    bridge = _bridge(domain, port)
+    bridge = _bridge(domain, port, "-p", f"realtime_priority:={CHAIN_PRIORITY}")
     controller = _node("controller_node", domain, "-p", "mode:=realtime",
-                       "-p", f"stale_timeout:={STALE_TIMEOUT}")
+                       "-p", f"stale_timeout:={STALE_TIMEOUT}",
+                       "-p", f"realtime_priority:={CHAIN_PRIORITY}")
     watcher = Watcher(domain, "chain_probe")
     client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     emulator = None
     try:
         assert client.wait_for_server(30.0)
         watcher.values_after(0.0, timeout=30.0)
-        emulator = Emulator(domain, port, "--watchdog-periods", "200")
+        emulator = Emulator(domain, port, "--watchdog-periods", "200",
+                            "--realtime-priority", str(CHAIN_PRIORITY + 5))
         assert watcher.probe.spin_until(lambda: len(watcher.commands) > 10, 30.0), emulator.lines[-1:]
         assert emulator.wait_for(lambda r: r["commands_applied"] > 10, 10.0), emulator.lines[-1:]
         yield {"domain": domain, "bridge": bridge, "controller": controller, "watcher": watcher,

@@ -91,10 +91,14 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         assert ok, message
         assert client.wait_result(answer.goal_id, 10.0) is not None
         sent = {"command": set(), "excitation": set()}
+        # 1,000 deep (the streams' own depth is 100): the readers keep what arrives while this
+        # busy process does not take it; with depth 100 the probe kept 81 of 1,000 in one slow run
+        deep = interface.stream_qos()
+        deep.depth = 1000
         for topic in sent:
             probe.node.create_subscription(
                 WrenchStamped, f"{NS}/{topic}", lambda m, seen=sent[topic]: seen.add(
-                    (m.header.stamp.sec, m.header.stamp.nanosec)), interface.stream_qos())
+                    (m.header.stamp.sec, m.header.stamp.nanosec)), deep)
         experiment = client.request_move(1.0e-6 + 5.0e-4, strategy="pd", experiment="noise",
                                          excitation_rms=1.0, experiment_velocity=5.0e-4)
         assert experiment.accepted, experiment.reason
