@@ -63,17 +63,20 @@ def release_domains(mark: int) -> None:
 def ros_env(domain: int, **extra) -> dict:
     """Environment of a node process on an isolated, localhost-only domain.
 
-    Fast DDS is limited to UDP on loopback: the tests SIGKILL nodes on purpose, and a killed
-    process leaves its shared-memory segments and port locks behind in /dev/shm.  Its
-    participants announce themselves every 0.3 s instead of 3 s (``DISCOVERY_PROFILE``):
-    processes started together, as a bring-up starts its nodes, are otherwise often seen
-    only at the next announcement.  A node ends with the process that started it
+    Fast DDS takes its transports from rmw_fastrtps' localhost range, shared memory included
+    (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` does not change that: a node started with it made its
+    ``fastrtps_port*`` files in /dev/shm all the same).  The tests SIGKILL nodes on purpose,
+    and a killed process leaves its segments and port locks behind, which later participants
+    report as errors; ``DISCOVERY_PROFILE`` sends Fast DDS's log to stderr, away from the
+    console scripts' stdout that tests read.  Its participants announce themselves every 0.3 s
+    instead of 3 s: processes started together, as a bring-up starts its nodes, are otherwise
+    often seen only at the next announcement.  A node ends with the process that started it
     (``STAGE_CONTROL_STOP_WITH_PARENT``): a stage a failed fixture left running outlived its
     test run once and answered on a domain the next run took (two plants, three controllers).
     """
     from stage_control.nodes.base import STOP_WITH_PARENT_ENV
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", FASTRTPS_DEFAULT_PROFILES_FILE=str(DISCOVERY_PROFILE),
+               FASTRTPS_DEFAULT_PROFILES_FILE=str(DISCOVERY_PROFILE),
                PYTHONUNBUFFERED="1", **{STOP_WITH_PARENT_ENV: "1", **extra})
     env.pop("ROS_LOCALHOST_ONLY", None)
     return env

@@ -219,10 +219,9 @@ def test_stage_move_waits_for_a_goal_that_a_paused_plant_starts_late(stage):
     if move.returncode != 0:   # what each node says of itself (a stall names what it waits for)
         client.spin_until(lambda: False, 2.5)
     assert move.returncode == 0, (out, err, stage["statuses"].latest)
-    # stage-move's own lines, in order; Fast DDS prints its errors to stdout too (a shared-memory
-    # port that a process killed by another test left locked: "[RTPS_TRANSPORT_SHM Error] ...")
-    lines = [line for line in out.splitlines() if not line.startswith("[RTPS_")]
-    assert lines and lines[0].startswith("accepted goal") and "SUCCEEDED" in lines[-1], (out, err)
+    # stdout holds stage-move's lines only: Fast DDS logs to stderr in the tests
+    # (fastdds_discovery.xml; its "[RTPS_TRANSPORT_SHM Error] Failed init_port" came first once)
+    assert out.startswith("accepted goal") and "SUCCEEDED" in out, (out, err)
 
 
 def test_a_restarted_controller_counts_goals_from_one_and_its_moves_run(stage):

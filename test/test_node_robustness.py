@@ -518,8 +518,7 @@ def test_bringup_starts_its_nodes_localhost_only_by_default():
     from ros_helpers import ros_env
     from stage_control.nodes.node_health import LOCALHOST_PROFILE
     env = ros_env(fresh_domain())
-    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE",
-                 "FASTDDS_BUILTIN_TRANSPORTS"):
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
         env.pop(name)
     bringup = subprocess.Popen([bin_path("stage-bringup"), "--no-record", "--no-compose"], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
