@@ -61,6 +61,13 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
                                                 interface.stream_qos())
     client = StageClient(probe.node, executor=probe.executor)
     plant, controller = f"{NS}/{interface.PLANT_NODE}", f"{NS}/{interface.CONTROLLER_NODE}"
+    sent = {"command": set(), "excitation": set()}   # header stamps (sec, nanosec) heard
+    deep = interface.stream_qos()   # 1,000 deep: a second of the streams waits for this busy probe
+    deep.depth = 1000
+    readers = [probe.node.create_subscription(
+        WrenchStamped, f"{NS}/{topic}", lambda m, seen=stamps: seen.add(
+            (m.header.stamp.sec, m.header.stamp.nanosec)), deep)
+        for topic, stamps in sent.items()]
     try:
         assert client.wait_for_server(40.0), "the composed realtime stage did not come up"
         answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
@@ -90,21 +97,19 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         ok, message = client.cancel()
         assert ok, message
         assert client.wait_result(answer.goal_id, 10.0) is not None
-        sent = {"command": set(), "excitation": set()}
-        # 1,000 deep (the streams' own depth is 100): the readers keep what arrives while this
-        # busy process does not take it; with depth 100 the probe kept 81 of 1,000 in one slow run
-        deep = interface.stream_qos()
-        deep.depth = 1000
-        for topic in sent:
-            probe.node.create_subscription(
-                WrenchStamped, f"{NS}/{topic}", lambda m, seen=sent[topic]: seen.add(
-                    (m.header.stamp.sec, m.header.stamp.nanosec)), deep)
+        # the readers are matched before the experiment starts (they were made with the probe):
+        # made just before it, on loaded machines they heard 81 and 38 of its 1,000 stamps
+        assert probe.spin_until(lambda: all(r.get_publisher_count() >= 1 for r in readers), 10.0)
+        for stamps in sent.values():
+            stamps.clear()
         experiment = client.request_move(1.0e-6 + 5.0e-4, strategy="pd", experiment="noise",
                                          excitation_rms=1.0, experiment_velocity=5.0e-4)
         assert experiment.accepted, experiment.reason
         result = client.wait_result(experiment.goal_id, 30.0)
         assert result is not None and result["code"] == interface.SUCCEEDED, result
-        assert len(sent["excitation"]) > 100, len(sent["excitation"])   # of 1,000
+        # of 1,000: beside two busy loops the probe heard 293-689 (load 3.3-3.5); 50 are plenty
+        # to tell stamps on whole milliseconds (all of them would be) from the plant's ticks
+        assert len(sent["excitation"]) >= 50, len(sent["excitation"])
         # the probe may lose much of either stream on a loaded machine, so: the stamps are the
         # plant's tick times, not whole milliseconds, and they are the commands' stamps
         on_grid = [s for s in sent["excitation"] if min(s[1] % 1_000_000, -s[1] % 1_000_000) < 1_000]
