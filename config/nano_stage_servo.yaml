@@ -33,3 +33,4 @@
     realtime_priority: 40
     cpu_wakeup_latency_us: 0
     goal_timeout: 120.0   # s
+    excursion_limit: 1.0e-4             # m beyond a move's span (start to setpoint) before a FAULT; a 2 cm step overshoots 24-27 um

@@ -3,13 +3,22 @@
 The controller node asks :meth:`DivergenceMonitor.check` once per sample, after
 the control law has run and before the command goes out.  A non-empty answer is
 a fault: the node commands 0 N from that sample on (with friction, the stage
-comes to rest) and ends the running goal with ``FAULT``.  Three classes:
+comes to rest) and ends the running goal with ``FAULT``.  Four classes:
 
 * **non-finite state**: a carriage reading, an arrived motor reading or the
   command is NaN or infinite;
 * **outside the travel**: a reading beyond ``[travel_min - margin,
   travel_max + margin]`` (m); the margin leaves room for a small overshoot of a
   move to the end of the travel;
+* **beyond the move** (with ``excursion_limit`` > 0): a carriage reading more than
+  ``excursion_limit`` (m) outside the span from the running move's start to its
+  setpoint, the position error a servo drive calls a following-error fault, taken
+  against the move's whole span so that a step reference does not trip it.  A loop
+  that swings (too much delay for its gains) leaves that span long before it leaves
+  the travel.  Set by :meth:`DivergenceMonitor.confine_to_move` when a move starts;
+  an experiment or a fault lifts it (the travel still holds).  The motor reading is
+  not confined: on a flexible stage it runs ahead of the carriage by the spring's
+  deflection (0.11 mm at the nano stage's 188 N);
 * **saturated too long**: the command has sat at the output limit for more than
   ``saturation_timeout`` s of stage time without a break (the stage is stuck or
   pushing against something, and the integrator would wind on).
@@ -44,6 +53,7 @@ class SafetyLimits:
     travel_max: float
     margin: float = 1.0e-3
     saturation_timeout: float = 1.0
+    excursion_limit: float = 0.0   # m beyond the running move's span; 0: not checked
 
     def problems(self) -> list[str]:
         """Every setting outside its allowed range, naming field and range."""
@@ -57,6 +67,9 @@ class SafetyLimits:
         if not (math.isfinite(self.saturation_timeout) and 0.0 < self.saturation_timeout <= 3600.0):
             out.append(f"saturation_timeout={self.saturation_timeout!r} is outside the allowed "
                        "range: (0, 3600] s")
+        if not (math.isfinite(self.excursion_limit) and 0.0 <= self.excursion_limit <= 1.0):
+            out.append(f"excursion_limit={self.excursion_limit!r} is outside the allowed range: "
+                       "[0, 1] m (0: not checked)")
         return out
 
 
@@ -69,10 +82,21 @@ class DivergenceMonitor:
             raise ValueError("; ".join(problems))
         self.limits = limits
         self._saturated_since = math.nan   # at the output limit since (s), NaN when not
+        self.move_span: tuple[float, float] | None = None   # m, (low, high) of the running move
 
     def reset(self) -> None:
-        """Forget the saturation history (after a fault is cleared)."""
+        """Forget the saturation history and the move's span (after a fault)."""
         self._saturated_since = math.nan
+        self.move_span = None
+
+    def confine_to_move(self, start: float | None, setpoint: float | None = None) -> None:
+        """From now on a carriage reading more than ``excursion_limit`` beyond the span from
+        ``start`` to ``setpoint`` (m) is a fault; ``None`` (an experiment) lifts the span.
+        Without an ``excursion_limit`` nothing is confined."""
+        if start is None or self.limits.excursion_limit <= 0.0:
+            self.move_span = None
+        else:
+            self.move_span = (min(start, setpoint), max(start, setpoint))
 
     def check(self, time: float, carriage: float, motor: float, force: float,
               saturated: bool) -> str:
@@ -83,8 +107,7 @@ class DivergenceMonitor:
         whether it sits at the output limit.
         """
         limits = self.limits
-        low, high = self._allowed()
-        if not _sound(carriage, motor, force, low, high):
+        if not _sound(carriage, motor, force, *self._allowed()):
             return self._divergence(carriage, motor, force)
         self._saturated_since = _saturated_since(time, saturated, self._saturated_since)
         if saturated and _too_long(time, self._saturated_since, limits.saturation_timeout):
@@ -107,10 +130,16 @@ class DivergenceMonitor:
             time, carriage, motor, force, saturated, self._saturated_since, *self._allowed(),
             self.limits.saturation_timeout)[1]
 
-    def _allowed(self) -> tuple[float, float]:
-        """The lowest and highest reading allowed (m): the travel widened by the margin."""
+    def _allowed(self) -> tuple[float, float, float, float]:
+        """The lowest and highest carriage reading, then motor reading, allowed (m): the travel
+        widened by the margin; the carriage's also within the running move's span widened by
+        the excursion limit."""
         limits = self.limits
-        return limits.travel_min - limits.margin, limits.travel_max + limits.margin
+        low, high = limits.travel_min - limits.margin, limits.travel_max + limits.margin
+        if self.move_span is None:
+            return low, high, low, high
+        return (max(low, self.move_span[0] - limits.excursion_limit),
+                min(high, self.move_span[1] + limits.excursion_limit), low, high)
 
     def _divergence(self, carriage: float, motor: float, force: float) -> str:
         """The text of a sample that is not :func:`sound`."""
@@ -121,22 +150,29 @@ class DivergenceMonitor:
         for name, value in readings + [("command", force)]:
             if not math.isfinite(value):
                 return f"non-finite {name} ({value!r}): command set to 0 N"
-        low, high = self._allowed()
-        name, value = next((name, value) for name, value in readings if not low <= value <= high)
-        return (f"{name} {value!r} m outside the travel [{limits.travel_min:g}, "
-                f"{limits.travel_max:g}] m by more than the margin {limits.margin:g} m: "
-                "command set to 0 N")
+        _, _, low, high = self._allowed()
+        outside = [(name, value) for name, value in readings if not low <= value <= high]
+        if outside:
+            name, value = outside[0]
+            return (f"{name} {value!r} m outside the travel [{limits.travel_min:g}, "
+                    f"{limits.travel_max:g}] m by more than the margin {limits.margin:g} m: "
+                    "command set to 0 N")
+        span_low, span_high = self.move_span
+        return (f"carriage reading {carriage!r} m more than excursion_limit "
+                f"{limits.excursion_limit:g} m beyond the running move's span [{span_low:g}, "
+                f"{span_high:g}] m: command set to 0 N")
 
 
 # The tests of a sample, written once: compiled into the block scan below, and run by Python
 # (``.py_func``: for a few comparisons a compiled call costs more) in DivergenceMonitor.check,
 # so no piece calls another (its ``py_func`` would call the compiled one).
 @kernel_piece
-def sound(carriage: float, motor: float, force: float, low: float, high: float) -> bool:
-    """Finite readings and command, the readings within ``[low, high]`` (m); ``motor`` NaN: no
-    reading (NaN and infinity fail the comparisons)."""
-    return (low <= carriage <= high and abs(force) < math.inf
-            and (motor != motor or low <= motor <= high))
+def sound(carriage: float, motor: float, force: float, carriage_low: float, carriage_high: float,
+          motor_low: float, motor_high: float) -> bool:
+    """Finite readings and command, each reading within its ``[low, high]`` (m); ``motor`` NaN:
+    no reading (NaN and infinity fail the comparisons)."""
+    return (carriage_low <= carriage <= carriage_high and abs(force) < math.inf
+            and (motor != motor or motor_low <= motor <= motor_high))
 
 
 @kernel_piece
@@ -157,11 +193,13 @@ _sound, _saturated_since, _too_long = sound.py_func, saturated_since.py_func, to
 
 
 @entry_point
-def scan_divergence(time, carriage, motor, force, saturated, since, low, high, timeout):
+def scan_divergence(time, carriage, motor, force, saturated, since, carriage_low, carriage_high,
+                    motor_low, motor_high, timeout):
     """:meth:`DivergenceMonitor.check` for samples in order: how many come before the first it
     faults, and the saturated-since (s, NaN) after them."""
     for i in range(time.size):
-        if not sound(carriage[i], motor[i], force[i], low, high):
+        if not sound(carriage[i], motor[i], force[i], carriage_low, carriage_high, motor_low,
+                     motor_high):
             return i, since
         after = saturated_since(time[i], saturated[i], since)
         if saturated[i] and too_long(time[i], after, timeout):

@@ -186,7 +186,7 @@ def load_block_scans() -> None:
     record_marks(values, values, values, values, 1.0, 1)
     scan_goal(values, values, math.nan, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     scan_band_watch(values, True, 0.0, 1.0)
-    scan_divergence(values, values, values, values, flags, math.nan, -1.0, 1.0, 1.0)
+    scan_divergence(values, values, values, values, flags, math.nan, -1.0, 1.0, -1.0, 1.0, 1.0)
 
 
 #: the ring's counters, in :attr:`RecordRing.counters`

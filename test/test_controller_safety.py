@@ -82,6 +82,41 @@ def test_monitor_names_each_divergence_class():
         DivergenceMonitor(SafetyLimits(0.0, 1.0, saturation_timeout=math.inf))
 
 
+def test_a_move_confines_the_carriage_to_its_span_widened_by_the_excursion_limit():
+    monitor = DivergenceMonitor(SafetyLimits(0.0, 0.04, margin=1e-3, saturation_timeout=0.5,
+                                             excursion_limit=1e-4))
+    assert monitor.check(0.0, 0.03, math.nan, 5.0, False) == ""   # no move yet: the travel only
+    monitor.confine_to_move(0.011, 0.010)                          # a 1 mm step back
+    assert monitor.move_span == (0.010, 0.011)
+    for carriage in (0.011, 0.0100, 0.0111 - 1e-9, 0.0099 + 1e-9):   # a step's whole error is inside
+        assert monitor.check(0.0, carriage, math.nan, 5.0, False) == "", carriage
+    # the motor side runs ahead by the spring's deflection: only the travel holds for it
+    assert monitor.check(0.0, 0.0105, 0.0112, 5.0, False) == ""
+    assert "motor reading 0.0412 m outside the travel" in monitor.check(0.0, 0.0105, 0.0412, 5.0, False)
+    for carriage in (0.0111 + 1e-9, 0.0099 - 1e-9):
+        fault = monitor.check(0.0, carriage, math.nan, 5.0, False)
+        assert fault == (f"carriage reading {carriage!r} m more than excursion_limit 0.0001 m "
+                         "beyond the running move's span [0.01, 0.011] m: command set to 0 N"), fault
+    # the block scan of the servo records finds the same first sample
+    carriage = np.array([0.0105, 0.0110, 0.01112, 0.0105])
+    args = (np.arange(4) * 1e-3, carriage, np.full(4, math.nan), np.full(4, 5.0), np.zeros(4, bool))
+    assert monitor.first_divergence(*args) == 2
+    assert monitor.first_divergence(*(a[:2] for a in args)) == 2   # none in the first two
+    # an experiment lifts the span, a fault (reset) too; the travel stays
+    monitor.confine_to_move(None)
+    assert monitor.check(0.0, 0.03, math.nan, 5.0, False) == ""
+    monitor.confine_to_move(0.0, 1e-6)
+    monitor.reset()
+    assert monitor.move_span is None and monitor.check(0.0, 0.03, math.nan, 5.0, False) == ""
+    # 0 (the default): nothing is confined
+    unconfined = DivergenceMonitor(SafetyLimits(0.0, 0.04))
+    unconfined.confine_to_move(0.0, 1e-6)
+    assert unconfined.move_span is None and unconfined.check(0.0, 0.03, math.nan, 5.0, False) == ""
+    for bad in (-1e-6, 1.5, math.inf, math.nan):
+        with pytest.raises(ValueError, match=r"excursion_limit=.* \[0, 1\] m"):
+            DivergenceMonitor(SafetyLimits(0.0, 0.04, excursion_limit=bad))
+
+
 def test_every_preset_has_a_force_limit_with_anti_windup():
     for preset in PRESETS.values():
         for strategy in preset.strategy_gains:
@@ -350,7 +385,14 @@ def test_saturation_longer_than_the_timeout_is_a_fault_with_zero_newton(stage):
     _move(stage, 0.0, output_limit=188.0, goal_timeout=10.0)
 
 
-def test_a_reading_outside_the_travel_is_a_fault_with_zero_newton(stage):
+@pytest.mark.parametrize("forged, words", [
+    (0.5, "carriage reading 0.5 m outside the travel"),   # 46 cm beyond the 4 cm travel
+    # inside the travel, 0.6 mm past the move's span: nano_stage.yaml's excursion_limit is 0.1 mm
+    (6.0e-4, "carriage reading 0.0006 m more than excursion_limit 0.0001 m beyond the running "
+             "move's span"),
+])
+def test_a_reading_outside_the_travel_or_far_beyond_the_move_is_a_fault_with_zero_newton(
+        stage, forged, words):
     from sensor_msgs.msg import JointState
     client, seen = stage["client"], stage["seen"]
     _settle_at(stage)
@@ -368,17 +410,17 @@ def test_a_reading_outside_the_travel_is_a_fault_with_zero_newton(stage):
         states, commands = len(seen["states"]), len(seen["commands"])
         last = round(seen["states"][-1][time_index] / 1e-3)
         for k in range(last + 1, last + 20):  # the first one past the controller's last sample counts
-            reading = JointState(name=["carriage"], position=[0.5])  # 46 cm beyond the 4 cm travel
+            reading = JointState(name=["carriage"], position=[forged])
             reading.header.stamp = stamp(k * 1e-3)
             publisher.publish(reading)
         result = client.wait_result(answer.goal_id, 10.0)
         assert result is not None and result["code"] == interface.FAULT, result
-        assert "outside the travel" in result["message"], result
+        assert words in result["message"], result
         _faulted_state_and_zero_force(stage, states, commands)
     finally:
         _pause(stage, False)
-    _diagnostics_error(stage, "outside the travel")
-    _clear_fault(stage, "outside the travel")
+    _diagnostics_error(stage, words)
+    _clear_fault(stage, words)
 
 
 def test_malformed_readings_are_dropped_counted_and_the_loop_goes_on(stage):

@@ -56,11 +56,13 @@ class Published(list):
 
 
 @pytest.fixture()
-def node():
+def node(request):
+    """The controller node in servo mode on a fake loop; ``request.param``: more ``-p`` arguments."""
     import rclpy
     from stage_control.nodes import in_process
     rclpy.init(args=["test", "--ros-args", "-p", "mode:=realtime", "-p", f"sample_time:={TS}",
-                     "-p", "use_sim_time:=false", "-p", "strategy:=reset_pid"])
+                     "-p", "use_sim_time:=false", "-p", "strategy:=reset_pid",
+                     *getattr(request, "param", ())])
     loop = Loop()
     started = []
     port = in_process.ServoPort(lambda law, program: started.append((law, program)) or loop, 10)
@@ -142,6 +144,23 @@ def test_a_move_asked_while_the_drain_is_behind_starts_its_lead_after_the_loops_
     loop.behind = 1500
     assert _move(node, 1.0e-6, dwell=0.01).successful
     assert loop.programs[-1].first == first + 99 + 1500 + round(0.1 / TS)
+
+
+@pytest.mark.parametrize("node", [("-p", "excursion_limit:=1.0e-4")], indirect=True)
+def test_records_far_beyond_the_move_trip_the_loop_with_the_excursion_fault(node):
+    node, loop, reader, _ = node
+    first = round(START_S / TS)
+    reader(_rows(first, 10, 0.0))
+    assert _move(node, 1.0e-6).successful
+    k0 = loop.programs[-1].first
+    reader(_rows(first + 10, k0 - first - 10 + 5, 0.0))
+    reader(_rows(k0 + 5, 3, 1.0e-6 + 9.0e-5))   # 90 um past the 0-1 um span: inside the limit
+    assert loop.trips == [] and node.result_publisher == []
+    reader(_rows(k0 + 8, 1, 6.0e-4))              # 0.6 mm: well inside the travel, beyond the move
+    assert len(loop.trips) == 1 and loop.trips[0].startswith(
+        "carriage reading 0.0006 m more than excursion_limit 0.0001 m beyond the running move's "
+        "span [0, 1e-06] m"), loop.trips
+    assert [r["code"] for r in node.result_publisher] == [interface.FAULT]
 
 
 def test_a_divergence_in_the_records_trips_the_loop_and_a_loop_fault_ends_the_goal(node):

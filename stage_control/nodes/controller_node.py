@@ -217,7 +217,10 @@ class ControllerNode(StageNode):
                            "outside the travel (m)", low=0.0, high=1.0, read_only=True),
             saturation_timeout=declare(self, "saturation_timeout", 10.0, "fault when the command "
                                        "stays saturated longer (s of stage time)", low=1e-3,
-                                       high=3600.0, read_only=True)))
+                                       high=3600.0, read_only=True),
+            excursion_limit=declare(self, "excursion_limit", 0.0, "fault when the carriage is this "
+                                    "far beyond the span from a move's start to its setpoint (m; "
+                                    "0: not checked)", low=0.0, high=1.0, read_only=True)))
         self.goal: MoveGoal | None = None
         self.goal_count = 0
         self.hold_position = float(preset.start)
@@ -475,6 +478,9 @@ class ControllerNode(StageNode):
         self._pending_goal = None
         self.experiment = self._plan_experiment(values, start, time)
         self._experiment_first = round(time / self.sample_time)
+        # a plain move confines the carriage to its span; an experiment's own path is not a span
+        self.guarded.monitor.confine_to_move(start if self.experiment is None else None,
+                                             values["setpoint"])
         reference = (self.experiment.reference if self.experiment is not None
                      and self.experiment.reference is not None
                      else self._move_reference(values, start, time))
