@@ -11,14 +11,15 @@ comes to rest) and ends the running goal with ``FAULT``.  Four classes:
   travel_max + margin]`` (m); the margin leaves room for a small overshoot of a
   move to the end of the travel;
 * **beyond the move** (with ``excursion_limit`` > 0): a carriage reading more than
-  ``excursion_limit`` (m) outside the span from the running move's start to its
-  setpoint, the position error a servo drive calls a following-error fault, taken
-  against the move's whole span so that a step reference does not trip it.  A loop
-  that swings (too much delay for its gains) leaves that span long before it leaves
-  the travel.  Set by :meth:`DivergenceMonitor.confine_to_move` when a move starts;
-  an experiment or a fault lifts it (the travel still holds).  The motor reading is
-  not confined: on a flexible stage it runs ahead of the carriage by the spring's
-  deflection (0.11 mm at the nano stage's 188 N);
+  ``excursion_limit`` (m) outside the span the latest move covers: its start, its
+  setpoint and where the carriage was at its first sample (and the span of a move it
+  preempted).  It is the position error a servo drive calls a following-error fault,
+  taken against the move's whole span so that a step reference does not trip it.  A
+  loop that swings (too much delay for its gains) leaves that span long before it
+  leaves the travel.  Set by :meth:`DivergenceMonitor.confine_to`; a fault lifts it
+  (the travel still holds) until the node confines the hold that clears it.  The
+  motor reading is not confined: on a flexible stage it runs ahead of the carriage by
+  the spring's deflection (0.11 mm at the nano stage's 188 N);
 * **saturated too long**: the command has sat at the output limit for more than
   ``saturation_timeout`` s of stage time without a break (the stage is stuck or
   pushing against something, and the integrator would wind on).
@@ -82,21 +83,26 @@ class DivergenceMonitor:
             raise ValueError("; ".join(problems))
         self.limits = limits
         self._saturated_since = math.nan   # at the output limit since (s), NaN when not
-        self.move_span: tuple[float, float] | None = None   # m, (low, high) of the running move
+        self.move_span: tuple[float, float] | None = None   # m, (low, high) the carriage may use
 
     def reset(self) -> None:
         """Forget the saturation history and the move's span (after a fault)."""
         self._saturated_since = math.nan
         self.move_span = None
 
-    def confine_to_move(self, start: float | None, setpoint: float | None = None) -> None:
-        """From now on a carriage reading more than ``excursion_limit`` beyond the span from
-        ``start`` to ``setpoint`` (m) is a fault; ``None`` (an experiment) lifts the span.
-        Without an ``excursion_limit`` nothing is confined."""
-        if start is None or self.limits.excursion_limit <= 0.0:
-            self.move_span = None
+    def confine_to(self, *positions: float) -> None:
+        """From now on a carriage reading more than ``excursion_limit`` outside the span of the
+        finite ``positions`` (m) is a fault.  Without an ``excursion_limit``, or without a
+        finite position, nothing is confined."""
+        finite = [x for x in positions if math.isfinite(x)]
+        if finite and self.limits.excursion_limit > 0.0:
+            self.move_span = (min(finite), max(finite))
         else:
-            self.move_span = (min(start, setpoint), max(start, setpoint))
+            self.move_span = None
+
+    def release(self) -> None:
+        """No span from now on (an experiment's open-loop pushes go where friction lets them)."""
+        self.move_span = None
 
     def check(self, time: float, carriage: float, motor: float, force: float,
               saturated: bool) -> str:
@@ -159,8 +165,8 @@ class DivergenceMonitor:
                     "command set to 0 N")
         span_low, span_high = self.move_span
         return (f"carriage reading {carriage!r} m more than excursion_limit "
-                f"{limits.excursion_limit:g} m beyond the running move's span [{span_low:g}, "
-                f"{span_high:g}] m: command set to 0 N")
+                f"{limits.excursion_limit:g} m outside [{span_low:g}, {span_high:g}] m, the span "
+                "of the latest move or hold: command set to 0 N")
 
 
 # The tests of a sample, written once: compiled into the block scan below, and run by Python

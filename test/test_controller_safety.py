@@ -86,7 +86,7 @@ def test_a_move_confines_the_carriage_to_its_span_widened_by_the_excursion_limit
     monitor = DivergenceMonitor(SafetyLimits(0.0, 0.04, margin=1e-3, saturation_timeout=0.5,
                                              excursion_limit=1e-4))
     assert monitor.check(0.0, 0.03, math.nan, 5.0, False) == ""   # no move yet: the travel only
-    monitor.confine_to_move(0.011, 0.010)                          # a 1 mm step back
+    monitor.confine_to(0.011, 0.010, math.nan)                 # a 1 mm step back, no reading yet
     assert monitor.move_span == (0.010, 0.011)
     for carriage in (0.011, 0.0100, 0.0111 - 1e-9, 0.0099 + 1e-9):   # a step's whole error is inside
         assert monitor.check(0.0, carriage, math.nan, 5.0, False) == "", carriage
@@ -96,21 +96,27 @@ def test_a_move_confines_the_carriage_to_its_span_widened_by_the_excursion_limit
     for carriage in (0.0111 + 1e-9, 0.0099 - 1e-9):
         fault = monitor.check(0.0, carriage, math.nan, 5.0, False)
         assert fault == (f"carriage reading {carriage!r} m more than excursion_limit 0.0001 m "
-                         "beyond the running move's span [0.01, 0.011] m: command set to 0 N"), fault
+                         "outside [0.01, 0.011] m, the span of the latest move or hold: command "
+                         "set to 0 N"), fault
     # the block scan of the servo records finds the same first sample
     carriage = np.array([0.0105, 0.0110, 0.01112, 0.0105])
     args = (np.arange(4) * 1e-3, carriage, np.full(4, math.nan), np.full(4, 5.0), np.zeros(4, bool))
     assert monitor.first_divergence(*args) == 2
     assert monitor.first_divergence(*(a[:2] for a in args)) == 2   # none in the first two
+    # a move that starts with the carriage elsewhere (a step preempted on the way) covers it
+    monitor.confine_to(0.015, 0.010, 0.008)
+    assert monitor.move_span == (0.008, 0.015)
+    assert monitor.check(0.0, 0.008, math.nan, 5.0, False) == ""
+    assert monitor.first_divergence(*args) == 4
     # an experiment lifts the span, a fault (reset) too; the travel stays
-    monitor.confine_to_move(None)
+    monitor.release()
     assert monitor.check(0.0, 0.03, math.nan, 5.0, False) == ""
-    monitor.confine_to_move(0.0, 1e-6)
+    monitor.confine_to(0.0, 1e-6)
     monitor.reset()
     assert monitor.move_span is None and monitor.check(0.0, 0.03, math.nan, 5.0, False) == ""
     # 0 (the default): nothing is confined
     unconfined = DivergenceMonitor(SafetyLimits(0.0, 0.04))
-    unconfined.confine_to_move(0.0, 1e-6)
+    unconfined.confine_to(0.0, 1e-6)
     assert unconfined.move_span is None and unconfined.check(0.0, 0.03, math.nan, 5.0, False) == ""
     for bad in (-1e-6, 1.5, math.inf, math.nan):
         with pytest.raises(ValueError, match=r"excursion_limit=.* \[0, 1\] m"):
@@ -388,8 +394,7 @@ def test_saturation_longer_than_the_timeout_is_a_fault_with_zero_newton(stage):
 @pytest.mark.parametrize("forged, words", [
     (0.5, "carriage reading 0.5 m outside the travel"),   # 46 cm beyond the 4 cm travel
     # inside the travel, 0.6 mm past the move's span: nano_stage.yaml's excursion_limit is 0.1 mm
-    (6.0e-4, "carriage reading 0.0006 m more than excursion_limit 0.0001 m beyond the running "
-             "move's span"),
+    (6.0e-4, "carriage reading 0.0006 m more than excursion_limit 0.0001 m outside ["),
 ])
 def test_a_reading_outside_the_travel_or_far_beyond_the_move_is_a_fault_with_zero_newton(
         stage, forged, words):

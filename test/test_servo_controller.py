@@ -158,9 +158,32 @@ def test_records_far_beyond_the_move_trip_the_loop_with_the_excursion_fault(node
     assert loop.trips == [] and node.result_publisher == []
     reader(_rows(k0 + 8, 1, 6.0e-4))              # 0.6 mm: well inside the travel, beyond the move
     assert len(loop.trips) == 1 and loop.trips[0].startswith(
-        "carriage reading 0.0006 m more than excursion_limit 0.0001 m beyond the running move's "
-        "span [0, 1e-06] m"), loop.trips
+        "carriage reading 0.0006 m more than excursion_limit 0.0001 m outside [0, 1e-06] m"), loop.trips
     assert [r["code"] for r in node.result_publisher] == [interface.FAULT]
+    # cleared, the hold covers where the carriage stopped, and so does the next move's span
+    from std_srvs.srv import Trigger
+    assert node._on_cancel(Trigger.Request(), Trigger.Response()).success and node.faulted == ""
+    assert _move(node, 2.0e-6).successful
+    k1 = loop.programs[-1].first
+    reader(_rows(k0 + 9, k1 - k0 - 9 + 10, 6.0e-4))
+    assert len(loop.trips) == 1 and [g["goal_id"] for g in node.goal_publisher][-1] == 2
+
+
+@pytest.mark.parametrize("node", [("-p", "excursion_limit:=1.0e-4")], indirect=True)
+def test_a_step_preempted_on_the_way_keeps_the_carriage_inside_the_new_span(node):
+    """The new move's reference starts at the old step's setpoint (2 mm) and ends at 1.5 mm;
+    the carriage, 1 mm on its way, is covered by the new span (it holds the old one too)."""
+    node, loop, reader, _ = node
+    first = round(START_S / TS)
+    reader(_rows(first, 10, 0.0))
+    assert _move(node, 2.0e-3, reference="step", goal_timeout=100.0).successful
+    k0 = loop.programs[-1].first
+    reader(_rows(first + 10, k0 - first - 10 + 5, 1.0e-3))
+    assert _move(node, 1.5e-3, reference="step", goal_timeout=100.0).successful
+    k1 = loop.programs[-1].first
+    reader(_rows(k0 + 5, k1 - k0 - 5 + 10, 1.0e-3))
+    assert loop.trips == [] and [g["goal_id"] for g in node.goal_publisher] == [1, 2]
+    assert node.guarded.monitor.move_span == (0.0, 2.0e-3)
 
 
 def test_a_divergence_in_the_records_trips_the_loop_and_a_loop_fault_ends_the_goal(node):

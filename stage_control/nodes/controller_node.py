@@ -22,10 +22,10 @@ fields against their ranges (``controllers/config.py``), move settings against
 checked (shape, stamp) before use; a malformed one is dropped and counted on
 ``/diagnostics``.  The strategy runs behind
 :class:`stage_control.safety.GuardedController`, which decides whether the loop
-diverged (non-finite state, outside the travel, saturated too long); a divergence
-or a non-finite command is a fault: 0 N from that sample on, every state of the
-controller reset, the goal ends ``FAULT``, ``controller/state`` shows the phase
-``faulted``.  ``force_limit`` (read-only, the preset's actuator ceiling) bounds
+diverged (non-finite state, outside the travel, beyond the move's span, saturated too
+long); a divergence or a non-finite command is a fault: 0 N from that sample on, every
+state of the controller reset, the goal ends ``FAULT``, ``controller/state`` shows the
+phase ``faulted``.  ``force_limit`` (read-only, the preset's actuator ceiling) bounds
 ``output_limit``, so no request can command more.  The plant's latched
 ``run_config`` is checked against this node's preset, mode and sample time
 (:mod:`stage_control.nodes.setup_check`); while they disagree, moves are refused.
@@ -227,6 +227,8 @@ class ControllerNode(StageNode):
         self.last_sample = -1
         # per joint: (the sample of its latest reading, position m); see _on_reading for the sample
         self.latest: dict[str, tuple[object, float]] = {}
+        self._last_carriage = math.nan   # m, the latest carriage reading controlled (NaN: none yet)
+        self._span_carried: tuple[float, ...] = ()   # m, what a preempting move's span must cover
         self.last_carriage_wall = None
         self.samples_processed = 0
         self._next_feedback = 0.0
@@ -432,9 +434,16 @@ class ControllerNode(StageNode):
         start = self.hold_position
         if self.goal is not None:
             start = self._reference_now()
+            # the carriage may still be anywhere on the way: the new move's span covers the old
+            self._span_carried = self.guarded.monitor.move_span or ()
             self._finish(interface.PREEMPTED, "preempted by a new goal")
         elif self._pending_goal is not None:
+            # ... and the dropped goal's, whose program a servo loop may already run
+            _, dropped_start, dropped, _ = self._pending_goal
+            self._span_carried += (dropped_start, dropped["setpoint"])
             self._drop_pending(interface.PREEMPTED, "preempted by a new goal before it started")
+        else:
+            self._span_carried = ()
         # in realtime every move starts the controller's signal histories afresh: the samples held
         # between moves are no part of it, as in lockstep (where time stands still between moves)
         if self.servo is not None:   # the loop's integral term, carried over by prepare's rule
@@ -478,9 +487,12 @@ class ControllerNode(StageNode):
         self._pending_goal = None
         self.experiment = self._plan_experiment(values, start, time)
         self._experiment_first = round(time / self.sample_time)
-        # a plain move confines the carriage to its span; an experiment's own path is not a span
-        self.guarded.monitor.confine_to_move(start if self.experiment is None else None,
-                                             values["setpoint"])
+        if self.experiment is None:   # (an experiment's open-loop pushes are not confined)
+            self.guarded.monitor.confine_to(start, values["setpoint"], self._last_carriage,
+                                            *self._span_carried)
+        else:
+            self.guarded.monitor.release()
+        self._span_carried = ()
         reference = (self.experiment.reference if self.experiment is not None
                      and self.experiment.reference is not None
                      else self._move_reference(values, start, time))
@@ -549,6 +561,7 @@ class ControllerNode(StageNode):
         elif self.faulted:
             # the controller was reset with the fault: the next move starts from rest
             fault = self.guarded.clear()
+            self.guarded.monitor.confine_to(self.hold_position, self._last_carriage)
             if self.servo is not None:
                 self.servo.clear(self._servo_law())
                 self.servo.set_program(ReferenceProgram.hold_at(self.hold_position))
@@ -659,6 +672,7 @@ class ControllerNode(StageNode):
             return first
         stop = first + count
         self.guarded.monitor.passed(*(values[:count] for values in checked))
+        self._last_carriage = float(checked[1][count - 1])
         self.samples_processed += count
         self.last_sample = int(samples[stop - 1])
         self._servo_integral = float(columns[R_INTEGRAL, stop - 1])
@@ -685,10 +699,11 @@ class ControllerNode(StageNode):
         time = k * self.sample_time
         self.last_sample = k
         self._servo_integral = row[R_INTEGRAL]
+        carriage, motor = row[R_CARRIAGE], row[R_MOTOR]
+        self._last_carriage = carriage
         if self._pending_goal is not None and k >= self._servo_first:
             # at the program's first sample, whenever the loop took it
             self._activate_pending(self._servo_first * self.sample_time)
-        carriage, motor = row[R_CARRIAGE], row[R_MOTOR]
         publish = k % self._servo_decimation == 0
         if publish:
             self._carriage_stamp = interface.seconds_to_stamp_fields(row[R_TIME])
@@ -789,9 +804,10 @@ class ControllerNode(StageNode):
     def _control(self, k: int) -> None:
         """One sample of the topic loop: readings -> law -> command, then :meth:`_account`."""
         time = k * self.sample_time
+        sample, carriage = self.latest["carriage"]
+        self._last_carriage = carriage
         if self._pending_goal is not None:
             self._activate_pending(time)
-        sample, carriage = self.latest["carriage"]
         motor_sample, motor = self.latest.get("motor", (None, math.nan))
         motor = motor if motor_sample == sample else math.nan
         if self.faulted:   # since an earlier sample: 0 N until move/cancel
