@@ -54,7 +54,7 @@ class SafetyLimits:
     travel_max: float
     margin: float = 1.0e-3
     saturation_timeout: float = 1.0
-    excursion_limit: float = 0.0   # m beyond the running move's span; 0: not checked
+    excursion_limit: float = 0.0   # m beyond the latest move's span; 0: not checked
 
     def problems(self) -> list[str]:
         """Every setting outside its allowed range, naming field and range."""
@@ -138,7 +138,7 @@ class DivergenceMonitor:
 
     def _allowed(self) -> tuple[float, float, float, float]:
         """The lowest and highest carriage reading, then motor reading, allowed (m): the travel
-        widened by the margin; the carriage's also within the running move's span widened by
+        widened by the margin; the carriage's also within the latest move's span widened by
         the excursion limit."""
         limits = self.limits
         low, high = limits.travel_min - limits.margin, limits.travel_max + limits.margin

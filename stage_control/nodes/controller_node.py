@@ -219,8 +219,9 @@ class ControllerNode(StageNode):
                                        "stays saturated longer (s of stage time)", low=1e-3,
                                        high=3600.0, read_only=True),
             excursion_limit=declare(self, "excursion_limit", 0.0, "fault when the carriage is this "
-                                    "far beyond the span from a move's start to its setpoint (m; "
-                                    "0: not checked)", low=0.0, high=1.0, read_only=True)))
+                                    "far outside the latest move's span: its start, its setpoint, "
+                                    "the carriage at its first sample (m; 0: not checked)",
+                                    low=0.0, high=1.0, read_only=True)))
         self.goal: MoveGoal | None = None
         self.goal_count = 0
         self.hold_position = float(preset.start)
