@@ -269,10 +269,12 @@ def test_lockstep_freeze_and_kill(tmp_path):
 
 def _realtime_move(stage: Stage):
     """A long move; a stale-encoder fault that a loaded machine raised by itself is cleared first
-    (the realtime controller's own watchdog, issue #8's controller side)."""
+    (the realtime controller's own watchdog, issue #8's controller side).  Its 100 s dwell keeps
+    it running: in realtime a PID move can land in the band on its first approach (0.8 s, then
+    the 0.5 s default dwell), and in one full run it SUCCEEDED before the test froze the plant."""
     for _ in range(5):
         stage.client.cancel()
-        answer = stage.client.request_move(1.0e-6, strategy="pid", goal_timeout=600.0)
+        answer = stage.client.request_move(1.0e-6, strategy="pid", dwell=100.0, goal_timeout=600.0)
         if answer.accepted or "faulted" not in answer.reason:
             return answer
     return answer
