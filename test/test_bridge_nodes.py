@@ -247,7 +247,7 @@ MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
 #: emulator 5 above, as a target runs above its host).  At normal scheduling the round trip of
 #: this two-process loop beside one busy loop (load 5.5) was 2-60 ms, and a move with gains
 #: that tolerate a few periods of delay swung +-0.4 mm at the force limit for 70 s
-#: (msg_docs/bridge.md, "Two processes").
+#: (msg_docs/bridge.md, the table of the two processes at either priority).
 CHAIN_PRIORITY = 40
 
 
