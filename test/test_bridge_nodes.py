@@ -348,7 +348,9 @@ class TestChain:
             assert abs(reading - true_position) <= 0.5e-9 + 1e-15, (reading, true_position)
         print(f"settling times: {[r['settling_time_s'] for r in bridged]}; resets: "
               f"{[r['resets'] for r in bridged]}")
-        values = watcher.values_after(time.monotonic())
+        # the 1 Hz report reaches a probe busy with the 1 kHz readings late under load (none in
+        # 10 s once, in a full run, as in the watchdog test below)
+        values = watcher.values_after(time.monotonic(), timeout=30.0)
         assert int(values["malformed"]) == int(values["duplicated"]) == 0, values
         # loopback, no loss injected; a starved receiver on a loaded machine may still see the
         # kernel drop a few datagrams from its full socket buffer (counted, never silent)
