@@ -280,7 +280,8 @@ def test_the_lockstep_plant_subscribes_to_commands_anew_while_a_move_waits_and_t
     try:
         diagnostics = LatestStatuses(probe)
         client = StageClient(probe.node, executor=probe.executor)
-        assert client.wait_for_server(30.0), "the stage did not come up"
+        # a bound, as in most node tests: 30 s ran out once in a slow full run (load 4-5)
+        assert client.wait_for_server(60.0), "the stage did not come up"
         status = lambda: diagnostics.latest.get(f"{NS}/{interface.PLANT_NODE}", (0, "", {}))[2]  # noqa: E731
         answer = client.request_move(1.0e-6, strategy="reset_pid", dwell=1.0)
         assert answer.accepted and answer.goal_id is not None, answer.reason
