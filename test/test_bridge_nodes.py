@@ -2,7 +2,7 @@
 
 * bad datagrams sent by the test are counted by kind and dropped; the bridge lives on;
 * loss injected by the emulator shows on /diagnostics with the emulator's own count;
-* controller (realtime) -> bridge -> UDP -> emulator settles a move in the band;
+* controller (realtime) -> bridge -> UDP -> emulator (lockstep) settles a move in the band;
 * a controller that falls silent makes the emulator's watchdog force 0 N.
 
 Every set-up has its own ROS domain and its own UDP ports on loopback.
@@ -21,7 +21,7 @@ import zlib
 import numpy as np
 import pytest
 
-from bridge_helpers import Emulator, free_udp_port, realtime_core
+from bridge_helpers import Emulator, free_udp_port
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop, wait_until
 from stage_control import interface
 from stage_sim.presets import PRESETS
@@ -243,12 +243,15 @@ def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
 MOVES = (1.0e-6,)   # m: one 1 um move (the shipped, composed setup: test_bridge_loop.py)
 BAND = 1.0e-8                   # m, the nano_stage band
 MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
-#: SCHED_FIFO priority of bridge and controller, as the shipped nano_stage_bridge.yaml asks (the
-#: emulator 5 above, as a target runs above its host).  At normal scheduling the round trip of
-#: this two-process loop beside one busy loop (load 5.5) was 2-60 ms, and a move with gains
-#: that tolerate a few periods of delay swung +-0.4 mm at the force limit for 70 s
-#: (msg_docs/bridge.md, the table of the two processes at either priority).
-CHAIN_PRIORITY = 40
+#: The chain's emulator answers in lockstep (``--lockstep``): each sample waits for the command
+#: that answers it, so the move runs as the lockstep simulation does whatever the machine's
+#: delays, and bridge and controller run at normal scheduling beside the other tests.  Their
+#: realtime timing is the benchmark's (bench/bridge.py) and msg_docs/bridge.md's: at normal
+#: scheduling beside a busy loop the round trip was 2-60 ms and the move swung +-0.4 mm at the
+#: force limit for 70 s; at SCHED_FIFO 40, as nano_stage_bridge.yaml asks, it settled in
+#: 0.33-0.90 s, but the three processes then took about 1.7 of this machine's 2 cores from
+#: every other test for the module's minute (bridge 70 %, controller 63 %, emulator 45 %, ps).
+CHAIN_EMULATOR = ("--lockstep", "--watchdog-periods", "200")
 
 
 def _moves_one(client, target, attempts: int = 3) -> list[dict]:
@@ -279,27 +282,20 @@ def _moves_one(client, target, attempts: int = 3) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def chain():
-    """Emulator + bridge + the real controller node in realtime mode, one set for the tests
-    below, scheduled as ``nano_stage_bridge.yaml`` asks (see :data:`CHAIN_PRIORITY`)."""
-    with realtime_core():
-        yield from _chain()
-
-
-def _chain():
+    """Emulator (lockstep, :data:`CHAIN_EMULATOR`) + bridge + the real controller node in
+    realtime mode, one set for the tests below."""
     from stage_control.nodes.client import StageClient
     domain, port = fresh_domain(), free_udp_port()
-    bridge = _bridge(domain, port, "-p", f"realtime_priority:={CHAIN_PRIORITY}")
+    bridge = _bridge(domain, port)
     controller = _node("controller_node", domain, "-p", "mode:=realtime",
-                       "-p", f"stale_timeout:={STALE_TIMEOUT}",
-                       "-p", f"realtime_priority:={CHAIN_PRIORITY}")
+                       "-p", f"stale_timeout:={STALE_TIMEOUT}")
     watcher = Watcher(domain, "chain_probe")
     client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     emulator = None
     try:
         assert client.wait_for_server(30.0)
         watcher.values_after(0.0, timeout=30.0)
-        emulator = Emulator(domain, port, "--watchdog-periods", "200",
-                            "--realtime-priority", str(CHAIN_PRIORITY + 5))
+        emulator = Emulator(domain, port, *CHAIN_EMULATOR)
         assert watcher.probe.spin_until(lambda: len(watcher.commands) > 10, 30.0), emulator.lines[-1:]
         assert emulator.wait_for(lambda r: r["commands_applied"] > 10, 10.0), emulator.lines[-1:]
         yield {"domain": domain, "bridge": bridge, "controller": controller, "watcher": watcher,
@@ -320,9 +316,9 @@ class TestChain:
 
     def test_a_move_through_bridge_and_emulator_settles(self, chain):
         """Bridge and controller as two processes (the shipped setup composes them; its bag is
-        compared with the lockstep simulation in test_bridge_loop.py).  A realtime move's
-        settling time here depends on the delays of the machine (0.6 s to 47 s measured for the
-        simulator nodes under load), so only that it settles in the band is asserted."""
+        compared with the lockstep simulation in test_bridge_loop.py).  The controller runs in
+        realtime mode; the emulator answers in lockstep (:data:`CHAIN_EMULATOR`), so the move
+        does not depend on the machine's delays.  That it settles in the band is asserted."""
         client, emulator, watcher = chain["client"], chain["emulator"], chain["watcher"]
         bridged = [_moves_one(client, target)[0] for target in MOVES]
         for result in bridged:
