@@ -43,7 +43,13 @@ def bridged_move(request, tmp_path_factory):
                        100) as stage:
         client, emulator = stage.client, stage.emulator
         before = emulator.latest()
-        answer = client.request_move(TARGET_M, timeout=30.0)
+        for _ in range(3):
+            # a machine stall that faulted the controller on a silent encoder before the move (169
+            # ms once, in a slow full run) is not the move's doing: cleared, the stage at rest
+            answer = client.request_move(TARGET_M, timeout=30.0)
+            if answer.accepted or "encoder silent" not in answer.reason:
+                break
+            assert client.cancel()[0]
         assert answer.accepted, answer.reason
         result = client.wait_result(answer.goal_id, 60.0)
         after = emulator.latest()

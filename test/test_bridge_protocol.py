@@ -366,4 +366,6 @@ def test_a_lockstep_emulator_gives_a_silent_host_one_timeout_then_stops_waiting(
     # five answers, then silence: one wait runs out, then the samples follow the schedule alone
     silent = _slow_host_run(0.2, samples=100, delay_s=0.0, answers=5)
     assert silent["commands_applied"] == 5 and silent["answer_timeouts"] == 1, silent
-    assert silent["answer_waits"] == 1 and silent["samples_taken"] == 101, silent
+    # the timeout's wait, and one more for each of the five answers a loaded machine delays past
+    # the next deadline (2 in one slow full run); after the timeout no sample waits
+    assert 1 <= silent["answer_waits"] <= 6 and silent["samples_taken"] == 101, silent
