@@ -113,6 +113,17 @@ def _move(node, setpoint: float, **settings):
         [Parameter("setpoint", value=setpoint)] + [Parameter(n, value=v) for n, v in settings.items()])
 
 
+def _moved(node, loop, reader, setpoint: float, carriage: float = 0.0, **settings) -> int:
+    """Ten records at rest, then a move to ``setpoint``, then records at ``carriage`` (m) up to
+    five samples into the move's program; the program's first sample."""
+    first = round(START_S / TS)
+    reader(_rows(first, 10, 0.0))
+    assert _move(node, setpoint, **settings).successful
+    k0 = loop.programs[-1].first
+    reader(_rows(first + 10, k0 - first - 10 + 5, carriage))
+    return k0
+
+
 def test_a_move_sends_law_and_program_and_its_records_end_it_in_position(node):
     node, loop, reader, started = node
     assert len(started) == 1, "the controller starts the loop with its law"
@@ -149,11 +160,7 @@ def test_a_move_asked_while_the_drain_is_behind_starts_its_lead_after_the_loops_
 @pytest.mark.parametrize("node", [("-p", "excursion_limit:=1.0e-4")], indirect=True)
 def test_records_far_beyond_the_move_trip_the_loop_with_the_excursion_fault(node):
     node, loop, reader, _ = node
-    first = round(START_S / TS)
-    reader(_rows(first, 10, 0.0))
-    assert _move(node, 1.0e-6).successful
-    k0 = loop.programs[-1].first
-    reader(_rows(first + 10, k0 - first - 10 + 5, 0.0))
+    k0 = _moved(node, loop, reader, 1.0e-6)
     reader(_rows(k0 + 5, 3, 1.0e-6 + 9.0e-5))   # 90 um past the 0-1 um span: inside the limit
     assert loop.trips == [] and node.result_publisher == []
     reader(_rows(k0 + 8, 1, 6.0e-4))              # 0.6 mm: well inside the travel, beyond the move
@@ -174,11 +181,7 @@ def test_a_step_preempted_on_the_way_keeps_the_carriage_inside_the_new_span(node
     """The new move's reference starts at the old step's setpoint (2 mm) and ends at 1.5 mm;
     the carriage, 1 mm on its way, is covered by the new span (it holds the old one too)."""
     node, loop, reader, _ = node
-    first = round(START_S / TS)
-    reader(_rows(first, 10, 0.0))
-    assert _move(node, 2.0e-3, reference="step", goal_timeout=100.0).successful
-    k0 = loop.programs[-1].first
-    reader(_rows(first + 10, k0 - first - 10 + 5, 1.0e-3))
+    k0 = _moved(node, loop, reader, 2.0e-3, 1.0e-3, reference="step", goal_timeout=100.0)
     assert _move(node, 1.5e-3, reference="step", goal_timeout=100.0).successful
     k1 = loop.programs[-1].first
     reader(_rows(k0 + 5, k1 - k0 - 5 + 10, 1.0e-3))
@@ -188,11 +191,7 @@ def test_a_step_preempted_on_the_way_keeps_the_carriage_inside_the_new_span(node
 
 def test_a_divergence_in_the_records_trips_the_loop_and_a_loop_fault_ends_the_goal(node):
     node, loop, reader, _ = node
-    first = round(START_S / TS)
-    reader(_rows(first, 10, 0.0))
-    assert _move(node, 1.0e-6).successful
-    k0 = loop.programs[-1].first
-    reader(_rows(first + 10, k0 - first - 10 + 5, 0.0))
+    k0 = _moved(node, loop, reader, 1.0e-6)
     reader(_rows(k0 + 5, 1, 0.5))   # far outside the travel: the monitor's fault
     assert loop.trips and "outside the travel" in loop.trips[0]
     assert [r["code"] for r in node.result_publisher] == [interface.FAULT]
