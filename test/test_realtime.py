@@ -15,6 +15,7 @@ import pytest
 from ros_helpers import RosProbe, bin_path, fresh_domain, start, stop
 from test_realtime_scheduling import fifo_allowed
 from stage_control import interface
+from stage_control.bags.cdr import header_stamp_ns
 
 NS = "/stage"
 LOOP_KEYS = ("period_p50_ms", "period_p99_ms", "run_period_p99_ms", "loop_samples", "periods",
@@ -34,6 +35,12 @@ def _collect_diagnostics(probe) -> dict[str, list]:
 
     probe.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS, on_diagnostics, 50)
     return seen
+
+
+def _heard(sent: dict[str, set]) -> dict[str, tuple]:
+    """Per stream of stamps (ns): how many, the first and the last (s)."""
+    return {name: (len(stamps), min(stamps) * 1e-9, max(stamps) * 1e-9) if stamps else (0,)
+            for name, stamps in sent.items()}
 
 
 def _check_loop_values(values: dict) -> None:
@@ -61,13 +68,20 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
                                                 interface.stream_qos())
     client = StageClient(probe.node, executor=probe.executor)
     plant, controller = f"{NS}/{interface.PLANT_NODE}", f"{NS}/{interface.CONTROLLER_NODE}"
-    sent = {"command": set(), "excitation": set()}   # header stamps (sec, nanosec) heard
-    deep = interface.stream_qos()   # 1,000 deep: a second of the streams waits for this busy probe
-    deep.depth = 1000
-    readers = [probe.node.create_subscription(
-        WrenchStamped, f"{NS}/{topic}", lambda m, seen=stamps: seen.add(
-            (m.header.stamp.sec, m.header.stamp.nanosec)), deep)
-        for topic, stamps in sent.items()]
+    # header stamps (ns) heard; raw readers (no deserialising) deep enough to hold the whole
+    # experiment while this busy probe lags behind: 1,000 deep, they lost the window on CI
+    sent = {"command": set(), "excitation": set()}
+    newest = dict.fromkeys(sent, 0)
+
+    def hear(raw, topic):
+        stamp = header_stamp_ns(raw)
+        sent[topic].add(stamp)
+        newest[topic] = max(newest[topic], stamp)
+    deep = interface.stream_qos()
+    deep.depth = 5000
+    readers = [probe.node.create_subscription(WrenchStamped, f"{NS}/{topic}",
+                                              lambda raw, topic=topic: hear(raw, topic), deep,
+                                              raw=True) for topic in sent]
     try:
         assert client.wait_for_server(40.0), "the composed realtime stage did not come up"
         answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
@@ -100,21 +114,25 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         # the readers are matched before the experiment starts (they were made with the probe):
         # made just before it, on loaded machines they heard 81 and 38 of its 1,000 stamps
         assert probe.spin_until(lambda: all(r.get_publisher_count() >= 1 for r in readers), 10.0)
-        for stamps in sent.values():
-            stamps.clear()
+        for topic in sent:
+            sent[topic].clear()
+            newest[topic] = 0
         experiment = client.request_move(1.0e-6 + 5.0e-4, strategy="pd", experiment="noise",
                                          excitation_rms=1.0, experiment_velocity=5.0e-4)
         assert experiment.accepted, experiment.reason
         result = client.wait_result(experiment.goal_id, 30.0)
         assert result is not None and result["code"] == interface.SUCCEEDED, result
-        # of 1,000: beside two busy loops the probe heard 293-689 (load 3.3-3.5); 50 are plenty
-        # to tell stamps on whole milliseconds (all of them would be) from the plant's ticks
-        assert len(sent["excitation"]) >= 50, len(sent["excitation"])
-        # the probe may lose much of either stream on a loaded machine, so: the stamps are the
-        # plant's tick times, not whole milliseconds, and they are the commands' stamps
-        on_grid = [s for s in sent["excitation"] if min(s[1] % 1_000_000, -s[1] % 1_000_000) < 1_000]
+        # the probe reads on until the commands pass the experiment's last excitation; its
+        # readers hold 5 s of each stream, so it hears every excitation and some commands of it
+        assert probe.spin_until(lambda: newest["command"] > newest["excitation"] > 0, 30.0), \
+            _heard(sent)
+        # of 1,000 (fewer where the loop missed periods); 50 are plenty to tell stamps on whole
+        # milliseconds (all of them would be) from the plant's ticks
+        assert len(sent["excitation"]) >= 50, _heard(sent)
+        # the stamps are the plant's tick times, not whole milliseconds, and the commands' stamps
+        on_grid = [s for s in sent["excitation"] if min(s % 1_000_000, -s % 1_000_000) < 1_000]
         assert len(on_grid) < 0.1 * len(sent["excitation"]), sorted(on_grid)[:5]
-        assert sent["excitation"] & sent["command"]
+        assert sent["excitation"] & sent["command"], _heard(sent)
         # the composed loop takes its readings from its own encoder only (nodes/in_process.py):
         # a NaN carriage reading from another process is not heard, the move goes on
         answer = client.request_move(1.0e-6, strategy="reset_pid", alpha=1.0, dwell=100.0,
