@@ -265,7 +265,7 @@ def _bridge_run(composed: bool, seconds: float, timeout: float, hog: bool, prior
     core ``servo_cpu`` if not -1) against this script as target."""
     bin_dir = Path(sys.executable).parent
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(150, 229)),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env.pop("ROS_LOCALHOST_ONLY", None)
     common = ["--ros-args", "-r", "__ns:=/bench", "-p", "use_sim_time:=false"]
     port = _free_port()

@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(args.seed)
     domain = args.domain if args.domain is not None else random.Random(os.getpid()).randrange(100, 230)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+               PYTHONUNBUFFERED="1")
     env.pop("ROS_LOCALHOST_ONLY", None)
     os.environ.update(env)
     bringup = subprocess.Popen([str(Path(sys.executable).parent / "stage-bringup"), "nano_stage",

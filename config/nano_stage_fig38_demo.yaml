@@ -39,7 +39,7 @@
     output_limit: 188.49555921538757   # N: 15 mN m of motor torque through the 0.5 mm spindle (estimate, presets.py)
     antiwindup: conditional_integration
     saturation_timeout: 10.0            # s of stage time at the limit before a FAULT
-    travel_margin: 1.0e-3               # m beyond [0, 0.04] before a FAULT
+    travel_margin: 1.0e-3               # m beyond the travel [-0.02, 0.02] before a FAULT
     excursion_limit: 1.0e-4             # m beyond a move's span (start to setpoint) before a FAULT; a 2 cm step overshoots 24-27 um
     band: 1.0e-8        # m, 10 nm in-position band
     dwell: 0.5          # s
