@@ -359,7 +359,9 @@ def test_a_lockstep_emulator_waits_for_a_slow_host_so_that_no_command_acts_late(
     # tick of the emulator itself, on a busy machine)
     assert realtime["commands_late"] > 0, realtime
     assert lockstep["commands_late"] == 0 and lockstep["answer_timeouts"] == 0, lockstep
-    assert lockstep["commands_applied"] >= 59 and lockstep["answer_waits"] > 50, lockstep
+    # nearly every sample waits for its answer; one that the machine itself delays past the
+    # answer does not (10 of 60 in a full run beside three busy loops, load 6.7)
+    assert lockstep["commands_applied"] >= 59 and lockstep["answer_waits"] > 30, lockstep
 
 
 def test_a_lockstep_emulator_gives_a_silent_host_one_timeout_then_stops_waiting():
