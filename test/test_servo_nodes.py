@@ -38,10 +38,10 @@ def servo_move(tmp_path_factory):
                        ("--rate", "10000", "--lockstep", "--realtime-priority", "45",
                         "--watchdog-periods", "2000"), 1000) as stage:
         client, emulator = stage.client, stage.emulator
-        refused = _after_stalls(client, lambda: [
+        refused, _ = _after_stalls(client, lambda: [
             client.request_move(1.0, timeout=30.0),
             client.request_move(TARGET_M, timeout=30.0, experiment="force_ramp")], list)
-        before, answer, result, after = _after_stalls(
+        (before, answer, result, after), stalled_moves = _after_stalls(
             client, lambda: _move(client, emulator), lambda outcome: outcome[1:3])
         assert answer.accepted, answer.reason
         if result is not None:   # the recorder, a process of its own, may be behind: wait for it
@@ -51,7 +51,8 @@ def servo_move(tmp_path_factory):
     code, _, err = stage.exit
     assert code == 0, err
     return {"refused": refused, "goal_id": answer.goal_id, "result": result, "bags": folder / "bags",
-            "before": before, "after": after, "diagnostics": values}
+            "before": before, "after": after, "diagnostics": values,
+            "stalled_moves": stalled_moves}
 
 
 #: the servo loop's faults when the machine stalled it, or the emulator that stands in for the
@@ -71,17 +72,22 @@ def _move(client, emulator):
 
 def _after_stalls(client, attempt, answers, attempts: int = 3):
     """``attempt()`` again while a stall of the machine has faulted the servo loop (the
-    product's safe state, cleared by move/cancel), at most ``attempts`` times.  ``answers(outcome)``:
-    the move answers (their reason) and results (their message) of an outcome."""
-    stalls = []
+    product's safe state, cleared by move/cancel), at most ``attempts`` times; the outcome and
+    the stalls before it that ended a move (a refusal leaves the stage at rest where it was).
+    ``answers(outcome)``: the move answers (their reason) and results (their message) of an
+    outcome."""
+    stalls, moves_ended = [], []
     for _ in range(attempts):
         outcome = attempt()
-        texts = [item.reason if hasattr(item, "reason") else (item or {}).get("message", "")
-                 for item in answers(outcome)]
-        stall = next((text for text in texts if any(kind in text for kind in STALLS)), "")
+        texts = [(item.reason, False) if hasattr(item, "reason") else
+                 ((item or {}).get("message", ""), True) for item in answers(outcome)]
+        stall, ended = next(((text, result) for text, result in texts
+                             if any(kind in text for kind in STALLS)), ("", False))
         if not stall:
-            return outcome
+            return outcome, moves_ended
         stalls.append(stall)
+        if ended:
+            moves_ended.append(stall)
         assert client.cancel()[0]
     pytest.fail(f"the machine stalled the servo loop {attempts} times: {stalls}")
 
@@ -163,10 +169,16 @@ def test_the_bag_holds_every_sample_of_the_goal_or_names_the_missing_ones(servo_
 
 def test_a_servo_move_that_held_its_rate_settles_as_the_lockstep_simulation(servo_move):
     """Every command came before the target's next sample (a host stalled past the emulator's
-    answer timeout makes one late, and the run is then reported instead of compared)."""
+    answer timeout makes one late, and the run is then reported instead of compared), and no
+    stall ended an earlier attempt: the move would start where that attempt stopped."""
     from stage_control.simulation import build_scenario, simulate
     from stage_sim.presets import at_rate, get_preset
     result, before, after = servo_move["result"], servo_move["before"], servo_move["after"]
+    stalled = servo_move["stalled_moves"]
+    if stalled:
+        pytest.skip(f"a stall ended an earlier attempt of the move ({stalled}): it left the stage "
+                    "where it stopped, so the move does not start from rest at 0 as the "
+                    f"simulation does (load {os.getloadavg()[0]:.1f})")
     late = after["commands_late"] - before["commands_late"]
     applied = after["commands_applied"] - before["commands_applied"]
     # a sample whose command never came (lost, or later than the emulator's answer timeout)
