@@ -122,8 +122,8 @@ def test_composed_realtime_stage_reports_loop_statistics_and_faults_safely():
         assert experiment.accepted, experiment.reason
         result = client.wait_result(experiment.goal_id, 30.0)
         assert result is not None and result["code"] == interface.SUCCEEDED, result
-        # the probe reads on until the commands pass the experiment's last excitation; its
-        # readers hold 5 s of each stream, so it hears every excitation and some commands of it
+        # the probe reads on until it has heard a command newer than the newest excitation; its
+        # readers hold 5 s of each stream, so by then it has every command up to that excitation
         assert probe.spin_until(lambda: newest["command"] > newest["excitation"] > 0, 30.0), \
             _heard(sent)
         # of 1,000 (fewer where the loop missed periods); 50 are plenty to tell stamps on whole
