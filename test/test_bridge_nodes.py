@@ -243,6 +243,7 @@ def test_injected_loss_shows_in_diagnostics_with_the_emulators_count():
 MOVES = (1.0e-6,)   # m: one 1 um move (the shipped, composed setup: test_bridge_loop.py)
 BAND = 1.0e-8                   # m, the nano_stage band
 MOVE_SETTINGS = {"strategy": "reset_pid", "alpha": 1.0, "goal_timeout": 120.0}
+EXCURSION_LIMIT = 1.0e-4        # m, as every shipped nano config sets it
 #: The chain's emulator answers in lockstep (``--lockstep``): each sample waits for the command
 #: that answers it, so the move runs as the lockstep simulation does whatever the machine's
 #: delays, and bridge and controller run at normal scheduling beside the other tests.  Their
@@ -288,7 +289,8 @@ def chain():
     domain, port = fresh_domain(), free_udp_port()
     bridge = _bridge(domain, port)
     controller = _node("controller_node", domain, "-p", "mode:=realtime",
-                       "-p", f"stale_timeout:={STALE_TIMEOUT}")
+                       "-p", f"stale_timeout:={STALE_TIMEOUT}",
+                       "-p", f"excursion_limit:={EXCURSION_LIMIT}")
     watcher = Watcher(domain, "chain_probe")
     client = StageClient(watcher.probe.node, namespace=NS, executor=watcher.probe.executor)
     emulator = None
