@@ -488,6 +488,25 @@ def test_discovery_is_localhost_unless_the_user_chose(monkeypatch):
     assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/their/profile.xml"
 
 
+def test_on_the_shipped_profile_fast_dds_logs_to_stderr_not_into_stdout():
+    """A node on the loopback profile (no discovery setting) keeps Fast DDS's log lines off its
+    stdout, where the bring-up prints that the stage is up.  Domain 233 makes Fast DDS log
+    an error on every run ("port number too high"); it then prints the text once more itself,
+    plainly, and exits: that line is not its log's and stays on stdout."""
+    import re
+    import subprocess
+    from ros_helpers import ros_env
+    env = ros_env(233)
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
+        env.pop(name)
+    run = subprocess.run([bin_path("motor_encoder_node")], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode != 0
+    logged = re.compile(r"\[(\x1b\[[0-9;]*m)*RTPS(\x1b\[[0-9;]*m)* Error\]")   # its category
+    assert logged.search(run.stderr), (run.stdout, run.stderr)
+    assert not logged.search(run.stdout), run.stdout
+
+
 def _udp_addresses(pid: int) -> set[str]:
     """Local addresses (``a.b.c.d:port``) of the UDP sockets process ``pid`` holds (/proc/net/udp)."""
     import socket as sockets
