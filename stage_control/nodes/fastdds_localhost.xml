@@ -5,8 +5,8 @@
      processes on this host, and discovery asks the first 32 participant ports on 127.0.0.1
      (as rmw_fastrtps' own LOCALHOST range does, but without the extra UDP transport that
      range adds, whose sockets are bound to 0.0.0.0 and to the host's external address).
-     Fast DDS's own log lines go to stderr (StdoutErrConsumer), never into what a command
-     prints on stdout (stage-move's lines, JSON). -->
+     Fast DDS's own log lines go to stderr (StdoutErrConsumer), never into what a node
+     process prints on stdout (the bring-up's lines). -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <log>
     <use_default>FALSE</use_default>
