@@ -293,7 +293,9 @@ def test_the_lockstep_plant_subscribes_to_commands_anew_while_a_move_waits_and_t
         finally:
             os.kill(controller.pid, signal.SIGCONT)
         result = client.wait_result(answer.goal_id, 60.0)
-        assert result is not None and result["code"] == interface.SUCCEEDED, result
+        assert result is not None and result["code"] == interface.SUCCEEDED, (
+            result, {name: diagnostics.latest.get(f"{NS}/{name}")
+                     for name in (interface.PLANT_NODE, interface.CONTROLLER_NODE)})
         # the first subscription (it has the matched-event callbacks) is kept beside the new one
         assert probe.node.count_subscribers(f"{NS}/{interface.COMMAND}") == 2
         assert all(process.poll() is None for process in processes.values())
