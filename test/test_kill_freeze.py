@@ -33,8 +33,8 @@ HEARTBEAT = 2.5            # s, the bring-up's --heartbeat-timeout in these test
 SLACK = 8.0                # s a loaded 2-core machine may add to any reaction
 PROGRESS_S = 60.0          # s for the lockstep loop to make a few hundred samples of progress
 THAW_REPAIR_S = 120.0      # s for a thawed recorder's reliable reader to be repaired past its hole
-                           # (a bound: 30 s, then 60 s ran out once each in slow full runs)
-                           # (30 s were too few once, in a full run at load 4)
+                           # (a bound: 30 s ran out once at load 4, then 60 s once, in slow
+                           # full runs)
 
 
 def _config(tmp_path: Path, name: str, plant: dict) -> Path:

@@ -488,6 +488,16 @@ def test_discovery_is_localhost_unless_the_user_chose(monkeypatch):
     assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/their/profile.xml"
 
 
+def _env_on_the_shipped_profile(domain: int) -> dict:
+    """A test node's environment without a discovery setting or profile: the nodes then take
+    the shipped loopback profile, as a user's do."""
+    from ros_helpers import ros_env
+    env = ros_env(domain)
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
+        env.pop(name)
+    return env
+
+
 def test_on_the_shipped_profile_fast_dds_logs_to_stderr_not_into_stdout():
     """A node on the loopback profile (no discovery setting) keeps Fast DDS's log lines off its
     stdout, where the bring-up prints that the stage is up.  Domain 233 makes Fast DDS log
@@ -495,12 +505,8 @@ def test_on_the_shipped_profile_fast_dds_logs_to_stderr_not_into_stdout():
     plainly, and exits: that line is not its log's and stays on stdout."""
     import re
     import subprocess
-    from ros_helpers import ros_env
-    env = ros_env(233)
-    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
-        env.pop(name)
-    run = subprocess.run([bin_path("motor_encoder_node")], env=env, capture_output=True,
-                         text=True, timeout=60)
+    run = subprocess.run([bin_path("motor_encoder_node")], env=_env_on_the_shipped_profile(233),
+                         capture_output=True, text=True, timeout=60)
     assert run.returncode != 0
     logged = re.compile(r"\[(\x1b\[[0-9;]*m)*RTPS(\x1b\[[0-9;]*m)* Error\]")   # its category
     assert logged.search(run.stderr), (run.stdout, run.stderr)
@@ -534,11 +540,8 @@ def test_bringup_starts_its_nodes_localhost_only_by_default():
     import ipaddress
     import signal as signals
     import subprocess
-    from ros_helpers import ros_env
     from stage_control.nodes.node_health import LOCALHOST_PROFILE
-    env = ros_env(fresh_domain())
-    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
-        env.pop(name)
+    env = _env_on_the_shipped_profile(fresh_domain())
     bringup = subprocess.Popen([bin_path("stage-bringup"), "--no-record", "--no-compose"], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
